@@ -1,0 +1,1 @@
+"""Data: KITTI reader, synthetic LiDAR, rosbag2 reading and writing."""

@@ -1,0 +1,1 @@
+"""RegFormer network: one module per part of the paper."""
