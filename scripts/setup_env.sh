@@ -13,6 +13,6 @@ fi
 echo "[setup] creating .venv with pinned dependencies (requirements.txt) ..." >&2
 "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --disable-pip-version-check -r requirements.txt
-.venv/bin/python -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
+.venv/bin/python -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e . --config-settings editable_mode=compat
 .venv/bin/python -c "import torch, rclpy, rosbags, regformer_ros; print('[setup] torch', torch.__version__, '| rclpy ok | rosbags ok')" >&2
 echo "$want" > "$marker"
