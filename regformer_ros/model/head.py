@@ -1,0 +1,173 @@
+"""Pose head (spec section 4) and iterative refinement levels (spec section 5)."""
+from __future__ import annotations
+
+from typing import Optional, Sequence, Tuple
+
+import torch
+import torch.nn as nn
+
+from ..geometry import compose_qt, quat_normalize, quat_rotate
+from ..protocol import SensorConfig
+from .projection import MASK_NEG, pixel_coords
+
+
+def mlp(dims: Sequence[int], act_last: bool = False) -> nn.Sequential:
+    """Per-token MLP: Linear + GELU between the given widths (no activation after the last)."""
+    layers = []
+    for i in range(len(dims) - 1):
+        layers.append(nn.Linear(dims[i], dims[i + 1]))
+        if i < len(dims) - 2 or act_last:
+            layers.append(nn.GELU())
+    return nn.Sequential(*layers)
+
+
+def masked_softmax_tokens(logits: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Softmax over the token axis per channel, invalid tokens excluded.
+
+    Args: logits (B, N, C), valid (B, N) bool.  Returns (B, N, C), zero at invalid tokens.
+    """
+    w = torch.softmax(logits.masked_fill(~valid.unsqueeze(-1), MASK_NEG), dim=1)
+    return w * valid.unsqueeze(-1)
+
+
+class PoseHead(nn.Module):
+    """W = softmax_tokens(MLP([FE, F, extra])); v = sum_i fe_i w_i; q = FC1(v)/|FC1(v)|, t = FC2(v).
+
+    Authors' widths: MLP 192 -> 128 -> 64, FC 64 -> 256 -> (4, 3), dropout 0.5 before the FCs.
+    The quaternion layer starts at identity (bias (1, 0, 0, 0), small weights) so that an
+    untrained residual head leaves the coarser estimate unchanged.
+    """
+
+    def __init__(self, fe_dim: int, feat_dim: int, hidden: Sequence[int], fc_dim: int,
+                 dropout: float, extra_dim: int = 0):
+        super().__init__()
+        self.weight_mlp = mlp([fe_dim + feat_dim + extra_dim, *hidden, fe_dim])
+        self.drop = nn.Dropout(dropout)
+        self.fc = nn.Sequential(nn.Linear(fe_dim, fc_dim), nn.GELU())
+        self.fc_q = nn.Linear(fc_dim, 4)
+        self.fc_t = nn.Linear(fc_dim, 3)
+        nn.init.normal_(self.fc_q.weight, std=1e-3)
+        with torch.no_grad():
+            self.fc_q.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0]))
+        nn.init.normal_(self.fc_t.weight, std=1e-3)
+        nn.init.zeros_(self.fc_t.bias)
+
+    def forward(self, fe: torch.Tensor, feat: torch.Tensor, valid: torch.Tensor,
+                extra: Optional[torch.Tensor] = None
+                ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """
+        Args:
+            fe: (B, N, Cfe) motion embedding; feat: (B, N, Cf) source features;
+            valid: (B, N) bool; extra: optional (B, N, Ce) (upsampled coarser weights).
+        Returns:
+            q (B, 4) unit quaternion, t (B, 3), weight logits (B, N, Cfe).
+        """
+        parts = [fe, feat] if extra is None else [fe, feat, extra]
+        logits = self.weight_mlp(torch.cat(parts, -1))
+        w = masked_softmax_tokens(logits, valid)
+        v = (fe * w).sum(1)
+        h = self.fc(self.drop(v))
+        q = quat_normalize(self.fc_q(self.drop(h)))
+        t = self.fc_t(self.drop(h))
+        return q, t, logits
+
+
+def upsample_grid(x: torch.Tensor, factor: Tuple[int, int]) -> torch.Tensor:
+    """Nearest upsampling of a token grid: (B, H, W, C) -> (B, H*fh, W*fw, C)."""
+    fh, fw = factor
+    return x.repeat_interleave(fh, dim=1).repeat_interleave(fw, dim=2)
+
+
+class CostVolume(nn.Module):
+    """Cost volume between warped source tokens and their k nearest target tokens.
+
+    Candidates are the target tokens in a (wh x ww) window around the grid cell the warped
+    source token re-projects to (width wraps around, height does not); of those the ``k``
+    nearest in 3D are kept. Each neighbour gives MLP([f_i, g_k, (y_k - x'_i) s, |y_k - x'_i| s]);
+    the k of them are pooled with a per-channel softmax over neighbours.
+    """
+
+    def __init__(self, dim: int, out_dim: int, window: Tuple[int, int], k: int, xyz_scale: float):
+        super().__init__()
+        self.window, self.k, self.xyz_scale = window, k, xyz_scale
+        self.mlp = mlp([2 * dim + 4, out_dim, out_dim], act_last=True)
+        self.score = nn.Linear(out_dim, out_dim)
+        wh, ww = window
+        dr, dc = torch.meshgrid(torch.arange(wh) - wh // 2, torch.arange(ww) - ww // 2, indexing="ij")
+        self.register_buffer("offsets", torch.stack((dr.flatten(), dc.flatten()), -1), persistent=False)
+
+    def forward(self, fs: torch.Tensor, xw: torch.Tensor, vs: torch.Tensor,
+                ft: torch.Tensor, xt: torch.Tensor, vt: torch.Tensor,
+                row: torch.Tensor, col: torch.Tensor, grid: Tuple[int, int]) -> torch.Tensor:
+        """
+        Args:
+            fs: (B, N, C) source features; xw: (B, N, 3) warped source xyz; vs: (B, N) bool.
+            ft: (B, N, C), xt: (B, N, 3), vt: (B, N) target tokens of the same grid.
+            row, col: (B, N) long grid cell of each warped source token.
+            grid: (H, W) of the token grid (N = H * W).
+        Returns:
+            (B, N, out_dim) cost embedding, zero at invalid source tokens.
+        """
+        B, N, C = fs.shape
+        H, W = grid
+        r = row.unsqueeze(-1) + self.offsets[:, 0]            # (B, N, K)
+        c = (col.unsqueeze(-1) + self.offsets[:, 1]) % W
+        inb = (r >= 0) & (r < H)
+        flat = (r.clamp(0, H - 1) * W + c).view(B, -1)      # (B, N*K)
+        cand_xyz = torch.gather(xt, 1, flat.unsqueeze(-1).expand(-1, -1, 3)).view(B, N, -1, 3)
+        cand_ok = inb & torch.gather(vt, 1, flat).view(B, N, -1)
+        d = (cand_xyz.detach() - xw.detach().unsqueeze(2)).norm(dim=-1)
+        d = d.masked_fill(~cand_ok, float("inf"))
+        k = min(self.k, d.shape[-1])
+        dk, sel = d.topk(k, dim=-1, largest=False)           # (B, N, k)
+        nb_ok = torch.isfinite(dk)
+        nb = torch.gather(flat.view(B, N, -1), 2, sel).view(B, -1)  # (B, N*k) target indices
+        g_xyz = torch.gather(xt, 1, nb.unsqueeze(-1).expand(-1, -1, 3)).view(B, N, k, 3)
+        g_f = torch.gather(ft, 1, nb.unsqueeze(-1).expand(-1, -1, C)).view(B, N, k, C)
+        off = (g_xyz - xw.unsqueeze(2)) * self.xyz_scale
+        feats = torch.cat((fs.unsqueeze(2).expand(-1, -1, k, -1), g_f, off,
+                           off.norm(dim=-1, keepdim=True)), -1)
+        h = self.mlp(feats)                                   # (B, N, k, out)
+        s = self.score(h).masked_fill(~nb_ok.unsqueeze(-1), MASK_NEG)
+        w = torch.softmax(s, dim=2) * nb_ok.unsqueeze(-1)
+        return (h * w).sum(2) * vs.unsqueeze(-1)
+
+
+class RefineLevel(nn.Module):
+    """One PWC-style refinement level: warp, re-project, cost volume, upsample, residual pose."""
+
+    def __init__(self, dim: int, coarse_fe_dim: int, fe_dim: int, factor: Tuple[int, int],
+                 stride: Tuple[int, int], window: Tuple[int, int], k: int, xyz_scale: float,
+                 head_hidden: Sequence[int], fc_dim: int, dropout: float, sensor: SensorConfig):
+        super().__init__()
+        self.factor, self.stride, self.sensor = factor, stride, sensor
+        self.cost = CostVolume(dim, fe_dim, window, k, xyz_scale)
+        self.fe_mlp = mlp([fe_dim + coarse_fe_dim + dim, fe_dim, fe_dim])
+        self.head = PoseHead(fe_dim, dim, head_hidden, fc_dim, dropout, extra_dim=coarse_fe_dim)
+
+    def forward(self, q: torch.Tensor, t: torch.Tensor, src, tgt, fe_coarse: torch.Tensor,
+                w_coarse: torch.Tensor):
+        """
+        Args:
+            q, t: (B, 4), (B, 3) current estimate.
+            src, tgt: (feat (B,H,W,C), xyz (B,H,W,3), valid (B,H,W)) of this level's stage.
+            fe_coarse, w_coarse: (B, Hc, Wc, Cc) coarser motion embedding and weight logits.
+        Returns:
+            q_l (B,4), t_l (B,3), fe (B,H,W,Cfe), weight logits (B,H,W,Cfe).
+        """
+        fs, xs, vs = src
+        ft, xt, vt = tgt
+        B, H, W, C = fs.shape
+        xw = quat_rotate(q, xs.view(B, -1, 3)) + t.unsqueeze(1)   # warp: p' = q p q^-1 + t
+        prow, pcol, _ = pixel_coords(xw.detach(), self.sensor)    # re-project (full res)
+        row = (prow // self.stride[0]).clamp(0, H - 1)
+        col = (pcol // self.stride[1]) % W
+        cost = self.cost(fs.view(B, -1, C), xw, vs.view(B, -1), ft.view(B, -1, C),
+                         xt.view(B, -1, 3), vt.view(B, -1), row, col, (H, W))
+        fe_up = upsample_grid(fe_coarse, self.factor).view(B, H * W, -1)
+        w_up = upsample_grid(w_coarse, self.factor).view(B, H * W, -1)
+        vflat = vs.view(B, -1)
+        fe = self.fe_mlp(torch.cat((cost, fe_up, fs.view(B, -1, C)), -1)) * vflat.unsqueeze(-1)
+        dq, dt, logits = self.head(fe, fs.view(B, -1, C), vflat, extra=w_up)
+        q_l, t_l = compose_qt(dq, dt, q, t)                         # q = dq q; t = dq t dq^-1 + dt
+        return quat_normalize(q_l), t_l, fe.view(B, H, W, -1), logits.view(B, H, W, -1)

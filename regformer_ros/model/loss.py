@@ -1,0 +1,53 @@
+"""Multi-level loss with learnable uncertainty weights (spec section 6).
+
+Per level l: L_l = L_trans exp(-k_t) + k_t + L_rot exp(-k_r) + k_r, with
+L_trans = ||t_l - t_gt||_1 and L_rot = ||q_l / ||q_l|| - q_gt||_2, where q_gt's sign is
+flipped into the estimate's hemisphere (q and -q are the same rotation).
+Total = sum_l w_l L_l with w = (1.6, 0.8, 0.4, 0.2) for levels 3, 2, 1, 0.
+"""
+from __future__ import annotations
+
+from typing import Dict, Sequence, Tuple
+
+import torch
+import torch.nn as nn
+
+from ..geometry import quat_normalize
+
+
+class RegFormerLoss(nn.Module):
+    """Holds the learnable k_t, k_r (shared across levels, as in PWCLO-Net)."""
+
+    def __init__(self, level_weights: Sequence[float] = (1.6, 0.8, 0.4, 0.2),
+                 k_t_init: float = 0.0, k_r_init: float = -2.5):
+        super().__init__()
+        self.level_weights = tuple(level_weights)
+        self.k_t = nn.Parameter(torch.tensor(float(k_t_init)))
+        self.k_r = nn.Parameter(torch.tensor(float(k_r_init)))
+
+    def forward(self, quats: Sequence[torch.Tensor], trans: Sequence[torch.Tensor],
+                q_gt: torch.Tensor, t_gt: torch.Tensor) -> Tuple[torch.Tensor, Dict[str, float]]:
+        """
+        Args:
+            quats, trans: per-level estimates [level 3, 2, 1, 0], each (B, 4) / (B, 3).
+            q_gt: (B, 4) ground-truth unit quaternions; t_gt: (B, 3).
+        Returns:
+            total loss (scalar tensor), and a dict of per-level float terms for logging.
+        """
+        if len(quats) != len(self.level_weights):
+            raise ValueError(f"expected {len(self.level_weights)} levels, got {len(quats)}")
+        total = q_gt.new_zeros(())
+        stats: Dict[str, float] = {}
+        for lvl, (w, q, t) in enumerate(zip(self.level_weights, quats, trans)):
+            qn = quat_normalize(q)
+            sign = torch.where((qn * q_gt).sum(-1, keepdim=True) < 0, -1.0, 1.0)
+            l_rot = (qn - sign * q_gt).norm(dim=-1).mean()
+            l_trans = (t - t_gt).abs().sum(-1).mean()
+            L = l_trans * torch.exp(-self.k_t) + self.k_t + l_rot * torch.exp(-self.k_r) + self.k_r
+            total = total + w * L
+            name = 3 - lvl
+            stats[f"trans{name}"] = float(l_trans.detach())
+            stats[f"rot{name}"] = float(l_rot.detach())
+        stats["k_t"] = float(self.k_t.detach())
+        stats["k_r"] = float(self.k_r.detach())
+        return total, stats

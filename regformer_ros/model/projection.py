@@ -1,0 +1,126 @@
+"""Cylindrical projection: points -> H x W x 3 range image of raw xyz + projection mask.
+
+Spec section 1. Column ``u`` from azimuth ``atan2(y, x)`` over 360 deg / W (u = 0 looks
+backwards, u = W / 2 looks forward along +x, azimuth decreasing to the right as in a
+range image seen from the sensor); row ``v`` from elevation ``asin(z / r)`` over
+FOV / (H - 1), row 0 at the top (fov_up). Points outside the vertical FOV are dropped (or
+clamped, by config), points farther than ``max_range`` horizontally are dropped, and when
+several points fall into one pixel the nearest wins; ties go to the lowest point index, so
+the result is deterministic on every device. Empty pixels are all zeros.
+
+The same ``pixel_coords`` helper re-projects warped token positions during refinement.
+"""
+from __future__ import annotations
+
+import math
+from typing import Optional, Tuple
+
+import torch
+
+from ..protocol import SensorConfig
+
+#: The large negative number that stands for -inf in attention masks (finite so that a
+#: fully masked row gives no NaN; exp() of it is exactly 0 in fp32 and bf16).
+MASK_NEG = -1e9
+
+
+def pixel_coords(xyz: torch.Tensor, sensor: SensorConfig, height: Optional[int] = None,
+                 width: Optional[int] = None) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Continuous-free integer pixel coordinates of points on a (height x width) cylinder.
+
+    Args:
+        xyz: (..., 3) points in the sensor frame.
+        sensor: the projection geometry (FOV); ``height`` / ``width`` default to the sensor's
+            and may be a coarser grid of the same FOV (token grids of the encoder stages).
+    Returns:
+        row (..., ) long, col (..., ) long (col wrapped into [0, width)), in_fov (..., ) bool.
+    """
+    H = sensor.height if height is None else height
+    W = sensor.width if width is None else width
+    x, y, z = xyz.unbind(-1)
+    r = torch.sqrt(x * x + y * y + z * z).clamp_min(1e-6)
+    azimuth = torch.atan2(y, x)  # (-pi, pi]
+    elevation = torch.asin((z / r).clamp(-1.0, 1.0))
+    fov_up = math.radians(sensor.fov_up_deg)
+    fov_down = math.radians(sensor.fov_down_deg)
+    # column: azimuth pi (behind) -> 0, azimuth 0 (ahead) -> W/2
+    col = torch.floor((1.0 - azimuth / math.pi) * 0.5 * W).long() % W
+    # row: fov_up -> 0, fov_down -> H - 1, one row per (FOV / (H - 1))
+    row_f = (fov_up - elevation) / (fov_up - fov_down) * (H - 1)
+    row = torch.round(row_f).long()
+    in_fov = (row >= 0) & (row <= H - 1)
+    row = row.clamp(0, H - 1)
+    return row, col, in_fov
+
+
+def project(points: torch.Tensor, sensor: SensorConfig, valid: Optional[torch.Tensor] = None
+            ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Batched cylindrical projection with nearest-point collision rule.
+
+    Args:
+        points: (B, N, 3+) float points (extra columns such as intensity are ignored).
+            Scans with different point counts are padded; padding rows are marked in
+            ``valid`` or are all-zero (x = y = z = 0 counts as "no point").
+        sensor: projection geometry.
+        valid: optional (B, N) bool, False for padding rows.
+    Returns:
+        image: (B, H, W, 3) raw xyz per pixel, zeros where empty.
+        mask: (B, H, W) float, 0 where a pixel holds a point, MASK_NEG where it is empty.
+    """
+    if points.dim() != 3 or points.shape[-1] < 3:
+        raise ValueError(f"points must be (B, N, 3+), got {tuple(points.shape)}")
+    B, N = points.shape[:2]
+    H, W = sensor.height, sensor.width
+    xyz = points[..., :3]
+    finite = torch.isfinite(xyz).all(-1)
+    xyz = torch.where(finite[..., None], xyz, torch.zeros_like(xyz))
+    keep = finite & (xyz.abs().sum(-1) > 0)
+    if valid is not None:
+        keep &= valid.to(torch.bool)
+    horiz = torch.sqrt(xyz[..., 0] ** 2 + xyz[..., 1] ** 2)
+    rng = torch.sqrt(horiz ** 2 + xyz[..., 2] ** 2)
+    keep &= (horiz <= sensor.max_range) & (rng >= sensor.min_range)
+    row, col, in_fov = pixel_coords(xyz, sensor)
+    if not sensor.clamp_fov:
+        keep &= in_fov
+
+    batch = torch.arange(B, device=points.device).unsqueeze(1).expand(B, N)
+    pix = (batch * H + row) * W + col  # (B, N) flat pixel index over the whole batch
+    pix_k = pix[keep]
+    rng_k = rng[keep]
+    xyz_k = xyz[keep]
+    n_pix = B * H * W
+    # nearest point per pixel: min range, then lowest index among equal ranges (deterministic)
+    best = torch.full((n_pix,), float("inf"), dtype=rng.dtype, device=points.device)
+    best.scatter_reduce_(0, pix_k, rng_k, reduce="amin", include_self=True)
+    is_best = rng_k == best[pix_k]
+    idx = torch.arange(pix_k.numel(), device=points.device)
+    big = torch.iinfo(torch.long).max
+    winner = torch.full((n_pix,), big, dtype=torch.long, device=points.device)
+    winner.scatter_reduce_(0, pix_k[is_best], idx[is_best], reduce="amin", include_self=True)
+    filled = winner != big
+    image = torch.zeros(n_pix, 3, dtype=points.dtype, device=points.device)
+    image[filled] = xyz_k[winner[filled]]
+    mask = torch.full((n_pix,), MASK_NEG, dtype=points.dtype, device=points.device)
+    mask[filled] = 0.0
+    return image.view(B, H, W, 3), mask.view(B, H, W)
+
+
+def pad_batch(clouds, device=None, dtype=torch.float32) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Stack clouds of different sizes into a padded batch.
+
+    Args:
+        clouds: sequence of (N_b, 3+) arrays or tensors.
+    Returns:
+        points (B, N_max, 3) and valid (B, N_max) bool.
+    """
+    ts = [torch.as_tensor(c, dtype=dtype)[:, :3] for c in clouds]
+    n_max = max((t.shape[0] for t in ts), default=0)
+    out = torch.zeros(len(ts), max(n_max, 1), 3, dtype=dtype)
+    valid = torch.zeros(len(ts), max(n_max, 1), dtype=torch.bool)
+    for b, t in enumerate(ts):
+        out[b, : t.shape[0]] = t
+        valid[b, : t.shape[0]] = True
+    if device is not None:
+        out, valid = out.to(device), valid.to(device)
+    return out, valid

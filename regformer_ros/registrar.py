@@ -1,0 +1,223 @@
+"""The ROS-free registration core: weights + device + preprocessing -> register(src, tgt).
+
+    reg = Registrar.load()                       # shipped default weights, CPU
+    res = reg.register(source_xyz, target_xyz)   # (N, 3|4), (M, 3|4) float arrays
+    res.transform                                # (4, 4) float64 T_ts: p_t = R p_s + t
+
+Weight files are ``torch.save`` dicts with the model config next to the state dict
+(see ``save_weights``); training checkpoints load too. A missing, truncated or mismatching
+file raises ``WeightsError`` with a one-line reason.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Dict, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import torch
+
+from .model.regformer import RegFormer, RegFormerConfig
+from .protocol import SensorConfig
+
+log = logging.getLogger(__name__)
+
+WEIGHTS_FORMAT = "regformer_ros.weights"
+WEIGHTS_VERSION = 1
+#: Weights shipped with the package (trained on the synthetic sequences; see the model card).
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "regformer_synthetic.pt"
+
+PathLike = Union[str, Path]
+
+
+class WeightsError(RuntimeError):
+    """A weight file is missing, unreadable, truncated or does not fit the network."""
+
+
+class InsufficientPointsError(ValueError):
+    """A scan holds too few usable points to register."""
+
+
+@dataclass
+class RegistrationResult:
+    """Result of one registration.
+
+    Attributes:
+        transform: (4, 4) float64 T_ts mapping source points into the target frame.
+        levels: (4, 4, 4) float64 estimates of levels 3, 2, 1, 0 (the last equals transform).
+        elapsed_ms: wall time of preprocessing + network (synchronised on CUDA).
+        n_source, n_target: points handed to the network after cleaning.
+    """
+
+    transform: np.ndarray
+    levels: np.ndarray
+    elapsed_ms: float
+    n_source: int
+    n_target: int
+
+
+def resolve_device(device: str) -> torch.device:
+    """'cpu', 'cuda', 'cuda:N' or 'auto' -> torch.device; a clear error if CUDA is absent."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError(f"device {device!r} requested but CUDA is not available "
+                           f"(torch {torch.__version__}); use device 'cpu'")
+    return dev
+
+
+def save_weights(path: PathLike, model: RegFormer, meta: Optional[Dict[str, Any]] = None) -> None:
+    """Write a self-describing weight file: format tag, model config and state dict."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    torch.save({"format": WEIGHTS_FORMAT, "version": WEIGHTS_VERSION,
+                "config": model.cfg.to_dict(), "model": state, "meta": dict(meta or {})}, path)
+
+
+def read_weights(path: PathLike) -> Dict[str, Any]:
+    """Load and check a weight file or training checkpoint -> dict with 'config', 'model'."""
+    path = Path(path)
+    if not path.is_file():
+        raise WeightsError(f"weight file not found: {path}")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated zip, pickle garbage, wrong file type
+        raise WeightsError(f"cannot read weight file {path} (truncated or not a torch file): "
+                           f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+                           ) from None
+    if not isinstance(blob, dict) or "model" not in blob or "config" not in blob:
+        raise WeightsError(f"{path} is not a regformer_ros weight file (no 'model' / 'config')")
+    if blob.get("format", WEIGHTS_FORMAT) != WEIGHTS_FORMAT:
+        raise WeightsError(f"{path}: unknown format {blob.get('format')!r}")
+    return blob
+
+
+def build_model(blob: Dict[str, Any], sensor: Optional[SensorConfig] = None,
+                source: str = "weights") -> RegFormer:
+    """Instantiate the network from a loaded weight dict, optionally with another sensor."""
+    try:
+        cfg = RegFormerConfig.from_dict(dict(blob["config"]))
+    except (TypeError, ValueError) as exc:
+        raise WeightsError(f"{source}: bad model config: {exc}") from None
+    if sensor is not None and sensor != cfg.sensor:
+        try:
+            cfg = replace(cfg, sensor=sensor)
+        except ValueError as exc:
+            raise WeightsError(f"{source}: sensor does not fit the network: {exc}") from None
+    model = RegFormer(cfg)
+    own = model.state_dict()
+    theirs = blob["model"]
+    missing = sorted(set(own) - set(theirs))
+    unexpected = sorted(set(theirs) - set(own))
+    shapes = [k for k in own if k in theirs and tuple(own[k].shape) != tuple(theirs[k].shape)]
+    if missing or unexpected or shapes:
+        parts = []
+        if missing:
+            parts.append(f"{len(missing)} missing (e.g. {missing[0]})")
+        if unexpected:
+            parts.append(f"{len(unexpected)} unexpected (e.g. {unexpected[0]})")
+        if shapes:
+            k = shapes[0]
+            parts.append(f"{len(shapes)} with other shapes (e.g. {k}: file "
+                         f"{tuple(theirs[k].shape)} vs network {tuple(own[k].shape)})")
+        raise WeightsError(f"{source} does not match the network: " + "; ".join(parts))
+    model.load_state_dict(theirs)
+    return model
+
+
+class Registrar:
+    """Registers pairs of scans with a RegFormer network on one device."""
+
+    def __init__(self, model: RegFormer, device: str = "cpu", min_points: int = 100,
+                 trained: bool = True, weights_path: Optional[Path] = None):
+        self.device = resolve_device(device)
+        self.model = model.to(self.device).eval()
+        self.min_points = int(min_points)
+        self.trained = trained
+        self.weights_path = weights_path
+
+    @property
+    def sensor(self) -> SensorConfig:
+        return self.model.cfg.sensor
+
+    @classmethod
+    def load(cls, weights: Optional[PathLike] = "default", device: str = "cpu",
+             sensor: Optional[SensorConfig] = None, min_points: int = 100,
+             allow_untrained: bool = True, seed: int = 0) -> "Registrar":
+        """Load a registrar.
+
+        Args:
+            weights: a weight file, "default" for the shipped weights, or None for an
+                untrained network (seeded; for tests and benchmarks).
+            device: "cpu", "cuda", "cuda:N" or "auto".
+            sensor: optional projection geometry replacing the one stored with the weights.
+            allow_untrained: with weights="default" and no shipped file, fall back to an
+                untrained network with a warning (otherwise WeightsError).
+        """
+        if weights == "default":
+            if DEFAULT_WEIGHTS.is_file():
+                weights = DEFAULT_WEIGHTS
+            elif allow_untrained:
+                log.warning("no shipped weights at %s: using an UNTRAINED network "
+                            "(poses will be meaningless)", DEFAULT_WEIGHTS)
+                weights = None
+            else:
+                raise WeightsError(f"shipped weights missing: {DEFAULT_WEIGHTS}")
+        if weights is None:
+            torch.manual_seed(seed)
+            cfg = RegFormerConfig() if sensor is None else RegFormerConfig(sensor=sensor)
+            return cls(RegFormer(cfg), device, min_points, trained=False)
+        path = Path(weights)
+        model = build_model(read_weights(path), sensor, source=str(path))
+        return cls(model, device, min_points, trained=True, weights_path=path)
+
+    def clean(self, points: np.ndarray, name: str = "scan") -> np.ndarray:
+        """(N, 3+) array-like -> (N', 3) float32 of finite, non-zero points; errors if too few."""
+        pts = np.asarray(points)
+        if pts.ndim != 2 or pts.shape[1] < 3:
+            raise ValueError(f"{name}: expected an (N, 3) or (N, 4) array, got shape {pts.shape}")
+        xyz = pts[:, :3].astype(np.float32, copy=False)
+        ok = np.isfinite(xyz).all(1) & (np.abs(xyz).sum(1) > 0)
+        if not ok.all():
+            xyz = xyz[ok]
+        if len(xyz) < self.min_points:
+            raise InsufficientPointsError(
+                f"{name}: {len(xyz)} usable points, fewer than min_points={self.min_points}")
+        return xyz
+
+    @torch.inference_mode()
+    def register(self, source: np.ndarray, target: np.ndarray) -> RegistrationResult:
+        """Estimate T_ts mapping ``source`` (N, 3|4) points into ``target``'s (M, 3|4) frame."""
+        t0 = time.perf_counter()
+        src = self.clean(source, "source")
+        tgt = self.clean(target, "target")
+        s = torch.from_numpy(np.ascontiguousarray(src)).to(self.device).unsqueeze(0)
+        t = torch.from_numpy(np.ascontiguousarray(tgt)).to(self.device).unsqueeze(0)
+        out = self.model(s, t)
+        levels = torch.stack([T[0] for T in out.level_transforms()]).double().cpu().numpy()
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        if not np.isfinite(levels).all():
+            raise FloatingPointError("network produced a non-finite pose")
+        ms = (time.perf_counter() - t0) * 1e3
+        return RegistrationResult(levels[-1].copy(), levels, ms, len(src), len(tgt))
+
+    @torch.inference_mode()
+    def register_batch(self, sources: Sequence[np.ndarray], targets: Sequence[np.ndarray]
+                       ) -> Tuple[np.ndarray, float]:
+        """Register several pairs in one forward pass -> ((B, 4, 4, 4) levels, ms per pair)."""
+        from .model.projection import pad_batch
+
+        t0 = time.perf_counter()
+        srcs = [self.clean(p, f"source[{i}]") for i, p in enumerate(sources)]
+        tgts = [self.clean(p, f"target[{i}]") for i, p in enumerate(targets)]
+        s, vs = pad_batch(srcs, self.device)
+        t, vt = pad_batch(tgts, self.device)
+        out = self.model(s, t, vs, vt)
+        levels = torch.stack(out.level_transforms(), 1).double().cpu().numpy()
+        ms = (time.perf_counter() - t0) * 1e3 / max(len(srcs), 1)
+        return levels, ms
