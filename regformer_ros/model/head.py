@@ -141,6 +141,9 @@ class RefineLevel(nn.Module):
                  head_hidden: Sequence[int], fc_dim: int, dropout: float, sensor: SensorConfig):
         super().__init__()
         self.factor, self.stride, self.sensor = factor, stride, sensor
+        grid_w = sensor.width // stride[1]
+        # the width wraps around: a window wider than the grid would visit tokens twice
+        window = (window[0], min(window[1], grid_w if grid_w % 2 else grid_w - 1))
         self.cost = CostVolume(dim, fe_dim, window, k, xyz_scale)
         self.fe_mlp = mlp([fe_dim + coarse_fe_dim + dim, fe_dim, fe_dim])
         self.head = PoseHead(fe_dim, dim, head_hidden, fc_dim, dropout, extra_dim=coarse_fe_dim)

@@ -1,0 +1,63 @@
+"""Quaternion / SE(3) helpers against scipy and closed forms."""
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from regformer_ros import geometry as g
+
+
+def _rand_quats(n, seed=0):
+    q = Rotation.random(n, random_state=seed).as_quat()  # x y z w
+    return np.concatenate([q[:, 3:], q[:, :3]], 1)       # w x y z
+
+
+def test_quat_to_matrix_matches_scipy():
+    q = _rand_quats(50)
+    R = g.quat_to_matrix(torch.tensor(q)).numpy()
+    R_ref = Rotation.from_quat(np.concatenate([q[:, 1:], q[:, :1]], 1)).as_matrix()
+    np.testing.assert_allclose(R, R_ref, atol=1e-12)
+
+
+def test_matrix_to_quat_round_trip_and_hemisphere():
+    q = _rand_quats(50, 1)
+    R = g.quat_to_matrix_np(q)
+    q2 = g.matrix_to_quat_np(R)
+    assert (q2[:, 0] >= 0).all()
+    sign = np.sign((q * q2).sum(1))[:, None]
+    np.testing.assert_allclose(q2 * sign, q, atol=1e-10)
+    np.testing.assert_allclose(g.quat_to_matrix_np(q2), R, atol=1e-10)
+
+
+def test_quat_mul_is_rotation_composition():
+    a, b = torch.tensor(_rand_quats(20, 2)), torch.tensor(_rand_quats(20, 3))
+    Rab = g.quat_to_matrix(g.quat_mul(a, b))
+    np.testing.assert_allclose(Rab.numpy(), (g.quat_to_matrix(a) @ g.quat_to_matrix(b)).numpy(), atol=1e-12)
+
+
+def test_conj_inverts_and_rotate_matches_matrix():
+    q = torch.tensor(_rand_quats(10, 4))
+    ident = g.quat_mul(q, g.quat_conj(q))
+    np.testing.assert_allclose(ident.numpy(), np.tile([1.0, 0, 0, 0], (10, 1)), atol=1e-12)
+    p = torch.randn(10, 7, 3, dtype=torch.float64)
+    ref = p @ g.quat_to_matrix(q).transpose(1, 2)
+    np.testing.assert_allclose(g.quat_rotate(q, p).numpy(), ref.numpy(), atol=1e-12)
+
+
+def test_refinement_composition_matches_4x4_product():
+    """q_l = dq q_{l+1}; t_l = dq t_{l+1} dq^-1 + dt  ==  T(dq, dt) @ T(q_{l+1}, t_{l+1})."""
+    dq, q = torch.tensor(_rand_quats(8, 5)), torch.tensor(_rand_quats(8, 6))
+    dt, t = torch.randn(8, 3, dtype=torch.float64), torch.randn(8, 3, dtype=torch.float64)
+    qc, tc = g.compose_qt(dq, dt, q, t)
+    ref = g.qt_to_matrix(dq, dt) @ g.qt_to_matrix(q, t)
+    np.testing.assert_allclose(g.qt_to_matrix(qc, tc).numpy(), ref.numpy(), atol=1e-12)
+
+
+def test_invert_transform_and_euler():
+    R = g.euler_to_matrix(0.1, -0.2, 0.3)
+    R_ref = Rotation.from_euler("ZYX", [0.3, -0.2, 0.1]).as_matrix()
+    np.testing.assert_allclose(R, R_ref, atol=1e-12)
+    T = g.make_transform(R, [1.0, -2.0, 3.0])
+    np.testing.assert_allclose(g.invert_transform(T) @ T, np.eye(4), atol=1e-12)
+    assert g.rotation_angle_deg(R @ R.T) == pytest.approx(0.0, abs=1e-5)
+    assert g.matrix_to_yaw(g.euler_to_matrix(0, 0, 0.7)) == pytest.approx(0.7)
