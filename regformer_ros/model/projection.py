@@ -74,7 +74,7 @@ def project(points: torch.Tensor, sensor: SensorConfig, valid: Optional[torch.Te
     xyz = points[..., :3]
     finite = torch.isfinite(xyz).all(-1)
     xyz = torch.where(finite[..., None], xyz, torch.zeros_like(xyz))
-    keep = finite & (xyz.abs().sum(-1) > 0)
+    keep = finite & (xyz != 0).any(-1)
     if valid is not None:
         keep &= valid.to(torch.bool)
     horiz = torch.sqrt(xyz[..., 0] ** 2 + xyz[..., 1] ** 2)
@@ -84,25 +84,25 @@ def project(points: torch.Tensor, sensor: SensorConfig, valid: Optional[torch.Te
     if not sensor.clamp_fov:
         keep &= in_fov
 
-    batch = torch.arange(B, device=points.device).unsqueeze(1).expand(B, N)
-    pix = (batch * H + row) * W + col  # (B, N) flat pixel index over the whole batch
-    pix_k = pix[keep]
-    rng_k = rng[keep]
-    xyz_k = xyz[keep]
     n_pix = B * H * W
-    # nearest point per pixel: min range, then lowest index among equal ranges (deterministic)
-    best = torch.full((n_pix,), float("inf"), dtype=rng.dtype, device=points.device)
-    best.scatter_reduce_(0, pix_k, rng_k, reduce="amin", include_self=True)
-    is_best = rng_k == best[pix_k]
-    idx = torch.arange(pix_k.numel(), device=points.device)
-    big = torch.iinfo(torch.long).max
-    winner = torch.full((n_pix,), big, dtype=torch.long, device=points.device)
-    winner.scatter_reduce_(0, pix_k[is_best], idx[is_best], reduce="amin", include_self=True)
-    filled = winner != big
-    image = torch.zeros(n_pix, 3, dtype=points.dtype, device=points.device)
-    image[filled] = xyz_k[winner[filled]]
-    mask = torch.full((n_pix,), MASK_NEG, dtype=points.dtype, device=points.device)
-    mask[filled] = 0.0
+    batch = torch.arange(B, device=points.device).unsqueeze(1)
+    # flat pixel index over the whole batch; dropped points go to a dump slot n_pix
+    pix = torch.where(keep, (batch * H + row) * W + col, n_pix).view(-1)
+    rng = torch.where(keep, rng, float("inf")).view(-1)
+    # nearest point per pixel: min range, then lowest index among equal ranges (deterministic).
+    # No boolean indexing: masked selects (nonzero) cost more than the scatters themselves.
+    best = torch.full((n_pix + 1,), float("inf"), dtype=rng.dtype, device=points.device)
+    best.scatter_reduce_(0, pix, rng, reduce="amin", include_self=True)
+    big = B * N
+    idx = torch.arange(big, device=points.device)
+    cand = torch.where(rng == best.gather(0, pix), idx, big)
+    winner = torch.full((n_pix + 1,), big, dtype=torch.long, device=points.device)
+    winner.scatter_reduce_(0, pix, cand, reduce="amin", include_self=True)
+    winner = winner[:n_pix]
+    filled = winner < big
+    image = xyz.reshape(-1, 3).index_select(0, winner.clamp(max=big - 1)) * filled.unsqueeze(-1).to(xyz.dtype)
+    zero = torch.zeros((), dtype=points.dtype, device=points.device)
+    mask = torch.where(filled, zero, zero + MASK_NEG)
     return image.view(B, H, W, 3), mask.view(B, H, W)
 
 
