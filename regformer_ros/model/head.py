@@ -11,6 +11,11 @@ from ..protocol import SensorConfig
 from .projection import MASK_NEG, pixel_coords
 
 
+#: Sentinel coordinate (metres) for padded / invalid cost-volume candidates.
+_FAR = 1e6
+_FAR_D2 = 0.25 * _FAR * _FAR
+
+
 def mlp(dims: Sequence[int], act_last: bool = False) -> nn.Sequential:
     """Per-token MLP: Linear + GELU between the given widths (no activation after the last)."""
     layers = []
@@ -110,18 +115,36 @@ class CostVolume(nn.Module):
         """
         B, N, C = fs.shape
         H, W = grid
-        r = row.unsqueeze(-1) + self.offsets[:, 0]            # (B, N, K)
-        c = (col.unsqueeze(-1) + self.offsets[:, 1]) % W
-        inb = (r >= 0) & (r < H)
-        flat = (r.clamp(0, H - 1) * W + c).view(B, -1)      # (B, N*K)
-        cand_xyz = torch.gather(xt, 1, flat.unsqueeze(-1).expand(-1, -1, 3)).view(B, N, -1, 3)
-        cand_ok = inb & torch.gather(vt, 1, flat).view(B, N, -1)
-        d = (cand_xyz.detach() - xw.detach().unsqueeze(2)).norm(dim=-1)
-        d = d.masked_fill(~cand_ok, float("inf"))
-        k = min(self.k, d.shape[-1])
-        dk, sel = d.topk(k, dim=-1, largest=False)           # (B, N, k)
-        nb_ok = torch.isfinite(dk)
-        nb = torch.gather(flat.view(B, N, -1), 2, sel).view(B, -1)  # (B, N*k) target indices
+        wh, ww = self.window
+        ph, pw = wh // 2, ww // 2
+        # Target xyz on a padded grid: circular along the width (the cylinder wraps), a far
+        # sentinel along the height and at invalid tokens. A candidate's flat index is then the
+        # source cell's base index plus a fixed window offset: no modulo, no validity gather.
+        far = torch.full_like(xt[..., :1], _FAR).expand_as(xt)
+        grid_xyz = torch.where(vt.unsqueeze(-1), xt, far).view(B, H, W, 3)
+        grid_xyz = torch.cat((grid_xyz[:, :, W - pw:], grid_xyz, grid_xyz[:, :, :pw]), 2)
+        Wp = W + 2 * pw
+        rows_pad = torch.full((B, ph, Wp, 3), _FAR, dtype=xt.dtype, device=xt.device)
+        grid_xyz = torch.cat((rows_pad, grid_xyz, rows_pad), 1)        # (B, H+2ph, Wp, 3)
+        Np = (H + 2 * ph) * Wp
+        offsets = (self.offsets[:, 0] + ph) * Wp + self.offsets[:, 1] + pw   # (K,)
+        base = row * Wp + col + torch.arange(B, device=row.device).unsqueeze(1) * Np  # (B, N)
+        cand = (base.unsqueeze(-1) + offsets).view(-1)                  # (B*N*K,)
+        # coordinates gathered one at a time (structure of arrays): contiguous and cheaper
+        # than gathering 3-vectors and reducing over a last axis of size 3
+        planes = grid_xyz.reshape(-1, 3).T.contiguous()                 # (3, B*Np)
+        xd = xw.detach()
+        d2 = None
+        for a in range(3):
+            diff = planes[a].index_select(0, cand).view(B, N, -1) - xd[..., a:a + 1]
+            d2 = diff * diff if d2 is None else d2.addcmul_(diff, diff)  # (B, N, K)
+        k = min(self.k, d2.shape[-1])
+        dk, sel = d2.topk(k, dim=-1, largest=False)                     # (B, N, k)
+        nb_ok = dk < _FAR_D2
+        # padded-grid index -> target token index
+        pidx = torch.gather(cand.view(B, N, -1), 2, sel) - (base - row * Wp - col).unsqueeze(-1)
+        prow, pcol = pidx // Wp - ph, pidx % Wp - pw
+        nb = (prow.clamp(0, H - 1) * W + pcol % W).view(B, -1)           # (B, N*k)
         g_xyz = torch.gather(xt, 1, nb.unsqueeze(-1).expand(-1, -1, 3)).view(B, N, k, 3)
         g_f = torch.gather(ft, 1, nb.unsqueeze(-1).expand(-1, -1, C)).view(B, N, k, C)
         off = (g_xyz - xw.unsqueeze(2)) * self.xyz_scale
