@@ -1,0 +1,317 @@
+"""Synthetic LiDAR simulator: determinism, KITTI layout round trip, geometry, motion, CLI."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from regformer_ros.cli.main import main
+from regformer_ros.data.kitti import KittiSequence, read_calib_tr
+from regformer_ros.data.simulate import (BUILDING, GROUND, MOVING_CAR, SimConfig,
+                                         Simulator, beam_elevations, default_calibration,
+                                         normalize_seq, simulate_sequence)
+from regformer_ros.geometry import (euler_to_matrix, invert_transform, make_transform,
+                                    matrix_to_yaw, rotation_angle_deg, transform_points_np)
+from regformer_ros.protocol import LIDAR_RATE_HZ, SENSOR_PRESETS, sensor_preset
+
+SMALL = sensor_preset("vlp16", width=360)             # where resolution does not matter
+MEDIUM = sensor_preset("nuscenes", width=720)         # 32 beams, enough for surface checks
+
+
+def _cfg(**kw) -> SimConfig:
+    base = dict(seed=5, frames=6, sensor=SMALL)
+    base.update(kw)
+    return SimConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory):
+    """A 6-frame 32-beam sequence written to disk, with the simulator that wrote it."""
+    root = tmp_path_factory.mktemp("sim")
+    cfg = _cfg(sensor=MEDIUM)
+    seq_dir = simulate_sequence(root, "2", cfg, progress=False)
+    return root, seq_dir, Simulator(cfg)
+
+
+# ------------------------------------------------------------------ determinism
+
+
+def test_same_seed_same_data_any_order():
+    a, b = Simulator(_cfg()), Simulator(_cfg())
+    np.testing.assert_array_equal(a.poses_lidar, b.poses_lidar)
+    s3 = b.scan(3)                                      # b draws scan 3 before scan 1
+    b.scan(1)
+    np.testing.assert_array_equal(a.scan(3), s3)
+    np.testing.assert_array_equal(a.scan(3), b.scan(3))
+
+
+def test_different_seeds_differ():
+    a, b = Simulator(_cfg(seed=1, frames=50)), Simulator(_cfg(seed=2, frames=50))
+    assert not np.allclose(a.poses_lidar[-1], b.poses_lidar[-1], atol=0.1)
+    assert not np.allclose(a.speeds, b.speeds)
+    pa, pb = a.scan(0), b.scan(0)
+    assert pa.shape != pb.shape or not np.allclose(pa, pb)
+
+
+def test_longer_sequence_starts_with_the_same_frames():
+    short, long = Simulator(_cfg(frames=20)), Simulator(_cfg(frames=60))
+    np.testing.assert_array_equal(short.poses_lidar, long.poses_lidar[:20])
+    np.testing.assert_array_equal(short.scan(19), long.scan(19))
+
+
+def test_config_validation():
+    for bad in (dict(frames=0), dict(dropout=1.0), dict(noise_std=-1.0), dict(max_range=0.0),
+                dict(speed_min=5.0, speed_max=2.0), dict(beam_profile=0.0)):
+        with pytest.raises(ValueError):
+            _cfg(**bad)
+    with pytest.raises(ValueError):
+        normalize_seq("abc")
+    with pytest.raises(ValueError):
+        normalize_seq("123")
+    assert normalize_seq(7) == "07" and normalize_seq("00") == "00"
+    with pytest.raises(IndexError):
+        Simulator(_cfg()).scan(6)
+
+
+# ------------------------------------------------------------------ KITTI layout
+
+
+def test_layout_and_calibration(written):
+    root, seq_dir, sim = written
+    assert seq_dir == root / "sequences" / "02"
+    bins = sorted((seq_dir / "velodyne").glob("*.bin"))
+    assert [p.name for p in bins] == [f"{i:06d}.bin" for i in range(6)]
+    assert not list((seq_dir / "velodyne").glob("*.tmp"))
+    Tr = read_calib_tr(seq_dir / "calib.txt")
+    np.testing.assert_allclose(Tr, default_calibration(), atol=1e-12)
+    # KITTI axes: camera z = lidar x, camera x = -lidar y, camera y = -lidar z; a tiny rotation
+    axes = np.array([[0, -1, 0], [0, 0, -1], [1, 0, 0]], float)
+    assert 0.05 < rotation_angle_deg(Tr[:3, :3] @ axes.T) < 2.0
+    assert 0.01 < np.linalg.norm(Tr[:3, 3]) < 1.0
+    np.testing.assert_allclose(Tr[:3, :3] @ Tr[:3, :3].T, np.eye(3), atol=1e-12)
+    times = np.loadtxt(seq_dir / "times.txt")
+    np.testing.assert_allclose(times, np.arange(6) / LIDAR_RATE_HZ, atol=1e-9)
+
+
+def test_poses_round_trip_through_kitti_reader(written):
+    root, _, sim = written
+    seq = KittiSequence(root, "02")
+    assert len(seq) == 6
+    np.testing.assert_array_equal(seq.poses_cam[0], np.eye(4))
+    np.testing.assert_allclose(sim.poses_lidar[0], np.eye(4), atol=0)
+    # the camera-frame file is not the LiDAR trajectory: readers must apply Tr
+    assert not np.allclose(seq.poses_cam[-1][:3, 3], sim.poses_lidar[-1][:3, 3], atol=0.05)
+    np.testing.assert_allclose(seq.poses_lidar, sim.poses_lidar, rtol=0, atol=1e-9)
+    for i in (0, 5):
+        np.testing.assert_array_equal(seq.scan(i), sim.scan(i))
+    np.testing.assert_allclose(seq.pair_gt(1, 4), sim.pair_gt(1, 4), atol=1e-9)
+
+
+def test_written_static_scans_align_under_ground_truth(written):
+    """Ground + building hits of scan j, moved by the file's T_ij, land on scan i's surfaces."""
+    root, _, sim = written
+    seq = KittiSequence(root, "02")
+    i, j = 0, 4
+    pi, li = sim.scan_with_labels(i)
+    pj, lj = sim.scan_with_labels(j)
+    np.testing.assert_array_equal(seq.scan(j), pj)
+    keep_i, keep_j = np.isin(li, [GROUND, BUILDING]), np.isin(lj, [GROUND, BUILDING])
+    ref = pi[keep_i, :3].astype(np.float64)
+    tree = cKDTree(ref)
+
+    def point_to_plane(T: np.ndarray) -> float:
+        q = transform_points_np(T, pj[keep_j, :3].astype(np.float64))
+        dist, idx = tree.query(q, k=16)
+        nb = ref[idx]
+        c = nb.mean(1)
+        X = nb - c[:, None]
+        _, v = np.linalg.eigh(np.einsum("nki,nkj->nij", X, X))
+        d = np.abs(((q - c) * v[:, :, 0]).sum(1))        # distance to the local PCA plane
+        return float(np.median(d[dist[:, 0] < 1.0]))
+
+    T = seq.pair_gt(i, j)
+    assert np.linalg.norm(T[:3, 3]) > 1.0                 # the frames really are apart
+    perturbed = make_transform(euler_to_matrix(0, 0, math.radians(1.0)), [0.3, 0.3, 0.1]) @ T
+    good, bad = point_to_plane(T), point_to_plane(perturbed)
+    assert good < 0.03, good
+    assert bad > 3 * good, (good, bad)
+
+    # and exactly: in the world, the moved points lie on the simulator's own surfaces
+    w = transform_points_np(sim.world_poses[i] @ T, pj[:, :3].astype(np.float64))
+    dz = np.abs(w[lj == GROUND, 2] - sim.terrain.height(w[lj == GROUND, 0], w[lj == GROUND, 1]))
+    db = sim.static_boxes.surface_distance(w[lj == BUILDING])
+    assert np.median(dz) < 0.02 and np.percentile(dz, 99) < 0.1
+    assert np.median(db) < 0.03 and np.percentile(db, 99) < 0.15
+
+
+# ------------------------------------------------------------------ scan geometry
+
+
+def test_full_resolution_point_count():
+    sim = Simulator(SimConfig(seed=0, frames=1))
+    assert sim.config.sensor == SENSOR_PRESETS["kitti"]
+    assert sim.directions.shape == (64 * 1792, 3)
+    pts = sim.scan(0)
+    assert pts.dtype == np.float32 and pts.shape[1] == 4
+    # 114,688 rays; ~7 % random drop-out plus sky / beyond-range misses
+    assert 90_000 <= len(pts) <= 64 * 1792 * (1 - 0.05), len(pts)
+
+
+@pytest.mark.parametrize("preset", ["vlp16", "nuscenes"])
+def test_points_within_fov_and_range(preset):
+    sensor = sensor_preset(preset, width=360)
+    cfg = SimConfig(seed=3, frames=3, sensor=sensor, max_range=60.0)
+    sim = Simulator(cfg)
+    pts, labels = sim.scan_with_labels(2)
+    assert len(pts) > 0.5 * sensor.height * sensor.width
+    assert np.isfinite(pts).all()
+    xyz = pts[:, :3].astype(np.float64)
+    r = np.linalg.norm(xyz, axis=1)
+    el = np.degrees(np.arcsin(xyz[:, 2] / r))
+    assert el.max() <= sensor.fov_up_deg and el.min() >= sensor.fov_down_deg
+    # every point lies on one of the beams
+    beams = np.degrees(beam_elevations(sensor))
+    assert np.abs(el[:, None] - beams[None]).min(1).max() < 1e-3
+    assert r.max() <= cfg.max_range and r.min() > 2.0
+    assert 0.0 <= pts[:, 3].min() and pts[:, 3].max() <= 1.0 and pts[:, 3].std() > 0.02
+    assert set(np.unique(labels)) >= {GROUND, BUILDING}
+
+
+def test_hdl64_beams_are_nonuniform_and_span_the_fov():
+    el = np.degrees(beam_elevations(SENSOR_PRESETS["kitti"]))
+    assert el.shape == (64,) and np.all(np.diff(el) < 0)
+    assert abs(el[0] - 2.0) < 0.05 and abs(el[-1] + 24.8) < 0.05
+    gaps = -np.diff(el)
+    assert gaps[-1] > 1.5 * gaps[0]                        # denser near the top, like the HDL-64E
+    u = np.degrees(beam_elevations(SENSOR_PRESETS["nuscenes"]))
+    np.testing.assert_allclose(np.diff(u), np.diff(u)[0], atol=1e-9)
+
+
+def test_dropout_and_noise():
+    clean = Simulator(_cfg(dropout=0.0, noise_std=0.0)).scan(1)
+    dropped = Simulator(_cfg(dropout=0.3, noise_std=0.0)).scan(1)
+    assert abs(len(dropped) / len(clean) - 0.7) < 0.03
+    noisy = Simulator(_cfg(dropout=0.0, noise_std=0.05)).scan(1)
+    assert len(noisy) == len(clean)
+    dr = np.linalg.norm(noisy[:, :3], axis=1) - np.linalg.norm(clean[:, :3], axis=1)
+    assert abs(dr.std() - 0.05) < 0.005 and abs(dr.mean()) < 0.005
+
+
+def test_culling_matches_brute_force():
+    """The angular-window culling never loses a hit: same scan as testing every ray."""
+
+    class Brute(Simulator):
+        def _windows(self, az_c, *args):
+            z = np.zeros(len(az_c), np.int64)
+            return z, np.full(len(az_c), self.W), z, np.full(len(az_c), self.H)
+
+    cfg = _cfg(sensor=sensor_preset("nuscenes", width=180), frames=40, terrain_amplitude=1.5)
+    fast, brute = Simulator(cfg), Brute(cfg)
+    for index in brute._index:                             # and no range pre-filter either
+        index.reach = 1e9
+    for i in (0, 39):
+        a, la = fast.scan_with_labels(i)
+        b, lb = brute.scan_with_labels(i)
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(la, lb)
+
+
+# ------------------------------------------------------------------ motion
+
+
+def test_motion_is_plausible():
+    cfg = _cfg(seed=11, frames=1200)
+    sim = Simulator(cfg)                                   # trajectory only: no scans
+    P = sim.poses_lidar
+    assert P.shape == (1200, 4, 4)
+    np.testing.assert_array_equal(P[0], np.eye(4))
+    step = np.linalg.norm(np.diff(P[:, :3, 3], axis=0), axis=1)
+    speed = step * LIDAR_RATE_HZ
+    assert speed.min() >= cfg.speed_min - 0.05 and speed.max() <= cfg.speed_max + 0.3
+    assert 6.0 < np.median(speed) < 13.0
+    assert speed.std() > 0.3                               # speed changes
+    yaw = np.unwrap([matrix_to_yaw(T[:3, :3]) for T in P])
+    assert np.ptp(yaw) > math.radians(20)                  # it turns
+    rel = [invert_transform(P[k]) @ P[k + 1] for k in range(len(P) - 1)]
+    assert max(rotation_angle_deg(T[:3, :3]) for T in rel) < 3.0   # smooth, 10 Hz
+    ups = np.degrees(np.arccos(np.clip(np.einsum("ni,i->n", P[:, :3, 2], P[0, :3, 2]), -1, 1)))
+    assert ups.max() < 8.0                                 # gentle pitch / roll
+    # forward motion is along the sensor's x axis (a car, not a crab)
+    fwd = np.array([T[:3, 3] / max(np.linalg.norm(T[:3, 3]), 1e-9) for T in rel])[step > 0.3]
+    assert np.median(fwd[:, 0]) > 0.99
+
+
+def test_speed_range_is_respected():
+    cfg = _cfg(seed=4, frames=600, speed_min=3.0, speed_max=6.0)
+    step = np.linalg.norm(np.diff(Simulator(cfg).poses_lidar[:, :3, 3], axis=0), axis=1)
+    speed = step * LIDAR_RATE_HZ
+    assert speed.min() >= 3.0 - 0.05 and speed.max() <= 6.0 + 0.1
+
+
+def test_moving_cars_are_consistent_per_frame_time():
+    cfg = _cfg(seed=2, frames=80, moving_cars_per_km=40.0)
+    sim = Simulator(cfg)
+    found = 0
+    for i in range(0, 70, 3):
+        pts, labels = sim.scan_with_labels(i)
+        car = labels == MOVING_CAR
+        if car.sum() < 15:
+            continue
+        w = transform_points_np(sim.world_poses[i], pts[car, :3].astype(np.float64))
+        cars_now, cars_later = sim.moving_cars(i), sim.moving_cars(i + 10)
+        d_now = cars_now.surface_distance(w, per_box=True)
+        now = d_now.min(1)
+        assert np.median(now) < 0.03 and np.percentile(now, 95) < 0.1
+        # the same cars one second later: moved away from where they were seen
+        ident = cars_now.ident[d_now.argmin(1)]
+        row = {k: r for r, k in enumerate(cars_later.ident)}
+        assert all(k in row for k in ident)
+        d_later = cars_later.surface_distance(w, per_box=True)
+        later = d_later[np.arange(len(w)), [row[k] for k in ident]]
+        assert np.median(later) > 1.0
+        found += 1
+    assert found >= 2
+
+
+# ------------------------------------------------------------------ CLI
+
+
+def test_cli_help(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["simulate", "--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    for opt in ("--frames", "--seed", "--seq", "--sensor", "--beams", "--fov-up", "--columns"):
+        assert opt in out
+
+
+def test_cli_bad_arguments(tmp_path, capsys):
+    assert main(["simulate", str(tmp_path), "--frames", "0"]) == 2
+    assert main(["simulate", str(tmp_path), "--seq", "x1"]) == 2
+    assert main(["simulate", str(tmp_path), "--dropout", "1.5"]) == 2
+    assert main(["simulate", str(tmp_path), "--fov-up", "-40", "--sensor", "nuscenes"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("regformer: error:") == 4 and len(err.strip().splitlines()) == 4
+    with pytest.raises(SystemExit) as exc:
+        main(["simulate", str(tmp_path), "--frames", "many"])
+    assert exc.value.code == 2
+    with pytest.raises(SystemExit) as exc:
+        main(["simulate", str(tmp_path), "--sensor", "hdl999"])
+    assert exc.value.code == 2
+    assert not (tmp_path / "sequences").exists()
+
+
+def test_cli_writes_and_refuses_to_mix_sequences(tmp_path):
+    args = ["simulate", str(tmp_path), "--seq", "7", "--sensor", "vlp16", "--columns", "90",
+            "--seed", "3", "--quiet"]
+    assert main(args + ["--frames", "4"]) == 0
+    seq = KittiSequence(tmp_path, "07")
+    assert len(seq) == 4 and seq.scan(0).shape[1] == 4
+    assert main(args + ["--frames", "2"]) == 2             # would leave stale scans behind
+    assert main(args + ["--frames", "2", "--overwrite"]) == 0
+    seq = KittiSequence(tmp_path, "07")
+    assert len(seq) == 2 and len(seq.poses_cam) == 2
+    expect = Simulator(SimConfig(seed=3, frames=2, sensor=sensor_preset("vlp16", width=90)))
+    np.testing.assert_array_equal(seq.scan(1), expect.scan(1))
