@@ -151,13 +151,15 @@ class Registrar:
         """Load a registrar.
 
         Args:
-            weights: a weight file, "default" for the shipped weights, or None for an
-                untrained network (seeded; for tests and benchmarks).
+            weights: a weight file, "default" for the shipped weights, or None / "untrained"
+                for an untrained network (seeded; for tests and benchmarks).
             device: "cpu", "cuda", "cuda:N" or "auto".
             sensor: optional projection geometry replacing the one stored with the weights.
             allow_untrained: with weights="default" and no shipped file, fall back to an
                 untrained network with a warning (otherwise WeightsError).
         """
+        if isinstance(weights, str) and weights.lower() in ("untrained", "none", ""):
+            weights = None
         if weights == "default":
             if DEFAULT_WEIGHTS.is_file():
                 weights = DEFAULT_WEIGHTS

@@ -1,0 +1,189 @@
+"""``regformer run``: the node's registration and odometry straight over a KITTI sequence or a
+rosbag2 bag, without the middleware, at full speed and with no drops.
+
+It uses the same pieces as ``registration_node`` (Registrar + odometry.Odometry), writes the
+trajectory (KITTI: in the dataset's camera frame, so it compares with ``poses/XX.txt``; bag:
+the LiDAR odom frame, TUM format with stamps), and where ground truth exists prints the pair
+metrics of the registered pairs and the trajectory error (KITTI drift over 100-800 m
+segments, and ATE).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+from .main import CliError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    src = p.add_argument_group("input (one of)")
+    src.add_argument("--kitti", metavar="ROOT", help="KITTI-layout dataset root (with --seq)")
+    src.add_argument("--seq", help="KITTI sequence id")
+    src.add_argument("--bag", help="rosbag2 bag folder")
+    src.add_argument("--topic", default="/points", help="bag PointCloud2 topic (default /points)")
+    src.add_argument("--gt-topic", default="/ground_truth",
+                     help="bag ground-truth Odometry topic, used when present (default /ground_truth)")
+    p.add_argument("--gap", type=int, default=1, help="pair each scan with the one GAP scans before (default 1)")
+    p.add_argument("--start", type=int, default=0, help="first scan index (default 0)")
+    p.add_argument("--stop", type=int, default=None, help="stop before this scan index")
+    p.add_argument("--weights", default="default", help="weight file (default: shipped weights)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (default cpu)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--out", default="traj.txt", help="trajectory file (default traj.txt)")
+    p.add_argument("--format", choices=("kitti", "tum"), default=None,
+                   help="trajectory format (default: kitti for --kitti, tum for --bag)")
+    p.add_argument("--plot", default=None, help="also write a top-down trajectory plot (PNG)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _frames_kitti(seq, start, stop):
+    for i in range(start, len(seq) if stop is None else min(stop, len(seq))):
+        yield i, int(round(seq.times[i] * 1e9)), "velodyne", seq.scan(i)
+
+
+def run(args) -> int:
+    import warnings
+
+    import numpy as np
+    import torch
+    from tqdm import tqdm
+
+    from ..data import bag as bagio
+    from ..data.kitti import KittiFormatError, KittiSequence, lidar_to_cam_poses
+    from ..geometry import invert_transform
+    from ..metrics import (ate_rmse, kitti_drift, registration_summary, trajectory_plot,
+                           write_kitti_traj, write_tum_traj)
+    from ..odometry import Odometry, ScanRejected
+    from ..registrar import Registrar, WeightsError
+
+    if bool(args.kitti) == bool(args.bag):
+        raise CliError("give exactly one input: --kitti ROOT --seq XX, or --bag BAG")
+    if args.gap < 1 or args.start < 0:
+        raise CliError("--gap must be >= 1 and --start >= 0")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        reg = Registrar.load(args.weights, device=args.device)
+    except (WeightsError, RuntimeError) as exc:
+        raise CliError(str(exc)) from None
+    if not reg.trained:
+        print("WARNING: UNTRAINED network (no weights): the trajectory is meaningless")
+
+    gt_lidar = None   # (N_all, 4, 4) ground truth by scan index, LiDAR frame
+    Tr = None
+    if args.kitti:
+        if not args.seq:
+            raise CliError("--kitti needs --seq")
+        try:
+            seq = KittiSequence(args.kitti, args.seq)
+        except KittiFormatError as exc:
+            raise CliError(str(exc)) from None
+        frames = _frames_kitti(seq, args.start, args.stop)
+        total = (len(seq) if args.stop is None else min(args.stop, len(seq))) - args.start
+        gt_lidar, Tr = seq.poses_lidar, seq.Tr
+        fmt = args.format or "kitti"
+    else:
+        try:
+            topics = bagio.bag_topics(args.bag)
+        except bagio.BagError as exc:
+            raise CliError(str(exc)) from None
+        if args.topic not in topics:
+            raise CliError(f"topic {args.topic} not in bag; topics: {', '.join(sorted(topics))}")
+        total = topics[args.topic].count - args.start
+        if args.stop is not None:
+            total = min(total, args.stop - args.start)
+
+        def _frames_bag():
+            for k, (stamp, frame_id, pts) in enumerate(bagio.iter_bag_clouds(args.bag, args.topic)):
+                if args.stop is not None and k >= args.stop:
+                    break
+                if k >= args.start:
+                    yield k, stamp, frame_id, pts
+        frames = _frames_bag()
+        gt_stamps = None
+        if args.gt_topic in topics:
+            gt_stamps, gt_poses = bagio.read_bag_odometry(args.bag, args.gt_topic)
+        fmt = args.format or "tum"
+
+    odo = Odometry(reg.register, gap=args.gap, prepare=reg.clean)
+    idx, stamps, poses, rel_est, rel_pairs, reg_ms = [], [], [], [], [], []
+    rejected = 0
+    bar = tqdm(total=max(total, 0), desc="registering", unit="scan", disable=args.no_progress)
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        for k, stamp, frame_id, pts in frames:
+            bar.update(1)
+            try:
+                step = odo.process(pts, stamp, frame_id)
+            except ScanRejected as exc:
+                rejected += 1
+                tqdm.write(f"WARNING: scan {k} skipped: {exc}")
+                continue
+            idx.append(k)
+            stamps.append(stamp)
+            poses.append(step.pose_lidar)
+            if step.target_index is not None:
+                rel_est.append(step.relative_lidar)
+                rel_pairs.append((idx[step.target_index], k))
+                reg_ms.append(step.registration_ms)
+            bar.set_postfix(ms=f"{step.registration_ms:.0f}")
+    bar.close()
+    if len(poses) < 2:
+        raise CliError(f"fewer than 2 usable scans ({len(poses)}; {rejected} skipped)")
+    poses = np.stack(poses)
+    stamps = np.asarray(stamps, dtype=np.int64)
+
+    # ground truth aligned to the accepted scans, re-based at the first one
+    gt = None
+    if args.kitti and gt_lidar is not None:
+        gt = gt_lidar[idx]
+    elif args.bag and gt_stamps is not None and len(gt_stamps):
+        pos = np.searchsorted(gt_stamps, stamps)
+        ok = (pos < len(gt_stamps)) & (gt_stamps[np.minimum(pos, len(gt_stamps) - 1)] == stamps)
+        if ok.all():
+            gt = gt_poses[pos]
+        else:
+            print(f"note: {int((~ok).sum())} scans have no ground truth with the same stamp; "
+                  "trajectory error not computed")
+    if gt is not None:
+        gt = invert_transform(gt[0]) @ gt
+
+    out_poses = lidar_to_cam_poses(poses, Tr) if (args.kitti and fmt == "kitti") else poses
+    out = Path(args.out)
+    if fmt == "kitti":
+        write_kitti_traj(out, out_poses)
+    else:
+        write_tum_traj(out, stamps * 1e-9, out_poses)
+    frame_note = "camera frame (compare with poses/%s.txt)" % args.seq if args.kitti and fmt == "kitti" \
+        else "LiDAR odom frame"
+    print(f"wrote {len(poses)} poses to {out} ({fmt}, {frame_note}); {rejected} scans skipped")
+    ms = np.asarray(reg_ms)
+    print(f"registration: {len(ms)} pairs at gap {args.gap}, median {np.median(ms):.1f} ms per pair")
+
+    if gt is not None:
+        gt_by_idx = dict(zip(idx, gt))
+        T_gt = np.stack([invert_transform(gt_by_idx[i]) @ gt_by_idx[j] for i, j in rel_pairs])
+        s = registration_summary(np.stack(rel_est), T_gt)
+        print(f"pairs: RR {100 * s['rr']:.2f} % ({s['successes']}/{s['pairs']}), "
+              f"RTE {s['rte_mean']:.3f} ± {s['rte_std']:.3f} m, RRE {s['rre_mean']:.3f} ± {s['rre_std']:.3f} deg "
+              "(over successes)")
+        gt_eval = lidar_to_cam_poses(gt, Tr) if args.kitti else gt
+        est_eval = lidar_to_cam_poses(poses, Tr) if args.kitti else poses
+        d = kitti_drift(gt_eval, est_eval)
+        ate = ate_rmse(gt_eval, est_eval)
+        if d["valid"]:
+            print(f"trajectory: KITTI drift {d['t_err_pct']:.2f} % , {d['r_err_deg_per_100m']:.3f} deg/100m "
+                  f"over {d['segments']} segments; ATE {ate:.3f} m; path {d['path_length_m']:.0f} m")
+        else:
+            print(f"trajectory: ATE {ate:.3f} m over a {d['path_length_m']:.0f} m path "
+                  f"(KITTI drift needs >= 100 m: {d['reason']})")
+        if args.plot:
+            trajectory_plot(args.plot, gt_eval, est_eval, f"regformer run, gap {args.gap}",
+                            axes=(0, 2) if args.kitti else (0, 1))
+            print(f"wrote {args.plot}")
+    elif args.plot:
+        trajectory_plot(args.plot, None, out_poses, f"regformer run, gap {args.gap}",
+                        axes=(0, 2) if args.kitti and fmt == "kitti" else (0, 1))
+        print(f"wrote {args.plot}")
+    return 0 if math.isfinite(float(poses.sum())) else 1
