@@ -226,3 +226,17 @@ def test_other_sensor_presets_build_and_run():
         assert torch.isfinite(out.transform).all()
     with pytest.raises(ValueError, match="divisible"):
         RegFormerConfig(sensor=SensorConfig(height=20, width=1792))
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_precision_with_empty_windows_stays_finite(dtype):
+    """Masks must not overflow fp16 (AMP on CUDA): no NaN, close to the fp32 result."""
+    torch.manual_seed(0)
+    model = RegFormer(tiny_cfg()).eval()
+    src, tgt, _ = pair(TINY, 4000)
+    src = src[:, src[0, :, 1] > 0]  # half a scan: empty windows
+    with torch.no_grad():
+        ref = model(src, tgt).transform
+        out = model.to(dtype)(src.to(dtype), tgt.to(dtype)).transform.float()
+    assert torch.isfinite(out).all()
+    assert (out - ref).abs().max() < 0.05

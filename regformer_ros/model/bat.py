@@ -24,7 +24,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .projection import MASK_NEG
+from .projection import mask_value
 from .swin import SwinBlock
 
 
@@ -100,16 +100,17 @@ class AllToAllGather(nn.Module):
         sx, tx = xs * self.xyz_scale, xt * self.xyz_scale
         A = fs @ Wf.T + sx @ (Wx + Wd).T + self.fc1.bias  # (B, Ns, H) per-source-token term
         Bk = ft @ Wc.T + tx @ (Wy - Wd).T                    # (B, Nt, H) per-target-token term
-        fsn, ftn = F.normalize(fs, dim=-1), F.normalize(ft, dim=-1)
-        nsn, ntn = F.normalize(ns, dim=-1), F.normalize(nt, dim=-1)
+        # cosine similarities in fp32: normalising zero (invalid) tokens in fp16 gives 0/0
+        unit = lambda t: F.normalize(t.float(), dim=-1)  # noqa: E731
+        fsn, ftn, nsn, ntn = unit(fs), unit(ft), unit(ns), unit(nt)
         if self.k is None or self.k >= xt.shape[1]:
-            dist = torch.cdist(sx, tx)                       # (B, Ns, Nt)
+            dist = (sx.unsqueeze(2) - tx.unsqueeze(1)).norm(dim=-1)  # (B, Ns, Nt)
             s1 = fsn @ ftn.transpose(1, 2)
             s2 = nsn @ ntn.transpose(1, 2)
             Bg = Bk.unsqueeze(1)                             # (B, 1, Nt, H)
             vk = vt.unsqueeze(1).expand(B, Ns, -1)           # (B, Ns, Nt)
         else:
-            d_all = torch.cdist(xs, xt).masked_fill(~vt.unsqueeze(1), float("inf"))
+            d_all = (xs.unsqueeze(2) - xt.unsqueeze(1)).norm(dim=-1).masked_fill(~vt.unsqueeze(1), float("inf"))
             idx = d_all.topk(self.k, dim=-1, largest=False).indices  # (B, Ns, k)
             gather = lambda t: torch.gather(  # noqa: E731  (B, Nt, D) -> (B, Ns, k, D)
                 t.unsqueeze(1).expand(B, Ns, -1, -1), 2,
@@ -119,10 +120,11 @@ class AllToAllGather(nn.Module):
             s1 = (fsn.unsqueeze(2) * gather(ftn)).sum(-1)
             s2 = (nsn.unsqueeze(2) * gather(ntn)).sum(-1)
             vk = torch.gather(vt.unsqueeze(1).expand(B, Ns, -1), 2, idx)
-        h = (A.unsqueeze(2) + Bg + dist.unsqueeze(-1) * w_dist + s1.unsqueeze(-1) * w_s1
-             + s2.unsqueeze(-1) * w_s2)
+        dt = A.dtype
+        h = (A.unsqueeze(2) + Bg + dist.unsqueeze(-1).to(dt) * w_dist + s1.unsqueeze(-1).to(dt) * w_s1
+             + s2.unsqueeze(-1).to(dt) * w_s2)
         L = self.fc3(self.act(self.fc2(self.act(h))))      # (B, Ns, K, C_out)
-        logits = L.masked_fill(~vk.unsqueeze(-1), MASK_NEG)
+        logits = L.masked_fill(~vk.unsqueeze(-1), mask_value(L.dtype))
         w = torch.softmax(logits, dim=2) * vk.unsqueeze(-1)
         fe = (L * w).sum(2)
         return fe * vs.unsqueeze(-1)

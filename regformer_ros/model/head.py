@@ -8,7 +8,7 @@ import torch.nn as nn
 
 from ..geometry import compose_qt, quat_normalize, quat_rotate
 from ..protocol import SensorConfig
-from .projection import MASK_NEG, pixel_coords
+from .projection import mask_value, pixel_coords
 
 
 #: Sentinel coordinate (metres) for padded / invalid cost-volume candidates.
@@ -31,7 +31,7 @@ def masked_softmax_tokens(logits: torch.Tensor, valid: torch.Tensor) -> torch.Te
 
     Args: logits (B, N, C), valid (B, N) bool.  Returns (B, N, C), zero at invalid tokens.
     """
-    w = torch.softmax(logits.masked_fill(~valid.unsqueeze(-1), MASK_NEG), dim=1)
+    w = torch.softmax(logits.masked_fill(~valid.unsqueeze(-1), mask_value(logits.dtype)), dim=1)
     return w * valid.unsqueeze(-1)
 
 
@@ -120,11 +120,13 @@ class CostVolume(nn.Module):
         # Target xyz on a padded grid: circular along the width (the cylinder wraps), a far
         # sentinel along the height and at invalid tokens. A candidate's flat index is then the
         # source cell's base index plus a fixed window offset: no modulo, no validity gather.
-        far = torch.full_like(xt[..., :1], _FAR).expand_as(xt)
-        grid_xyz = torch.where(vt.unsqueeze(-1), xt, far).view(B, H, W, 3)
+        # the neighbour search runs in fp32 whatever the compute dtype (fp16 cannot hold _FAR)
+        xt32 = xt.detach().float()
+        far = torch.full_like(xt32[..., :1], _FAR).expand_as(xt32)
+        grid_xyz = torch.where(vt.unsqueeze(-1), xt32, far).view(B, H, W, 3)
         grid_xyz = torch.cat((grid_xyz[:, :, W - pw:], grid_xyz, grid_xyz[:, :, :pw]), 2)
         Wp = W + 2 * pw
-        rows_pad = torch.full((B, ph, Wp, 3), _FAR, dtype=xt.dtype, device=xt.device)
+        rows_pad = torch.full((B, ph, Wp, 3), _FAR, dtype=torch.float32, device=xt.device)
         grid_xyz = torch.cat((rows_pad, grid_xyz, rows_pad), 1)        # (B, H+2ph, Wp, 3)
         Np = (H + 2 * ph) * Wp
         offsets = (self.offsets[:, 0] + ph) * Wp + self.offsets[:, 1] + pw   # (K,)
@@ -133,7 +135,7 @@ class CostVolume(nn.Module):
         # coordinates gathered one at a time (structure of arrays): contiguous and cheaper
         # than gathering 3-vectors and reducing over a last axis of size 3
         planes = grid_xyz.reshape(-1, 3).T.contiguous()                 # (3, B*Np)
-        xd = xw.detach()
+        xd = xw.detach().float()
         d2 = None
         for a in range(3):
             diff = planes[a].index_select(0, cand).view(B, N, -1) - xd[..., a:a + 1]
@@ -151,7 +153,8 @@ class CostVolume(nn.Module):
         feats = torch.cat((fs.unsqueeze(2).expand(-1, -1, k, -1), g_f, off,
                            off.norm(dim=-1, keepdim=True)), -1)
         h = self.mlp(feats)                                   # (B, N, k, out)
-        s = self.score(h).masked_fill(~nb_ok.unsqueeze(-1), MASK_NEG)
+        s = self.score(h)
+        s = s.masked_fill(~nb_ok.unsqueeze(-1), mask_value(s.dtype))
         w = torch.softmax(s, dim=2) * nb_ok.unsqueeze(-1)
         return (h * w).sum(2) * vs.unsqueeze(-1)
 

@@ -24,6 +24,11 @@ from ..protocol import SensorConfig
 MASK_NEG = -1e9
 
 
+def mask_value(dtype: torch.dtype) -> float:
+    """MASK_NEG, or a finite stand-in that does not overflow ``dtype`` (fp16 under autocast)."""
+    return max(MASK_NEG, torch.finfo(dtype).min / 4)
+
+
 def pixel_coords(xyz: torch.Tensor, sensor: SensorConfig, height: Optional[int] = None,
                  width: Optional[int] = None) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Continuous-free integer pixel coordinates of points on a (height x width) cylinder.

@@ -22,7 +22,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .projection import MASK_NEG
+from .projection import MASK_NEG, mask_value
 
 
 def window_partition(x: torch.Tensor, wh: int, ww: int) -> torch.Tensor:
@@ -123,14 +123,16 @@ class WindowAttention(nn.Module):
         h = self.heads
         q = self.q(xq).view(Bw, N, h, C // h).transpose(1, 2)
         k, v = self.kv(xkv).view(Bw, N, 2, h, C // h).permute(2, 0, 3, 1, 4)
-        mask = torch.where(key_valid, 0.0, MASK_NEG).to(q.dtype)[:, None, None, :]  # (Bw,1,1,N)
+        neg = mask_value(q.dtype)
+        mask = torch.where(key_valid, 0.0, neg).to(q.dtype)[:, None, None, :]  # (Bw,1,1,N)
         if self.rel_pos_bias:
             bias = self.bias_table[self.bias_index.view(-1)].view(N, N, h).permute(2, 0, 1)
             mask = mask + bias.unsqueeze(0).to(q.dtype)  # (Bw, h, N, N)
         if region_mask is not None:
             nW = region_mask.shape[0]
+            region = region_mask.clamp_min(neg).to(q.dtype)
             mask = (mask.expand(Bw, -1, N, N).reshape(Bw // nW, nW, -1, N, N)
-                    + region_mask[None, :, None].to(q.dtype)).view(Bw, -1, N, N)
+                    + region[None, :, None]).view(Bw, -1, N, N)
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         out = out.transpose(1, 2).reshape(Bw, N, C)
         out = self.proj(out)
