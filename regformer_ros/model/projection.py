@@ -29,33 +29,33 @@ def mask_value(dtype: torch.dtype) -> float:
     return max(MASK_NEG, torch.finfo(dtype).min / 4)
 
 
-def pixel_coords(xyz: torch.Tensor, sensor: SensorConfig, height: Optional[int] = None,
-                 width: Optional[int] = None) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Continuous-free integer pixel coordinates of points on a (height x width) cylinder.
+def pixel_coords(xyz: torch.Tensor, sensor: SensorConfig, rng: Optional[torch.Tensor] = None
+                 ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Integer pixel coordinates of points on the sensor's (H x W) cylinder.
 
     Args:
         xyz: (..., 3) points in the sensor frame.
-        sensor: the projection geometry (FOV); ``height`` / ``width`` default to the sensor's
-            and may be a coarser grid of the same FOV (token grids of the encoder stages).
+        sensor: the projection geometry.
+        rng: optional (...) precomputed 3D range of the points (saves a square root).
     Returns:
-        row (..., ) long, col (..., ) long (col wrapped into [0, width)), in_fov (..., ) bool.
+        row (...) long, col (...) long in [0, W), in_fov (...) bool (False when the point is
+        more than half a row outside the vertical FOV; row is then clamped to the border).
     """
-    H = sensor.height if height is None else height
-    W = sensor.width if width is None else width
+    H, W = sensor.height, sensor.width
     x, y, z = xyz.unbind(-1)
-    r = torch.sqrt(x * x + y * y + z * z).clamp_min(1e-6)
+    if rng is None:
+        rng = torch.sqrt(x * x + y * y + z * z)
     azimuth = torch.atan2(y, x)  # (-pi, pi]
-    elevation = torch.asin((z / r).clamp(-1.0, 1.0))
+    elevation = torch.asin((z / rng.clamp_min(1e-6)).clamp_(-1.0, 1.0))
     fov_up = math.radians(sensor.fov_up_deg)
     fov_down = math.radians(sensor.fov_down_deg)
-    # column: azimuth pi (behind) -> 0, azimuth 0 (ahead) -> W/2
-    col = torch.floor((1.0 - azimuth / math.pi) * 0.5 * W).long() % W
+    # column: azimuth pi (behind) -> 0, azimuth 0 (ahead) -> W/2; azimuth -pi wraps to 0
+    col = (azimuth.mul_(-0.5 * W / math.pi).add_(0.5 * W)).floor_().long()
+    col = torch.where(col >= W, col - W, col)
     # row: fov_up -> 0, fov_down -> H - 1, one row per (FOV / (H - 1))
-    row_f = (fov_up - elevation) / (fov_up - fov_down) * (H - 1)
-    row = torch.round(row_f).long()
+    row = elevation.sub_(fov_up).mul_(-(H - 1) / (fov_up - fov_down)).round_().long()
     in_fov = (row >= 0) & (row <= H - 1)
-    row = row.clamp(0, H - 1)
-    return row, col, in_fov
+    return row.clamp_(0, H - 1), col, in_fov
 
 
 def project(points: torch.Tensor, sensor: SensorConfig, valid: Optional[torch.Tensor] = None
@@ -82,10 +82,11 @@ def project(points: torch.Tensor, sensor: SensorConfig, valid: Optional[torch.Te
     keep = finite & (xyz != 0).any(-1)
     if valid is not None:
         keep &= valid.to(torch.bool)
-    horiz = torch.sqrt(xyz[..., 0] ** 2 + xyz[..., 1] ** 2)
-    rng = torch.sqrt(horiz ** 2 + xyz[..., 2] ** 2)
-    keep &= (horiz <= sensor.max_range) & (rng >= sensor.min_range)
-    row, col, in_fov = pixel_coords(xyz, sensor)
+    x, y, z = xyz.unbind(-1)
+    horiz2 = x * x + y * y
+    rng = torch.sqrt(horiz2 + z * z)
+    keep &= (horiz2 <= sensor.max_range ** 2) & (rng >= sensor.min_range)
+    row, col, in_fov = pixel_coords(xyz, sensor, rng)
     if not sensor.clamp_fov:
         keep &= in_fov
 
