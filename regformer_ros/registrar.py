@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import logging
 import time
+import weakref
+from collections import OrderedDict
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Dict, Optional, Sequence, Tuple, Union
@@ -19,6 +21,7 @@ from typing import Any, Dict, Optional, Sequence, Tuple, Union
 import numpy as np
 import torch
 
+from .model.projection import pad_batch
 from .model.regformer import RegFormer, RegFormerConfig
 from .protocol import SensorConfig
 
@@ -133,12 +136,18 @@ class Registrar:
     """Registers pairs of scans with a RegFormer network on one device."""
 
     def __init__(self, model: RegFormer, device: str = "cpu", min_points: int = 100,
-                 trained: bool = True, weights_path: Optional[Path] = None):
+                 trained: bool = True, weights_path: Optional[Path] = None,
+                 cache_size: int = 16):
         self.device = resolve_device(device)
         self.model = model.to(self.device).eval()
         self.min_points = int(min_points)
         self.trained = trained
         self.weights_path = weights_path
+        # Encoder outputs of the last scans, keyed by the identity of the array passed in. In
+        # odometry each scan is first a source, then a target: its encoding is reused. Arrays
+        # are treated as immutable once registered (clear_cache() after changing one in place).
+        self.cache_size = int(cache_size)
+        self._cache: "OrderedDict[int, Tuple[weakref.ref, list]]" = OrderedDict()
 
     @property
     def sensor(self) -> SensorConfig:
@@ -147,7 +156,7 @@ class Registrar:
     @classmethod
     def load(cls, weights: Optional[PathLike] = "default", device: str = "cpu",
              sensor: Optional[SensorConfig] = None, min_points: int = 100,
-             allow_untrained: bool = True, seed: int = 0) -> "Registrar":
+             allow_untrained: bool = True, seed: int = 0, cache_size: int = 16) -> "Registrar":
         """Load a registrar.
 
         Args:
@@ -157,6 +166,7 @@ class Registrar:
             sensor: optional projection geometry replacing the one stored with the weights.
             allow_untrained: with weights="default" and no shipped file, fall back to an
                 untrained network with a warning (otherwise WeightsError).
+            cache_size: scans whose encodings are kept for reuse (0 disables the cache).
         """
         if isinstance(weights, str) and weights.lower() in ("untrained", "none", ""):
             weights = None
@@ -172,10 +182,10 @@ class Registrar:
         if weights is None:
             torch.manual_seed(seed)
             cfg = RegFormerConfig() if sensor is None else RegFormerConfig(sensor=sensor)
-            return cls(RegFormer(cfg), device, min_points, trained=False)
+            return cls(RegFormer(cfg), device, min_points, trained=False, cache_size=cache_size)
         path = Path(weights)
         model = build_model(read_weights(path), sensor, source=str(path))
-        return cls(model, device, min_points, trained=True, weights_path=path)
+        return cls(model, device, min_points, trained=True, weights_path=path, cache_size=cache_size)
 
     def clean(self, points: np.ndarray, name: str = "scan") -> np.ndarray:
         """(N, 3+) array-like -> (N', 3) float32 of finite, non-zero points; errors if too few."""
@@ -191,15 +201,49 @@ class Registrar:
                 f"{name}: {len(xyz)} usable points, fewer than min_points={self.min_points}")
         return xyz
 
+    def clear_cache(self) -> None:
+        """Forget the cached scan encodings."""
+        self._cache.clear()
+
+    def _cached(self, arr) -> Optional[list]:
+        hit = self._cache.get(id(arr))
+        if hit is not None and hit[0]() is arr:
+            self._cache.move_to_end(id(arr))
+            return hit[1]
+        return None
+
+    def _remember(self, arr, feats: list) -> None:
+        if self.cache_size <= 0:
+            return
+        try:
+            ref = weakref.ref(arr)
+        except TypeError:  # lists and other non-weakref-able inputs are not cached
+            return
+        self._cache[id(arr)] = (ref, feats)
+        self._cache.move_to_end(id(arr))
+        while len(self._cache) > self.cache_size:
+            self._cache.popitem(last=False)
+
     @torch.inference_mode()
     def register(self, source: np.ndarray, target: np.ndarray) -> RegistrationResult:
-        """Estimate T_ts mapping ``source`` (N, 3|4) points into ``target``'s (M, 3|4) frame."""
+        """Estimate T_ts mapping ``source`` (N, 3|4) points into ``target``'s (M, 3|4) frame.
+
+        The encoding of each input array is cached (``cache_size`` scans), so registering
+        (a, b) then (c, a) encodes ``a`` once.
+        """
         t0 = time.perf_counter()
         src = self.clean(source, "source")
         tgt = self.clean(target, "target")
-        s = torch.from_numpy(np.ascontiguousarray(src)).to(self.device).unsqueeze(0)
-        t = torch.from_numpy(np.ascontiguousarray(tgt)).to(self.device).unsqueeze(0)
-        out = self.model(s, t)
+        feats = [self._cached(source), self._cached(target)]
+        todo = [k for k, f in enumerate(feats) if f is None]
+        if todo:
+            clouds = [src, tgt]
+            pts, valid = pad_batch([clouds[k] for k in todo], self.device)
+            enc = self.model.encode(pts, valid if len(todo) > 1 else None)
+            for n, k in enumerate(todo):
+                feats[k] = [tuple(t[n:n + 1] for t in stage) for stage in enc]
+                self._remember((source, target)[k], feats[k])
+        out = self.model.forward_features(feats[0], feats[1])
         levels = torch.stack([T[0] for T in out.level_transforms()]).double().cpu().numpy()
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
@@ -212,8 +256,6 @@ class Registrar:
     def register_batch(self, sources: Sequence[np.ndarray], targets: Sequence[np.ndarray]
                        ) -> Tuple[np.ndarray, float]:
         """Register several pairs in one forward pass -> ((B, 4, 4, 4) levels, ms per pair)."""
-        from .model.projection import pad_batch
-
         t0 = time.perf_counter()
         srcs = [self.clean(p, f"source[{i}]") for i, p in enumerate(sources)]
         tgts = [self.clean(p, f"target[{i}]") for i, p in enumerate(targets)]

@@ -240,3 +240,24 @@ def test_half_precision_with_empty_windows_stays_finite(dtype):
         out = model.to(dtype)(src.to(dtype), tgt.to(dtype)).transform.float()
     assert torch.isfinite(out).all()
     assert (out - ref).abs().max() < 0.05
+
+
+def test_registrar_reuses_cached_encodings_with_the_same_result():
+    torch.manual_seed(3)
+    model = RegFormer(tiny_cfg()).eval()
+    cached = Registrar(model, "cpu", min_points=10, cache_size=4)
+    plain = Registrar(model, "cpu", min_points=10, cache_size=0)
+    scans = [pair(TINY, 3000, seed=s)[1][0].numpy() for s in range(4)]
+    calls = []
+    orig = model.encode
+    model.encode = lambda *a, **k: calls.append(a[0].shape[0]) or orig(*a, **k)
+    try:
+        for i in range(1, 4):
+            a = cached.register(scans[i], scans[i - 1]).levels
+            b = plain.register(scans[i], scans[i - 1]).levels
+            np.testing.assert_allclose(a, b, atol=1e-5)
+    finally:
+        model.encode = orig
+    # scans encoded per call, cached / plain alternating: the cached registrar encodes only the
+    # new scan once the previous one is known; the plain one encodes both every time
+    assert calls == [2, 2, 1, 2, 1, 2]

@@ -191,7 +191,6 @@ class RegFormer(nn.Module):
         Returns:
             RegFormerOutput with the per-level estimates of T_ts (source -> target).
         """
-        B = source.shape[0]
         img_s, m_s = project(source, self.cfg.sensor, source_valid)
         img_t, m_t = project(target, self.cfg.sensor, target_valid)
         return self.forward_images(img_s, m_s, img_t, m_t)
@@ -202,8 +201,22 @@ class RegFormer(nn.Module):
         feats = self.encoder(torch.cat((img_s, img_t)), torch.cat((m_s, m_t)))
         src = [tuple(t[:B] for t in f) for f in feats]
         tgt = [tuple(t[B:] for t in f) for f in feats]
+        return self.forward_features(src, tgt)
+
+    def encode(self, points: torch.Tensor, valid: Optional[torch.Tensor] = None):
+        """Project and encode scans on their own (for caching a scan's encoding).
+
+        Args: points (B, N, 3+), valid optional (B, N) bool.
+        Returns: list of 4 stages of (feat (B,h,w,C), xyz (B,h,w,3), valid (B,h,w)).
+        """
+        img, mask = project(points, self.cfg.sensor, valid)
+        return self.encoder(img, mask)
+
+    def forward_features(self, src, tgt) -> RegFormerOutput:
+        """BAT, pose head and refinement from encoder outputs (see ``encode``) of both scans."""
         fs, xs, vs = src[3]
         ft, xt, vt = tgt[3]
+        B = fs.shape[0]
         cs, ct = self.bat(fs, vs, ft, vt)
         ns, nt = neighbourhood_mean(cs, vs), neighbourhood_mean(ct, vt)
         H3, W3 = vs.shape[1:]
