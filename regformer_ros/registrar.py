@@ -184,8 +184,10 @@ class Registrar:
             cfg = RegFormerConfig() if sensor is None else RegFormerConfig(sensor=sensor)
             return cls(RegFormer(cfg), device, min_points, trained=False, cache_size=cache_size)
         path = Path(weights)
-        model = build_model(read_weights(path), sensor, source=str(path))
-        return cls(model, device, min_points, trained=True, weights_path=path, cache_size=cache_size)
+        blob = read_weights(path)
+        model = build_model(blob, sensor, source=str(path))
+        trained = bool((blob.get("meta") or {}).get("trained", True))
+        return cls(model, device, min_points, trained=trained, weights_path=path, cache_size=cache_size)
 
     def clean(self, points: np.ndarray, name: str = "scan") -> np.ndarray:
         """(N, 3+) array-like -> (N', 3) float32 of finite, non-zero points; errors if too few."""

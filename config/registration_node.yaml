@@ -1,0 +1,59 @@
+# registration_node parameters: every parameter with its default.
+# Use: ros2 run regformer_ros registration_node --ros-args --params-file <this file>
+# '/**' applies to the node under any name or namespace.
+/**:
+  ros__parameters:
+    # weight file path; 'default' = the shipped weights (an untrained network with a warning
+    # while none are shipped); 'untrained' = a seeded untrained network (tests, benchmarks)
+    weights: "default"
+    # torch device: cpu, cuda, cuda:N or auto
+    device: "cpu"
+    # projection preset (kitti, nuscenes, vlp16, ouster64) replacing the one stored with the
+    # weights; '' keeps the weights' own
+    sensor: ""
+    # scans with fewer finite, non-zero points are skipped
+    min_points: 100
+    # pair each scan with the scan this many accepted scans before it (10 = the paper's
+    # protocol); the first scans pair with the first scan
+    gap: 1
+    # header.frame_id of odometry, path and TF (REP-105)
+    odom_frame: "odom"
+    # child_frame_id of odometry and TF; '' = report the LiDAR frame itself (extrinsic must then
+    # be identity)
+    base_frame: "base_link"
+    # frame id of the clouds; '' = take each cloud's header.frame_id (a change is rejected); set
+    # = override whatever the header says
+    lidar_frame: ""
+    # LiDAR origin in the base frame, x y z metres
+    extrinsic_translation: [0.0, 0.0, 0.0]
+    # LiDAR orientation in the base frame: 3 values roll pitch yaw (rad) or 4 values quaternion
+    # x y z w
+    extrinsic_rotation: [0.0, 0.0, 0.0]
+    # odometry pose covariance diagonal (x y z rotX rotY rotZ)
+    pose_covariance_diagonal: [0.1, 0.1, 0.1, 0.01, 0.01, 0.01]
+    # odometry twist covariance diagonal
+    twist_covariance_diagonal: [0.25, 0.25, 0.25, 0.0025, 0.0025, 0.0025]
+    # relative pose covariance diagonal
+    relative_covariance_diagonal: [0.0025, 0.0025, 0.0025, 2.5e-05, 2.5e-05, 2.5e-05]
+    # broadcast odom -> base on /tf (needs tf2_ros; off with a log line where it is not
+    # installed)
+    publish_tf: true
+    # input QoS: best_effort (sensor data) or reliable (bag replays of big clouds)
+    qos_reliability: "best_effort"
+    # input QoS history depth
+    qos_depth: 5
+    # scans waiting for the network; when full the oldest is dropped (latest wins)
+    queue_size: 1
+    # poses kept in regformer/path (oldest trimmed)
+    path_max_poses: 5000
+    # publish regformer/path at most once per this many seconds of scan time (a long Path costs
+    # ms to send); 0 = after every scan
+    path_interval: 1.0
+    # seconds between latency/drop log lines and diagnostics (wall clock; 0 = off)
+    stats_interval: 5.0
+    # seconds between repeated warnings of one kind
+    warn_throttle: 2.0
+    # torch intra-op threads; 0 = torch's default
+    torch_threads: 0
+    # use_sim_time (standard ROS parameter): true when replaying a bag with --clock
+    use_sim_time: false

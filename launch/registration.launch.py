@@ -1,0 +1,57 @@
+"""Launch registration_node with the package's parameter file (ROS 2 installs with launch_ros).
+
+    ros2 launch regformer_ros registration.launch.py
+    ros2 launch regformer_ros registration.launch.py points:=/velodyne_points use_sim_time:=true
+    ros2 launch regformer_ros registration.launch.py namespace:=car1 rviz:=true
+
+Arguments:
+    params_file   parameter file (default: share/regformer_ros/config/registration_node.yaml)
+    namespace     node namespace (topics are relative: <ns>/points, <ns>/regformer/...)
+    points        the PointCloud2 topic to register (remaps the node's 'points')
+    use_sim_time  true when replaying a bag with /clock (regformer replay BAG --clock)
+    rviz          true to start RViz2 with config/regformer.rviz
+"""
+import os
+
+from ament_index_python.packages import get_package_share_directory
+from launch import LaunchDescription
+from launch.actions import DeclareLaunchArgument
+from launch.conditions import IfCondition
+from launch.substitutions import LaunchConfiguration
+from launch_ros.actions import Node
+from launch_ros.parameter_descriptions import ParameterValue
+
+
+def generate_launch_description():
+    share = get_package_share_directory("regformer_ros")
+    use_sim_time = ParameterValue(LaunchConfiguration("use_sim_time"), value_type=bool)
+    return LaunchDescription([
+        DeclareLaunchArgument(
+            "params_file", default_value=os.path.join(share, "config", "registration_node.yaml"),
+            description="registration_node parameter file"),
+        DeclareLaunchArgument("namespace", default_value="", description="node namespace"),
+        DeclareLaunchArgument("points", default_value="points",
+                              description="input sensor_msgs/PointCloud2 topic"),
+        DeclareLaunchArgument("use_sim_time", default_value="false",
+                              description="use /clock (bag replay)"),
+        DeclareLaunchArgument("rviz", default_value="false", description="start RViz2"),
+        Node(
+            package="regformer_ros",
+            executable="registration_node",
+            name="registration_node",
+            namespace=LaunchConfiguration("namespace"),
+            parameters=[LaunchConfiguration("params_file"), {"use_sim_time": use_sim_time}],
+            remappings=[("points", LaunchConfiguration("points"))],
+            output="screen",
+            emulate_tty=True,
+        ),
+        Node(
+            package="rviz2",
+            executable="rviz2",
+            name="rviz2",
+            arguments=["-d", os.path.join(share, "config", "regformer.rviz")],
+            parameters=[{"use_sim_time": use_sim_time}],
+            condition=IfCondition(LaunchConfiguration("rviz")),
+            output="screen",
+        ),
+    ])

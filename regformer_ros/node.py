@@ -1,0 +1,587 @@
+"""``registration_node``: RegFormer LiDAR odometry as a ROS 2 node (thin glue over the core).
+
+    ros2 run regformer_ros registration_node --ros-args -p gap:=1 -r points:=/velodyne_points
+    python -m regformer_ros.node --ros-args --params-file config/registration_node.yaml
+
+Topics and services (relative names, so namespaces and remapping work):
+    sub  points                     sensor_msgs/PointCloud2 (QoS: qos_reliability, qos_depth)
+    pub  regformer/relative_pose    geometry_msgs/PoseWithCovarianceStamped, one per pair
+    pub  regformer/odometry         nav_msgs/Odometry (REP-105), one per accepted scan
+    pub  regformer/path             nav_msgs/Path, the accumulated trajectory
+    pub  regformer/diagnostics      diagnostic_msgs/DiagnosticArray, every stats_interval s
+    pub  /tf                        odom -> base, when publish_tf and tf2_ros is importable
+    srv  regformer/reset            std_srvs/Trigger: forget all scans, restart at identity
+
+Relative pose: ``geometry_msgs/PoseWithCovarianceStamped`` with header.stamp = the newer scan's
+stamp and header.frame_id = the child (base) frame: the pose of the base frame at the newer
+scan expressed in the base frame at the older scan (``pose_new = pose_old @ relative``). It is
+chosen over TransformStamped because it carries a covariance (``relative_covariance_diagonal``)
+and because both ends of the motion are the same frame id at two times, which a
+TransformStamped (two different frame ids, meant for /tf) cannot express.
+
+Threads: the subscription callback (executor thread) decodes and checks each cloud, then puts
+it into a latest-wins slot (``queue_size`` scans; a full slot drops the oldest, counted); a
+worker thread takes the newest scan, runs the network and publishes. The reset service and
+the worker are serialised by a lock, so nothing computed before a reset is published after it.
+
+Every parameter, its default and meaning: ``PARAMETERS`` below (mirrored by
+``config/registration_node.yaml``; a test checks they agree).
+"""
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, DurabilityPolicy
+from rcl_interfaces.msg import ParameterDescriptor
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped, TransformStamped
+from nav_msgs.msg import Odometry as OdometryMsg
+from nav_msgs.msg import Path
+from sensor_msgs.msg import PointCloud2
+from std_srvs.srv import Trigger
+
+from .geometry import matrix_to_quat_np
+from .odometry import (LatestSlot, Odometry, OdometryStep, ScanRejected, Stats, extrinsic_matrix,
+                       frame_problem, stamp_problem)
+from .pointcloud2 import PointCloud2Error, decode_xyz, stamp_to_ns
+
+NODE_NAME = "registration_node"
+TOPIC_POINTS = "points"
+TOPIC_RELATIVE = "regformer/relative_pose"
+TOPIC_ODOMETRY = "regformer/odometry"
+TOPIC_PATH = "regformer/path"
+TOPIC_DIAGNOSTICS = "regformer/diagnostics"
+SERVICE_RESET = "regformer/reset"
+
+#: name -> (default, meaning). The single list of the node's parameters (README table source).
+PARAMETERS: Dict[str, Tuple[Any, str]] = {
+    "weights": ("default", "weight file path; 'default' = the shipped weights (an untrained "
+                           "network with a warning while none are shipped); 'untrained' = a "
+                           "seeded untrained network (tests, benchmarks)"),
+    "device": ("cpu", "torch device: cpu, cuda, cuda:N or auto"),
+    "sensor": ("", "projection preset (kitti, nuscenes, vlp16, ouster64) replacing the one "
+                   "stored with the weights; '' keeps the weights' own"),
+    "min_points": (100, "scans with fewer finite, non-zero points are skipped"),
+    "gap": (1, "pair each scan with the scan this many accepted scans before it (10 = the "
+               "paper's protocol); the first scans pair with the first scan"),
+    "odom_frame": ("odom", "header.frame_id of odometry, path and TF (REP-105)"),
+    "base_frame": ("base_link", "child_frame_id of odometry and TF; '' = report the LiDAR "
+                                "frame itself (extrinsic must then be identity)"),
+    "lidar_frame": ("", "frame id of the clouds; '' = take each cloud's header.frame_id (a "
+                        "change is rejected); set = override whatever the header says"),
+    "extrinsic_translation": ([0.0, 0.0, 0.0], "LiDAR origin in the base frame, x y z metres"),
+    "extrinsic_rotation": ([0.0, 0.0, 0.0], "LiDAR orientation in the base frame: 3 values "
+                                            "roll pitch yaw (rad) or 4 values quaternion "
+                                            "x y z w"),
+    "pose_covariance_diagonal": ([0.1, 0.1, 0.1, 0.01, 0.01, 0.01],
+                                 "odometry pose covariance diagonal (x y z rotX rotY rotZ)"),
+    "twist_covariance_diagonal": ([0.25, 0.25, 0.25, 0.0025, 0.0025, 0.0025],
+                                  "odometry twist covariance diagonal"),
+    "relative_covariance_diagonal": ([0.0025, 0.0025, 0.0025, 2.5e-5, 2.5e-5, 2.5e-5],
+                                     "relative pose covariance diagonal"),
+    "publish_tf": (True, "broadcast odom -> base on /tf (needs tf2_ros; off with a log line "
+                         "where it is not installed)"),
+    "qos_reliability": ("best_effort", "input QoS: best_effort (sensor data) or reliable "
+                                       "(bag replays of big clouds)"),
+    "qos_depth": (5, "input QoS history depth"),
+    "queue_size": (1, "scans waiting for the network; when full the oldest is dropped "
+                      "(latest wins)"),
+    "path_max_poses": (5000, "poses kept in regformer/path (oldest trimmed)"),
+    "path_interval": (1.0, "publish regformer/path at most once per this many seconds of scan "
+                           "time (a long Path costs ms to send); 0 = after every scan"),
+    "stats_interval": (5.0, "seconds between latency/drop log lines and diagnostics (wall "
+                            "clock; 0 = off)"),
+    "warn_throttle": (2.0, "seconds between repeated warnings of one kind"),
+    "torch_threads": (0, "torch intra-op threads; 0 = torch's default"),
+}
+
+
+class ConfigError(ValueError):
+    """A parameter value is unusable: the node logs one line and exits non-zero."""
+
+
+@dataclass
+class _Scan:
+    points: np.ndarray    # (N, 3) float32, cleaned
+    stamp_ns: int
+    frame_id: str
+    stamp: Any            # the header stamp message (copied to every output)
+    received: float       # time.monotonic() at arrival
+    generation: int
+
+
+def _as_float_list(name: str, value: Any, lengths: Sequence[int]) -> List[float]:
+    try:
+        out = [float(v) for v in value]
+    except (TypeError, ValueError):
+        raise ConfigError(f"parameter {name} must be a list of numbers, got {value!r}") from None
+    if len(out) not in lengths:
+        want = " or ".join(str(n) for n in lengths)
+        raise ConfigError(f"parameter {name} needs {want} values, got {len(out)}")
+    if not all(math.isfinite(v) for v in out):
+        raise ConfigError(f"parameter {name} has non-finite values: {out}")
+    return out
+
+
+def _diag36(name: str, value: Any) -> List[float]:
+    d = _as_float_list(name, value, (6,))
+    if any(v < 0 for v in d):
+        raise ConfigError(f"parameter {name} must be non-negative, got {d}")
+    cov = [0.0] * 36
+    for i, v in enumerate(d):
+        cov[7 * i] = v
+    return cov
+
+
+def _set_pose(pose: Any, T: np.ndarray) -> None:
+    """geometry_msgs/Pose <- (4, 4)."""
+    w, x, y, z = matrix_to_quat_np(T[:3, :3])
+    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in T[:3, 3])
+    pose.orientation.x, pose.orientation.y = float(x), float(y)
+    pose.orientation.z, pose.orientation.w = float(z), float(w)
+
+
+class RegistrationNode(Node):
+    """The registration node. Raises ConfigError from the constructor on bad parameters."""
+
+    def __init__(self, **node_kwargs: Any):
+        super().__init__(NODE_NAME, **node_kwargs)
+        self._declare_parameters()
+        p = self._read_parameters()
+        self.cfg = p
+        self._log = self.get_logger()
+
+        if p["torch_threads"] > 0:
+            import torch
+            torch.set_num_threads(p["torch_threads"])
+        self.registrar = self._load_registrar(p)
+
+        self.odometry = Odometry(self.registrar.register, gap=p["gap"], extrinsic=p["extrinsic"])
+        self.stats = Stats()
+        self._slot: LatestSlot[_Scan] = LatestSlot(p["queue_size"])
+        self._lock = threading.Lock()
+        self._generation = 0
+        self._last_enqueued_stamp: Optional[int] = None
+        self._enqueued_frame: Optional[str] = None
+        self._path = Path()
+        self._path.header.frame_id = p["odom_frame"]
+        self._path_sent_ns: Optional[int] = None
+
+        out_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.VOLATILE)
+        self.pub_relative = self.create_publisher(PoseWithCovarianceStamped, TOPIC_RELATIVE,
+                                                  out_qos)
+        self.pub_odometry = self.create_publisher(OdometryMsg, TOPIC_ODOMETRY, out_qos)
+        self.pub_path = self.create_publisher(Path, TOPIC_PATH, out_qos)
+        self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, out_qos)
+        self.tf_broadcaster = self._make_tf_broadcaster(p["publish_tf"])
+        self.srv_reset = self.create_service(Trigger, SERVICE_RESET, self._on_reset)
+
+        in_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=p["qos_depth"],
+                            reliability=(ReliabilityPolicy.RELIABLE
+                                         if p["qos_reliability"] == "reliable"
+                                         else ReliabilityPolicy.BEST_EFFORT),
+                            durability=DurabilityPolicy.VOLATILE)
+        self._stats_timer = None
+        if p["stats_interval"] > 0:
+            # Wall (steady) clock: reports keep coming with use_sim_time and a paused /clock.
+            self._stats_timer = self.create_timer(p["stats_interval"], self._report_stats,
+                                                  clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._stop = threading.Event()
+        self._worker = threading.Thread(target=self._work, name="regformer-worker", daemon=True)
+        self._worker.start()
+        self.sub_points = self.create_subscription(PointCloud2, TOPIC_POINTS, self._on_cloud,
+                                                   in_qos)
+
+        s = self.registrar.sensor
+        self._log.info(
+            f"ready: weights {self._weights_label} ({'trained' if self.registrar.trained else 'UNTRAINED'}), "
+            f"sensor {s.height}x{s.width}, device {self.registrar.device}, gap {p['gap']}; "
+            f"subscribed to {self.sub_points.topic_name} ({p['qos_reliability']}, depth "
+            f"{p['qos_depth']}); odometry {p['odom_frame']} -> "
+            f"{p['base_frame'] or '<lidar frame>'}; TF {'on' if self.tf_broadcaster else 'off'}")
+
+    # ------------------------------------------------------------------------------ parameters
+    def _declare_parameters(self) -> None:
+        for name, (default, meaning) in PARAMETERS.items():
+            self.declare_parameter(name, default, ParameterDescriptor(
+                description=meaning, dynamic_typing=True))
+
+    def _read_parameters(self) -> Dict[str, Any]:
+        g = {name: self.get_parameter(name).value for name in PARAMETERS}
+        p: Dict[str, Any] = {}
+
+        def as_int(name: str, lo: int) -> int:
+            v = g[name]
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ConfigError(f"parameter {name} must be an integer >= {lo}, got {v!r}")
+            return int(v)
+
+        def as_float(name: str, lo: float) -> float:
+            v = g[name]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                    or v < lo:
+                raise ConfigError(f"parameter {name} must be a number >= {lo}, got {v!r}")
+            return float(v)
+
+        def as_str(name: str) -> str:
+            v = g[name]
+            if not isinstance(v, str):
+                raise ConfigError(f"parameter {name} must be a string, got {v!r}")
+            return v.strip()
+
+        def as_bool(name: str) -> bool:
+            v = g[name]
+            if not isinstance(v, bool):
+                raise ConfigError(f"parameter {name} must be true or false, got {v!r}")
+            return v
+
+        p["weights"] = as_str("weights") or "default"
+        p["device"] = as_str("device") or "cpu"
+        p["sensor"] = as_str("sensor")
+        p["min_points"] = as_int("min_points", 1)
+        p["gap"] = as_int("gap", 1)
+        p["odom_frame"] = as_str("odom_frame")
+        if not p["odom_frame"]:
+            raise ConfigError("parameter odom_frame must not be empty")
+        p["base_frame"] = as_str("base_frame")
+        p["lidar_frame"] = as_str("lidar_frame")
+        t = _as_float_list("extrinsic_translation", g["extrinsic_translation"], (3,))
+        r = _as_float_list("extrinsic_rotation", g["extrinsic_rotation"], (3, 4))
+        try:
+            p["extrinsic"] = extrinsic_matrix(t, r)
+        except ValueError as exc:
+            raise ConfigError(f"extrinsic: {exc}") from None
+        if not p["base_frame"] and not np.allclose(p["extrinsic"], np.eye(4)):
+            raise ConfigError("base_frame is empty (odometry of the LiDAR frame itself) but an "
+                              "extrinsic is set: set base_frame or leave the extrinsic identity")
+        if p["base_frame"] and p["base_frame"] == p["odom_frame"]:
+            raise ConfigError(f"base_frame and odom_frame are both {p['odom_frame']!r}")
+        p["pose_cov"] = _diag36("pose_covariance_diagonal", g["pose_covariance_diagonal"])
+        p["twist_cov"] = _diag36("twist_covariance_diagonal", g["twist_covariance_diagonal"])
+        p["relative_cov"] = _diag36("relative_covariance_diagonal",
+                                    g["relative_covariance_diagonal"])
+        p["publish_tf"] = as_bool("publish_tf")
+        p["qos_reliability"] = as_str("qos_reliability").lower().replace("-", "_")
+        if p["qos_reliability"] not in ("best_effort", "reliable"):
+            raise ConfigError(f"parameter qos_reliability must be best_effort or reliable, got "
+                              f"{g['qos_reliability']!r}")
+        p["qos_depth"] = as_int("qos_depth", 1)
+        p["queue_size"] = as_int("queue_size", 1)
+        p["path_max_poses"] = as_int("path_max_poses", 1)
+        p["path_interval"] = as_float("path_interval", 0.0)
+        p["stats_interval"] = as_float("stats_interval", 0.0)
+        p["warn_throttle"] = as_float("warn_throttle", 0.0)
+        p["torch_threads"] = as_int("torch_threads", 0)
+        return p
+
+    def _load_registrar(self, p: Dict[str, Any]):
+        from .protocol import sensor_preset
+        from .registrar import Registrar, WeightsError
+
+        sensor = None
+        if p["sensor"]:
+            try:
+                sensor = sensor_preset(p["sensor"])
+            except ValueError as exc:
+                raise ConfigError(f"parameter sensor: {exc}") from None
+        weights = p["weights"]
+        try:
+            if weights == "untrained":
+                reg = Registrar.load(None, p["device"], sensor, p["min_points"])
+                self._weights_label = "untrained (seeded)"
+            else:
+                reg = Registrar.load(weights, p["device"], sensor, p["min_points"])
+                self._weights_label = str(reg.weights_path) if reg.weights_path else weights
+        except (WeightsError, RuntimeError, ValueError) as exc:
+            raise ConfigError(f"cannot load the network: {exc}") from None
+        if not reg.trained:
+            self.get_logger().warning(
+                "the network weights are UNTRAINED (no trained weights are shipped yet or "
+                "weights:=untrained): the node runs, but its poses are meaningless")
+        # Warm-up pass: the first forward pass pays one-off initialisation costs.
+        rng = np.random.default_rng(0)
+        pts = rng.normal(size=(max(2000, 2 * p["min_points"]), 3)).astype(np.float32) * 10.0
+        try:
+            reg.register(pts, pts)
+        except Exception as exc:  # noqa: BLE001 - a warm-up failure is reported, not fatal
+            self.get_logger().warning(f"warm-up registration failed: {exc}")
+        return reg
+
+    def _make_tf_broadcaster(self, enabled: bool):
+        if not enabled:
+            self.get_logger().info("publish_tf is false: odom -> base TF is not broadcast")
+            return None
+        try:
+            from tf2_ros import TransformBroadcaster  # type: ignore[import-not-found]
+        except ImportError:
+            self.get_logger().info("tf2_ros is not importable here: TF broadcast is off "
+                                   "(odometry is still published on regformer/odometry)")
+            return None
+        return TransformBroadcaster(self)
+
+    # ------------------------------------------------------------------------ receiving scans
+    def _skip(self, kind: str) -> None:
+        self.stats.add_rejected(kind)
+
+    def _warn_decode(self, text: str) -> None:
+        self._log.warning(text, throttle_duration_sec=self.cfg["warn_throttle"])
+
+    def _warn_points(self, text: str) -> None:
+        self._log.warning(text, throttle_duration_sec=self.cfg["warn_throttle"])
+
+    def _warn_stamp(self, text: str) -> None:
+        self._log.warning(text, throttle_duration_sec=self.cfg["warn_throttle"])
+
+    def _warn_frame(self, text: str) -> None:
+        self._log.warning(text, throttle_duration_sec=self.cfg["warn_throttle"])
+
+    def _warn_registration(self, text: str) -> None:
+        self._log.warning(text, throttle_duration_sec=self.cfg["warn_throttle"])
+
+    def _warn_drop(self, text: str) -> None:
+        self._log.info(text, throttle_duration_sec=max(self.cfg["warn_throttle"], 1.0))
+
+    def _on_cloud(self, msg: PointCloud2) -> None:
+        """Executor thread: decode, check, hand the newest scan to the worker."""
+        received = time.monotonic()
+        self.stats.add_received()
+        try:
+            stamp_ns = stamp_to_ns(msg.header.stamp)
+            frame_id = self.cfg["lidar_frame"] or str(msg.header.frame_id)
+            try:
+                pts = decode_xyz(msg)
+            except PointCloud2Error as exc:
+                self._skip("points")
+                self._warn_decode(f"skipping a cloud that cannot be decoded: {exc}")
+                return
+            try:
+                pts = self.registrar.clean(pts, "cloud")
+            except ValueError as exc:
+                self._skip("points")
+                self._warn_points(f"skipping a cloud at {stamp_ns * 1e-9:.3f} s: {exc}")
+                return
+            problem = stamp_problem(self._last_enqueued_stamp, stamp_ns)
+            if problem:
+                self._skip("stamp")
+                self._warn_stamp(f"skipping a cloud: {problem}")
+                return
+            problem = frame_problem(self._enqueued_frame, frame_id)
+            if problem:
+                self._skip("frame")
+                self._warn_frame(f"skipping a cloud: {problem}")
+                return
+            self._last_enqueued_stamp = stamp_ns
+            self._enqueued_frame = frame_id
+            dropped = self._slot.put(_Scan(pts, stamp_ns, frame_id, msg.header.stamp, received,
+                                           self._generation))
+        except Exception as exc:  # noqa: BLE001 - never let one message take the node down
+            self._skip("points")
+            self._log.error(f"skipping a cloud after an unexpected error: "
+                            f"{type(exc).__name__}: {exc}", throttle_duration_sec=1.0)
+            return
+        if dropped is not None:
+            self.stats.add_dropped()
+            self._warn_drop("inference is slower than the input: dropping stale scans "
+                            "(latest wins; counts in regformer/diagnostics)")
+
+    # --------------------------------------------------------------------------- worker thread
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            scan = self._slot.get(timeout=0.2)
+            if scan is None:
+                continue
+            try:
+                with self._lock:
+                    if scan.generation != self._generation:
+                        continue  # taken before a reset: belongs to the forgotten odometry
+                    try:
+                        step = self.odometry.process(scan.points, scan.stamp_ns, scan.frame_id)
+                    except ScanRejected as exc:
+                        self._skip(exc.kind)
+                        self._warn_registration(f"skipping the scan at "
+                                                f"{scan.stamp_ns * 1e-9:.3f} s: {exc}")
+                        continue
+                    latency_ms = self._publish(step, scan)
+                    self.stats.add_processed(latency_ms, step.registration_ms
+                                             if step.relative is not None else None)
+            except Exception as exc:  # noqa: BLE001 - the worker must survive anything
+                self._skip("registration")
+                self._log.error(f"scan at {scan.stamp_ns * 1e-9:.3f} s failed: "
+                                f"{type(exc).__name__}: {exc}", throttle_duration_sec=1.0)
+
+    def _child_frame(self, step: OdometryStep) -> str:
+        return self.cfg["base_frame"] or step.frame_id
+
+    def _publish(self, step: OdometryStep, scan: _Scan) -> float:
+        """Publish the outputs of one scan -> latency (ms) from arrival to odometry sent."""
+        child = self._child_frame(step)
+        odom_frame = self.cfg["odom_frame"]
+        if step.relative is not None:
+            rel = PoseWithCovarianceStamped()
+            rel.header.stamp = scan.stamp
+            rel.header.frame_id = child
+            _set_pose(rel.pose.pose, step.relative)
+            rel.pose.covariance = self.cfg["relative_cov"]
+            self.pub_relative.publish(rel)
+
+        odo = OdometryMsg()
+        odo.header.stamp = scan.stamp
+        odo.header.frame_id = odom_frame
+        odo.child_frame_id = child
+        _set_pose(odo.pose.pose, step.pose)
+        odo.pose.covariance = self.cfg["pose_cov"]
+        v = step.twist
+        odo.twist.twist.linear.x, odo.twist.twist.linear.y, odo.twist.twist.linear.z = (
+            float(v[0]), float(v[1]), float(v[2]))
+        odo.twist.twist.angular.x, odo.twist.twist.angular.y, odo.twist.twist.angular.z = (
+            float(v[3]), float(v[4]), float(v[5]))
+        odo.twist.covariance = self.cfg["twist_cov"]
+        self.pub_odometry.publish(odo)
+
+        if self.tf_broadcaster is not None:
+            tf = TransformStamped()
+            tf.header = odo.header
+            tf.child_frame_id = child
+            p, q = odo.pose.pose.position, odo.pose.pose.orientation
+            tf.transform.translation.x, tf.transform.translation.y = p.x, p.y
+            tf.transform.translation.z = p.z
+            tf.transform.rotation = q
+            self.tf_broadcaster.sendTransform(tf)
+        latency_ms = (time.monotonic() - scan.received) * 1e3
+
+        ps = PoseStamped()
+        ps.header = odo.header
+        ps.pose = odo.pose.pose
+        self._path.poses.append(ps)
+        excess = len(self._path.poses) - self.cfg["path_max_poses"]
+        if excess > 0:
+            del self._path.poses[:excess]
+        last = self._path_sent_ns
+        if last is None or scan.stamp_ns - last >= self.cfg["path_interval"] * 1e9:
+            self._path.header.stamp = scan.stamp
+            self.pub_path.publish(self._path)
+            self._path_sent_ns = scan.stamp_ns
+        return latency_ms
+
+    # ------------------------------------------------------------------------ reset and stats
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response
+                  ) -> Trigger.Response:
+        with self._lock:
+            forgotten = self.odometry.n_frames
+            self.odometry.reset()
+            pending = self._slot.clear()
+            self._generation += 1
+            self._last_enqueued_stamp = None
+            self._enqueued_frame = None
+            self._path = Path()
+            self._path.header.frame_id = self.cfg["odom_frame"]
+            self._path_sent_ns = None
+        response.success = True
+        response.message = (f"odometry reset: {forgotten} scans and {pending} pending "
+                            "forgotten; the next scan starts at the identity pose")
+        self._log.info(response.message)
+        return response
+
+    def _report_stats(self) -> None:
+        snap = self.stats.snapshot()
+        self._log.info(snap.summary())
+        status = DiagnosticStatus()
+        status.name = f"{self.get_fully_qualified_name()}: odometry"
+        status.hardware_id = self._enqueued_frame or self.cfg["lidar_frame"] or ""
+        problems = []
+        if snap.window_dropped:
+            problems.append(f"{snap.window_dropped} scans dropped")
+        if not self.registrar.trained:
+            problems.append("weights untrained")
+        status.level = DiagnosticStatus.WARN if problems else DiagnosticStatus.OK
+        status.message = "; ".join(problems) if problems else "ok"
+        values = {
+            "received": snap.received, "processed": snap.processed, "dropped": snap.dropped,
+            "rejected": snap.rejected, "drop_rate": f"{snap.drop_rate:.4f}",
+            "window_s": f"{snap.window_s:.3f}", "window_received": snap.window_received,
+            "window_processed": snap.window_processed, "window_dropped": snap.window_dropped,
+            "latency_ms_mean": f"{snap.latency_ms_mean:.2f}",
+            "latency_ms_max": f"{snap.latency_ms_max:.2f}",
+            "registration_ms_mean": f"{snap.registration_ms_mean:.2f}",
+            "registration_ms_max": f"{snap.registration_ms_max:.2f}",
+            "frames": self.odometry.n_frames, "gap": self.cfg["gap"],
+            "weights": self._weights_label, "trained": str(self.registrar.trained).lower(),
+        }
+        for kind, n in snap.rejected_by_kind.items():
+            values[f"rejected_{kind}"] = n
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        arr.status = [status]
+        self.pub_diag.publish(arr)
+
+    def close(self) -> None:
+        """Stop the worker thread (pending scans are discarded)."""
+        self._stop.set()
+        self._slot.close()
+        self._worker.join(timeout=5.0)
+
+
+def usage() -> str:
+    """--help text: how to start the node, its topics and every parameter with its default."""
+    import textwrap
+    lines = ["usage: registration_node [--ros-args -p NAME:=VALUE ... | --params-file FILE "
+             "| -r points:=TOPIC | -r __ns:=/NS]", "",
+             "RegFormer LiDAR odometry node. Subscribes to 'points' (sensor_msgs/PointCloud2);",
+             f"publishes {TOPIC_RELATIVE}, {TOPIC_ODOMETRY}, {TOPIC_PATH}, {TOPIC_DIAGNOSTICS};",
+             f"serves {SERVICE_RESET} (std_srvs/Trigger).", "", "parameters (default):"]
+    for name, (default, meaning) in PARAMETERS.items():
+        lines.append(f"  {name} ({default!r})")
+        lines.extend(textwrap.wrap(meaning, 76, initial_indent="      ",
+                                   subsequent_indent="      "))
+    lines.append("  use_sim_time (False)")
+    lines.append("      standard ROS parameter: run on /clock (bag replay with --clock)")
+    return "\n".join(lines)
+
+
+def main(args: Optional[List[str]] = None) -> int:
+    """Console entry point ``registration_node`` (ROS arguments after ``--ros-args``)."""
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+    argv = list(sys.argv if args is None else args)
+    own = argv[1:argv.index("--ros-args")] if "--ros-args" in argv else argv[1:]
+    if "-h" in own or "--help" in own:
+        print(usage())
+        return 0
+    rclpy.init(args=argv)
+    node = None
+    try:
+        try:
+            node = RegistrationNode()
+        except ConfigError as exc:
+            rclpy.logging.get_logger(NODE_NAME).fatal(f"bad configuration: {exc}")
+            return 1
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        try:
+            executor.spin()
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        return 0
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

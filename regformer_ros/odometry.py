@@ -1,0 +1,608 @@
+"""Scan-to-scan odometry on top of any pair registration: the ROS-free core of the node.
+
+Nothing here imports rclpy: the node (``regformer_ros.node``) is glue around these pieces,
+and they are unit-tested on their own with an injected ``register`` function.
+
+Pairing (``PairBuffer``)
+    Accepted scans are numbered 0, 1, 2, ... (rejected and dropped scans get no number).
+    Scan i is registered against the scan ``gap`` accepted scans before it (i - gap). The first
+    scans, which have no scan ``gap`` before them, are paired with the *oldest* scan still held,
+    i.e. scan 0: with gap = 3, scans 1, 2 and 3 all pair with scan 0, scan 4 with 1, 5 with 2.
+    Scan 0 has no pair: its pose is the identity (the odom frame is the base frame at scan 0).
+
+Poses
+    ``register(source, target)`` returns T_ts, mapping points of the SOURCE scan (the newer
+    one, i) into the TARGET scan's frame (the older one, j = pair of i), both in the LiDAR
+    frame. The accumulated LiDAR pose is ``P_i = P_j @ T_ts``. With the LiDAR -> base extrinsic
+    E (maps LiDAR points into the base frame, ``p_base = E p_lidar``), base poses and base
+    relative motions are the conjugates ``E P E^-1`` and ``E T E^-1``.
+
+Twist
+    ``twist_from_relative(T_rel, dt)``: the constant body twist that moves the child frame by
+    T_rel (base frame, scan j -> scan i) in dt seconds, i.e. ``log(T_rel) / dt``: linear
+    (m/s) and angular (rad/s) velocity expressed in the child (base) frame, as
+    nav_msgs/Odometry wants it.
+
+Time and frames
+    A scan whose stamp is not strictly after the last accepted scan's stamp (duplicate or
+    backwards) is rejected, as is a scan whose frame id differs from the first accepted scan's
+    (``reset()`` forgets both). Rejections raise :class:`ScanRejected` with a one-line reason
+    and a ``kind`` ("stamp", "frame", "points", "registration"); the state is left unchanged.
+
+Drop policy (``LatestSlot``) and statistics (``Stats``)
+    A bounded, thread-safe "latest wins" queue between the receiving thread and the worker
+    that runs the network: putting into a full slot drops the oldest pending scan (counted),
+    so the worker always takes the newest scan and the queue never grows.
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, Callable, Deque, Dict, Generic, List, Optional, Sequence, TypeVar
+
+import numpy as np
+
+from .geometry import euler_to_matrix, invert_transform, make_transform, quat_to_matrix_np
+
+__all__ = [
+    "ScanRejected",
+    "Frame",
+    "OdometryStep",
+    "PairBuffer",
+    "Odometry",
+    "LatestSlot",
+    "Stats",
+    "StatsSnapshot",
+    "stamp_problem",
+    "frame_problem",
+    "extrinsic_matrix",
+    "conjugate",
+    "se3_log",
+    "twist_from_relative",
+    "check_transform",
+]
+
+#: Kinds of rejection reported by ScanRejected.kind (and counted by Stats).
+REJECT_KINDS = ("stamp", "frame", "points", "registration")
+
+
+class ScanRejected(ValueError):
+    """A scan was not used. ``kind`` is one of REJECT_KINDS; ``str(exc)`` is the reason."""
+
+    def __init__(self, kind: str, reason: str):
+        super().__init__(reason)
+        self.kind = kind
+        self.reason = reason
+
+
+# --------------------------------------------------------------------------------------------
+# small pure helpers
+# --------------------------------------------------------------------------------------------
+
+def stamp_problem(previous_ns: Optional[int], stamp_ns: int) -> Optional[str]:
+    """Why ``stamp_ns`` cannot follow ``previous_ns`` (None when it can; None previous = any)."""
+    if previous_ns is None:
+        return None
+    if stamp_ns == previous_ns:
+        return f"duplicate stamp {_fmt_ns(stamp_ns)} (same as the previous scan)"
+    if stamp_ns < previous_ns:
+        return (f"stamp {_fmt_ns(stamp_ns)} goes backwards by "
+                f"{(previous_ns - stamp_ns) / 1e6:.3f} ms (previous {_fmt_ns(previous_ns)})")
+    return None
+
+
+def frame_problem(expected: Optional[str], frame_id: str) -> Optional[str]:
+    """Why a scan in ``frame_id`` cannot follow scans in ``expected`` (None when it can)."""
+    if expected is None or frame_id == expected:
+        return None
+    return (f"frame id changed from {expected!r} to {frame_id!r} "
+            "(call the reset service to start over in the new frame)")
+
+
+def _fmt_ns(ns: int) -> str:
+    sec, nsec = divmod(int(ns), 1_000_000_000)
+    return f"{sec}.{nsec:09d}"
+
+
+def extrinsic_matrix(translation: Sequence[float] = (0.0, 0.0, 0.0),
+                     rotation: Sequence[float] = (0.0, 0.0, 0.0)) -> np.ndarray:
+    """LiDAR -> base transform E from a translation and a rotation.
+
+    Args:
+        translation: (3,) x, y, z of the LiDAR origin in the base frame, metres.
+        rotation: (3,) roll, pitch, yaw in radians (R = Rz(yaw) Ry(pitch) Rx(roll), REP-103),
+            or (4,) a quaternion in ROS order x, y, z, w (normalised here; must not be zero).
+    Returns:
+        (4, 4) float64 E with ``p_base = E @ p_lidar``.
+    Raises:
+        ValueError: wrong lengths, non-finite values or a zero quaternion.
+    """
+    t = np.asarray(translation, dtype=np.float64).reshape(-1)
+    r = np.asarray(rotation, dtype=np.float64).reshape(-1)
+    if t.shape != (3,):
+        raise ValueError(f"extrinsic translation needs 3 values (x, y, z), got {len(t)}")
+    if not (np.isfinite(t).all() and np.isfinite(r).all()):
+        raise ValueError("extrinsic values must be finite")
+    if r.shape == (3,):
+        R = euler_to_matrix(float(r[0]), float(r[1]), float(r[2]))
+    elif r.shape == (4,):
+        n = float(np.linalg.norm(r))
+        if n < 1e-9:
+            raise ValueError("extrinsic quaternion is zero")
+        x, y, z, w = r / n
+        R = quat_to_matrix_np(np.array([w, x, y, z]))
+    else:
+        raise ValueError(f"extrinsic rotation needs 3 values (roll, pitch, yaw) or 4 "
+                         f"(quaternion x, y, z, w), got {len(r)}")
+    return make_transform(R, t)
+
+
+def conjugate(T: np.ndarray, E: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) T expressed in the LiDAR frame -> ``E T E^-1`` expressed in the base frame."""
+    return E @ np.asarray(T, dtype=np.float64) @ invert_transform(E)
+
+
+def _so3_log(R: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation -> (3,) rotation vector (axis * angle, angle in [0, pi])."""
+    c = float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))
+    angle = math.acos(c)
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if angle < 1e-6:
+        return 0.5 * w  # sin(a)/a -> 1
+    if math.pi - angle < 1e-4:
+        # Near pi the antisymmetric part vanishes: take the axis from R + I.
+        M = (R + np.eye(3)) / 2.0
+        k = int(np.argmax(np.diag(M)))
+        axis = M[:, k] / math.sqrt(max(M[k, k], 1e-12))
+        axis /= np.linalg.norm(axis)
+        if np.dot(axis, w) < 0:
+            axis = -axis
+        return axis * angle
+    return w * (angle / (2.0 * math.sin(angle)))
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """(4, 4) rigid transform -> (6,) twist coordinates (v_x, v_y, v_z, w_x, w_y, w_z).
+
+    The inverse of the exponential map: ``T = exp(hat(xi))`` with xi = (v, w).
+    """
+    T = np.asarray(T, dtype=np.float64)
+    w = _so3_log(T[:3, :3])
+    t = T[:3, 3]
+    a = float(np.linalg.norm(w))
+    W = _skew(w)
+    if a < 1e-6:
+        V_inv = np.eye(3) - 0.5 * W + W @ W / 12.0
+    else:
+        half = a / 2.0
+        coef = (1.0 - half * math.cos(half) / math.sin(half)) / (a * a)
+        V_inv = np.eye(3) - 0.5 * W + coef * (W @ W)
+    return np.concatenate([V_inv @ t, w])
+
+
+def twist_from_relative(T_rel: np.ndarray, dt_s: float) -> np.ndarray:
+    """(4, 4) relative motion over ``dt_s`` seconds -> (6,) body twist (linear, angular).
+
+    ``T_rel`` maps the child frame at the newer time into the child frame at the older time
+    (pose_new = pose_old @ T_rel); the result is expressed in the child frame.
+    """
+    if not dt_s > 0:
+        raise ValueError(f"twist needs a positive time step, got {dt_s}")
+    return se3_log(T_rel) / float(dt_s)
+
+
+def check_transform(T: Any, tol: float = 1e-3) -> Optional[str]:
+    """Why ``T`` is not a usable rigid transform (None when it is)."""
+    try:
+        T = np.asarray(T, dtype=np.float64)
+    except (TypeError, ValueError):
+        return f"registration returned a non-numeric transform ({type(T).__name__})"
+    if T.shape != (4, 4):
+        return f"registration returned shape {T.shape}, expected (4, 4)"
+    if not np.isfinite(T).all():
+        return "registration returned a non-finite transform"
+    R = T[:3, :3]
+    if not np.allclose(T[3], (0.0, 0.0, 0.0, 1.0), atol=tol):
+        return "registration returned a transform whose last row is not (0, 0, 0, 1)"
+    if np.abs(R.T @ R - np.eye(3)).max() > tol or np.linalg.det(R) < 0:
+        return "registration returned a rotation that is not orthonormal"
+    return None
+
+
+def _orthonormalize(T: np.ndarray) -> np.ndarray:
+    """Project the rotation block back onto SO(3) (stops round-off drift over long runs)."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        U[:, -1] = -U[:, -1]
+        R = U @ Vt
+    out = T.copy()
+    out[:3, :3] = R
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# pairing and accumulation
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class Frame:
+    """One accepted scan as the pairing buffer holds it.
+
+    Attributes:
+        index: accepted-frame number (0 after a reset).
+        stamp_ns: header stamp, integer nanoseconds.
+        frame_id: header frame id.
+        points: (N, 3|4) float32 points in the LiDAR frame.
+        pose_lidar: (4, 4) float64 LiDAR pose of this scan in the odom frame.
+    """
+
+    index: int
+    stamp_ns: int
+    frame_id: str
+    points: np.ndarray
+    pose_lidar: np.ndarray
+
+
+class PairBuffer:
+    """Holds the last ``gap`` accepted frames; the oldest one is the next scan's target.
+
+    With frames 0 .. i-1 pushed, the buffer holds frames max(0, i - gap) .. i-1, so
+    :meth:`target` is frame i - gap once i >= gap, and frame 0 before that (see the module
+    docstring). Memory is bounded by ``gap`` scans.
+    """
+
+    def __init__(self, gap: int = 1):
+        if isinstance(gap, bool) or not isinstance(gap, (int, np.integer)) or gap < 1:
+            raise ValueError(f"gap must be an integer >= 1, got {gap!r}")
+        self.gap = int(gap)
+        self._frames: Deque[Frame] = deque(maxlen=self.gap)
+
+    def target(self) -> Optional[Frame]:
+        """The frame the next accepted scan pairs with (None while empty)."""
+        return self._frames[0] if self._frames else None
+
+    def push(self, frame: Frame) -> None:
+        self._frames.append(frame)  # maxlen evicts the oldest
+
+    def clear(self) -> None:
+        self._frames.clear()
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    def indices(self) -> List[int]:
+        return [f.index for f in self._frames]
+
+
+@dataclass
+class OdometryStep:
+    """What one accepted scan produced.
+
+    Attributes:
+        index: accepted-frame number of the scan (0 = the first after start/reset).
+        stamp_ns: the scan's stamp (every output of this scan carries it).
+        frame_id: the scan's LiDAR frame id.
+        target_index, target_stamp_ns: the scan it was paired with (None for scan 0).
+        relative_lidar: (4, 4) T_ts in the LiDAR frame (None for scan 0).
+        relative: (4, 4) the same motion in the base frame, ``E T_ts E^-1`` (None for scan 0):
+            ``pose = pose_of(target_index) @ relative``.
+        pose_lidar: (4, 4) accumulated LiDAR pose in the odom frame.
+        pose: (4, 4) accumulated base pose in the odom frame.
+        twist: (6,) linear (m/s) and angular (rad/s) velocity in the base frame (zeros for scan 0).
+        dt_s: stamp difference to the target in seconds (None for scan 0).
+        registration_ms: time the register call took (0 for scan 0).
+        info: whatever the register function returned beyond the transform (e.g. a
+            RegistrationResult), or None.
+    """
+
+    index: int
+    stamp_ns: int
+    frame_id: str
+    target_index: Optional[int]
+    target_stamp_ns: Optional[int]
+    relative_lidar: Optional[np.ndarray]
+    relative: Optional[np.ndarray]
+    pose_lidar: np.ndarray
+    pose: np.ndarray
+    twist: np.ndarray
+    dt_s: Optional[float]
+    registration_ms: float
+    info: Any = None
+
+
+RegisterFn = Callable[[np.ndarray, np.ndarray], Any]
+
+
+class Odometry:
+    """Pairs accepted scans at a gap, registers each pair, accumulates poses.
+
+    Args:
+        register: ``register(source, target)`` -> a (4, 4) T_ts, or an object with a
+            ``transform`` attribute (e.g. :class:`regformer_ros.registrar.RegistrationResult`).
+            Source is the newer scan, target the older one. A ValueError, ArithmeticError or
+            RuntimeError from it rejects the scan (kind "registration"; an
+            ``InsufficientPointsError`` is a ValueError).
+        gap: pair distance in accepted scans (>= 1; see the module docstring).
+        extrinsic: (4, 4) LiDAR -> base transform E (identity by default).
+        prepare: optional ``prepare(points) -> points`` run on every scan before anything else
+            (e.g. ``Registrar.clean``: drops NaN / zero points, raises ValueError when too few
+            remain, which rejects the scan with kind "points"). Prepared points are what the
+            buffer keeps, so the first scan is validated too.
+
+    Not thread-safe: the node serialises :meth:`process` and :meth:`reset` with a lock.
+    """
+
+    def __init__(self, register: RegisterFn, gap: int = 1, extrinsic: Optional[np.ndarray] = None,
+                 prepare: Optional[Callable[[np.ndarray], np.ndarray]] = None):
+        self.register_fn = register
+        self.buffer = PairBuffer(gap)
+        E = np.eye(4) if extrinsic is None else np.asarray(extrinsic, dtype=np.float64)
+        problem = check_transform(E, tol=1e-6)
+        if problem:
+            raise ValueError("extrinsic: " + problem.replace("registration returned ", ""))
+        self.extrinsic = E
+        self._extrinsic_inv = invert_transform(E)
+        self.prepare = prepare
+        self.reset()
+
+    @property
+    def gap(self) -> int:
+        return self.buffer.gap
+
+    def reset(self) -> None:
+        """Forget every scan: the next accepted scan is scan 0 again, at the identity pose."""
+        self.buffer.clear()
+        self.n_frames = 0
+        self.last_stamp_ns: Optional[int] = None
+        self.frame_id: Optional[str] = None
+        self.pose_lidar = np.eye(4)
+        self.last_step: Optional[OdometryStep] = None
+
+    @property
+    def pose(self) -> np.ndarray:
+        """(4, 4) current base pose in the odom frame."""
+        return self.extrinsic @ self.pose_lidar @ self._extrinsic_inv
+
+    def check(self, stamp_ns: int, frame_id: str) -> None:
+        """Raise ScanRejected if a scan with this stamp / frame id cannot be accepted now."""
+        problem = stamp_problem(self.last_stamp_ns, int(stamp_ns))
+        if problem:
+            raise ScanRejected("stamp", problem)
+        problem = frame_problem(self.frame_id, str(frame_id))
+        if problem:
+            raise ScanRejected("frame", problem)
+
+    def process(self, points: np.ndarray, stamp_ns: int, frame_id: str = "") -> OdometryStep:
+        """Accept one scan (N, 3|4) or raise ScanRejected (then nothing changes)."""
+        stamp_ns = int(stamp_ns)
+        frame_id = str(frame_id)
+        self.check(stamp_ns, frame_id)
+        if self.prepare is not None:
+            try:
+                points = self.prepare(points)
+            except ValueError as exc:
+                raise ScanRejected("points", str(exc)) from None
+        points = np.asarray(points)
+        if points.ndim != 2 or points.shape[1] < 3 or len(points) == 0:
+            raise ScanRejected("points", f"expected a non-empty (N, 3|4) array, got shape "
+                                         f"{points.shape}")
+
+        target = self.buffer.target()
+        E, E_inv = self.extrinsic, self._extrinsic_inv
+        if target is None:
+            pose_lidar = np.eye(4)
+            step = OdometryStep(self.n_frames, stamp_ns, frame_id, None, None, None, None,
+                                pose_lidar, E @ pose_lidar @ E_inv, np.zeros(6), None, 0.0)
+        else:
+            t0 = time.perf_counter()
+            try:
+                out = self.register_fn(points, target.points)
+            except (ValueError, ArithmeticError, RuntimeError) as exc:
+                raise ScanRejected("registration", f"registration failed: "
+                                                   f"{type(exc).__name__}: {exc}") from None
+            ms = (time.perf_counter() - t0) * 1e3
+            T = getattr(out, "transform", out)
+            problem = check_transform(T)
+            if problem:
+                raise ScanRejected("registration", problem)
+            T = np.array(T, dtype=np.float64)
+            info = out if hasattr(out, "transform") else None
+            pose_lidar = _orthonormalize(target.pose_lidar @ T)
+            relative = E @ T @ E_inv
+            dt = (stamp_ns - target.stamp_ns) * 1e-9
+            step = OdometryStep(self.n_frames, stamp_ns, frame_id, target.index,
+                                target.stamp_ns, T, relative, pose_lidar,
+                                E @ pose_lidar @ E_inv, twist_from_relative(relative, dt), dt,
+                                ms, info)
+
+        self.buffer.push(Frame(self.n_frames, stamp_ns, frame_id, points, pose_lidar))
+        self.n_frames += 1
+        self.last_stamp_ns = stamp_ns
+        self.frame_id = frame_id
+        self.pose_lidar = pose_lidar
+        self.last_step = step
+        return step
+
+
+# --------------------------------------------------------------------------------------------
+# drop policy
+# --------------------------------------------------------------------------------------------
+
+T_item = TypeVar("T_item")
+
+
+class LatestSlot(Generic[T_item]):
+    """Bounded thread-safe "latest wins" queue (capacity >= 1, default 1).
+
+    ``put`` never blocks: when the slot is full the OLDEST pending item is dropped (counted in
+    ``dropped``). ``get`` blocks until an item is there, the timeout passes, or ``close()``.
+    Items come out oldest first, so with capacity 1 the consumer always gets the newest.
+    """
+
+    def __init__(self, capacity: int = 1):
+        if isinstance(capacity, bool) or int(capacity) != capacity or capacity < 1:
+            raise ValueError(f"capacity must be an integer >= 1, got {capacity!r}")
+        self.capacity = int(capacity)
+        self._items: Deque[T_item] = deque()
+        self._cond = threading.Condition()
+        self._closed = False
+        self.put_count = 0
+        self.dropped = 0
+
+    def put(self, item: T_item) -> Optional[T_item]:
+        """Queue ``item``; returns the item dropped to make room (None if nothing was dropped)."""
+        with self._cond:
+            if self._closed:
+                raise RuntimeError("LatestSlot is closed")
+            dropped = None
+            if len(self._items) >= self.capacity:
+                dropped = self._items.popleft()
+                self.dropped += 1
+            self._items.append(item)
+            self.put_count += 1
+            self._cond.notify()
+            return dropped
+
+    def get(self, timeout: Optional[float] = None) -> Optional[T_item]:
+        """Oldest pending item, or None after ``timeout`` seconds or once closed and empty."""
+        with self._cond:
+            deadline = None if timeout is None else time.monotonic() + timeout
+            while not self._items:
+                if self._closed:
+                    return None
+                remaining = None if deadline is None else deadline - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    return None
+                self._cond.wait(remaining)
+            return self._items.popleft()
+
+    def clear(self) -> int:
+        """Discard pending items (not counted as dropped); returns how many."""
+        with self._cond:
+            n = len(self._items)
+            self._items.clear()
+            return n
+
+    def close(self) -> None:
+        """Wake every waiting ``get``; later ``put`` calls raise."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._items)
+
+
+# --------------------------------------------------------------------------------------------
+# statistics
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class StatsSnapshot:
+    """Counters since start (totals) and timings over the last window.
+
+    Attributes:
+        received: scans that reached the node and decoded (before the drop policy).
+        processed: scans the odometry accepted (each produced outputs).
+        dropped: scans discarded unprocessed by the latest-wins policy.
+        rejected: total rejected scans; ``rejected_by_kind`` per kind (bad input, stamps ...).
+        window_s: length of the window the timings cover.
+        window_processed, window_dropped, window_received: counts inside the window.
+        latency_ms_mean / _max: receive -> outputs published, over the window.
+        registration_ms_mean / _max: network time per pair, over the window.
+        drop_rate: dropped / received over all time (0 when nothing was received).
+    """
+
+    received: int
+    processed: int
+    dropped: int
+    rejected: int
+    rejected_by_kind: Dict[str, int]
+    window_s: float
+    window_received: int
+    window_processed: int
+    window_dropped: int
+    latency_ms_mean: float
+    latency_ms_max: float
+    registration_ms_mean: float
+    registration_ms_max: float
+
+    @property
+    def drop_rate(self) -> float:
+        return self.dropped / self.received if self.received else 0.0
+
+    def summary(self) -> str:
+        """One log line."""
+        rej = ", ".join(f"{k} {v}" for k, v in sorted(self.rejected_by_kind.items()) if v)
+        return (f"{self.window_processed} scans in {self.window_s:.1f} s; latency mean "
+                f"{self.latency_ms_mean:.1f} ms max {self.latency_ms_max:.1f} ms (network "
+                f"{self.registration_ms_mean:.1f} ms); totals: received {self.received}, "
+                f"processed {self.processed}, dropped {self.dropped} "
+                f"({100 * self.drop_rate:.1f}%), rejected {self.rejected}"
+                + (f" ({rej})" if rej else ""))
+
+
+class Stats:
+    """Thread-safe counters and latency window for the node's reports."""
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic):
+        self._clock = clock
+        self._lock = threading.Lock()
+        self.received = 0
+        self.processed = 0
+        self.dropped = 0
+        self.rejected: Dict[str, int] = {k: 0 for k in REJECT_KINDS}
+        self._window_start = clock()
+        self._w_received = self._w_processed = self._w_dropped = 0
+        self._lat: List[float] = []
+        self._reg: List[float] = []
+
+    def add_received(self, n: int = 1) -> None:
+        with self._lock:
+            self.received += n
+            self._w_received += n
+
+    def add_dropped(self, n: int = 1) -> None:
+        with self._lock:
+            self.dropped += n
+            self._w_dropped += n
+
+    def add_rejected(self, kind: str) -> None:
+        with self._lock:
+            self.rejected[kind] = self.rejected.get(kind, 0) + 1
+
+    def add_processed(self, latency_ms: float, registration_ms: Optional[float] = None) -> None:
+        with self._lock:
+            self.processed += 1
+            self._w_processed += 1
+            self._lat.append(float(latency_ms))
+            if registration_ms is not None:
+                self._reg.append(float(registration_ms))
+
+    def snapshot(self, reset_window: bool = True) -> StatsSnapshot:
+        with self._lock:
+            now = self._clock()
+            lat, reg = self._lat, self._reg
+            snap = StatsSnapshot(
+                received=self.received, processed=self.processed, dropped=self.dropped,
+                rejected=sum(self.rejected.values()), rejected_by_kind=dict(self.rejected),
+                window_s=now - self._window_start, window_received=self._w_received,
+                window_processed=self._w_processed, window_dropped=self._w_dropped,
+                latency_ms_mean=float(np.mean(lat)) if lat else 0.0,
+                latency_ms_max=float(np.max(lat)) if lat else 0.0,
+                registration_ms_mean=float(np.mean(reg)) if reg else 0.0,
+                registration_ms_max=float(np.max(reg)) if reg else 0.0)
+            if reset_window:
+                self._window_start = now
+                self._w_received = self._w_processed = self._w_dropped = 0
+                self._lat, self._reg = [], []
+            return snap

@@ -1,0 +1,494 @@
+"""registration_node end to end: real rclpy, real DDS (Fast DDS), the node in its own process.
+
+The node runs an untrained network on a small projection (16 x 256, a weight file written
+here with ``save_weights``) so that a pair takes milliseconds; what is checked is behaviour:
+pairing, composition, frames, stamps, conjugation, reset, bad input, drops, statistics. The
+test process feeds synthetic clouds and records every output; it also runs the same network
+on the same clouds to check the node registered the right scans in the right order.
+"""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+rclpy = pytest.importorskip("rclpy")
+from rclpy.context import Context  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
+from geometry_msgs.msg import PoseWithCovarianceStamped  # noqa: E402
+from nav_msgs.msg import Odometry, Path as PathMsg  # noqa: E402
+from sensor_msgs.msg import PointCloud2, PointField  # noqa: E402
+from std_srvs.srv import Trigger  # noqa: E402
+
+from regformer_ros.data.bag import pose_msg_to_matrix  # noqa: E402
+from regformer_ros.geometry import euler_to_matrix, invert_transform, make_transform  # noqa: E402
+from regformer_ros.odometry import extrinsic_matrix, twist_from_relative  # noqa: E402
+from regformer_ros.pointcloud2 import encode, stamp_to_ns  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+NS = 1_000_000_000
+DT = 100_000_000            # 10 Hz stamps
+T0 = 1_700_000_000 * NS     # a realistic epoch stamp
+EXT_T = [1.2, -0.3, 1.8]
+EXT_R = [0.0, 0.05, math.pi / 2]
+FRAME = "velodyne"
+
+
+# ------------------------------------------------------------------------------------ helpers
+
+def _world(seed=0, n=3000):
+    rng = np.random.default_rng(seed)
+    ground = np.c_[rng.uniform(-40, 40, (n // 2, 2)), np.full(n // 2, -1.7)]
+    walls = np.c_[rng.uniform(-40, 40, n - n // 2), rng.choice([-8.0, 9.0], n - n // 2),
+                  rng.uniform(-1.7, 4.0, n - n // 2)]
+    return np.concatenate([ground, walls]) + rng.normal(0, 0.02, (n, 3))
+
+
+WORLD = _world()
+
+
+def scan(i):
+    """(3000, 3) float32: the world seen from pose i (x 0.8 m per scan, yawing 1 deg)."""
+    P = make_transform(euler_to_matrix(0.0, 0.0, math.radians(i)), [0.8 * i, 0.05 * i, 0.0])
+    return ((WORLD - P[:3, 3]) @ P[:3, :3]).astype(np.float32)
+
+
+def fmt(v):
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(repr(float(x)) for x in v) + "]"
+    return str(v) if v != "" else '""'
+
+
+def start_node(log_path, ns, **params):
+    cmd = [sys.executable, "-m", "regformer_ros.node", "--ros-args", "-r", f"__ns:={ns}"]
+    for k, v in params.items():
+        cmd += ["-p", f"{k}:={fmt(v)}"]
+    log = open(log_path, "w")
+    env = dict(os.environ, PYTHONUNBUFFERED="1", RCUTILS_LOGGING_BUFFERED_STREAM="0")
+    return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO)
+
+
+def stop_node(proc, log_path):
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    text = Path(log_path).read_text()
+    assert "Traceback" not in text, text
+    return proc.returncode, text
+
+
+def diag_values(msg):
+    return {kv.key: kv.value for kv in msg.status[0].values}
+
+
+class Peer:
+    """The test side of the graph: publishes clouds, records the node's outputs."""
+
+    def __init__(self, domain, ns):
+        self.ctx = Context()
+        rclpy.init(context=self.ctx, domain_id=domain)
+        self.node = rclpy.create_node(f"test_peer_{os.getpid()}_{ns.strip('/')}",
+                                      context=self.ctx)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        qos = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE)
+        self.ns = ns
+        self.pub = self.node.create_publisher(PointCloud2, f"{ns}/points", qos)
+        self.odom, self.rel, self.paths, self.diags = [], [], [], []
+        n = self.node
+        n.create_subscription(Odometry, f"{ns}/regformer/odometry", self.odom.append, qos)
+        n.create_subscription(PoseWithCovarianceStamped, f"{ns}/regformer/relative_pose",
+                              self.rel.append, qos)
+        n.create_subscription(PathMsg, f"{ns}/regformer/path", self.paths.append, qos)
+        n.create_subscription(DiagnosticArray, f"{ns}/regformer/diagnostics", self.diags.append,
+                              qos)
+        self.reset_client = n.create_client(Trigger, f"{ns}/regformer/reset")
+
+    def close(self):
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)
+
+    def spin_until(self, pred, timeout, proc=None, what="condition"):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if pred():
+                return
+            self.executor.spin_once(timeout_sec=0.02)
+            if proc is not None and proc.poll() is not None:
+                pytest.fail(f"node exited (rc {proc.returncode}) while waiting for {what}")
+        if not pred():
+            pytest.fail(f"timed out after {timeout} s waiting for {what}")
+
+    def wait_ready(self, proc, timeout=60):
+        odom_topic = f"{self.ns}/regformer/odometry"
+        self.spin_until(lambda: self.pub.get_subscription_count() > 0
+                        and self.node.count_publishers(odom_topic) > 0
+                        and self.node.count_publishers(f"{self.ns}/regformer/diagnostics") > 0
+                        and self.reset_client.service_is_ready(),
+                        timeout, proc, "the node to appear on the graph")
+        end = time.monotonic() + 0.3  # let the reader <-> writer matches settle
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.02)
+
+    def send(self, points, stamp_ns, frame=FRAME):
+        self.pub.publish(encode(points, frame, stamp_ns))
+
+    def send_msg(self, msg):
+        self.pub.publish(msg)
+
+    def reset(self, proc):
+        fut = self.reset_client.call_async(Trigger.Request())
+        self.spin_until(fut.done, 10, proc, "the reset service")
+        return fut.result()
+
+    def clear(self):
+        for lst in (self.odom, self.rel, self.paths, self.diags):
+            lst.clear()
+
+    def odom_stamps(self):
+        return [stamp_to_ns(m.header.stamp) for m in self.odom]
+
+    def wait_odom(self, stamp_ns, proc, timeout=30):
+        self.spin_until(lambda: stamp_ns in self.odom_stamps(), timeout, proc,
+                        f"odometry stamped {stamp_ns}")
+
+    def fresh_diag(self, proc):
+        """Values of a diagnostics message published after this call (not one in flight)."""
+        self.diags.clear()
+        self.spin_until(lambda: len(self.diags) >= 2, 10, proc, "fresh diagnostics")
+        return diag_values(self.diags[-1])
+
+    def wait_diag(self, pred, proc, timeout=20):
+        def ok():
+            return bool(self.diags) and pred(diag_values(self.diags[-1]))
+        self.spin_until(ok, timeout, proc, "diagnostics")
+        return diag_values(self.diags[-1])
+
+
+def lockstep(peer, proc, indices, stamps, frame=FRAME):
+    """Send scans one at a time, each after the previous one's odometry arrived."""
+    for i, s in zip(indices, stamps):
+        peer.send(scan(i), s, frame)
+        peer.wait_odom(s, proc)
+
+
+def assert_composes(odom_msgs, rel_msgs, targets):
+    """odometry[k] == odometry[targets[k]] @ relative(for k); rel stamps are the newer scans'."""
+    poses = [pose_msg_to_matrix(m.pose.pose) for m in odom_msgs]
+    rel_by_stamp = {stamp_to_ns(m.header.stamp): pose_msg_to_matrix(m.pose.pose)
+                    for m in rel_msgs}
+    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-12)
+    for k in range(1, len(poses)):
+        s = stamp_to_ns(odom_msgs[k].header.stamp)
+        assert s in rel_by_stamp, f"no relative pose for scan {k}"
+        np.testing.assert_allclose(poses[k], poses[targets[k]] @ rel_by_stamp[s], atol=1e-6)
+    return poses, rel_by_stamp
+
+
+# ----------------------------------------------------------------------------------- fixtures
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    """An untrained network on a small 16 x 256 image, saved as a weight file."""
+    import torch
+    from regformer_ros.model.regformer import RegFormer, RegFormerConfig
+    from regformer_ros.protocol import sensor_preset
+    from regformer_ros.registrar import save_weights
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("weights") / "untrained_16x256.pt"
+    save_weights(path, RegFormer(RegFormerConfig(sensor=sensor_preset("vlp16", width=256))),
+                 meta={"trained": False, "note": "test weights"})
+    return path
+
+
+@pytest.fixture(scope="module")
+def registrar(weights):
+    import torch
+    from regformer_ros.registrar import Registrar
+    torch.set_num_threads(1)  # 2 shared cores: more threads only make it slower and erratic
+    return Registrar.load(weights)
+
+
+@pytest.fixture(scope="module")
+def main_node(ros_domain_id, weights, tmp_path_factory):
+    """gap 1, a rotated + offset LiDAR, reliable input, fast stats, in namespace /t_main."""
+    log = tmp_path_factory.mktemp("node") / "main_node.log"
+    ns = "/t_main"
+    proc = start_node(log, ns, weights=str(weights), gap=1, qos_reliability="reliable",
+                      qos_depth=100, extrinsic_translation=EXT_T, extrinsic_rotation=EXT_R,
+                      stats_interval=0.3, path_interval=0.0, torch_threads=1,
+                      odom_frame="odom_t", base_frame="base_t", warn_throttle=0.0)
+    peer = Peer(ros_domain_id, ns)
+    try:
+        peer.wait_ready(proc)
+        yield proc, peer, log
+    finally:
+        peer.close()
+        rc, text = stop_node(proc, log)
+        assert rc == 0, text
+
+
+# --------------------------------------------------------------------------------------- tests
+
+def test_every_pair_composes_with_frames_stamps_twist_and_network(main_node, registrar):
+    proc, peer, log = main_node
+    assert peer.reset(proc).success
+    peer.clear()
+    n = 6
+    stamps = [T0 + k * DT for k in range(n)]
+    lockstep(peer, proc, range(n), stamps)
+    peer.spin_until(lambda: len(peer.rel) == n - 1, 5, proc, "relative poses")
+    assert peer.odom_stamps() == stamps
+    assert [stamp_to_ns(m.header.stamp) for m in peer.rel] == stamps[1:]
+    poses, rel = assert_composes(peer.odom, peer.rel, [None] + list(range(n - 1)))
+
+    E = extrinsic_matrix(EXT_T, EXT_R)
+    for k, m in enumerate(peer.odom):
+        assert m.header.frame_id == "odom_t" and m.child_frame_id == "base_t"
+        assert list(m.pose.covariance)[::7] == pytest.approx([0.1, 0.1, 0.1, 0.01, 0.01, 0.01])
+        assert list(m.twist.covariance)[::7] == pytest.approx([0.25] * 3 + [0.0025] * 3)
+        if k:
+            # The node ran the network on (source = newer scan, target = older scan), and
+            # reported the motion in base_link: E T E^-1.
+            T = registrar.register(scan(k), scan(k - 1)).transform
+            R = rel[stamps[k]]
+            np.testing.assert_allclose(R, E @ T @ invert_transform(E), atol=2e-5)
+            assert np.abs(R - T).max() > 1e-4  # the conjugation is visible
+            tw = m.twist.twist
+            got = [tw.linear.x, tw.linear.y, tw.linear.z, tw.angular.x, tw.angular.y,
+                   tw.angular.z]
+            np.testing.assert_allclose(got, twist_from_relative(R, 0.1), atol=1e-6)
+    for m in peer.rel:
+        assert m.header.frame_id == "base_t"
+        assert list(m.pose.covariance)[::7] == pytest.approx([0.0025] * 3 + [2.5e-5] * 3)
+    # Path: every pose, in the odom frame, stamped like the scans.
+    peer.spin_until(lambda: peer.paths and len(peer.paths[-1].poses) == n, 5, proc, "path")
+    path = peer.paths[-1]
+    assert path.header.frame_id == "odom_t" and stamp_to_ns(path.header.stamp) == stamps[-1]
+    assert [stamp_to_ns(p.header.stamp) for p in path.poses] == stamps
+    for p, P in zip(path.poses, poses):
+        np.testing.assert_allclose(pose_msg_to_matrix(p.pose), P, atol=1e-12)
+    text = log.read_text()
+    assert "TF broadcast is off" in text and "ready:" in text
+
+
+def _bad_clouds(stamp_ns):
+    """(name, message) pairs of clouds the node must skip."""
+    out = []
+    m = encode(scan(0), FRAME, stamp_ns)
+    m.fields = [PointField(name=c, offset=4 * i, datatype=PointField.FLOAT32, count=1)
+                for i, c in enumerate("abc")]
+    out.append(("no xyz fields", m))
+    m = encode(scan(0), FRAME, stamp_ns)
+    m.point_step = 8  # z at offset 8 no longer fits in a point
+    m.row_step = 8 * m.width
+    out.append(("wrong point_step", m))
+    m = encode(scan(0), FRAME, stamp_ns)
+    m.row_step += 4  # data no longer matches row_step * height
+    out.append(("wrong row_step", m))
+    out.append(("all NaN", encode(np.full((500, 3), np.nan, np.float32), FRAME, stamp_ns)))
+    out.append(("empty", encode(np.zeros((0, 3), np.float32), FRAME, stamp_ns)))
+    out.append(("tiny", encode(scan(0)[:10], FRAME, stamp_ns)))
+    return out
+
+
+def test_bad_clouds_are_skipped_and_good_ones_after_them_processed(main_node, registrar):
+    proc, peer, log = main_node
+    assert peer.reset(proc).success
+    before = peer.fresh_diag(proc)
+    peer.clear()
+    s0, s1 = T0 + 50 * DT, T0 + 51 * DT
+    lockstep(peer, proc, [0], [s0])
+    bad = _bad_clouds(s1)
+    for _name, msg in bad:
+        peer.send_msg(msg)
+    peer.send(scan(1), s0)                      # duplicate stamp
+    peer.send(scan(1), s0 - DT)                 # backwards stamp
+    peer.send(scan(1), s1, frame="other_lidar")  # frame id change
+    good = scan(1)
+    good[::3] = np.nan                          # a good cloud with NaN rows: NaNs dropped
+    peer.send(good, s1)
+    peer.wait_odom(s1, proc)
+    v = peer.wait_diag(lambda v: int(v["processed"]) >= int(before["processed"]) + 2, proc)
+
+    assert peer.odom_stamps() == [s0, s1]       # nothing published for the bad ones
+    assert [stamp_to_ns(m.header.stamp) for m in peer.rel] == [s1]
+    d = {k: int(v[k]) - int(before[k]) for k in
+         ("received", "processed", "rejected_points", "rejected_stamp", "rejected_frame",
+          "dropped")}
+    assert d == {"received": 2 + len(bad) + 3, "processed": 2, "rejected_points": len(bad),
+                 "rejected_stamp": 2, "rejected_frame": 1, "dropped": 0}
+    T = registrar.register(good[np.isfinite(good).all(1)], scan(0)).transform
+    E = extrinsic_matrix(EXT_T, EXT_R)
+    np.testing.assert_allclose(pose_msg_to_matrix(peer.rel[0].pose.pose),
+                               E @ T @ invert_transform(E), atol=2e-5)
+    assert proc.poll() is None
+    text = log.read_text()
+    for words in ("cannot be decoded", "fewer than min_points", "duplicate stamp",
+                  "goes backwards", "frame id changed"):
+        assert words in text, words
+
+
+def test_reset_restarts_at_identity(main_node, registrar):
+    proc, peer, _log = main_node
+    assert peer.reset(proc).success
+    peer.clear()
+    lockstep(peer, proc, [0, 1, 2], [T0 + 100 * DT, T0 + 101 * DT, T0 + 102 * DT])
+    assert not np.allclose(pose_msg_to_matrix(peer.odom[-1].pose.pose), np.eye(4), atol=1e-9)
+    res = peer.reset(proc)
+    assert res.success and "3 scans" in res.message
+    peer.clear()
+    # After a reset an earlier stamp and another frame id are fine: a fresh start.
+    lockstep(peer, proc, [5, 6], [T0 + 10 * DT, T0 + 11 * DT], frame="lidar_b")
+    assert peer.odom_stamps() == [T0 + 10 * DT, T0 + 11 * DT]
+    np.testing.assert_allclose(pose_msg_to_matrix(peer.odom[0].pose.pose), np.eye(4),
+                               atol=1e-12)
+    E = extrinsic_matrix(EXT_T, EXT_R)
+    T = registrar.register(scan(6), scan(5)).transform
+    np.testing.assert_allclose(pose_msg_to_matrix(peer.odom[1].pose.pose),
+                               E @ T @ invert_transform(E), atol=2e-5)
+    peer.spin_until(lambda: peer.paths and len(peer.paths[-1].poses) == 2, 5, proc, "path")
+
+
+def test_latest_wins_drops_are_counted_and_reported(main_node):
+    proc, peer, _log = main_node
+    assert peer.reset(proc).success
+    before = peer.fresh_diag(proc)
+    peer.clear()
+    n = 40
+    stamps = [T0 + (200 + k) * DT for k in range(n)]
+    for k, s in enumerate(stamps):  # a burst: far faster than the network
+        peer.send(scan(k % 10), s)
+    peer.wait_odom(stamps[-1], proc)  # the newest scan is never dropped
+    v = peer.wait_diag(lambda v: int(v["received"]) - int(before["received"]) == n
+                       and int(v["processed"]) - int(before["processed"]) == len(peer.odom),
+                       proc)
+    processed = int(v["processed"]) - int(before["processed"])
+    dropped = int(v["dropped"]) - int(before["dropped"])
+    assert dropped > 0 and processed + dropped == n
+    assert float(v["latency_ms_max"]) >= 0 and "window_dropped" in v
+    assert any(m.status[0].level == DiagnosticStatus.WARN and "dropped" in m.status[0].message for m in peer.diags)
+    # Accepted scans still compose one after the other (pairing is over accepted scans).
+    got = peer.odom_stamps()
+    assert got == sorted(got) and set(got) <= set(stamps)
+    peer.spin_until(lambda: len(peer.rel) == len(peer.odom) - 1, 5, proc, "relative poses")
+    assert_composes(peer.odom, peer.rel, [None] + list(range(len(peer.odom) - 1)))
+
+
+def test_gap2_lidar_frame_odometry_with_sim_time(ros_domain_id, weights, tmp_path, registrar):
+    """gap 2, base_frame '' (odometry of the LiDAR frame), use_sim_time without /clock,
+    best-effort input (the default), TF switched off."""
+    log = tmp_path / "gap2.log"
+    ns = "/t_gap2"
+    proc = start_node(log, ns, weights=str(weights), gap=2, base_frame="", use_sim_time=True,
+                      publish_tf=False, stats_interval=0.3, path_interval=0.0, torch_threads=1)
+    peer = Peer(ros_domain_id, ns)
+    try:
+        peer.wait_ready(proc)
+        n = 6
+        stamps = [T0 + k * DT for k in range(n)]
+        lockstep(peer, proc, range(n), stamps)
+        peer.spin_until(lambda: len(peer.rel) == n - 1, 5, proc, "relative poses")
+        targets = [None, 0, 0, 1, 2, 3]  # scan i pairs with i - 2; the first ones with scan 0
+        poses, rel = assert_composes(peer.odom, peer.rel, targets)
+        for k in (1, 2, 4):
+            T = registrar.register(scan(k), scan(targets[k])).transform
+            np.testing.assert_allclose(rel[stamps[k]], T, atol=2e-5)
+        for m in peer.odom:
+            assert m.header.frame_id == "odom" and m.child_frame_id == FRAME
+        assert all(m.header.frame_id == FRAME for m in peer.rel)
+        # Stats run on the wall clock: they arrive with use_sim_time and no /clock at all.
+        v = peer.wait_diag(lambda v: int(v["processed"]) == n, proc)
+        assert v["gap"] == "2"
+    finally:
+        peer.close()
+        rc, text = stop_node(proc, log)
+    assert rc == 0, text
+    assert "publish_tf is false" in text
+
+
+@pytest.mark.parametrize("params, words", [
+    (dict(gap=0), "gap must be an integer >= 1"),
+    (dict(gap=1.5), "gap must be an integer >= 1"),
+    (dict(qos_reliability="sometimes"), "qos_reliability must be best_effort or reliable"),
+    (dict(extrinsic_rotation=[0.0, 1.0]), "needs 3 or 4 values"),
+    (dict(extrinsic_rotation=[0.0, 0.0, 0.0, 0.0]), "quaternion is zero"),
+    (dict(pose_covariance_diagonal=[1.0] * 5), "needs 6 values"),
+    (dict(twist_covariance_diagonal=[-1.0] * 6), "non-negative"),
+    (dict(base_frame="", extrinsic_translation=[0.0, 0.0, 1.0]), "extrinsic is set"),
+    (dict(base_frame="odom"), "both 'odom'"),
+    (dict(sensor="hdl32"), "unknown sensor preset"),
+    (dict(publish_tf="yes"), "publish_tf must be true or false"),
+    (dict(weights="/nonexistent/w.pt"), "weight file not found"),
+])
+def test_bad_parameters_are_refused_with_a_reason(ros_domain_id, weights, params, words):
+    from rclpy.parameter import Parameter
+    from regformer_ros.node import ConfigError, RegistrationNode
+
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=ros_domain_id)
+    try:
+        overrides = [Parameter("weights", value=str(weights))]
+        overrides += [Parameter(k, value=v) for k, v in params.items()]
+        with pytest.raises(ConfigError, match=words):
+            RegistrationNode(context=ctx, parameter_overrides=overrides)
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+def test_bad_parameters_exit_non_zero_with_one_fatal_line(ros_domain_id, tmp_path):
+    log = tmp_path / "bad.log"
+    proc = start_node(log, "/t_bad", weights=str(tmp_path / "missing.pt"))
+    rc = proc.wait(60)
+    text = log.read_text()
+    assert rc == 1 and "Traceback" not in text, text
+    fatal = [line for line in text.splitlines() if "FATAL" in line]
+    assert len(fatal) == 1 and "weight file not found" in fatal[0], text
+
+
+# ---------------------------------------------------------------------- files for ROS installs
+
+def test_yaml_defaults_match_the_node_parameters():
+    from regformer_ros.node import PARAMETERS
+
+    doc = yaml.safe_load((REPO / "config" / "registration_node.yaml").read_text())
+    params = doc["/**"]["ros__parameters"]
+    params.pop("use_sim_time")
+    assert set(params) == set(PARAMETERS)
+    for name, (default, _meaning) in PARAMETERS.items():
+        assert params[name] == default, name
+        assert type(params[name]) is type(default), name
+
+
+def test_launch_file_compiles_and_uses_the_config():
+    src = (REPO / "launch" / "registration.launch.py").read_text()
+    compile(src, "registration.launch.py", "exec")
+    assert "generate_launch_description" in src and "registration_node.yaml" in src
+    assert "registration_node" in src and "use_sim_time" in src
+
+
+def test_rviz_config_shows_cloud_odometry_and_path():
+    doc = yaml.safe_load((REPO / "config" / "regformer.rviz").read_text())
+    displays = doc["Visualization Manager"]["Displays"]
+    by_class = {d["Class"]: d for d in displays}
+    assert by_class["rviz_default_plugins/PointCloud2"]["Topic"]["Value"] == "/points"
+    assert by_class["rviz_default_plugins/Odometry"]["Topic"]["Value"] == "/regformer/odometry"
+    assert by_class["rviz_default_plugins/Path"]["Topic"]["Value"] == "/regformer/path"
+    assert doc["Visualization Manager"]["Global Options"]["Fixed Frame"] == "odom"

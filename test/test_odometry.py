@@ -1,0 +1,419 @@
+"""Unit tests of the ROS-free odometry core (regformer_ros.odometry).
+
+The register function is injected: scans carry their index in their coordinates and the
+function returns the ground-truth motion between the two scans it is given, so the pairing,
+accumulation, conjugation and twist arithmetic are checked against known answers.
+"""
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+from regformer_ros.geometry import euler_to_matrix, invert_transform, make_transform
+from regformer_ros.odometry import (LatestSlot, Odometry, PairBuffer, ScanRejected, Stats,
+                                    check_transform, conjugate, extrinsic_matrix, frame_problem,
+                                    se3_log, stamp_problem, twist_from_relative)
+
+NS = 1_000_000_000
+DT_NS = 100_000_000  # 10 Hz
+
+
+def hat(xi):
+    v, w = xi[:3], xi[3:]
+    M = np.zeros((4, 4))
+    M[:3, :3] = [[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]
+    M[:3, 3] = v
+    return M
+
+
+def trajectory(n, seed=0):
+    """(n, 4, 4) LiDAR poses, identity first, with turns and pitch/roll."""
+    rng = np.random.default_rng(seed)
+    poses = [np.eye(4)]
+    for _ in range(n - 1):
+        xi = np.concatenate([rng.normal([1.0, 0.0, 0.0], 0.2), rng.normal(0, 0.05, 3)])
+        poses.append(poses[-1] @ expm(hat(xi)))
+    return np.stack(poses)
+
+
+def scan(i, n=20):
+    """A fake scan whose coordinates encode its index."""
+    return np.full((n, 3), float(i), dtype=np.float32)
+
+
+class GroundTruth:
+    """register(source, target) -> the true T_ts = P_target^-1 P_source; records the calls."""
+
+    def __init__(self, poses):
+        self.poses = poses
+        self.calls = []
+
+    def __call__(self, source, target):
+        i, j = int(source[0, 0]), int(target[0, 0])
+        self.calls.append((i, j))
+        return invert_transform(self.poses[j]) @ self.poses[i]
+
+
+def run(odo, idx, t0_ns=5 * NS):
+    return [odo.process(scan(i), t0_ns + i * DT_NS, "velodyne") for i in idx]
+
+
+# ------------------------------------------------------------------------------ pairing / poses
+
+def test_gap1_pairs_consecutive_scans_and_recovers_the_trajectory():
+    P = trajectory(8)
+    gt = GroundTruth(P)
+    steps = run(Odometry(gt, gap=1), range(8))
+    assert [s.target_index for s in steps] == [None, 0, 1, 2, 3, 4, 5, 6]
+    assert gt.calls == [(i, i - 1) for i in range(1, 8)]  # source = newer, target = older
+    for i, s in enumerate(steps):
+        np.testing.assert_allclose(s.pose, P[i], atol=1e-9)
+        assert s.index == i and s.stamp_ns == 5 * NS + i * DT_NS
+    assert steps[0].relative is None and steps[0].dt_s is None
+    np.testing.assert_array_equal(steps[0].twist, np.zeros(6))
+
+
+@pytest.mark.parametrize("gap", [2, 3, 10])
+def test_gap_pairs_with_scan_gap_before_and_first_scans_with_the_oldest(gap):
+    n = 3 * gap + 2
+    P = trajectory(n, seed=gap)
+    gt = GroundTruth(P)
+    steps = run(Odometry(gt, gap=gap), range(n))
+    expected = [None] + [max(0, i - gap) for i in range(1, n)]
+    assert [s.target_index for s in steps] == expected
+    for i, s in enumerate(steps):
+        np.testing.assert_allclose(s.pose, P[i], atol=1e-9)
+        if s.target_index is not None:
+            # The published rule: pose_i = pose_{target} @ relative_i.
+            np.testing.assert_allclose(s.pose, steps[s.target_index].pose @ s.relative,
+                                       atol=1e-9)
+            assert s.dt_s == pytest.approx((i - s.target_index) * 0.1)
+
+
+def test_pair_buffer_is_bounded_by_gap():
+    buf = PairBuffer(3)
+    assert buf.target() is None
+    from regformer_ros.odometry import Frame
+    for i in range(10):
+        buf.push(Frame(i, i, "f", scan(i), np.eye(4)))
+        assert len(buf) == min(i + 1, 3)
+    assert buf.indices() == [7, 8, 9] and buf.target().index == 7
+    with pytest.raises(ValueError):
+        PairBuffer(0)
+    with pytest.raises(ValueError):
+        PairBuffer(1.5)
+
+
+def test_extrinsic_conjugation_reports_the_base_trajectory():
+    """A base trajectory B and a LiDAR mounted with E: the LiDAR sees E^-1 B E."""
+    E = extrinsic_matrix([1.2, -0.3, 1.8], [0.02, -0.05, math.pi / 2])
+    B = trajectory(6, seed=3)
+    P_lidar = invert_transform(E) @ B @ E  # LiDAR poses relative to LiDAR at scan 0
+    gt = GroundTruth(P_lidar)
+    steps = run(Odometry(gt, gap=1, extrinsic=E), range(6))
+    for i, s in enumerate(steps):
+        np.testing.assert_allclose(s.pose, B[i], atol=1e-9)
+        np.testing.assert_allclose(s.pose_lidar, P_lidar[i], atol=1e-9)
+        if i:
+            np.testing.assert_allclose(s.relative, invert_transform(B[i - 1]) @ B[i], atol=1e-9)
+            np.testing.assert_allclose(s.relative, conjugate(s.relative_lidar, E), atol=1e-12)
+    # The wrong conjugation (E^-1 T E) would not give B: the test can tell the two apart.
+    wrong = invert_transform(E) @ P_lidar[3] @ E
+    assert np.abs(wrong - B[3]).max() > 0.1
+
+
+def test_twist_of_a_base_driving_forward_with_a_rotated_lidar():
+    """Base drives x at 2 m/s and yaws at 0.1 rad/s; the LiDAR is yawed 90 deg and offset."""
+    E = extrinsic_matrix([0.5, 0.2, 1.5], [0.0, 0.0, math.pi / 2])
+    xi = np.array([2.0, 0.0, 0.0, 0.0, 0.0, 0.1])
+    B = np.stack([expm(hat(xi) * 0.1 * i) for i in range(4)])
+    gt = GroundTruth(invert_transform(E) @ B @ E)
+    steps = run(Odometry(gt, gap=1, extrinsic=E), range(4))
+    for s in steps[1:]:
+        np.testing.assert_allclose(s.twist, xi, atol=1e-9)
+    # In the LiDAR frame the same motion has a different twist: conjugation matters.
+    lidar_twist = twist_from_relative(steps[1].relative_lidar, 0.1)
+    assert abs(lidar_twist[0] - 2.0) > 0.5
+
+
+def test_twist_uses_the_stamp_difference_over_the_gap():
+    xi = np.array([1.0, 0.5, 0.0, 0.0, 0.02, -0.3])
+    P = np.stack([expm(hat(xi) * 0.1 * i) for i in range(7)])
+    steps = run(Odometry(GroundTruth(P), gap=3), range(7))
+    for s in steps[1:]:
+        np.testing.assert_allclose(s.twist, xi, atol=1e-9)
+
+
+@pytest.mark.parametrize("xi", [
+    [0.3, -0.2, 0.1, 0.0, 0.0, 0.0],          # pure translation
+    [0.0, 0.0, 0.0, 0.4, -0.1, 0.2],          # pure rotation
+    [1.0, 2.0, -0.5, 0.3, 0.2, -0.6],         # screw motion
+    [0.1, 0.0, 0.0, 0.0, 0.0, math.pi - 1e-6],  # close to pi
+    [1e-9, 0.0, 0.0, 1e-9, 0.0, 0.0],         # close to identity
+])
+def test_se3_log_inverts_the_exponential(xi):
+    xi = np.array(xi)
+    np.testing.assert_allclose(se3_log(expm(hat(xi))), xi, atol=1e-7)
+    np.testing.assert_allclose(twist_from_relative(expm(hat(xi)), 0.5), xi / 0.5, atol=1e-6)
+    with pytest.raises(ValueError):
+        twist_from_relative(np.eye(4), 0.0)
+
+
+# ------------------------------------------------------------------------ rejections and reset
+
+def test_duplicate_and_backwards_stamps_are_rejected_without_changing_state():
+    P = trajectory(4)
+    odo = Odometry(GroundTruth(P), gap=1)
+    odo.process(scan(0), 10 * NS, "l")
+    odo.process(scan(1), 10 * NS + DT_NS, "l")
+    pose = odo.pose.copy()
+    with pytest.raises(ScanRejected) as dup:
+        odo.process(scan(2), 10 * NS + DT_NS, "l")
+    assert dup.value.kind == "stamp" and "duplicate" in str(dup.value)
+    with pytest.raises(ScanRejected) as back:
+        odo.process(scan(2), 10 * NS, "l")
+    assert back.value.kind == "stamp" and "backwards by 100.000 ms" in str(back.value)
+    assert odo.n_frames == 2 and np.array_equal(odo.pose, pose)
+    s = odo.process(scan(2), 10 * NS + 2 * DT_NS, "l")
+    assert s.index == 2 and s.target_index == 1
+    np.testing.assert_allclose(s.pose, P[2], atol=1e-9)
+
+
+def test_frame_change_is_rejected_until_reset():
+    odo = Odometry(GroundTruth(trajectory(3)), gap=1)
+    odo.process(scan(0), NS, "velodyne")
+    with pytest.raises(ScanRejected) as exc:
+        odo.process(scan(1), 2 * NS, "os_sensor")
+    assert exc.value.kind == "frame" and "'velodyne' to 'os_sensor'" in str(exc.value)
+    odo.reset()
+    s = odo.process(scan(1), 2 * NS, "os_sensor")
+    assert s.index == 0 and s.target_index is None and np.array_equal(s.pose, np.eye(4))
+
+
+def test_reset_restarts_at_identity_and_accepts_earlier_stamps():
+    P = trajectory(6)
+    gt = GroundTruth(P)
+    odo = Odometry(gt, gap=2)
+    run(odo, range(4))
+    assert not np.allclose(odo.pose, np.eye(4))
+    odo.reset()
+    assert odo.n_frames == 0 and len(odo.buffer) == 0 and np.array_equal(odo.pose, np.eye(4))
+    gt.calls.clear()
+    s0 = odo.process(scan(4), NS, "velodyne")  # earlier than before the reset: fine now
+    s1 = odo.process(scan(5), NS + DT_NS, "velodyne")
+    assert (s0.index, s0.target_index, s1.index, s1.target_index) == (0, None, 1, 0)
+    assert gt.calls == [(5, 4)]
+    np.testing.assert_allclose(s1.pose, invert_transform(P[4]) @ P[5], atol=1e-9)
+
+
+def test_failed_registration_rejects_the_scan_and_keeps_the_pairing():
+    P = trajectory(5)
+    gt = GroundTruth(P)
+    fail = {3}
+
+    def register(src, tgt):
+        if int(src[0, 0]) in fail:
+            raise ValueError("source: 12 usable points, fewer than min_points=100")
+        return gt(src, tgt)
+
+    odo = Odometry(register, gap=1)
+    odo.process(scan(0), NS, "l")
+    odo.process(scan(1), NS + DT_NS, "l")
+    odo.process(scan(2), NS + 2 * DT_NS, "l")
+    with pytest.raises(ScanRejected) as exc:
+        odo.process(scan(3), NS + 3 * DT_NS, "l")
+    assert exc.value.kind == "registration" and "min_points" in str(exc.value)
+    s = odo.process(scan(4), NS + 4 * DT_NS, "l")
+    assert s.index == 3 and s.target_index == 2  # paired with the last ACCEPTED scan
+    np.testing.assert_allclose(s.pose, P[4], atol=1e-9)
+
+
+@pytest.mark.parametrize("bad, words", [
+    (np.full((4, 4), np.nan), "non-finite"),
+    (np.diag([2.0, 1.0, 1.0, 1.0]), "orthonormal"),
+    (np.diag([-1.0, 1.0, 1.0, 1.0]), "orthonormal"),
+    (np.eye(3), "shape"),
+])
+def test_garbage_transforms_are_never_accumulated(bad, words):
+    odo = Odometry(lambda s, t: bad, gap=1)
+    odo.process(scan(0), NS, "l")
+    with pytest.raises(ScanRejected) as exc:
+        odo.process(scan(1), 2 * NS, "l")
+    assert words in str(exc.value) and odo.n_frames == 1
+    assert np.array_equal(odo.pose, np.eye(4))
+
+
+def test_prepare_rejects_bad_scans_even_the_first():
+    def prepare(points):
+        pts = points[np.isfinite(points).all(1)]
+        if len(pts) < 10:
+            raise ValueError(f"{len(pts)} usable points, fewer than min_points=10")
+        return pts
+
+    odo = Odometry(GroundTruth(trajectory(3)), gap=1, prepare=prepare)
+    nan_scan = scan(0)
+    nan_scan[5:] = np.nan
+    with pytest.raises(ScanRejected) as exc:
+        odo.process(nan_scan, NS, "l")
+    assert exc.value.kind == "points" and odo.n_frames == 0
+    s = odo.process(scan(0), NS, "l")
+    assert s.index == 0 and len(odo.buffer.target().points) == 20
+
+
+def test_results_with_a_transform_attribute_are_accepted():
+    class Result:
+        def __init__(self, T):
+            self.transform = T
+
+    P = trajectory(2)
+    odo = Odometry(lambda s, t: Result(invert_transform(P[0]) @ P[1]), gap=1)
+    odo.process(scan(0), NS, "l")
+    s = odo.process(scan(1), 2 * NS, "l")
+    np.testing.assert_allclose(s.pose, P[1], atol=1e-9)
+    assert isinstance(s.info, Result)
+
+
+def test_long_runs_keep_the_rotation_orthonormal():
+    R = euler_to_matrix(0.01, -0.02, 0.03) + 1e-7  # slightly off SO(3), like float32 output
+    T = make_transform(R, [1.0, 0.0, 0.0])
+    odo = Odometry(lambda s, t: T, gap=1)
+    for i in range(2000):
+        odo.process(scan(i), NS + i * DT_NS, "l")
+    R_acc = odo.pose[:3, :3]
+    assert np.abs(R_acc.T @ R_acc - np.eye(3)).max() < 1e-12
+
+
+# ----------------------------------------------------------------------------------- helpers
+
+def test_stamp_and_frame_problems():
+    assert stamp_problem(None, 5) is None and stamp_problem(4, 5) is None
+    assert "duplicate" in stamp_problem(5, 5)
+    assert "backwards" in stamp_problem(6, 5)
+    assert frame_problem(None, "a") is None and frame_problem("a", "a") is None
+    assert "changed" in frame_problem("a", "b")
+
+
+def test_extrinsic_from_rpy_and_quaternion_agree():
+    rpy = [0.1, -0.2, 0.7]
+    E1 = extrinsic_matrix([1, 2, 3], rpy)
+    # The same rotation as a quaternion (x, y, z, w), built from its own rotation vector.
+    from regformer_ros.geometry import matrix_to_quat_np
+    w, x, y, z = matrix_to_quat_np(euler_to_matrix(*rpy))
+    E2 = extrinsic_matrix([1, 2, 3], [2 * x, 2 * y, 2 * z, 2 * w])  # unnormalised on purpose
+    np.testing.assert_allclose(E1, E2, atol=1e-12)
+    np.testing.assert_allclose(E1[:3, 3], [1, 2, 3])
+    assert check_transform(E1) is None
+    for t, r in [([0, 0], [0, 0, 0]), ([0, 0, 0], [0, 0]), ([0, 0, 0], [0, 0, 0, 0]),
+                 ([0, np.nan, 0], [0, 0, 0])]:
+        with pytest.raises(ValueError):
+            extrinsic_matrix(t, r)
+    with pytest.raises(ValueError):
+        Odometry(lambda s, t: np.eye(4), extrinsic=np.diag([1.0, 1.0, 2.0, 1.0]))
+
+
+# ------------------------------------------------------------------------------- drop policy
+
+def test_latest_slot_keeps_the_newest_and_counts_drops():
+    slot = LatestSlot(1)
+    assert slot.put("a") is None
+    assert slot.put("b") == "a"
+    assert slot.put("c") == "b"
+    assert slot.dropped == 2 and len(slot) == 1 and slot.put_count == 3
+    assert slot.get(timeout=0) == "c"
+    assert slot.get(timeout=0.01) is None
+    slot2 = LatestSlot(2)
+    for x in "abcd":
+        slot2.put(x)
+    assert [slot2.get(0), slot2.get(0)] == ["c", "d"] and slot2.dropped == 2
+    slot2.put("e")
+    assert slot2.clear() == 1 and slot2.dropped == 2
+    with pytest.raises(ValueError):
+        LatestSlot(0)
+
+
+def test_latest_slot_close_wakes_a_waiting_consumer():
+    slot = LatestSlot(1)
+    got = []
+    t = threading.Thread(target=lambda: got.append(slot.get()))
+    t.start()
+    time.sleep(0.05)
+    slot.close()
+    t.join(2.0)
+    assert not t.is_alive() and got == [None]
+    with pytest.raises(RuntimeError):
+        slot.put(1)
+
+
+def test_slow_consumer_gets_the_newest_items_and_the_queue_stays_bounded():
+    slot = LatestSlot(1)
+    consumed, sizes = [], []
+    done = threading.Event()
+
+    def consumer():
+        while True:
+            item = slot.get(timeout=0.5)
+            if item is None:
+                if done.is_set():
+                    return
+                continue
+            consumed.append(item)
+            time.sleep(0.01)  # slower than the producer
+
+    t = threading.Thread(target=consumer)
+    t.start()
+    for i in range(200):
+        slot.put(i)
+        sizes.append(len(slot))
+        time.sleep(0.001)
+    done.set()
+    t.join(5.0)
+    assert max(sizes) <= 1
+    assert len(consumed) + slot.dropped == 200
+    assert slot.dropped > 0 and consumed == sorted(consumed)
+    assert consumed[-1] == 199  # the last item is never dropped
+
+
+def test_stats_counts_and_windows():
+    now = [100.0]
+    st = Stats(clock=lambda: now[0])
+    for _ in range(5):
+        st.add_received()
+    st.add_dropped(2)
+    st.add_rejected("stamp")
+    st.add_processed(120.0, 100.0)
+    st.add_processed(80.0, None)
+    now[0] = 102.0
+    snap = st.snapshot()
+    assert (snap.received, snap.processed, snap.dropped, snap.rejected) == (5, 2, 2, 1)
+    assert snap.rejected_by_kind["stamp"] == 1 and snap.drop_rate == pytest.approx(0.4)
+    assert snap.latency_ms_mean == pytest.approx(100.0) and snap.latency_ms_max == 120.0
+    assert snap.registration_ms_mean == pytest.approx(100.0) and snap.window_s == 2.0
+    assert "dropped 2 (40.0%)" in snap.summary()
+    later = st.snapshot()
+    assert later.window_processed == 0 and later.processed == 2 and later.latency_ms_mean == 0
+
+
+# --------------------------------------------------------------------------- real registrar
+
+def test_odometry_over_the_real_registrar_on_a_small_sensor():
+    """The real network (untrained, small image) plugged in: types and bookkeeping line up."""
+    from regformer_ros.protocol import sensor_preset
+    from regformer_ros.registrar import Registrar, RegistrationResult
+
+    reg = Registrar.load(None, sensor=sensor_preset("vlp16", width=256), min_points=50)
+    rng = np.random.default_rng(0)
+    world = rng.uniform([-30, -30, -2], [30, 30, 3], (3000, 3))
+    odo = Odometry(reg.register, gap=1, prepare=lambda p: reg.clean(p, "scan"))
+    steps = []
+    for i in range(3):
+        pts = (world - [0.5 * i, 0, 0]).astype(np.float32)
+        steps.append(odo.process(pts, NS + i * DT_NS, "velodyne"))
+    assert isinstance(steps[1].info, RegistrationResult)
+    np.testing.assert_allclose(steps[1].relative_lidar, steps[1].info.transform)
+    np.testing.assert_allclose(steps[2].pose, steps[1].pose @ steps[2].relative, atol=1e-9)
+    with pytest.raises(ScanRejected) as exc:
+        odo.process(np.zeros((10, 3), np.float32), NS + 3 * DT_NS, "velodyne")
+    assert exc.value.kind == "points"
