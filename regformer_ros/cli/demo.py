@@ -1,36 +1,240 @@
-"""``regformer demo``: register a synthetic full-resolution pair and print the estimate.
+"""``regformer demo``: the whole product end to end on generated data.
 
-(The ROS end-to-end demo replaces this once the node lands.)
+1. simulate a short synthetic LiDAR sequence (cached under ``--cache``),
+2. convert it to a rosbag2 bag (cached),
+3. start ``registration_node`` in its own process (real DDS, reliable input QoS),
+4. replay the bag into it at 10 Hz with ``regformer replay``,
+5. record what the node publishes (odometry, relative poses, diagnostics) in this process,
+6. print the trajectory error against ground truth, the node's latency and drops, and write
+   a trajectory plot (PNG) and the recorded trajectory (TUM) to ``--out``.
 """
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from .main import CliError
+
+DEMO_SEED = 4242  # never used by the training data (seeds 1000-1015, 2000-2001, 3000-3002)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--frames", type=int, default=60, help="scans in the demo sequence (default 60)")
+    p.add_argument("--seed", type=int, default=DEMO_SEED, help=f"simulation seed (default {DEMO_SEED})")
+    p.add_argument("--gap", type=int, default=1, help="node gap parameter (default 1)")
+    p.add_argument("--rate", type=float, default=1.0, help="replay speed; 1.0 = the bag's 10 Hz")
     p.add_argument("--weights", default="default", help="weight file (default: shipped weights)")
-    p.add_argument("--device", default="cpu", help="cpu, cuda or auto")
+    p.add_argument("--device", default="cpu", help="cpu, cuda or auto (default cpu)")
+    p.add_argument("--cache", default=".cache/demo", help="where the sequence and bag are cached")
+    p.add_argument("--out", default="demo_out", help="output folder (plot, trajectory, summary)")
+    p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: from the pid)")
+
+
+def _log(msg: str) -> None:
+    print(f"[demo] {msg}", flush=True)
+
+
+def _prepare_data(args) -> Path:
+    from ..data.bag import write_kitti_bag
+    from ..data.kitti import KittiSequence
+    from ..data.simulate import SimConfig, simulate_sequence
+
+    root = Path(args.cache) / f"sim_seed{args.seed}_n{args.frames}"
+    bag = root / "bag"
+    if not (root / "poses" / "00.txt").is_file():
+        _log(f"simulating {args.frames} scans (seed {args.seed}) into {root} ...")
+        simulate_sequence(root, "00", SimConfig(seed=args.seed, frames=args.frames), progress=True,
+                          overwrite=True)
+    else:
+        _log(f"using cached sequence {root}")
+    if not (bag / "metadata.yaml").is_file():
+        if bag.exists():
+            import shutil
+            shutil.rmtree(bag)
+        _log(f"converting to rosbag2 {bag} ...")
+        write_kitti_bag(KittiSequence(root, "00"), bag, progress=True)
+    else:
+        _log(f"using cached bag {bag}")
+    return bag
+
+
+class _Recorder:
+    """Subscribes to the node's outputs and keeps them (runs rclpy in a thread)."""
+
+    def __init__(self):
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseWithCovarianceStamped
+        from nav_msgs.msg import Odometry
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+        self.rclpy = rclpy
+        rclpy.init()
+        self.node = rclpy.create_node("regformer_demo_recorder")
+        qos = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE)
+        self.odom, self.rel, self.diag = [], [], []
+        self.node.create_subscription(Odometry, "regformer/odometry", self.odom.append, qos)
+        self.node.create_subscription(PoseWithCovarianceStamped, "regformer/relative_pose",
+                                      self.rel.append, qos)
+        self.node.create_subscription(DiagnosticArray, "regformer/diagnostics", self.diag.append, qos)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self):
+        while not self._stop.is_set() and self.rclpy.ok():
+            self.rclpy.spin_once(self.node, timeout_sec=0.1)
+
+    def node_ready(self) -> bool:
+        return self.node.count_publishers("regformer/odometry") > 0
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self.node.destroy_node()
+        self.rclpy.try_shutdown()
+
+
+def _diag_values(msg) -> dict:
+    return {kv.key: kv.value for kv in msg.status[0].values} if msg.status else {}
 
 
 def run(args) -> int:
     import numpy as np
 
-    from ..geometry import euler_to_matrix
-    from ..metrics import rre_deg, rte
-    from ..registrar import Registrar
-    from .bench import synthetic_scan
+    from ..data.bag import read_bag_odometry
+    from ..geometry import invert_transform, quat_to_matrix_np
+    from ..metrics import (ate_rmse, registration_summary, trajectory_plot, write_tum_traj)
+    from ..pointcloud2 import stamp_to_ns
 
-    reg = Registrar.load(args.weights, device=args.device)
-    tgt = synthetic_scan(120_000, reg.sensor, 0)
-    T = np.eye(4)
-    T[:3, :3] = euler_to_matrix(0.0, 0.0, 0.05)
-    T[:3, 3] = (1.0, 0.1, 0.0)
-    src = ((tgt - T[:3, 3]) @ T[:3, :3]).astype(np.float32)
-    res = reg.register(src, tgt)
-    print(f"weights: {reg.weights_path or 'UNTRAINED network (no shipped weights yet): the pose is noise'}")
-    np.set_printoptions(precision=4, suppress=True)
-    print("ground truth T_ts:\n", T)
-    print("estimate T_ts:\n", res.transform)
-    print(f"RTE {rte(res.transform, T):.3f} m  RRE {rre_deg(res.transform, T):.3f} deg  "
-          f"({res.elapsed_ms:.1f} ms, {res.n_source} / {res.n_target} points)")
+    if args.frames < 3 or args.gap < 1 or args.rate <= 0:
+        raise CliError("--frames must be >= 3, --gap >= 1 and --rate > 0")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    bag = _prepare_data(args)
+    domain = args.domain_id if args.domain_id is not None else 1 + os.getpid() % 100
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), RMW_IMPLEMENTATION="rmw_fastrtps_cpp",
+               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "RMW_IMPLEMENTATION",
+                                           "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    node_cmd = [sys.executable, "-m", "regformer_ros.node", "--ros-args",
+                "-p", f"weights:={args.weights}", "-p", f"device:={args.device}",
+                "-p", f"gap:={args.gap}", "-p", "qos_reliability:=reliable",
+                "-p", "stats_interval:=2.0", "-p", "path_interval:=0.0"]
+    _log(f"starting registration_node (ROS_DOMAIN_ID={domain}): {' '.join(node_cmd[1:])}")
+    node_log = open(out / "node.log", "w")
+    node = subprocess.Popen(node_cmd, env=env, stdout=node_log, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    rec = _Recorder()
+    try:
+        deadline = time.time() + 60
+        while not rec.node_ready():
+            if node.poll() is not None or time.time() > deadline:
+                raise CliError(f"the node did not start (see {out / 'node.log'})")
+            time.sleep(0.2)
+        _log(f"node up; replaying {bag} at {10 * args.rate:.0f} Hz ...")
+        t0 = time.time()
+        rep = subprocess.run([sys.executable, "-m", "regformer_ros.cli.main", "replay", str(bag),
+                              "--topics", "/points", "--rate", str(args.rate), "--reliable",
+                              "--wait-for-subscribers", "30", "--start-delay", "1.0", "--quiet"],
+                             env=env)
+        if rep.returncode != 0:
+            raise CliError("replay failed")
+        # let the node finish the scan in hand and publish a last diagnostics message
+        n_diag = len(rec.diag)
+        t_end = time.time() + 6
+        while time.time() < t_end and len(rec.diag) < n_diag + 2:
+            time.sleep(0.2)
+        wall = time.time() - t0
+    finally:
+        if node.poll() is None:
+            os.killpg(node.pid, signal.SIGINT)
+            try:
+                node.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                os.killpg(node.pid, signal.SIGKILL)
+        node_log.close()
+        rec.close()
+
+    # ---- report -----------------------------------------------------------------------------
+    if not rec.odom:
+        raise CliError(f"the node published no odometry (see {out / 'node.log'})")
+    diag = _diag_values(rec.diag[-1]) if rec.diag else {}
+    trained = diag.get("trained", "unknown")
+    stamps = np.array([stamp_to_ns(m.header.stamp) for m in rec.odom], dtype=np.int64)
+    poses = []
+    for m in rec.odom:
+        p, q = m.pose.pose.position, m.pose.pose.orientation
+        T = np.eye(4)
+        T[:3, :3] = quat_to_matrix_np(np.array([q.w, q.x, q.y, q.z]))
+        T[:3, 3] = (p.x, p.y, p.z)
+        poses.append(T)
+    poses = np.stack(poses)
+    write_tum_traj(out / "odometry_tum.txt", stamps * 1e-9, poses)
+    gt_stamps, gt_poses = read_bag_odometry(bag, "/ground_truth")
+    idx = np.searchsorted(gt_stamps, stamps)
+    ok = (idx < len(gt_stamps)) & (gt_stamps[np.minimum(idx, len(gt_stamps) - 1)] == stamps)
+    gt = gt_poses[idx[ok]]
+    gt = invert_transform(gt[0]) @ gt
+    est = invert_transform(poses[ok][0]) @ poses[ok]
+    rel_est = np.stack([invert_transform(est[k - 1]) @ est[k] for k in range(1, len(est))])
+    rel_gt = np.stack([invert_transform(gt[k - 1]) @ gt[k] for k in range(1, len(gt))])
+    pairs = registration_summary(rel_est, rel_gt)
+    ate = ate_rmse(gt, est)
+    path_len = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
+    end_err = float(np.linalg.norm(est[-1, :3, 3] - gt[-1, :3, 3]))
+    trajectory_plot(out / "trajectory.png", gt, est,
+                    f"regformer demo: node over DDS at {10 * args.rate:.0f} Hz (weights trained: {trained})",
+                    axes=(0, 1))
+    summary = {
+        "scans_in_bag": int(len(gt_stamps)), "odometry_messages": int(len(rec.odom)),
+        "relative_pose_messages": int(len(rec.rel)), "gap": args.gap,
+        "weights": diag.get("weights"), "trained": trained,
+        "node_received": int(diag.get("received", -1)), "node_processed": int(diag.get("processed", -1)),
+        "node_dropped": int(diag.get("dropped", -1)), "node_rejected": int(diag.get("rejected", -1)),
+        "drop_rate": float(diag.get("drop_rate", "nan")),
+        "path_length_m": path_len, "ate_rmse_m": ate, "end_point_error_m": end_err,
+        "end_point_error_pct": 100 * end_err / max(path_len, 1e-9),
+        "consecutive_pairs": pairs["pairs"], "pair_rr": pairs["rr"],
+        "pair_rte_mean_m": pairs["rte_mean"], "pair_rre_mean_deg": pairs["rre_mean"],
+        "wall_s": wall,
+    }
+    windows = [_diag_values(d) for d in rec.diag]
+    windows = [w for w in windows if int(w.get("window_processed", 0)) > 0]
+    lat = [float(w["latency_ms_mean"]) * int(w["window_processed"]) for w in windows]
+    net = [float(w["registration_ms_mean"]) * int(w["window_processed"]) for w in windows]
+    n_win = sum(int(w["window_processed"]) for w in windows)
+    if n_win:
+        summary["latency_ms_mean"] = float(np.sum(lat) / n_win)
+        summary["network_ms_mean"] = float(np.sum(net) / n_win)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+
+    print()
+    print("regformer demo: registration_node over real DDS, fed a generated bag at "
+          f"{10 * args.rate:.0f} Hz")
+    if trained != "true":
+        print("  NOTE: the weights are UNTRAINED (no shipped weights found): the poses are noise; "
+              "the demo still shows the whole pipeline working")
+    print(f"  weights                 {summary['weights']}")
+    print(f"  scans in bag            {summary['scans_in_bag']}")
+    print(f"  node: received {summary['node_received']}, processed {summary['node_processed']}, "
+          f"dropped {summary['node_dropped']} ({100 * summary['drop_rate']:.1f} %), "
+          f"rejected {summary['node_rejected']}")
+    if n_win:
+        print(f"  latency per scan        {summary['latency_ms_mean']:.1f} ms mean, receive -> odometry "
+              f"published (network {summary['network_ms_mean']:.1f} ms per pair)")
+    print(f"  odometry messages       {summary['odometry_messages']} (relative poses {summary['relative_pose_messages']})")
+    print(f"  trajectory              path {path_len:.1f} m, ATE {ate:.3f} m, end-point error "
+          f"{end_err:.2f} m ({summary['end_point_error_pct']:.2f} % of the path)")
+    print(f"  consecutive published poses vs ground truth: RR {100 * pairs['rr']:.1f} %, "
+          f"RTE {pairs['rte_mean']:.3f} m, RRE {pairs['rre_mean']:.3f} deg (over successes)")
+    print(f"  wrote {out / 'trajectory.png'}, {out / 'odometry_tum.txt'}, {out / 'summary.json'}, "
+          f"{out / 'node.log'}")
     return 0
