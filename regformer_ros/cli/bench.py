@@ -62,7 +62,7 @@ def run(args) -> int:
     from ..geometry import euler_to_matrix
     from ..model.projection import project
     from ..protocol import sensor_preset
-    from ..registrar import Registrar, resolve_device
+    from ..registrar import Registrar, WeightsError, resolve_device
 
     if args.points < 1000 or args.runs < 1 or args.batch < 1 or args.warmup < 0:
         raise CliError("--points must be >= 1000, --runs and --batch >= 1, --warmup >= 0")
@@ -75,7 +75,10 @@ def run(args) -> int:
         torch.set_num_threads(args.threads)
     if args.amp and device.type != "cuda":
         raise CliError("--amp needs a CUDA device")
-    reg = Registrar.load(args.weights, device=str(device), sensor=sensor)
+    try:
+        reg = Registrar.load(args.weights, device=str(device), sensor=sensor)
+    except WeightsError as exc:
+        raise CliError(str(exc)) from None
     model = reg.model
     tgt = synthetic_scan(args.points, sensor, 0)
     T = np.eye(4)

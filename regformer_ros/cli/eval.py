@@ -14,7 +14,7 @@ from collections import OrderedDict
 from pathlib import Path
 
 from .. import protocol
-from .main import CliError
+from .main import CliError, load_registrar
 
 LEVEL_NAMES = ("3", "2", "1", "0")
 
@@ -56,7 +56,7 @@ def run(args) -> int:
 
     from ..data.kitti import KittiFormatError, KittiSequence
     from ..metrics import recall_curve_plot, registration_summary
-    from ..registrar import InsufficientPointsError, Registrar, WeightsError
+    from ..registrar import InsufficientPointsError
 
     if args.gap < 1 or args.stride < 1 or args.batch < 1:
         raise CliError("--gap, --stride and --batch must be >= 1")
@@ -71,12 +71,7 @@ def run(args) -> int:
         if not seq.has_ground_truth:
             raise CliError(f"sequence {seq.seq} has no ground truth (poses/{seq.seq}.txt): cannot evaluate")
         seqs.append(seq)
-    try:
-        reg = Registrar.load(args.weights, device=args.device)
-    except (WeightsError, RuntimeError) as exc:
-        raise CliError(str(exc)) from None
-    if not reg.trained:
-        print("WARNING: evaluating an UNTRAINED network (no weights): expect RR near 0")
+    reg = load_registrar(args.weights, args.device)
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -29,6 +29,19 @@ class CliError(Exception):
     """Bad input to a command-line tool: printed as one line, exit status 2."""
 
 
+def load_registrar(weights: str, device: str, **kwargs):
+    """Registrar.load for a CLI tool: bad weights / device -> CliError; warns when untrained."""
+    from ..registrar import Registrar, WeightsError
+
+    try:
+        reg = Registrar.load(weights, device=device, **kwargs)
+    except (WeightsError, RuntimeError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    if not reg.trained:
+        print("WARNING: UNTRAINED network (no trained weights): poses are meaningless", file=sys.stderr)
+    return reg
+
+
 def _load(name: str):
     return importlib.import_module(f"regformer_ros.cli.{name}")
 

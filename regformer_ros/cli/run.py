@@ -13,7 +13,7 @@ import argparse
 import math
 from pathlib import Path
 
-from .main import CliError
+from .main import CliError, load_registrar
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -55,7 +55,6 @@ def run(args) -> int:
     from ..metrics import (ate_rmse, kitti_drift, registration_summary, trajectory_plot,
                            write_kitti_traj, write_tum_traj)
     from ..odometry import Odometry, ScanRejected
-    from ..registrar import Registrar, WeightsError
 
     if bool(args.kitti) == bool(args.bag):
         raise CliError("give exactly one input: --kitti ROOT --seq XX, or --bag BAG")
@@ -63,12 +62,7 @@ def run(args) -> int:
         raise CliError("--gap must be >= 1 and --start >= 0")
     if args.threads:
         torch.set_num_threads(args.threads)
-    try:
-        reg = Registrar.load(args.weights, device=args.device)
-    except (WeightsError, RuntimeError) as exc:
-        raise CliError(str(exc)) from None
-    if not reg.trained:
-        print("WARNING: UNTRAINED network (no weights): the trajectory is meaningless")
+    reg = load_registrar(args.weights, args.device)
 
     gt_lidar = None   # (N_all, 4, 4) ground truth by scan index, LiDAR frame
     Tr = None

@@ -1,0 +1,182 @@
+"""``regformer train``: train the network on KITTI-layout data (real KITTI or simulated).
+
+Examples::
+
+    # the paper's recipe on KITTI (train 00-05, validate 06-07, gap 10, batch 8, 300 epochs)
+    regformer train --root /data/kitti --out runs/kitti --device cuda --amp --workers 8
+    # continue it after an interruption (same next batch, same loss)
+    regformer train --root /data/kitti --out runs/kitti --device cuda --amp --resume auto
+    # simulated data, mixed gaps, on CPU
+    regformer train --root /data/sim --train-seqs 00 01 02 --val-seqs 03 --gaps 1 2 5 10 \\
+        --out runs/sim --max-steps 2000
+    # several GPUs (one process each; --batch-size is per process)
+    torchrun --nproc_per_node 4 -m regformer_ros.cli.main train --root /data/kitti \\
+        --out runs/kitti4 --device cuda --amp
+    # a small inference-only weight file from a checkpoint
+    regformer train --export runs/kitti/best.pt regformer_kitti.pt
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import re
+
+from .main import CliError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from ..protocol import (KITTI_TRAIN_SEQS, KITTI_VAL_SEQS, PAPER_GAP, SENSOR_PRESETS,
+                            OptimConfig)
+
+    o = OptimConfig()
+    d = p.add_argument_group("data")
+    d.add_argument("--root", help="KITTI-layout dataset root (ROOT/sequences/XX, ROOT/poses/XX.txt)")
+    d.add_argument("--train-seqs", nargs="+", default=list(KITTI_TRAIN_SEQS), metavar="SEQ",
+                   help="training sequences (default: %(default)s)")
+    d.add_argument("--val-seqs", nargs="*", default=list(KITTI_VAL_SEQS), metavar="SEQ",
+                   help="validation sequences; none given = no validation (default: %(default)s)")
+    d.add_argument("--gaps", nargs="+", type=int, default=[PAPER_GAP], metavar="GAP",
+                   help="training pair gaps, mixed when several (default: %(default)s)")
+    d.add_argument("--val-gaps", nargs="+", type=int, default=[PAPER_GAP], metavar="GAP",
+                   help="validation pair gaps (default: %(default)s)")
+    d.add_argument("--no-augment", action="store_true",
+                   help="no random source rotation (default: the paper's yaw +-45, pitch/roll +-1 deg)")
+    d.add_argument("--workers", type=int, default=2,
+                   help="DataLoader worker processes (read + project scans; default %(default)s)")
+    d.add_argument("--project-on-device", action="store_true",
+                   help="project points on the training device instead of in the workers")
+
+    m = p.add_argument_group("model (fresh or --init; a resumed run keeps its checkpoint's)")
+    m.add_argument("--sensor", default=None, choices=sorted(SENSOR_PRESETS),
+                   help="projection sensor preset (default: kitti, or the --init file's)")
+    m.add_argument("--beams", type=int, default=None, help="override the preset's rows")
+    m.add_argument("--columns", type=int, default=None, help="override the preset's columns")
+    m.add_argument("--fov-up", type=float, default=None, help="override the top of the FOV, deg")
+    m.add_argument("--fov-down", type=float, default=None, help="override the bottom of the FOV, deg")
+    m.add_argument("--dropout", type=float, default=None,
+                   help="head dropout (default: the config's, 0.5)")
+    m.add_argument("--init", default=None, metavar="WEIGHTS",
+                   help="start from this weight file or checkpoint (fresh optimiser and step 0)")
+
+    t = p.add_argument_group("optimisation (defaults: the authors', protocol.OptimConfig)")
+    t.add_argument("--epochs", type=int, default=o.epochs, help="epochs (default %(default)s)")
+    t.add_argument("--max-steps", type=int, default=None,
+                   help="stop after this many optimiser steps in total (default: epochs only)")
+    t.add_argument("--batch-size", type=int, default=o.batch_size,
+                   help="pairs per step and process (default %(default)s)")
+    t.add_argument("--lr", type=float, default=o.lr, help="Adam learning rate (default %(default)s)")
+    t.add_argument("--betas", type=float, nargs=2, default=list(o.betas), metavar=("B1", "B2"),
+                   help="Adam betas (default %(default)s)")
+    t.add_argument("--weight-decay", type=float, default=o.weight_decay,
+                   help="Adam weight decay (default %(default)s)")
+    t.add_argument("--lr-decay", type=float, default=o.lr_decay,
+                   help="lr factor every --lr-step-epochs (default %(default)s)")
+    t.add_argument("--lr-step-epochs", type=float, default=o.lr_decay_epochs,
+                   help="epochs between lr decays, may be fractional (default %(default)s)")
+    t.add_argument("--lr-floor", type=float, default=o.lr_floor,
+                   help="lowest learning rate (default %(default)s)")
+    t.add_argument("--warmup-steps", type=int, default=0,
+                   help="linear lr warm-up steps (default %(default)s)")
+    t.add_argument("--clip-grad", type=float, default=10.0,
+                   help="max gradient norm, 0 = off (default %(default)s)")
+    t.add_argument("--seed", type=int, default=0, help="model init, shuffle and augmentation seed")
+
+    r = p.add_argument_group("run")
+    r.add_argument("--out", metavar="RUN_DIR",
+                   help="run directory: last.pt, best.pt, metrics.csv, curves.png")
+    r.add_argument("--resume", default=None, metavar="CKPT|auto",
+                   help="continue a run from a checkpoint; auto = RUN_DIR/last.pt if present")
+    r.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (default cpu)")
+    r.add_argument("--amp", action="store_true", help="CUDA mixed precision (autocast)")
+    r.add_argument("--amp-dtype", default="auto", choices=("auto", "bf16", "fp16"),
+                   help="autocast dtype; auto = bf16 where supported, else fp16 with a grad scaler")
+    r.add_argument("--threads", type=int, default=None, help="torch CPU threads of the trainer")
+    r.add_argument("--val-every", type=int, default=None, metavar="STEPS",
+                   help="validate every STEPS steps (default: at the end of every epoch)")
+    r.add_argument("--val-pairs", type=int, default=200,
+                   help="validation pairs, evenly spaced; 0 = all (default %(default)s)")
+    r.add_argument("--save-every", type=int, default=200, metavar="STEPS",
+                   help="write last.pt every STEPS steps (also at validations and the end)")
+    r.add_argument("--log-every", type=int, default=10, metavar="STEPS",
+                   help="metrics.csv row every STEPS steps (default %(default)s)")
+    r.add_argument("--time-limit", default=None, metavar="T",
+                   help="stop and save after this wall time: seconds, or 90m, 5h")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    e = p.add_argument_group("export (instead of training)")
+    e.add_argument("--export", nargs=2, default=None, metavar=("CKPT", "OUT"),
+                   help="write an inference-only weight file OUT from checkpoint CKPT and exit")
+    e.add_argument("--export-dtype", default="fp16", choices=("fp16", "fp32"),
+                   help="parameter storage of the exported file (default %(default)s; loads as fp32)")
+
+
+def parse_duration(text: str) -> float:
+    """'3600', '90m', '5h', '45s' -> seconds."""
+    m = re.fullmatch(r"\s*(\d+(?:\.\d*)?)\s*([smh]?)\s*", str(text))
+    if not m:
+        raise CliError(f"bad --time-limit {text!r}: expected seconds or a number with s, m or h")
+    return float(m.group(1)) * {"": 1, "s": 1, "m": 60, "h": 3600}[m.group(2)]
+
+
+def _sensor(args):
+    from ..protocol import sensor_preset
+
+    given = any(v is not None for v in (args.beams, args.columns, args.fov_up, args.fov_down))
+    if args.sensor is None and not given:
+        return None
+    try:
+        return sensor_preset(args.sensor or "kitti", height=args.beams, width=args.columns,
+                             fov_up_deg=args.fov_up, fov_down_deg=args.fov_down)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..registrar import WeightsError
+    from ..train import TrainConfig, TrainError, export_weights, train
+
+    if args.export:
+        ckpt, out = args.export
+        if not os.path.isfile(ckpt):
+            raise CliError(f"checkpoint not found: {ckpt}")
+        try:
+            path = export_weights(ckpt, out, args.export_dtype)
+        except (TrainError, WeightsError) as exc:
+            raise CliError(str(exc)) from None
+        except OSError as exc:
+            raise CliError(f"cannot write {out}: {exc.strerror or exc}") from None
+        print(f"wrote {path} ({os.path.getsize(path) / 2 ** 20:.1f} MB, {args.export_dtype} "
+              f"parameters) from {ckpt}")
+        return 0
+
+    if not args.root:
+        raise CliError("--root is required (or --export CKPT OUT)")
+    if not args.out:
+        raise CliError("--out RUN_DIR is required")
+    if not os.path.isdir(args.root):
+        raise CliError(f"dataset root not found: {args.root}")
+    time_limit = parse_duration(args.time_limit) if args.time_limit is not None else None
+    cfg = TrainConfig(
+        root=args.root, out=args.out, train_seqs=args.train_seqs, val_seqs=args.val_seqs,
+        gaps=args.gaps, val_gaps=args.val_gaps, augment=not args.no_augment,
+        epochs=args.epochs, max_steps=args.max_steps, batch_size=args.batch_size, lr=args.lr,
+        betas=tuple(args.betas), weight_decay=args.weight_decay, lr_decay=args.lr_decay,
+        lr_step_epochs=args.lr_step_epochs, lr_floor=args.lr_floor,
+        warmup_steps=args.warmup_steps, clip_grad=args.clip_grad, val_every=args.val_every,
+        val_pairs=args.val_pairs or None, save_every=args.save_every, log_every=args.log_every,
+        workers=args.workers, project_in_workers=not args.project_on_device, device=args.device,
+        amp=args.amp, amp_dtype=args.amp_dtype, threads=args.threads, seed=args.seed,
+        resume=args.resume, init=args.init, sensor=_sensor(args), dropout=args.dropout,
+        time_limit_s=time_limit, progress=not args.quiet)
+    try:
+        res = train(cfg)
+    except (TrainError, WeightsError) as exc:
+        raise CliError(str(exc)) from None
+    except RuntimeError as exc:
+        if "CUDA is not available" in str(exc):
+            raise CliError(str(exc).splitlines()[0]) from None
+        raise
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"stopped ({res.stopped}) at step {res.step}, epoch {res.epoch}, "
+              f"{res.wall_time_s / 3600:.2f} h in total; last: {res.last}; best: {res.best}")
+    return 130 if res.stopped == "signal" else 0
