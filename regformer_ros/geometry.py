@@ -53,6 +53,8 @@ def quat_rotate(q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
     Returns:
         (B, ..., 3) rotated points.
     """
+    dt = torch.promote_types(q.dtype, p.dtype)  # autocast may hand over mixed precisions
+    q, p = q.to(dt), p.to(dt)
     shape = (q.shape[0],) + (1,) * (p.dim() - 2) + (4,)
     q = q.reshape(shape)
     w, v = q[..., :1], q[..., 1:]

@@ -191,7 +191,7 @@ def run(args) -> int:
     path_len = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
     end_err = float(np.linalg.norm(est[-1, :3, 3] - gt[-1, :3, 3]))
     trajectory_plot(out / "trajectory.png", gt, est,
-                    f"regformer demo: node over DDS at {10 * args.rate:.0f} Hz (weights trained: {trained})",
+                    f"demo: node at {10 * args.rate:.0f} Hz, trained weights: {trained}",
                     axes=(0, 1))
     summary = {
         "scans_in_bag": int(len(gt_stamps)), "odometry_messages": int(len(rec.odom)),

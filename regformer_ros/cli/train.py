@@ -18,6 +18,7 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import re
 
@@ -25,8 +26,8 @@ from .main import CliError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from ..protocol import (KITTI_TRAIN_SEQS, KITTI_VAL_SEQS, PAPER_GAP, SENSOR_PRESETS,
-                            OptimConfig)
+    from ..protocol import (KITTI_TRAIN_SEQS, KITTI_VAL_SEQS, PAPER_AUGMENTATION, PAPER_GAP,
+                            SENSOR_PRESETS, OptimConfig)
 
     o = OptimConfig()
     d = p.add_argument_group("data")
@@ -40,7 +41,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     d.add_argument("--val-gaps", nargs="+", type=int, default=[PAPER_GAP], metavar="GAP",
                    help="validation pair gaps (default: %(default)s)")
     d.add_argument("--no-augment", action="store_true",
-                   help="no random source rotation (default: the paper's yaw +-45, pitch/roll +-1 deg)")
+                   help="no random source rotation")
+    d.add_argument("--aug-yaw", type=float, default=None, metavar="DEG",
+                   help=f"source rotation yaw range +-DEG (default: the paper's "
+                        f"{PAPER_AUGMENTATION.yaw_deg:g})")
+    d.add_argument("--aug-tilt", type=float, default=None, metavar="DEG",
+                   help=f"source rotation pitch and roll range +-DEG (default: the paper's "
+                        f"{PAPER_AUGMENTATION.pitch_deg:g})")
     d.add_argument("--workers", type=int, default=2,
                    help="DataLoader worker processes (read + project scans; default %(default)s)")
     d.add_argument("--project-on-device", action="store_true",
@@ -132,6 +139,7 @@ def _sensor(args):
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..protocol import PAPER_AUGMENTATION
     from ..registrar import WeightsError
     from ..train import TrainConfig, TrainError, export_weights, train
 
@@ -156,9 +164,17 @@ def run(args: argparse.Namespace) -> int:
     if not os.path.isdir(args.root):
         raise CliError(f"dataset root not found: {args.root}")
     time_limit = parse_duration(args.time_limit) if args.time_limit is not None else None
+    aug = PAPER_AUGMENTATION
+    for name, v in (("--aug-yaw", args.aug_yaw), ("--aug-tilt", args.aug_tilt)):
+        if v is not None and not 0 <= v <= 180:
+            raise CliError(f"{name} must be in [0, 180] degrees, got {v}")
+    if args.aug_yaw is not None:
+        aug = dataclasses.replace(aug, yaw_deg=args.aug_yaw)
+    if args.aug_tilt is not None:
+        aug = dataclasses.replace(aug, pitch_deg=args.aug_tilt, roll_deg=args.aug_tilt)
     cfg = TrainConfig(
         root=args.root, out=args.out, train_seqs=args.train_seqs, val_seqs=args.val_seqs,
-        gaps=args.gaps, val_gaps=args.val_gaps, augment=not args.no_augment,
+        gaps=args.gaps, val_gaps=args.val_gaps, augment=not args.no_augment, augmentation=aug,
         epochs=args.epochs, max_steps=args.max_steps, batch_size=args.batch_size, lr=args.lr,
         betas=tuple(args.betas), weight_decay=args.weight_decay, lr_decay=args.lr_decay,
         lr_step_epochs=args.lr_step_epochs, lr_floor=args.lr_floor,
