@@ -175,6 +175,17 @@ def recall_curve(errors: np.ndarray, other_ok: np.ndarray, thresholds: np.ndarra
     return hit.mean(axis=1)
 
 
+def save_figure(fig, path: str | os.PathLike, dpi: int = 100) -> Path:
+    """Write a matplotlib figure as a PNG (parent folders created) and close it."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def recall_curve_plot(results: Mapping[str, ArrayPair], path: str | os.PathLike,
                       title: str = "Registration recall",
                       rte_threshold: float = protocol.RTE_THRESHOLD_M,
@@ -221,11 +232,7 @@ def recall_curve_plot(results: Mapping[str, ArrayPair], path: str | os.PathLike,
         ax.grid(True, alpha=0.3)
         ax.legend(loc="lower right", fontsize=8)
     fig.suptitle(title)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -505,8 +512,4 @@ def trajectory_plot(path: str | os.PathLike, poses_gt: Optional[np.ndarray],
     ax.legend(loc="best", fontsize=8)
     if title:
         ax.set_title(title)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
