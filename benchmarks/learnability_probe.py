@@ -1,0 +1,69 @@
+"""Learnability probe: does a short training run make the translation depend on the input?
+
+Trains a reduced-resolution RegFormer (64 x 512) for STEPS steps of batch 4 on simulated
+KITTI-layout data (mixed gaps 1-10, no augmentation, dropout 0), then prints the validation
+RTE next to the RTE of the constant mean predictor, and the correlation and spread of the
+predicted forward translation. A collapsed run predicts one constant translation (spread 0.00).
+
+    bash scripts/make_synthetic_dataset.sh
+    .venv/bin/python benchmarks/learnability_probe.py base 150          # paper defaults
+    .venv/bin/python benchmarks/learnability_probe.py k16 150           # authors' 16-NN gathering
+    .venv/bin/python benchmarks/learnability_probe.py xs0.5_ts10 150    # xyz_scale 0.5, t x10
+"""
+import sys
+import time
+
+import numpy as np
+import torch
+
+from regformer_ros.data.dataset import PairDataset, collate_pairs
+from regformer_ros.model.loss import RegFormerLoss
+from regformer_ros.model.regformer import RegFormer, RegFormerConfig
+from regformer_ros.protocol import Augmentation, SensorConfig
+from regformer_ros.train import run_model
+
+
+def main(variant: str = "base", steps: int = 150, root: str = ".cache/sim_train") -> None:
+    torch.manual_seed(0)
+    sensor = SensorConfig(height=64, width=512)
+    kw = dict(sensor=sensor, dropout=0.0)
+    if "k16" in variant:
+        kw["gather_k"] = 16
+    if "xs" in variant:
+        kw["xyz_scale"] = float(variant.split("xs")[1].split("_")[0])
+    model = RegFormer(RegFormerConfig(**kw))
+    tscale = float(variant.split("ts")[1]) if "ts" in variant else 1.0
+    if tscale != 1.0:
+        for head in [model.head] + [r.head for r in model.refine]:
+            head.fc_t.register_forward_hook(lambda m, i, o: o * tscale)
+    loss_fn = RegFormerLoss()
+    opt = torch.optim.Adam(list(model.parameters()) + list(loss_fn.parameters()), lr=1e-3,
+                           weight_decay=1e-4)
+    noaug = Augmentation(0, 0, 0)
+    ds = PairDataset(root, [f"{i:02d}" for i in range(8)], gaps=list(range(1, 11)),
+                     augmentation=noaug, sensor=sensor, seed=0)
+    val = PairDataset(root, ["16"], gaps=[1, 5, 10], augmentation=noaug, sensor=sensor, seed=1)
+    vb = collate_pairs([val[int(i)] for i in np.linspace(0, len(val) - 1, 24).astype(int)])
+    rng = np.random.default_rng(0)
+    t0 = time.time()
+    for _ in range(steps):
+        b = collate_pairs([ds[int(i)] for i in rng.integers(0, len(ds), 4)])
+        out = run_model(model.train(), b)
+        loss, _ = loss_fn(out.quats, out.trans, b["q"], b["t"])
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 10)
+        opt.step()
+    with torch.no_grad():
+        out = run_model(model.eval(), vb)
+    t, tg = out.trans[-1].numpy(), vb["t"].numpy()
+    err = np.linalg.norm(t - tg, axis=1)
+    mean_err = np.linalg.norm(tg - tg.mean(0), axis=1)
+    print(f"{variant}: {steps} steps in {time.time() - t0:.0f} s; val RTE {err.mean():.2f} m "
+          f"(mean predictor {mean_err.mean():.2f} m); corr(tx, tx_gt) "
+          f"{np.corrcoef(t[:, 0], tg[:, 0])[0, 1]:.3f}; std tx {t[:, 0].std():.2f} m "
+          f"(ground truth {tg[:, 0].std():.2f} m)")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1] if len(sys.argv) > 1 else "base", int(sys.argv[2]) if len(sys.argv) > 2 else 150)
