@@ -9,6 +9,12 @@ predicted forward translation. A collapsed run predicts one constant translation
     .venv/bin/python benchmarks/learnability_probe.py base 150          # paper defaults
     .venv/bin/python benchmarks/learnability_probe.py k16 150           # authors' 16-NN gathering
     .venv/bin/python benchmarks/learnability_probe.py xs0.5_ts10 150    # xyz_scale 0.5, t x10
+    .venv/bin/python benchmarks/learnability_probe.py wd0 150           # no Adam L2 weight decay
+    .venv/bin/python benchmarks/learnability_probe.py bn 150            # BatchNorm on the pooled vector
+
+Measured on 2026-12-13 (2-core CPU, 150 steps each, about 90 s): base, k16, ts10, xs0.5 and wd0
+all collapse (std tx 0.00 m, val RTE 3.37 m = the mean predictor); bn escapes the collapse in
+training mode (std tx 2.32 m, corr 0.24) but its running statistics blow up in eval (RTE 100 m).
 """
 import sys
 import time
@@ -36,9 +42,13 @@ def main(variant: str = "base", steps: int = 150, root: str = ".cache/sim_train"
     if tscale != 1.0:
         for head in [model.head] + [r.head for r in model.refine]:
             head.fc_t.register_forward_hook(lambda m, i, o: o * tscale)
+    if "bn" in variant:  # batch-normalise the pooled motion vector before the FCs
+        for head in [model.head] + [r.head for r in model.refine]:
+            head.fc = torch.nn.Sequential(torch.nn.BatchNorm1d(head.fc[0].in_features), *head.fc)
     loss_fn = RegFormerLoss()
+    wd = 0.0 if "wd0" in variant else 1e-4
     opt = torch.optim.Adam(list(model.parameters()) + list(loss_fn.parameters()), lr=1e-3,
-                           weight_decay=1e-4)
+                           weight_decay=wd)
     noaug = Augmentation(0, 0, 0)
     ds = PairDataset(root, [f"{i:02d}" for i in range(8)], gaps=list(range(1, 11)),
                      augmentation=noaug, sensor=sensor, seed=0)
