@@ -14,7 +14,8 @@ predicted forward translation. A collapsed run predicts one constant translation
 
 Measured on 2026-12-13 (2-core CPU, 150 steps each, about 90 s): base, k16, ts10, xs0.5 and wd0
 all collapse (std tx 0.00 m, val RTE 3.37 m = the mean predictor); bn escapes the collapse in
-training mode (std tx 2.32 m, corr 0.24) but its running statistics blow up in eval (RTE 100 m).
+training mode (std tx 2.32 m, corr 0.24) but its running statistics blow up in eval (RTE 100 m);
+bnmlp (BatchNorm inside the gathering MLP) still collapses (std tx 0.00 m, RTE 3.40 m).
 """
 import sys
 import time
@@ -42,9 +43,24 @@ def main(variant: str = "base", steps: int = 150, root: str = ".cache/sim_train"
     if tscale != 1.0:
         for head in [model.head] + [r.head for r in model.refine]:
             head.fc_t.register_forward_hook(lambda m, i, o: o * tscale)
-    if "bn" in variant:  # batch-normalise the pooled motion vector before the FCs
+    if "bn" in variant and "bnmlp" not in variant:  # batch-normalise the pooled motion vector before the FCs
         for head in [model.head] + [r.head for r in model.refine]:
             head.fc = torch.nn.Sequential(torch.nn.BatchNorm1d(head.fc[0].in_features), *head.fc)
+    if "bnmlp" in variant:  # BatchNorm inside the gathering MLP (as the authors' conv+BN MLPs)
+        class NormAct(torch.nn.Module):
+            def __init__(self):
+                super().__init__()
+                self.norms = torch.nn.ModuleDict()
+                self.act = torch.nn.GELU()
+
+            def forward(self, h):
+                key = str(h.shape[-1])
+                if key not in self.norms:
+                    self.norms[key] = torch.nn.BatchNorm1d(h.shape[-1]).to(h.device)
+                return self.act(self.norms[key](h.reshape(-1, h.shape[-1])).view(h.shape))
+        model.gather.act = NormAct()
+        model.gather.act(torch.zeros(2, model.gather.fc1.out_features))
+        model.gather.act(torch.zeros(2, model.gather.fc2.out_features))
     loss_fn = RegFormerLoss()
     wd = 0.0 if "wd0" in variant else 1e-4
     opt = torch.optim.Adam(list(model.parameters()) + list(loss_fn.parameters()), lr=1e-3,
