@@ -257,7 +257,7 @@ def test_mixed_precision_step_on_cpu_autocast(root):
     loss.backward()
     assert out.quats[-1].dtype == torch.float32
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters())
-    assert float(loss) == pytest.approx(float(ref), rel=0.05)
+    assert float(loss.detach()) == pytest.approx(float(ref.detach()), rel=0.05)
 
 
 # ------------------------------------------------------------------ CLI
