@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Reproduce the shipped weights (regformer_ros/weights/regformer_synthetic.pt) on a 2-core CPU.
+# The training recipe tried for the shipped weights (it collapsed; see README "Shipped weights: status"). (regformer_ros/weights/regformer_synthetic.pt) on a 2-core CPU.
 # Phase 1: paper settings (dropout 0.5), no augmentation, mixed gaps 1-10, 1000 steps of batch 4.
 # Phase 2: from phase 1, dropout 0 (the paper's 0.5 slows a run this short), until the time limit.
 # Then export the best checkpoint (fp16 storage, about 3 MB) and evaluate on the held-out seeds.
@@ -11,6 +11,7 @@ SEQS=$(seq -f %02g 0 15)
 COMMON="--root .cache/sim_train --train-seqs $SEQS --val-seqs 16 17 --gaps 1 2 3 4 5 6 7 8 9 10 \
   --val-gaps 1 10 --no-augment --batch-size 4 --lr 1e-3 --val-every 500 --val-pairs 48 \
   --save-every 200 --workers 1 --threads 2 --quiet"
+# (the recorded run stopped phase 1 by signal at step 1040, and phase 2 after 773 steps)
 $R train $COMMON --warmup-steps 200 --lr-step-epochs 0.1 --max-steps 1000 --out .cache/runs/sim_v1 --resume auto
 $R train $COMMON --dropout 0 --init .cache/runs/sim_v1/last.pt --warmup-steps 50 --lr-step-epochs 0.08 \
   --time-limit 55m --out .cache/runs/sim_v2 --resume auto
