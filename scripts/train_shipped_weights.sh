@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The training recipe tried for the shipped weights (it collapsed; see README "Shipped weights: status"). (regformer_ros/weights/regformer_synthetic.pt) on a 2-core CPU.
+# The training recipe tried for the shipped weights on a 2-core CPU (it collapsed; see the
+# README section "Shipped weights: status"). Success would export regformer_ros/weights/regformer_synthetic.pt.
 # Phase 1: paper settings (dropout 0.5), no augmentation, mixed gaps 1-10, 1000 steps of batch 4.
 # Phase 2: from phase 1, dropout 0 (the paper's 0.5 slows a run this short), until the time limit.
 # Then export the best checkpoint (fp16 storage, about 3 MB) and evaluate on the held-out seeds.
