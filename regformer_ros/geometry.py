@@ -78,11 +78,6 @@ def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
     ).reshape(q.shape[:-1] + (3, 3))
 
 
-def matrix_to_quat(R: torch.Tensor) -> torch.Tensor:
-    """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions with w >= 0 (Shepperd)."""
-    return torch.from_numpy(matrix_to_quat_np(R.detach().cpu().double().numpy())).to(R)
-
-
 def compose_qt(q_a: torch.Tensor, t_a: torch.Tensor, q_b: torch.Tensor, t_b: torch.Tensor
                ) -> Tuple[torch.Tensor, torch.Tensor]:
     """Compose (q_a, t_a) after (q_b, t_b): p -> R_a (R_b p + t_b) + t_a.
@@ -102,11 +97,6 @@ def qt_to_matrix(q: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     T[..., :3, 3] = t
     T[..., 3, 3] = 1.0
     return T
-
-
-def transform_points(T: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-    """Apply (B, 4, 4) transforms to (B, N, 3) points."""
-    return p @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
 
 
 # ---------------------------------------------------------------------------------------------

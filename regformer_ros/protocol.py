@@ -6,7 +6,7 @@ tests alike. Nothing else in the package may hard-code these numbers.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Dict, Tuple
 
 
@@ -106,4 +106,3 @@ class OptimConfig:
     lr_floor: float = 1e-5
     batch_size: int = 8
     epochs: int = 300
-    extra: Dict[str, float] = field(default_factory=dict)

@@ -140,9 +140,10 @@ class Peer:
         self.spin_until(lambda: self.pub.get_subscription_count() > 0
                         and self.node.count_publishers(odom_topic) > 0
                         and self.node.count_publishers(f"{self.ns}/regformer/diagnostics") > 0
+                        and self.node.count_publishers(f"{self.ns}/regformer/relative_pose") > 0
                         and self.reset_client.service_is_ready(),
                         timeout, proc, "the node to appear on the graph")
-        end = time.monotonic() + 0.3  # let the reader <-> writer matches settle
+        end = time.monotonic() + 1.0  # let the reader <-> writer matches settle
         while time.monotonic() < end:
             self.executor.spin_once(timeout_sec=0.02)
 

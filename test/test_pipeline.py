@@ -8,8 +8,8 @@ from regformer_ros.cli.main import main
 from regformer_ros.data import bag as bagio
 from regformer_ros.data.kitti import (KittiSequence, cam_to_lidar_poses, lidar_to_cam_poses,
                                       read_poses, write_calib, write_poses, write_scan)
-from regformer_ros.geometry import euler_to_matrix, invert_transform, make_transform
-from regformer_ros.metrics import read_kitti_traj, read_tum_traj
+from regformer_ros.geometry import euler_to_matrix, make_transform
+from regformer_ros.metrics import read_tum_traj
 
 FRAMES = 6
 

@@ -189,6 +189,17 @@ def test_replay_a_bag_into_the_node(tiny_bag, ros_domain_id, tmp_path):
                              rel.append, qos)
     replay = None
     try:
+        # Our subscriptions must be matched with the node's publishers before any scan goes
+        # out (volatile durability: what is published before matching is never delivered).
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (
+                node.count_publishers("/t_rep/regformer/odometry")
+                and node.count_publishers("/t_rep/regformer/relative_pose")):
+            ex.spin_once(timeout_sec=0.05)
+            assert node_proc.poll() is None, log.read_text()
+        settle = time.monotonic() + 1.0
+        while time.monotonic() < settle:
+            ex.spin_once(timeout_sec=0.05)
         # The replay waits for the node's subscription (the node needs a few s to start).
         replay = subprocess.Popen(
             [sys.executable, "-m", "regformer_ros.cli.main", "replay", str(path), "--topics",
