@@ -11,11 +11,14 @@ predicted forward translation. A collapsed run predicts one constant translation
     .venv/bin/python benchmarks/learnability_probe.py xs0.5_ts10 150    # xyz_scale 0.5, t x10
     .venv/bin/python benchmarks/learnability_probe.py wd0 150           # no Adam L2 weight decay
     .venv/bin/python benchmarks/learnability_probe.py bn 150            # BatchNorm on the pooled vector
+    .venv/bin/python benchmarks/learnability_probe.py bnmlp 150         # BatchNorm in the gathering MLP
+    .venv/bin/python benchmarks/learnability_probe.py lr1e-4 150        # Adam lr 1e-4
 
 Measured on 2026-12-13 (2-core CPU, 150 steps each, about 90 s): base, k16, ts10, xs0.5 and wd0
 all collapse (std tx 0.00 m, val RTE 3.37 m = the mean predictor); bn escapes the collapse in
 training mode (std tx 2.32 m, corr 0.24) but its running statistics blow up in eval (RTE 100 m);
-bnmlp (BatchNorm inside the gathering MLP) still collapses (std tx 0.00 m, RTE 3.40 m).
+bnmlp (BatchNorm inside the gathering MLP) still collapses (std tx 0.00 m, RTE 3.40 m), and so
+does lr1e-4 (Adam lr 1e-4: std tx 0.00 m, RTE 3.37 m).
 """
 import sys
 import time
@@ -63,7 +66,8 @@ def main(variant: str = "base", steps: int = 150, root: str = ".cache/sim_train"
         model.gather.act(torch.zeros(2, model.gather.fc2.out_features))
     loss_fn = RegFormerLoss()
     wd = 0.0 if "wd0" in variant else 1e-4
-    opt = torch.optim.Adam(list(model.parameters()) + list(loss_fn.parameters()), lr=1e-3,
+    lr = float(variant.split("lr")[1].split("_")[0]) if "lr" in variant else 1e-3
+    opt = torch.optim.Adam(list(model.parameters()) + list(loss_fn.parameters()), lr=lr,
                            weight_decay=wd)
     noaug = Augmentation(0, 0, 0)
     ds = PairDataset(root, [f"{i:02d}" for i in range(8)], gaps=list(range(1, 11)),
