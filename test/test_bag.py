@@ -314,3 +314,11 @@ def test_cli_run_and_errors(seq, tmp_path, capsys):
     assert "topic" in one_line_error(["kitti2bag", str(seq.root), "00", str(tmp_path / "z"),
                                       "--topic", "points"])
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
+def test_match_stamps_exact_only():
+    idx, ok = bag.match_stamps(np.array([10, 20, 30]), np.array([20, 25, 30, 40, 5]))
+    assert ok.tolist() == [True, False, True, False, False]
+    assert idx[ok].tolist() == [1, 2]
+    idx, ok = bag.match_stamps(np.array([], dtype=np.int64), np.array([1, 2]))
+    assert not ok.any() and len(idx) == 2

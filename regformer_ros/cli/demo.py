@@ -109,8 +109,8 @@ def _diag_values(msg) -> dict:
 def run(args) -> int:
     import numpy as np
 
-    from ..data.bag import read_bag_odometry
-    from ..geometry import invert_transform, quat_to_matrix_np
+    from ..data.bag import match_stamps, pose_msg_to_matrix, read_bag_odometry
+    from ..geometry import invert_transform
     from ..metrics import (ate_rmse, registration_summary, trajectory_plot, write_tum_traj)
     from ..pointcloud2 import stamp_to_ns
 
@@ -169,18 +169,10 @@ def run(args) -> int:
     diag = _diag_values(rec.diag[-1]) if rec.diag else {}
     trained = diag.get("trained", "unknown")
     stamps = np.array([stamp_to_ns(m.header.stamp) for m in rec.odom], dtype=np.int64)
-    poses = []
-    for m in rec.odom:
-        p, q = m.pose.pose.position, m.pose.pose.orientation
-        T = np.eye(4)
-        T[:3, :3] = quat_to_matrix_np(np.array([q.w, q.x, q.y, q.z]))
-        T[:3, 3] = (p.x, p.y, p.z)
-        poses.append(T)
-    poses = np.stack(poses)
+    poses = np.stack([pose_msg_to_matrix(m.pose.pose) for m in rec.odom])
     write_tum_traj(out / "odometry_tum.txt", stamps * 1e-9, poses)
     gt_stamps, gt_poses = read_bag_odometry(bag, "/ground_truth")
-    idx = np.searchsorted(gt_stamps, stamps)
-    ok = (idx < len(gt_stamps)) & (gt_stamps[np.minimum(idx, len(gt_stamps) - 1)] == stamps)
+    idx, ok = match_stamps(gt_stamps, stamps)
     gt = gt_poses[idx[ok]]
     gt = invert_transform(gt[0]) @ gt
     est = invert_transform(poses[ok][0]) @ poses[ok]

@@ -133,8 +133,7 @@ def run(args) -> int:
     if args.kitti and gt_lidar is not None:
         gt = gt_lidar[idx]
     elif args.bag and gt_stamps is not None and len(gt_stamps):
-        pos = np.searchsorted(gt_stamps, stamps)
-        ok = (pos < len(gt_stamps)) & (gt_stamps[np.minimum(pos, len(gt_stamps) - 1)] == stamps)
+        pos, ok = bagio.match_stamps(gt_stamps, stamps)
         if ok.all():
             gt = gt_poses[pos]
         else:

@@ -312,6 +312,23 @@ def pose_msg_to_matrix(pose: Any) -> np.ndarray:
     return T
 
 
+def match_stamps(ref_stamps_ns: np.ndarray, stamps_ns: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Exact stamp matching, e.g. scans to ground-truth poses.
+
+    Args:
+        ref_stamps_ns: (M,) sorted stamps (e.g. from ``read_bag_odometry``).
+        stamps_ns: (N,) stamps to look up.
+    Returns:
+        idx (N,) index into ``ref_stamps_ns`` (meaningful where ok), ok (N,) bool: exact match.
+    """
+    ref = np.asarray(ref_stamps_ns, dtype=np.int64)
+    stamps = np.asarray(stamps_ns, dtype=np.int64)
+    if len(ref) == 0:
+        return np.zeros(len(stamps), dtype=np.int64), np.zeros(len(stamps), dtype=bool)
+    idx = np.minimum(np.searchsorted(ref, stamps), len(ref) - 1)
+    return idx, ref[idx] == stamps
+
+
 def read_bag_odometry(bag_path: Union[str, Path], topic: str = "/ground_truth"
                       ) -> Tuple[np.ndarray, np.ndarray]:
     """Read a pose topic (nav_msgs/Odometry, PoseStamped or PoseWithCovarianceStamped).
