@@ -90,6 +90,41 @@ def compose_qt(q_a: torch.Tensor, t_a: torch.Tensor, q_b: torch.Tensor, t_b: tor
     return q, t
 
 
+def weighted_alignment(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor
+                       ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Weighted least-squares rigid alignment (Horn's closed form with quaternions).
+
+    Finds (q, t) minimising sum_i w_i |R(q) a_i + t - b_i|^2. The quaternion is the top
+    eigenvector of Horn's 4 x 4 matrix, so no SVD sign fix is needed; computed in float64.
+    Args: a, b (B, N, 3) corresponding points; w (B, N) non-negative weights (sum > 0).
+    Returns: q (B, 4) unit quaternion (w >= 0), t (B, 3), in the dtype of ``a``.
+    """
+    dt = a.dtype
+    a, b = a.double(), b.double()
+    w = w.double()
+    w = w / w.sum(-1, keepdim=True).clamp_min(1e-12)
+    ca = (w.unsqueeze(-1) * a).sum(1)
+    cb = (w.unsqueeze(-1) * b).sum(1)
+    S = torch.einsum("bn,bni,bnj->bij", w, a - ca.unsqueeze(1), b - cb.unsqueeze(1))  # (B,3,3)
+    Sxx, Sxy, Sxz = S[:, 0, 0], S[:, 0, 1], S[:, 0, 2]
+    Syx, Syy, Syz = S[:, 1, 0], S[:, 1, 1], S[:, 1, 2]
+    Szx, Szy, Szz = S[:, 2, 0], S[:, 2, 1], S[:, 2, 2]
+    N = torch.stack((
+        torch.stack((Sxx + Syy + Szz, Syz - Szy, Szx - Sxz, Sxy - Syx), -1),
+        torch.stack((Syz - Szy, Sxx - Syy - Szz, Sxy + Syx, Szx + Sxz), -1),
+        torch.stack((Szx - Sxz, Sxy + Syx, -Sxx + Syy - Szz, Syz + Szy), -1),
+        torch.stack((Sxy - Syx, Szx + Sxz, Syz + Szy, -Sxx - Syy + Szz), -1),
+    ), -2)
+    # a tiny diagonal ramp separates eigenvalues of degenerate inputs (eigh's gradient has
+    # 1 / (l_i - l_j) terms) and favours the identity among equally good rotations
+    N = N + torch.diag(torch.tensor([1e-9, 0.0, 0.0, 0.0], dtype=N.dtype, device=N.device))
+    _, vecs = torch.linalg.eigh(N)
+    q = vecs[..., -1]
+    q = q * torch.where(q[:, :1] < 0, -1.0, 1.0)
+    t = cb - quat_rotate(q, ca.unsqueeze(1)).squeeze(1)
+    return q.to(dt), t.to(dt)
+
+
 def qt_to_matrix(q: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """(B, 4), (B, 3) -> (B, 4, 4) homogeneous transforms."""
     T = torch.zeros(q.shape[:-1] + (4, 4), dtype=q.dtype, device=q.device)

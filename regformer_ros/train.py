@@ -60,7 +60,7 @@ _OPT = OptimConfig()
 
 #: metrics.csv columns (training rows leave the val_* columns empty and vice versa).
 CSV_FIELDS = ("step", "epoch", "loss", "trans3", "rot3", "trans2", "rot2", "trans1", "rot1",
-              "trans0", "rot0", "k_t", "k_r", "lr", "grad_norm", "pairs_per_s", "wall_s",
+              "trans0", "rot0", "corr3", "corr2", "corr1", "corr0", "k_t", "k_r", "lr", "grad_norm", "pairs_per_s", "wall_s",
               "val_pairs", "val_rr3", "val_rte3", "val_rre3", "val_rr0", "val_rte0", "val_rre0")
 
 
@@ -111,6 +111,8 @@ class TrainConfig:
     init: Optional[str] = None                   # weight file to start from
     sensor: Optional[SensorConfig] = None
     dropout: Optional[float] = None
+    pose_solver: Optional[str] = None            # override RegFormerConfig.pose_solver
+    corr_loss_weight: Optional[float] = None     # override RegFormerConfig.corr_loss_weight
     model_config: Optional[RegFormerConfig] = None
     time_limit_s: Optional[float] = None         # stop (and save) after this wall time
     progress: bool = True
@@ -317,7 +319,8 @@ class TrainStep(nn.Module):
             out = run_model(self.model, batch)
         quats = [q.float() for q in out.quats]
         trans = [t.float() for t in out.trans]
-        total, stats = self.loss(quats, trans, batch["q"], batch["t"])
+        matches = [tuple(m.float() if m.is_floating_point() else m for m in lv) for lv in out.matches]
+        total, stats = self.loss(quats, trans, batch["q"], batch["t"], matches)
         return total, stats, RegFormerOutput(quats, trans)
 
 
@@ -485,20 +488,30 @@ def _with_overrides(mc: RegFormerConfig, cfg: TrainConfig) -> RegFormerConfig:
         kw["sensor"] = cfg.sensor
     if cfg.dropout is not None:
         kw["dropout"] = cfg.dropout
+    if cfg.pose_solver is not None:
+        kw["pose_solver"] = cfg.pose_solver
+    if cfg.corr_loss_weight is not None:
+        kw["corr_loss_weight"] = cfg.corr_loss_weight
     try:
         return dataclasses.replace(mc, **kw) if kw else mc
     except ValueError as exc:
         raise TrainError(f"model config: {exc}") from None
 
 
+def make_loss(mc: RegFormerConfig) -> RegFormerLoss:
+    """The loss that goes with a network config (level weights, k_t / k_r, correspondence)."""
+    return RegFormerLoss(mc.loss_weights, mc.k_t_init, mc.k_r_init, mc.corr_loss_weight)
+
+
 def _build(cfg: TrainConfig, ckpt: Optional[Dict[str, Any]]) -> Tuple[RegFormer, RegFormerLoss]:
     if ckpt is not None:
         model = build_model(ckpt, source="checkpoint")
-        for name, want in (("sensor", cfg.sensor), ("dropout", cfg.dropout)):
+        for name, want in (("sensor", cfg.sensor), ("dropout", cfg.dropout),
+                           ("pose_solver", cfg.pose_solver), ("corr_loss_weight", cfg.corr_loss_weight)):
             have = getattr(model.cfg, name)
             if want is not None and want != have:
                 raise TrainError(f"--{name} {want} differs from the checkpoint's {have}")
-        loss = RegFormerLoss(model.cfg.loss_weights, model.cfg.k_t_init, model.cfg.k_r_init)
+        loss = make_loss(model.cfg)
         loss.load_state_dict(ckpt["loss"])
         return model, loss
     torch.manual_seed(cfg.seed)
@@ -511,13 +524,13 @@ def _build(cfg: TrainConfig, ckpt: Optional[Dict[str, Any]]) -> Tuple[RegFormer,
                                 source=str(cfg.init))
         except WeightsError as exc:
             raise TrainError(str(exc)) from None
-        loss = RegFormerLoss(mc.loss_weights, mc.k_t_init, mc.k_r_init)
+        loss = make_loss(mc)
         if isinstance(blob.get("loss"), dict):
             loss.load_state_dict(blob["loss"])
         return model, loss
     mc = _with_overrides(cfg.model_config or RegFormerConfig(), cfg)
     model = RegFormer(mc)
-    return model, RegFormerLoss(mc.loss_weights, mc.k_t_init, mc.k_r_init)
+    return model, make_loss(mc)
 
 
 # ------------------------------------------------------------------------------------------------

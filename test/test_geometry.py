@@ -58,3 +58,30 @@ def test_invert_transform_and_euler():
     np.testing.assert_allclose(R, R_ref, atol=1e-12)
     T = g.make_transform(R, [1.0, -2.0, 3.0])
     np.testing.assert_allclose(g.invert_transform(T) @ T, np.eye(4), atol=1e-12)
+
+
+def test_weighted_alignment_recovers_a_transform_and_ignores_zero_weight_outliers():
+    from regformer_ros.geometry import quat_normalize, quat_rotate, weighted_alignment
+    gen = torch.Generator().manual_seed(0)
+    q = quat_normalize(torch.randn(4, 4, generator=gen))
+    q = q * torch.where(q[:, :1] < 0, -1.0, 1.0)
+    t = 5 * torch.randn(4, 3, generator=gen)
+    a = 10 * torch.randn(4, 200, 3, generator=gen)
+    b = quat_rotate(q, a) + t.unsqueeze(1)
+    b[:, :50] += 30 * torch.randn(4, 50, 3, generator=gen)   # outliers ...
+    w = torch.ones(4, 200)
+    w[:, :50] = 0                                            # ... with zero weight
+    qe, te = weighted_alignment(a, b, w)
+    assert torch.allclose(qe, q, atol=1e-5) and torch.allclose(te, t, atol=1e-4)
+    # with the outliers weighted in, the estimate moves away
+    qo, _ = weighted_alignment(a, b, torch.ones(4, 200))
+    assert (qo - q).abs().max() > 1e-2
+    # identical point sets: the identity
+    qi, ti = weighted_alignment(a, a, torch.ones(4, 200))
+    assert torch.allclose(qi, torch.tensor([1.0, 0, 0, 0]).expand(4, 4), atol=1e-6)
+    assert ti.abs().max() < 1e-4
+    # gradients are finite
+    a.requires_grad_(True)
+    qe, te = weighted_alignment(a, b, w)
+    (qe.sum() + te.sum()).backward()
+    assert torch.isfinite(a.grad).all()

@@ -119,13 +119,16 @@ def gt_qt(T):
             torch.tensor(T[:3, 3], dtype=torch.float32)[None])
 
 
-def test_gradients_reach_every_parameter():
+@pytest.mark.parametrize("solver", ["regress", "procrustes"])
+def test_gradients_reach_every_parameter(solver):
     torch.manual_seed(0)
-    model = RegFormer(tiny_cfg()).train()
-    loss_fn = RegFormerLoss()
+    model = RegFormer(tiny_cfg(pose_solver=solver)).train()
+    loss_fn = RegFormerLoss(corr_weight=1.0 if solver == "procrustes" else 0.0)
     src, tgt, T = pair(TINY, 3000)
     out = model(src, tgt)
-    loss, _ = loss_fn(out.quats, out.trans, *gt_qt(T))
+    assert len(out.matches) == (4 if solver == "procrustes" else 0)
+    loss, stats = loss_fn(out.quats, out.trans, *gt_qt(T), out.matches)
+    assert ("corr0" in stats) == (solver == "procrustes")
     loss.backward()
     dead = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
     assert not dead, f"no gradient: {dead}"
@@ -261,3 +264,26 @@ def test_registrar_reuses_cached_encodings_with_the_same_result():
     # scans encoded per call, cached / plain alternating: the cached registrar encodes only the
     # new scan once the previous one is known; the plain one encodes both every time
     assert calls == [2, 2, 1, 2, 1, 2]
+
+
+def test_procrustes_solver_gives_unit_quaternions_and_its_correspondence_loss_is_exact():
+    torch.manual_seed(0)
+    model = RegFormer(tiny_cfg(pose_solver="procrustes")).eval()
+    src, tgt, T = pair(TINY, 3000, yaw=0.2, t=(2.0, -0.5, 0.05))
+    with torch.no_grad():
+        out = model(src, tgt)
+    for q, t in zip(out.quats, out.trans):
+        assert torch.isfinite(q).all() and torch.isfinite(t).all()
+        assert torch.allclose(q.norm(dim=-1), torch.ones(1), atol=1e-5)
+    # the correspondence term is the L1 distance of the matches to the true positions:
+    # zero when every match is exact, and exactly the offset when all are shifted by it
+    q_gt, t_gt = gt_qt(T)
+    x, _, ok = out.matches[-1]
+    from regformer_ros.geometry import quat_rotate
+    exact = quat_rotate(q_gt, x) + t_gt.unsqueeze(1)
+    lf = RegFormerLoss(corr_weight=1.0)
+    _, st = lf(out.quats, out.trans, q_gt, t_gt, [(x, exact, ok)])
+    assert st["corr0"] < 1e-5
+    _, st = lf(out.quats, out.trans, q_gt, t_gt,
+               [(x, exact + torch.tensor([0.5, -0.25, 0.0]), ok)])
+    assert st["corr0"] == pytest.approx(0.75, abs=1e-4)

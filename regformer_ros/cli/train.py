@@ -62,6 +62,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--fov-down", type=float, default=None, help="override the bottom of the FOV, deg")
     m.add_argument("--dropout", type=float, default=None,
                    help="head dropout (default: the config's, 0.5)")
+    m.add_argument("--pose-solver", default=None, choices=("regress", "procrustes"),
+                   help="refinement pose: 'regress' (the paper's residual head, the config "
+                        "default) or 'procrustes' (soft correspondences + weighted alignment, "
+                        "then the head's residual; learns far faster on small budgets)")
+    m.add_argument("--corr-loss", type=float, default=None, metavar="W",
+                   help="weight of the auxiliary correspondence loss (L1 metres of each "
+                        "refinement level's soft matches against ground truth; default 0)")
     m.add_argument("--init", default=None, metavar="WEIGHTS",
                    help="start from this weight file or checkpoint (fresh optimiser and step 0)")
 
@@ -183,6 +190,7 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers, project_in_workers=not args.project_on_device, device=args.device,
         amp=args.amp, amp_dtype=args.amp_dtype, threads=args.threads, seed=args.seed,
         resume=args.resume, init=args.init, sensor=_sensor(args), dropout=args.dropout,
+        pose_solver=args.pose_solver, corr_loss_weight=args.corr_loss,
         time_limit_s=time_limit, progress=not args.quiet)
     try:
         res = train(cfg)

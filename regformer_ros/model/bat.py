@@ -4,7 +4,9 @@
    target keys / values and vice versa; mask from the key frame), pre-norm residual + MLP as
    in the Swin block. Windows bound the cost linearly in the number of tokens; alternate blocks
    shift the windows (wrapping around the cylinder). Both directions share weights.
-2. All-to-all gathering: every source token i meets every target token k (or its ``k``
+2. All-to-all gathering (with ``disp``, also soft correspondences y_i = sum_k a_ik y_k,
+   a_ik = softmax_k(a s1_ik + b s2_ik - g |x_i - y_k|), whose displacement y_i - x_i is added to
+   fe through a linear layer and which feed the Procrustes pose solver): every source token i meets every target token k (or its ``k``
    nearest in 3D, the authors' release) through
        r_ik = [x_i, y_k, x_i - y_k, ||x_i - y_k||]                       (10 values)
        s_ik = [cos(f_i, cf_k), cos(n_i, cn_k)]                             (2 values)
@@ -69,11 +71,19 @@ class CrossAssociation(nn.Module):
 class AllToAllGather(nn.Module):
     """All-to-all point gathering -> motion embedding fe (B, Ns, C_out)."""
 
-    def __init__(self, dim: int, widths: Sequence[int], xyz_scale: float, k: Optional[int] = None):
+    def __init__(self, dim: int, widths: Sequence[int], xyz_scale: float, k: Optional[int] = None,
+                 disp: bool = False):
         super().__init__()
         if len(widths) != 3:
             raise ValueError("the gathering MLP has 3 layers")
         self.dim, self.k, self.xyz_scale = dim, k, xyz_scale
+        self.disp = disp
+        if disp:
+            # soft correspondences: softmax_k(a s1 + b s2 - g |x_i - y_k|) over the targets, with
+            # learnable a, b, g (g starts at a 2 m soft nearest neighbour: logits in scaled units)
+            self.match_logit_scale = nn.Parameter(torch.tensor([10.0, 0.0]))
+            self.match_dist_scale = nn.Parameter(torch.tensor(0.5 / xyz_scale))
+            self.disp_proj = nn.Linear(3, widths[2])
         self.fc1 = nn.Linear(2 * dim + 10 + 2, widths[0])
         self.fc2 = nn.Linear(widths[0], widths[1])
         self.fc3 = nn.Linear(widths[1], widths[2])
@@ -90,7 +100,9 @@ class AllToAllGather(nn.Module):
             vs, vt: (B, Ns), (B, Nt) bool validity.
             ns, nt: (B, Ns, C), (B, Nt, C) neighbourhood-mean features.
         Returns:
-            fe: (B, Ns, C_out), zero at invalid source tokens.
+            fe: (B, Ns, C_out), zero at invalid source tokens;
+            matches: with ``disp``, (source xyz (B,Ns,3), soft correspondence (B,Ns,3) metres,
+                valid (B,Ns)), else None.
         """
         B, Ns, C = fs.shape
         W1 = self.fc1.weight  # (H, 2C + 12): [f_i | cf_k | x_i | y_k | x_i - y_k | d | s1 | s2]
@@ -103,7 +115,8 @@ class AllToAllGather(nn.Module):
         # cosine similarities in fp32: normalising zero (invalid) tokens in fp16 gives 0/0
         unit = lambda t: F.normalize(t.float(), dim=-1)  # noqa: E731
         fsn, ftn, nsn, ntn = unit(fs), unit(ft), unit(ns), unit(nt)
-        if self.k is None or self.k >= xt.shape[1]:
+        full = self.k is None or self.k >= xt.shape[1]
+        if full:
             dist = (sx.unsqueeze(2) - tx.unsqueeze(1)).norm(dim=-1)  # (B, Ns, Nt)
             s1 = fsn @ ftn.transpose(1, 2)
             s2 = nsn @ ntn.transpose(1, 2)
@@ -127,4 +140,14 @@ class AllToAllGather(nn.Module):
         logits = L.masked_fill(~vk.unsqueeze(-1), mask_value(L.dtype))
         w = torch.softmax(logits, dim=2) * vk.unsqueeze(-1)
         fe = (L * w).sum(2)
-        return fe * vs.unsqueeze(-1)
+        if self.disp:
+            a, b = self.match_logit_scale
+            ml = (a * s1 + b * s2 - self.match_dist_scale * dist.float()).masked_fill(~vk, mask_value(s1.dtype))
+            am = torch.softmax(ml, dim=-1) * vk                     # (B, Ns, K)
+            if full:
+                yk = am @ tx.float()                                 # (B, Ns, 3)
+            else:
+                yk = (am.unsqueeze(-1) * gather(tx).float()).sum(2)
+            fe = fe + self.disp_proj((yk - sx.float()).to(fe.dtype))
+            return fe * vs.unsqueeze(-1), (xs.float(), yk / self.xyz_scale, vs)
+        return fe * vs.unsqueeze(-1), None

@@ -6,7 +6,7 @@ from typing import Optional, Sequence, Tuple
 import torch
 import torch.nn as nn
 
-from ..geometry import compose_qt, quat_normalize, quat_rotate
+from ..geometry import compose_qt, quat_normalize, quat_rotate, weighted_alignment
 from ..protocol import SensorConfig
 from .projection import mask_value, pixel_coords
 
@@ -77,6 +77,30 @@ class PoseHead(nn.Module):
         return q, t, logits
 
 
+def procrustes_step(dq: torch.Tensor, dt: torch.Tensor, x: torch.Tensor, match: torch.Tensor,
+                    has_match: torch.Tensor, conf_logits: torch.Tensor
+                    ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Weighted alignment of tokens with their soft matches, then the head's residual on top.
+
+    Args:
+        dq, dt: (B, 4), (B, 3) the pose head's output (identity at initialisation).
+        x: (B, N, 3) token xyz (metres); match: (B, N, 3) soft correspondences.
+        has_match: (B, N) bool; conf_logits: (B, N, 1) per-token confidence logits,
+            softmax-normalised over the matched tokens as alignment weights.
+    Returns:
+        (B, 4), (B, 3): (dq, dt) composed after the alignment (q_a, t_a). A pair with fewer
+        than 3 matched tokens gets the identity alignment.
+    """
+    ok = has_match & (has_match.sum(-1, keepdim=True) >= 3)
+    c = conf_logits.squeeze(-1).float().masked_fill(~ok, -1e9)
+    wgt = torch.softmax(c, -1) * ok
+    some = ok.any(-1, keepdim=True)                                      # (B, 1)
+    qa, ta = weighted_alignment(x.float(), match.float(), torch.where(some, wgt, 1.0))
+    qa = torch.where(some, qa, torch.tensor([1.0, 0.0, 0.0, 0.0], device=qa.device))
+    ta = torch.where(some, ta, 0.0)
+    return compose_qt(dq, dt, qa.to(dq.dtype), ta.to(dt.dtype))
+
+
 def upsample_grid(x: torch.Tensor, factor: Tuple[int, int]) -> torch.Tensor:
     """Nearest upsampling of a token grid: (B, H, W, C) -> (B, H*fh, W*fw, C)."""
     fh, fw = factor
@@ -92,11 +116,14 @@ class CostVolume(nn.Module):
     the k of them are pooled with a per-channel softmax over neighbours.
     """
 
-    def __init__(self, dim: int, out_dim: int, window: Tuple[int, int], k: int, xyz_scale: float):
+    def __init__(self, dim: int, out_dim: int, window: Tuple[int, int], k: int, xyz_scale: float,
+                 matches: bool = False):
         super().__init__()
         self.window, self.k, self.xyz_scale = window, k, xyz_scale
         self.mlp = mlp([2 * dim + 4, out_dim, out_dim], act_last=True)
         self.score = nn.Linear(out_dim, out_dim)
+        # soft-correspondence score of each neighbour (only for the Procrustes solver)
+        self.match = nn.Linear(out_dim, 1, bias=False) if matches else None
         wh, ww = window
         dr, dc = torch.meshgrid(torch.arange(wh) - wh // 2, torch.arange(ww) - ww // 2, indexing="ij")
         self.register_buffer("offsets", torch.stack((dr.flatten(), dc.flatten()), -1), persistent=False)
@@ -111,7 +138,10 @@ class CostVolume(nn.Module):
             row, col: (B, N) long grid cell of each warped source token.
             grid: (H, W) of the token grid (N = H * W).
         Returns:
-            (B, N, out_dim) cost embedding, zero at invalid source tokens.
+            cost (B, N, out_dim) embedding, zero at invalid source tokens;
+            match (B, N, 3) soft correspondence sum_k softmax_k(score_k) y_k (metres) and
+            has_match (B, N) bool (valid source token with a neighbour), or None, None
+            when built without ``matches``.
         """
         B, N, C = fs.shape
         H, W = grid
@@ -156,23 +186,40 @@ class CostVolume(nn.Module):
         s = self.score(h)
         s = s.masked_fill(~nb_ok.unsqueeze(-1), mask_value(s.dtype))
         w = torch.softmax(s, dim=2) * nb_ok.unsqueeze(-1)
-        return (h * w).sum(2) * vs.unsqueeze(-1)
+        if self.match is None:
+            return (h * w).sum(2) * vs.unsqueeze(-1), None, None
+        m = self.match(h).squeeze(-1).masked_fill(~nb_ok, mask_value(h.dtype))
+        a = torch.softmax(m.float(), dim=2) * nb_ok
+        match = (a.unsqueeze(-1) * g_xyz.float()).sum(2)                 # (B, N, 3)
+        has_match = nb_ok.any(-1) & vs
+        return (h * w).sum(2) * vs.unsqueeze(-1), match, has_match
 
 
 class RefineLevel(nn.Module):
-    """One PWC-style refinement level: warp, re-project, cost volume, upsample, residual pose."""
+    """One PWC-style refinement level: warp, re-project, cost volume, upsample, residual pose.
+
+    ``pose="regress"`` is the paper's residual: (dq, dt) from the pose head alone.
+    ``pose="procrustes"`` first aligns the warped source tokens with their soft
+    correspondences in the target (weighted Horn / Kabsch, weights = per-token confidences
+    softmax-normalised over tokens), then applies the pose head's residual on top.
+    """
 
     def __init__(self, dim: int, coarse_fe_dim: int, fe_dim: int, factor: Tuple[int, int],
                  stride: Tuple[int, int], window: Tuple[int, int], k: int, xyz_scale: float,
-                 head_hidden: Sequence[int], fc_dim: int, dropout: float, sensor: SensorConfig):
+                 head_hidden: Sequence[int], fc_dim: int, dropout: float, sensor: SensorConfig,
+                 pose: str = "regress"):
         super().__init__()
-        self.factor, self.stride, self.sensor = factor, stride, sensor
+        if pose not in ("regress", "procrustes"):
+            raise ValueError(f"refinement pose must be 'regress' or 'procrustes', not {pose!r}")
+        self.factor, self.stride, self.sensor, self.pose = factor, stride, sensor, pose
         grid_w = sensor.width // stride[1]
         # the width wraps around: a window wider than the grid would visit tokens twice
         window = (window[0], min(window[1], grid_w if grid_w % 2 else grid_w - 1))
-        self.cost = CostVolume(dim, fe_dim, window, k, xyz_scale)
+        self.cost = CostVolume(dim, fe_dim, window, k, xyz_scale, matches=pose == "procrustes")
         self.fe_mlp = mlp([fe_dim + coarse_fe_dim + dim, fe_dim, fe_dim])
         self.head = PoseHead(fe_dim, dim, head_hidden, fc_dim, dropout, extra_dim=coarse_fe_dim)
+        if pose == "procrustes":
+            self.confidence = nn.Linear(fe_dim, 1, bias=False)  # softmax over tokens: no bias
 
     def forward(self, q: torch.Tensor, t: torch.Tensor, src, tgt, fe_coarse: torch.Tensor,
                 w_coarse: torch.Tensor):
@@ -182,7 +229,9 @@ class RefineLevel(nn.Module):
             src, tgt: (feat (B,H,W,C), xyz (B,H,W,3), valid (B,H,W)) of this level's stage.
             fe_coarse, w_coarse: (B, Hc, Wc, Cc) coarser motion embedding and weight logits.
         Returns:
-            q_l (B,4), t_l (B,3), fe (B,H,W,Cfe), weight logits (B,H,W,Cfe).
+            q_l (B,4), t_l (B,3), fe (B,H,W,Cfe), weight logits (B,H,W,Cfe), and for the
+            Procrustes solver the soft correspondences (source xyz (B,N,3), match (B,N,3),
+            has_match (B,N)) for the auxiliary correspondence loss (None otherwise).
         """
         fs, xs, vs = src
         ft, xt, vt = tgt
@@ -191,12 +240,15 @@ class RefineLevel(nn.Module):
         prow, pcol, _ = pixel_coords(xw.detach(), self.sensor)    # re-project (full res)
         row = (prow // self.stride[0]).clamp(0, H - 1)
         col = (pcol // self.stride[1]) % W
-        cost = self.cost(fs.view(B, -1, C), xw, vs.view(B, -1), ft.view(B, -1, C),
-                         xt.view(B, -1, 3), vt.view(B, -1), row, col, (H, W))
+        cost, match, has_match = self.cost(fs.view(B, -1, C), xw, vs.view(B, -1), ft.view(B, -1, C),
+                                           xt.view(B, -1, 3), vt.view(B, -1), row, col, (H, W))
         fe_up = upsample_grid(fe_coarse, self.factor).view(B, H * W, -1)
         w_up = upsample_grid(w_coarse, self.factor).view(B, H * W, -1)
         vflat = vs.view(B, -1)
         fe = self.fe_mlp(torch.cat((cost, fe_up, fs.view(B, -1, C)), -1)) * vflat.unsqueeze(-1)
         dq, dt, logits = self.head(fe, fs.view(B, -1, C), vflat, extra=w_up)
+        if self.pose == "procrustes":
+            dq, dt = procrustes_step(dq, dt, xw.detach(), match, has_match, self.confidence(fe))
         q_l, t_l = compose_qt(dq, dt, q, t)                         # q = dq q; t = dq t dq^-1 + dt
-        return quat_normalize(q_l), t_l, fe.view(B, H, W, -1), logits.view(B, H, W, -1)
+        m = None if match is None else (xs.view(B, -1, 3), match, has_match)
+        return quat_normalize(q_l), t_l, fe.view(B, H, W, -1), logits.view(B, H, W, -1), m

@@ -12,25 +12,30 @@ from typing import Dict, Sequence, Tuple
 import torch
 import torch.nn as nn
 
-from ..geometry import quat_normalize
+from ..geometry import quat_normalize, quat_rotate
 
 
 class RegFormerLoss(nn.Module):
     """Holds the learnable k_t, k_r (shared across levels, as in PWCLO-Net)."""
 
     def __init__(self, level_weights: Sequence[float] = (1.6, 0.8, 0.4, 0.2),
-                 k_t_init: float = 0.0, k_r_init: float = -2.5):
+                 k_t_init: float = 0.0, k_r_init: float = -2.5, corr_weight: float = 0.0):
         super().__init__()
         self.level_weights = tuple(level_weights)
+        self.corr_weight = float(corr_weight)
         self.k_t = nn.Parameter(torch.tensor(float(k_t_init)))
         self.k_r = nn.Parameter(torch.tensor(float(k_r_init)))
 
     def forward(self, quats: Sequence[torch.Tensor], trans: Sequence[torch.Tensor],
-                q_gt: torch.Tensor, t_gt: torch.Tensor) -> Tuple[torch.Tensor, Dict[str, float]]:
+                q_gt: torch.Tensor, t_gt: torch.Tensor, matches: Sequence = ()
+                ) -> Tuple[torch.Tensor, Dict[str, float]]:
         """
         Args:
             quats, trans: per-level estimates [level 3, 2, 1, 0], each (B, 4) / (B, 3).
             q_gt: (B, 4) ground-truth unit quaternions; t_gt: (B, 3).
+            matches: optional soft correspondences per level (the last len(matches) of 3, 2, 1, 0; (source xyz (B,N,3),
+                match (B,N,3), has_match (B,N))); with ``corr_weight`` > 0 each level adds
+                corr_weight * mean_i |match_i - (R_gt x_i + t_gt)|_1 over matched tokens.
         Returns:
             total loss (scalar tensor), and a dict of per-level float terms for logging.
         """
@@ -48,6 +53,13 @@ class RegFormerLoss(nn.Module):
             name = 3 - lvl
             stats[f"trans{name}"] = float(l_trans.detach())
             stats[f"rot{name}"] = float(l_rot.detach())
+        if self.corr_weight > 0:
+            for lvl, (x, y, ok) in zip((3, 2, 1, 0)[len(self.level_weights) - len(matches):], matches):
+                gt = quat_rotate(q_gt.to(x.dtype), x) + t_gt.to(x.dtype).unsqueeze(1)
+                okf = ok.to(y.dtype)
+                l_corr = ((y - gt).abs().sum(-1) * okf).sum() / okf.sum().clamp_min(1.0)
+                total = total + self.corr_weight * l_corr
+                stats[f"corr{lvl}"] = float(l_corr.detach())
         stats["k_t"] = float(self.k_t.detach())
         stats["k_r"] = float(self.k_r.detach())
         return total, stats

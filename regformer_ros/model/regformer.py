@@ -17,7 +17,7 @@ import torch.nn as nn
 from ..geometry import qt_to_matrix
 from ..protocol import SENSOR_PRESETS, SensorConfig
 from .bat import AllToAllGather, CrossAssociation, neighbourhood_mean
-from .head import PoseHead, RefineLevel
+from .head import PoseHead, RefineLevel, procrustes_step
 from .projection import project
 from .swin import PatchEmbed, PatchMerging, SwinStage
 
@@ -51,6 +51,9 @@ class RegFormerConfig:
     dropout: float = 0.5
     refine_windows: Tuple[Tuple[int, int], ...] = ((5, 15), (7, 25), (11, 41))  # stages 2, 1, 0
     refine_k: int = 6
+    pose_solver: str = "regress"                  # 'procrustes': soft matches + Horn alignment
+                                                  # at every level, then the head's residual
+    corr_loss_weight: float = 0.0                 # auxiliary correspondence loss (metres, L1)
     refine_fe_dims: Tuple[int, ...] = (64, 64, 64)  # stages 2, 1, 0
     loss_weights: Tuple[float, ...] = (1.6, 0.8, 0.4, 0.2)  # levels 3, 2, 1, 0
     k_t_init: float = 0.0
@@ -115,10 +118,13 @@ class RegFormerOutput:
         quats: [q3, q2, q1, q0], each (B, 4) unit quaternion (w, x, y, z).
         trans: [t3, t2, t1, t0], each (B, 3) metres.
         transform: (B, 4, 4) finest estimate T_ts (source -> target).
+        matches: with ``pose_solver="procrustes"``, per level (3, 2, 1, 0) the soft correspondences
+            (source xyz (B, N, 3), matched target xyz (B, N, 3), has_match (B, N) bool).
     """
 
     quats: List[torch.Tensor]
     trans: List[torch.Tensor]
+    matches: List[Tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = field(default_factory=list)
 
     @property
     def transform(self) -> torch.Tensor:
@@ -168,9 +174,12 @@ class RegFormer(nn.Module):
         c3 = cfg.dims[3]
         self.bat = CrossAssociation(c3, cfg.heads[3], grids[3], cfg.bat_window, cfg.bat_depth,
                                     cfg.mlp_ratio, cfg.qkv_bias, cfg.wrap_width)
-        self.gather = AllToAllGather(c3, cfg.gather_mlp, cfg.xyz_scale, cfg.gather_k)
+        procrustes = cfg.pose_solver == "procrustes"
+        self.gather = AllToAllGather(c3, cfg.gather_mlp, cfg.xyz_scale, cfg.gather_k, procrustes)
         fe3 = self.gather.out_dim
         self.head = PoseHead(fe3, c3, cfg.head_hidden, cfg.head_fc, cfg.dropout)
+        if procrustes:
+            self.confidence = nn.Linear(fe3, 1, bias=False)  # softmax over tokens: no bias
         self.refine = nn.ModuleList()
         coarse = fe3
         for j, stage in enumerate((2, 1, 0)):
@@ -178,7 +187,7 @@ class RegFormer(nn.Module):
             self.refine.append(RefineLevel(
                 cfg.dims[stage], coarse, fe, cfg.merge[stage], strides[stage],
                 cfg.refine_windows[j], cfg.refine_k, cfg.xyz_scale, cfg.head_hidden, cfg.head_fc,
-                cfg.dropout, cfg.sensor))
+                cfg.dropout, cfg.sensor, cfg.pose_solver))
             coarse = fe
 
     def forward(self, source: torch.Tensor, target: torch.Tensor,
@@ -221,15 +230,21 @@ class RegFormer(nn.Module):
         ns, nt = neighbourhood_mean(cs, vs), neighbourhood_mean(ct, vt)
         H3, W3 = vs.shape[1:]
         fl = lambda t: t.reshape(B, H3 * W3, -1)  # noqa: E731
-        fe = self.gather(fl(cs), fl(xs), vs.view(B, -1), fl(ns), fl(ct), fl(xt), vt.view(B, -1), fl(nt))
+        fe, m3 = self.gather(fl(cs), fl(xs), vs.view(B, -1), fl(ns), fl(ct), fl(xt), vt.view(B, -1), fl(nt))
         q, t, logits = self.head(fe, fl(fs), vs.view(B, -1))
+        matches = []
+        if self.cfg.pose_solver == "procrustes":
+            q, t = procrustes_step(q, t, m3[0], m3[1], m3[2], self.confidence(fe))
+            matches.append(m3)
         quats, trans = [q], [t]
         fe_g, w_g = fe.view(B, H3, W3, -1), logits.view(B, H3, W3, -1)
         for level, stage in zip(self.refine, (2, 1, 0)):
-            q, t, fe_g, w_g = level(q, t, src[stage], tgt[stage], fe_g, w_g)
+            q, t, fe_g, w_g, m = level(q, t, src[stage], tgt[stage], fe_g, w_g)
             quats.append(q)
             trans.append(t)
-        return RegFormerOutput(quats, trans)
+            if m is not None:
+                matches.append(m)
+        return RegFormerOutput(quats, trans, matches)
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
