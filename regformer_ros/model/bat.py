@@ -4,15 +4,16 @@
    target keys / values and vice versa; mask from the key frame), pre-norm residual + MLP as
    in the Swin block. Windows bound the cost linearly in the number of tokens; alternate blocks
    shift the windows (wrapping around the cylinder). Both directions share weights.
-2. All-to-all gathering (with ``disp``, also soft correspondences y_i = sum_k a_ik y_k,
-   a_ik = softmax_k(a s1_ik + b s2_ik - g |x_i - y_k|), whose displacement y_i - x_i is added to
-   fe through a linear layer and which feed the Procrustes pose solver): every source token i meets every target token k (or its ``k``
+2. All-to-all gathering: every source token i meets every target token k (or its ``k``
    nearest in 3D, the authors' release) through
        r_ik = [x_i, y_k, x_i - y_k, ||x_i - y_k||]                       (10 values)
        s_ik = [cos(f_i, cf_k), cos(n_i, cn_k)]                             (2 values)
        L_ik = MLP_3([f_i, cf_k, r_ik, s_ik]);  fe_i = sum_k L_ik * softmax_k(L_ik)
    where n_i / cn_k are neighbourhood-mean features over the 3 x 3 token neighbourhood
    (HRegNet's neighbourhood similarity). Invalid target tokens get zero weight.
+   With ``disp`` (the Procrustes pose solver) the gathering also returns soft correspondences
+   y_i = sum_k a_ik y_k, a_ik = softmax_k(a s1_ik + b s2_ik - g |x_i - y_k|) with learnable
+   a, b, g, and adds a linear embedding of the displacement y_i - x_i to fe.
 
 The first MLP layer is applied in its decomposed form (W [a, b] = W_a a + W_b b): the
 per-token terms are computed once per token instead of once per pair, which is
@@ -142,7 +143,8 @@ class AllToAllGather(nn.Module):
         fe = (L * w).sum(2)
         if self.disp:
             a, b = self.match_logit_scale
-            ml = (a * s1 + b * s2 - self.match_dist_scale * dist.float()).masked_fill(~vk, mask_value(s1.dtype))
+            ml = a * s1 + b * s2 - self.match_dist_scale * dist.float()
+            ml = ml.masked_fill(~vk, mask_value(ml.dtype))
             am = torch.softmax(ml, dim=-1) * vk                     # (B, Ns, K)
             if full:
                 yk = am @ tx.float()                                 # (B, Ns, 3)

@@ -4,6 +4,8 @@ Per level l: L_l = L_trans exp(-k_t) + k_t + L_rot exp(-k_r) + k_r, with
 L_trans = ||t_l - t_gt||_1 and L_rot = ||q_l / ||q_l|| - q_gt||_2, where q_gt's sign is
 flipped into the estimate's hemisphere (q and -q are the same rotation).
 Total = sum_l w_l L_l with w = (1.6, 0.8, 0.4, 0.2) for levels 3, 2, 1, 0.
+Optional (not in the paper; for the Procrustes pose solver): + corr_weight * sum over levels of
+the mean L1 distance (metres) between the soft correspondences and the true target positions.
 """
 from __future__ import annotations
 
@@ -33,9 +35,10 @@ class RegFormerLoss(nn.Module):
         Args:
             quats, trans: per-level estimates [level 3, 2, 1, 0], each (B, 4) / (B, 3).
             q_gt: (B, 4) ground-truth unit quaternions; t_gt: (B, 3).
-            matches: optional soft correspondences per level (the last len(matches) of 3, 2, 1, 0; (source xyz (B,N,3),
-                match (B,N,3), has_match (B,N))); with ``corr_weight`` > 0 each level adds
-                corr_weight * mean_i |match_i - (R_gt x_i + t_gt)|_1 over matched tokens.
+            matches: optional soft correspondences of the last len(matches) levels of
+                (3, 2, 1, 0), each (source xyz (B,N,3), match (B,N,3), has_match (B,N)); with
+                ``corr_weight`` > 0 each adds corr_weight * mean_i |match_i - (R_gt x_i + t_gt)|_1
+                over its matched tokens.
         Returns:
             total loss (scalar tensor), and a dict of per-level float terms for logging.
         """
