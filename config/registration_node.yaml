@@ -4,7 +4,7 @@
 /**:
   ros__parameters:
     # weight file path; 'default' = the shipped weights (an untrained network with a warning
-    # while none are shipped); 'untrained' = a seeded untrained network (tests, benchmarks)
+    # if that file is missing); 'untrained' = a seeded untrained network (tests, benchmarks)
     weights: "default"
     # torch device: cpu, cuda, cuda:N or auto
     device: "cpu"

@@ -67,7 +67,7 @@ SERVICE_RESET = "regformer/reset"
 #: name -> (default, meaning). The single list of the node's parameters (README table source).
 PARAMETERS: Dict[str, Tuple[Any, str]] = {
     "weights": ("default", "weight file path; 'default' = the shipped weights (an untrained "
-                           "network with a warning while none are shipped); 'untrained' = a "
+                           "network with a warning if that file is missing); 'untrained' = a "
                            "seeded untrained network (tests, benchmarks)"),
     "device": ("cpu", "torch device: cpu, cuda, cuda:N or auto"),
     "sensor": ("", "projection preset (kitti, nuscenes, vlp16, ouster64) replacing the one "
@@ -309,7 +309,7 @@ class RegistrationNode(Node):
             raise ConfigError(f"cannot load the network: {exc}") from None
         if not reg.trained:
             self.get_logger().warning(
-                "the network weights are UNTRAINED (no trained weights are shipped yet or "
+                "the network weights are UNTRAINED (shipped weights missing or "
                 "weights:=untrained): the node runs, but its poses are meaningless")
         # Warm-up pass: the first forward pass pays one-off initialisation costs.
         rng = np.random.default_rng(0)

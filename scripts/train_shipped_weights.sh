@@ -6,7 +6,8 @@
 #   correspondences with a weighted Horn fit, then the paper's pose head adds its residual)
 #   and the auxiliary correspondence loss (weight 1). The paper's pooled-regression head alone
 #   collapsed to a constant predictor on this budget (README, "Shipped weights").
-#   No augmentation, dropout 0, batch 4, Adam 1e-3 (x0.7 every 0.2 epochs), 90 minutes.
+#   No augmentation, dropout 0, batch 4, Adam 1e-3 (x0.7 every 0.2 epochs), 90 minutes, then
+#   resumed for 20 more (the recorded run: 90 min to step 4618, then --resume auto --time-limit 20m).
 # The paper-head runs that collapsed are kept in docs/training_runs/ (sim_v1, sim_v2).
 # Usage: bash scripts/train_shipped_weights.sh   (resumes if .cache/runs/sim_v3 exists)
 set -euo pipefail
@@ -19,7 +20,7 @@ RUN=.cache/runs/sim_v3
 $R train --root .cache/sim_train --train-seqs $SEQS --val-seqs 16 17 --gaps 1 2 3 4 5 6 7 8 9 10 \
   --val-gaps 1 10 --no-augment --batch-size 4 --lr 1e-3 --warmup-steps 100 --lr-step-epochs 0.2 \
   --dropout 0 --pose-solver procrustes --corr-loss 1 --val-every 400 --val-pairs 48 \
-  --save-every 200 --workers 1 --threads 2 --time-limit 90m --out $RUN --resume auto --quiet
+  --save-every 200 --workers 1 --threads 2 --time-limit ${TIME_LIMIT:-110m} --out $RUN --resume auto --quiet
 # The recorded run's checkpoints were written by code two clean-ups older: a config key for a
 # head normalisation that was tried and removed ('head_norm', always 'none' in this run) and a
 # bias on the two score layers that are softmax-normalised (a softmax ignores a constant shift,

@@ -127,13 +127,14 @@ def run(args) -> int:
     wname = str(reg.weights_path) if reg.trained else "UNTRAINED"
     print(f"\nregformer eval  root={args.kitti}  gap={args.gap}  weights={wname}  device={reg.device}")
     print(f"success: RTE < {protocol.RTE_THRESHOLD_M} m and RRE < {protocol.RRE_THRESHOLD_DEG} deg; "
-          "means / stds over successful pairs; level 0 = refined output, 3 = coarsest")
+          "means / stds over successful pairs; level 0 = refined output, 3 = coarsest "
+          "(the overall rows give every level)")
     hdr = f"{'seq':>7} {'level':>5} {'pairs':>6} {'RR %':>7} {'RTE m':>14} {'RRE deg':>14} {'ms/pair':>8}"
     print(hdr)
     print("-" * len(hdr))
     for name, block, ms_v in [*((s, v["levels"], v["ms_per_pair"]) for s, v in per_seq.items()),
                               ("overall", overall, ms_overall)]:
-        for lvl in ("0", "3"):
+        for lvl in (("0", "1", "2", "3") if name == "overall" else ("0", "3")):
             s = block[lvl]
             print(f"{name:>7} {lvl:>5} {s['pairs']:>6} {100 * s['rr']:>7.2f} "
                   f"{_fmt(s['rte_mean']):>6} ± {_fmt(s['rte_std']):<5} "
