@@ -63,12 +63,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--dropout", type=float, default=None,
                    help="head dropout (default: the config's, 0.5)")
     m.add_argument("--pose-solver", default=None, choices=("regress", "procrustes"),
-                   help="refinement pose: 'regress' (the paper's residual head, the config "
+                   help="pose at every level: 'regress' (the paper's pose head, the config "
                         "default) or 'procrustes' (soft correspondences + weighted alignment, "
                         "then the head's residual; learns far faster on small budgets)")
     m.add_argument("--corr-loss", type=float, default=None, metavar="W",
                    help="weight of the auxiliary correspondence loss (L1 metres of each "
-                        "refinement level's soft matches against ground truth; default 0)")
+                        "level's soft matches against ground truth; needs --pose-solver "
+                        "procrustes; default 0)")
     m.add_argument("--init", default=None, metavar="WEIGHTS",
                    help="start from this weight file or checkpoint (fresh optimiser and step 0)")
 
