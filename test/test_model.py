@@ -287,3 +287,11 @@ def test_procrustes_solver_gives_unit_quaternions_and_its_correspondence_loss_is
     _, st = lf(out.quats, out.trans, q_gt, t_gt,
                [(x, exact + torch.tensor([0.5, -0.25, 0.0]), ok)])
     assert st["corr0"] == pytest.approx(0.75, abs=1e-4)
+
+
+def test_solver_options_are_validated():
+    with pytest.raises(ValueError, match="pose_solver"):
+        tiny_cfg(pose_solver="svd")
+    with pytest.raises(ValueError, match="corr_loss_weight"):
+        tiny_cfg(corr_loss_weight=1.0)          # needs the Procrustes solver
+    assert tiny_cfg(pose_solver="procrustes", corr_loss_weight=1.0).corr_loss_weight == 1.0

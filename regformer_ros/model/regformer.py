@@ -89,6 +89,11 @@ class RegFormerConfig:
             raise ValueError("RegFormer has 4 stages: dims, depths, heads need 4 entries, merge 3")
         if len(self.refine_windows) != 3 or len(self.refine_fe_dims) != 3:
             raise ValueError("refinement has 3 levels (stages 2, 1, 0)")
+        if self.pose_solver not in ("regress", "procrustes"):
+            raise ValueError(f"pose_solver must be 'regress' or 'procrustes', not {self.pose_solver!r}")
+        if self.corr_loss_weight < 0 or (self.corr_loss_weight > 0 and self.pose_solver != "procrustes"):
+            raise ValueError("corr_loss_weight must be >= 0, and > 0 only with pose_solver='procrustes' "
+                             "(the correspondences it supervises)")
         sh, sw = self.strides()[-1]
         H, W = self.sensor.height, self.sensor.width
         if H % sh or W % sw:
