@@ -23,3 +23,12 @@ def ros_domain_id():
             os.environ.pop(k, None)
         else:
             os.environ[k] = v
+
+
+def simulate_root(tmp_path_factory, name: str, seq: str, frames: int, seed: int):
+    """A KITTI-layout root with one `regformer simulate` sequence (for module fixtures)."""
+    from regformer_ros.cli.main import main
+    root = tmp_path_factory.mktemp(name)
+    assert main(["simulate", str(root), "--seq", seq, "--frames", str(frames), "--seed", str(seed),
+                 "--quiet"]) == 0
+    return root

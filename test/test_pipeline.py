@@ -3,6 +3,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import simulate_root
 
 from regformer_ros.cli.main import main
 from regformer_ros.data import bag as bagio
@@ -16,10 +17,7 @@ FRAMES = 6
 
 @pytest.fixture(scope="module")
 def sim_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("sim")
-    assert main(["simulate", str(root), "--seq", "04", "--frames", str(FRAMES), "--seed", "11",
-                 "--quiet"]) == 0
-    return root
+    return simulate_root(tmp_path_factory, "sim", "04", FRAMES, 11)
 
 
 def test_simulate_read_bag_round_trip(sim_root, tmp_path):

@@ -4,6 +4,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from conftest import simulate_root
 
 from regformer_ros.cli.main import main
 from regformer_ros.data.kitti import KittiSequence
@@ -15,10 +16,7 @@ FRAMES = 8
 @pytest.fixture(scope="module")
 def sim_root(tmp_path_factory):
     # seed 5151: neither a training (1000-1017, 2000-2001) nor a held-out test seed (3000-3002)
-    root = tmp_path_factory.mktemp("sim_w")
-    assert main(["simulate", str(root), "--seq", "00", "--frames", str(FRAMES), "--seed", "5151",
-                 "--quiet"]) == 0
-    return root
+    return simulate_root(tmp_path_factory, "sim_w", "00", FRAMES, 5151)
 
 
 def test_shipped_file_is_small_and_carries_its_config():
