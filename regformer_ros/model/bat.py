@@ -11,7 +11,7 @@
        L_ik = MLP_3([f_i, cf_k, r_ik, s_ik]);  fe_i = sum_k L_ik * softmax_k(L_ik)
    where n_i / cn_k are neighbourhood-mean features over the 3 x 3 token neighbourhood
    (HRegNet's neighbourhood similarity). Invalid target tokens get zero weight.
-   With ``disp`` (the Procrustes pose solver) the gathering also returns soft correspondences
+   With ``matches`` (the Procrustes pose solver) the gathering also returns soft correspondences
    y_i = sum_k a_ik y_k, a_ik = softmax_k(a s1_ik + b s2_ik - g |x_i - y_k|) with learnable
    a, b, g, and adds a linear embedding of the displacement y_i - x_i to fe.
 
@@ -73,13 +73,13 @@ class AllToAllGather(nn.Module):
     """All-to-all point gathering -> motion embedding fe (B, Ns, C_out)."""
 
     def __init__(self, dim: int, widths: Sequence[int], xyz_scale: float, k: Optional[int] = None,
-                 disp: bool = False):
+                 matches: bool = False):
         super().__init__()
         if len(widths) != 3:
             raise ValueError("the gathering MLP has 3 layers")
         self.dim, self.k, self.xyz_scale = dim, k, xyz_scale
-        self.disp = disp
-        if disp:
+        self.matches = matches
+        if matches:
             # soft correspondences: softmax_k(a s1 + b s2 - g |x_i - y_k|) over the targets, with
             # learnable a, b, g (g starts at a 2 m soft nearest neighbour: logits in scaled units)
             self.match_logit_scale = nn.Parameter(torch.tensor([10.0, 0.0]))
@@ -102,7 +102,7 @@ class AllToAllGather(nn.Module):
             ns, nt: (B, Ns, C), (B, Nt, C) neighbourhood-mean features.
         Returns:
             fe: (B, Ns, C_out), zero at invalid source tokens;
-            matches: with ``disp``, (source xyz (B,Ns,3), soft correspondence (B,Ns,3) metres,
+            matches: with ``matches``, (source xyz (B,Ns,3), soft correspondence (B,Ns,3) metres,
                 valid (B,Ns)), else None.
         """
         B, Ns, C = fs.shape
@@ -141,7 +141,7 @@ class AllToAllGather(nn.Module):
         logits = L.masked_fill(~vk.unsqueeze(-1), mask_value(L.dtype))
         w = torch.softmax(logits, dim=2) * vk.unsqueeze(-1)
         fe = (L * w).sum(2)
-        if self.disp:
+        if self.matches:
             a, b = self.match_logit_scale
             ml = a * s1 + b * s2 - self.match_dist_scale * dist.float()
             ml = ml.masked_fill(~vk, mask_value(ml.dtype))

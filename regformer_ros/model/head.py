@@ -92,7 +92,8 @@ def procrustes_step(dq: torch.Tensor, dt: torch.Tensor, x: torch.Tensor, match: 
         than 3 matched tokens gets the identity alignment.
     """
     ok = has_match & (has_match.sum(-1, keepdim=True) >= 3)
-    c = conf_logits.squeeze(-1).float().masked_fill(~ok, -1e9)
+    c = conf_logits.squeeze(-1).float()
+    c = c.masked_fill(~ok, mask_value(c.dtype))
     wgt = torch.softmax(c, -1) * ok
     some = ok.any(-1, keepdim=True)                                      # (B, 1)
     qa, ta = weighted_alignment(x.float(), match.float(), torch.where(some, wgt, 1.0))
@@ -198,8 +199,8 @@ class CostVolume(nn.Module):
 class RefineLevel(nn.Module):
     """One PWC-style refinement level: warp, re-project, cost volume, upsample, residual pose.
 
-    ``pose="regress"`` is the paper's residual: (dq, dt) from the pose head alone.
-    ``pose="procrustes"`` first aligns the warped source tokens with their soft
+    By default (the paper) the residual (dq, dt) comes from the pose head alone. With
+    ``procrustes`` (``RegFormerConfig.pose_solver="procrustes"``) the level first aligns the warped source tokens with their soft
     correspondences in the target (weighted Horn / Kabsch, weights = per-token confidences
     softmax-normalised over tokens), then applies the pose head's residual on top.
     """
@@ -207,19 +208,17 @@ class RefineLevel(nn.Module):
     def __init__(self, dim: int, coarse_fe_dim: int, fe_dim: int, factor: Tuple[int, int],
                  stride: Tuple[int, int], window: Tuple[int, int], k: int, xyz_scale: float,
                  head_hidden: Sequence[int], fc_dim: int, dropout: float, sensor: SensorConfig,
-                 pose: str = "regress"):
+                 procrustes: bool = False):
         super().__init__()
-        if pose not in ("regress", "procrustes"):
-            raise ValueError(f"refinement pose must be 'regress' or 'procrustes', not {pose!r}")
-        self.factor, self.stride, self.sensor, self.pose = factor, stride, sensor, pose
+        self.factor, self.stride, self.sensor = factor, stride, sensor
         grid_w = sensor.width // stride[1]
         # the width wraps around: a window wider than the grid would visit tokens twice
         window = (window[0], min(window[1], grid_w if grid_w % 2 else grid_w - 1))
-        self.cost = CostVolume(dim, fe_dim, window, k, xyz_scale, matches=pose == "procrustes")
+        self.cost = CostVolume(dim, fe_dim, window, k, xyz_scale, matches=procrustes)
         self.fe_mlp = mlp([fe_dim + coarse_fe_dim + dim, fe_dim, fe_dim])
         self.head = PoseHead(fe_dim, dim, head_hidden, fc_dim, dropout, extra_dim=coarse_fe_dim)
-        if pose == "procrustes":
-            self.confidence = nn.Linear(fe_dim, 1, bias=False)  # softmax over tokens: no bias
+        # per-token alignment weights (softmax over tokens: no bias)
+        self.confidence = nn.Linear(fe_dim, 1, bias=False) if procrustes else None
 
     def forward(self, q: torch.Tensor, t: torch.Tensor, src, tgt, fe_coarse: torch.Tensor,
                 w_coarse: torch.Tensor):
@@ -247,7 +246,7 @@ class RefineLevel(nn.Module):
         vflat = vs.view(B, -1)
         fe = self.fe_mlp(torch.cat((cost, fe_up, fs.view(B, -1, C)), -1)) * vflat.unsqueeze(-1)
         dq, dt, logits = self.head(fe, fs.view(B, -1, C), vflat, extra=w_up)
-        if self.pose == "procrustes":
+        if match is not None:
             dq, dt = procrustes_step(dq, dt, xw.detach(), match, has_match, self.confidence(fe))
         q_l, t_l = compose_qt(dq, dt, q, t)                         # q = dq q; t = dq t dq^-1 + dt
         m = None if match is None else (xs.view(B, -1, 3), match, has_match)

@@ -35,8 +35,8 @@ class RegFormerLoss(nn.Module):
         Args:
             quats, trans: per-level estimates [level 3, 2, 1, 0], each (B, 4) / (B, 3).
             q_gt: (B, 4) ground-truth unit quaternions; t_gt: (B, 3).
-            matches: optional soft correspondences of the last len(matches) levels of
-                (3, 2, 1, 0), each (source xyz (B,N,3), match (B,N,3), has_match (B,N)); with
+            matches: optional soft correspondences of the finest len(matches) levels, coarsest
+                first (so the last is level 0), each (source xyz (B,N,3), match (B,N,3), has_match (B,N)); with
                 ``corr_weight`` > 0 each adds corr_weight * mean_i |match_i - (R_gt x_i + t_gt)|_1
                 over its matched tokens.
         Returns:
@@ -57,7 +57,8 @@ class RegFormerLoss(nn.Module):
             stats[f"trans{name}"] = float(l_trans.detach())
             stats[f"rot{name}"] = float(l_rot.detach())
         if self.corr_weight > 0:
-            for lvl, (x, y, ok) in zip((3, 2, 1, 0)[len(self.level_weights) - len(matches):], matches):
+            for i, (x, y, ok) in enumerate(matches):
+                lvl = len(matches) - 1 - i
                 gt = quat_rotate(q_gt.to(x.dtype), x) + t_gt.to(x.dtype).unsqueeze(1)
                 okf = ok.to(y.dtype)
                 l_corr = ((y - gt).abs().sum(-1) * okf).sum() / okf.sum().clamp_min(1.0)

@@ -183,8 +183,8 @@ class RegFormer(nn.Module):
         self.gather = AllToAllGather(c3, cfg.gather_mlp, cfg.xyz_scale, cfg.gather_k, procrustes)
         fe3 = self.gather.out_dim
         self.head = PoseHead(fe3, c3, cfg.head_hidden, cfg.head_fc, cfg.dropout)
-        if procrustes:
-            self.confidence = nn.Linear(fe3, 1, bias=False)  # softmax over tokens: no bias
+        # per-token alignment weights (softmax over tokens: no bias)
+        self.confidence = nn.Linear(fe3, 1, bias=False) if procrustes else None
         self.refine = nn.ModuleList()
         coarse = fe3
         for j, stage in enumerate((2, 1, 0)):
@@ -192,7 +192,7 @@ class RegFormer(nn.Module):
             self.refine.append(RefineLevel(
                 cfg.dims[stage], coarse, fe, cfg.merge[stage], strides[stage],
                 cfg.refine_windows[j], cfg.refine_k, cfg.xyz_scale, cfg.head_hidden, cfg.head_fc,
-                cfg.dropout, cfg.sensor, cfg.pose_solver))
+                cfg.dropout, cfg.sensor, procrustes))
             coarse = fe
 
     def forward(self, source: torch.Tensor, target: torch.Tensor,
@@ -238,8 +238,8 @@ class RegFormer(nn.Module):
         fe, m3 = self.gather(fl(cs), fl(xs), vs.view(B, -1), fl(ns), fl(ct), fl(xt), vt.view(B, -1), fl(nt))
         q, t, logits = self.head(fe, fl(fs), vs.view(B, -1))
         matches = []
-        if self.cfg.pose_solver == "procrustes":
-            q, t = procrustes_step(q, t, m3[0], m3[1], m3[2], self.confidence(fe))
+        if m3 is not None:                                   # the Procrustes pose solver
+            q, t = procrustes_step(q, t, *m3, self.confidence(fe))
             matches.append(m3)
         quats, trans = [q], [t]
         fe_g, w_g = fe.view(B, H3, W3, -1), logits.view(B, H3, W3, -1)
