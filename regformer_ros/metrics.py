@@ -26,6 +26,7 @@ import numpy as np
 
 from . import protocol
 from .data.kitti import read_poses, write_poses
+from .fileio import atomic_write
 from .geometry import invert_transform, matrix_to_quat_np, quat_to_matrix_np
 
 ArrayPair = Tuple[np.ndarray, np.ndarray]
@@ -176,13 +177,16 @@ def recall_curve(errors: np.ndarray, other_ok: np.ndarray, thresholds: np.ndarra
 
 
 def save_figure(fig, path: str | os.PathLike, dpi: int = 100) -> Path:
-    """Write a matplotlib figure as a PNG (parent folders created) and close it."""
+    """Write a matplotlib figure atomically (format from the suffix, PNG without one; parent
+    folders created) and close it."""
     import matplotlib.pyplot as plt
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
+    try:
+        with atomic_write(path) as tmp:
+            fig.savefig(tmp, dpi=dpi, format=path.suffix.lstrip(".") or "png")
+    finally:
+        plt.close(fig)
     return path
 
 

@@ -15,7 +15,7 @@ Run directory (``TrainConfig.out``):
     metrics.csv   one row per ``log_every`` steps (window means) and one per validation;
     curves.png    loss and validation RR / RTE against the step, refreshed at each validation.
 Both checkpoints are weight files too: ``Registrar.load("RUN/best.pt")`` works. Files are
-written atomically (temporary file, then ``os.replace``).
+written atomically (``fileio.atomic_write``: temporary file, then ``os.replace``).
 
 Exact resume: the sampler order is a function of (seed, epoch), the augmentation of
 (seed, epoch, index), and the checkpoint holds every RNG that the step consumes (dropout), so
@@ -46,7 +46,8 @@ from torch.utils.data import DataLoader, DistributedSampler, Subset
 
 from . import protocol
 from .data.dataset import DatasetError, PairDataset, collate_pairs, worker_init
-from .metrics import format_summary, registration_summary
+from .fileio import atomic_write
+from .metrics import format_summary, registration_summary, save_figure
 from .model.loss import RegFormerLoss
 from .model.regformer import RegFormer, RegFormerConfig, RegFormerOutput
 from .protocol import PAPER_AUGMENTATION, PAPER_GAP, Augmentation, OptimConfig, SensorConfig
@@ -364,14 +365,8 @@ class ResumableSampler(DistributedSampler):
 
 
 def _atomic_save(obj: Any, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
+    with atomic_write(path) as tmp:
         torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def load_checkpoint(path) -> Dict[str, Any]:
@@ -470,12 +465,7 @@ def plot_curves(csv_path, png_path) -> Path:
     b.set_ylabel("registration recall (%)")
     b.grid(True, alpha=0.3)
     b.set_title("validation")
-    png_path = Path(png_path)
-    tmp = png_path.with_name(f".{png_path.stem}.tmp{os.getpid()}.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, png_path)
-    return png_path
+    return save_figure(fig, png_path, dpi=90)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -968,11 +958,6 @@ def export_weights(checkpoint, out, dtype: str = "fp16",
         for p in model.parameters():
             p.data = p.data.half()
     out = Path(out)
-    tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
-    try:
+    with atomic_write(out) as tmp:
         save_weights(tmp, model, _plain(meta))
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return out

@@ -36,6 +36,7 @@ from typing import List, Optional, Tuple
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..fileio import atomic_write
 from ..geometry import euler_to_matrix, invert_transform, make_transform
 from ..protocol import LIDAR_RATE_HZ, SENSOR_PRESETS, SensorConfig
 from .kitti import lidar_to_cam_poses, write_calib, write_poses, write_scan
@@ -929,8 +930,6 @@ def simulate_sequence(out_root: str | os.PathLike, seq, config: SimConfig = SimC
     poses_cam[0] = np.eye(4)                          # exactly, not to round-off
     write_poses(root / "poses" / f"{seq}.txt", poses_cam)
     for i in tqdm(range(len(sim)), desc=f"simulate seq {seq}", unit="scan", disable=not progress):
-        path = vel / f"{i:06d}.bin"
-        tmp = path.with_name(path.name + ".tmp")
-        write_scan(tmp, sim.scan(i))
-        os.replace(tmp, path)
+        with atomic_write(vel / f"{i:06d}.bin") as tmp:
+            write_scan(tmp, sim.scan(i))
     return seq_dir
