@@ -215,20 +215,14 @@ def _setup_distributed(device: str) -> Tuple[_Dist, torch.device]:
     return d, dev
 
 
-def _all_reduce_max(d: _Dist, values: Sequence[float], device: torch.device) -> List[float]:
+def _all_reduce(d: _Dist, values: Sequence[float], device: torch.device, mean: bool = False
+                ) -> List[float]:
+    """Element-wise max over ranks (or the mean with ``mean=True``); identity on one process."""
     if not d.enabled:
         return list(values)
     t = torch.tensor(list(values), dtype=torch.float64, device=device)
-    dist.all_reduce(t, op=dist.ReduceOp.MAX)
-    return t.tolist()
-
-
-def _all_reduce_mean(d: _Dist, values: Sequence[float], device: torch.device) -> List[float]:
-    if not d.enabled:
-        return list(values)
-    t = torch.tensor(list(values), dtype=torch.float64, device=device)
-    dist.all_reduce(t, op=dist.ReduceOp.SUM)
-    return (t / d.world).tolist()
+    dist.all_reduce(t, op=dist.ReduceOp.SUM if mean else dist.ReduceOp.MAX)
+    return (t / d.world if mean else t).tolist()
 
 
 def _gather(d: _Dist, obj: Any) -> List[Any]:
@@ -838,14 +832,15 @@ def _train(cfg: TrainConfig, d: _Dist, device: torch.device) -> TrainResult:
 
                     finished = step >= max_steps or epoch >= cfg.epochs
                     elapsed = time.perf_counter() - t_start
-                    flags = _all_reduce_max(d, [float(stop_flag.set), float(
+                    flags = _all_reduce(d, [float(stop_flag.set), float(
                         cfg.time_limit_s is not None and elapsed >= cfg.time_limit_s)], device)
                     halt = "signal" if flags[0] else ("time_limit" if flags[1] else "")
 
                     if step % cfg.log_every == 0 or finished or halt:
                         keys = ["loss", "grad_norm"] + [k for k in stats]
-                        means = _all_reduce_mean(
-                            d, [float(np.mean([w[k] for w in window])) for k in keys], device)
+                        means = _all_reduce(
+                            d, [float(np.mean([w[k] for w in window])) for k in keys], device,
+                            mean=True)
                         dt = max(time.perf_counter() - t_window, 1e-9)
                         row = dict(zip(keys, means), step=step, epoch=round(step / steps_per_epoch, 4),
                                    lr=lr_now, pairs_per_s=len(window) * cfg.batch_size * d.world / dt,

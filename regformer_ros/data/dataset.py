@@ -17,6 +17,7 @@ runs ``RegFormer.forward_images``. ``collate_pairs`` batches both kinds.
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -119,10 +120,8 @@ class PairDataset(Dataset):
         return {"root": str(self.root), "seqs": list(self.sequences), "gaps": list(self.gaps),
                 "pairs": len(self.pairs),
                 "scans": {k: len(v) for k, v in self.sequences.items()},
-                "augmentation": None if self.augmentation is None else {
-                    "yaw_deg": self.augmentation.yaw_deg,
-                    "pitch_deg": self.augmentation.pitch_deg,
-                    "roll_deg": self.augmentation.roll_deg}}
+                "augmentation": (None if self.augmentation is None
+                                 else dataclasses.asdict(self.augmentation))}
 
     def rotation(self, index: int, epoch: Optional[int] = None) -> np.ndarray:
         """(3, 3) augmentation rotation of item ``index`` in ``epoch`` (identity without)."""
