@@ -46,6 +46,7 @@ from typing import Any, Callable, Deque, Dict, Generic, List, Optional, Sequence
 import numpy as np
 
 from .geometry import euler_to_matrix, invert_transform, make_transform, quat_to_matrix_np
+from .pipeline import FunctionPipeline, Scan
 
 __all__ = [
     "ScanRejected",
@@ -198,6 +199,98 @@ def twist_from_relative(T_rel: np.ndarray, dt_s: float) -> np.ndarray:
     return se3_log(T_rel) / float(dt_s)
 
 
+def so3_exp(w: np.ndarray) -> np.ndarray:
+    """(3,) rotation vector -> (3, 3) rotation (Rodrigues)."""
+    w = np.asarray(w, dtype=np.float64)
+    a = float(np.linalg.norm(w))
+    W = _skew(w)
+    if a < 1e-9:
+        return np.eye(3) + W
+    return np.eye(3) + math.sin(a) / a * W + (1.0 - math.cos(a)) / (a * a) * (W @ W)
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """(6,) twist coordinates (v, w) -> (4, 4) rigid transform; the inverse of se3_log."""
+    xi = np.asarray(xi, dtype=np.float64)
+    v, w = xi[:3], xi[3:]
+    a = float(np.linalg.norm(w))
+    W = _skew(w)
+    if a < 1e-6:
+        V = np.eye(3) + 0.5 * W + (W @ W) / 6.0
+    else:
+        V = (np.eye(3) + (1.0 - math.cos(a)) / (a * a) * W
+             + (a - math.sin(a)) / (a ** 3) * (W @ W))
+    T = np.eye(4)
+    T[:3, :3] = so3_exp(w)
+    T[:3, 3] = V @ v
+    return T
+
+
+def scale_motion(T: np.ndarray, factor: float) -> np.ndarray:
+    """(4, 4) motion -> the same constant-twist motion ``factor`` times as long."""
+    return se3_exp(se3_log(T) * float(factor))
+
+
+# --------------------------------------------------------------------------------------------
+# pose covariances: 6 x 6 in ROS order (x, y, z, rotX, rotY, rotZ), as a perturbation of the
+# pose in its parent frame: p' = p + dp, R' = exp(dtheta) R (what nav_msgs/Odometry's pose
+# covariance in header.frame_id means).
+# --------------------------------------------------------------------------------------------
+
+def perturb(T: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """(4, 4) pose, (6,) (dp, dtheta) -> the perturbed pose (parent-frame perturbation)."""
+    out = np.array(T, dtype=np.float64)
+    out[:3, :3] = so3_exp(delta[3:]) @ out[:3, :3]
+    out[:3, 3] = out[:3, 3] + delta[:3]
+    return out
+
+
+def pose_difference(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """(6,) (dp, dtheta) with ``A = perturb(B, delta)`` (exact inverse of :func:`perturb`)."""
+    return np.concatenate([A[:3, 3] - B[:3, 3], _so3_log(A[:3, :3] @ B[:3, :3].T)])
+
+
+def _jacobian(f: Callable[[np.ndarray], np.ndarray], X: np.ndarray, h: float = 1e-6
+              ) -> np.ndarray:
+    Y = f(X)
+    J = np.empty((6, 6))
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = h
+        J[:, k] = (pose_difference(f(perturb(X, d)), Y)
+                   - pose_difference(f(perturb(X, -d)), Y)) / (2 * h)
+    return J
+
+
+def compose_covariance(P: np.ndarray, cov_P: np.ndarray, T: np.ndarray, cov_T: np.ndarray
+                       ) -> np.ndarray:
+    """Covariance of ``P @ T`` (6, 6) from independent covariances of P and of T.
+
+    ``cov_P`` perturbs P in the odom frame; ``cov_T`` perturbs T in P's frame (the target
+    frame of a relative pose), both in ROS order.
+    """
+    J_P = _jacobian(lambda X: X @ T, P)
+    J_T = _jacobian(lambda X: P @ X, T)
+    out = J_P @ cov_P @ J_P.T + J_T @ cov_T @ J_T.T
+    return 0.5 * (out + out.T)
+
+
+def conjugate_covariance(T: np.ndarray, cov: np.ndarray, E: np.ndarray) -> np.ndarray:
+    """Covariance of ``E T E^-1`` from that of T (the LiDAR -> base change of frame)."""
+    E_inv = invert_transform(E)
+    J = _jacobian(lambda X: E @ X @ E_inv, T)
+    out = J @ cov @ J.T
+    return 0.5 * (out + out.T)
+
+
+def floor_covariance(cov: np.ndarray, floor: Sequence[float]) -> np.ndarray:
+    """Raise the diagonal of ``cov`` to at least ``floor`` (6,) by adding a diagonal (PSD)."""
+    cov = np.array(cov, dtype=np.float64)
+    d = np.diag(cov)
+    cov[np.diag_indices(6)] = d + np.clip(np.asarray(floor, dtype=np.float64) - d, 0.0, None)
+    return cov
+
+
 def check_transform(T: Any, tol: float = 1e-3) -> Optional[str]:
     """Why ``T`` is not a usable rigid transform (None when it is)."""
     try:
@@ -234,21 +327,31 @@ def _orthonormalize(T: np.ndarray) -> np.ndarray:
 
 @dataclass
 class Frame:
-    """One accepted scan as the pairing buffer holds it.
+    """One scan as the pairing buffer holds it.
 
     Attributes:
-        index: accepted-frame number (0 after a reset).
-        stamp_ns: header stamp, integer nanoseconds.
-        frame_id: header frame id.
-        points: (N, 3|4) float32 points in the LiDAR frame.
+        index: frame number (0 after a reset).
+        scan: the admitted scan (``pipeline.Scan``: points plus cached encoding/geometry).
         pose_lidar: (4, 4) float64 LiDAR pose of this scan in the odom frame.
+        pose_cov: (6, 6) covariance of pose_lidar (odom frame, ROS order).
     """
 
     index: int
-    stamp_ns: int
-    frame_id: str
-    points: np.ndarray
+    scan: Scan
     pose_lidar: np.ndarray
+    pose_cov: np.ndarray
+
+    @property
+    def stamp_ns(self) -> int:
+        return self.scan.stamp_ns
+
+    @property
+    def frame_id(self) -> str:
+        return self.scan.frame_id
+
+    @property
+    def points(self) -> np.ndarray:
+        return self.scan.points
 
 
 class PairBuffer:
@@ -269,6 +372,9 @@ class PairBuffer:
         """The frame the next accepted scan pairs with (None while empty)."""
         return self._frames[0] if self._frames else None
 
+    def newest(self) -> Optional[Frame]:
+        return self._frames[-1] if self._frames else None
+
     def push(self, frame: Frame) -> None:
         self._frames.append(frame)  # maxlen evicts the oldest
 
@@ -284,65 +390,111 @@ class PairBuffer:
 
 @dataclass
 class OdometryStep:
-    """What one accepted scan produced.
+    """What one scan produced (construct with keywords).
 
     Attributes:
-        index: accepted-frame number of the scan (0 = the first after start/reset).
+        index: frame number of the scan (0 = the first after start/reset).
         stamp_ns: the scan's stamp (every output of this scan carries it).
         frame_id: the scan's LiDAR frame id.
+        accepted: False when the pair failed verification: then ``relative`` is None, the pose
+            is the constant-velocity prediction and ``pose_cov`` is inflated; publish no
+            relative pose for it.
+        reason: why it was rejected ("" when accepted).
         target_index, target_stamp_ns: the scan it was paired with (None for scan 0).
-        relative_lidar: (4, 4) T_ts in the LiDAR frame (None for scan 0).
-        relative: (4, 4) the same motion in the base frame, ``E T_ts E^-1`` (None for scan 0):
+        relative_lidar: (4, 4) T_ts in the LiDAR frame (None for scan 0 and rejected scans).
+        relative: (4, 4) the same motion in the base frame, ``E T_ts E^-1``:
             ``pose = pose_of(target_index) @ relative``.
+        relative_cov: (6, 6) covariance of ``relative`` (ROS order, in the target base frame).
         pose_lidar: (4, 4) accumulated LiDAR pose in the odom frame.
         pose: (4, 4) accumulated base pose in the odom frame.
-        twist: (6,) linear (m/s) and angular (rad/s) velocity in the base frame (zeros for scan 0).
+        pose_cov: (6, 6) covariance of ``pose`` (odom frame, ROS order).
+        twist: (6,) linear (m/s) and angular (rad/s) velocity in the base frame.
         dt_s: stamp difference to the target in seconds (None for scan 0).
-        registration_ms: time the register call took (0 for scan 0).
-        info: whatever the register function returned beyond the transform (e.g. a
-            RegistrationResult), or None.
+        registration_ms: time the pipeline took for this scan (0 for scan 0).
+        reanchored: True when this scan re-anchored tracking after rejected scans.
+        estimate: the pipeline's ``PairEstimate`` (None for scan 0).
+        info: a custom registration function's own result (``FunctionPipeline``), else the
+            estimate.
     """
 
     index: int
     stamp_ns: int
     frame_id: str
-    target_index: Optional[int]
-    target_stamp_ns: Optional[int]
-    relative_lidar: Optional[np.ndarray]
-    relative: Optional[np.ndarray]
     pose_lidar: np.ndarray
     pose: np.ndarray
+    pose_cov: np.ndarray
     twist: np.ndarray
-    dt_s: Optional[float]
-    registration_ms: float
+    accepted: bool = True
+    reason: str = ""
+    target_index: Optional[int] = None
+    target_stamp_ns: Optional[int] = None
+    relative_lidar: Optional[np.ndarray] = None
+    relative: Optional[np.ndarray] = None
+    relative_cov: Optional[np.ndarray] = None
+    dt_s: Optional[float] = None
+    registration_ms: float = 0.0
+    reanchored: bool = False
+    estimate: Any = None
     info: Any = None
 
 
 RegisterFn = Callable[[np.ndarray, np.ndarray], Any]
 
+#: Default relative-pose covariance diagonal when the registration gives none (refine none).
+DEFAULT_RELATIVE_FALLBACK = (0.0025, 0.0025, 0.0025, 2.5e-5, 2.5e-5, 2.5e-5)
+#: Default floor of every relative-pose covariance diagonal (GICP's can be optimistic).
+DEFAULT_RELATIVE_FLOOR = (1e-4, 1e-4, 1e-4, 1e-6, 1e-6, 1e-6)
+
 
 class Odometry:
-    """Pairs accepted scans at a gap, registers each pair, accumulates poses.
+    """Pairs scans at a gap, registers each pair with a pipeline, accumulates poses.
 
     Args:
-        register: ``register(source, target)`` -> a (4, 4) T_ts, or an object with a
-            ``transform`` attribute (e.g. :class:`regformer_ros.registrar.RegistrationResult`).
-            Source is the newer scan, target the older one. A ValueError, ArithmeticError or
-            RuntimeError from it rejects the scan (kind "registration"; an
-            ``InsufficientPointsError`` is a ValueError).
+        pipeline: a ``pipeline.RegistrationPipeline`` (``admit`` + ``register``), or a plain
+            ``register(source, target)`` function returning a (4, 4) T_ts or an object with a
+            ``transform`` attribute (wrapped in ``pipeline.FunctionPipeline``). Source is the
+            newer scan, target the older one. A ValueError, ArithmeticError or RuntimeError
+            from it rejects the scan (kind "registration"; an ``InsufficientPointsError`` is a
+            ValueError).
         gap: pair distance in accepted scans (>= 1; see the module docstring).
         extrinsic: (4, 4) LiDAR -> base transform E (identity by default).
-        prepare: optional ``prepare(points) -> points`` run on every scan before anything else
-            (e.g. ``Registrar.clean``: drops NaN / zero points, raises ValueError when too few
-            remain, which rejects the scan with kind "points"). Prepared points are what the
-            buffer keeps, so the first scan is validated too.
+        prepare: with a plain function only: ``prepare(points) -> points`` run on every scan
+            first (ValueError rejects the scan with kind "points").
+        relative_fallback: (6,) covariance diagonal of a pair whose estimate has none.
+        relative_floor: (6,) floor of every pair covariance diagonal.
+        reject_inflation: a rejected scan's pose covariance is the last pose covariance plus
+            this factor times the largest recent pair covariance (>= 100, see
+            ``reject_covariance``), and at least ``reject_covariance`` (6,) on the diagonal.
+        reject_covariance: (6,) diagonal floor of a rejected scan's pose covariance.
+
+    Verification rejects and re-anchoring: a pair the pipeline does not accept yields a step
+    with ``accepted=False`` (pose = constant-velocity prediction, inflated covariance, no
+    relative pose) and the scan is kept as a *candidate anchor*. The next scan is registered
+    against its normal target first; if that is rejected too, it is registered against the
+    candidate anchor, and if that pair is accepted, tracking re-anchors there: the buffer
+    restarts from the anchor (pose = its prediction), so odometry resumes after a jump (a
+    kidnapped sensor, a bag that skips to another place) instead of failing forever, while a
+    single bad scan between good ones is simply skipped.
 
     Not thread-safe: the node serialises :meth:`process` and :meth:`reset` with a lock.
     """
 
-    def __init__(self, register: RegisterFn, gap: int = 1, extrinsic: Optional[np.ndarray] = None,
-                 prepare: Optional[Callable[[np.ndarray], np.ndarray]] = None):
-        self.register_fn = register
+    def __init__(self, pipeline: Any, gap: int = 1, extrinsic: Optional[np.ndarray] = None,
+                 prepare: Optional[Callable[[np.ndarray], np.ndarray]] = None,
+                 relative_fallback: Sequence[float] = DEFAULT_RELATIVE_FALLBACK,
+                 relative_floor: Sequence[float] = DEFAULT_RELATIVE_FLOOR,
+                 reject_inflation: float = 100.0,
+                 reject_covariance: Sequence[float] = (1.0, 1.0, 1.0, 0.1, 0.1, 0.1)):
+        if hasattr(pipeline, "admit") and hasattr(pipeline, "register"):
+            if prepare is not None:
+                raise ValueError("prepare is for plain register functions; a pipeline admits "
+                                 "its own scans")
+            self.pipeline = pipeline
+        elif callable(pipeline):
+            self.pipeline = FunctionPipeline(pipeline, prepare)
+        else:
+            raise TypeError(f"expected a pipeline or a register function, got "
+                            f"{type(pipeline).__name__}")
         self.buffer = PairBuffer(gap)
         E = np.eye(4) if extrinsic is None else np.asarray(extrinsic, dtype=np.float64)
         problem = check_transform(E, tol=1e-6)
@@ -350,8 +502,20 @@ class Odometry:
             raise ValueError("extrinsic: " + problem.replace("registration returned ", ""))
         self.extrinsic = E
         self._extrinsic_inv = invert_transform(E)
-        self.prepare = prepare
+        self.relative_fallback = np.diag(self._diag6("relative_fallback", relative_fallback))
+        self.relative_floor = self._diag6("relative_floor", relative_floor)
+        if not reject_inflation >= 100:
+            raise ValueError(f"reject_inflation must be >= 100, got {reject_inflation}")
+        self.reject_inflation = float(reject_inflation)
+        self.reject_covariance = self._diag6("reject_covariance", reject_covariance)
         self.reset()
+
+    @staticmethod
+    def _diag6(name: str, v: Sequence[float]) -> np.ndarray:
+        d = np.asarray(v, dtype=np.float64).reshape(-1)
+        if d.shape != (6,) or not np.isfinite(d).all() or (d < 0).any():
+            raise ValueError(f"{name} needs 6 finite non-negative values, got {list(d)}")
+        return d
 
     @property
     def gap(self) -> int:
@@ -364,7 +528,13 @@ class Odometry:
         self.last_stamp_ns: Optional[int] = None
         self.frame_id: Optional[str] = None
         self.pose_lidar = np.eye(4)
+        self.pose_cov = np.zeros((6, 6))
         self.last_step: Optional[OdometryStep] = None
+        self._history: Deque[Frame] = deque(maxlen=2)   # last two accepted frames (velocity)
+        self._anchor: Optional[Frame] = None            # newest rejected scan
+        self._typical_rel = np.diag(self.relative_floor)
+        self.n_rejected = 0
+        self.n_reanchored = 0
 
     @property
     def pose(self) -> np.ndarray:
@@ -380,54 +550,139 @@ class Odometry:
         if problem:
             raise ScanRejected("frame", problem)
 
-    def process(self, points: np.ndarray, stamp_ns: int, frame_id: str = "") -> OdometryStep:
-        """Accept one scan (N, 3|4) or raise ScanRejected (then nothing changes)."""
+    def predict(self, stamp_ns: int) -> Optional[np.ndarray]:
+        """Constant-velocity LiDAR pose at ``stamp_ns`` from the last two accepted scans."""
+        if len(self._history) < 2:
+            return None
+        a, b = self._history
+        dt_ab = b.stamp_ns - a.stamp_ns
+        if dt_ab <= 0:
+            return None
+        inc = invert_transform(a.pose_lidar) @ b.pose_lidar
+        return b.pose_lidar @ scale_motion(inc, (stamp_ns - b.stamp_ns) / dt_ab)
+
+    def _register(self, scan: Scan, target: Frame, predicted: Optional[np.ndarray]):
+        prior = None if predicted is None else invert_transform(target.pose_lidar) @ predicted
+        t0 = time.perf_counter()
+        try:
+            est = self.pipeline.register(scan, target.scan, prior)
+        except (ValueError, ArithmeticError, RuntimeError) as exc:
+            raise ScanRejected("registration", f"registration failed: "
+                                               f"{type(exc).__name__}: {exc}") from None
+        ms = (time.perf_counter() - t0) * 1e3
+        problem = check_transform(est.transform)
+        if problem:
+            raise ScanRejected("registration", problem)
+        return est, ms
+
+    def process(self, points: Any, stamp_ns: int, frame_id: str = "") -> OdometryStep:
+        """Take one scan (N, 3|4) or a ``pipeline.Scan``.
+
+        Returns the step (``accepted`` False when the pair failed verification), or raises
+        ScanRejected when the scan cannot be used at all (then nothing changes).
+        """
         stamp_ns = int(stamp_ns)
         frame_id = str(frame_id)
         self.check(stamp_ns, frame_id)
-        if self.prepare is not None:
+        if isinstance(points, Scan):
+            scan = points
+            scan.stamp_ns, scan.frame_id = stamp_ns, frame_id
+        else:
             try:
-                points = self.prepare(points)
+                scan = self.pipeline.admit(points, stamp_ns, frame_id)
             except ValueError as exc:
                 raise ScanRejected("points", str(exc)) from None
-        points = np.asarray(points)
-        if points.ndim != 2 or points.shape[1] < 3 or len(points) == 0:
-            raise ScanRejected("points", f"expected a non-empty (N, 3|4) array, got shape "
-                                         f"{points.shape}")
 
         target = self.buffer.target()
+        if target is None:
+            return self._accept(scan, None, None, 0.0)
+        predicted = self.predict(stamp_ns)
+        est, ms = self._register(scan, target, predicted)
+        reanchored = False
+        if not est.accepted and self._anchor is not None:
+            anchor = self._anchor
+            try:
+                est2, ms2 = self._register(scan, anchor, None)
+            except ScanRejected:
+                est2, ms2 = None, 0.0
+            ms += ms2
+            if est2 is not None and est2.accepted:
+                # re-anchor: restart pairing from the rejected scan at its predicted pose
+                self.buffer.clear()
+                self.buffer.push(anchor)
+                self._history.clear()
+                self._history.append(anchor)
+                target, est, reanchored = anchor, est2, True
+                self.n_reanchored += 1
+        if not est.accepted:
+            return self._reject(scan, target, predicted, est, ms)
+        return self._accept(scan, target, est, ms, reanchored)
+
+    def _accept(self, scan: Scan, target: Optional[Frame], est: Any, ms: float,
+                reanchored: bool = False) -> OdometryStep:
         E, E_inv = self.extrinsic, self._extrinsic_inv
         if target is None:
-            pose_lidar = np.eye(4)
-            step = OdometryStep(self.n_frames, stamp_ns, frame_id, None, None, None, None,
-                                pose_lidar, E @ pose_lidar @ E_inv, np.zeros(6), None, 0.0)
+            pose_lidar, pose_cov = np.eye(4), np.zeros((6, 6))
+            step = OdometryStep(index=self.n_frames, stamp_ns=scan.stamp_ns,
+                                frame_id=scan.frame_id, pose_lidar=pose_lidar,
+                                pose=E @ pose_lidar @ E_inv, pose_cov=pose_cov,
+                                twist=np.zeros(6))
         else:
-            t0 = time.perf_counter()
-            try:
-                out = self.register_fn(points, target.points)
-            except (ValueError, ArithmeticError, RuntimeError) as exc:
-                raise ScanRejected("registration", f"registration failed: "
-                                                   f"{type(exc).__name__}: {exc}") from None
-            ms = (time.perf_counter() - t0) * 1e3
-            T = getattr(out, "transform", out)
-            problem = check_transform(T)
-            if problem:
-                raise ScanRejected("registration", problem)
-            T = np.array(T, dtype=np.float64)
-            info = out if hasattr(out, "transform") else None
+            T = np.array(est.transform, dtype=np.float64)
+            cov_T = (self.relative_fallback if est.covariance is None
+                     else floor_covariance(est.covariance, self.relative_floor))
+            self._typical_rel = cov_T
             pose_lidar = _orthonormalize(target.pose_lidar @ T)
+            pose_cov = compose_covariance(target.pose_lidar, target.pose_cov, T, cov_T)
             relative = E @ T @ E_inv
-            dt = (stamp_ns - target.stamp_ns) * 1e-9
-            step = OdometryStep(self.n_frames, stamp_ns, frame_id, target.index,
-                                target.stamp_ns, T, relative, pose_lidar,
-                                E @ pose_lidar @ E_inv, twist_from_relative(relative, dt), dt,
-                                ms, info)
+            dt = (scan.stamp_ns - target.stamp_ns) * 1e-9
+            step = OdometryStep(
+                index=self.n_frames, stamp_ns=scan.stamp_ns, frame_id=scan.frame_id,
+                pose_lidar=pose_lidar, pose=E @ pose_lidar @ E_inv,
+                pose_cov=conjugate_covariance(pose_lidar, pose_cov, E),
+                twist=twist_from_relative(relative, dt), accepted=True,
+                target_index=target.index, target_stamp_ns=target.stamp_ns,
+                relative_lidar=T, relative=relative,
+                relative_cov=conjugate_covariance(T, cov_T, E), dt_s=dt,
+                registration_ms=float(ms), reanchored=reanchored, estimate=est,
+                info=est.extra if getattr(est, "extra", None) is not None else est)
+        frame = Frame(self.n_frames, scan, pose_lidar, pose_cov)
+        self.buffer.push(frame)
+        self._history.append(frame)
+        self._anchor = None
+        return self._advance(step, scan, pose_lidar, pose_cov)
 
-        self.buffer.push(Frame(self.n_frames, stamp_ns, frame_id, points, pose_lidar))
+    def _reject(self, scan: Scan, target: Frame, predicted: Optional[np.ndarray], est: Any,
+                ms: float) -> OdometryStep:
+        E, E_inv = self.extrinsic, self._extrinsic_inv
+        last = self.buffer.newest()
+        pose_lidar = predicted if predicted is not None else last.pose_lidar
+        pose_lidar = _orthonormalize(pose_lidar)
+        base_cov = self.last_step.pose_cov if self.last_step is not None else np.zeros((6, 6))
+        lidar_cov = floor_covariance(self.pose_cov + self.reject_inflation * self._typical_rel,
+                                     self.reject_covariance)
+        pose_cov = floor_covariance(
+            np.maximum(base_cov, 0) * self.reject_inflation
+            + conjugate_covariance(pose_lidar, lidar_cov, E), self.reject_covariance)
+        dt = (scan.stamp_ns - target.stamp_ns) * 1e-9
+        twist = self.last_step.twist.copy() if self.last_step is not None else np.zeros(6)
+        step = OdometryStep(
+            index=self.n_frames, stamp_ns=scan.stamp_ns, frame_id=scan.frame_id,
+            pose_lidar=pose_lidar, pose=E @ pose_lidar @ E_inv, pose_cov=pose_cov, twist=twist,
+            accepted=False, reason=est.reason or "rejected", target_index=target.index,
+            target_stamp_ns=target.stamp_ns, dt_s=dt, registration_ms=float(ms),
+            estimate=est, info=est.extra if getattr(est, "extra", None) is not None else est)
+        self._anchor = Frame(self.n_frames, scan, pose_lidar, lidar_cov)
+        self.n_rejected += 1
+        return self._advance(step, scan, self.pose_lidar, self.pose_cov)
+
+    def _advance(self, step: OdometryStep, scan: Scan, pose_lidar: np.ndarray,
+                 pose_cov: np.ndarray) -> OdometryStep:
         self.n_frames += 1
-        self.last_stamp_ns = stamp_ns
-        self.frame_id = frame_id
+        self.last_stamp_ns = scan.stamp_ns
+        self.frame_id = scan.frame_id
         self.pose_lidar = pose_lidar
+        self.pose_cov = pose_cov
         self.last_step = step
         return step
 

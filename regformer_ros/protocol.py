@@ -78,6 +78,10 @@ KITTI_TEST_SEQS: Tuple[str, ...] = ("08", "09", "10")
 #: KITTI odometry benchmark segment lengths (metres) for translational drift.
 KITTI_DRIFT_SEGMENTS_M: Tuple[float, ...] = (100, 200, 300, 400, 500, 600, 700, 800)
 
+#: Points farther than this (3D norm, metres) are not usable measurements of any LiDAR: a
+#: cloud made of them is garbage, not a scan (they are dropped before counting min_points).
+MAX_POINT_RANGE_M: float = 1000.0
+
 #: HDL-64E nominal scan rate.
 LIDAR_RATE_HZ: float = 10.0
 

@@ -16,13 +16,14 @@ import weakref
 from collections import OrderedDict
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Dict, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
 
 from .model.projection import pad_batch
 from .model.regformer import RegFormer, RegFormerConfig
+from .pipeline import InsufficientPointsError, clean_points  # noqa: F401 (re-exported)
 from .protocol import SensorConfig
 
 log = logging.getLogger(__name__)
@@ -37,10 +38,6 @@ PathLike = Union[str, Path]
 
 class WeightsError(RuntimeError):
     """A weight file is missing, unreadable, truncated or does not fit the network."""
-
-
-class InsufficientPointsError(ValueError):
-    """A scan holds too few usable points to register."""
 
 
 @dataclass
@@ -190,18 +187,8 @@ class Registrar:
         return cls(model, device, min_points, trained=trained, weights_path=path, cache_size=cache_size)
 
     def clean(self, points: np.ndarray, name: str = "scan") -> np.ndarray:
-        """(N, 3+) array-like -> (N', 3) float32 of finite, non-zero points; errors if too few."""
-        pts = np.asarray(points)
-        if pts.ndim != 2 or pts.shape[1] < 3:
-            raise ValueError(f"{name}: expected an (N, 3) or (N, 4) array, got shape {pts.shape}")
-        xyz = pts[:, :3].astype(np.float32, copy=False)
-        ok = np.isfinite(xyz).all(1) & (np.abs(xyz).sum(1) > 0)
-        if not ok.all():
-            xyz = xyz[ok]
-        if len(xyz) < self.min_points:
-            raise InsufficientPointsError(
-                f"{name}: {len(xyz)} usable points, fewer than min_points={self.min_points}")
-        return xyz
+        """(N, 3+) array-like -> (N', 3) float32 of usable points (``pipeline.clean_points``)."""
+        return clean_points(points, self.min_points, name)
 
     def clear_cache(self) -> None:
         """Forget the cached scan encodings."""
@@ -227,11 +214,37 @@ class Registrar:
             self._cache.popitem(last=False)
 
     @torch.inference_mode()
+    def encode(self, clouds: Sequence[np.ndarray]) -> List[list]:
+        """Encode cleaned scans in one batch -> per scan, the encoder's stage outputs.
+
+        Args:
+            clouds: K arrays (N_k, 3) float32, already cleaned (see :meth:`clean`).
+        Returns:
+            K encodings, each a list of per-stage tuples of (1, ...) tensors on the device,
+            for :meth:`register_encoded`.
+        """
+        pts, valid = pad_batch(list(clouds), self.device)
+        enc = self.model.encode(pts, valid if len(clouds) > 1 else None)
+        return [[tuple(t[n:n + 1] for t in stage) for stage in enc] for n in range(len(clouds))]
+
+    @torch.inference_mode()
+    def register_encoded(self, source_enc: list, target_enc: list) -> np.ndarray:
+        """Two encodings -> (4, 4, 4) float64 estimates T_ts of levels 3, 2, 1, 0."""
+        out = self.model.forward_features(source_enc, target_enc)
+        levels = torch.stack([T[0] for T in out.level_transforms()]).double().cpu().numpy()
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        if not np.isfinite(levels).all():
+            raise FloatingPointError("network produced a non-finite pose")
+        return levels
+
+    @torch.inference_mode()
     def register(self, source: np.ndarray, target: np.ndarray) -> RegistrationResult:
         """Estimate T_ts mapping ``source`` (N, 3|4) points into ``target``'s (M, 3|4) frame.
 
         The encoding of each input array is cached (``cache_size`` scans), so registering
-        (a, b) then (c, a) encodes ``a`` once.
+        (a, b) then (c, a) encodes ``a`` once. (The pipeline keeps encodings on its Scan
+        objects instead: ``regformer_ros.pipeline``.)
         """
         t0 = time.perf_counter()
         src = self.clean(source, "source")
@@ -240,17 +253,10 @@ class Registrar:
         todo = [k for k, f in enumerate(feats) if f is None]
         if todo:
             clouds = [src, tgt]
-            pts, valid = pad_batch([clouds[k] for k in todo], self.device)
-            enc = self.model.encode(pts, valid if len(todo) > 1 else None)
-            for n, k in enumerate(todo):
-                feats[k] = [tuple(t[n:n + 1] for t in stage) for stage in enc]
-                self._remember((source, target)[k], feats[k])
-        out = self.model.forward_features(feats[0], feats[1])
-        levels = torch.stack([T[0] for T in out.level_transforms()]).double().cpu().numpy()
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-        if not np.isfinite(levels).all():
-            raise FloatingPointError("network produced a non-finite pose")
+            for k, enc in zip(todo, self.encode([clouds[k] for k in todo])):
+                feats[k] = enc
+                self._remember((source, target)[k], enc)
+        levels = self.register_encoded(feats[0], feats[1])
         ms = (time.perf_counter() - t0) * 1e3
         return RegistrationResult(levels[-1].copy(), levels, ms, len(src), len(tgt))
 

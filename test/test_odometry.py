@@ -97,8 +97,9 @@ def test_pair_buffer_is_bounded_by_gap():
     buf = PairBuffer(3)
     assert buf.target() is None
     from regformer_ros.odometry import Frame
+    from regformer_ros.pipeline import Scan
     for i in range(10):
-        buf.push(Frame(i, i, "f", scan(i), np.eye(4)))
+        buf.push(Frame(i, Scan(scan(i), i, "f"), np.eye(4), np.zeros((6, 6))))
         assert len(buf) == min(i + 1, 3)
     assert buf.indices() == [7, 8, 9] and buf.target().index == 7
     with pytest.raises(ValueError):

@@ -1,0 +1,293 @@
+"""The registration pipeline: the network proposes, geometry refines and verifies.
+
+    pipe = RegistrationPipeline(Registrar.load())          # refine="gicp" by default
+    a, b = pipe.admit(points_a), pipe.admit(points_b)      # clean once -> Scan
+    est = pipe.register(b, a)                              # T_ts mapping b into a's frame
+    est.accepted, est.transform, est.covariance, est.levels
+
+Stages, as KISS-ICP's ``register_frame`` reads top to bottom::
+
+    admit(points)              -> Scan      clean once (finite, non-zero, in range)
+    propose(source, target)    -> seeds     network levels 0-3, the caller's prior
+                                            (constant velocity in odometry), the identity
+    refine(seeds)              -> candidates  coarse-to-fine GICP (regformer_ros.refine)
+    verify(candidates)         -> estimate | reject, with a 6 x 6 covariance
+
+A :class:`Scan` carries what was computed from it (its network encoding, its GICP
+preprocessing), so in odometry each scan is encoded and preprocessed once, first as a source,
+then reused as a target. With ``refine="none"`` the network's level-0 estimate is the result
+(always "accepted": nothing verifies it; no covariance).
+
+This module imports neither torch nor rclpy: the network comes in as a ``Registrar``.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from .protocol import MAX_POINT_RANGE_M
+from .refine import REFINE_MODES, GeometricRefiner, RefineConfig, RefineResult
+
+__all__ = [
+    "InsufficientPointsError",
+    "clean_points",
+    "Scan",
+    "PairEstimate",
+    "RegistrationPipeline",
+    "FunctionPipeline",
+    "SEED_KINDS",
+]
+
+#: Proposal kinds a pipeline may use (``seeds``): network levels, the caller's prior, identity.
+SEED_KINDS = ("network", "prior", "identity")
+
+
+class InsufficientPointsError(ValueError):
+    """A scan holds too few usable points to register."""
+
+
+def clean_points(points: Any, min_points: int = 1, name: str = "scan",
+                 max_range: float = MAX_POINT_RANGE_M) -> np.ndarray:
+    """(N, 3+) array-like -> (N', 3) float32 of finite, non-zero points within ``max_range``.
+
+    Raises:
+        ValueError: not an (N, 3+) array.
+        InsufficientPointsError: fewer than ``min_points`` usable points remain.
+    """
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise ValueError(f"{name}: expected an (N, 3) or (N, 4) array, got shape {pts.shape}")
+    with np.errstate(over="ignore", invalid="ignore"):
+        xyz = pts[:, :3].astype(np.float32, copy=False)
+        r2 = np.einsum("ij,ij->i", xyz.astype(np.float64), xyz.astype(np.float64))
+        ok = np.isfinite(xyz).all(1) & (r2 > 0) & (r2 < max_range ** 2)
+    if not ok.all():
+        xyz = xyz[ok]
+    if len(xyz) < min_points:
+        far = int((np.isfinite(r2) & (r2 >= max_range ** 2)).sum())
+        why = f" ({far} beyond {max_range:g} m)" if far else ""
+        raise InsufficientPointsError(
+            f"{name}: {len(xyz)} usable points{why}, fewer than min_points={min_points}")
+    return np.ascontiguousarray(xyz)
+
+
+@dataclass
+class Scan:
+    """A scan admitted once, with what was computed from it.
+
+    Attributes:
+        points: (N, 3) float32 cleaned points in the LiDAR frame.
+        stamp_ns: header stamp, integer nanoseconds (0 when unknown).
+        frame_id: header frame id.
+        encoding: the network's encoder outputs (None until first needed).
+        geometry: the GICP preprocessing, a ``refine.GeoCloud`` (None until first needed).
+    """
+
+    points: np.ndarray
+    stamp_ns: int = 0
+    frame_id: str = ""
+    encoding: Optional[list] = None
+    geometry: Any = None
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+
+@dataclass
+class PairEstimate:
+    """The pipeline's answer for one pair (source = newer scan, target = older scan).
+
+    Attributes:
+        transform: (4, 4) float64 T_ts, p_target = R p_source + t (the selected estimate; when
+            rejected, the best hypothesis, which must not be used as a pose).
+        accepted: True when verified (always True with refine "none").
+        reason: why the pair was rejected ("" when accepted).
+        covariance: (6, 6) covariance of transform in ROS order (x y z rotX rotY rotZ), as a
+            perturbation in the target frame (p' = p + dp, R' = exp(dtheta) R); None when
+            there is none (refine "none", or rejected).
+        levels: (4, 4, 4) the network's estimates of levels 3, 2, 1, 0 (None without network).
+        seed: name of the proposal the selected estimate came from ("net0" = level 0, "prior",
+            "identity"; "network" with refine "none").
+        score: the verification score (structure inlier fraction; NaN with refine "none").
+        network_ms, preprocess_ms, refine_ms: time spent in this call on each stage.
+        refine: the full ``refine.RefineResult`` (None with refine "none").
+        extra: whatever a custom registration function returned (``FunctionPipeline``).
+    """
+
+    transform: np.ndarray
+    accepted: bool = True
+    reason: str = ""
+    covariance: Optional[np.ndarray] = None
+    levels: Optional[np.ndarray] = None
+    seed: str = "network"
+    score: float = float("nan")
+    network_ms: float = 0.0
+    preprocess_ms: float = 0.0
+    refine_ms: float = 0.0
+    refine: Optional[RefineResult] = None
+    extra: Any = None
+
+    @property
+    def elapsed_ms(self) -> float:
+        return self.network_ms + self.preprocess_ms + self.refine_ms
+
+
+class RegistrationPipeline:
+    """Propose (network, prior, identity) -> refine (GICP) -> verify, over :class:`Scan` s.
+
+    Args:
+        registrar: a ``regformer_ros.registrar.Registrar`` (the network), or None for a
+            geometry-only pipeline (then ``seeds`` must not need the network).
+        refine: "gicp" (default) or "none" (the network's level 0 is the result).
+        refine_config: settings of the geometric stage.
+        seeds: which proposals to refine, from SEED_KINDS; default all three.
+        min_points: scans with fewer usable points are refused by :meth:`admit` (default: the
+            registrar's, else 100).
+    """
+
+    def __init__(self, registrar: Any = None, refine: str = "gicp",
+                 refine_config: RefineConfig = RefineConfig(),
+                 seeds: Sequence[str] = SEED_KINDS, min_points: Optional[int] = None):
+        if refine not in REFINE_MODES:
+            raise ValueError(f"refine must be one of {', '.join(REFINE_MODES)}, got {refine!r}")
+        seeds = tuple(seeds)
+        bad = [s for s in seeds if s not in SEED_KINDS]
+        if bad or not seeds:
+            raise ValueError(f"seeds must be a non-empty subset of {', '.join(SEED_KINDS)}, "
+                             f"got {', '.join(seeds) or 'nothing'}")
+        if registrar is None and (refine == "none" or "network" in seeds):
+            raise ValueError("a pipeline without a network needs refine gicp and seeds "
+                             "without 'network'")
+        self.registrar = registrar
+        self.mode = refine
+        self.seeds = seeds
+        self.refiner = GeometricRefiner(refine_config) if refine == "gicp" else None
+        if min_points is None:
+            min_points = getattr(registrar, "min_points", 100)
+        self.min_points = int(min_points)
+
+    @property
+    def refine_config(self) -> Optional[RefineConfig]:
+        return self.refiner.cfg if self.refiner is not None else None
+
+    def describe(self) -> str:
+        """One line for logs: what proposes and what refines."""
+        if self.mode == "none":
+            return "network only (refine none: estimates are not verified)"
+        c = self.refiner.cfg
+        return (f"proposals {'+'.join(self.seeds)} -> GICP {c.coarse_voxel:g} m / "
+                f"{c.coarse_max_corr:g} m then {c.fine_voxel:g} m / {c.fine_max_corr:g} m -> "
+                f"verify (structure inliers >= {c.min_structure_inliers:g} at "
+                f"{c.inlier_distance:g} m)")
+
+    # ----------------------------------------------------------------------------- stages
+    def admit(self, points: Any, stamp_ns: int = 0, frame_id: str = "") -> Scan:
+        """Clean a scan once -> Scan. Raises ValueError (InsufficientPointsError) if unusable."""
+        return Scan(clean_points(points, self.min_points), int(stamp_ns), str(frame_id))
+
+    def _as_scan(self, s: Any, name: str) -> Scan:
+        return s if isinstance(s, Scan) else Scan(clean_points(s, self.min_points, name))
+
+    def _encode(self, scans: Sequence[Scan]) -> float:
+        todo = [s for s in scans if s.encoding is None]
+        if not todo:
+            return 0.0
+        t0 = time.perf_counter()
+        for s, enc in zip(todo, self.registrar.encode([s.points for s in todo])):
+            s.encoding = enc
+        return (time.perf_counter() - t0) * 1e3
+
+    def _preprocess(self, scans: Sequence[Scan]) -> float:
+        ms = 0.0
+        for s in scans:
+            if s.geometry is None:
+                s.geometry = self.refiner.preprocess(s.points)
+                ms += s.geometry.ms
+        return ms
+
+    def propose(self, source: Scan, target: Scan, prior: Optional[np.ndarray] = None
+                ) -> Tuple[List[Tuple[str, np.ndarray]], Optional[np.ndarray], float]:
+        """Seeds in order of preference -> (seeds, network levels or None, network ms)."""
+        seeds: List[Tuple[str, np.ndarray]] = []
+        levels, ms = None, 0.0
+        if "network" in self.seeds:
+            ms = self._encode((source, target))
+            t0 = time.perf_counter()
+            levels = self.registrar.register_encoded(source.encoding, target.encoding)
+            ms += (time.perf_counter() - t0) * 1e3
+        if "prior" in self.seeds and prior is not None:
+            seeds.append(("prior", np.asarray(prior, dtype=np.float64)))
+        if levels is not None:
+            # level 0 (last) is the most refined; levels[k] is level 3 - k
+            seeds[0:0] = [(f"net{3 - k}", levels[k]) for k in (3, 2, 1, 0)]
+        if "identity" in self.seeds:
+            seeds.append(("identity", np.eye(4)))
+        return seeds, levels, ms
+
+    def register(self, source: Any, target: Any, prior: Optional[np.ndarray] = None
+                 ) -> PairEstimate:
+        """Estimate T_ts for a pair of Scans (or raw arrays, cleaned here, not cached).
+
+        Args:
+            source: the newer scan; target: the older one.
+            prior: optional (4, 4) guess of T_ts (odometry's constant-velocity prediction).
+        Raises:
+            ValueError: a scan is unusable (too few points for the network or GICP).
+            FloatingPointError: the network produced a non-finite pose.
+        """
+        source = self._as_scan(source, "source")
+        target = self._as_scan(target, "target")
+        seeds, levels, net_ms = self.propose(source, target, prior)
+        if self.mode == "none":
+            return PairEstimate(levels[-1].copy(), True, "", None, levels, "network",
+                                network_ms=net_ms)
+        from .refine import RefineError
+        try:
+            pre_ms = self._preprocess((target, source))
+        except RefineError as exc:
+            raise InsufficientPointsError(str(exc)) from None
+        res = self.refiner.refine(source.geometry, target.geometry, seeds)
+        best = res.best
+        return PairEstimate(res.transform, res.accepted, res.reason, res.covariance, levels,
+                            best.seed_name if best else "", best.structure_inliers if best
+                            else 0.0, net_ms, pre_ms, res.ms, res)
+
+
+class FunctionPipeline:
+    """Adapter: a plain ``register(source_points, target_points)`` function as a pipeline.
+
+    The function returns a (4, 4) T_ts or an object with a ``transform`` attribute (and
+    optionally ``accepted``, ``reason``, ``covariance``); ``prepare(points) -> points`` is run
+    by :meth:`admit` (it may raise ValueError to refuse a scan). Used by tests and by callers
+    that bring their own registration.
+    """
+
+    def __init__(self, register: Callable[[np.ndarray, np.ndarray], Any],
+                 prepare: Optional[Callable[[np.ndarray], np.ndarray]] = None):
+        self.fn = register
+        self.prepare = prepare
+
+    def describe(self) -> str:
+        return f"custom registration {getattr(self.fn, '__name__', type(self.fn).__name__)}"
+
+    def admit(self, points: Any, stamp_ns: int = 0, frame_id: str = "") -> Scan:
+        if self.prepare is not None:
+            points = self.prepare(points)
+        pts = np.asarray(points)
+        if pts.ndim != 2 or pts.shape[1] < 3 or len(pts) == 0:
+            raise ValueError(f"expected a non-empty (N, 3|4) array, got shape {pts.shape}")
+        return Scan(pts, int(stamp_ns), str(frame_id))
+
+    def register(self, source: Scan, target: Scan, prior: Optional[np.ndarray] = None
+                 ) -> PairEstimate:
+        t0 = time.perf_counter()
+        out = self.fn(source.points, target.points)
+        ms = (time.perf_counter() - t0) * 1e3
+        T = getattr(out, "transform", out)
+        return PairEstimate(T, bool(getattr(out, "accepted", True)),
+                            str(getattr(out, "reason", "")), getattr(out, "covariance", None),
+                            getattr(out, "levels", None), network_ms=ms,
+                            extra=out if hasattr(out, "transform") else None)

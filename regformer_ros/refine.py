@@ -1,0 +1,411 @@
+"""Geometric refinement and verification of a pair estimate: small_gicp GICP, coarse to fine.
+
+Nothing here imports torch or rclpy. The pipeline (``regformer_ros.pipeline``) hands this
+module *seeds* (the network's level estimates, the constant-velocity prediction, the identity);
+this module turns them into one verified estimate with a covariance, or a reject.
+
+Stages (``GeometricRefiner.refine``)::
+
+    preprocess(points) -> GeoCloud     once per scan, reused while the scan is a target
+    coarse GICP from every distinct seed          (coarse_voxel, coarse_max_corr)
+    fine GICP from every distinct coarse result   (fine_voxel, fine_max_corr)
+    verify each fine result -> score; select; accept or reject; covariance
+
+Verification score (what we found robust in repetitive streets, see the README):
+    ``structure_inlier_fraction``: of the source's *structure* points (fine voxels whose local
+    surface is not horizontal: walls, poles, trunks, cars; the ground matches anywhere and says
+    nothing about x, y or yaw) that land inside the target's cropped disc, the fraction whose
+    nearest target point is within ``inlier_distance``. A pair is accepted when that fraction
+    is at least ``min_structure_inliers``, enough structure overlaps (``min_structure_points``)
+    and the covariance is bounded in every direction (``max_sigma_m``, ``max_sigma_deg``: a
+    degenerate scene, such as a featureless corridor, is rejected as unverifiable).
+
+Covariance (``covariance``): small_gicp linearises ``T <- T exp(delta)``, delta = (omega, v)
+(rotation first, right perturbation). The 6 x 6 inverse Hessian at the optimum, scaled by the
+residual (``2 E / (3 n - 6)``, E = small_gicp's error, n inliers) and by the calibration factor
+``covariance_scale``, is mapped to ROS order (x, y, z, rotX, rotY, rotZ) as a perturbation in
+the *target* frame: ``p' = p + dp``, ``R' = exp(dtheta) R``.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, fields, replace
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+try:  # small_gicp is a hard dependency of refinement, imported lazily for a clear error
+    import small_gicp as _sg
+except ImportError:  # pragma: no cover - exercised only where the wheel is missing
+    _sg = None
+
+__all__ = [
+    "RefineConfig",
+    "GeoCloud",
+    "Candidate",
+    "RefineResult",
+    "GeometricRefiner",
+    "RefineError",
+    "REFINE_MODES",
+]
+
+#: Values of the ``refine`` option everywhere (node parameter, ``--refine``).
+REFINE_MODES = ("gicp", "none")
+
+
+class RefineError(RuntimeError):
+    """Refinement cannot run (small_gicp missing, or a scan without usable points)."""
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Every setting of the geometric stage, with its default.
+
+    Attributes:
+        min_range: points nearer than this (3D norm, metres) are dropped (ego vehicle).
+        max_range: points farther than this horizontally (metres) are dropped.
+        coarse_voxel, coarse_max_corr: voxel size and correspondence distance of stage 1.
+        fine_voxel, fine_max_corr: the same for stage 2 (the estimate's accuracy).
+        num_neighbors: neighbours for each voxel's covariance.
+        max_iterations: Gauss-Newton iterations per stage.
+        threads: small_gicp threads.
+        seed_merge_m, seed_merge_deg: seeds (and coarse results) closer than this are one.
+        max_candidates: at most this many distinct coarse results go on to the fine stage.
+        inlier_distance: a source point is an inlier when its nearest target point is nearer.
+        structure_max_normal_z: |normal z| below this marks a point as structure (not ground).
+        min_structure_inliers: accept only when the structure inlier fraction reaches this.
+        min_structure_points: accept only when at least this many structure points overlap.
+        max_sigma_m, max_sigma_deg: reject when a covariance direction is less certain.
+        covariance_scale: calibration of the Hessian covariance against measured errors.
+    """
+
+    min_range: float = 2.0
+    max_range: float = 80.0
+    coarse_voxel: float = 1.0
+    coarse_max_corr: float = 3.0
+    fine_voxel: float = 0.25
+    fine_max_corr: float = 1.0
+    num_neighbors: int = 10
+    max_iterations: int = 30
+    threads: int = 2
+    seed_merge_m: float = 0.3
+    seed_merge_deg: float = 1.0
+    max_candidates: int = 3
+    inlier_distance: float = 0.3
+    structure_max_normal_z: float = 0.7
+    min_structure_inliers: float = 0.5
+    min_structure_points: int = 200
+    max_sigma_m: float = 0.5
+    max_sigma_deg: float = 2.0
+    covariance_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        positive = ("coarse_voxel", "coarse_max_corr", "fine_voxel", "fine_max_corr",
+                    "max_range", "seed_merge_m", "seed_merge_deg", "inlier_distance",
+                    "max_sigma_m", "max_sigma_deg", "covariance_scale")
+        for name in positive:
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"refine {name} must be a positive number, got {v!r}")
+        for name in ("num_neighbors", "max_iterations", "threads", "max_candidates"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"refine {name} must be an integer >= 1, got {v!r}")
+        if self.num_neighbors < 5:
+            raise ValueError("refine num_neighbors must be >= 5 (covariances need 5 points)")
+        if not 0 <= self.min_range < self.max_range:
+            raise ValueError(f"refine needs 0 <= min_range < max_range, got "
+                             f"{self.min_range}, {self.max_range}")
+        if not 0 < self.structure_max_normal_z <= 1:
+            raise ValueError("refine structure_max_normal_z must be in (0, 1]")
+        if not 0 <= self.min_structure_inliers <= 1:
+            raise ValueError("refine min_structure_inliers must be in [0, 1]")
+        if self.min_structure_points < 0:
+            raise ValueError("refine min_structure_points must be >= 0")
+        if self.fine_voxel > self.coarse_voxel:
+            raise ValueError("refine fine_voxel must not exceed coarse_voxel")
+
+    @classmethod
+    def field_names(cls) -> Tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+    def with_overrides(self, **kw: Any) -> "RefineConfig":
+        """A copy with the given fields replaced (None values are ignored)."""
+        kw = {k: v for k, v in kw.items() if v is not None}
+        unknown = sorted(set(kw) - set(self.field_names()))
+        if unknown:
+            raise ValueError(f"unknown refine settings: {', '.join(unknown)}")
+        return replace(self, **kw)
+
+
+@dataclass
+class GeoCloud:
+    """One scan preprocessed for GICP; built once, reused while the scan is a target.
+
+    Attributes:
+        fine, fine_tree: small_gicp PointCloud (fine_voxel) with covariances, and its KD-tree.
+        coarse, coarse_tree: the same at coarse_voxel (downsampled from the fine cloud).
+        fine_xyz: (Nf, 3) float64 fine voxel centres.
+        structure: (Nf,) bool, fine points on non-horizontal surfaces.
+        max_range: the horizontal crop radius the scan was cut to.
+        ms: preprocessing time, milliseconds.
+    """
+
+    fine: Any
+    fine_tree: Any
+    coarse: Any
+    coarse_tree: Any
+    fine_xyz: np.ndarray
+    structure: np.ndarray
+    max_range: float
+    ms: float
+
+    def __len__(self) -> int:
+        return int(self.fine_xyz.shape[0])
+
+
+@dataclass
+class Candidate:
+    """One refined hypothesis.
+
+    Attributes:
+        seed_name: the seed it started from ("net0".."net3", "prior", "identity").
+        seed: (4, 4) the seed transform.
+        transform: (4, 4) T_ts after the fine stage.
+        structure_inliers: structure inlier fraction (the verification score), in [0, 1].
+        inliers: inlier fraction over all overlapping source points.
+        n_structure: structure points of the source that overlap the target disc.
+        covariance: (6, 6) ROS-order covariance of transform (target frame); None if singular.
+        support: seeds that converged to this hypothesis (itself included).
+    """
+
+    seed_name: str
+    seed: np.ndarray
+    transform: np.ndarray
+    structure_inliers: float
+    inliers: float
+    n_structure: int
+    covariance: Optional[np.ndarray]
+    support: List[str] = field(default_factory=list)
+
+
+@dataclass
+class RefineResult:
+    """The selected, verified (or rejected) estimate.
+
+    Attributes:
+        transform: (4, 4) T_ts of the selected candidate.
+        accepted: True when the selected candidate passed verification.
+        reason: why it was rejected ("" when accepted).
+        covariance: (6, 6) ROS-order covariance (target frame), None when rejected or singular.
+        best: the selected Candidate; candidates: every fine candidate, best first.
+        ms: refinement time (coarse + fine + verification), milliseconds, preprocessing excluded.
+    """
+
+    transform: np.ndarray
+    accepted: bool
+    reason: str
+    covariance: Optional[np.ndarray]
+    best: Optional[Candidate]
+    candidates: List[Candidate]
+    ms: float
+
+
+def _need_sg():
+    if _sg is None:
+        raise RefineError("small_gicp is not installed: pip install small_gicp "
+                          "(or run with refine none)")
+    return _sg
+
+
+def _close(A: np.ndarray, B: np.ndarray, tol_m: float, tol_deg: float) -> bool:
+    D = np.linalg.solve(A, B)
+    c = float(np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))
+    return bool(np.linalg.norm(D[:3, 3]) < tol_m and math.degrees(math.acos(c)) < tol_deg)
+
+
+def hessian_covariance(H: np.ndarray, T: np.ndarray, error: float, n_inliers: int,
+                       scale: float = 1.0) -> Optional[np.ndarray]:
+    """small_gicp Hessian at the optimum -> (6, 6) ROS-order covariance in the target frame.
+
+    Args:
+        H: (6, 6) Gauss-Newton Hessian over (omega, v) of ``T <- T exp(delta)``.
+        T: (4, 4) the optimum T_ts.
+        error: small_gicp's final error (0.5 * sum of squared Mahalanobis residuals).
+        n_inliers: correspondences in that error.
+        scale: calibration factor.
+    Returns:
+        (6, 6) covariance of (dp, dtheta) with ``p' = p + dp``, ``R' = exp(dtheta) R``, or None
+        when H is singular or non-finite.
+    """
+    H = np.asarray(H, dtype=np.float64)
+    if H.shape != (6, 6) or not np.isfinite(H).all():
+        return None
+    dof = max(3 * int(n_inliers) - 6, 1)
+    s2 = 2.0 * max(float(error), 0.0) / dof
+    try:
+        w, V = np.linalg.eigh(0.5 * (H + H.T))
+    except np.linalg.LinAlgError:
+        return None
+    if not (w > 1e-9 * max(w.max(), 1e-30)).all():
+        return None
+    cov_sg = (V / w) @ V.T * (s2 * scale)      # over (omega, v)
+    R = np.asarray(T, dtype=np.float64)[:3, :3]
+    A = np.zeros((6, 6))                       # (dp, dtheta) = A (omega, v)
+    A[:3, 3:] = R
+    A[3:, :3] = R
+    cov = A @ cov_sg @ A.T
+    return 0.5 * (cov + cov.T)
+
+
+class GeometricRefiner:
+    """small_gicp coarse-to-fine GICP with verification, on :class:`GeoCloud` scans."""
+
+    def __init__(self, config: RefineConfig = RefineConfig()):
+        _need_sg()
+        self.cfg = config
+
+    # ------------------------------------------------------------------ preprocessing
+    def preprocess(self, points: np.ndarray) -> GeoCloud:
+        """(N, 3+) finite points in the LiDAR frame -> GeoCloud (cropped, downsampled, covs).
+
+        Raises:
+            RefineError: fewer than 2 * num_neighbors points survive the crop.
+        """
+        sg = _need_sg()
+        c = self.cfg
+        t0 = time.perf_counter()
+        xyz = np.asarray(points)[:, :3].astype(np.float64, copy=False)
+        r_h = np.hypot(xyz[:, 0], xyz[:, 1])
+        keep = (r_h < c.max_range) & (np.einsum("ij,ij->i", xyz, xyz) > c.min_range ** 2)
+        xyz = np.ascontiguousarray(xyz[keep])
+        if len(xyz) < 2 * c.num_neighbors:
+            raise RefineError(f"{len(xyz)} points within {c.min_range}-{c.max_range} m: too few "
+                              "to refine")
+        fine, fine_tree = sg.preprocess_points(xyz, c.fine_voxel, num_neighbors=c.num_neighbors,
+                                               num_threads=c.threads)
+        coarse, coarse_tree = sg.preprocess_points(fine, c.coarse_voxel,
+                                                   num_neighbors=c.num_neighbors,
+                                                   num_threads=c.threads)
+        if fine.size() < 2 * c.num_neighbors or coarse.size() < c.num_neighbors:
+            raise RefineError(f"scan downsamples to {fine.size()} / {coarse.size()} voxels: too "
+                              "few to refine")
+        fine_xyz = np.asarray(fine.points())[:, :3].copy()
+        covs = np.asarray(fine.covs())[:, :3, :3]
+        # The smallest eigenvector of each voxel's covariance is its surface normal.
+        _, vecs = np.linalg.eigh(covs)
+        nz = np.abs(vecs[:, 2, 0])
+        structure = nz < c.structure_max_normal_z
+        return GeoCloud(fine, fine_tree, coarse, coarse_tree, fine_xyz, structure,
+                        c.max_range, (time.perf_counter() - t0) * 1e3)
+
+    # ------------------------------------------------------------------ verification
+    def score(self, source: GeoCloud, target: GeoCloud, T: np.ndarray
+              ) -> Tuple[float, float, int]:
+        """Inlier fractions of ``source`` mapped by T into ``target``.
+
+        Returns:
+            (structure inlier fraction, inlier fraction, overlapping structure points).
+        """
+        c = self.cfg
+        p = source.fine_xyz @ T[:3, :3].T + T[:3, 3]
+        inside = np.hypot(p[:, 0], p[:, 1]) < target.max_range - c.fine_max_corr
+        if not inside.any():
+            return 0.0, 0.0, 0
+        _, d2 = target.fine_tree.batch_nearest_neighbor_search(p[inside], num_threads=c.threads)
+        d2 = np.asarray(d2, dtype=np.float64).reshape(-1)
+        ok = d2 < c.inlier_distance ** 2
+        st = source.structure[inside]
+        n_st = int(st.sum())
+        frac_st = float(ok[st].mean()) if n_st else 0.0
+        return frac_st, float(ok.mean()), n_st
+
+    # ------------------------------------------------------------------ refinement
+    def _align(self, target_cloud, target_tree, source_cloud, T0, max_corr):
+        sg = _need_sg()
+        return sg.align(target_cloud, source_cloud, target_tree, T0, registration_type="GICP",
+                        max_correspondence_distance=max_corr, num_threads=self.cfg.threads,
+                        max_iterations=self.cfg.max_iterations)
+
+    def refine(self, source: GeoCloud, target: GeoCloud,
+               seeds: Sequence[Tuple[str, np.ndarray]]) -> RefineResult:
+        """Refine every distinct seed coarse to fine, verify, select one.
+
+        Args:
+            source, target: preprocessed scans; the estimate maps source into target.
+            seeds: (name, (4, 4) T_ts) in order of preference (the first wins ties).
+        """
+        c = self.cfg
+        t0 = time.perf_counter()
+        distinct: List[Tuple[str, np.ndarray, List[str]]] = []
+        for name, T in seeds:
+            T = np.asarray(T, dtype=np.float64)
+            if T.shape != (4, 4) or not np.isfinite(T).all():
+                continue
+            for _, U, names in distinct:
+                if _close(U, T, c.seed_merge_m, c.seed_merge_deg):
+                    names.append(name)
+                    break
+            else:
+                distinct.append((name, T, [name]))
+        # stage 1: coarse GICP from each distinct seed; merge the results that coincide
+        coarse: List[Tuple[str, np.ndarray, np.ndarray, float, List[str]]] = []
+        for name, T, names in distinct:
+            r = self._align(target.coarse, target.coarse_tree, source.coarse, T, c.coarse_max_corr)
+            Tc = np.asarray(r.T_target_source)
+            if not np.isfinite(Tc).all():
+                continue
+            frac = r.num_inliers / max(source.coarse.size(), 1)
+            for k, (_, _, U, f, nm) in enumerate(coarse):
+                if _close(U, Tc, c.seed_merge_m, c.seed_merge_deg):
+                    nm.extend(names)
+                    break
+            else:
+                coarse.append((name, T, Tc, frac, list(names)))
+        # stage 2: fine GICP from the best distinct coarse results (seed order breaks ties)
+        order = sorted(range(len(coarse)), key=lambda k: -coarse[k][3])[: c.max_candidates]
+        cands: List[Candidate] = []
+        for k in sorted(order):
+            name, T, Tc, _, names = coarse[k]
+            r = self._align(target.fine, target.fine_tree, source.fine, Tc, c.fine_max_corr)
+            Tf = np.asarray(r.T_target_source)
+            if not np.isfinite(Tf).all():
+                continue
+            fs, fa, nst = self.score(source, target, Tf)
+            cov = hessian_covariance(r.H, Tf, r.error, r.num_inliers, c.covariance_scale)
+            merged = next((x for x in cands if _close(x.transform, Tf, 0.05, 0.2)), None)
+            if merged is not None:
+                merged.support.extend(names)
+                continue
+            cands.append(Candidate(name, T, Tf, fs, fa, nst, cov, list(names)))
+        ms = (time.perf_counter() - t0) * 1e3
+        if not cands:
+            return RefineResult(np.eye(4), False, "GICP diverged from every seed", None, None,
+                                [], ms)
+        # highest structure inlier fraction wins; seed order (stable sort) breaks exact ties
+        cands.sort(key=lambda x: -x.structure_inliers)
+        best = cands[0]
+        reason = self.reject_reason(best)
+        return RefineResult(best.transform, not reason, reason,
+                            None if reason else best.covariance, best, cands, ms)
+
+    def reject_reason(self, cand: Candidate) -> str:
+        """Why ``cand`` cannot be accepted ("" when it can)."""
+        c = self.cfg
+        if cand.n_structure < c.min_structure_points:
+            return (f"too little structure overlaps ({cand.n_structure} points < "
+                    f"{c.min_structure_points})")
+        if cand.structure_inliers < c.min_structure_inliers:
+            return (f"structure inlier fraction {cand.structure_inliers:.2f} < "
+                    f"{c.min_structure_inliers:.2f}")
+        if cand.covariance is None:
+            return "degenerate alignment (singular Hessian)"
+        w = np.linalg.eigvalsh(cand.covariance[:3, :3])
+        if math.sqrt(max(w.max(), 0.0)) > c.max_sigma_m:
+            return f"degenerate alignment (translation sigma {math.sqrt(w.max()):.2f} m)"
+        wr = np.linalg.eigvalsh(cand.covariance[3:, 3:])
+        if math.degrees(math.sqrt(max(wr.max(), 0.0))) > c.max_sigma_deg:
+            return (f"degenerate alignment (rotation sigma "
+                    f"{math.degrees(math.sqrt(wr.max())):.2f} deg)")
+        return ""
