@@ -178,9 +178,10 @@ class RegistrationPipeline:
         if self.mode == "none":
             return "network only (refine none: estimates are not verified)"
         c = self.refiner.cfg
-        return (f"proposals {'+'.join(self.seeds)} -> GICP {c.coarse_voxel:g} m / "
-                f"{c.coarse_max_corr:g} m then {c.fine_voxel:g} m / {c.fine_max_corr:g} m -> "
-                f"verify (structure inliers >= {c.min_structure_inliers:g} at "
+        polish = f" then {c.polish_max_corr:g} m" if c.polish_max_corr > 0 else ""
+        return (f"proposals {'+'.join(self.seeds)} -> GICP {c.coarse_voxel:g} m voxels / "
+                f"{c.coarse_max_corr:g} m, then {c.fine_voxel:g} m / {c.fine_max_corr:g} m"
+                f"{polish} -> verify (structure inliers >= {c.min_structure_inliers:g} at "
                 f"{c.inlier_distance:g} m)")
 
     # ----------------------------------------------------------------------------- stages

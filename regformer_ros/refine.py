@@ -8,7 +8,7 @@ Stages (``GeometricRefiner.refine``)::
 
     preprocess(points) -> GeoCloud     once per scan, reused while the scan is a target
     coarse GICP from every distinct seed          (coarse_voxel, coarse_max_corr)
-    fine GICP from every distinct coarse result   (fine_voxel, fine_max_corr)
+    fine GICP from every distinct coarse result   (fine_voxel, fine_max_corr, then polish)
     verify each fine result -> score; select; accept or reject; covariance
 
 Verification score (what we found robust in repetitive streets, see the README):
@@ -66,7 +66,11 @@ class RefineConfig:
         min_range: points nearer than this (3D norm, metres) are dropped (ego vehicle).
         max_range: points farther than this horizontally (metres) are dropped.
         coarse_voxel, coarse_max_corr: voxel size and correspondence distance of stage 1.
-        fine_voxel, fine_max_corr: the same for stage 2 (the estimate's accuracy).
+        fine_voxel, fine_max_corr: the same for stage 2.
+        polish_max_corr: stage 3 re-runs the fine stage with this tighter correspondence
+            distance (0 = off). Wide correspondences let sampling patterns (ground rings that
+            move with the sensor) pull consecutive scans toward zero motion: 1-4 cm per metre
+            on our development towns, removed by this stage.
         num_neighbors: neighbours for each voxel's covariance.
         max_iterations: Gauss-Newton iterations per stage.
         threads: small_gicp threads.
@@ -86,6 +90,7 @@ class RefineConfig:
     coarse_max_corr: float = 3.0
     fine_voxel: float = 0.25
     fine_max_corr: float = 1.0
+    polish_max_corr: float = 0.5
     num_neighbors: int = 10
     max_iterations: int = 30
     threads: int = 2
@@ -108,6 +113,8 @@ class RefineConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"refine {name} must be a positive number, got {v!r}")
+        if not (math.isfinite(self.polish_max_corr) and self.polish_max_corr >= 0):
+            raise ValueError("refine polish_max_corr must be >= 0 (0 = off)")
         for name in ("num_neighbors", "max_iterations", "threads", "max_candidates"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -369,6 +376,9 @@ class GeometricRefiner:
         for k in sorted(order):
             name, T, Tc, _, names = coarse[k]
             r = self._align(target.fine, target.fine_tree, source.fine, Tc, c.fine_max_corr)
+            if c.polish_max_corr > 0 and np.isfinite(r.T_target_source).all():
+                r = self._align(target.fine, target.fine_tree, source.fine, r.T_target_source,
+                                c.polish_max_corr)
             Tf = np.asarray(r.T_target_source)
             if not np.isfinite(Tf).all():
                 continue

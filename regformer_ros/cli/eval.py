@@ -1,22 +1,28 @@
 """``regformer eval``: the paper's pair-registration protocol (DGR / HRegNet, spec section 8).
 
 For each sequence: pairs (i, i + gap), RR with RTE < 2 m and RRE < 5 deg, RTE / RRE mean and
-std over successful pairs, ms per pair; per level (3 = BAT + head only, 0 = fully refined);
-a table per sequence and overall, a JSON file, the RR-curve plot, and optionally every pair's
-estimate and ground truth (``--save-pairs``) so the numbers can be recomputed independently.
+std over successful pairs, ms per pair; for the network's levels (3 = BAT + head only, 0 =
+fully refined) and, side by side, for the registration pipeline's final estimate (network
+proposals refined and verified by GICP; a rejected pair counts as a failure); accepted /
+rejected counts and false rejects; a table per sequence and overall, a JSON file, the RR-curve
+plot, and optionally every pair's estimates, accept flag and ground truth (``--save-pairs``)
+so the numbers can be recomputed independently.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 from collections import OrderedDict
 from pathlib import Path
 
 from .. import protocol
-from .main import CliError, load_registrar
+from .main import CliError, add_pipeline_arguments, load_pipeline
 
 LEVEL_NAMES = ("3", "2", "1", "0")
+#: Row name of the pipeline's final estimate in the tables and JSON.
+FINAL = "final"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -29,7 +35,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-pairs", type=int, default=None, help="at most this many pairs per sequence")
     p.add_argument("--weights", default="default", help="weight file (default: shipped weights)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (default cpu)")
-    p.add_argument("--batch", type=int, default=1, help="pairs per forward pass (default 1)")
+    p.add_argument("--batch", type=int, default=1,
+                   help="pairs per forward pass, with --refine none only (default 1)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--out", default="eval_out", help="output folder (default eval_out/)")
     p.add_argument("--json", default=None, help="JSON results file (default OUT/eval.json)")
@@ -37,6 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--save-pairs", default=None, metavar="FILE",
                    help="write every pair (seq, i, j, estimate, ground truth): .npz or .txt")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_pipeline_arguments(p)
 
 
 def _fmt(x: float, nd: int = 3) -> str:
@@ -45,18 +53,109 @@ def _fmt(x: float, nd: int = 3) -> str:
 
 def summary_row(s) -> dict:
     """JSON-friendly scalar part of a metrics.registration_summary dict."""
+    keys = ("pairs", "successes", "rr", "rte_mean", "rte_std", "rre_mean", "rre_std",
+            "accepted", "rejected", "false_rejects", "false_accepts")
     return {k: (None if isinstance(s[k], float) and math.isnan(s[k]) else s[k])
-            for k in ("pairs", "successes", "rr", "rte_mean", "rte_std", "rre_mean", "rre_std")}
+            for k in keys if k in s}
+
+
+def _evaluate_sequence(pipe, seq, pairs, args):
+    """Register the pairs of one sequence -> (levels (P,4,4,4), final (P,4,4), accepted (P,),
+    network ms (P,), refine ms (P,))."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from ..pipeline import InsufficientPointsError
+
+    P = len(pairs)
+    levels = np.full((P, 4, 4, 4), np.nan)
+    final = np.full((P, 4, 4), np.nan)
+    accepted = np.zeros(P, bool)
+    net_ms = np.full(P, np.nan)
+    ref_ms = np.full(P, np.nan)
+    bar = tqdm(total=P, desc=f"eval seq {seq.seq}", unit="pair", disable=args.no_progress)
+    if pipe.mode == "none" and args.batch > 1:
+        # the network alone, several pairs per forward pass
+        for b in range(0, P, args.batch):
+            chunk = pairs[b:b + args.batch]
+            try:
+                lv, t_ms = pipe.registrar.register_batch([seq.scan(j) for _, j in chunk],
+                                                         [seq.scan(i) for i, _ in chunk])
+            except InsufficientPointsError as exc:
+                print(f"WARNING: seq {seq.seq} pairs {chunk[0]}..: {exc}; counted as failures")
+            else:
+                levels[b:b + len(chunk)] = lv
+                final[b:b + len(chunk)] = lv[:, -1]
+                accepted[b:b + len(chunk)] = True
+                net_ms[b:b + len(chunk)] = t_ms
+            bar.update(len(chunk))
+        bar.close()
+        return levels, final, accepted, net_ms, ref_ms
+
+    scans: "OrderedDict[int, object]" = OrderedDict()
+
+    def scan(i):
+        # each scan is admitted once: its encoding and GICP preprocessing are reused while it
+        # is a target of later pairs
+        if i not in scans:
+            try:
+                scans[i] = pipe.admit(seq.scan(i))
+            except ValueError as exc:
+                scans[i] = exc
+            while len(scans) > 2 * args.gap + 4:
+                scans.popitem(last=False)
+        if isinstance(scans[i], Exception):
+            raise scans[i]
+        return scans[i]
+
+    for k, (i, j) in enumerate(pairs):
+        try:
+            est = pipe.register(scan(j), scan(i))
+        except (ValueError, ArithmeticError, RuntimeError) as exc:
+            print(f"WARNING: seq {seq.seq} pair ({i}, {j}): {exc}; counted as a failure")
+            bar.update(1)
+            continue
+        if est.levels is not None:
+            levels[k] = est.levels
+        final[k] = est.transform
+        accepted[k] = est.accepted
+        net_ms[k] = est.network_ms
+        ref_ms[k] = est.preprocess_ms + est.refine_ms
+        bar.update(1)
+        if pipe.mode == "gicp":
+            bar.set_postfix(rejected=int(k + 1 - accepted[:k + 1].sum()))
+    bar.close()
+    return levels, final, accepted, net_ms, ref_ms
+
+
+def _summaries(levels, final, accepted, gts):
+    """Per row (levels 3..0 of the network, and the final estimate) -> registration_summary.
+
+    A rejected pair's final estimate counts as a failure (it is never published as a pose).
+    """
+    import numpy as np
+
+    from ..metrics import registration_summary
+
+    out = {LEVEL_NAMES[k]: registration_summary(levels[:, k], gts) for k in range(4)}
+    used = np.where(accepted[:, None, None], final, np.nan)
+    out[FINAL] = registration_summary(used, gts)
+    raw = registration_summary(final, gts)
+    out[FINAL]["accepted"] = int(accepted.sum())
+    out[FINAL]["rejected"] = int((~accepted).sum())
+    # a rejected pair whose estimate would have been a success: a false reject
+    out[FINAL]["false_rejects"] = int((raw["success"] & ~accepted).sum())
+    # an accepted pair that is not a success: a false accept
+    out[FINAL]["false_accepts"] = int((~raw["success"] & accepted).sum())
+    return out
 
 
 def run(args) -> int:
     import numpy as np
     import torch
-    from tqdm import tqdm
 
     from ..data.kitti import KittiFormatError, KittiSequence
-    from ..metrics import recall_curve_plot, registration_summary
-    from ..registrar import InsufficientPointsError
+    from ..metrics import recall_curve_plot
 
     if args.gap < 1 or args.stride < 1 or args.batch < 1:
         raise CliError("--gap, --stride and --batch must be >= 1")
@@ -71,113 +170,131 @@ def run(args) -> int:
         if not seq.has_ground_truth:
             raise CliError(f"sequence {seq.seq} has no ground truth (poses/{seq.seq}.txt): cannot evaluate")
         seqs.append(seq)
-    reg = load_registrar(args.weights, args.device)
+    pipe = load_pipeline(args)
+    reg = pipe.registrar
+    if args.batch > 1 and pipe.mode != "none":
+        print("note: --batch applies to --refine none only; pairs go one by one through the "
+              "pipeline")
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    per_seq, all_levels, all_gt, rows, ms_all = OrderedDict(), [], [], [], []
+    per_seq = OrderedDict()
+    all_levels, all_final, all_acc, all_gt, rows, net_all, ref_all = [], [], [], [], [], [], []
     for seq in seqs:
         pairs = seq.pairs(args.gap)[:: args.stride]
         if args.max_pairs:
             pairs = pairs[: args.max_pairs]
         if not pairs:
             raise CliError(f"sequence {seq.seq}: no pairs at gap {args.gap} ({len(seq)} scans)")
-        cache: "OrderedDict[int, np.ndarray]" = OrderedDict()
-
-        def scan(i):
-            if i not in cache:
-                cache[i] = seq.scan(i)
-                if len(cache) > 2 * args.gap + 2 * args.batch + 2:
-                    cache.popitem(last=False)
-            return cache[i]
-
-        levels, gts, ms = [], [], []
-        bar = tqdm(total=len(pairs), desc=f"eval seq {seq.seq}", unit="pair", disable=args.no_progress)
-        for b in range(0, len(pairs), args.batch):
-            chunk = pairs[b:b + args.batch]
-            try:
-                lv, t_ms = reg.register_batch([scan(j) for _, j in chunk], [scan(i) for i, _ in chunk])
-            except InsufficientPointsError as exc:
-                print(f"WARNING: seq {seq.seq} pairs {chunk[0]}..: {exc}; counted as failures")
-                lv = np.full((len(chunk), 4, 4, 4), np.nan)
-                t_ms = float("nan")
-            levels.append(lv)
-            ms.extend([t_ms] * len(chunk))
-            gts.extend(seq.pair_gt(i, j) for i, j in chunk)
-            bar.update(len(chunk))
-        bar.close()
-        levels = np.concatenate(levels)          # (P, 4 levels, 4, 4)
-        gts = np.stack(gts)
-        per_seq[seq.seq] = {
-            "levels": {LEVEL_NAMES[k]: registration_summary(levels[:, k], gts) for k in range(4)},
-            "ms_per_pair": float(np.nanmedian(ms)) if np.isfinite(ms).any() else float("nan"),
-            "pairs": pairs,
-        }
+        levels, final, accepted, net_ms, ref_ms = _evaluate_sequence(pipe, seq, pairs, args)
+        gts = np.stack([seq.pair_gt(i, j) for i, j in pairs])
+        per_seq[seq.seq] = {"levels": _summaries(levels, final, accepted, gts),
+                            "network_ms": _median(net_ms), "refine_ms": _median(ref_ms)}
         all_levels.append(levels)
+        all_final.append(final)
+        all_acc.append(accepted)
         all_gt.append(gts)
-        ms_all.extend(ms)
+        net_all.append(net_ms)
+        ref_all.append(ref_ms)
         rows.extend((seq.seq, i, j) for i, j in pairs)
 
     levels = np.concatenate(all_levels)
+    final = np.concatenate(all_final)
+    accepted = np.concatenate(all_acc)
     gts = np.concatenate(all_gt)
-    overall = {LEVEL_NAMES[k]: registration_summary(levels[:, k], gts) for k in range(4)}
-    ms_overall = float(np.nanmedian(ms_all)) if np.isfinite(ms_all).any() else float("nan")
+    overall = _summaries(levels, final, accepted, gts)
+    net_overall, ref_overall = _median(np.concatenate(net_all)), _median(np.concatenate(ref_all))
 
     # ---- report -------------------------------------------------------------------------------
     wname = str(reg.weights_path) if reg.trained else "UNTRAINED"
-    print(f"\nregformer eval  root={args.kitti}  gap={args.gap}  weights={wname}  device={reg.device}")
+    print(f"\nregformer eval  root={args.kitti}  gap={args.gap}  weights={wname}  "
+          f"device={reg.device}  refine={pipe.mode}")
+    print(f"pipeline: {pipe.describe()}")
     print(f"success: RTE < {protocol.RTE_THRESHOLD_M} m and RRE < {protocol.RRE_THRESHOLD_DEG} deg; "
-          "means / stds over successful pairs; level 0 = refined output, 3 = coarsest "
-          "(the overall rows give every level)")
-    hdr = f"{'seq':>7} {'level':>5} {'pairs':>6} {'RR %':>7} {'RTE m':>14} {'RRE deg':>14} {'ms/pair':>8}"
+          "means / stds over successful pairs; rows: network levels 3 (coarsest) .. 0 (network "
+          "output), 'final' = the pipeline's verified estimate (a rejected pair is a failure)")
+    hdr = (f"{'seq':>7} {'row':>5} {'pairs':>6} {'RR %':>7} {'RTE m':>15} {'RRE deg':>15} "
+           f"{'ms':>7} {'acc':>5} {'rej':>4} {'FR':>3} {'FA':>3}")
     print(hdr)
     print("-" * len(hdr))
-    for name, block, ms_v in [*((s, v["levels"], v["ms_per_pair"]) for s, v in per_seq.items()),
-                              ("overall", overall, ms_overall)]:
-        for lvl in (("0", "1", "2", "3") if name == "overall" else ("0", "3")):
-            s = block[lvl]
-            print(f"{name:>7} {lvl:>5} {s['pairs']:>6} {100 * s['rr']:>7.2f} "
-                  f"{_fmt(s['rte_mean']):>6} ± {_fmt(s['rte_std']):<5} "
-                  f"{_fmt(s['rre_mean']):>6} ± {_fmt(s['rre_std']):<5} {_fmt(ms_v, 1):>8}")
+    show = ("3", "2", "1", "0") + ((FINAL,) if pipe.mode == "gicp" else ())
+    for name, block, ms_net, ms_ref in [
+            *((s, v["levels"], v["network_ms"], v["refine_ms"]) for s, v in per_seq.items()),
+            ("overall", overall, net_overall, ref_overall)]:
+        for row in (show if name == "overall" else ("0", "3") + show[4:]):
+            s = block[row]
+            ms_v = ms_ref if row == FINAL else ms_net
+            extra = (f" {s['accepted']:>5} {s['rejected']:>4} {s['false_rejects']:>3} "
+                     f"{s['false_accepts']:>3}" if row == FINAL else "")
+            print(f"{name:>7} {row:>5} {s['pairs']:>6} {100 * s['rr']:>7.2f} "
+                  f"{_fmt(s['rte_mean'], 4):>7} ± {_fmt(s['rte_std'], 4):<6} "
+                  f"{_fmt(s['rre_mean'], 4):>7} ± {_fmt(s['rre_std'], 4):<6} "
+                  f"{_fmt(ms_v, 1):>7}{extra}")
+    if pipe.mode == "gicp":
+        print("ms: network rows = network per pair; final = GICP preprocessing + refinement per "
+              "pair (each scan preprocessed once); acc / rej = accepted / rejected pairs, FR = "
+              "false rejects (rejected but correct), FA = false accepts (accepted but wrong)")
     res = {
         "root": str(args.kitti), "gap": args.gap, "stride": args.stride, "weights": wname,
-        "device": str(reg.device), "thresholds": {"rte_m": protocol.RTE_THRESHOLD_M,
-                                                  "rre_deg": protocol.RRE_THRESHOLD_DEG},
-        "sequences": {s: {"ms_per_pair": v["ms_per_pair"],
+        "device": str(reg.device), "refine": pipe.mode, "pipeline": pipe.describe(),
+        "refine_config": (None if pipe.refine_config is None
+                          else dataclasses.asdict(pipe.refine_config)),
+        "thresholds": {"rte_m": protocol.RTE_THRESHOLD_M, "rre_deg": protocol.RRE_THRESHOLD_DEG},
+        "sequences": {s: {"network_ms": v["network_ms"], "refine_ms": v["refine_ms"],
                           "levels": {k: summary_row(x) for k, x in v["levels"].items()}}
                       for s, v in per_seq.items()},
-        "overall": {"ms_per_pair": ms_overall, "levels": {k: summary_row(x) for k, x in overall.items()}},
+        "overall": {"network_ms": net_overall, "refine_ms": ref_overall,
+                    "levels": {k: summary_row(x) for k, x in overall.items()}},
     }
     json_path = Path(args.json) if args.json else out / "eval.json"
     json_path.write_text(json.dumps(res, indent=2))
     plot_path = Path(args.plot) if args.plot else out / "rr_curves.png"
-    curves = {f"seq {s}": (v["levels"]["0"]["rte"], v["levels"]["0"]["rre"]) for s, v in per_seq.items()}
-    curves["overall (level 0)"] = (overall["0"]["rte"], overall["0"]["rre"])
-    curves["overall (level 3)"] = (overall["3"]["rte"], overall["3"]["rre"])
+    top = FINAL if pipe.mode == "gicp" else "0"
+    curves = {f"seq {s} ({top})": (v["levels"][top]["rte"], v["levels"][top]["rre"])
+              for s, v in per_seq.items()}
+    if pipe.mode == "gicp":
+        curves["overall (final, pipeline)"] = (overall[FINAL]["rte"], overall[FINAL]["rre"])
+    curves["overall (network level 0)"] = (overall["0"]["rte"], overall["0"]["rre"])
+    curves["overall (network level 3)"] = (overall["3"]["rte"], overall["3"]["rre"])
     recall_curve_plot(curves, plot_path, title=f"Registration recall, gap {args.gap}")
     print(f"\nwrote {json_path} and {plot_path}")
     if args.save_pairs:
-        save_pairs(args.save_pairs, rows, levels, gts)
+        save_pairs(args.save_pairs, rows, levels, gts, final, accepted)
         print(f"wrote {len(rows)} pairs to {args.save_pairs}")
     return 0
 
 
-def save_pairs(path: str, rows, levels, gts) -> None:
-    """Every pair: sequence, target index i, source index j, estimate (level 0) and ground truth.
+def _median(x) -> float:
+    import numpy as np
 
-    .npz: arrays seq, i, j, T_est (P,4,4), T_gt (P,4,4), T_levels (P,4,4,4).
-    .txt: one line per pair: seq i j, then the 12 numbers of T_est's top 3 x 4, then T_gt's.
+    x = np.asarray(x, dtype=np.float64)
+    return float(np.nanmedian(x)) if np.isfinite(x).any() else float("nan")
+
+
+def save_pairs(path: str, rows, levels, gts, final=None, accepted=None) -> None:
+    """Every pair: sequence, target index i, source index j, estimates and ground truth.
+
+    .npz: arrays seq, i, j, T_est (P,4,4) = the pipeline's final estimate (the network's level
+    0 with --refine none), accepted (P,) bool, T_gt (P,4,4), T_levels (P,4,4,4) = the network's
+    levels 3, 2, 1, 0.
+    .txt: one line per pair: seq i j accepted, then the 12 numbers of T_est's top 3 x 4, then
+    T_gt's.
     """
     import numpy as np
 
+    if final is None:
+        final = levels[:, -1]
+    if accepted is None:
+        accepted = np.ones(len(rows), bool)
     seq = np.array([r[0] for r in rows])
     i = np.array([r[1] for r in rows])
     j = np.array([r[2] for r in rows])
     if str(path).endswith(".npz"):
-        np.savez_compressed(path, seq=seq, i=i, j=j, T_est=levels[:, -1], T_gt=gts, T_levels=levels)
+        np.savez_compressed(path, seq=seq, i=i, j=j, T_est=final, accepted=accepted, T_gt=gts,
+                            T_levels=levels)
         return
     with open(path, "w") as f:
-        f.write("# seq i j T_est[0:3,0:4] (12, row-major) T_gt[0:3,0:4] (12)\n")
-        for (s, a, b), Te, Tg in zip(rows, levels[:, -1], gts):
+        f.write("# seq i j accepted T_est[0:3,0:4] (12, row-major) T_gt[0:3,0:4] (12)\n")
+        for (s, a, b), ok, Te, Tg in zip(rows, accepted, final, gts):
             nums = " ".join(f"{v:.9e}" for v in np.concatenate([Te[:3].ravel(), Tg[:3].ravel()]))
-            f.write(f"{s} {a} {b} {nums}\n")
+            f.write(f"{s} {a} {b} {int(ok)} {nums}\n")

@@ -42,6 +42,62 @@ def load_registrar(weights: str, device: str, **kwargs):
     return reg
 
 
+def add_pipeline_arguments(p: argparse.ArgumentParser) -> None:
+    """--refine, --seeds and --refine-set: how the registration pipeline is built."""
+    from ..pipeline import SEED_KINDS
+    from ..refine import REFINE_MODES
+
+    g = p.add_argument_group("registration pipeline")
+    g.add_argument("--refine", choices=REFINE_MODES, default="gicp",
+                   help="gicp (default): the network proposes, GICP refines and verifies; "
+                        "none: the network alone (unverified)")
+    g.add_argument("--seeds", default=",".join(SEED_KINDS),
+                   help=f"proposals refined by GICP, comma-separated subset of "
+                        f"{','.join(SEED_KINDS)} (default all; 'prior' = constant velocity, "
+                        "odometry only)")
+    g.add_argument("--refine-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a refinement setting (regformer_ros.refine.RefineConfig), "
+                        "e.g. --refine-set fine_voxel=0.4; repeatable")
+
+
+def refine_config_from_args(args):
+    """RefineConfig from --refine-set KEY=VALUE items (CliError on unknown keys or values)."""
+    from dataclasses import fields
+
+    from ..refine import RefineConfig
+
+    types = {f.name: f.type for f in fields(RefineConfig)}
+    kw = {}
+    for item in getattr(args, "refine_set", []) or []:
+        key, sep, value = item.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep or key not in types:
+            raise CliError(f"--refine-set {item!r}: expected KEY=VALUE with KEY one of "
+                           f"{', '.join(types)}")
+        try:
+            kw[key] = int(value) if types[key] in ("int", int) else float(value)
+        except ValueError:
+            raise CliError(f"--refine-set {item!r}: {value!r} is not a number") from None
+    try:
+        return RefineConfig(**kw)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
+def load_pipeline(args, **kwargs):
+    """Registrar + RegistrationPipeline from the CLI arguments (--weights, --device, --refine,
+    --seeds, --refine-set)."""
+    from ..pipeline import RegistrationPipeline
+
+    reg = load_registrar(args.weights, args.device, **kwargs)
+    seeds = tuple(s.strip() for s in str(args.seeds).split(",") if s.strip())
+    try:
+        return RegistrationPipeline(reg, refine=args.refine,
+                                    refine_config=refine_config_from_args(args), seeds=seeds)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
 def _load(name: str):
     return importlib.import_module(f"regformer_ros.cli.{name}")
 

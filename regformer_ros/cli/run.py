@@ -1,11 +1,12 @@
 """``regformer run``: the node's registration and odometry straight over a KITTI sequence or a
 rosbag2 bag, without the middleware, at full speed and with no drops.
 
-It uses the same pieces as ``registration_node`` (Registrar + odometry.Odometry), writes the
-trajectory (KITTI: in the dataset's camera frame, so it compares with ``poses/XX.txt``; bag:
-the LiDAR odom frame, TUM format with stamps), and where ground truth exists prints the pair
-metrics of the registered pairs and the trajectory error (KITTI drift over 100-800 m
-segments, and ATE).
+It uses the same pieces as ``registration_node`` (RegistrationPipeline + odometry.Odometry),
+writes the trajectory (KITTI: in the dataset's camera frame, so it compares with
+``poses/XX.txt``; bag: the LiDAR odom frame, TUM format with stamps), and where ground truth
+exists prints the pair metrics of the registered pairs and the trajectory error (KITTI drift
+over 100-800 m segments, and ATE), for the pipeline and, side by side, for the network alone
+(its level-0 estimates of the same pairs, accumulated the same way).
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import argparse
 import math
 from pathlib import Path
 
-from .main import CliError, load_registrar
+from .main import CliError, add_pipeline_arguments, load_pipeline
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -35,6 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="trajectory format (default: kitti for --kitti, tum for --bag)")
     p.add_argument("--plot", default=None, help="also write a top-down trajectory plot (PNG)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_pipeline_arguments(p)
 
 
 def _frames_kitti(seq, start, stop):
@@ -62,7 +64,7 @@ def run(args) -> int:
         raise CliError("--gap must be >= 1 and --start >= 0")
     if args.threads:
         torch.set_num_threads(args.threads)
-    reg = load_registrar(args.weights, args.device)
+    pipe = load_pipeline(args)
 
     gt_lidar = None   # (N_all, 4, 4) ground truth by scan index, LiDAR frame
     Tr = None
@@ -100,9 +102,10 @@ def run(args) -> int:
             gt_stamps, gt_poses = bagio.read_bag_odometry(args.bag, args.gt_topic)
         fmt = args.format or "tum"
 
-    odo = Odometry(reg.register, gap=args.gap, prepare=reg.clean)
-    idx, stamps, poses, rel_est, rel_pairs, reg_ms = [], [], [], [], [], []
-    rejected = 0
+    odo = Odometry(pipe, gap=args.gap)
+    idx, stamps, poses, rel_est, rel_net, rel_pairs, reg_ms = [], [], [], [], [], [], []
+    net_poses = []          # the network alone: its level-0 estimates accumulated the same way
+    skipped = rejected = 0
     bar = tqdm(total=max(total, 0), desc="registering", unit="scan", disable=args.no_progress)
     with warnings.catch_warnings():
         warnings.simplefilter("always")
@@ -111,21 +114,32 @@ def run(args) -> int:
             try:
                 step = odo.process(pts, stamp, frame_id)
             except ScanRejected as exc:
-                rejected += 1
+                skipped += 1
                 tqdm.write(f"WARNING: scan {k} skipped: {exc}")
                 continue
             idx.append(k)
             stamps.append(stamp)
             poses.append(step.pose_lidar)
-            if step.target_index is not None:
-                rel_est.append(step.relative_lidar)
+            est = step.estimate
+            if step.target_index is None:
+                net_poses.append(np.eye(4) if not net_poses else net_poses[-1])
+            else:
+                T_net = est.levels[-1] if est is not None and est.levels is not None else None
+                base = net_poses[step.target_index]
+                net_poses.append(base @ T_net if T_net is not None else base)
                 rel_pairs.append((idx[step.target_index], k))
+                rel_est.append(step.relative_lidar if step.accepted else np.full((4, 4), np.nan))
+                rel_net.append(T_net if T_net is not None else np.full((4, 4), np.nan))
                 reg_ms.append(step.registration_ms)
-            bar.set_postfix(ms=f"{step.registration_ms:.0f}")
+                if not step.accepted:
+                    rejected += 1
+                    tqdm.write(f"WARNING: scan {k} rejected by verification: {step.reason}")
+            bar.set_postfix(ms=f"{step.registration_ms:.0f}", rejected=rejected)
     bar.close()
     if len(poses) < 2:
-        raise CliError(f"fewer than 2 usable scans ({len(poses)}; {rejected} skipped)")
+        raise CliError(f"fewer than 2 usable scans ({len(poses)}; {skipped} skipped)")
     poses = np.stack(poses)
+    net_poses = np.stack(net_poses)
     stamps = np.asarray(stamps, dtype=np.int64)
 
     # ground truth aligned to the accepted scans, re-based at the first one
@@ -150,29 +164,40 @@ def run(args) -> int:
         write_tum_traj(out, stamps * 1e-9, out_poses)
     frame_note = "camera frame (compare with poses/%s.txt)" % args.seq if args.kitti and fmt == "kitti" \
         else "LiDAR odom frame"
-    print(f"wrote {len(poses)} poses to {out} ({fmt}, {frame_note}); {rejected} scans skipped")
+    print(f"wrote {len(poses)} poses to {out} ({fmt}, {frame_note}); {skipped} scans skipped")
     ms = np.asarray(reg_ms)
-    print(f"registration: {len(ms)} pairs at gap {args.gap}, median {np.median(ms):.1f} ms per pair")
+    print(f"pipeline: {pipe.describe()}")
+    print(f"registration: {len(ms)} pairs at gap {args.gap}, median {np.median(ms):.1f} ms per "
+          f"pair; accepted {len(ms) - rejected}, rejected {rejected} (published with inflated "
+          f"covariance), re-anchored {odo.n_reanchored} times")
 
     if gt is not None:
         gt_by_idx = dict(zip(idx, gt))
         T_gt = np.stack([invert_transform(gt_by_idx[i]) @ gt_by_idx[j] for i, j in rel_pairs])
-        s = registration_summary(np.stack(rel_est), T_gt)
-        print(f"pairs: RR {100 * s['rr']:.2f} % ({s['successes']}/{s['pairs']}), "
-              f"RTE {s['rte_mean']:.3f} ± {s['rte_std']:.3f} m, RRE {s['rre_mean']:.3f} ± {s['rre_std']:.3f} deg "
-              "(over successes)")
         gt_eval = lidar_to_cam_poses(gt, Tr) if args.kitti else gt
-        est_eval = lidar_to_cam_poses(poses, Tr) if args.kitti else poses
-        d = kitti_drift(gt_eval, est_eval)
-        ate = ate_rmse(gt_eval, est_eval)
-        if d["valid"]:
-            print(f"trajectory: KITTI drift {d['t_err_pct']:.2f} % , {d['r_err_deg_per_100m']:.3f} deg/100m "
-                  f"over {d['segments']} segments; ATE {ate:.3f} m; path {d['path_length_m']:.0f} m")
-        else:
-            print(f"trajectory: ATE {ate:.3f} m over a {d['path_length_m']:.0f} m path "
-                  f"(KITTI drift needs >= 100 m: {d['reason']})")
+        rows = [("network", np.stack(rel_net), net_poses)]
+        if pipe.mode == "gicp":
+            rows.append(("pipeline", np.stack(rel_est), poses))
+        for name, rel, traj in rows:
+            s = registration_summary(rel, T_gt)
+            print(f"{name:>8} pairs: RR {100 * s['rr']:.2f} % ({s['successes']}/{s['pairs']}), "
+                  f"RTE {s['rte_mean']:.4f} ± {s['rte_std']:.4f} m, RRE {s['rre_mean']:.4f} ± "
+                  f"{s['rre_std']:.4f} deg (over successes"
+                  + ("; rejected pairs count as failures)" if name == "pipeline" else ")"))
+            est_eval = lidar_to_cam_poses(traj, Tr) if args.kitti else traj
+            d = kitti_drift(gt_eval, est_eval)
+            ate = ate_rmse(gt_eval, est_eval)
+            if d["valid"]:
+                print(f"{name:>8} trajectory: KITTI drift {d['t_err_pct']:.3f} %, "
+                      f"{d['r_err_deg_per_100m']:.4f} deg/100m over {d['segments']} segments; "
+                      f"ATE {ate:.3f} m; path {d['path_length_m']:.0f} m")
+            else:
+                print(f"{name:>8} trajectory: ATE {ate:.3f} m over a {d['path_length_m']:.0f} m "
+                      f"path (KITTI drift needs >= 100 m: {d['reason']})")
         if args.plot:
-            trajectory_plot(args.plot, gt_eval, est_eval, f"regformer run, gap {args.gap}",
+            est_eval = lidar_to_cam_poses(poses, Tr) if args.kitti else poses
+            trajectory_plot(args.plot, gt_eval, est_eval,
+                            f"regformer run, gap {args.gap}, refine {pipe.mode}",
                             axes=(0, 2) if args.kitti else (0, 1))
             print(f"wrote {args.plot}")
     elif args.plot:
