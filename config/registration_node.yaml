@@ -1,6 +1,7 @@
 # registration_node parameters: every parameter with its default.
 # Use: ros2 run regformer_ros registration_node --ros-args --params-file <this file>
 # '/**' applies to the node under any name or namespace.
+# Generated from regformer_ros/node.py PARAMETERS by scripts/write_node_config.py.
 /**:
   ros__parameters:
     # weight file path; 'default' = the shipped weights (an untrained network with a warning
@@ -18,23 +19,48 @@
     gap: 1
     # header.frame_id of odometry, path and TF (REP-105)
     odom_frame: "odom"
-    # child_frame_id of odometry and TF; '' = report the LiDAR frame itself (extrinsic must then
-    # be identity)
+    # child_frame_id of odometry and TF; '' = report the LiDAR frame itself (extrinsic must
+    # then be identity)
     base_frame: "base_link"
-    # frame id of the clouds; '' = take each cloud's header.frame_id (a change is rejected); set
-    # = override whatever the header says
+    # frame id of the clouds; '' = take each cloud's header.frame_id (a change is rejected);
+    # set = override whatever the header says
     lidar_frame: ""
     # LiDAR origin in the base frame, x y z metres
     extrinsic_translation: [0.0, 0.0, 0.0]
-    # LiDAR orientation in the base frame: 3 values roll pitch yaw (rad) or 4 values quaternion
-    # x y z w
+    # LiDAR orientation in the base frame: 3 values roll pitch yaw (rad) or 4 values
+    # quaternion x y z w
     extrinsic_rotation: [0.0, 0.0, 0.0]
-    # odometry pose covariance diagonal (x y z rotX rotY rotZ)
-    pose_covariance_diagonal: [0.1, 0.1, 0.1, 0.01, 0.01, 0.01]
-    # odometry twist covariance diagonal
-    twist_covariance_diagonal: [0.25, 0.25, 0.25, 0.0025, 0.0025, 0.0025]
-    # relative pose covariance diagonal
+    # gicp: the network proposes, GICP refines and verifies each pair; none: publish the
+    # network's estimate unverified
+    refine: "gicp"
+    # GICP fine-stage voxel size, metres
+    fine_voxel: 0.25
+    # GICP uses points within this horizontal range, metres
+    refine_max_range: 80.0
+    # small_gicp threads
+    refine_threads: 2
+    # verification: reject a pair when fewer of the source's structure points (walls, poles:
+    # not ground) lie within inlier_distance of the target
+    min_structure_inliers: 0.5
+    # verification inlier distance, metres
+    inlier_distance: 0.3
+    # verification: reject a degenerate pair whose translation sigma exceeds this, metres
+    max_sigma_m: 0.5
+    # verification: reject a degenerate pair whose rotation sigma exceeds this, degrees
+    max_sigma_deg: 2.0
+    # odometry of a scan whose pair fails verification: inflate = publish the constant-
+    # velocity prediction with a covariance >= 100x the last one; skip = publish nothing
+    on_reject: "inflate"
+    # floor of the odometry pose covariance diagonal (x y z rotX rotY rotZ); the covariance
+    # itself accumulates the pairs'
+    pose_covariance_diagonal: [1.0e-06, 1.0e-06, 1.0e-06, 1.0e-08, 1.0e-08, 1.0e-08]
+    # floor of the odometry twist covariance diagonal
+    twist_covariance_diagonal: [0.0001, 0.0001, 0.0001, 1.0e-06, 1.0e-06, 1.0e-06]
+    # relative pose covariance diagonal where the registration gives none (refine none)
     relative_covariance_diagonal: [0.0025, 0.0025, 0.0025, 2.5e-05, 2.5e-05, 2.5e-05]
+    # floor of the relative pose covariance diagonal (GICP's Hessian covariance can be
+    # optimistic)
+    relative_covariance_floor: [0.0001, 0.0001, 0.0001, 1.0e-06, 1.0e-06, 1.0e-06]
     # broadcast odom -> base on /tf (needs tf2_ros; off with a log line where it is not
     # installed)
     publish_tf: true
@@ -46,8 +72,8 @@
     queue_size: 1
     # poses kept in regformer/path (oldest trimmed)
     path_max_poses: 5000
-    # publish regformer/path at most once per this many seconds of scan time (a long Path costs
-    # ms to send); 0 = after every scan
+    # publish regformer/path at most once per this many seconds of scan time (a long Path
+    # costs ms to send); 0 = after every scan
     path_interval: 1.0
     # seconds between latency/drop log lines and diagnostics (wall clock; 0 = off)
     stats_interval: 5.0

@@ -12,12 +12,27 @@ Topics and services (relative names, so namespaces and remapping work):
     pub  /tf                        odom -> base, when publish_tf and tf2_ros is importable
     srv  regformer/reset            std_srvs/Trigger: forget all scans, restart at identity
 
+Registration (``refine``): the network proposes, GICP refines from each proposal and verifies
+(``regformer_ros.pipeline``); ``refine:=none`` publishes the network's own estimate.
+
 Relative pose: ``geometry_msgs/PoseWithCovarianceStamped`` with header.stamp = the newer scan's
 stamp and header.frame_id = the child (base) frame: the pose of the base frame at the newer
 scan expressed in the base frame at the older scan (``pose_new = pose_old @ relative``). It is
-chosen over TransformStamped because it carries a covariance (``relative_covariance_diagonal``)
-and because both ends of the motion are the same frame id at two times, which a
-TransformStamped (two different frame ids, meant for /tf) cannot express.
+chosen over TransformStamped because it carries a covariance and because both ends of the
+motion are the same frame id at two times, which a TransformStamped (two different frame ids,
+meant for /tf) cannot express.
+
+Covariances (6 x 6, ROS order x y z rotX rotY rotZ): the relative pose carries the GICP
+Hessian's covariance (``relative_covariance_floor`` as a floor; ``relative_covariance_diagonal``
+when there is none, i.e. with ``refine:=none``), expressed in its header frame; the odometry
+pose covariance is that covariance propagated along the trajectory (in the odom frame;
+``pose_covariance_diagonal`` as a floor), the twist covariance the relative one divided by dt^2
+(``twist_covariance_diagonal`` as a floor).
+
+Rejected pairs (verification failed): no relative pose, no TF, no path entry; the odometry is
+the constant-velocity prediction with a pose covariance at least 100 times the last one
+(``on_reject:=inflate``, default) or nothing (``on_reject:=skip``); counted in the diagnostics
+(``rejected_verification``). The next scans re-anchor tracking (see ``odometry.Odometry``).
 
 Threads: the subscription callback (executor thread) decodes and checks each cloud, then puts
 it into a latest-wins slot (``queue_size`` scans; a full slot drops the oldest, counted); a
@@ -52,8 +67,11 @@ from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 
 from .geometry import matrix_to_quat_np
-from .odometry import (LatestSlot, Odometry, OdometryStep, ScanRejected, Stats, extrinsic_matrix,
+from .odometry import (DEFAULT_RELATIVE_FALLBACK, DEFAULT_RELATIVE_FLOOR, LatestSlot, Odometry,
+                       OdometryStep, ScanRejected, Stats, extrinsic_matrix, floor_covariance,
                        frame_problem, stamp_problem)
+from .pipeline import RegistrationPipeline, Scan
+from .refine import REFINE_MODES, RefineConfig
 from .pointcloud2 import PointCloud2Error, decode_xyz, stamp_to_ns
 
 NODE_NAME = "registration_node"
@@ -84,12 +102,35 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
     "extrinsic_rotation": ([0.0, 0.0, 0.0], "LiDAR orientation in the base frame: 3 values "
                                             "roll pitch yaw (rad) or 4 values quaternion "
                                             "x y z w"),
-    "pose_covariance_diagonal": ([0.1, 0.1, 0.1, 0.01, 0.01, 0.01],
-                                 "odometry pose covariance diagonal (x y z rotX rotY rotZ)"),
-    "twist_covariance_diagonal": ([0.25, 0.25, 0.25, 0.0025, 0.0025, 0.0025],
-                                  "odometry twist covariance diagonal"),
-    "relative_covariance_diagonal": ([0.0025, 0.0025, 0.0025, 2.5e-5, 2.5e-5, 2.5e-5],
-                                     "relative pose covariance diagonal"),
+    "refine": ("gicp", "gicp: the network proposes, GICP refines and verifies each pair; "
+                       "none: publish the network's estimate unverified"),
+    "fine_voxel": (RefineConfig.fine_voxel, "GICP fine-stage voxel size, metres"),
+    "refine_max_range": (RefineConfig.max_range, "GICP uses points within this horizontal "
+                                                 "range, metres"),
+    "refine_threads": (RefineConfig.threads, "small_gicp threads"),
+    "min_structure_inliers": (RefineConfig.min_structure_inliers,
+                              "verification: reject a pair when fewer of the source's structure "
+                              "points (walls, poles: not ground) lie within inlier_distance of "
+                              "the target"),
+    "inlier_distance": (RefineConfig.inlier_distance, "verification inlier distance, metres"),
+    "max_sigma_m": (RefineConfig.max_sigma_m, "verification: reject a degenerate pair whose "
+                                              "translation sigma exceeds this, metres"),
+    "max_sigma_deg": (RefineConfig.max_sigma_deg, "verification: reject a degenerate pair "
+                                                  "whose rotation sigma exceeds this, degrees"),
+    "on_reject": ("inflate", "odometry of a scan whose pair fails verification: inflate = "
+                             "publish the constant-velocity prediction with a covariance >= 100x "
+                             "the last one; skip = publish nothing"),
+    "pose_covariance_diagonal": ([1e-6, 1e-6, 1e-6, 1e-8, 1e-8, 1e-8],
+                                 "floor of the odometry pose covariance diagonal (x y z rotX "
+                                 "rotY rotZ); the covariance itself accumulates the pairs'"),
+    "twist_covariance_diagonal": ([1e-4, 1e-4, 1e-4, 1e-6, 1e-6, 1e-6],
+                                  "floor of the odometry twist covariance diagonal"),
+    "relative_covariance_diagonal": (list(DEFAULT_RELATIVE_FALLBACK),
+                                     "relative pose covariance diagonal where the registration "
+                                     "gives none (refine none)"),
+    "relative_covariance_floor": (list(DEFAULT_RELATIVE_FLOOR),
+                                  "floor of the relative pose covariance diagonal (GICP's "
+                                  "Hessian covariance can be optimistic)"),
     "publish_tf": (True, "broadcast odom -> base on /tf (needs tf2_ros; off with a log line "
                          "where it is not installed)"),
     "qos_reliability": ("best_effort", "input QoS: best_effort (sensor data) or reliable "
@@ -113,7 +154,7 @@ class ConfigError(ValueError):
 
 @dataclass
 class _Scan:
-    points: np.ndarray    # (N, 3) float32, cleaned
+    scan: Scan            # admitted once: cleaned points (+ caches filled by the pipeline)
     stamp_ns: int
     frame_id: str
     stamp: Any            # the header stamp message (copied to every output)
@@ -134,14 +175,17 @@ def _as_float_list(name: str, value: Any, lengths: Sequence[int]) -> List[float]
     return out
 
 
-def _diag36(name: str, value: Any) -> List[float]:
+def _diag6(name: str, value: Any) -> List[float]:
     d = _as_float_list(name, value, (6,))
     if any(v < 0 for v in d):
         raise ConfigError(f"parameter {name} must be non-negative, got {d}")
-    cov = [0.0] * 36
-    for i, v in enumerate(d):
-        cov[7 * i] = v
-    return cov
+    return d
+
+
+def _cov36(cov: np.ndarray) -> List[float]:
+    """(6, 6) -> the 36 row-major floats of a ROS covariance field (symmetrised)."""
+    cov = 0.5 * (np.asarray(cov, dtype=np.float64) + np.asarray(cov, dtype=np.float64).T)
+    return [float(v) for v in cov.reshape(-1)]
 
 
 def _set_pose(pose: Any, T: np.ndarray) -> None:
@@ -166,8 +210,14 @@ class RegistrationNode(Node):
             import torch
             torch.set_num_threads(p["torch_threads"])
         self.registrar = self._load_registrar(p)
-
-        self.odometry = Odometry(self.registrar.register, gap=p["gap"], extrinsic=p["extrinsic"])
+        try:
+            self.pipeline = RegistrationPipeline(self.registrar, refine=p["refine"],
+                                                 refine_config=p["refine_config"])
+        except (ValueError, RuntimeError) as exc:
+            raise ConfigError(f"cannot build the registration pipeline: {exc}") from None
+        self.odometry = Odometry(self.pipeline, gap=p["gap"], extrinsic=p["extrinsic"],
+                                 relative_fallback=p["relative_cov"],
+                                 relative_floor=p["relative_floor"])
         self.stats = Stats()
         self._slot: LatestSlot[_Scan] = LatestSlot(p["queue_size"])
         self._lock = threading.Lock()
@@ -199,6 +249,7 @@ class RegistrationNode(Node):
             # Wall (steady) clock: reports keep coming with use_sim_time and a paused /clock.
             self._stats_timer = self.create_timer(p["stats_interval"], self._report_stats,
                                                   clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._last_estimate = None
         self._stop = threading.Event()
         self._worker = threading.Thread(target=self._work, name="regformer-worker", daemon=True)
         self._worker.start()
@@ -211,7 +262,8 @@ class RegistrationNode(Node):
             f"sensor {s.height}x{s.width}, device {self.registrar.device}, gap {p['gap']}; "
             f"subscribed to {self.sub_points.topic_name} ({p['qos_reliability']}, depth "
             f"{p['qos_depth']}); odometry {p['odom_frame']} -> "
-            f"{p['base_frame'] or '<lidar frame>'}; TF {'on' if self.tf_broadcaster else 'off'}")
+            f"{p['base_frame'] or '<lidar frame>'}; TF {'on' if self.tf_broadcaster else 'off'}; "
+            f"registration: {self.pipeline.describe()}")
 
     # ------------------------------------------------------------------------------ parameters
     def _declare_parameters(self) -> None:
@@ -269,10 +321,29 @@ class RegistrationNode(Node):
                               "extrinsic is set: set base_frame or leave the extrinsic identity")
         if p["base_frame"] and p["base_frame"] == p["odom_frame"]:
             raise ConfigError(f"base_frame and odom_frame are both {p['odom_frame']!r}")
-        p["pose_cov"] = _diag36("pose_covariance_diagonal", g["pose_covariance_diagonal"])
-        p["twist_cov"] = _diag36("twist_covariance_diagonal", g["twist_covariance_diagonal"])
-        p["relative_cov"] = _diag36("relative_covariance_diagonal",
-                                    g["relative_covariance_diagonal"])
+        p["pose_cov"] = _diag6("pose_covariance_diagonal", g["pose_covariance_diagonal"])
+        p["twist_cov"] = _diag6("twist_covariance_diagonal", g["twist_covariance_diagonal"])
+        p["relative_cov"] = _diag6("relative_covariance_diagonal",
+                                   g["relative_covariance_diagonal"])
+        p["relative_floor"] = _diag6("relative_covariance_floor", g["relative_covariance_floor"])
+        p["refine"] = as_str("refine").lower()
+        if p["refine"] not in REFINE_MODES:
+            raise ConfigError(f"parameter refine must be one of {', '.join(REFINE_MODES)}, got "
+                              f"{g['refine']!r}")
+        p["on_reject"] = as_str("on_reject").lower()
+        if p["on_reject"] not in ("inflate", "skip"):
+            raise ConfigError(f"parameter on_reject must be inflate or skip, got "
+                              f"{g['on_reject']!r}")
+        try:
+            p["refine_config"] = RefineConfig(
+                fine_voxel=as_float("fine_voxel", 0.0), max_range=as_float("refine_max_range", 0.0),
+                threads=as_int("refine_threads", 1),
+                min_structure_inliers=as_float("min_structure_inliers", 0.0),
+                inlier_distance=as_float("inlier_distance", 0.0),
+                max_sigma_m=as_float("max_sigma_m", 0.0),
+                max_sigma_deg=as_float("max_sigma_deg", 0.0))
+        except ValueError as exc:
+            raise ConfigError(f"parameter {exc}") from None
         p["publish_tf"] = as_bool("publish_tf")
         p["qos_reliability"] = as_str("qos_reliability").lower().replace("-", "_")
         if p["qos_reliability"] not in ("best_effort", "reliable"):
@@ -368,7 +439,7 @@ class RegistrationNode(Node):
                 self._warn_decode(f"skipping a cloud that cannot be decoded: {exc}")
                 return
             try:
-                pts = self.registrar.clean(pts, "cloud")
+                admitted = self.pipeline.admit(pts, stamp_ns, frame_id)
             except ValueError as exc:
                 self._skip("points")
                 self._warn_points(f"skipping a cloud at {stamp_ns * 1e-9:.3f} s: {exc}")
@@ -385,8 +456,8 @@ class RegistrationNode(Node):
                 return
             self._last_enqueued_stamp = stamp_ns
             self._enqueued_frame = frame_id
-            dropped = self._slot.put(_Scan(pts, stamp_ns, frame_id, msg.header.stamp, received,
-                                           self._generation))
+            dropped = self._slot.put(_Scan(admitted, stamp_ns, frame_id, msg.header.stamp,
+                                           received, self._generation))
         except Exception as exc:  # noqa: BLE001 - never let one message take the node down
             self._skip("points")
             self._log.error(f"skipping a cloud after an unexpected error: "
@@ -408,15 +479,29 @@ class RegistrationNode(Node):
                     if scan.generation != self._generation:
                         continue  # taken before a reset: belongs to the forgotten odometry
                     try:
-                        step = self.odometry.process(scan.points, scan.stamp_ns, scan.frame_id)
+                        step = self.odometry.process(scan.scan, scan.stamp_ns, scan.frame_id)
                     except ScanRejected as exc:
                         self._skip(exc.kind)
                         self._warn_registration(f"skipping the scan at "
                                                 f"{scan.stamp_ns * 1e-9:.3f} s: {exc}")
                         continue
+                    if not step.accepted:
+                        self._skip("verification")
+                        self._warn_registration(
+                            f"pair at {scan.stamp_ns * 1e-9:.3f} s rejected by verification: "
+                            f"{step.reason}; " + ("odometry published with inflated covariance"
+                                                  if self.cfg["on_reject"] == "inflate"
+                                                  else "no odometry published"))
+                        if self.cfg["on_reject"] == "inflate":
+                            self._publish(step, scan)
+                        continue
+                    if step.reanchored:
+                        self._log.info(f"tracking re-anchored at {scan.stamp_ns * 1e-9:.3f} s "
+                                       "after rejected scans")
                     latency_ms = self._publish(step, scan)
                     self.stats.add_processed(latency_ms, step.registration_ms
                                              if step.relative is not None else None)
+                    self._last_estimate = step.estimate
             except Exception as exc:  # noqa: BLE001 - the worker must survive anything
                 self._skip("registration")
                 self._log.error(f"scan at {scan.stamp_ns * 1e-9:.3f} s failed: "
@@ -434,7 +519,7 @@ class RegistrationNode(Node):
             rel.header.stamp = scan.stamp
             rel.header.frame_id = child
             _set_pose(rel.pose.pose, step.relative)
-            rel.pose.covariance = self.cfg["relative_cov"]
+            rel.pose.covariance = _cov36(step.relative_cov)
             self.pub_relative.publish(rel)
 
         odo = OdometryMsg()
@@ -442,14 +527,24 @@ class RegistrationNode(Node):
         odo.header.frame_id = odom_frame
         odo.child_frame_id = child
         _set_pose(odo.pose.pose, step.pose)
-        odo.pose.covariance = self.cfg["pose_cov"]
+        odo.pose.covariance = _cov36(floor_covariance(step.pose_cov, self.cfg["pose_cov"]))
         v = step.twist
         odo.twist.twist.linear.x, odo.twist.twist.linear.y, odo.twist.twist.linear.z = (
             float(v[0]), float(v[1]), float(v[2]))
         odo.twist.twist.angular.x, odo.twist.twist.angular.y, odo.twist.twist.angular.z = (
             float(v[3]), float(v[4]), float(v[5]))
-        odo.twist.covariance = self.cfg["twist_cov"]
+        if step.relative_cov is not None and step.dt_s:
+            twist_cov = step.relative_cov / (step.dt_s ** 2)
+        else:
+            twist_cov = np.zeros((6, 6))
+        twist_cov = floor_covariance(twist_cov, self.cfg["twist_cov"])
+        if not step.accepted:
+            twist_cov = twist_cov * self.odometry.reject_inflation
+        odo.twist.covariance = _cov36(twist_cov)
         self.pub_odometry.publish(odo)
+        latency_ms = (time.monotonic() - scan.received) * 1e3
+        if not step.accepted:
+            return latency_ms  # a prediction: no TF, no path entry
 
         if self.tf_broadcaster is not None:
             tf = TransformStamped()
@@ -460,7 +555,6 @@ class RegistrationNode(Node):
             tf.transform.translation.z = p.z
             tf.transform.rotation = q
             self.tf_broadcaster.sendTransform(tf)
-        latency_ms = (time.monotonic() - scan.received) * 1e3
 
         ps = PoseStamped()
         ps.header = odo.header
@@ -518,10 +612,17 @@ class RegistrationNode(Node):
             "registration_ms_mean": f"{snap.registration_ms_mean:.2f}",
             "registration_ms_max": f"{snap.registration_ms_max:.2f}",
             "frames": self.odometry.n_frames, "gap": self.cfg["gap"],
+            "refine": self.cfg["refine"], "reanchored": self.odometry.n_reanchored,
             "weights": self._weights_label, "trained": str(self.registrar.trained).lower(),
         }
         for kind, n in snap.rejected_by_kind.items():
             values[f"rejected_{kind}"] = n
+        est = self._last_estimate
+        if est is not None:  # the last accepted pair's stage split and verification score
+            values.update({"last_network_ms": f"{est.network_ms:.2f}",
+                           "last_preprocess_ms": f"{est.preprocess_ms:.2f}",
+                           "last_refine_ms": f"{est.refine_ms:.2f}",
+                           "last_score": f"{est.score:.3f}", "last_seed": est.seed})
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()

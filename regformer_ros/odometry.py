@@ -67,7 +67,7 @@ __all__ = [
 ]
 
 #: Kinds of rejection reported by ScanRejected.kind (and counted by Stats).
-REJECT_KINDS = ("stamp", "frame", "points", "registration")
+REJECT_KINDS = ("stamp", "frame", "points", "registration", "verification")
 
 
 class ScanRejected(ValueError):

@@ -290,20 +290,22 @@ class GeometricRefiner:
         if len(xyz) < 2 * c.num_neighbors:
             raise RefineError(f"{len(xyz)} points within {c.min_range}-{c.max_range} m: too few "
                               "to refine")
-        fine, fine_tree = sg.preprocess_points(xyz, c.fine_voxel, num_neighbors=c.num_neighbors,
-                                               num_threads=c.threads)
+        fine = sg.voxelgrid_sampling(xyz, c.fine_voxel, num_threads=c.threads)
+        if fine.size() < 2 * c.num_neighbors:
+            raise RefineError(f"scan downsamples to {fine.size()} voxels of {c.fine_voxel} m: "
+                              "too few to refine")
+        fine_tree = sg.KdTree(fine, num_threads=c.threads)
+        sg.estimate_normals_covariances(fine, fine_tree, num_neighbors=c.num_neighbors,
+                                        num_threads=c.threads)
         coarse, coarse_tree = sg.preprocess_points(fine, c.coarse_voxel,
                                                    num_neighbors=c.num_neighbors,
                                                    num_threads=c.threads)
-        if fine.size() < 2 * c.num_neighbors or coarse.size() < c.num_neighbors:
-            raise RefineError(f"scan downsamples to {fine.size()} / {coarse.size()} voxels: too "
-                              "few to refine")
+        if coarse.size() < c.num_neighbors:
+            raise RefineError(f"scan downsamples to {coarse.size()} voxels of "
+                              f"{c.coarse_voxel} m: too few to refine")
         fine_xyz = np.asarray(fine.points())[:, :3].copy()
-        covs = np.asarray(fine.covs())[:, :3, :3]
-        # The smallest eigenvector of each voxel's covariance is its surface normal.
-        _, vecs = np.linalg.eigh(covs)
-        nz = np.abs(vecs[:, 2, 0])
-        structure = nz < c.structure_max_normal_z
+        # a voxel's normal is the smallest eigenvector of its neighbourhood's covariance
+        structure = np.abs(np.asarray(fine.normals())[:, 2]) < c.structure_max_normal_z
         return GeoCloud(fine, fine_tree, coarse, coarse_tree, fine_xyz, structure,
                         c.max_range, (time.perf_counter() - t0) * 1e3)
 

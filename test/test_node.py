@@ -32,7 +32,8 @@ from std_srvs.srv import Trigger  # noqa: E402
 
 from regformer_ros.data.bag import pose_msg_to_matrix  # noqa: E402
 from regformer_ros.geometry import euler_to_matrix, invert_transform, make_transform  # noqa: E402
-from regformer_ros.odometry import extrinsic_matrix, twist_from_relative  # noqa: E402
+from regformer_ros.odometry import (DEFAULT_RELATIVE_FALLBACK, conjugate_covariance,  # noqa: E402
+                                    extrinsic_matrix, twist_from_relative)
 from regformer_ros.pointcloud2 import encode, stamp_to_ns  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -232,7 +233,8 @@ def main_node(ros_domain_id, weights, tmp_path_factory):
     """gap 1, a rotated + offset LiDAR, reliable input, fast stats, in namespace /t_main."""
     log = tmp_path_factory.mktemp("node") / "main_node.log"
     ns = "/t_main"
-    proc = start_node(log, ns, weights=str(weights), gap=1, qos_reliability="reliable",
+    proc = start_node(log, ns, weights=str(weights), gap=1, refine="none",
+                      qos_reliability="reliable",
                       qos_depth=100, extrinsic_translation=EXT_T, extrinsic_rotation=EXT_R,
                       stats_interval=0.3, path_interval=0.0, torch_threads=1,
                       odom_frame="odom_t", base_frame="base_t", warn_throttle=0.0)
@@ -261,16 +263,30 @@ def test_every_pair_composes_with_frames_stamps_twist_and_network(main_node, reg
     poses, rel = assert_composes(peer.odom, peer.rel, [None] + list(range(n - 1)))
 
     E = extrinsic_matrix(EXT_T, EXT_R)
+    rel_cov_by_stamp = {stamp_to_ns(m.header.stamp): np.array(m.pose.covariance).reshape(6, 6)
+                        for m in peer.rel}
+    pose_var = []
     for k, m in enumerate(peer.odom):
         assert m.header.frame_id == "odom_t" and m.child_frame_id == "base_t"
-        assert list(m.pose.covariance)[::7] == pytest.approx([0.1, 0.1, 0.1, 0.01, 0.01, 0.01])
-        assert list(m.twist.covariance)[::7] == pytest.approx([0.25] * 3 + [0.0025] * 3)
+        cov = np.array(m.pose.covariance).reshape(6, 6)
+        np.testing.assert_allclose(cov, cov.T, atol=1e-12)
+        assert np.linalg.eigvalsh(cov).min() > 0
+        pose_var.append(np.diag(cov))
         if k:
+            # refine none: each pair carries the fallback covariance, accumulated along the
+            # trajectory (in the odom frame); the twist's is the pair's / dt^2
+            assert (pose_var[k] >= pose_var[k - 1] - 1e-12).all()
+            assert pose_var[k][:3].sum() >= 3 * 0.0025 * 0.99
             # The node ran the network on (source = newer scan, target = older scan), and
             # reported the motion in base_link: E T E^-1.
             T = registrar.register(scan(k), scan(k - 1)).transform
             R = rel[stamps[k]]
             np.testing.assert_allclose(R, E @ T @ invert_transform(E), atol=2e-5)
+            rel_cov = conjugate_covariance(T, np.diag(DEFAULT_RELATIVE_FALLBACK), E)
+            np.testing.assert_allclose(rel_cov_by_stamp[stamps[k]], rel_cov, rtol=1e-3,
+                                       atol=1e-9)
+            np.testing.assert_allclose(np.array(m.twist.covariance).reshape(6, 6),
+                                       rel_cov / 0.01, rtol=1e-3, atol=1e-7)
             assert np.abs(R - T).max() > 1e-4  # the conjugation is visible
             tw = m.twist.twist
             got = [tw.linear.x, tw.linear.y, tw.linear.z, tw.angular.x, tw.angular.y,
@@ -278,7 +294,6 @@ def test_every_pair_composes_with_frames_stamps_twist_and_network(main_node, reg
             np.testing.assert_allclose(got, twist_from_relative(R, 0.1), atol=1e-6)
     for m in peer.rel:
         assert m.header.frame_id == "base_t"
-        assert list(m.pose.covariance)[::7] == pytest.approx([0.0025] * 3 + [2.5e-5] * 3)
     # Path: every pose, in the odom frame, stamped like the scans.
     peer.spin_until(lambda: peer.paths and len(peer.paths[-1].poses) == n, 5, proc, "path")
     path = peer.paths[-1]
@@ -398,7 +413,8 @@ def test_gap2_lidar_frame_odometry_with_sim_time(ros_domain_id, weights, tmp_pat
     best-effort input (the default), TF switched off."""
     log = tmp_path / "gap2.log"
     ns = "/t_gap2"
-    proc = start_node(log, ns, weights=str(weights), gap=2, base_frame="", use_sim_time=True,
+    proc = start_node(log, ns, weights=str(weights), gap=2, refine="none", base_frame="",
+                      use_sim_time=True,
                       publish_tf=False, stats_interval=0.3, path_interval=0.0, torch_threads=1)
     peer = Peer(ros_domain_id, ns)
     try:
@@ -432,6 +448,9 @@ def test_gap2_lidar_frame_odometry_with_sim_time(ros_domain_id, weights, tmp_pat
     (dict(extrinsic_rotation=[0.0, 1.0]), "needs 3 or 4 values"),
     (dict(extrinsic_rotation=[0.0, 0.0, 0.0, 0.0]), "quaternion is zero"),
     (dict(pose_covariance_diagonal=[1.0] * 5), "needs 6 values"),
+    (dict(refine="icp"), "refine must be one of gicp, none"),
+    (dict(on_reject="drop"), "on_reject must be inflate or skip"),
+    (dict(min_structure_inliers=1.5), "min_structure_inliers must be in"),
     (dict(twist_covariance_diagonal=[-1.0] * 6), "non-negative"),
     (dict(base_frame="", extrinsic_translation=[0.0, 0.0, 1.0]), "extrinsic is set"),
     (dict(base_frame="odom"), "both 'odom'"),

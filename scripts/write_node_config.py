@@ -1,0 +1,51 @@
+#!/usr/bin/env python3
+"""Regenerate config/registration_node.yaml from regformer_ros.node.PARAMETERS (the one list
+of the node's parameters). Run after adding or changing a parameter; a test checks they agree.
+
+    .venv/bin/python scripts/write_node_config.py
+"""
+import json
+import textwrap
+from pathlib import Path
+
+from regformer_ros.node import PARAMETERS
+
+HEADER = """# registration_node parameters: every parameter with its default.
+# Use: ros2 run regformer_ros registration_node --ros-args --params-file <this file>
+# '/**' applies to the node under any name or namespace.
+# Generated from regformer_ros/node.py PARAMETERS by scripts/write_node_config.py.
+/**:
+  ros__parameters:
+"""
+
+
+def _float(x) -> str:
+    r = repr(float(x))
+    mant, e, exp = r.partition("e")
+    return f"{mant}.0e{exp}" if e and "." not in mant else r  # YAML 1.1 needs the dot
+
+
+def _value(v):
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_float(x) for x in v) + "]"
+    return _float(v) if isinstance(v, float) else repr(v)
+
+
+def render() -> str:
+    out = [HEADER]
+    for name, (default, meaning) in PARAMETERS.items():
+        out.extend(textwrap.wrap(meaning, 94, initial_indent="    # ", subsequent_indent="    # "))
+        out.append(f"    {name}: {_value(default)}\n")
+    out.append("    # use_sim_time (standard ROS parameter): true when replaying a bag with --clock\n"
+               "    use_sim_time: false\n")
+    return "\n".join(line.rstrip("\n") for line in out) + "\n"
+
+
+if __name__ == "__main__":
+    path = Path(__file__).resolve().parents[1] / "config" / "registration_node.yaml"
+    path.write_text(render())
+    print(f"wrote {path}")
