@@ -418,3 +418,115 @@ def test_odometry_over_the_real_registrar_on_a_small_sensor():
     with pytest.raises(ScanRejected) as exc:
         odo.process(np.zeros((10, 3), np.float32), NS + 3 * DT_NS, "velodyne")
     assert exc.value.kind == "points"
+
+
+# ------------------------------------------------------- verification rejects and re-anchoring
+
+class Verified:
+    """Ground truth with a verdict: pairs across places (or with a garbage scan) are rejected.
+
+    ``place[i]`` names the place scan i was taken at; the pipeline "verifies" a pair when both
+    scans are of the same place and neither is garbage. Accepted estimates carry a covariance.
+    """
+
+    def __init__(self, poses, place, garbage=(), cov=None):
+        self.gt, self.place, self.garbage = GroundTruth(poses), place, set(garbage)
+        self.cov = np.diag([1e-3] * 3 + [1e-5] * 3) if cov is None else cov
+
+    def __call__(self, source, target):
+        from regformer_ros.pipeline import PairEstimate
+        i, j = int(source[0, 0]), int(target[0, 0])
+        T = self.gt(source, target)
+        ok = self.place[i] == self.place[j] and not ({i, j} & self.garbage)
+        return PairEstimate(T, ok, "" if ok else "structure inlier fraction 0.10 < 0.50",
+                            self.cov if ok else None)
+
+    @property
+    def calls(self):
+        return self.gt.calls
+
+
+def test_a_jump_is_rejected_then_tracking_reanchors_at_the_new_place():
+    P = trajectory(12)
+    place = ["a"] * 6 + ["b"] * 6
+    reg = Verified(P, place)
+    odo = Odometry(reg, gap=1)
+    steps = run(odo, range(12))
+    assert all(s.accepted for s in steps[:6])
+    s6, s7 = steps[6], steps[7]
+    # the first scan of the new place: rejected, no relative pose, inflated covariance
+    assert not s6.accepted and s6.relative is None and "inlier" in s6.reason
+    assert np.trace(s6.pose_cov) >= 100 * np.trace(steps[5].pose_cov)
+    # its pose is the constant-velocity prediction from scans 4 and 5
+    inc = invert_transform(P[4]) @ P[5]
+    np.testing.assert_allclose(s6.pose, P[5] @ inc, atol=1e-6)
+    # scan 7 fails against scan 5 (old place), succeeds against scan 6: re-anchored there
+    assert s7.accepted and s7.reanchored and s7.target_index == 6
+    assert (7, 5) in reg.calls and (7, 6) in reg.calls
+    np.testing.assert_allclose(s7.pose, s6.pose @ invert_transform(P[6]) @ P[7], atol=1e-6)
+    # and tracking goes on at the new place, pair after pair
+    for k in range(8, 12):
+        assert steps[k].accepted and steps[k].target_index == k - 1 and not steps[k].reanchored
+        np.testing.assert_allclose(steps[k].relative, invert_transform(P[k - 1]) @ P[k],
+                                   atol=1e-9)
+    assert odo.n_rejected == 1 and odo.n_reanchored == 1
+
+
+def test_a_single_garbage_scan_is_skipped_without_reanchoring():
+    P = trajectory(7)
+    reg = Verified(P, ["a"] * 7, garbage={3})
+    odo = Odometry(reg, gap=1)
+    steps = run(odo, range(7))
+    assert [s.accepted for s in steps] == [True, True, True, False, True, True, True]
+    # scan 4 pairs with scan 2 (the last accepted), not with the garbage scan 3
+    assert steps[4].target_index == 2 and not steps[4].reanchored
+    np.testing.assert_allclose(steps[4].pose, P[4], atol=1e-9)
+    np.testing.assert_allclose(steps[6].pose, P[6], atol=1e-9)
+    assert odo.n_reanchored == 0
+
+
+def test_rejects_at_gap_3_reanchor_and_restart_the_pairing_there():
+    P = trajectory(12)
+    place = ["a"] * 5 + ["b"] * 7
+    odo = Odometry(Verified(P, place), gap=3)
+    steps = run(odo, range(12))
+    assert [s.accepted for s in steps[:5]] == [True] * 5
+    assert not steps[5].accepted
+    assert steps[6].reanchored and steps[6].target_index == 5
+    # after the re-anchor the buffer restarts like a fresh start: 7 and 8 pair with 5
+    assert [steps[k].target_index for k in (7, 8, 9, 10)] == [5, 5, 6, 7]
+
+
+def test_pose_covariance_accumulates_the_pair_covariances():
+    P = trajectory(6)
+    cov = np.diag([4e-4, 1e-4, 1e-4, 1e-6, 1e-6, 4e-6])
+    odo = Odometry(Verified(P, ["a"] * 6, cov=cov), gap=1, relative_floor=[0.0] * 6)
+    steps = run(odo, range(6))
+    np.testing.assert_allclose(steps[0].pose_cov, 0.0)
+    np.testing.assert_allclose(steps[1].pose_cov, cov, atol=1e-12)  # P_0 = I: the pair's own
+    tr = [np.trace(s.pose_cov[:3, :3]) for s in steps]
+    assert all(b > a for a, b in zip(tr[1:], tr[2:]))
+    # the accumulated covariance matches a Monte Carlo of the perturbed composition
+    from regformer_ros.odometry import perturb, pose_difference
+    rng = np.random.default_rng(0)
+    L = np.linalg.cholesky(cov)
+    samples = []
+    for _ in range(4000):
+        X = np.eye(4)
+        for k in range(1, 6):
+            T = invert_transform(P[k - 1]) @ P[k]
+            X = X @ perturb(T, L @ rng.normal(size=6))
+        samples.append(pose_difference(X, P[5]))
+    emp = np.cov(np.array(samples).T)
+    np.testing.assert_allclose(np.sqrt(np.diag(emp)), np.sqrt(np.diag(steps[5].pose_cov)),
+                               rtol=0.08)
+
+
+def test_refine_none_estimates_get_the_fallback_covariance_with_floors():
+    P = trajectory(3)
+    odo = Odometry(GroundTruth(P), gap=1, relative_fallback=[0.01] * 3 + [1e-4] * 3)
+    steps = run(odo, range(3))
+    np.testing.assert_allclose(np.diag(steps[1].relative_cov), [0.01] * 3 + [1e-4] * 3,
+                               rtol=1e-6)
+    with pytest.raises(ValueError, match="reject_inflation"):
+        Odometry(GroundTruth(P), reject_inflation=10.0)
