@@ -34,7 +34,7 @@
     # network's estimate unverified
     refine: "gicp"
     # GICP fine-stage voxel size, metres
-    fine_voxel: 0.25
+    fine_voxel: 0.4
     # GICP uses points within this horizontal range, metres
     refine_max_range: 80.0
     # small_gicp threads

@@ -80,6 +80,8 @@ class RefineConfig:
         structure_max_normal_z: |normal z| below this marks a point as structure (not ground).
         min_structure_inliers: accept only when the structure inlier fraction reaches this.
         min_structure_points: accept only when at least this many structure points overlap.
+        min_constraint: reject when less inlier surface (m^2, see ``Score.constraint``)
+            constrains the weakest translation direction (a degenerate scene).
         max_sigma_m, max_sigma_deg: reject when a covariance direction is less certain.
         covariance_scale: calibration of the Hessian covariance against measured errors.
     """
@@ -88,7 +90,7 @@ class RefineConfig:
     max_range: float = 80.0
     coarse_voxel: float = 1.0
     coarse_max_corr: float = 3.0
-    fine_voxel: float = 0.25
+    fine_voxel: float = 0.4
     fine_max_corr: float = 1.0
     polish_max_corr: float = 0.5
     num_neighbors: int = 10
@@ -101,6 +103,7 @@ class RefineConfig:
     structure_max_normal_z: float = 0.7
     min_structure_inliers: float = 0.5
     min_structure_points: int = 200
+    min_constraint: float = 20.0
     max_sigma_m: float = 0.5
     max_sigma_deg: float = 2.0
     covariance_scale: float = 1.0
@@ -128,6 +131,8 @@ class RefineConfig:
             raise ValueError("refine structure_max_normal_z must be in (0, 1]")
         if not 0 <= self.min_structure_inliers <= 1:
             raise ValueError("refine min_structure_inliers must be in [0, 1]")
+        if not (math.isfinite(self.min_constraint) and self.min_constraint >= 0):
+            raise ValueError("refine min_constraint must be >= 0")
         if self.min_structure_points < 0:
             raise ValueError("refine min_structure_points must be >= 0")
         if self.fine_voxel > self.coarse_voxel:
@@ -154,6 +159,7 @@ class GeoCloud:
         fine, fine_tree: small_gicp PointCloud (fine_voxel) with covariances, and its KD-tree.
         coarse, coarse_tree: the same at coarse_voxel (downsampled from the fine cloud).
         fine_xyz: (Nf, 3) float64 fine voxel centres.
+        normals: (Nf, 3) float64 their surface normals.
         structure: (Nf,) bool, fine points on non-horizontal surfaces.
         max_range: the horizontal crop radius the scan was cut to.
         ms: preprocessing time, milliseconds.
@@ -164,12 +170,33 @@ class GeoCloud:
     coarse: Any
     coarse_tree: Any
     fine_xyz: np.ndarray
+    normals: np.ndarray
     structure: np.ndarray
     max_range: float
     ms: float
 
     def __len__(self) -> int:
         return int(self.fine_xyz.shape[0])
+
+
+@dataclass
+class Score:
+    """Verification measures of one hypothesis.
+
+    Attributes:
+        structure_inliers: of the source's structure points that overlap the target disc, the
+            fraction whose nearest target point is within ``inlier_distance``.
+        inliers: the same over all overlapping source points (ground included).
+        n_structure: overlapping structure points.
+        constraint: smallest eigenvalue of sum n n^T over the inliers' normals, times
+            fine_voxel^2: the inlier surface (m^2) that constrains the weakest translation
+            direction (a corridor: about 2 m^2; streets: 100-800 m^2).
+    """
+
+    structure_inliers: float
+    inliers: float
+    n_structure: int
+    constraint: float
 
 
 @dataclass
@@ -183,6 +210,7 @@ class Candidate:
         structure_inliers: structure inlier fraction (the verification score), in [0, 1].
         inliers: inlier fraction over all overlapping source points.
         n_structure: structure points of the source that overlap the target disc.
+        constraint: see :class:`Score`.
         covariance: (6, 6) ROS-order covariance of transform (target frame); None if singular.
         support: seeds that converged to this hypothesis (itself included).
     """
@@ -193,6 +221,7 @@ class Candidate:
     structure_inliers: float
     inliers: float
     n_structure: int
+    constraint: float
     covariance: Optional[np.ndarray]
     support: List[str] = field(default_factory=list)
 
@@ -305,30 +334,33 @@ class GeometricRefiner:
                               f"{c.coarse_voxel} m: too few to refine")
         fine_xyz = np.asarray(fine.points())[:, :3].copy()
         # a voxel's normal is the smallest eigenvector of its neighbourhood's covariance
-        structure = np.abs(np.asarray(fine.normals())[:, 2]) < c.structure_max_normal_z
-        return GeoCloud(fine, fine_tree, coarse, coarse_tree, fine_xyz, structure,
+        normals = np.asarray(fine.normals())[:, :3].copy()
+        structure = np.abs(normals[:, 2]) < c.structure_max_normal_z
+        return GeoCloud(fine, fine_tree, coarse, coarse_tree, fine_xyz, normals, structure,
                         c.max_range, (time.perf_counter() - t0) * 1e3)
 
     # ------------------------------------------------------------------ verification
-    def score(self, source: GeoCloud, target: GeoCloud, T: np.ndarray
-              ) -> Tuple[float, float, int]:
-        """Inlier fractions of ``source`` mapped by T into ``target``.
-
-        Returns:
-            (structure inlier fraction, inlier fraction, overlapping structure points).
-        """
+    def score(self, source: GeoCloud, target: GeoCloud, T: np.ndarray) -> "Score":
+        """Verification measures of ``source`` mapped by T into ``target`` (see :class:`Score`)."""
         c = self.cfg
         p = source.fine_xyz @ T[:3, :3].T + T[:3, 3]
         inside = np.hypot(p[:, 0], p[:, 1]) < target.max_range - c.fine_max_corr
         if not inside.any():
-            return 0.0, 0.0, 0
+            return Score(0.0, 0.0, 0, 0.0)
         _, d2 = target.fine_tree.batch_nearest_neighbor_search(p[inside], num_threads=c.threads)
         d2 = np.asarray(d2, dtype=np.float64).reshape(-1)
         ok = d2 < c.inlier_distance ** 2
         st = source.structure[inside]
         n_st = int(st.sum())
         frac_st = float(ok[st].mean()) if n_st else 0.0
-        return frac_st, float(ok.mean()), n_st
+        # How much inlier surface constrains the least constrained translation direction:
+        # the smallest eigenvalue of sum n n^T (a corridor's walls and floor leave the corridor
+        # axis at ~0, whatever the GICP Hessian's in-plane terms claim).
+        n = source.normals[inside][ok]
+        info = n.T @ n
+        # in m^2 of surface: each fine point stands for about fine_voxel^2 of it
+        constraint = float(np.linalg.eigvalsh(info)[0]) * c.fine_voxel ** 2 if len(n) else 0.0
+        return Score(frac_st, float(ok.mean()), n_st, constraint)
 
     # ------------------------------------------------------------------ refinement
     def _align(self, target_cloud, target_tree, source_cloud, T0, max_corr):
@@ -384,13 +416,14 @@ class GeometricRefiner:
             Tf = np.asarray(r.T_target_source)
             if not np.isfinite(Tf).all():
                 continue
-            fs, fa, nst = self.score(source, target, Tf)
+            sc = self.score(source, target, Tf)
             cov = hessian_covariance(r.H, Tf, r.error, r.num_inliers, c.covariance_scale)
             merged = next((x for x in cands if _close(x.transform, Tf, 0.05, 0.2)), None)
             if merged is not None:
                 merged.support.extend(names)
                 continue
-            cands.append(Candidate(name, T, Tf, fs, fa, nst, cov, list(names)))
+            cands.append(Candidate(name, T, Tf, sc.structure_inliers, sc.inliers, sc.n_structure,
+                                   sc.constraint, cov, list(names)))
         ms = (time.perf_counter() - t0) * 1e3
         if not cands:
             return RefineResult(np.eye(4), False, "GICP diverged from every seed", None, None,
@@ -411,6 +444,9 @@ class GeometricRefiner:
         if cand.structure_inliers < c.min_structure_inliers:
             return (f"structure inlier fraction {cand.structure_inliers:.2f} < "
                     f"{c.min_structure_inliers:.2f}")
+        if cand.constraint < c.min_constraint:
+            return (f"degenerate alignment (only {cand.constraint:.1f} m^2 of surface constrain "
+                    f"the weakest direction < {c.min_constraint:g})")
         if cand.covariance is None:
             return "degenerate alignment (singular Hessian)"
         w = np.linalg.eigvalsh(cand.covariance[:3, :3])
