@@ -512,3 +512,50 @@ def test_rviz_config_shows_cloud_odometry_and_path():
     assert by_class["rviz_default_plugins/Odometry"]["Topic"]["Value"] == "/regformer/odometry"
     assert by_class["rviz_default_plugins/Path"]["Topic"]["Value"] == "/regformer/path"
     assert doc["Visualization Manager"]["Global Options"]["Fixed Frame"] == "odom"
+
+
+# ------------------------------------------------------------- refinement, rejects, re-anchoring
+
+def test_gicp_node_rejects_a_jump_to_another_town_and_reanchors(ros_domain_id, weights,
+                                                                tmp_path):
+    """refine gicp (the default) on simulated streets: accurate relative poses with a real
+    covariance; a jump to another town (stamps continuing) is rejected (no relative pose,
+    odometry with a >= 100x covariance), then tracking re-anchors in the new town."""
+    from regformer_ros.data.simulate import SimConfig, Simulator
+
+    towns = [Simulator(SimConfig(seed=s, frames=6)) for s in (5401, 5402)]
+    clouds = [(t, i) for t in towns for i in range(6)]
+    log = tmp_path / "gicp.log"
+    ns = "/t_gicp"
+    proc = start_node(log, ns, weights=str(weights), gap=1, qos_reliability="reliable",
+                      qos_depth=50, stats_interval=0.3, torch_threads=1, warn_throttle=0.0)
+    peer = Peer(ros_domain_id, ns)
+    try:
+        peer.wait_ready(proc)
+        stamps = [T0 + k * DT for k in range(len(clouds))]
+        for (town, i), s in zip(clouds, stamps):
+            peer.send(town.scan(i), s)
+            peer.wait_odom(s, proc, timeout=60)
+        peer.spin_until(lambda: len(peer.rel) == 10, 10, proc, "relative poses")
+        v = peer.wait_diag(lambda v: int(v["processed"]) == 11, proc)
+    finally:
+        peer.close()
+        rc, text = stop_node(proc, log)
+    assert rc == 0, text
+    assert peer.odom_stamps() == stamps           # on_reject inflate: every scan has odometry
+    rel = {stamp_to_ns(m.header.stamp): m for m in peer.rel}
+    jump = stamps[6]
+    assert jump not in rel and set(rel) == set(stamps[1:6] + stamps[7:])
+    for k in list(range(1, 6)) + list(range(7, 12)):
+        town, i = clouds[k]
+        gt = town.pair_gt(i - 1, i)
+        m = rel[stamps[k]]
+        T = pose_msg_to_matrix(m.pose.pose)
+        assert np.linalg.norm(T[:3, 3] - gt[:3, 3]) < 0.05, k
+        cov = np.array(m.pose.covariance).reshape(6, 6)
+        assert np.linalg.eigvalsh(cov).min() > 0 and np.sqrt(cov[0, 0]) < 0.1
+    cov = [np.array(m.pose.covariance).reshape(6, 6) for m in peer.odom]
+    assert np.trace(cov[6]) >= 100 * np.trace(cov[5])
+    assert int(v["rejected_verification"]) == 1 and int(v["reanchored"]) == 1
+    assert v["refine"] == "gicp" and float(v["last_score"]) > 0.5
+    assert "rejected by verification" in text and "re-anchored" in text

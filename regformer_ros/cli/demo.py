@@ -35,6 +35,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache", default=".cache/demo", help="where the sequence and bag are cached")
     p.add_argument("--out", default="demo_out", help="output folder (plot, trajectory, summary)")
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: from the pid)")
+    p.add_argument("--refine", choices=("gicp", "none"), default="gicp",
+                   help="node parameter refine (default gicp: network proposes, GICP refines "
+                        "and verifies)")
 
 
 def _log(msg: str) -> None:
@@ -126,7 +129,8 @@ def run(args) -> int:
                                            "ROS_AUTOMATIC_DISCOVERY_RANGE")})
     node_cmd = [sys.executable, "-m", "regformer_ros.node", "--ros-args",
                 "-p", f"weights:={args.weights}", "-p", f"device:={args.device}",
-                "-p", f"gap:={args.gap}", "-p", "qos_reliability:=reliable",
+                "-p", f"gap:={args.gap}", "-p", f"refine:={args.refine}",
+                "-p", "qos_reliability:=reliable",
                 "-p", "stats_interval:=2.0", "-p", "path_interval:=0.0"]
     _log(f"starting registration_node (ROS_DOMAIN_ID={domain}): {' '.join(node_cmd[1:])}")
     node_log = open(out / "node.log", "w")
@@ -192,6 +196,9 @@ def run(args) -> int:
         "node_received": int(diag.get("received", -1)), "node_processed": int(diag.get("processed", -1)),
         "node_dropped": int(diag.get("dropped", -1)), "node_rejected": int(diag.get("rejected", -1)),
         "drop_rate": float(diag.get("drop_rate", "nan")),
+        "refine": diag.get("refine", args.refine),
+        "pairs_rejected_by_verification": int(diag.get("rejected_verification", -1)),
+        "reanchored": int(diag.get("reanchored", -1)),
         "path_length_m": path_len, "ate_rmse_m": ate, "end_point_error_m": end_err,
         "end_point_error_pct": 100 * end_err / max(path_len, 1e-9),
         "consecutive_pairs": pairs["pairs"], "pair_rr": pairs["rr"],
@@ -214,11 +221,15 @@ def run(args) -> int:
     if trained != "true":
         print("  NOTE: the weights are UNTRAINED (no shipped weights found): the poses are noise; "
               "the demo still shows the whole pipeline working")
-    print(f"  weights                 {summary['weights']}")
+    print(f"  weights                 {summary['weights']}  (refine {summary['refine']})")
     print(f"  scans in bag            {summary['scans_in_bag']}")
     print(f"  node: received {summary['node_received']}, processed {summary['node_processed']}, "
           f"dropped {summary['node_dropped']} ({100 * summary['drop_rate']:.1f} %), "
           f"rejected {summary['node_rejected']}")
+    n_rej = summary["pairs_rejected_by_verification"]
+    if summary["refine"] == "gicp":
+        print(f"  pairs: accepted {summary['relative_pose_messages']}, rejected by verification "
+              f"{n_rej}, re-anchored {summary['reanchored']} times")
     if n_win:
         print(f"  latency per scan        {summary['latency_ms_mean']:.1f} ms mean, receive -> odometry "
               f"published (network {summary['network_ms_mean']:.1f} ms per pair)")
