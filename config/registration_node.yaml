@@ -41,7 +41,7 @@
     refine_threads: 2
     # verification: reject a pair when fewer of the source's structure points (walls, poles:
     # not ground) lie within inlier_distance of the target
-    min_structure_inliers: 0.5
+    min_structure_inliers: 0.35
     # verification inlier distance, metres
     inlier_distance: 0.3
     # verification: reject a degenerate pair whose translation sigma exceeds this, metres

@@ -83,7 +83,10 @@ class RefineConfig:
         min_constraint: reject when less inlier surface (m^2, see ``Score.constraint``)
             constrains the weakest translation direction (a degenerate scene).
         max_sigma_m, max_sigma_deg: reject when a covariance direction is less certain.
-        covariance_scale: calibration of the Hessian covariance against measured errors.
+        covariance_scale: calibration of the Hessian covariance: the residual-scaled inverse
+            Hessian treats neighbouring voxels as independent and under-states the spread of
+            the estimates under re-noised, thinned, grid-shifted inputs by 1.6-11x in sigma
+            (development towns, worst along z); 50 (sigma x 7) covers the worst axis.
     """
 
     min_range: float = 2.0
@@ -101,12 +104,12 @@ class RefineConfig:
     max_candidates: int = 3
     inlier_distance: float = 0.3
     structure_max_normal_z: float = 0.7
-    min_structure_inliers: float = 0.5
+    min_structure_inliers: float = 0.35
     min_structure_points: int = 200
     min_constraint: float = 20.0
     max_sigma_m: float = 0.5
     max_sigma_deg: float = 2.0
-    covariance_scale: float = 1.0
+    covariance_scale: float = 50.0
 
     def __post_init__(self) -> None:
         positive = ("coarse_voxel", "coarse_max_corr", "fine_voxel", "fine_max_corr",

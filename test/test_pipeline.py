@@ -125,6 +125,13 @@ def test_eval_table_json_plot_and_pairs(sim_root, tmp_path, capsys):
     np.testing.assert_allclose(z["T_gt"][1], seq.pair_gt(1, 3), atol=1e-12)
     # the saved pairs recompute the reported numbers independently
     from regformer_ros.metrics import registration_summary
-    s = registration_summary(z["T_est"], z["T_gt"])
+    s = registration_summary(z["T_levels"][:, -1], z["T_gt"])
     assert s["successes"] == lv["successes"]
+    fin = res["overall"]["levels"]["final"]   # the pipeline: rejected pairs count as failures
+    used = np.where(z["accepted"][:, None, None], z["T_est"], np.nan)
+    s = registration_summary(used, z["T_gt"])
+    assert s["successes"] == fin["successes"] and fin["accepted"] == int(z["accepted"].sum())
+    assert fin["accepted"] + fin["rejected"] == FRAMES - 2
+    # with GICP refinement even an untrained network's pairs land within centimetres
+    assert fin["successes"] == FRAMES - 2 and fin["rte_mean"] < 0.05
     assert main(["eval", "--kitti", str(sim_root), "--seqs", "99"]) == 2

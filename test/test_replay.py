@@ -175,6 +175,7 @@ def test_replay_a_bag_into_the_node(tiny_bag, ros_domain_id, tmp_path):
     node_proc = subprocess.Popen(
         [sys.executable, "-m", "regformer_ros.node", "--ros-args", "-r", "__ns:=/t_rep",
          "-p", f"weights:={weights}", "-p", "use_sim_time:=true", "-p", "torch_threads:=1",
+         "-p", "refine:=none",  # random clouds: this test is about the replay plumbing
          "-p", "qos_reliability:=reliable", "-p", "qos_depth:=20", "-p", "queue_size:=10"],
         stdout=open(log, "w"), stderr=subprocess.STDOUT, env=env, cwd=REPO)
     ctx = Context()
