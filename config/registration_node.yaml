@@ -33,6 +33,9 @@
     # gicp: the network proposes, GICP refines and verifies each pair; none: publish the
     # network's estimate unverified
     refine: "gicp"
+    # local_map: refine each verified pair against a local map of recent scans (less drift);
+    # pairs: chain the pair estimates
+    odometry_mode: "local_map"
     # GICP fine-stage voxel size, metres
     fine_voxel: 0.4
     # GICP uses points within this horizontal range, metres

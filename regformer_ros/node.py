@@ -104,6 +104,9 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
                                             "x y z w"),
     "refine": ("gicp", "gicp: the network proposes, GICP refines and verifies each pair; "
                        "none: publish the network's estimate unverified"),
+    "odometry_mode": ("local_map", "local_map: refine each verified pair against a local map "
+                                   "of recent scans (less drift); pairs: chain the pair "
+                                   "estimates"),
     "fine_voxel": (RefineConfig.fine_voxel, "GICP fine-stage voxel size, metres"),
     "refine_max_range": (RefineConfig.max_range, "GICP uses points within this horizontal "
                                                  "range, metres"),
@@ -212,7 +215,8 @@ class RegistrationNode(Node):
         self.registrar = self._load_registrar(p)
         try:
             self.pipeline = RegistrationPipeline(self.registrar, refine=p["refine"],
-                                                 refine_config=p["refine_config"])
+                                                 refine_config=p["refine_config"],
+                                                 odometry=p["odometry_mode"])
         except (ValueError, RuntimeError) as exc:
             raise ConfigError(f"cannot build the registration pipeline: {exc}") from None
         self.odometry = Odometry(self.pipeline, gap=p["gap"], extrinsic=p["extrinsic"],
@@ -330,6 +334,10 @@ class RegistrationNode(Node):
         if p["refine"] not in REFINE_MODES:
             raise ConfigError(f"parameter refine must be one of {', '.join(REFINE_MODES)}, got "
                               f"{g['refine']!r}")
+        p["odometry_mode"] = as_str("odometry_mode").lower()
+        if p["odometry_mode"] not in ("local_map", "pairs"):
+            raise ConfigError(f"parameter odometry_mode must be local_map or pairs, got "
+                              f"{g['odometry_mode']!r}")
         p["on_reject"] = as_str("on_reject").lower()
         if p["on_reject"] not in ("inflate", "skip"):
             raise ConfigError(f"parameter on_reject must be inflate or skip, got "
@@ -613,6 +621,8 @@ class RegistrationNode(Node):
             "registration_ms_max": f"{snap.registration_ms_max:.2f}",
             "frames": self.odometry.n_frames, "gap": self.cfg["gap"],
             "refine": self.cfg["refine"], "reanchored": self.odometry.n_reanchored,
+            "odometry_mode": self.pipeline.odometry_mode,
+            "map_refined": self.odometry.n_map_refined,
             "weights": self._weights_label, "trained": str(self.registrar.trained).lower(),
         }
         for kind, n in snap.rejected_by_kind.items():

@@ -467,6 +467,11 @@ class Odometry:
             ``reject_covariance``), and at least ``reject_covariance`` (6,) on the diagonal.
         reject_covariance: (6,) diagonal floor of a rejected scan's pose covariance.
 
+    Local map: when the pipeline keeps one (``RegistrationPipeline(odometry="local_map")``),
+    each verified pair estimate is refined against a local map of recent accepted scans (the
+    published relative pose is then ``pose_target^-1 @ pose_new``, so poses still compose) and
+    the scan is inserted at its pose; re-anchoring and reset restart the map.
+
     Verification rejects and re-anchoring: a pair the pipeline does not accept yields a step
     with ``accepted=False`` (pose = constant-velocity prediction, inflated covariance, no
     relative pose) and the scan is kept as a *candidate anchor*. The next scan is registered
@@ -535,6 +540,9 @@ class Odometry:
         self._typical_rel = np.diag(self.relative_floor)
         self.n_rejected = 0
         self.n_reanchored = 0
+        self.n_map_refined = 0
+        if hasattr(self.pipeline, "map_reset"):
+            self.pipeline.map_reset()
 
     @property
     def pose(self) -> np.ndarray:
@@ -612,6 +620,9 @@ class Odometry:
                 self.buffer.push(anchor)
                 self._history.clear()
                 self._history.append(anchor)
+                if hasattr(self.pipeline, "map_reset"):
+                    self.pipeline.map_reset()
+                    self.pipeline.map_insert(anchor.scan, anchor.pose_lidar)
                 target, est, reanchored = anchor, est2, True
                 self.n_reanchored += 1
         if not est.accepted:
@@ -629,6 +640,14 @@ class Odometry:
                                 twist=np.zeros(6))
         else:
             T = np.array(est.transform, dtype=np.float64)
+            if hasattr(self.pipeline, "map_refine"):
+                # odometry mode local_map: refine the verified pair estimate against the map
+                t0 = time.perf_counter()
+                refined, used = self.pipeline.map_refine(scan, target.pose_lidar @ T)
+                if used:
+                    T = invert_transform(target.pose_lidar) @ refined
+                    self.n_map_refined += 1
+                ms += (time.perf_counter() - t0) * 1e3
             cov_T = (self.relative_fallback if est.covariance is None
                      else floor_covariance(est.covariance, self.relative_floor))
             self._typical_rel = cov_T
@@ -650,6 +669,8 @@ class Odometry:
         self.buffer.push(frame)
         self._history.append(frame)
         self._anchor = None
+        if hasattr(self.pipeline, "map_insert"):
+            self.pipeline.map_insert(scan, pose_lidar)
         return self._advance(step, scan, pose_lidar, pose_cov)
 
     def _reject(self, scan: Scan, target: Frame, predicted: Optional[np.ndarray], est: Any,

@@ -29,7 +29,7 @@ from typing import Any, Callable, List, Optional, Sequence, Tuple
 import numpy as np
 
 from .protocol import MAX_POINT_RANGE_M
-from .refine import REFINE_MODES, GeometricRefiner, RefineConfig, RefineResult
+from .refine import REFINE_MODES, GeometricRefiner, LocalMap, RefineConfig, RefineResult
 
 __all__ = [
     "InsufficientPointsError",
@@ -43,6 +43,9 @@ __all__ = [
 
 #: Proposal kinds a pipeline may use (``seeds``): network levels, the caller's prior, identity.
 SEED_KINDS = ("network", "prior", "identity")
+#: Odometry modes: "local_map" refines each verified pair estimate against a local map of
+#: recent scans (default, measured better); "pairs" chains the pair estimates.
+ODOMETRY_MODES = ("local_map", "pairs")
 
 
 class InsufficientPointsError(ValueError):
@@ -146,11 +149,15 @@ class RegistrationPipeline:
         seeds: which proposals to refine, from SEED_KINDS; default all three.
         min_points: scans with fewer usable points are refused by :meth:`admit` (default: the
             registrar's, else 100).
+        odometry: "local_map" (default) or "pairs"; see ODOMETRY_MODES. Used by
+            ``odometry.Odometry`` only (pair registration is the same either way); with refine
+            "none" there is no map.
     """
 
     def __init__(self, registrar: Any = None, refine: str = "gicp",
                  refine_config: RefineConfig = RefineConfig(),
-                 seeds: Sequence[str] = SEED_KINDS, min_points: Optional[int] = None):
+                 seeds: Sequence[str] = SEED_KINDS, min_points: Optional[int] = None,
+                 odometry: str = "local_map"):
         if refine not in REFINE_MODES:
             raise ValueError(f"refine must be one of {', '.join(REFINE_MODES)}, got {refine!r}")
         seeds = tuple(seeds)
@@ -164,7 +171,12 @@ class RegistrationPipeline:
         self.registrar = registrar
         self.mode = refine
         self.seeds = seeds
+        if odometry not in ODOMETRY_MODES:
+            raise ValueError(f"odometry must be one of {', '.join(ODOMETRY_MODES)}, got "
+                             f"{odometry!r}")
         self.refiner = GeometricRefiner(refine_config) if refine == "gicp" else None
+        self.odometry_mode = odometry if refine == "gicp" else "pairs"
+        self.local_map = LocalMap(refine_config) if self.odometry_mode == "local_map" else None
         if min_points is None:
             min_points = getattr(registrar, "min_points", 100)
         self.min_points = int(min_points)
@@ -179,10 +191,13 @@ class RegistrationPipeline:
             return "network only (refine none: estimates are not verified)"
         c = self.refiner.cfg
         polish = f" then {c.polish_max_corr:g} m" if c.polish_max_corr > 0 else ""
+        mapping = (f"; odometry against a local map ({c.map_voxel:g} m voxels, last "
+                   f"{c.map_horizon} scans)" if self.local_map is not None else
+                   "; odometry chains the pairs")
         return (f"proposals {'+'.join(self.seeds)} -> GICP {c.coarse_voxel:g} m voxels / "
                 f"{c.coarse_max_corr:g} m, then {c.fine_voxel:g} m / {c.fine_max_corr:g} m"
                 f"{polish} -> verify (structure inliers >= {c.min_structure_inliers:g} at "
-                f"{c.inlier_distance:g} m)")
+                f"{c.inlier_distance:g} m){mapping}")
 
     # ----------------------------------------------------------------------------- stages
     def admit(self, points: Any, stamp_ns: int = 0, frame_id: str = "") -> Scan:
@@ -255,6 +270,31 @@ class RegistrationPipeline:
         return PairEstimate(res.transform, res.accepted, res.reason, res.covariance, levels,
                             best.seed_name if best else "", best.structure_inliers if best
                             else 0.0, net_ms, pre_ms, res.ms, res)
+
+
+    # ----------------------------------------------------------------------- local map
+    def map_refine(self, scan: Scan, guess: np.ndarray) -> Tuple[np.ndarray, bool]:
+        """Refine a scan's odom pose (4, 4) against the local map -> (pose, used)."""
+        if self.local_map is None or scan.geometry is None:
+            return guess, False
+        return self.local_map.align(scan.geometry, guess)
+
+    def map_insert(self, scan: Scan, pose: np.ndarray) -> None:
+        """Add an accepted scan to the local map at its odom pose (preprocessing it if it was
+        not yet: it is the next pair's target anyway)."""
+        if self.local_map is None:
+            return
+        from .refine import RefineError
+        if scan.geometry is None:
+            try:
+                scan.geometry = self.refiner.preprocess(scan.points)
+            except RefineError:
+                return
+        self.local_map.insert(scan.geometry, pose)
+
+    def map_reset(self) -> None:
+        if self.local_map is not None:
+            self.local_map.reset()
 
 
 class FunctionPipeline:

@@ -42,6 +42,7 @@ except ImportError:  # pragma: no cover - exercised only where the wheel is miss
 
 __all__ = [
     "RefineConfig",
+    "LocalMap",
     "GeoCloud",
     "Candidate",
     "RefineResult",
@@ -83,6 +84,11 @@ class RefineConfig:
         min_constraint: reject when less inlier surface (m^2, see ``Score.constraint``)
             constrains the weakest translation direction (a degenerate scene).
         max_sigma_m, max_sigma_deg: reject when a covariance direction is less certain.
+        map_voxel, map_max_corr: voxel size of the local map (VGICP Gaussian voxels) and the
+            correspondence distance of the scan-to-map alignment (odometry mode local_map).
+        map_horizon: voxels not seen by the last this many inserted scans are forgotten.
+        map_max_correction_m, map_max_correction_deg: a map alignment that moves the pair's
+            estimate farther than this is not trusted (the pair's estimate is kept).
         covariance_scale: calibration of the Hessian covariance: the residual-scaled inverse
             Hessian treats neighbouring voxels as independent and under-states the spread of
             the estimates under re-noised, thinned, grid-shifted inputs by 1.6-11x in sigma
@@ -110,18 +116,25 @@ class RefineConfig:
     max_sigma_m: float = 0.5
     max_sigma_deg: float = 2.0
     covariance_scale: float = 50.0
+    map_voxel: float = 0.5
+    map_max_corr: float = 1.0
+    map_horizon: int = 30
+    map_max_correction_m: float = 0.3
+    map_max_correction_deg: float = 1.0
 
     def __post_init__(self) -> None:
         positive = ("coarse_voxel", "coarse_max_corr", "fine_voxel", "fine_max_corr",
                     "max_range", "seed_merge_m", "seed_merge_deg", "inlier_distance",
-                    "max_sigma_m", "max_sigma_deg", "covariance_scale")
+                    "max_sigma_m", "max_sigma_deg", "covariance_scale", "map_voxel",
+                    "map_max_corr", "map_max_correction_m", "map_max_correction_deg")
         for name in positive:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"refine {name} must be a positive number, got {v!r}")
         if not (math.isfinite(self.polish_max_corr) and self.polish_max_corr >= 0):
             raise ValueError("refine polish_max_corr must be >= 0 (0 = off)")
-        for name in ("num_neighbors", "max_iterations", "threads", "max_candidates"):
+        for name in ("num_neighbors", "max_iterations", "threads", "max_candidates",
+                     "map_horizon"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"refine {name} must be an integer >= 1, got {v!r}")
@@ -460,3 +473,54 @@ class GeometricRefiner:
             return (f"degenerate alignment (rotation sigma "
                     f"{math.degrees(math.sqrt(wr.max())):.2f} deg)")
         return ""
+
+
+class LocalMap:
+    """A local map of recent accepted scans for scan-to-map refinement (as KISS-ICP keeps).
+
+    small_gicp's incremental Gaussian voxel map (VGICP) in the odom frame: each accepted scan's
+    fine cloud is inserted at its pose; voxels not seen by the last ``map_horizon`` inserted
+    scans are dropped, so memory stays bounded on long drives.
+    """
+
+    def __init__(self, config: RefineConfig = RefineConfig()):
+        _need_sg()
+        self.cfg = config
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every scan (start, reset, re-anchoring)."""
+        sg = _need_sg()
+        self._map = sg.GaussianVoxelMap(self.cfg.map_voxel)
+        self._map.set_lru(horizon=self.cfg.map_horizon, clear_cycle=10)
+        self.scans = 0
+        self.corrections_refused = 0
+
+    def __len__(self) -> int:
+        return self.scans
+
+    def insert(self, geo: GeoCloud, pose: np.ndarray) -> None:
+        """Add a scan's fine cloud at ``pose`` (4, 4) LiDAR pose in the odom frame."""
+        self._map.insert(geo.fine, np.asarray(pose, dtype=np.float64))
+        self.scans += 1
+
+    def align(self, geo: GeoCloud, guess: np.ndarray) -> Tuple[np.ndarray, bool]:
+        """Refine a scan's odom pose against the map, starting at ``guess`` (4, 4).
+
+        Returns:
+            (pose, used): the refined pose and True, or ``guess`` and False when the map is
+            empty, the alignment diverged or it moved farther than the trusted correction.
+        """
+        c = self.cfg
+        if self.scans == 0:
+            return guess, False
+        sg = _need_sg()
+        r = sg.align(self._map, geo.fine, np.asarray(guess, dtype=np.float64),
+                     max_correspondence_distance=c.map_max_corr, num_threads=c.threads,
+                     max_iterations=c.max_iterations)
+        T = np.asarray(r.T_target_source)
+        if not np.isfinite(T).all() or not _close(guess, T, c.map_max_correction_m,
+                                                   c.map_max_correction_deg):
+            self.corrections_refused += 1
+            return guess, False
+        return T, True

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from regformer_ros.data.kitti import KittiSequence
+from regformer_ros.data.kitti import KittiSequence, read_reference_increments
 from regformer_ros.data.simulate import SimConfig, Simulator
 from regformer_ros.geometry import make_transform, rotation_angle_deg
 from regformer_ros.odometry import Odometry, pose_difference
@@ -21,19 +21,6 @@ REPO = Path(__file__).resolve().parents[1]
 REAL = REPO.parent / "shared" / "data" / "kitti00_frames0-5"
 needs_real = pytest.mark.skipif(not (REAL / "sequences" / "00").is_dir(),
                                 reason=f"real KITTI scans not found at {REAL}")
-
-
-def read_reference(path):
-    """reference_increments.txt -> {(i, j): (4, 4) T mapping scan j into scan i's frame}."""
-    out = {}
-    for line in Path(path).read_text().splitlines():
-        if not line.strip() or line.startswith("#"):
-            continue
-        v = line.split()
-        T = np.eye(4)
-        T[:3] = np.array([float(x) for x in v[2:14]]).reshape(3, 4)
-        out[(int(v[0]), int(v[1]))] = T
-    return out
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +44,7 @@ def towns():
 def test_real_kitti_pairs_match_the_reference(pipeline):
     """Every gap-1 pair of the six real scans within 0.05 m / 0.1 deg of the reference."""
     seq = KittiSequence(REAL, "00")
-    ref = read_reference(REAL / "reference_increments.txt")
+    ref = read_reference_increments(REAL / "reference_increments.txt")
     odo = Odometry(pipeline, gap=1)
     steps = [odo.process(seq.scan(i), int(seq.times[i] * 1e9) + 1, "velodyne")
              for i in range(len(seq))]

@@ -55,6 +55,9 @@ def add_pipeline_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"proposals refined by GICP, comma-separated subset of "
                         f"{','.join(SEED_KINDS)} (default all; 'prior' = constant velocity, "
                         "odometry only)")
+    g.add_argument("--odometry", choices=("local_map", "pairs"), default="local_map",
+                   help="odometry (run): local_map (default) refines each verified pair against "
+                        "a local map of recent scans; pairs chains the pair estimates")
     g.add_argument("--refine-set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a refinement setting (regformer_ros.refine.RefineConfig), "
                         "e.g. --refine-set fine_voxel=0.4; repeatable")
@@ -93,7 +96,8 @@ def load_pipeline(args, **kwargs):
     seeds = tuple(s.strip() for s in str(args.seeds).split(",") if s.strip())
     try:
         return RegistrationPipeline(reg, refine=args.refine,
-                                    refine_config=refine_config_from_args(args), seeds=seeds)
+                                    refine_config=refine_config_from_args(args), seeds=seeds,
+                                    odometry=getattr(args, "odometry", "local_map"))
     except ValueError as exc:
         raise CliError(str(exc)) from None
 

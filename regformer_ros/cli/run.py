@@ -195,8 +195,12 @@ def run(args) -> int:
                 print(f"{name:>8} trajectory: ATE {ate:.3f} m over a {d['path_length_m']:.0f} m "
                       f"path (KITTI drift needs >= 100 m: {d['reason']})")
         if args.plot:
-            est_eval = lidar_to_cam_poses(poses, Tr) if args.kitti else poses
-            trajectory_plot(args.plot, gt_eval, est_eval,
+            def cam(P):
+                return lidar_to_cam_poses(P, Tr) if args.kitti else P
+            curves = {"network alone": cam(net_poses)}
+            if pipe.mode == "gicp":
+                curves[f"pipeline ({pipe.odometry_mode})"] = cam(poses)
+            trajectory_plot(args.plot, gt_eval, curves,
                             f"regformer run, gap {args.gap}, refine {pipe.mode}",
                             axes=(0, 2) if args.kitti else (0, 1))
             print(f"wrote {args.plot}")

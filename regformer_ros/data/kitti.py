@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import List, Optional, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -181,6 +181,20 @@ def cam_to_lidar_poses(poses_cam: np.ndarray, Tr: np.ndarray) -> np.ndarray:
 def lidar_to_cam_poses(poses_lidar: np.ndarray, Tr: np.ndarray) -> np.ndarray:
     """LiDAR-frame poses -> camera-frame poses: Tr T_velo Tr^-1 (inverse of the above)."""
     return Tr @ poses_lidar @ invert_transform(Tr)
+
+
+def read_reference_increments(path: str | os.PathLike) -> Dict[Tuple[int, int], np.ndarray]:
+    """A reference-increments file (``# i j T_ij (3x4, row-major)`` lines) -> {(i, j): (4, 4)
+    T mapping scan j into scan i's frame} (as in ``shared/data/kitti00_frames0-5``)."""
+    out: Dict[Tuple[int, int], np.ndarray] = {}
+    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        v = line.split()
+        if len(v) != 14:
+            raise KittiFormatError(f"{path}:{n}: expected 'i j' and 12 numbers, got {len(v)} fields")
+        out[(int(v[0]), int(v[1]))] = _parse_3x4([float(x) for x in v[2:]], f"{path}:{n}")
+    return out
 
 
 def list_sequences(root: str | os.PathLike) -> List[str]:
