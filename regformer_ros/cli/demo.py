@@ -232,7 +232,8 @@ def run(args) -> int:
               f"{n_rej}, re-anchored {summary['reanchored']} times")
     if n_win:
         print(f"  latency per scan        {summary['latency_ms_mean']:.1f} ms mean, receive -> odometry "
-              f"published (network {summary['network_ms_mean']:.1f} ms per pair)")
+              f"published (registration {summary['network_ms_mean']:.1f} ms per pair: network"
+              f"{' + GICP' if summary['refine'] == 'gicp' else ''})")
     print(f"  odometry messages       {summary['odometry_messages']} (relative poses {summary['relative_pose_messages']})")
     print(f"  trajectory              path {path_len:.1f} m, ATE {ate:.3f} m, end-point error "
           f"{end_err:.2f} m ({summary['end_point_error_pct']:.2f} % of the path)")
