@@ -462,9 +462,9 @@ class Odometry:
             first (ValueError rejects the scan with kind "points").
         relative_fallback: (6,) covariance diagonal of a pair whose estimate has none.
         relative_floor: (6,) floor of every pair covariance diagonal.
-        reject_inflation: a rejected scan's pose covariance is the last pose covariance plus
-            this factor times the largest recent pair covariance (>= 100, see
-            ``reject_covariance``), and at least ``reject_covariance`` (6,) on the diagonal.
+        reject_inflation: a rejected scan's pose covariance is at least this factor (>= 100)
+            times the last accepted scan's pose covariance (plus as much of the last pair's
+            covariance), and at least ``reject_covariance`` (6,) on the diagonal.
         reject_covariance: (6,) diagonal floor of a rejected scan's pose covariance.
 
     Local map: when the pipeline keeps one (``RegistrationPipeline(odometry="local_map")``),
@@ -679,12 +679,13 @@ class Odometry:
         last = self.buffer.newest()
         pose_lidar = predicted if predicted is not None else last.pose_lidar
         pose_lidar = _orthonormalize(pose_lidar)
-        base_cov = self.last_step.pose_cov if self.last_step is not None else np.zeros((6, 6))
-        lidar_cov = floor_covariance(self.pose_cov + self.reject_inflation * self._typical_rel,
+        # inflated from the last ACCEPTED pose (consecutive rejects do not compound): the
+        # last pose covariance and pair covariance times reject_inflation, then floored
+        lidar_cov = floor_covariance(self.reject_inflation * (self.pose_cov + self._typical_rel),
                                      self.reject_covariance)
-        pose_cov = floor_covariance(
-            np.maximum(base_cov, 0) * self.reject_inflation
-            + conjugate_covariance(pose_lidar, lidar_cov, E), self.reject_covariance)
+        last_cov = conjugate_covariance(self.pose_lidar, self.pose_cov, E)
+        pose_cov = floor_covariance(conjugate_covariance(pose_lidar, lidar_cov, E)
+                                    + self.reject_inflation * last_cov, self.reject_covariance)
         dt = (scan.stamp_ns - target.stamp_ns) * 1e-9
         twist = self.last_step.twist.copy() if self.last_step is not None else np.zeros(6)
         step = OdometryStep(

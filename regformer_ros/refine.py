@@ -53,6 +53,9 @@ __all__ = [
 
 #: Values of the ``refine`` option everywhere (node parameter, ``--refine``).
 REFINE_MODES = ("gicp", "none")
+#: Fine results closer than this are one hypothesis (its ``support`` lists every seed).
+_SAME_SOLUTION_M = 0.05
+_SAME_SOLUTION_DEG = 0.2
 
 
 class RefineError(RuntimeError):
@@ -414,7 +417,7 @@ class GeometricRefiner:
             if not np.isfinite(Tc).all():
                 continue
             frac = r.num_inliers / max(source.coarse.size(), 1)
-            for k, (_, _, U, f, nm) in enumerate(coarse):
+            for _, _, U, _, nm in coarse:
                 if _close(U, Tc, c.seed_merge_m, c.seed_merge_deg):
                     nm.extend(names)
                     break
@@ -434,7 +437,8 @@ class GeometricRefiner:
                 continue
             sc = self.score(source, target, Tf)
             cov = hessian_covariance(r.H, Tf, r.error, r.num_inliers, c.covariance_scale)
-            merged = next((x for x in cands if _close(x.transform, Tf, 0.05, 0.2)), None)
+            merged = next((x for x in cands if _close(x.transform, Tf, _SAME_SOLUTION_M,
+                                                      _SAME_SOLUTION_DEG)), None)
             if merged is not None:
                 merged.support.extend(names)
                 continue

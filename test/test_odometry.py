@@ -530,3 +530,16 @@ def test_refine_none_estimates_get_the_fallback_covariance_with_floors():
                                rtol=1e-6)
     with pytest.raises(ValueError, match="reject_inflation"):
         Odometry(GroundTruth(P), reject_inflation=10.0)
+
+
+def test_consecutive_rejects_do_not_compound_the_inflation():
+    P = trajectory(30)
+    place = ["a"] * 5 + ["garbage"] * 25     # never verifies again (each scan its own place)
+    reg = Verified(P, {i: (p if p == "a" else f"g{i}") for i, p in enumerate(place)})
+    odo = Odometry(reg, gap=1)
+    steps = run(odo, range(30))
+    rejected = [s for s in steps if not s.accepted]
+    assert len(rejected) == 25 and odo.n_reanchored == 0
+    tr = [np.trace(s.pose_cov) for s in rejected]
+    assert min(tr) >= 100 * np.trace(steps[4].pose_cov)
+    assert np.isfinite(tr).all() and max(tr) < 10 * min(tr)
