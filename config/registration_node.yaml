@@ -64,6 +64,18 @@
     # floor of the relative pose covariance diagonal (GICP's Hessian covariance can be
     # optimistic)
     relative_covariance_floor: [0.0001, 0.0001, 0.0001, 1.0e-06, 1.0e-06, 1.0e-06]
+    # a cloud stamped more than time_jump_threshold s BEFORE the last one (a bag that loops or
+    # restarts): reset = reset the odometry and start over from it; reject = skip it (and
+    # every cloud until the stamps pass the last one again)
+    on_time_jump: "reset"
+    # seconds: a smaller backward step or a duplicate stamp is always skipped
+    time_jump_threshold: 1.0
+    # a cloud whose frame id differs from the stream's: reject = skip it until the reset
+    # service is called; reset = reset the odometry and start over in the new frame
+    on_frame_change: "reject"
+    # seconds: after a larger gap in the stream the constant-velocity prior is not used (the
+    # motion since is unknown); the network and the identity still propose
+    max_prior_gap: 1.0
     # broadcast odom -> base on /tf (needs tf2_ros; off with a log line where it is not
     # installed)
     publish_tf: true

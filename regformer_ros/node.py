@@ -134,6 +134,18 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
     "relative_covariance_floor": (list(DEFAULT_RELATIVE_FLOOR),
                                   "floor of the relative pose covariance diagonal (GICP's "
                                   "Hessian covariance can be optimistic)"),
+    "on_time_jump": ("reset", "a cloud stamped more than time_jump_threshold s BEFORE the last "
+                              "one (a bag that loops or restarts): reset = reset the odometry "
+                              "and start over from it; reject = skip it (and every cloud until "
+                              "the stamps pass the last one again)"),
+    "time_jump_threshold": (1.0, "seconds: a smaller backward step or a duplicate stamp is "
+                                 "always skipped"),
+    "on_frame_change": ("reject", "a cloud whose frame id differs from the stream's: reject = "
+                                  "skip it until the reset service is called; reset = reset "
+                                  "the odometry and start over in the new frame"),
+    "max_prior_gap": (1.0, "seconds: after a larger gap in the stream the constant-velocity "
+                           "prior is not used (the motion since is unknown); the network and "
+                           "the identity still propose"),
     "publish_tf": (True, "broadcast odom -> base on /tf (needs tf2_ros; off with a log line "
                          "where it is not installed)"),
     "qos_reliability": ("best_effort", "input QoS: best_effort (sensor data) or reliable "
@@ -221,7 +233,8 @@ class RegistrationNode(Node):
             raise ConfigError(f"cannot build the registration pipeline: {exc}") from None
         self.odometry = Odometry(self.pipeline, gap=p["gap"], extrinsic=p["extrinsic"],
                                  relative_fallback=p["relative_cov"],
-                                 relative_floor=p["relative_floor"])
+                                 relative_floor=p["relative_floor"],
+                                 max_prior_gap_s=p["max_prior_gap"])
         self.stats = Stats()
         self._slot: LatestSlot[_Scan] = LatestSlot(p["queue_size"])
         self._lock = threading.Lock()
@@ -254,6 +267,7 @@ class RegistrationNode(Node):
             self._stats_timer = self.create_timer(p["stats_interval"], self._report_stats,
                                                   clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._last_estimate = None
+        self.n_resets = 0
         self._stop = threading.Event()
         self._worker = threading.Thread(target=self._work, name="regformer-worker", daemon=True)
         self._worker.start()
@@ -334,6 +348,16 @@ class RegistrationNode(Node):
         if p["refine"] not in REFINE_MODES:
             raise ConfigError(f"parameter refine must be one of {', '.join(REFINE_MODES)}, got "
                               f"{g['refine']!r}")
+        p["on_time_jump"] = as_str("on_time_jump").lower()
+        if p["on_time_jump"] not in ("reset", "reject"):
+            raise ConfigError(f"parameter on_time_jump must be reset or reject, got "
+                              f"{g['on_time_jump']!r}")
+        p["on_frame_change"] = as_str("on_frame_change").lower()
+        if p["on_frame_change"] not in ("reset", "reject"):
+            raise ConfigError(f"parameter on_frame_change must be reset or reject, got "
+                              f"{g['on_frame_change']!r}")
+        p["time_jump_threshold"] = as_float("time_jump_threshold", 0.0)
+        p["max_prior_gap"] = as_float("max_prior_gap", 0.0)
         p["odometry_mode"] = as_str("odometry_mode").lower()
         if p["odometry_mode"] not in ("local_map", "pairs"):
             raise ConfigError(f"parameter odometry_mode must be local_map or pairs, got "
@@ -452,16 +476,30 @@ class RegistrationNode(Node):
                 self._skip("points")
                 self._warn_points(f"skipping a cloud at {stamp_ns * 1e-9:.3f} s: {exc}")
                 return
-            problem = stamp_problem(self._last_enqueued_stamp, stamp_ns)
+            last = self._last_enqueued_stamp
+            problem = stamp_problem(last, stamp_ns)
+            if problem and self.cfg["on_time_jump"] == "reset" and \
+                    last - stamp_ns > self.cfg["time_jump_threshold"] * 1e9:
+                self._reset_state(f"stamps jumped back by {(last - stamp_ns) * 1e-9:.3f} s (a "
+                                  "bag that loops or restarts?)")
+                problem = None
             if problem:
                 self._skip("stamp")
                 self._warn_stamp(f"skipping a cloud: {problem}")
                 return
             problem = frame_problem(self._enqueued_frame, frame_id)
+            if problem and self.cfg["on_frame_change"] == "reset":
+                self._reset_state(f"frame id changed from {self._enqueued_frame!r} to "
+                                  f"{frame_id!r}")
+                problem = None
             if problem:
                 self._skip("frame")
                 self._warn_frame(f"skipping a cloud: {problem}")
                 return
+            if last is not None and stamp_ns - last > self.cfg["max_prior_gap"] * 1e9:
+                self._log.warning(f"a gap of {(stamp_ns - last) * 1e-9:.3f} s in the stream: "
+                                  "the motion prior is not used for the next pair",
+                                  throttle_duration_sec=self.cfg["warn_throttle"])
             self._last_enqueued_stamp = stamp_ns
             self._enqueued_frame = frame_id
             dropped = self._slot.put(_Scan(admitted, stamp_ns, frame_id, msg.header.stamp,
@@ -579,8 +617,9 @@ class RegistrationNode(Node):
         return latency_ms
 
     # ------------------------------------------------------------------------ reset and stats
-    def _on_reset(self, request: Trigger.Request, response: Trigger.Response
-                  ) -> Trigger.Response:
+    def _reset_state(self, why: str) -> Tuple[int, int]:
+        """Forget every scan (reset service, stamps jumping back, a new frame id) -> (scans,
+        pending scans) forgotten. The next scan starts at the identity pose."""
         with self._lock:
             forgotten = self.odometry.n_frames
             self.odometry.reset()
@@ -591,10 +630,17 @@ class RegistrationNode(Node):
             self._path = Path()
             self._path.header.frame_id = self.cfg["odom_frame"]
             self._path_sent_ns = None
+            self.n_resets += 1
+        self._log.warning(f"{why}: odometry reset ({forgotten} scans and {pending} pending "
+                          "forgotten; the next scan starts at the identity pose)")
+        return forgotten, pending
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response
+                  ) -> Trigger.Response:
+        forgotten, pending = self._reset_state("reset service called")
         response.success = True
         response.message = (f"odometry reset: {forgotten} scans and {pending} pending "
                             "forgotten; the next scan starts at the identity pose")
-        self._log.info(response.message)
         return response
 
     def _report_stats(self) -> None:
@@ -621,7 +667,7 @@ class RegistrationNode(Node):
             "registration_ms_max": f"{snap.registration_ms_max:.2f}",
             "frames": self.odometry.n_frames, "gap": self.cfg["gap"],
             "refine": self.cfg["refine"], "reanchored": self.odometry.n_reanchored,
-            "odometry_mode": self.pipeline.odometry_mode,
+            "odometry_mode": self.pipeline.odometry_mode, "resets": self.n_resets,
             "map_refined": self.odometry.n_map_refined,
             "weights": self._weights_label, "trained": str(self.registrar.trained).lower(),
         }

@@ -466,6 +466,8 @@ class Odometry:
             times the last accepted scan's pose covariance (plus as much of the last pair's
             covariance), and at least ``reject_covariance`` (6,) on the diagonal.
         reject_covariance: (6,) diagonal floor of a rejected scan's pose covariance.
+        max_prior_gap_s: no constant-velocity prior for a scan more than this many seconds
+            after the last accepted one (the motion since is unknown).
 
     Local map: when the pipeline keeps one (``RegistrationPipeline(odometry="local_map")``),
     each verified pair estimate is refined against a local map of recent accepted scans (the
@@ -489,7 +491,8 @@ class Odometry:
                  relative_fallback: Sequence[float] = DEFAULT_RELATIVE_FALLBACK,
                  relative_floor: Sequence[float] = DEFAULT_RELATIVE_FLOOR,
                  reject_inflation: float = 100.0,
-                 reject_covariance: Sequence[float] = (1.0, 1.0, 1.0, 0.1, 0.1, 0.1)):
+                 reject_covariance: Sequence[float] = (1.0, 1.0, 1.0, 0.1, 0.1, 0.1),
+                 max_prior_gap_s: float = 1.0):
         if hasattr(pipeline, "admit") and hasattr(pipeline, "register"):
             if prepare is not None:
                 raise ValueError("prepare is for plain register functions; a pipeline admits "
@@ -513,6 +516,9 @@ class Odometry:
             raise ValueError(f"reject_inflation must be >= 100, got {reject_inflation}")
         self.reject_inflation = float(reject_inflation)
         self.reject_covariance = self._diag6("reject_covariance", reject_covariance)
+        if not (math.isfinite(max_prior_gap_s) and max_prior_gap_s >= 0):
+            raise ValueError(f"max_prior_gap_s must be >= 0, got {max_prior_gap_s}")
+        self.max_prior_gap_ns = int(max_prior_gap_s * 1e9)
         self.reset()
 
     @staticmethod
@@ -564,7 +570,7 @@ class Odometry:
             return None
         a, b = self._history
         dt_ab = b.stamp_ns - a.stamp_ns
-        if dt_ab <= 0:
+        if dt_ab <= 0 or stamp_ns - b.stamp_ns > self.max_prior_gap_ns:
             return None
         inc = invert_transform(a.pose_lidar) @ b.pose_lidar
         return b.pose_lidar @ scale_motion(inc, (stamp_ns - b.stamp_ns) / dt_ab)

@@ -559,3 +559,69 @@ def test_gicp_node_rejects_a_jump_to_another_town_and_reanchors(ros_domain_id, w
     assert int(v["rejected_verification"]) == 1 and int(v["reanchored"]) == 1
     assert v["refine"] == "gicp" and float(v["last_score"]) > 0.5
     assert "rejected by verification" in text and "re-anchored" in text
+
+
+# --------------------------------------------------------------------- time and sequence faults
+
+def test_a_looping_bag_resets_a_gap_drops_the_prior_a_new_frame_resets(ros_domain_id, weights,
+                                                                       tmp_path):
+    """on_time_jump reset (default): stamps jumping back > 1 s restart the odometry at the
+    identity; a several-second gap is logged and processed; on_frame_change reset: a new
+    frame id restarts too. Small backward steps and duplicates are still skipped."""
+    log = tmp_path / "faults.log"
+    ns = "/t_faults"
+    proc = start_node(log, ns, weights=str(weights), gap=1, refine="none",
+                      qos_reliability="reliable", qos_depth=50, stats_interval=0.3,
+                      torch_threads=1, warn_throttle=0.0, on_frame_change="reset")
+    peer = Peer(ros_domain_id, ns)
+    try:
+        peer.wait_ready(proc)
+        first = [T0 + k * NS for k in range(4)]                    # 1 Hz: 3 s of bag
+        lockstep(peer, proc, range(4), first)                       # the bag, first pass
+        for k in range(3):                                          # it loops: same stamps
+            peer.send(scan(k), first[k])
+            peer.spin_until(lambda: len(peer.odom) == 5 + k, 30, proc, "odometry after the loop")
+        peer.send(scan(5), first[2] - DT // 2)                      # small step back: skipped
+        gap = first[2] + 5 * NS
+        lockstep(peer, proc, [3], [gap])                            # a 5 s gap
+        lockstep(peer, proc, [4, 5], [gap + DT, gap + 2 * DT], frame="lidar_new")
+        v = peer.wait_diag(lambda v: int(v["processed"]) == 10, proc)
+    finally:
+        peer.close()
+        rc, text = stop_node(proc, log)
+    assert rc == 0, text
+    stamps = peer.odom_stamps()
+    assert stamps == first + first[:3] + [gap, gap + DT, gap + 2 * DT]
+    poses = [pose_msg_to_matrix(m.pose.pose) for m in peer.odom]
+    for k in (0, 4, 8):                       # each restart is at the identity
+        np.testing.assert_allclose(poses[k], np.eye(4), atol=1e-12)
+    assert not np.allclose(poses[7], np.eye(4), atol=1e-6)     # the gap did not reset
+    assert peer.odom[9].child_frame_id == "base_link"
+    assert int(v["resets"]) == 2 and int(v["rejected_stamp"]) == 1
+    assert "stamps jumped back by 3.000 s" in text and "gap of 5.000 s" in text
+    assert "frame id changed from 'velodyne' to 'lidar_new'" in text
+
+
+def test_on_time_jump_reject_keeps_skipping_until_the_stamps_pass(ros_domain_id, weights,
+                                                                 tmp_path):
+    log = tmp_path / "reject.log"
+    ns = "/t_tjreject"
+    proc = start_node(log, ns, weights=str(weights), gap=1, refine="none",
+                      qos_reliability="reliable", qos_depth=50, stats_interval=0.3,
+                      torch_threads=1, warn_throttle=0.0, on_time_jump="reject")
+    peer = Peer(ros_domain_id, ns)
+    try:
+        peer.wait_ready(proc)
+        stamps = [T0 + k * 10 * DT for k in range(3)]              # 1 s apart
+        lockstep(peer, proc, range(3), stamps)
+        for k in range(3):
+            peer.send(scan(k), stamps[k])                          # the loop: all skipped
+        later = stamps[-1] + DT
+        lockstep(peer, proc, [3], [later])
+        v = peer.wait_diag(lambda v: int(v["processed"]) == 4, proc)
+    finally:
+        peer.close()
+        rc, text = stop_node(proc, log)
+    assert rc == 0, text
+    assert peer.odom_stamps() == stamps + [later]
+    assert int(v["rejected_stamp"]) == 3 and int(v["resets"]) == 0
