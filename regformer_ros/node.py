@@ -72,7 +72,7 @@ from .odometry import (DEFAULT_RELATIVE_FALLBACK, DEFAULT_RELATIVE_FLOOR, Latest
                        frame_problem, stamp_problem)
 from .pipeline import RegistrationPipeline, Scan
 from .refine import REFINE_MODES, RefineConfig
-from .pointcloud2 import PointCloud2Error, decode_xyz, stamp_to_ns
+from .pointcloud2 import PointCloud2Error, decode_scan, stamp_to_ns
 
 NODE_NAME = "registration_node"
 TOPIC_POINTS = "points"
@@ -143,6 +143,10 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
     "on_frame_change": ("reject", "a cloud whose frame id differs from the stream's: reject = "
                                   "skip it until the reset service is called; reset = reset "
                                   "the odometry and start over in the new frame"),
+    "deskew": (False, "EXPERIMENTAL: motion-compensate clouds that carry per-point times "
+                      "(Velodyne time, Ouster t, Hesai timestamp, Livox offset_time) with the "
+                      "last motion; off by default (unstable on our rolling-shutter "
+                      "simulation, see the README)"),
     "max_prior_gap": (1.0, "seconds: after a larger gap in the stream the constant-velocity "
                            "prior is not used (the motion since is unknown); the network and "
                            "the identity still propose"),
@@ -234,7 +238,7 @@ class RegistrationNode(Node):
         self.odometry = Odometry(self.pipeline, gap=p["gap"], extrinsic=p["extrinsic"],
                                  relative_fallback=p["relative_cov"],
                                  relative_floor=p["relative_floor"],
-                                 max_prior_gap_s=p["max_prior_gap"])
+                                 max_prior_gap_s=p["max_prior_gap"], deskew=p["deskew"])
         self.stats = Stats()
         self._slot: LatestSlot[_Scan] = LatestSlot(p["queue_size"])
         self._lock = threading.Lock()
@@ -357,6 +361,7 @@ class RegistrationNode(Node):
             raise ConfigError(f"parameter on_frame_change must be reset or reject, got "
                               f"{g['on_frame_change']!r}")
         p["time_jump_threshold"] = as_float("time_jump_threshold", 0.0)
+        p["deskew"] = as_bool("deskew")
         p["max_prior_gap"] = as_float("max_prior_gap", 0.0)
         p["odometry_mode"] = as_str("odometry_mode").lower()
         if p["odometry_mode"] not in ("local_map", "pairs"):
@@ -465,13 +470,17 @@ class RegistrationNode(Node):
             stamp_ns = stamp_to_ns(msg.header.stamp)
             frame_id = self.cfg["lidar_frame"] or str(msg.header.frame_id)
             try:
-                pts = decode_xyz(msg)
+                decoded = decode_scan(msg)   # x, y, z and the driver's per-point times
             except PointCloud2Error as exc:
                 self._skip("points")
                 self._warn_decode(f"skipping a cloud that cannot be decoded: {exc}")
                 return
+            if decoded.note:
+                self._log.warning(f"cloud at {stamp_ns * 1e-9:.3f} s: {decoded.note}",
+                                  throttle_duration_sec=self.cfg["warn_throttle"])
             try:
-                admitted = self.pipeline.admit(pts, stamp_ns, frame_id)
+                admitted = self.pipeline.admit(decoded.xyz, stamp_ns, frame_id,
+                                               times=decoded.times)
             except ValueError as exc:
                 self._skip("points")
                 self._warn_points(f"skipping a cloud at {stamp_ns * 1e-9:.3f} s: {exc}")

@@ -231,6 +231,39 @@ def scale_motion(T: np.ndarray, factor: float) -> np.ndarray:
     return se3_exp(se3_log(T) * float(factor))
 
 
+def motion_compensate(points: np.ndarray, times: np.ndarray, xi: np.ndarray) -> np.ndarray:
+    """Move each point to the scan's reference time under a constant body twist (deskew).
+
+    A point measured ``t`` seconds after the reference time was seen from the pose
+    ``P(ref) exp(t xi)``; in the reference frame it is ``exp(t xi) p``.
+
+    Args:
+        points: (N, 3) points in the sensor frame at their own times.
+        times: (N,) seconds from the reference time (negative = before it).
+        xi: (6,) body twist (v m/s, w rad/s) in the sensor frame (``se3_log(inc) / dt``).
+    Returns:
+        (N, 3) float32 points in the frame at the reference time.
+    """
+    p = np.asarray(points, dtype=np.float64)[:, :3]
+    t = np.asarray(times, dtype=np.float64).reshape(-1, 1)
+    v, w = np.asarray(xi[:3], dtype=np.float64), np.asarray(xi[3:], dtype=np.float64)
+    a = float(np.linalg.norm(w))
+    tv = t * v                                           # (N, 3)
+    if a < 1e-9:
+        return (p + tv).astype(np.float32)
+    k = w / a
+    th = t * a                                           # (N, 1)
+    s, c = np.sin(th), np.cos(th)
+    kp = np.cross(k, p)
+    Rp = p + s * kp + (1.0 - c) * np.cross(k, kp)
+    ktv = np.cross(k, tv)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c1 = np.where(np.abs(th) > 1e-9, (1.0 - c) / th, 0.5 * th)
+        c2 = np.where(np.abs(th) > 1e-9, (th - s) / th, th * th / 6.0)
+    Vtv = tv + c1 * ktv + c2 * np.cross(k, ktv)
+    return (Rp + Vtv).astype(np.float32)
+
+
 # --------------------------------------------------------------------------------------------
 # pose covariances: 6 x 6 in ROS order (x, y, z, rotX, rotY, rotZ), as a perturbation of the
 # pose in its parent frame: p' = p + dp, R' = exp(dtheta) R (what nav_msgs/Odometry's pose
@@ -468,6 +501,13 @@ class Odometry:
         reject_covariance: (6,) diagonal floor of a rejected scan's pose covariance.
         max_prior_gap_s: no constant-velocity prior for a scan more than this many seconds
             after the last accepted one (the motion since is unknown).
+        deskew: motion-compensate scans that carry per-point times (``Scan.times``) to their
+            stamp, with the constant-velocity twist of the last two accepted scans, before
+            they are registered (as KISS-ICP does). Scans without times are untouched.
+            EXPERIMENTAL and off by default: on simulated rolling-shutter scans
+            (``benchmarks/deskew.py``) the velocity -> deskew -> registration loop is
+            unstable (roll / pitch rate errors grow from scan to scan), while pairs of raw
+            scans register to 3 mm because consecutive sweeps are distorted alike.
 
     Local map: when the pipeline keeps one (``RegistrationPipeline(odometry="local_map")``),
     each verified pair estimate is refined against a local map of recent accepted scans (the
@@ -492,7 +532,7 @@ class Odometry:
                  relative_floor: Sequence[float] = DEFAULT_RELATIVE_FLOOR,
                  reject_inflation: float = 100.0,
                  reject_covariance: Sequence[float] = (1.0, 1.0, 1.0, 0.1, 0.1, 0.1),
-                 max_prior_gap_s: float = 1.0):
+                 max_prior_gap_s: float = 1.0, deskew: bool = False):
         if hasattr(pipeline, "admit") and hasattr(pipeline, "register"):
             if prepare is not None:
                 raise ValueError("prepare is for plain register functions; a pipeline admits "
@@ -519,6 +559,7 @@ class Odometry:
         if not (math.isfinite(max_prior_gap_s) and max_prior_gap_s >= 0):
             raise ValueError(f"max_prior_gap_s must be >= 0, got {max_prior_gap_s}")
         self.max_prior_gap_ns = int(max_prior_gap_s * 1e9)
+        self.deskew = bool(deskew)
         self.reset()
 
     @staticmethod
@@ -547,6 +588,7 @@ class Odometry:
         self.n_rejected = 0
         self.n_reanchored = 0
         self.n_map_refined = 0
+        self._map_dirty = False
         if hasattr(self.pipeline, "map_reset"):
             self.pipeline.map_reset()
 
@@ -574,6 +616,38 @@ class Odometry:
             return None
         inc = invert_transform(a.pose_lidar) @ b.pose_lidar
         return b.pose_lidar @ scale_motion(inc, (stamp_ns - b.stamp_ns) / dt_ab)
+
+    def velocity(self, stamp_ns: int) -> Optional[np.ndarray]:
+        """(6,) body twist (v, w) of the last two accepted scans, or None (unknown / stale)."""
+        if len(self._history) < 2:
+            return None
+        a, b = self._history
+        dt = (b.stamp_ns - a.stamp_ns) * 1e-9
+        if dt <= 0 or stamp_ns - b.stamp_ns > self.max_prior_gap_ns:
+            return None
+        return se3_log(invert_transform(a.pose_lidar) @ b.pose_lidar) / dt
+
+    def _deskew(self, scan: Scan) -> None:
+        """Deskew a new scan (and, the first time a velocity is known, the buffer's scans,
+        so that a pair never mixes a raw scan with a deskewed one: mixing biases the pair by
+        up to the sweep's distortion, and the biased velocity then feeds the next deskew)."""
+        if not self.deskew or scan.times is None or scan.deskewed:
+            return
+        xi = self.velocity(scan.stamp_ns)
+        if xi is None:
+            return
+        for s in [scan] + [f.scan for f in self.buffer._frames]:
+            if s.times is not None and not s.deskewed:
+                s.points = motion_compensate(s.points, s.times, xi)
+                s.deskewed = True
+                if s is not scan:
+                    s.encoding = s.geometry = None      # computed from the raw points
+                    self._map_dirty = True
+        if self._map_dirty and hasattr(self.pipeline, "map_reset"):
+            self.pipeline.map_reset()
+            for f in self.buffer._frames:
+                self.pipeline.map_insert(f.scan, f.pose_lidar)
+        self._map_dirty = False
 
     def _register(self, scan: Scan, target: Frame, predicted: Optional[np.ndarray]):
         prior = None if predicted is None else invert_transform(target.pose_lidar) @ predicted
@@ -607,6 +681,7 @@ class Odometry:
             except ValueError as exc:
                 raise ScanRejected("points", str(exc)) from None
 
+        self._deskew(scan)
         target = self.buffer.target()
         if target is None:
             return self._accept(scan, None, None, 0.0)

@@ -53,8 +53,9 @@ class InsufficientPointsError(ValueError):
 
 
 def clean_points(points: Any, min_points: int = 1, name: str = "scan",
-                 max_range: float = MAX_POINT_RANGE_M) -> np.ndarray:
-    """(N, 3+) array-like -> (N', 3) float32 of finite, non-zero points within ``max_range``.
+                 max_range: float = MAX_POINT_RANGE_M, return_mask: bool = False) -> Any:
+    """(N, 3+) array-like -> (N', 3) float32 of finite, non-zero points within ``max_range``
+    (and, with ``return_mask``, the (N,) bool mask of the kept rows).
 
     Raises:
         ValueError: not an (N, 3+) array.
@@ -74,7 +75,8 @@ def clean_points(points: Any, min_points: int = 1, name: str = "scan",
         why = f" ({far} beyond {max_range:g} m)" if far else ""
         raise InsufficientPointsError(
             f"{name}: {len(xyz)} usable points{why}, fewer than min_points={min_points}")
-    return np.ascontiguousarray(xyz)
+    xyz = np.ascontiguousarray(xyz)
+    return (xyz, ok) if return_mask else xyz
 
 
 @dataclass
@@ -85,6 +87,9 @@ class Scan:
         points: (N, 3) float32 cleaned points in the LiDAR frame.
         stamp_ns: header stamp, integer nanoseconds (0 when unknown).
         frame_id: header frame id.
+        times: (N,) float64 per-point times, seconds from the stamp (None when the driver
+            sent none); odometry deskews the points with them once, before registration.
+        deskewed: True once the points were motion-compensated to the stamp.
         encoding: the network's encoder outputs (None until first needed).
         geometry: the GICP preprocessing, a ``refine.GeoCloud`` (None until first needed).
     """
@@ -94,6 +99,8 @@ class Scan:
     frame_id: str = ""
     encoding: Optional[list] = None
     geometry: Any = None
+    times: Optional[np.ndarray] = None
+    deskewed: bool = False
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -200,9 +207,19 @@ class RegistrationPipeline:
                 f"{c.inlier_distance:g} m){mapping}")
 
     # ----------------------------------------------------------------------------- stages
-    def admit(self, points: Any, stamp_ns: int = 0, frame_id: str = "") -> Scan:
-        """Clean a scan once -> Scan. Raises ValueError (InsufficientPointsError) if unusable."""
-        return Scan(clean_points(points, self.min_points), int(stamp_ns), str(frame_id))
+    def admit(self, points: Any, stamp_ns: int = 0, frame_id: str = "",
+              times: Optional[np.ndarray] = None) -> Scan:
+        """Clean a scan once -> Scan. Raises ValueError (InsufficientPointsError) if unusable.
+
+        ``times`` (N,) are per-point seconds from the stamp, aligned with ``points``.
+        """
+        xyz, ok = clean_points(points, self.min_points, return_mask=True)
+        if times is not None:
+            times = np.asarray(times, dtype=np.float64).reshape(-1)
+            if len(times) != len(ok):
+                raise ValueError(f"{len(times)} point times for {len(ok)} points")
+            times = times[ok]
+        return Scan(xyz, int(stamp_ns), str(frame_id), times=times)
 
     def _as_scan(self, s: Any, name: str) -> Scan:
         return s if isinstance(s, Scan) else Scan(clean_points(s, self.min_points, name))
@@ -314,7 +331,8 @@ class FunctionPipeline:
     def describe(self) -> str:
         return f"custom registration {getattr(self.fn, '__name__', type(self.fn).__name__)}"
 
-    def admit(self, points: Any, stamp_ns: int = 0, frame_id: str = "") -> Scan:
+    def admit(self, points: Any, stamp_ns: int = 0, frame_id: str = "",
+              times: Optional[np.ndarray] = None) -> Scan:
         if self.prepare is not None:
             points = self.prepare(points)
         pts = np.asarray(points)

@@ -26,6 +26,7 @@ Public API::
 
     decode(msg, fields=("x", "y", "z"), skip_nans=True, dtype=np.float32) -> (N, K) array
     decode_xyz(msg, intensity=False, skip_nans=True) -> (N, 3) or (N, 4) float32
+    decode_scan(msg) -> DecodedScan(xyz (N, 3) float32, times (N,) float64 s or None, ...)
     encode(points, frame_id="", stamp=0, fields=None, msg_cls=None, typestore=None) -> msg
     stamp_to_ns(stamp) -> int
     ns_to_sec_nanosec(ns) -> (sec, nanosec)
@@ -44,6 +45,9 @@ __all__ = [
     "DATATYPE_NAMES",
     "decode",
     "decode_xyz",
+    "decode_scan",
+    "DecodedScan",
+    "TIME_FIELDS",
     "encode",
     "field_names",
     "stamp_to_ns",
@@ -323,6 +327,75 @@ def decode_xyz(msg: Any, intensity: Union[bool, str] = False, skip_nans: bool = 
         raise ValueError(f"decode_xyz: intensity must be True, False or 'auto', got {intensity!r}")
     names = _COORDS + ((intensity_field,) if want else ())
     return decode(msg, names, skip_nans=skip_nans, dtype=np.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# Per-point times (real drivers)
+# --------------------------------------------------------------------------------------------
+
+#: Per-point time fields of common drivers, in the order they are looked for:
+#: name -> (seconds per unit, absolute). Relative times are offsets from the header stamp.
+TIME_FIELDS: Dict[str, Tuple[float, bool]] = {
+    "time": (1.0, False),          # Velodyne (velodyne_pointcloud): float32 s from the stamp
+    "t": (1e-9, False),            # Ouster: uint32 ns from the stamp (the scan's start)
+    "offset_time": (1e-9, False),  # Livox: uint32 ns from the stamp
+    "timestamp": (1.0, True),      # Hesai / Robosense: float64 absolute s
+}
+#: Relative per-point times outside +-this many seconds of the stamp are not believed.
+MAX_POINT_TIME_S = 1.0
+
+
+class DecodedScan:
+    """A decoded cloud: x, y, z and, where the driver sent them, per-point times.
+
+    Attributes:
+        xyz: (N, 3) float32 points (NaN rows dropped).
+        times: (N,) float64 seconds from the header stamp, or None (no time field, or times
+            that cannot be believed: see ``note``).
+        time_field: the field the times came from ("" if none).
+        note: why times present in the cloud were not used ("" otherwise).
+    """
+
+    __slots__ = ("xyz", "times", "time_field", "note")
+
+    def __init__(self, xyz: np.ndarray, times: Optional[np.ndarray], time_field: str = "",
+                 note: str = ""):
+        self.xyz, self.times, self.time_field, self.note = xyz, times, time_field, note
+
+
+def decode_scan(msg: Any) -> DecodedScan:
+    """x, y, z and the per-point times of a LiDAR driver's cloud (any layout :func:`decode`
+    reads: organised clouds with NaN padding, ``ring`` fields, any intensity type).
+
+    Times (``TIME_FIELDS``): Velodyne ``time`` (s, relative), Ouster ``t`` (ns, relative),
+    Livox ``offset_time`` (ns, relative), Hesai ``timestamp`` (s, absolute: the header stamp
+    is subtracted). Non-finite or implausible times (beyond +-``MAX_POINT_TIME_S`` of the
+    stamp) are dropped for the whole scan, with a ``note`` saying why; the points are kept.
+
+    Raises:
+        PointCloud2Error: as :func:`decode` (missing x / y / z, truncated data, ...).
+    """
+    present = field_names(msg)
+    tfield = next((f for f in TIME_FIELDS if f in present), "")
+    if not tfield:
+        return DecodedScan(decode(msg, _COORDS, dtype=np.float32), None)
+    scale, absolute = TIME_FIELDS[tfield]
+    try:
+        arr = decode(msg, _COORDS + (tfield,), dtype=np.float64)
+    except PointCloud2Error as exc:  # an odd time field (e.g. count 2): read the points only
+        return DecodedScan(decode(msg, _COORDS, dtype=np.float32), None, tfield,
+                           f"time field {tfield!r} unreadable: {exc}")
+    xyz = arr[:, :3].astype(np.float32)
+    t = arr[:, 3] * scale
+    if absolute:
+        t = t - stamp_to_ns(msg.header.stamp) * 1e-9
+    note = ""
+    if len(t) and not np.isfinite(t).all():
+        note = f"non-finite values in time field {tfield!r}"
+    elif len(t) and np.abs(t).max() > MAX_POINT_TIME_S:
+        note = (f"time field {tfield!r} spans {t.min():+.3f} .. {t.max():+.3f} s around the "
+                f"stamp (beyond +-{MAX_POINT_TIME_S:g} s): not used")
+    return DecodedScan(xyz, None if note else t, tfield, note)
 
 
 # --------------------------------------------------------------------------------------------

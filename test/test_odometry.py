@@ -543,3 +543,23 @@ def test_consecutive_rejects_do_not_compound_the_inflation():
     tr = [np.trace(s.pose_cov) for s in rejected]
     assert min(tr) >= 100 * np.trace(steps[4].pose_cov)
     assert np.isfinite(tr).all() and max(tr) < 10 * min(tr)
+
+
+def test_motion_compensation_matches_the_exponential_and_undoes_a_rolling_shutter():
+    from regformer_ros.data.simulate import SimConfig, Simulator
+    from regformer_ros.odometry import motion_compensate, se3_exp
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(40, 3)) * 10
+    t = rng.uniform(-0.1, 0.1, 40)
+    xi = np.array([10.0, 0.5, 0.1, 0.02, -0.01, 0.5])
+    want = np.stack([(se3_exp(xi * ti) @ np.r_[pi, 1.0])[:3] for pi, ti in zip(p, t)])
+    np.testing.assert_allclose(motion_compensate(p, t, xi), want, atol=1e-5)
+    # the simulator's rolling-shutter scan, deskewed with the true twist, is the static scan
+    sim = Simulator(SimConfig(seed=5501, frames=4))
+    raw, times = sim.scan_with_times(1)
+    static = sim.scan(1)
+    assert times.min() >= 0 and times.max() < 0.1
+    assert np.abs(raw[:, :3] - static[:, :3]).max() > 0.2          # visibly distorted
+    xi = se3_log(invert_transform(sim.poses_lidar[1]) @ sim.poses_lidar[2]) * 10.0
+    np.testing.assert_allclose(motion_compensate(raw[:, :3], times, xi), static[:, :3],
+                               atol=1e-4)

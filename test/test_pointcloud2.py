@@ -24,6 +24,7 @@ from std_msgs.msg import Header
 from regformer_ros.pointcloud2 import (
     PointCloud2Error,
     decode,
+    decode_scan,
     decode_xyz,
     encode,
     field_names,
@@ -571,3 +572,77 @@ def test_imports_and_decodes_without_rclpy():
                          timeout=60)
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip() == "ok"
+
+
+# --- real drivers' per-point times (decode_scan) ---------------------------------------------
+
+def _drivers():
+    """(name, message, expected xyz, expected times in s from the stamp) per driver layout."""
+    out = []
+    stamp_s = 12 + 345e-9                                   # the helpers' header stamp
+    # Velodyne (velodyne_pointcloud): x y z intensity(f32) ring(u16) time(f32 s), 22 bytes
+    n = 20
+    pts, vals = xyz_values(n, 1)
+    t = np.linspace(-0.1, 0.0, n).astype(np.float32)
+    vals.update(intensity=np.arange(n, dtype=np.float32), ring=(np.arange(n) % 32).astype(np.uint16),
+                time=t)
+    layout = XYZ + [("intensity", 12, FLOAT32, 1), ("ring", 16, UINT16, 1),
+                    ("time", 18, FLOAT32, 1)]
+    out.append(("velodyne", rclpy_cloud(layout, vals, 1, n, 22), pts, t.astype(np.float64)))
+    # Ouster: organised 4 x 8, NaN padding for empty returns, t (u32 ns), 48 bytes
+    h, w = 4, 8
+    pts, vals = xyz_values(h * w, 2)
+    pts[3::7] = np.nan
+    tns = (np.tile(np.arange(w), h) * 12_500_000).astype(np.uint32)   # 12.5 ms per column
+    vals = {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2],
+            "intensity": np.arange(h * w, dtype=np.float32), "t": tns,
+            "reflectivity": np.arange(h * w, dtype=np.uint16), "ring": np.repeat(np.arange(h), w).astype(np.uint8)}
+    layout = XYZ + [("intensity", 16, FLOAT32, 1), ("t", 20, UINT32, 1),
+                    ("reflectivity", 24, UINT16, 1), ("ring", 26, UINT8, 1)]
+    keep = np.isfinite(pts).all(1)
+    out.append(("ouster", rclpy_cloud(layout, vals, h, w, 48), pts[keep],
+                tns[keep].astype(np.float64) * 1e-9))
+    # Hesai: x y z intensity(f32) timestamp(f64 absolute s) ring(u16), 32 bytes, rosbags
+    n = 12
+    pts, vals = xyz_values(n, 3)
+    rel = np.linspace(0.0, 0.09, n)
+    vals.update(intensity=np.ones(n, np.float32), timestamp=stamp_s + rel,
+                ring=np.arange(n, dtype=np.uint16))
+    layout = XYZ + [("intensity", 12, FLOAT32, 1), ("timestamp", 16, FLOAT64, 1),
+                    ("ring", 24, UINT16, 1)]
+    out.append(("hesai", rosbags_cloud(layout, vals, 1, n, 32), pts, rel))
+    # Livox: offset_time (u32 ns), intensity as uint8, line (u8)
+    n = 10
+    pts, vals = xyz_values(n, 4)
+    ons = (np.arange(n) * 10_000_000).astype(np.uint32)
+    vals.update(intensity=np.arange(n, dtype=np.uint8), offset_time=ons, line=np.zeros(n, np.uint8))
+    layout = XYZ + [("intensity", 12, UINT8, 1), ("offset_time", 13, UINT32, 1),
+                    ("line", 17, UINT8, 1)]
+    out.append(("livox", rclpy_cloud(layout, vals, 1, n, 18), pts, ons.astype(np.float64) * 1e-9))
+    return out
+
+
+@pytest.mark.parametrize("k", range(4), ids=["velodyne", "ouster", "hesai", "livox"])
+def test_decode_scan_reads_each_drivers_points_and_times(k):
+    name, msg, pts, times = _drivers()[k]
+    before = bytes(msg.data)
+    d = decode_scan(msg)
+    np.testing.assert_array_equal(d.xyz, pts)
+    assert d.times is not None and d.note == "", d.note
+    np.testing.assert_allclose(d.times, times, atol=1e-6)
+    assert d.time_field in ("time", "t", "timestamp", "offset_time")
+    assert bytes(msg.data) == before                       # the buffer is not modified
+
+
+def test_decode_scan_without_times_or_with_implausible_ones():
+    pts, vals = xyz_values(8)
+    d = decode_scan(rclpy_cloud(XYZ, vals, 1, 8, 12))
+    np.testing.assert_array_equal(d.xyz, pts)
+    assert d.times is None and d.time_field == ""
+    vals["time"] = np.full(8, 5.0, np.float32)           # 5 s from the stamp: not a sweep
+    d = decode_scan(rclpy_cloud(XYZ + [("time", 12, FLOAT32, 1)], vals, 1, 8, 16))
+    assert d.times is None and "beyond" in d.note
+    np.testing.assert_array_equal(d.xyz, pts)
+    vals["time"] = np.full(8, np.nan, np.float32)
+    d = decode_scan(rclpy_cloud(XYZ + [("time", 12, FLOAT32, 1)], vals, 1, 8, 16))
+    assert d.times is None and "non-finite" in d.note
