@@ -80,6 +80,12 @@ class RefineConfig:
         threads: small_gicp threads.
         seed_merge_m, seed_merge_deg: seeds (and coarse results) closer than this are one.
         max_candidates: at most this many distinct coarse results go on to the fine stage.
+        min_seed_overlap: a seed under which fewer of the source's coarse points have a target
+            point within coarse_max_corr is not refined (one nearest-neighbour query; true
+            pairs are at 0.8-1.0, garbage and hopeless seeds far below). Bounds the cost of
+            garbage: random points took 12-19 s of GICP without it.
+        max_coarse_points, max_fine_points: larger downsampled clouds are thinned (evenly)
+            to this many points (real 64-beam scans: about 3,000 / 12,000).
         inlier_distance: a source point is an inlier when its nearest target point is nearer.
         structure_max_normal_z: |normal z| below this marks a point as structure (not ground).
         min_structure_inliers: accept only when the structure inlier fraction reaches this.
@@ -111,6 +117,9 @@ class RefineConfig:
     seed_merge_m: float = 0.3
     seed_merge_deg: float = 1.0
     max_candidates: int = 3
+    min_seed_overlap: float = 0.2
+    max_coarse_points: int = 15000
+    max_fine_points: int = 40000
     inlier_distance: float = 0.3
     structure_max_normal_z: float = 0.7
     min_structure_inliers: float = 0.35
@@ -137,7 +146,7 @@ class RefineConfig:
         if not (math.isfinite(self.polish_max_corr) and self.polish_max_corr >= 0):
             raise ValueError("refine polish_max_corr must be >= 0 (0 = off)")
         for name in ("num_neighbors", "max_iterations", "threads", "max_candidates",
-                     "map_horizon"):
+                     "map_horizon", "max_coarse_points", "max_fine_points"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"refine {name} must be an integer >= 1, got {v!r}")
@@ -150,6 +159,8 @@ class RefineConfig:
             raise ValueError("refine structure_max_normal_z must be in (0, 1]")
         if not 0 <= self.min_structure_inliers <= 1:
             raise ValueError("refine min_structure_inliers must be in [0, 1]")
+        if not 0 <= self.min_seed_overlap <= 1:
+            raise ValueError("refine min_seed_overlap must be in [0, 1]")
         if not (math.isfinite(self.min_constraint) and self.min_constraint >= 0):
             raise ValueError("refine min_constraint must be >= 0")
         if self.min_structure_points < 0:
@@ -280,6 +291,16 @@ def _close(A: np.ndarray, B: np.ndarray, tol_m: float, tol_deg: float) -> bool:
     return bool(np.linalg.norm(D[:3, 3]) < tol_m and math.degrees(math.acos(c)) < tol_deg)
 
 
+def _thin(cloud, max_points: int):
+    """A small_gicp PointCloud with at most ``max_points`` points (every k-th kept)."""
+    n = cloud.size()
+    if n <= max_points:
+        return cloud
+    sg = _need_sg()
+    step = int(math.ceil(n / max_points))
+    return sg.PointCloud(np.asarray(cloud.points())[::step, :3].copy())
+
+
 def hessian_covariance(H: np.ndarray, T: np.ndarray, error: float, n_inliers: int,
                        scale: float = 1.0) -> Optional[np.ndarray]:
     """small_gicp Hessian at the optimum -> (6, 6) ROS-order covariance in the target frame.
@@ -338,16 +359,19 @@ class GeometricRefiner:
         if len(xyz) < 2 * c.num_neighbors:
             raise RefineError(f"{len(xyz)} points within {c.min_range}-{c.max_range} m: too few "
                               "to refine")
-        fine = sg.voxelgrid_sampling(xyz, c.fine_voxel, num_threads=c.threads)
+        fine = _thin(sg.voxelgrid_sampling(xyz, c.fine_voxel, num_threads=c.threads),
+                     c.max_fine_points)
         if fine.size() < 2 * c.num_neighbors:
             raise RefineError(f"scan downsamples to {fine.size()} voxels of {c.fine_voxel} m: "
                               "too few to refine")
         fine_tree = sg.KdTree(fine, num_threads=c.threads)
         sg.estimate_normals_covariances(fine, fine_tree, num_neighbors=c.num_neighbors,
                                         num_threads=c.threads)
-        coarse, coarse_tree = sg.preprocess_points(fine, c.coarse_voxel,
-                                                   num_neighbors=c.num_neighbors,
-                                                   num_threads=c.threads)
+        coarse = _thin(sg.voxelgrid_sampling(fine, c.coarse_voxel, num_threads=c.threads),
+                       c.max_coarse_points)
+        coarse_tree = sg.KdTree(coarse, num_threads=c.threads)
+        sg.estimate_covariances(coarse, coarse_tree, num_neighbors=c.num_neighbors,
+                                num_threads=c.threads)
         if coarse.size() < c.num_neighbors:
             raise RefineError(f"scan downsamples to {coarse.size()} voxels of "
                               f"{c.coarse_voxel} m: too few to refine")
@@ -409,9 +433,23 @@ class GeometricRefiner:
                     break
             else:
                 distinct.append((name, T, [name]))
-        # stage 1: coarse GICP from each distinct seed; merge the results that coincide
-        coarse: List[Tuple[str, np.ndarray, np.ndarray, float, List[str]]] = []
+        # stage 0: drop hopeless seeds (one nearest-neighbour query each)
+        src_c = np.asarray(source.coarse.points())[:, :3]
+        kept = []
         for name, T, names in distinct:
+            q = src_c @ T[:3, :3].T + T[:3, 3]
+            _, d2 = target.coarse_tree.batch_nearest_neighbor_search(q, num_threads=c.threads)
+            overlap = float((np.asarray(d2) < c.coarse_max_corr ** 2).mean())
+            if overlap >= c.min_seed_overlap:
+                kept.append((name, T, names))
+        if not kept:
+            ms = (time.perf_counter() - t0) * 1e3
+            return RefineResult(np.eye(4), False, f"no overlap: under every seed fewer than "
+                                f"{c.min_seed_overlap:.0%} of the points have a neighbour "
+                                f"within {c.coarse_max_corr:g} m", None, None, [], ms)
+        # stage 1: coarse GICP from each kept seed; merge the results that coincide
+        coarse: List[Tuple[str, np.ndarray, np.ndarray, float, List[str]]] = []
+        for name, T, names in kept:
             r = self._align(target.coarse, target.coarse_tree, source.coarse, T, c.coarse_max_corr)
             Tc = np.asarray(r.T_target_source)
             if not np.isfinite(Tc).all():
