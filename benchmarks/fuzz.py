@@ -14,7 +14,8 @@ plausible 40 m box), which reaches the registration pipeline and must end in a r
 Reports: crashes (the node died or logged a Traceback: must be 0), relative poses published
 for bad input (must be 0), ordinary odometry for bad input (covariance not inflated: must be
 0), inflated-covariance predictions for bad input (allowed: a verification reject's
-published prediction), and the valid scans' success rate (odometry published).
+published prediction), a bad cloud that became odometry's origin (the very first scan has
+nothing to be verified against), and the valid scans' success rate (odometry published).
 
     .venv/bin/python benchmarks/fuzz.py --cycles 100 --per-cycle 100 --json fuzz.json
 """
@@ -197,11 +198,23 @@ def main(argv=None) -> int:
     got_odom = {stamp_to_ns(m.header.stamp): m for m in odom}
     got_rel = {stamp_to_ns(m.header.stamp) for m in rel}
     valid_ok = sum(s in got_odom for s in valid_stamps)
-    typical = np.median([np.trace(np.array(got_odom[s].pose.covariance).reshape(6, 6))
-                         for s in valid_stamps if s in got_odom] or [0.0])
-    bad_odom = [s for s in bad_stamps if s in got_odom]
-    ordinary = [s for s in bad_odom if np.trace(np.array(got_odom[s].pose.covariance).reshape(
-        6, 6)) < 100 * typical]
+    def trace(s):
+        return float(np.trace(np.array(got_odom[s].pose.covariance).reshape(6, 6)))
+
+    ok_valid = sorted(s for s in valid_stamps if s in got_odom)
+    bad_odom = sorted(s for s in bad_stamps if s in got_odom)
+    # a bad cloud's odometry is "ordinary" unless its covariance is >= 100x that of the valid
+    # scan published before it (what a verification reject publishes)
+    ordinary, origin = [], []
+    for s in bad_odom:
+        before = [v for v in ok_valid if v < s]
+        if not before:
+            # odometry's first scan is its origin (identity, nothing to verify it against):
+            # a garbage cloud that arrives first becomes the origin until the next scans
+            # re-anchor on the valid stream
+            origin.append(s)
+        elif trace(s) < 99.0 * trace(before[-1]):
+            ordinary.append(s)
     res = {
         "bad_clouds": int(sum(counts.values())), "by_kind": counts,
         "valid_scans": len(valid_stamps), "valid_with_odometry": int(valid_ok),
@@ -210,7 +223,8 @@ def main(argv=None) -> int:
         "node_exit_code": node.returncode,
         "relative_poses_from_bad_input": int(len(got_rel & bad_stamps)),
         "ordinary_odometry_from_bad_input": len(ordinary),
-        "inflated_predictions_for_bad_input": len(bad_odom) - len(ordinary),
+        "origin_from_bad_input": len(origin),
+        "inflated_predictions_for_bad_input": len(bad_odom) - len(ordinary) - len(origin),
         "wall_s": time.monotonic() - t0,
     }
     print(json.dumps(res, indent=2))

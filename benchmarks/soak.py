@@ -1,0 +1,230 @@
+#!/usr/bin/env python3
+"""Soak the registration node: a simulated drive published back and forth at 10 Hz over DDS.
+
+The node runs in its own process with default settings (shipped weights, refinement on,
+reliable input for bag-like replays). This process publishes the scans of a simulated
+sequence (``--frames``, seed ``--sim-seed``) forwards, then backwards, and so on, with stamps
+that keep increasing at ``--rate`` Hz, for ``--duration`` seconds. Every ``--sample`` seconds
+it records the node's RSS and CPU (from /proc), the end-to-end latency percentiles (cloud
+published -> its odometry received, over the window), and the node's own counters from
+``regformer/diagnostics`` (received, processed, dropped, rejected). Writes a JSON summary and
+a PNG of those curves.
+
+    .venv/bin/python benchmarks/soak.py --duration 1800 --out docs/reliability/soak_30min
+
+Checks (printed): RSS growth after the first minute, p99 / p50 latency, crashes (node alive, no
+Traceback), garbage poses (non-finite or a jump larger than the sequence's largest step).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+NS = 1_000_000_000
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def _cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--duration", type=float, default=600.0, help="seconds (reference: 1800)")
+    p.add_argument("--rate", type=float, default=10.0, help="publish rate, Hz")
+    p.add_argument("--frames", type=int, default=300, help="scans in the simulated sequence")
+    p.add_argument("--sim-seed", type=int, default=9401)
+    p.add_argument("--sample", type=float, default=10.0, help="seconds per sample window")
+    p.add_argument("--out", default="soak_out", help="output folder (soak.json, soak.png, "
+                                                     "node.log)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
+                   help="extra node parameter (repeatable)")
+    args = p.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+    from tqdm import tqdm
+
+    from regformer_ros.data.bag import pose_msg_to_matrix
+    from regformer_ros.data.simulate import SimConfig, Simulator
+    from regformer_ros.pointcloud2 import encode, stamp_to_ns
+
+    print(f"simulating {args.frames} scans (seed {args.sim_seed}) ...", flush=True)
+    sim = Simulator(SimConfig(seed=args.sim_seed, frames=args.frames))
+    scans = [sim.scan(i)[:, :3].copy() for i in range(args.frames)]
+    max_step = float(np.linalg.norm(np.diff(sim.poses_lidar[:, :3, 3], axis=0), axis=1).max())
+
+    domain = 1 + os.getpid() % 100
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), RMW_IMPLEMENTATION="rmw_fastrtps_cpp",
+               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
+    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "RMW_IMPLEMENTATION",
+                                           "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    log = open(out / "node.log", "w")
+    node = subprocess.Popen([sys.executable, "-m", "regformer_ros.node", "--ros-args",
+                             "-p", "qos_reliability:=reliable", "-p", "stats_interval:=2.0"]
+                            + [a for kv in args.param for a in ("-p", kv)],
+                            env=env, stdout=log, stderr=subprocess.STDOUT, cwd=REPO,
+                            start_new_session=True)
+    rclpy.init()
+    peer = rclpy.create_node("regformer_soak")
+    qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+    pub = peer.create_publisher(PointCloud2, "points", qos)
+    sent, arrivals, poses, diag = {}, [], [], {}
+
+    def on_odom(m):
+        s = stamp_to_ns(m.header.stamp)
+        arrivals.append((s, time.monotonic()))
+        poses.append(pose_msg_to_matrix(m.pose.pose))
+
+    def on_diag(m):
+        diag.update({kv.key: kv.value for kv in m.status[0].values})
+
+    peer.create_subscription(Odometry, "regformer/odometry", on_odom, qos)
+    peer.create_subscription(DiagnosticArray, "regformer/diagnostics", on_diag, qos)
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline and not (pub.get_subscription_count() > 0 and diag):
+        rclpy.spin_once(peer, timeout_sec=0.05)
+    if not diag:
+        print(f"the node did not come up; see {out / 'node.log'}")
+        return 2
+
+    samples = []
+    period = 1.0 / args.rate
+    t_start = time.monotonic()
+    next_pub, next_sample = t_start, t_start + args.sample
+    k, direction, idx = 0, 1, 0
+    base = 1_700_000_000 * NS
+    rss0 = _rss_mb(node.pid)
+    cpu_prev, t_prev, n_arr_prev = _cpu_s(node.pid), t_start, 0
+    bar = tqdm(total=int(args.duration), unit="s", desc="soak")
+    while time.monotonic() - t_start < args.duration and node.poll() is None:
+        now = time.monotonic()
+        if now >= next_pub:
+            s = base + int(k * period * NS)
+            pub.publish(encode(scans[idx], "velodyne", s))
+            sent[s] = time.monotonic()
+            k += 1
+            if not 0 <= idx + direction < len(scans):
+                direction = -direction
+            idx += direction
+            next_pub += period
+        if now >= next_sample:
+            window = arrivals[n_arr_prev:]
+            lat = np.array([(t - sent[s]) * 1e3 for s, t in window if s in sent])
+            cpu = _cpu_s(node.pid)
+            samples.append({
+                "t_s": now - t_start, "rss_mb": _rss_mb(node.pid),
+                "cpu_pct": 100 * (cpu - cpu_prev) / max(now - t_prev, 1e-9),
+                "sent": k, "odometry": len(arrivals),
+                "latency_p50_ms": float(np.percentile(lat, 50)) if len(lat) else None,
+                "latency_p99_ms": float(np.percentile(lat, 99)) if len(lat) else None,
+                **{key: int(diag.get(key, -1)) for key in
+                   ("received", "processed", "dropped", "rejected", "rejected_verification")}})
+            cpu_prev, t_prev, n_arr_prev = cpu, now, len(arrivals)
+            next_sample += args.sample
+            bar.update(int(args.sample))
+        rclpy.spin_once(peer, timeout_sec=max(0.0, min(next_pub, next_sample)
+                                              - time.monotonic()))
+    bar.close()
+    end = time.monotonic() + 3
+    while time.monotonic() < end:
+        rclpy.spin_once(peer, timeout_sec=0.05)
+    alive = node.poll() is None
+    if alive:
+        os.killpg(node.pid, signal.SIGINT)
+        try:
+            node.wait(20)
+        except subprocess.TimeoutExpired:
+            os.killpg(node.pid, signal.SIGKILL)
+    log.close()
+    text = (out / "node.log").read_text()
+
+    P = np.stack(poses) if poses else np.zeros((0, 4, 4))
+    steps = np.linalg.norm(np.diff(P[:, :3, 3], axis=0), axis=1) if len(P) > 1 else np.zeros(0)
+    after = [x for x in samples if x["t_s"] >= 60.0] or samples
+    lat_all = np.array([(t - sent[s]) * 1e3 for s, t in arrivals if s in sent])
+    res = {
+        "duration_s": args.duration, "rate_hz": args.rate, "sent": k,
+        "odometry": len(arrivals), "processed_fraction": len(arrivals) / max(k, 1),
+        "rss_mb_start": rss0, "rss_mb_after_1min": after[0]["rss_mb"] if after else None,
+        "rss_mb_end": samples[-1]["rss_mb"] if samples else None,
+        "rss_growth_after_1min_pct": (100 * (samples[-1]["rss_mb"] / after[0]["rss_mb"] - 1)
+                                      if after else None),
+        "latency_p50_ms": float(np.percentile(lat_all, 50)) if len(lat_all) else None,
+        "latency_p99_ms": float(np.percentile(lat_all, 99)) if len(lat_all) else None,
+        "crashes": int((not alive) or "Traceback" in text),
+        "non_finite_poses": int((~np.isfinite(P)).any(axis=(1, 2)).sum()) if len(P) else 0,
+        # with drops a published step spans several scans: allow for the largest gap
+        "jumps_over_limit": int((steps > 10 * max_step).sum()),
+        "max_published_step_m": float(steps.max()) if len(steps) else 0.0,
+        "final_diagnostics": diag, "samples": samples,
+    }
+    res["p99_over_p50"] = (res["latency_p99_ms"] / res["latency_p50_ms"]
+                           if res["latency_p50_ms"] else None)
+    (out / "soak.json").write_text(json.dumps(res, indent=2))
+    _plot(samples, out / "soak.png", args)
+    short = {k2: v for k2, v in res.items() if k2 not in ("samples", "final_diagnostics")}
+    print(json.dumps(short, indent=2))
+    print(f"wrote {out / 'soak.json'}, {out / 'soak.png'}, {out / 'node.log'}")
+    peer.destroy_node()
+    rclpy.try_shutdown()
+    return 0
+
+
+def _plot(samples, path, args) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from regformer_ros.metrics import save_figure
+
+    if not samples:
+        return
+    t = np.array([x["t_s"] for x in samples]) / 60.0
+    fig, ax = plt.subplots(2, 2, figsize=(11, 7), constrained_layout=True)
+    ax[0, 0].plot(t, [x["rss_mb"] for x in samples])
+    ax[0, 0].set_ylabel("node RSS (MB)")
+    ax[0, 1].plot(t, [x["latency_p50_ms"] or np.nan for x in samples], label="p50")
+    ax[0, 1].plot(t, [x["latency_p99_ms"] or np.nan for x in samples], label="p99")
+    ax[0, 1].set_ylabel("latency, published -> odometry (ms)")
+    ax[0, 1].legend()
+    ax[1, 0].plot(t, [x["processed"] for x in samples], label="processed")
+    ax[1, 0].plot(t, [x["dropped"] for x in samples], label="dropped")
+    ax[1, 0].plot(t, [x["rejected"] for x in samples], label="rejected")
+    ax[1, 0].set_ylabel("scans (cumulative)")
+    ax[1, 0].legend()
+    ax[1, 1].plot(t, [x["cpu_pct"] for x in samples])
+    ax[1, 1].set_ylabel("node CPU (% of one core)")
+    for a in ax.ravel():
+        a.set_xlabel("minutes")
+        a.grid(True, alpha=0.3)
+    fig.suptitle(f"registration_node soak at {args.rate:g} Hz, {args.duration / 60:.0f} min")
+    save_figure(fig, path)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
