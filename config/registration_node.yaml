@@ -73,10 +73,10 @@
     # a cloud whose frame id differs from the stream's: reject = skip it until the reset
     # service is called; reset = reset the odometry and start over in the new frame
     on_frame_change: "reject"
-    # EXPERIMENTAL: motion-compensate clouds that carry per-point times (Velodyne time, Ouster
-    # t, Hesai timestamp, Livox offset_time) with the last motion; off by default (unstable on
-    # our rolling-shutter simulation, see the README)
-    deskew: false
+    # motion-compensate clouds that carry per-point times (Velodyne time, Ouster t, Hesai
+    # timestamp, Livox offset_time) with the last motion, to mid-sweep, before registration;
+    # clouds without times are untouched
+    deskew: true
     # seconds: after a larger gap in the stream the constant-velocity prior is not used (the
     # motion since is unknown); the network and the identity still propose
     max_prior_gap: 1.0

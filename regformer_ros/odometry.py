@@ -503,11 +503,8 @@ class Odometry:
             after the last accepted one (the motion since is unknown).
         deskew: motion-compensate scans that carry per-point times (``Scan.times``) to their
             stamp, with the constant-velocity twist of the last two accepted scans, before
-            they are registered (as KISS-ICP does). Scans without times are untouched.
-            EXPERIMENTAL and off by default: on simulated rolling-shutter scans
-            (``benchmarks/deskew.py``) the velocity -> deskew -> registration loop is
-            unstable (roll / pitch rate errors grow from scan to scan), while pairs of raw
-            scans register to 3 mm because consecutive sweeps are distorted alike.
+            they are registered (as KISS-ICP does), at mid-sweep (see ``_deskew``). Scans
+            without times are untouched.
 
     Local map: when the pipeline keeps one (``RegistrationPipeline(odometry="local_map")``),
     each verified pair estimate is refined against a local map of recent accepted scans (the
@@ -532,7 +529,7 @@ class Odometry:
                  relative_floor: Sequence[float] = DEFAULT_RELATIVE_FLOOR,
                  reject_inflation: float = 100.0,
                  reject_covariance: Sequence[float] = (1.0, 1.0, 1.0, 0.1, 0.1, 0.1),
-                 max_prior_gap_s: float = 1.0, deskew: bool = False):
+                 max_prior_gap_s: float = 1.0, deskew: bool = True):
         if hasattr(pipeline, "admit") and hasattr(pipeline, "register"):
             if prepare is not None:
                 raise ValueError("prepare is for plain register functions; a pipeline admits "
@@ -628,26 +625,47 @@ class Odometry:
         return se3_log(invert_transform(a.pose_lidar) @ b.pose_lidar) / dt
 
     def _deskew(self, scan: Scan) -> None:
-        """Deskew a new scan (and, the first time a velocity is known, the buffer's scans,
-        so that a pair never mixes a raw scan with a deskewed one: mixing biases the pair by
-        up to the sweep's distortion, and the biased velocity then feeds the next deskew)."""
+        """Deskew a new scan to mid-sweep (and, the first time a velocity is known, the
+        buffer's scans, so that a pair never mixes a raw scan with a deskewed one).
+
+        Mid-sweep, not the stamp: deskewing to the stamp shifts the whole scan rigidly by
+        t_mid * (velocity error); the pair estimate absorbs that shift, the next velocity
+        inherits half of it with the opposite sign, and the loop oscillates (a root at -1:
+        measured unstable). At mid-sweep the correction has no rigid part; the pose at the
+        stamp is recovered afterwards with ``Scan.to_stamp``, outside the loop."""
         if not self.deskew or scan.times is None or scan.deskewed:
             return
         xi = self.velocity(scan.stamp_ns)
         if xi is None:
             return
-        for s in [scan] + [f.scan for f in self.buffer._frames]:
-            if s.times is not None and not s.deskewed:
-                s.points = motion_compensate(s.points, s.times, xi)
-                s.deskewed = True
-                if s is not scan:
-                    s.encoding = s.geometry = None      # computed from the raw points
-                    self._map_dirty = True
+        frames, seen = [None], set()
+        for f in list(self.buffer._frames) + list(self._history):   # same Frame objects
+            if id(f) not in seen:
+                seen.add(id(f))
+                frames.append(f)
+        for f in frames:
+            s = scan if f is None else f.scan
+            if s.times is None or s.deskewed or not len(s.times):
+                continue
+            t_mid = 0.5 * float(s.times.min() + s.times.max())
+            s.points = motion_compensate(s.points, s.times - t_mid, xi)
+            s.to_stamp = se3_exp(-t_mid * xi)
+            s.deskewed = True
+            if f is not None:
+                # computed from the raw points; its registration frame moves to mid-sweep
+                s.encoding = s.geometry = None
+                f.pose_lidar = f.pose_lidar @ invert_transform(s.to_stamp)
+                self._map_dirty = True
         if self._map_dirty and hasattr(self.pipeline, "map_reset"):
             self.pipeline.map_reset()
             for f in self.buffer._frames:
                 self.pipeline.map_insert(f.scan, f.pose_lidar)
         self._map_dirty = False
+
+    @staticmethod
+    def _at_stamp(pose: np.ndarray, scan: Scan) -> np.ndarray:
+        """A scan's registration-frame pose -> the pose of the sensor at its stamp."""
+        return pose if scan.to_stamp is None else pose @ scan.to_stamp
 
     def _register(self, scan: Scan, target: Frame, predicted: Optional[np.ndarray]):
         prior = None if predicted is None else invert_transform(target.pose_lidar) @ predicted
@@ -734,15 +752,19 @@ class Odometry:
             self._typical_rel = cov_T
             pose_lidar = _orthonormalize(target.pose_lidar @ T)
             pose_cov = compose_covariance(target.pose_lidar, target.pose_cov, T, cov_T)
-            relative = E @ T @ E_inv
+            # what is published: poses of the sensor at the stamps (deskewed scans are
+            # registered at mid-sweep)
+            pub = self._at_stamp(pose_lidar, scan)
+            T_pub = invert_transform(self._at_stamp(target.pose_lidar, target.scan)) @ pub
+            relative = E @ T_pub @ E_inv
             dt = (scan.stamp_ns - target.stamp_ns) * 1e-9
             step = OdometryStep(
                 index=self.n_frames, stamp_ns=scan.stamp_ns, frame_id=scan.frame_id,
-                pose_lidar=pose_lidar, pose=E @ pose_lidar @ E_inv,
-                pose_cov=conjugate_covariance(pose_lidar, pose_cov, E),
+                pose_lidar=pub, pose=E @ pub @ E_inv,
+                pose_cov=conjugate_covariance(pub, pose_cov, E),
                 twist=twist_from_relative(relative, dt), accepted=True,
                 target_index=target.index, target_stamp_ns=target.stamp_ns,
-                relative_lidar=T, relative=relative,
+                relative_lidar=T_pub, relative=relative,
                 relative_cov=conjugate_covariance(T, cov_T, E), dt_s=dt,
                 registration_ms=float(ms), reanchored=reanchored, estimate=est,
                 info=est.extra if getattr(est, "extra", None) is not None else est)
@@ -759,7 +781,8 @@ class Odometry:
         E, E_inv = self.extrinsic, self._extrinsic_inv
         last = self.buffer.newest()
         pose_lidar = predicted if predicted is not None else last.pose_lidar
-        pose_lidar = _orthonormalize(pose_lidar)
+        pose_lidar = _orthonormalize(pose_lidar)      # the registration frame's pose
+        pub = self._at_stamp(pose_lidar, scan)
         # inflated from the last ACCEPTED pose (consecutive rejects do not compound): the
         # last pose covariance and pair covariance times reject_inflation, then floored
         lidar_cov = floor_covariance(self.reject_inflation * (self.pose_cov + self._typical_rel),
@@ -771,7 +794,7 @@ class Odometry:
         twist = self.last_step.twist.copy() if self.last_step is not None else np.zeros(6)
         step = OdometryStep(
             index=self.n_frames, stamp_ns=scan.stamp_ns, frame_id=scan.frame_id,
-            pose_lidar=pose_lidar, pose=E @ pose_lidar @ E_inv, pose_cov=pose_cov, twist=twist,
+            pose_lidar=pub, pose=E @ pub @ E_inv, pose_cov=pose_cov, twist=twist,
             accepted=False, reason=est.reason or "rejected", target_index=target.index,
             target_stamp_ns=target.stamp_ns, dt_s=dt, registration_ms=float(ms),
             estimate=est, info=est.extra if getattr(est, "extra", None) is not None else est)

@@ -89,7 +89,10 @@ class Scan:
         frame_id: header frame id.
         times: (N,) float64 per-point times, seconds from the stamp (None when the driver
             sent none); odometry deskews the points with them once, before registration.
-        deskewed: True once the points were motion-compensated to the stamp.
+        deskewed: True once the points were motion-compensated (to mid-sweep).
+        to_stamp: (4, 4) from the frame the points are expressed in to the sensor frame at
+            the stamp (None: the same frame). Deskewed scans are expressed at mid-sweep,
+            which keeps velocity errors out of the scan's estimated pose.
         encoding: the network's encoder outputs (None until first needed).
         geometry: the GICP preprocessing, a ``refine.GeoCloud`` (None until first needed).
     """
@@ -101,6 +104,7 @@ class Scan:
     geometry: Any = None
     times: Optional[np.ndarray] = None
     deskewed: bool = False
+    to_stamp: Optional[np.ndarray] = None
 
     def __len__(self) -> int:
         return int(self.points.shape[0])

@@ -563,3 +563,27 @@ def test_motion_compensation_matches_the_exponential_and_undoes_a_rolling_shutte
     xi = se3_log(invert_transform(sim.poses_lidar[1]) @ sim.poses_lidar[2]) * 10.0
     np.testing.assert_allclose(motion_compensate(raw[:, :3], times, xi), static[:, :3],
                                atol=1e-4)
+
+
+def test_deskew_on_rolling_shutter_scans_stays_stable_and_accurate():
+    """The velocity -> deskew -> registration loop must not feed back (it did when scans
+    were deskewed to the stamp instead of mid-sweep: errors doubled every few scans)."""
+    from regformer_ros.data.simulate import SimConfig, Simulator
+    from regformer_ros.pipeline import RegistrationPipeline
+
+    sim = Simulator(SimConfig(seed=5502, frames=14, speed_min=9.0, speed_max=11.0,
+                              speed_typical=10.0, stop_prob=0.0))
+    pipe = RegistrationPipeline(None, seeds=("prior", "identity"), odometry="pairs")
+    odo = Odometry(pipe, gap=1, deskew=True)
+    errs = []
+    for i in range(14):
+        pts, times = sim.scan_with_times(i)
+        scan = pipe.admit(pts, int(sim.times[i] * 1e9) + 1, "l", times=times)
+        s = odo.process(scan, scan.stamp_ns, "l")
+        assert s.accepted, s.reason
+        if i:
+            errs.append(np.linalg.norm(s.relative_lidar[:3, 3] - sim.pair_gt(i - 1, i)[:3, 3]))
+        if i >= 3:
+            assert scan.deskewed and scan.to_stamp is not None
+    assert max(errs) < 0.02, errs
+    assert max(errs[-4:]) < 0.02                     # no growth towards the end
