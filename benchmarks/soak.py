@@ -13,7 +13,8 @@ a PNG of those curves.
     .venv/bin/python benchmarks/soak.py --duration 1800 --out docs/reliability/soak_30min
 
 Checks (printed): RSS growth after the first minute, p99 / p50 latency, crashes (node alive, no
-Traceback), garbage poses (non-finite or a jump larger than the sequence's largest step).
+Traceback), garbage poses (non-finite, a jump larger than 10x the sequence's largest step, or
+a published step off the ground truth of the two scans it connects by > 2 m or > 5 deg).
 """
 from __future__ import annotations
 
@@ -93,7 +94,7 @@ def main(argv=None) -> int:
     peer = rclpy.create_node("regformer_soak")
     qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
     pub = peer.create_publisher(PointCloud2, "points", qos)
-    sent, arrivals, poses, diag = {}, [], [], {}
+    sent, arrivals, poses, diag, frame_of = {}, [], [], {}, {}
 
     def on_odom(m):
         s = stamp_to_ns(m.header.stamp)
@@ -127,6 +128,7 @@ def main(argv=None) -> int:
             s = base + int(k * period * NS)
             pub.publish(encode(scans[idx], "velodyne", s))
             sent[s] = time.monotonic()
+            frame_of[s] = idx
             k += 1
             if not 0 <= idx + direction < len(scans):
                 direction = -direction
@@ -167,6 +169,18 @@ def main(argv=None) -> int:
     steps = np.linalg.norm(np.diff(P[:, :3, 3], axis=0), axis=1) if len(P) > 1 else np.zeros(0)
     after = [x for x in samples if x["t_s"] >= 60.0] or samples
     lat_all = np.array([(t - sent[s]) * 1e3 for s, t in arrivals if s in sent])
+    # each published step against the ground truth of the two scans it connects
+    from regformer_ros.geometry import invert_transform
+    from regformer_ros.metrics import rre_deg, rte
+    step_err = []
+    for k2 in range(1, len(arrivals)):
+        a, b = frame_of.get(arrivals[k2 - 1][0]), frame_of.get(arrivals[k2][0])
+        if a is None or b is None:
+            continue
+        T_est = invert_transform(P[k2 - 1]) @ P[k2]
+        T_gt = sim.pair_gt(a, b)
+        step_err.append((float(rte(T_est, T_gt)), float(rre_deg(T_est, T_gt)), a, b))
+    bad_steps = [e for e in step_err if e[0] > 2.0 or e[1] > 5.0]
     res = {
         "duration_s": args.duration, "rate_hz": args.rate, "sent": k,
         "odometry": len(arrivals), "processed_fraction": len(arrivals) / max(k, 1),
@@ -181,6 +195,11 @@ def main(argv=None) -> int:
         # with drops a published step spans several scans: allow for the largest gap
         "jumps_over_limit": int((steps > 10 * max_step).sum()),
         "max_published_step_m": float(steps.max()) if len(steps) else 0.0,
+        # consecutive published poses vs ground truth (RTE > 2 m or RRE > 5 deg = garbage)
+        "published_steps_checked": len(step_err),
+        "garbage_steps": len(bad_steps), "garbage_step_examples": bad_steps[:10],
+        "step_rte_p99_m": float(np.percentile([e[0] for e in step_err], 99))
+        if step_err else None,
         "final_diagnostics": diag, "samples": samples,
     }
     res["p99_over_p50"] = (res["latency_p99_ms"] / res["latency_p50_ms"]
