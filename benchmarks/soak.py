@@ -96,10 +96,13 @@ def main(argv=None) -> int:
     pub = peer.create_publisher(PointCloud2, "points", qos)
     sent, arrivals, poses, diag, frame_of = {}, [], [], {}, {}
 
+    traces = []
+
     def on_odom(m):
         s = stamp_to_ns(m.header.stamp)
         arrivals.append((s, time.monotonic()))
         poses.append(pose_msg_to_matrix(m.pose.pose))
+        traces.append(float(np.trace(np.array(m.pose.covariance).reshape(6, 6))))
 
     def on_diag(m):
         diag.update({kv.key: kv.value for kv in m.status[0].values})
@@ -172,10 +175,13 @@ def main(argv=None) -> int:
     # each published step against the ground truth of the two scans it connects
     from regformer_ros.geometry import invert_transform
     from regformer_ros.metrics import rre_deg, rte
-    step_err = []
+    step_err, inflated = [], 0
     for k2 in range(1, len(arrivals)):
         a, b = frame_of.get(arrivals[k2 - 1][0]), frame_of.get(arrivals[k2][0])
         if a is None or b is None:
+            continue
+        if traces[k2] >= 99.0 * traces[k2 - 1] or traces[k2 - 1] >= 99.0 * traces[k2]:
+            inflated += 1   # a verification reject's prediction (or the step out of one)
             continue
         T_est = invert_transform(P[k2 - 1]) @ P[k2]
         T_gt = sim.pair_gt(a, b)
@@ -198,6 +204,7 @@ def main(argv=None) -> int:
         # consecutive published poses vs ground truth (RTE > 2 m or RRE > 5 deg = garbage)
         "published_steps_checked": len(step_err),
         "garbage_steps": len(bad_steps), "garbage_step_examples": bad_steps[:10],
+        "steps_with_an_inflated_prediction": inflated,
         "step_rte_p99_m": float(np.percentile([e[0] for e in step_err], 99))
         if step_err else None,
         "final_diagnostics": diag, "samples": samples,
