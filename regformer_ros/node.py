@@ -70,7 +70,7 @@ from .geometry import matrix_to_quat_np
 from .odometry import (DEFAULT_RELATIVE_FALLBACK, DEFAULT_RELATIVE_FLOOR, LatestSlot, Odometry,
                        OdometryStep, ScanRejected, Stats, extrinsic_matrix, floor_covariance,
                        frame_problem, stamp_problem)
-from .pipeline import RegistrationPipeline, Scan
+from .pipeline import ODOMETRY_MODES, RegistrationPipeline, Scan
 from .refine import REFINE_MODES, RefineConfig
 from .pointcloud2 import PointCloud2Error, decode_scan, stamp_to_ns
 
@@ -315,6 +315,13 @@ class RegistrationNode(Node):
                 raise ConfigError(f"parameter {name} must be a string, got {v!r}")
             return v.strip()
 
+        def as_choice(name: str, choices: Sequence[str], listing: str = "") -> str:
+            v = as_str(name).lower()
+            if v not in choices:
+                raise ConfigError(f"parameter {name} must be {listing or ' or '.join(choices)}, "
+                                  f"got {g[name]!r}")
+            return v
+
         def as_bool(name: str) -> bool:
             v = g[name]
             if not isinstance(v, bool):
@@ -347,29 +354,14 @@ class RegistrationNode(Node):
         p["relative_cov"] = _diag6("relative_covariance_diagonal",
                                    g["relative_covariance_diagonal"])
         p["relative_floor"] = _diag6("relative_covariance_floor", g["relative_covariance_floor"])
-        p["refine"] = as_str("refine").lower()
-        if p["refine"] not in REFINE_MODES:
-            raise ConfigError(f"parameter refine must be one of {', '.join(REFINE_MODES)}, got "
-                              f"{g['refine']!r}")
-        p["on_time_jump"] = as_str("on_time_jump").lower()
-        if p["on_time_jump"] not in ("reset", "reject"):
-            raise ConfigError(f"parameter on_time_jump must be reset or reject, got "
-                              f"{g['on_time_jump']!r}")
-        p["on_frame_change"] = as_str("on_frame_change").lower()
-        if p["on_frame_change"] not in ("reset", "reject"):
-            raise ConfigError(f"parameter on_frame_change must be reset or reject, got "
-                              f"{g['on_frame_change']!r}")
+        p["refine"] = as_choice("refine", REFINE_MODES, f"one of {', '.join(REFINE_MODES)}")
+        p["on_time_jump"] = as_choice("on_time_jump", ("reset", "reject"))
+        p["on_frame_change"] = as_choice("on_frame_change", ("reset", "reject"))
         p["time_jump_threshold"] = as_float("time_jump_threshold", 0.0)
         p["deskew"] = as_bool("deskew")
         p["max_prior_gap"] = as_float("max_prior_gap", 0.0)
-        p["odometry_mode"] = as_str("odometry_mode").lower()
-        if p["odometry_mode"] not in ("local_map", "pairs"):
-            raise ConfigError(f"parameter odometry_mode must be local_map or pairs, got "
-                              f"{g['odometry_mode']!r}")
-        p["on_reject"] = as_str("on_reject").lower()
-        if p["on_reject"] not in ("inflate", "skip"):
-            raise ConfigError(f"parameter on_reject must be inflate or skip, got "
-                              f"{g['on_reject']!r}")
+        p["odometry_mode"] = as_choice("odometry_mode", ODOMETRY_MODES)
+        p["on_reject"] = as_choice("on_reject", ("inflate", "skip"))
         try:
             p["refine_config"] = RefineConfig(
                 fine_voxel=as_float("fine_voxel", 0.0), max_range=as_float("refine_max_range", 0.0),

@@ -22,6 +22,8 @@ from .main import CliError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from ..refine import REFINE_MODES
+
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (default: cpu)")
     p.add_argument("--points", type=int, default=120_000, help="points per scan (default 120000)")
     p.add_argument("--runs", type=int, default=10, help="timed runs (median reported; default 10)")
@@ -33,7 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     p.add_argument("--amp", action="store_true", help="CUDA only: autocast to fp16")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the figures as JSON")
-    p.add_argument("--refine", choices=("gicp", "none"), default="gicp",
+    p.add_argument("--refine", choices=REFINE_MODES, default="gicp",
                    help="gicp (default): also time the GICP refinement per scan in odometry")
     p.add_argument("--refine-set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a refinement setting (as for regformer run / eval)")

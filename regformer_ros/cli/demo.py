@@ -26,6 +26,8 @@ DEMO_SEED = 4242  # never used by the training data (seeds 1000-1015, 2000-2001,
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from ..refine import REFINE_MODES
+
     p.add_argument("--frames", type=int, default=60, help="scans in the demo sequence (default 60)")
     p.add_argument("--seed", type=int, default=DEMO_SEED, help=f"simulation seed (default {DEMO_SEED})")
     p.add_argument("--gap", type=int, default=1, help="node gap parameter (default 1)")
@@ -35,7 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache", default=".cache/demo", help="where the sequence and bag are cached")
     p.add_argument("--out", default="demo_out", help="output folder (plot, trajectory, summary)")
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: from the pid)")
-    p.add_argument("--refine", choices=("gicp", "none"), default="gicp",
+    p.add_argument("--refine", choices=REFINE_MODES, default="gicp",
                    help="node parameter refine (default gicp: network proposes, GICP refines "
                         "and verifies)")
 

@@ -44,7 +44,7 @@ def load_registrar(weights: str, device: str, **kwargs):
 
 def add_pipeline_arguments(p: argparse.ArgumentParser) -> None:
     """--refine, --seeds and --refine-set: how the registration pipeline is built."""
-    from ..pipeline import SEED_KINDS
+    from ..pipeline import ODOMETRY_MODES, SEED_KINDS
     from ..refine import REFINE_MODES
 
     g = p.add_argument_group("registration pipeline")
@@ -55,7 +55,7 @@ def add_pipeline_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"proposals refined by GICP, comma-separated subset of "
                         f"{','.join(SEED_KINDS)} (default all; 'prior' = constant velocity, "
                         "odometry only)")
-    g.add_argument("--odometry", choices=("local_map", "pairs"), default="local_map",
+    g.add_argument("--odometry", choices=ODOMETRY_MODES, default="local_map",
                    help="odometry (run): local_map (default) refines each verified pair against "
                         "a local map of recent scans; pairs chains the pair estimates")
     g.add_argument("--refine-set", action="append", default=[], metavar="KEY=VALUE",
