@@ -23,9 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -34,6 +31,9 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+from _node_process import start_node, stop_node  # noqa: E402
 
 NS = 1_000_000_000
 KINDS = ("random_fields", "truncated", "huge_dims", "zero_dims", "bad_point_step",
@@ -124,18 +124,8 @@ def main(argv=None) -> int:
     sim = Simulator(SimConfig(seed=args.sim_seed, frames=args.cycles))
     valid = [sim.scan(i)[:, :3] for i in range(args.cycles)]
 
-    domain = 1 + os.getpid() % 100
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), RMW_IMPLEMENTATION="rmw_fastrtps_cpp",
-               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
-    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "RMW_IMPLEMENTATION",
-                                           "ROS_AUTOMATIC_DISCOVERY_RANGE")})
-    log = open(args.log, "w")
-    node = subprocess.Popen([sys.executable, "-m", "regformer_ros.node", "--ros-args",
-                             "-p", "qos_reliability:=reliable", "-p", "qos_depth:=50",
-                             "-p", "warn_throttle:=5.0", "-p", "stats_interval:=5.0"]
-                            + [a for kv in args.param for a in ("-p", kv)],
-                            env=env, stdout=log, stderr=subprocess.STDOUT, cwd=REPO,
-                            start_new_session=True)
+    node, log = start_node(args.log, ["qos_reliability:=reliable", "qos_depth:=50", "warn_throttle:=5.0", "stats_interval:=5.0"]
+                           + list(args.param))
     rclpy.init()
     peer = rclpy.create_node("regformer_fuzz")
     qos = QoSProfile(depth=500, reliability=ReliabilityPolicy.RELIABLE)
@@ -186,14 +176,7 @@ def main(argv=None) -> int:
             print(f"cycle {c + 1}/{args.cycles}: {sum(v in got for v in valid_stamps)} of "
                   f"{len(valid_stamps)} valid scans have odometry", flush=True)
     spin(3.0)
-    alive = node.poll() is None
-    if alive:
-        os.killpg(node.pid, signal.SIGINT)
-        try:
-            node.wait(20)
-        except subprocess.TimeoutExpired:
-            os.killpg(node.pid, signal.SIGKILL)
-    log.close()
+    alive = stop_node(node, log)
     text = Path(args.log).read_text()
     got_odom = {stamp_to_ns(m.header.stamp): m for m in odom}
     got_rel = {stamp_to_ns(m.header.stamp) for m in rel}

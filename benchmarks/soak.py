@@ -21,8 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -31,6 +29,9 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+from _node_process import start_node, stop_node  # noqa: E402
 
 NS = 1_000_000_000
 
@@ -79,17 +80,8 @@ def main(argv=None) -> int:
     scans = [sim.scan(i)[:, :3].copy() for i in range(args.frames)]
     max_step = float(np.linalg.norm(np.diff(sim.poses_lidar[:, :3, 3], axis=0), axis=1).max())
 
-    domain = 1 + os.getpid() % 100
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), RMW_IMPLEMENTATION="rmw_fastrtps_cpp",
-               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
-    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "RMW_IMPLEMENTATION",
-                                           "ROS_AUTOMATIC_DISCOVERY_RANGE")})
-    log = open(out / "node.log", "w")
-    node = subprocess.Popen([sys.executable, "-m", "regformer_ros.node", "--ros-args",
-                             "-p", "qos_reliability:=reliable", "-p", "stats_interval:=2.0"]
-                            + [a for kv in args.param for a in ("-p", kv)],
-                            env=env, stdout=log, stderr=subprocess.STDOUT, cwd=REPO,
-                            start_new_session=True)
+    node, log = start_node(out / "node.log", ["qos_reliability:=reliable", "stats_interval:=2.0"]
+                           + list(args.param))
     rclpy.init()
     peer = rclpy.create_node("regformer_soak")
     qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
@@ -158,14 +150,7 @@ def main(argv=None) -> int:
     end = time.monotonic() + 3
     while time.monotonic() < end:
         rclpy.spin_once(peer, timeout_sec=0.05)
-    alive = node.poll() is None
-    if alive:
-        os.killpg(node.pid, signal.SIGINT)
-        try:
-            node.wait(20)
-        except subprocess.TimeoutExpired:
-            os.killpg(node.pid, signal.SIGKILL)
-    log.close()
+    alive = stop_node(node, log)
     text = (out / "node.log").read_text()
 
     P = np.stack(poses) if poses else np.zeros((0, 4, 4))

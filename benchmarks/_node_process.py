@@ -1,0 +1,44 @@
+"""The registration node in its own process, for the benchmarks that feed it over DDS
+(``fuzz.py``, ``soak.py``): one private ROS domain, Fast DDS, discovery on this machine."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+from typing import Sequence, Tuple
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def start_node(log_path, params: Sequence[str]) -> Tuple[subprocess.Popen, object]:
+    """Start ``registration_node`` with ``-p NAME:=VALUE`` ``params``, its output to
+    ``log_path``; sets this process's ROS environment to the same private domain.
+
+    Returns (process, open log file)."""
+    domain = 1 + os.getpid() % 100
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), RMW_IMPLEMENTATION="rmw_fastrtps_cpp",
+               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
+    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "RMW_IMPLEMENTATION",
+                                           "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    log = open(log_path, "w")
+    cmd = [sys.executable, "-m", "regformer_ros.node", "--ros-args"]
+    for kv in params:
+        cmd += ["-p", kv]
+    node = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=REPO,
+                            start_new_session=True)
+    return node, log
+
+
+def stop_node(node: subprocess.Popen, log) -> bool:
+    """SIGINT (SIGKILL after 20 s) and close the log -> whether the node was still alive."""
+    alive = node.poll() is None
+    if alive:
+        os.killpg(node.pid, signal.SIGINT)
+        try:
+            node.wait(20)
+        except subprocess.TimeoutExpired:
+            os.killpg(node.pid, signal.SIGKILL)
+    log.close()
+    return alive
