@@ -226,11 +226,6 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
     return T
 
 
-def scale_motion(T: np.ndarray, factor: float) -> np.ndarray:
-    """(4, 4) motion -> the same constant-twist motion ``factor`` times as long."""
-    return se3_exp(se3_log(T) * float(factor))
-
-
 def motion_compensate(points: np.ndarray, times: np.ndarray, xi: np.ndarray) -> np.ndarray:
     """Move each point to the scan's reference time under a constant body twist (deskew).
 
@@ -605,14 +600,11 @@ class Odometry:
 
     def predict(self, stamp_ns: int) -> Optional[np.ndarray]:
         """Constant-velocity LiDAR pose at ``stamp_ns`` from the last two accepted scans."""
-        if len(self._history) < 2:
+        xi = self.velocity(stamp_ns)
+        if xi is None:
             return None
-        a, b = self._history
-        dt_ab = b.stamp_ns - a.stamp_ns
-        if dt_ab <= 0 or stamp_ns - b.stamp_ns > self.max_prior_gap_ns:
-            return None
-        inc = invert_transform(a.pose_lidar) @ b.pose_lidar
-        return b.pose_lidar @ scale_motion(inc, (stamp_ns - b.stamp_ns) / dt_ab)
+        b = self._history[-1]
+        return b.pose_lidar @ se3_exp(xi * ((stamp_ns - b.stamp_ns) * 1e-9))
 
     def velocity(self, stamp_ns: int) -> Optional[np.ndarray]:
         """(6,) body twist (v, w) of the last two accepted scans, or None (unknown / stale)."""
