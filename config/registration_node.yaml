@@ -30,6 +30,12 @@
     # LiDAR orientation in the base frame: 3 values roll pitch yaw (rad) or 4 values
     # quaternion x y z w
     extrinsic_rotation: [0.0, 0.0, 0.0]
+    # how the network runs: auto = the compiled network (AOTInductor) if `regformer compile`
+    # built one for these weights, sensor and device, else eager PyTorch; aoti = build it at
+    # start if missing (about 1.5 minutes on 2 cores, once); eager = plain PyTorch
+    backend: "auto"
+    # cache folder of compiled networks; '' = $REGFORMER_CACHE or ~/.cache/regformer_ros
+    compiled_dir: ""
     # gicp: the network proposes, GICP refines and verifies each pair; none: publish the
     # network's estimate unverified
     refine: "gicp"

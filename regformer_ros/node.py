@@ -71,6 +71,7 @@ from .odometry import (DEFAULT_RELATIVE_FALLBACK, DEFAULT_RELATIVE_FLOOR, Latest
                        OdometryStep, ScanRejected, Stats, extrinsic_matrix, floor_covariance,
                        frame_problem, stamp_problem)
 from .pipeline import ODOMETRY_MODES, RegistrationPipeline, Scan
+from .compiled import BACKENDS
 from .refine import REFINE_MODES, RefineConfig
 from .pointcloud2 import PointCloud2Error, decode_scan, stamp_to_ns
 
@@ -102,6 +103,12 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
     "extrinsic_rotation": ([0.0, 0.0, 0.0], "LiDAR orientation in the base frame: 3 values "
                                             "roll pitch yaw (rad) or 4 values quaternion "
                                             "x y z w"),
+    "backend": ("auto", "how the network runs: auto = the compiled network (AOTInductor) if "
+                        "`regformer compile` built one for these weights, sensor and device, "
+                        "else eager PyTorch; aoti = build it at start if missing (about 1.5 "
+                        "minutes on 2 cores, once); eager = plain PyTorch"),
+    "compiled_dir": ("", "cache folder of compiled networks; '' = $REGFORMER_CACHE or "
+                         "~/.cache/regformer_ros"),
     "refine": ("gicp", "gicp: the network proposes, GICP refines and verifies each pair; "
                        "none: publish the network's estimate unverified"),
     "odometry_mode": ("local_map", "local_map: refine each verified pair against a local map "
@@ -178,6 +185,8 @@ class _Scan:
     stamp: Any            # the header stamp message (copied to every output)
     received: float       # time.monotonic() at arrival
     generation: int
+    decode_ms: float = 0.0  # PointCloud2 -> arrays
+    clean_ms: float = 0.0   # admit: finite / range checks
 
 
 def _as_float_list(name: str, value: Any, lengths: Sequence[int]) -> List[float]:
@@ -270,6 +279,7 @@ class RegistrationNode(Node):
             self._stats_timer = self.create_timer(p["stats_interval"], self._report_stats,
                                                   clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._last_estimate = None
+        self._stages: Dict[str, float] = {}
         self.n_resets = 0
         self._stop = threading.Event()
         self._worker = threading.Thread(target=self._work, name="regformer-worker", daemon=True)
@@ -355,6 +365,8 @@ class RegistrationNode(Node):
                                    g["relative_covariance_diagonal"])
         p["relative_floor"] = _diag6("relative_covariance_floor", g["relative_covariance_floor"])
         p["refine"] = as_choice("refine", REFINE_MODES, f"one of {', '.join(REFINE_MODES)}")
+        p["backend"] = as_choice("backend", BACKENDS, f"one of {', '.join(BACKENDS)}")
+        p["compiled_dir"] = as_str("compiled_dir")
         p["on_time_jump"] = as_choice("on_time_jump", ("reset", "reject"))
         p["on_frame_change"] = as_choice("on_frame_change", ("reset", "reject"))
         p["time_jump_threshold"] = as_float("time_jump_threshold", 0.0)
@@ -399,13 +411,16 @@ class RegistrationNode(Node):
         weights = p["weights"]
         try:
             if weights == "untrained":
-                reg = Registrar.load(None, p["device"], sensor, p["min_points"])
+                reg = Registrar.load(None, p["device"], sensor, p["min_points"],
+                                     backend=p["backend"], compiled_dir=p["compiled_dir"] or None)
                 self._weights_label = "untrained (seeded)"
             else:
-                reg = Registrar.load(weights, p["device"], sensor, p["min_points"])
+                reg = Registrar.load(weights, p["device"], sensor, p["min_points"],
+                                     backend=p["backend"], compiled_dir=p["compiled_dir"] or None)
                 self._weights_label = str(reg.weights_path) if reg.weights_path else weights
         except (WeightsError, RuntimeError, ValueError) as exc:
             raise ConfigError(f"cannot load the network: {exc}") from None
+        self.get_logger().info(reg.backend_note)
         if not reg.trained:
             self.get_logger().warning(
                 "the network weights are UNTRAINED (shipped weights missing or "
@@ -460,6 +475,7 @@ class RegistrationNode(Node):
         try:
             stamp_ns = stamp_to_ns(msg.header.stamp)
             frame_id = self.cfg["lidar_frame"] or str(msg.header.frame_id)
+            t_decode = time.perf_counter()
             try:
                 decoded = decode_scan(msg)   # x, y, z and the driver's per-point times
             except PointCloud2Error as exc:
@@ -469,6 +485,7 @@ class RegistrationNode(Node):
             if decoded.note:
                 self._log.warning(f"cloud at {stamp_ns * 1e-9:.3f} s: {decoded.note}",
                                   throttle_duration_sec=self.cfg["warn_throttle"])
+            t_clean = time.perf_counter()
             try:
                 admitted = self.pipeline.admit(decoded.xyz, stamp_ns, frame_id,
                                                times=decoded.times)
@@ -502,8 +519,10 @@ class RegistrationNode(Node):
                                   throttle_duration_sec=self.cfg["warn_throttle"])
             self._last_enqueued_stamp = stamp_ns
             self._enqueued_frame = frame_id
+            t_done = time.perf_counter()
             dropped = self._slot.put(_Scan(admitted, stamp_ns, frame_id, msg.header.stamp,
-                                           received, self._generation))
+                                           received, self._generation,
+                                           (t_clean - t_decode) * 1e3, (t_done - t_clean) * 1e3))
         except Exception as exc:  # noqa: BLE001 - never let one message take the node down
             self._skip("points")
             self._log.error(f"skipping a cloud after an unexpected error: "
@@ -524,6 +543,7 @@ class RegistrationNode(Node):
                 with self._lock:
                     if scan.generation != self._generation:
                         continue  # taken before a reset: belongs to the forgotten odometry
+                    t0 = time.perf_counter()
                     try:
                         step = self.odometry.process(scan.scan, scan.stamp_ns, scan.frame_id)
                     except ScanRejected as exc:
@@ -541,6 +561,7 @@ class RegistrationNode(Node):
                         if self.cfg["on_reject"] == "inflate":
                             self._publish(step, scan)
                         continue
+                    self._stages = self._stage_split(scan, step, (time.perf_counter() - t0) * 1e3)
                     if step.reanchored:
                         self._log.info(f"tracking re-anchored at {scan.stamp_ns * 1e-9:.3f} s "
                                        "after rejected scans")
@@ -552,6 +573,22 @@ class RegistrationNode(Node):
                 self._skip("registration")
                 self._log.error(f"scan at {scan.stamp_ns * 1e-9:.3f} s failed: "
                                 f"{type(exc).__name__}: {exc}", throttle_duration_sec=1.0)
+
+    @staticmethod
+    def _stage_split(scan: _Scan, step: OdometryStep, process_ms: float) -> Dict[str, float]:
+        """Milliseconds of one processed scan per stage (what ``regformer bench`` prints)."""
+        est = step.estimate
+        split = dict(getattr(est, "network_split", None) or {})
+        out = {"decode_ms": scan.decode_ms, "clean_ms": scan.clean_ms,
+               "deskew_ms": step.deskew_ms,
+               "projection_ms": split.get("projection_ms", 0.0),
+               "encoder_ms": split.get("encoder_ms", 0.0),
+               "bat_heads_ms": split.get("pair_ms", 0.0),
+               "refine_preprocess_ms": getattr(est, "preprocess_ms", 0.0),
+               "refine_ms": getattr(est, "refine_ms", 0.0), "map_ms": step.map_ms,
+               "process_ms": process_ms}
+        out["scan_ms"] = scan.decode_ms + scan.clean_ms + process_ms
+        return out
 
     def _child_frame(self, step: OdometryStep) -> str:
         return self.cfg["base_frame"] or step.frame_id
@@ -673,12 +710,15 @@ class RegistrationNode(Node):
         }
         for kind, n in snap.rejected_by_kind.items():
             values[f"rejected_{kind}"] = n
+        values["backend"] = self.registrar.backend
         est = self._last_estimate
         if est is not None:  # the last accepted pair's stage split and verification score
             values.update({"last_network_ms": f"{est.network_ms:.2f}",
                            "last_preprocess_ms": f"{est.preprocess_ms:.2f}",
                            "last_refine_ms": f"{est.refine_ms:.2f}",
                            "last_score": f"{est.score:.3f}", "last_seed": est.seed})
+        # the last processed scan's time per stage (decode ... map; scan_ms = all of them)
+        values.update({f"last_{k}": f"{v:.2f}" for k, v in self._stages.items()})
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()

@@ -438,7 +438,10 @@ class OdometryStep:
         pose_cov: (6, 6) covariance of ``pose`` (odom frame, ROS order).
         twist: (6,) linear (m/s) and angular (rad/s) velocity in the base frame.
         dt_s: stamp difference to the target in seconds (None for scan 0).
-        registration_ms: time the pipeline took for this scan (0 for scan 0).
+        registration_ms: time the pipeline took for this scan (0 for scan 0), local-map
+            refinement included.
+        deskew_ms, map_ms: time spent on motion compensation and on the local map (refinement
+            against it and inserting the scan).
         reanchored: True when this scan re-anchored tracking after rejected scans.
         estimate: the pipeline's ``PairEstimate`` (None for scan 0).
         info: a custom registration function's own result (``FunctionPipeline``), else the
@@ -461,6 +464,8 @@ class OdometryStep:
     relative_cov: Optional[np.ndarray] = None
     dt_s: Optional[float] = None
     registration_ms: float = 0.0
+    deskew_ms: float = 0.0
+    map_ms: float = 0.0
     reanchored: bool = False
     estimate: Any = None
     info: Any = None
@@ -580,6 +585,7 @@ class Odometry:
         self.n_rejected = 0
         self.n_reanchored = 0
         self.n_map_refined = 0
+        self._deskew_ms = 0.0
         self._map_dirty = False
         if hasattr(self.pipeline, "map_reset"):
             self.pipeline.map_reset()
@@ -691,7 +697,9 @@ class Odometry:
             except ValueError as exc:
                 raise ScanRejected("points", str(exc)) from None
 
+        t0 = time.perf_counter()
         self._deskew(scan)
+        self._deskew_ms = (time.perf_counter() - t0) * 1e3
         target = self.buffer.target()
         if target is None:
             return self._accept(scan, None, None, 0.0)
@@ -723,6 +731,7 @@ class Odometry:
     def _accept(self, scan: Scan, target: Optional[Frame], est: Any, ms: float,
                 reanchored: bool = False) -> OdometryStep:
         E, E_inv = self.extrinsic, self._extrinsic_inv
+        map_ms = 0.0
         if target is None:
             pose_lidar, pose_cov = np.eye(4), np.zeros((6, 6))
             step = OdometryStep(index=self.n_frames, stamp_ns=scan.stamp_ns,
@@ -738,7 +747,8 @@ class Odometry:
                 if used:
                     T = invert_transform(target.pose_lidar) @ refined
                     self.n_map_refined += 1
-                ms += (time.perf_counter() - t0) * 1e3
+                map_ms = (time.perf_counter() - t0) * 1e3
+                ms += map_ms
             cov_T = (self.relative_fallback if est.covariance is None
                      else floor_covariance(est.covariance, self.relative_floor))
             self._typical_rel = cov_T
@@ -765,7 +775,10 @@ class Odometry:
         self._history.append(frame)
         self._anchor = None
         if hasattr(self.pipeline, "map_insert"):
+            t0 = time.perf_counter()
             self.pipeline.map_insert(scan, pose_lidar)
+            map_ms += (time.perf_counter() - t0) * 1e3
+        step.map_ms = map_ms
         return self._advance(step, scan, pose_lidar, pose_cov)
 
     def _reject(self, scan: Scan, target: Frame, predicted: Optional[np.ndarray], est: Any,
@@ -796,6 +809,7 @@ class Odometry:
 
     def _advance(self, step: OdometryStep, scan: Scan, pose_lidar: np.ndarray,
                  pose_cov: np.ndarray) -> OdometryStep:
+        step.deskew_ms = self._deskew_ms
         self.n_frames += 1
         self.last_stamp_ns = scan.stamp_ns
         self.frame_id = scan.frame_id

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -127,6 +127,9 @@ class PairEstimate:
             "identity"; "network" with refine "none").
         score: the verification score (structure inlier fraction; NaN with refine "none").
         network_ms, preprocess_ms, refine_ms: time spent in this call on each stage.
+        network_split: the network's time split into "projection_ms", "encoder_ms" (scans
+            encoded in this call; 0 when both encodings were cached) and "pair_ms" (BAT,
+            pose head and refinement levels).
         refine: the full ``refine.RefineResult`` (None with refine "none").
         extra: whatever a custom registration function returned (``FunctionPipeline``).
     """
@@ -143,6 +146,7 @@ class PairEstimate:
     refine_ms: float = 0.0
     refine: Optional[RefineResult] = None
     extra: Any = None
+    network_split: Dict[str, float] = field(default_factory=dict)
 
     @property
     def elapsed_ms(self) -> float:
@@ -228,13 +232,21 @@ class RegistrationPipeline:
     def _as_scan(self, s: Any, name: str) -> Scan:
         return s if isinstance(s, Scan) else Scan(clean_points(s, self.min_points, name))
 
-    def _encode(self, scans: Sequence[Scan]) -> float:
+    def _encode(self, scans: Sequence[Scan], split: Optional[Dict[str, float]] = None) -> float:
+        """Encode the scans that have no encoding yet -> ms; ``split`` gets projection_ms and
+        encoder_ms."""
         todo = [s for s in scans if s.encoding is None]
+        if split is not None:
+            split.update(projection_ms=0.0, encoder_ms=0.0)
         if not todo:
             return 0.0
         t0 = time.perf_counter()
         for s, enc in zip(todo, self.registrar.encode([s.points for s in todo])):
             s.encoding = enc
+        if split is not None:
+            timing = getattr(self.registrar, "timing", {})
+            split.update(projection_ms=timing.get("projection_ms", 0.0),
+                         encoder_ms=timing.get("encoder_ms", 0.0))
         return (time.perf_counter() - t0) * 1e3
 
     def _preprocess(self, scans: Sequence[Scan]) -> float:
@@ -245,16 +257,23 @@ class RegistrationPipeline:
                 ms += s.geometry.ms
         return ms
 
-    def propose(self, source: Scan, target: Scan, prior: Optional[np.ndarray] = None
+    def propose(self, source: Scan, target: Scan, prior: Optional[np.ndarray] = None,
+                split: Optional[Dict[str, float]] = None
                 ) -> Tuple[List[Tuple[str, np.ndarray]], Optional[np.ndarray], float]:
-        """Seeds in order of preference -> (seeds, network levels or None, network ms)."""
+        """Seeds in order of preference -> (seeds, network levels or None, network ms).
+
+        ``split`` (a dict) receives the network's projection / encoder / pair milliseconds.
+        """
         seeds: List[Tuple[str, np.ndarray]] = []
         levels, ms = None, 0.0
         if "network" in self.seeds:
-            ms = self._encode((source, target))
+            ms = self._encode((source, target), split)
             t0 = time.perf_counter()
             levels = self.registrar.register_encoded(source.encoding, target.encoding)
-            ms += (time.perf_counter() - t0) * 1e3
+            pair_ms = (time.perf_counter() - t0) * 1e3
+            ms += pair_ms
+            if split is not None:
+                split["pair_ms"] = pair_ms
         if "prior" in self.seeds and prior is not None:
             seeds.append(("prior", np.asarray(prior, dtype=np.float64)))
         if levels is not None:
@@ -277,10 +296,11 @@ class RegistrationPipeline:
         """
         source = self._as_scan(source, "source")
         target = self._as_scan(target, "target")
-        seeds, levels, net_ms = self.propose(source, target, prior)
+        split: Dict[str, float] = {}
+        seeds, levels, net_ms = self.propose(source, target, prior, split)
         if self.mode == "none":
             return PairEstimate(levels[-1].copy(), True, "", None, levels, "network",
-                                network_ms=net_ms)
+                                network_ms=net_ms, network_split=split)
         from .refine import RefineError
         try:
             pre_ms = self._preprocess((target, source))
@@ -290,7 +310,7 @@ class RegistrationPipeline:
         best = res.best
         return PairEstimate(res.transform, res.accepted, res.reason, res.covariance, levels,
                             best.seed_name if best else "", best.structure_inliers if best
-                            else 0.0, net_ms, pre_ms, res.ms, res)
+                            else 0.0, net_ms, pre_ms, res.ms, res, network_split=split)
 
 
     # ----------------------------------------------------------------------- local map

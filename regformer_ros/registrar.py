@@ -136,6 +136,12 @@ class Registrar:
                  trained: bool = True, weights_path: Optional[Path] = None,
                  cache_size: int = 16):
         self.device = resolve_device(device)
+        #: the AOTInductor-compiled graphs in use (``use_backend``), or None: eager PyTorch
+        self.compiled = None
+        self.backend_note = "network backend: eager PyTorch"
+        #: milliseconds spent by the last encode / register_encoded calls, per stage:
+        #: projection, encoder (both summed over the scans encoded), pair (BAT + heads)
+        self.timing: Dict[str, float] = {"projection_ms": 0.0, "encoder_ms": 0.0, "pair_ms": 0.0}
         self.model = model.to(self.device).eval()
         self.min_points = int(min_points)
         self.trained = trained
@@ -150,10 +156,52 @@ class Registrar:
     def sensor(self) -> SensorConfig:
         return self.model.cfg.sensor
 
+    @property
+    def backend(self) -> str:
+        """'aoti' while compiled graphs are in use, else 'eager'."""
+        return "eager" if self.compiled is None else "aoti"
+
+    def use_backend(self, backend: str = "auto", cache_dir: Optional[PathLike] = None,
+                    progress=None) -> str:
+        """Choose how the network runs (``compiled.BACKENDS``) -> a line for the log.
+
+        auto: the compiled artifact for these weights, sensor, torch and device if one is
+        built (``regformer compile``), else eager; aoti: build it first if missing (about 1.5
+        minutes on 2 cores, progress through ``progress``); eager: plain PyTorch. A loaded
+        artifact is checked against the eager network first (``compiled.verify``); an artifact
+        that is broken or disagrees is not used (auto: eager with a warning; aoti: CompiledError).
+        """
+        from . import compiled as aot
+
+        if backend not in aot.BACKENDS:
+            raise ValueError(f"backend must be one of {', '.join(aot.BACKENDS)}, got {backend!r}")
+        self.compiled = None
+        if backend == "eager":
+            return "network backend: eager PyTorch"
+        cache = Path(cache_dir) if cache_dir else None
+        try:
+            net = aot.load(self.model, self.device, cache)
+            if net is None and backend == "aoti":
+                aot.build(self.model, self.device, cache, **({"progress": progress} if progress else {}))
+                net = aot.load(self.model, self.device, cache)
+        except aot.CompiledError as exc:
+            if backend == "aoti":
+                raise
+            log.warning("%s; using eager PyTorch", exc)
+            return f"network backend: eager PyTorch (compiled artifact unusable: {exc})"
+        if net is None:
+            where, _ = aot.artifact_dir(self.model, self.device, cache)
+            return ("network backend: eager PyTorch (no compiled network for these weights at "
+                    f"{where}; `regformer compile` builds one, about 1.5x faster)")
+        self.compiled = net
+        return (f"network backend: AOTInductor, {net.directory} (loaded in {net.load_s:.1f} s, "
+                f"matches eager to {net.verify_diff:.1e})")
+
     @classmethod
     def load(cls, weights: Optional[PathLike] = "default", device: str = "cpu",
              sensor: Optional[SensorConfig] = None, min_points: int = 100,
-             allow_untrained: bool = True, seed: int = 0, cache_size: int = 16) -> "Registrar":
+             allow_untrained: bool = True, seed: int = 0, cache_size: int = 16,
+             backend: str = "auto", compiled_dir: Optional[PathLike] = None) -> "Registrar":
         """Load a registrar.
 
         Args:
@@ -164,7 +212,18 @@ class Registrar:
             allow_untrained: with weights="default" and no shipped file, fall back to an
                 untrained network with a warning (otherwise WeightsError).
             cache_size: scans whose encodings are kept for reuse (0 disables the cache).
+            backend: "auto" (default: a compiled artifact if one is built), "eager" or "aoti"
+                (build one if missing); see :meth:`use_backend`. The choice is logged.
+            compiled_dir: cache folder of compiled artifacts (default ``compiled.default_cache_dir``).
         """
+        reg = cls._load(weights, device, sensor, min_points, allow_untrained, seed, cache_size)
+        reg.backend_note = reg.use_backend(backend, compiled_dir)
+        log.info(reg.backend_note)
+        return reg
+
+    @classmethod
+    def _load(cls, weights, device, sensor, min_points, allow_untrained, seed, cache_size
+              ) -> "Registrar":
         if isinstance(weights, str) and weights.lower() in ("untrained", "none", ""):
             weights = None
         if weights == "default":
@@ -223,17 +282,37 @@ class Registrar:
             K encodings, each a list of per-stage tuples of (1, ...) tensors on the device,
             for :meth:`register_encoded`.
         """
-        pts, valid = pad_batch(list(clouds), self.device)
-        enc = self.model.encode(pts, valid if len(clouds) > 1 else None)
-        return [[tuple(t[n:n + 1] for t in stage) for stage in enc] for n in range(len(clouds))]
+        from .model.projection import project
+
+        t0 = time.perf_counter()
+        if self.compiled is not None:      # batch of one: the compiled graphs' static shape
+            imgs = [project(pad_batch([c], self.device)[0], self.sensor) for c in clouds]
+            t1 = time.perf_counter()
+            out = [self.compiled.encode_images(img, mask) for img, mask in imgs]
+        else:
+            pts, valid = pad_batch(list(clouds), self.device)
+            img, mask = project(pts, self.sensor, valid if len(clouds) > 1 else None)
+            t1 = time.perf_counter()
+            enc = self.model.encoder(img, mask)
+            out = [[tuple(t[n:n + 1] for t in stage) for stage in enc] for n in range(len(clouds))]
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        t2 = time.perf_counter()
+        self.timing["projection_ms"] = (t1 - t0) * 1e3
+        self.timing["encoder_ms"] = (t2 - t1) * 1e3
+        return out
 
     @torch.inference_mode()
     def register_encoded(self, source_enc: list, target_enc: list) -> np.ndarray:
         """Two encodings -> (4, 4, 4) float64 estimates T_ts of levels 3, 2, 1, 0."""
-        out = self.model.forward_features(source_enc, target_enc)
-        levels = torch.stack([T[0] for T in out.level_transforms()]).double().cpu().numpy()
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
+        t0 = time.perf_counter()
+        if self.compiled is not None:
+            levels = self.compiled.pair(source_enc, target_enc)[0]
+        else:
+            out = self.model.forward_features(source_enc, target_enc)
+            levels = torch.stack([T[0] for T in out.level_transforms()])
+        levels = levels.double().cpu().numpy()
+        self.timing["pair_ms"] = (time.perf_counter() - t0) * 1e3
         if not np.isfinite(levels).all():
             raise FloatingPointError("network produced a non-finite pose")
         return levels

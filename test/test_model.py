@@ -252,15 +252,15 @@ def test_registrar_reuses_cached_encodings_with_the_same_result():
     plain = Registrar(model, "cpu", min_points=10, cache_size=0)
     scans = [pair(TINY, 3000, seed=s)[1][0].numpy() for s in range(4)]
     calls = []
-    orig = model.encode
-    model.encode = lambda *a, **k: calls.append(a[0].shape[0]) or orig(*a, **k)
+    orig = model.encoder.forward
+    model.encoder.forward = lambda *a, **k: calls.append(a[0].shape[0]) or orig(*a, **k)
     try:
         for i in range(1, 4):
             a = cached.register(scans[i], scans[i - 1]).levels
             b = plain.register(scans[i], scans[i - 1]).levels
             np.testing.assert_allclose(a, b, atol=1e-5)
     finally:
-        model.encode = orig
+        model.encoder.forward = orig
     # scans encoded per call, cached / plain alternating: the cached registrar encodes only the
     # new scan once the previous one is known; the plain one encodes both every time
     assert calls == [2, 2, 1, 2, 1, 2]

@@ -558,6 +558,13 @@ def test_gicp_node_rejects_a_jump_to_another_town_and_reanchors(ros_domain_id, w
     assert np.trace(cov[6]) >= 100 * np.trace(cov[5])
     assert int(v["rejected_verification"]) == 1 and int(v["reanchored"]) == 1
     assert v["refine"] == "gicp" and float(v["last_score"]) > 0.5
+    # the last scan's stage split (what regformer bench prints); the network and GICP ran
+    stages = {k: float(v[f"last_{k}"]) for k in (
+        "decode_ms", "clean_ms", "deskew_ms", "projection_ms", "encoder_ms", "bat_heads_ms",
+        "refine_preprocess_ms", "refine_ms", "map_ms", "process_ms", "scan_ms")}
+    assert min(stages.values()) >= 0 and v["backend"] in ("eager", "aoti")
+    assert stages["encoder_ms"] > 0 and stages["bat_heads_ms"] > 0 and stages["refine_ms"] > 0
+    assert stages["scan_ms"] >= stages["process_ms"] >= stages["bat_heads_ms"] + stages["refine_ms"]
     assert "rejected by verification" in text and "re-anchored" in text
 
 

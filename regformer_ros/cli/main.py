@@ -15,7 +15,8 @@ from typing import Dict, List, Optional
 #: name -> one-line help. Order is the order shown in --help.
 SUBCOMMANDS: Dict[str, str] = {
     "demo": "end-to-end demo on generated data (simulate, bag, node, replay, report)",
-    "bench": "time projection and the full network on a synthetic full-resolution pair",
+    "bench": "time every stage of the network and the refinement, and the per-scan cost in odometry",
+    "compile": "build the ahead-of-time compiled network (AOTInductor) once; later starts reuse it",
     "simulate": "generate a synthetic KITTI-layout LiDAR sequence with ground truth",
     "kitti2bag": "convert a KITTI odometry sequence to a rosbag2 bag",
     "run": "run registration + odometry over a KITTI sequence or a bag, write a trajectory",
@@ -37,17 +38,23 @@ def load_registrar(weights: str, device: str, **kwargs):
         reg = Registrar.load(weights, device=device, **kwargs)
     except (WeightsError, RuntimeError, ValueError) as exc:
         raise CliError(str(exc)) from None
+    print(reg.backend_note, file=sys.stderr)
     if not reg.trained:
         print("WARNING: UNTRAINED network (no trained weights): poses are meaningless", file=sys.stderr)
     return reg
 
 
 def add_pipeline_arguments(p: argparse.ArgumentParser) -> None:
-    """--refine, --seeds and --refine-set: how the registration pipeline is built."""
+    """--backend, --refine, --seeds and --refine-set: how the registration pipeline is built."""
+    from ..compiled import BACKENDS
     from ..pipeline import ODOMETRY_MODES, SEED_KINDS
     from ..refine import REFINE_MODES
 
     g = p.add_argument_group("registration pipeline")
+    g.add_argument("--backend", choices=BACKENDS, default="auto",
+                   help="how the network runs: auto (default) uses the compiled network if "
+                        "`regformer compile` built one, else eager PyTorch; aoti builds it if "
+                        "missing; eager: plain PyTorch (the reference)")
     g.add_argument("--refine", choices=REFINE_MODES, default="gicp",
                    help="gicp (default): the network proposes, GICP refines and verifies; "
                         "none: the network alone (unverified)")
@@ -92,6 +99,7 @@ def load_pipeline(args, **kwargs):
     --seeds, --refine-set)."""
     from ..pipeline import RegistrationPipeline
 
+    kwargs.setdefault("backend", getattr(args, "backend", "auto"))
     reg = load_registrar(args.weights, args.device, **kwargs)
     seeds = tuple(s.strip() for s in str(args.seeds).split(",") if s.strip())
     try:

@@ -961,3 +961,23 @@ def simulate_sequence(out_root: str | os.PathLike, seq, config: SimConfig = SimC
         with atomic_write(vel / f"{i:06d}.bin") as tmp:
             write_scan(tmp, sim.scan(i))
     return seq_dir
+
+
+def synthetic_scan(n: int, sensor, seed: int):
+    """(n, 3) float32 points of a structured scene (ground + walls + clutter) for timing.
+
+    Beams at the sensor's row elevations, azimuths uniform: the load on projection and network
+    is what a real scan of n points gives.
+    """
+    rng = np.random.default_rng(seed)
+    rows = rng.integers(0, sensor.height, n)
+    el = np.radians(sensor.fov_up_deg - rows * (sensor.fov_up_deg - sensor.fov_down_deg) / (sensor.height - 1))
+    az = rng.uniform(-math.pi, math.pi, n)
+    h = 1.73
+    # ground where the beam looks down, else a wall ring at 8-40 m with clutter
+    r_ground = np.where(el < -0.01, h / np.maximum(-np.sin(el), 1e-3), np.inf)
+    r_wall = 8.0 + 32.0 * (0.5 + 0.5 * np.sin(3 * az)) + rng.normal(0, 0.5, n)
+    r = np.minimum(r_ground, r_wall / np.maximum(np.cos(el), 1e-3))
+    r = np.clip(r + rng.normal(0, 0.02, n), 1.0, 70.0)
+    pts = np.stack((r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)), 1)
+    return pts.astype(np.float32)

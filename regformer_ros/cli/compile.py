@@ -1,0 +1,79 @@
+"""``regformer compile``: build the AOTInductor-compiled network once (``regformer_ros.compiled``).
+
+    regformer compile                       # shipped weights, KITTI sensor, CPU
+    regformer compile --weights run/best.pt --sensor kitti --device cuda
+
+The artifact goes to the cache (``--cache-dir``, default ``$REGFORMER_CACHE`` or
+``~/.cache/regformer_ros``), keyed by weights, sensor, torch version and device; the node,
+``regformer run`` / ``eval`` / ``bench`` / ``demo`` pick it up by themselves (``--backend auto``).
+After building, the compiled graphs are checked against eager PyTorch and both are timed.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+
+from .main import CliError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--weights", default="default", help="weight file (default: shipped weights)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (default cpu)")
+    p.add_argument("--sensor", default=None,
+                   help="sensor preset the node will project with (default: the weights' own)")
+    p.add_argument("--cache-dir", default=None,
+                   help="artifact cache (default $REGFORMER_CACHE or ~/.cache/regformer_ros)")
+    p.add_argument("--force", action="store_true", help="rebuild even if an artifact exists")
+    p.add_argument("--runs", type=int, default=10,
+                   help="timed runs of the eager / compiled comparison (0 skips it; default 10)")
+
+
+def run(args) -> int:
+    import torch
+
+    from .. import compiled as aot
+    from ..protocol import sensor_preset
+    from .main import load_registrar
+
+    try:
+        sensor = sensor_preset(args.sensor) if args.sensor else None
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    reg = load_registrar(args.weights, args.device, sensor=sensor, backend="eager")
+    cache = Path(args.cache_dir) if args.cache_dir else None
+    t0 = time.perf_counter()
+    try:
+        out = aot.build(reg.model, reg.device, cache, force=args.force)
+        net = aot.load(reg.model, reg.device, cache)
+    except aot.CompiledError as exc:
+        raise CliError(str(exc)) from None
+    print(f"[compile] {out} ({time.perf_counter() - t0:.0f} s); loads in {net.load_s:.1f} s; "
+          f"matches eager PyTorch to {net.verify_diff:.1e} (tolerance {aot.VERIFY_TOLERANCE:g})")
+    if args.runs > 0:
+        img_s, m_s, img_t, m_t = aot.example_images(reg.model, reg.device)
+        model = reg.model
+
+        def timed(fn):
+            for _ in range(2):
+                fn()
+            ts = []
+            for _ in range(args.runs):
+                t = time.perf_counter()
+                fn()
+                ts.append((time.perf_counter() - t) * 1e3)
+            return statistics.median(ts)
+
+        with torch.inference_mode():
+            es, et = model.encoder(img_s, m_s), model.encoder(img_t, m_t)
+            cs, ct = net.encode_images(img_s, m_s), net.encode_images(img_t, m_t)
+            rows = [("encoder (one scan)", timed(lambda: model.encoder(img_s, m_s)),
+                     timed(lambda: net.encode_images(img_s, m_s))),
+                    ("BAT + heads (pair)", timed(lambda: model.forward_features(es, et)),
+                     timed(lambda: net.pair(cs, ct)))]
+        print(f"[compile] median of {args.runs}, threads {torch.get_num_threads()}:"
+              f"{'eager':>12s} {'compiled':>10s}")
+        for name, e, c in rows:
+            print(f"[compile]   {name:22s} {e:8.2f} ms {c:8.2f} ms  ({e / c:.2f}x)")
+    return 0

@@ -1,0 +1,122 @@
+"""The AOTInductor-compiled network (regformer_ros.compiled) against eager PyTorch.
+
+One build of the shipped weights at the KITTI sensor (about 1.5 minutes on 2 cores), into a
+temporary cache, shared by the module. Every path must give the same transforms within 1e-4:
+the network's four levels on real KITTI scans (synthetic street pairs where they are absent)
+and the whole pipeline's (network + GICP) odometry.
+"""
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from regformer_ros import compiled as aot
+from regformer_ros.data.kitti import KittiSequence
+from regformer_ros.data.simulate import SimConfig, Simulator
+from regformer_ros.odometry import Odometry
+from regformer_ros.pipeline import RegistrationPipeline, clean_points
+from regformer_ros.registrar import Registrar
+
+REPO = Path(__file__).resolve().parents[1]
+REAL = REPO.parent / "shared" / "data" / "kitti00_frames0-5"
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    import torch
+
+    torch.set_num_threads(2)
+    root = tmp_path_factory.mktemp("compiled_cache")
+    reg = Registrar.load("default", backend="eager")
+    aot.build(reg.model, reg.device, root, progress=lambda text: None)
+    return root
+
+
+@pytest.fixture(scope="module")
+def scans():
+    """Six scans (N, 3) float32 in sequence: the real KITTI frames, else a simulated street."""
+    if (REAL / "sequences" / "00").is_dir():
+        seq = KittiSequence(REAL, "00")
+        return [clean_points(seq.scan(i), 100) for i in range(len(seq))]
+    sim = Simulator(SimConfig(seed=5601, frames=6))
+    return [clean_points(sim.scan(i), 100) for i in range(6)]
+
+
+def test_compiled_network_matches_eager_on_real_pairs(cache, scans):
+    eager = Registrar.load("default", backend="eager")
+    fast = Registrar.load("default", backend="auto", compiled_dir=cache)
+    assert eager.backend == "eager" and fast.backend == "aoti", fast.backend_note
+    assert "AOTInductor" in fast.backend_note and "matches eager" in fast.backend_note
+    for src, tgt in ((scans[1], scans[0]), (scans[5], scans[0]), (scans[3], scans[2])):
+        a = eager.register_encoded(*eager.encode([src, tgt]))
+        b = fast.register_encoded(*fast.encode([src, tgt]))
+        assert a.shape == b.shape == (4, 4, 4)
+        assert np.abs(a - b).max() < aot.VERIFY_TOLERANCE, np.abs(a - b).max()
+        # not a trivially equal pair: the network moved away from the identity
+        assert np.linalg.norm(a[-1][:3, 3]) > 0.1
+    assert fast.timing["encoder_ms"] > 0 and fast.timing["pair_ms"] > 0
+
+
+def test_compiled_pipeline_odometry_matches_eager(cache, scans):
+    """Network + GICP + local map: the same relative poses from both backends."""
+    out = []
+    for backend in ("eager", "aoti"):
+        reg = Registrar.load("default", backend=backend, compiled_dir=cache)
+        assert reg.backend == backend
+        odo = Odometry(RegistrationPipeline(reg), gap=1)
+        steps = [odo.process(p, int(i * 1e8) + 1, "velodyne") for i, p in enumerate(scans)]
+        assert all(s.accepted for s in steps)
+        out.append(np.stack([s.pose_lidar for s in steps]))
+        split = steps[-1].estimate.network_split
+        assert split["encoder_ms"] > 0 and split["pair_ms"] > 0
+    assert np.abs(out[0] - out[1]).max() < aot.VERIFY_TOLERANCE
+
+
+def test_auto_without_an_artifact_is_eager_and_says_how_to_build(tmp_path):
+    reg = Registrar.load("default", backend="auto", compiled_dir=tmp_path)
+    assert reg.backend == "eager" and reg.compiled is None
+    assert "regformer compile" in reg.backend_note
+
+
+def test_other_weights_do_not_use_the_artifact(cache):
+    import torch
+
+    reg = Registrar.load("default", backend="eager")
+    with torch.no_grad():
+        next(reg.model.parameters()).add_(1e-3)    # other weights: another key
+    assert reg.use_backend("auto", cache).startswith("network backend: eager")
+    assert reg.backend == "eager"
+    key_a = aot.artifact_dir(reg.model, reg.device, cache)[0]
+    key_b = aot.artifact_dir(Registrar.load("default", backend="eager").model, reg.device, cache)[0]
+    assert key_a != key_b and key_b.is_dir() and not key_a.exists()
+
+
+def test_broken_artifact_falls_back_or_raises(cache, tmp_path):
+    reg = Registrar.load("default", backend="eager")
+    good, _ = aot.artifact_dir(reg.model, reg.device, cache)
+    bad_root = tmp_path / "bad"
+    bad = bad_root / "compiled" / good.name
+    shutil.copytree(good, bad)
+    data = (bad / aot.PAIR_FILE).read_bytes()
+    (bad / aot.PAIR_FILE).write_bytes(data[: len(data) // 3])   # truncated package
+    note = reg.use_backend("auto", bad_root)
+    assert reg.backend == "eager" and "unusable" in note
+    with pytest.raises(aot.CompiledError):
+        reg.use_backend("aoti", bad_root)
+    with pytest.raises(ValueError, match="backend must be one of"):
+        reg.use_backend("onnx")
+
+
+def test_verify_catches_a_network_that_disagrees(cache):
+    """An artifact checked against a network with other weights (same key forced) fails."""
+    import torch
+
+    reg = Registrar.load("default", backend="eager")
+    directory, _ = aot.artifact_dir(reg.model, reg.device, cache)
+    net = aot.CompiledNetwork(directory, reg.device)
+    assert net.verify(reg.model) < aot.VERIFY_TOLERANCE
+    with torch.no_grad():
+        reg.model.head.fc_t.bias.add_(0.5)             # the eager translation moves by 0.5 m
+    with pytest.raises(aot.CompiledError, match="disagrees"):
+        net.verify(reg.model)
