@@ -535,6 +535,9 @@ class RegistrationNode(Node):
 
     # --------------------------------------------------------------------------- worker thread
     def _work(self) -> None:
+        from .registrar import flush_denormals
+
+        flush_denormals()   # this thread's OpenMP pool inherits FTZ / DAZ (see flush_denormals)
         while not self._stop.is_set():
             scan = self._slot.get(timeout=0.2)
             if scan is None:

@@ -129,6 +129,19 @@ def build_model(blob: Dict[str, Any], sensor: Optional[SensorConfig] = None,
     return model
 
 
+def flush_denormals() -> bool:
+    """Flush denormal floats to zero (FTZ / DAZ) in the calling thread -> True if supported.
+
+    The network's GELUs see inputs of |x| up to ~60 whose erf tail underflows into denormals,
+    which cost x86 cores ~100 cycles each: on 2 cores this made the compiled BAT + heads 40
+    instead of 32 ms (``regformer bench``), the gathering's GELU alone 10 ms instead of 1 ms.
+    Results change only at the 1e-38 level. OpenMP worker threads take the setting from the
+    thread that creates them, so call this in the inference thread before its first torch op
+    (``Registrar`` does on construction; the node's worker thread does when it starts).
+    """
+    return bool(torch.set_flush_denormal(True))
+
+
 class Registrar:
     """Registers pairs of scans with a RegFormer network on one device."""
 
@@ -136,6 +149,8 @@ class Registrar:
                  trained: bool = True, weights_path: Optional[Path] = None,
                  cache_size: int = 16):
         self.device = resolve_device(device)
+        if self.device.type == "cpu":
+            flush_denormals()
         #: the AOTInductor-compiled graphs in use (``use_backend``), or None: eager PyTorch
         self.compiled = None
         self.backend_note = "network backend: eager PyTorch"
@@ -216,6 +231,8 @@ class Registrar:
                 (build one if missing); see :meth:`use_backend`. The choice is logged.
             compiled_dir: cache folder of compiled artifacts (default ``compiled.default_cache_dir``).
         """
+        if not str(device).startswith("cuda"):
+            flush_denormals()   # before the first torch op creates this thread's OpenMP pool
         reg = cls._load(weights, device, sensor, min_points, allow_untrained, seed, cache_size)
         reg.backend_note = reg.use_backend(backend, compiled_dir)
         log.info(reg.backend_note)
