@@ -66,8 +66,11 @@ def clean_points(points: Any, min_points: int = 1, name: str = "scan",
         raise ValueError(f"{name}: expected an (N, 3) or (N, 4) array, got shape {pts.shape}")
     with np.errstate(over="ignore", invalid="ignore"):
         xyz = pts[:, :3].astype(np.float32, copy=False)
-        r2 = np.einsum("ij,ij->i", xyz.astype(np.float64), xyz.astype(np.float64))
-        ok = np.isfinite(xyz).all(1) & (r2 > 0) & (r2 < max_range ** 2)
+        x64 = xyz.astype(np.float64)
+        # a float32 squared cannot overflow float64, so r2 is finite exactly when every
+        # coordinate is: NaN and inf fail the range test below on their own
+        r2 = np.einsum("ij,ij->i", x64, x64)
+        ok = (r2 > 0) & (r2 < max_range ** 2)
     if not ok.all():
         xyz = xyz[ok]
     if len(xyz) < min_points:
