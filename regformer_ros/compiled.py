@@ -1,18 +1,19 @@
 """The network compiled ahead of time (``torch.export`` + AOTInductor), built once, reused.
 
 After the cylindrical projection the network works on fixed-size grids (64 x 1792 for KITTI),
-so its shapes are static: two graphs are exported for a batch of one scan,
+so its shapes are static: three graphs are exported for a batch of one scan,
 
-    encoder  image (1, H, W, 3), mask (1, H, W)      -> 4 stages x (feat, xyz, valid)
-    pair     source stages, target stages (24 tensors) -> (1, 4, 4, 4) levels 3, 2, 1, 0
+    projection  points (1, N, 3), N dynamic               -> image (1, H, W, 3), mask (1, H, W)
+    encoder     image, mask                               -> 4 stages x (feat, xyz, valid)
+    pair        source stages, target stages (24 tensors) -> (1, 4, 4, 4) levels 3, 2, 1, 0
 
-and compiled by AOTInductor into shared-library packages (``.pt2``). The projection (its input
-size varies with the scan) stays eager. Building takes about 1.5 minutes on 2 CPU cores; loading
-a built pair takes about 2 s. Eager PyTorch stays the fall-back and the reference: every load
+and compiled by AOTInductor into shared-library packages (``.pt2``). Building takes about 1.5
+minutes on 2 CPU cores; loading a built artifact about 3 s. Eager PyTorch stays the fall-back and the reference: every load
 checks the compiled graphs against the eager network on a synthetic scan (``verify``).
 
 Artifacts live in ``<cache>/compiled/<key>/`` (``default_cache_dir``); the key hashes the
-weights, the network config (sensor included), the torch version, the device and, on CPU,
+weights, the network config (sensor included), the network's source code, the torch version,
+the device and, on CPU,
 the vector instruction set the kernels were generated for, so an artifact is never used with
 other weights or on a CPU that cannot run it. Build one with ``regformer compile``.
 """
@@ -39,7 +40,9 @@ from .model.regformer import RegFormer
 log = logging.getLogger(__name__)
 
 #: Layout version of a compiled artifact folder (bump when the graphs' signatures change).
-COMPILED_FORMAT = 2
+COMPILED_FORMAT = 3
+#: Point counts the compiled projection takes (others use the eager one).
+PROJECTION_POINTS = (2, 4_000_000)
 #: What ``Registrar.load(backend=...)`` / the node's ``backend`` parameter accept.
 #: auto: a built artifact if there is one, else eager; aoti: build it if missing, then use it.
 BACKENDS = ("auto", "eager", "aoti")
@@ -51,6 +54,7 @@ VERIFY_TOLERANCE = 1e-4
 #: 2e-6. (max_autotune measured no faster and took 4x as long to build.)
 INDUCTOR_CONFIGS = {"freezing": True}
 MANIFEST = "manifest.json"
+PROJECTION_FILE = "projection.pt2"
 ENCODER_FILE = "encoder.pt2"
 PAIR_FILE = "pair.pt2"
 
@@ -83,10 +87,15 @@ def artifact_info(model: RegFormer, device: torch.device) -> dict:
         h.update(name.encode())
         h.update(t.detach().to("cpu", torch.float32 if t.is_floating_point() else t.dtype)
                  .contiguous().numpy().tobytes())
+    code = hashlib.sha256()   # the network's source: a code change means a rebuild
+    for f in sorted((Path(__file__).parent / "model").glob("*.py")) + [Path(__file__),
+                                                                        Path(__file__).parent / "geometry.py"]:
+        code.update(f.read_bytes())
     dev = device.type
     if device.type == "cuda":
         dev += f" {torch.cuda.get_device_name(device)} sm{''.join(map(str, torch.cuda.get_device_capability(device)))}"
     return {"format": COMPILED_FORMAT, "weights_sha256": h.hexdigest(),
+            "code_sha256": code.hexdigest(),
             "config": model.cfg.to_dict(), "torch": torch.__version__, "device": dev,
             "isa": _cpu_isa() if device.type == "cpu" else "", "machine": platform.machine()}
 
@@ -100,6 +109,17 @@ def artifact_dir(model: RegFormer, device: torch.device, cache_dir: Optional[Pat
     """-> (folder the artifact for this network and device lives in, its info)."""
     info = artifact_info(model, device)
     return Path(cache_dir or default_cache_dir()) / "compiled" / artifact_key(info), info
+
+
+class _ProjectionGraph(nn.Module):
+    """points (1, N, 3) -> image (1, H, W, 3), mask (1, H, W) (``model.projection.project``)."""
+
+    def __init__(self, model: RegFormer):
+        super().__init__()
+        self.sensor = model.cfg.sensor
+
+    def forward(self, points: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        return project(points, self.sensor)
 
 
 class _EncoderGraph(nn.Module):
@@ -130,18 +150,24 @@ class _PairGraph(nn.Module):
         return torch.stack(out.level_transforms(), 1)
 
 
-def example_images(model: RegFormer, device: torch.device, seed: int = 0
-                   ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """A synthetic street scan and a moved copy, projected: (1, H, W, 3), (1, H, W) x 2."""
+def example_points(model: RegFormer, device: torch.device, seed: int = 0
+                   ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """A synthetic street scan and a moved copy: (1, N, 3) float32 each, on ``device``."""
     from .data.simulate import synthetic_scan
     from .geometry import euler_to_matrix
 
-    sensor = model.cfg.sensor
-    tgt = synthetic_scan(60_000, sensor, seed)
+    tgt = synthetic_scan(60_000, model.cfg.sensor, seed)
     R = euler_to_matrix(0.0, 0.0, 0.05)
     src = (tgt @ R.T + np.array([1.0, 0.2, 0.0])).astype(np.float32)
-    imgs = [project(torch.from_numpy(p)[None].to(device), sensor) for p in (src, tgt)]
-    return imgs[0][0], imgs[0][1], imgs[1][0], imgs[1][1]
+    return tuple(torch.from_numpy(p)[None].to(device) for p in (src, tgt))
+
+
+def example_images(model: RegFormer, device: torch.device, seed: int = 0
+                   ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``example_points`` projected: (1, H, W, 3), (1, H, W) for the source, then the target."""
+    src, tgt = example_points(model, device, seed)
+    (img_s, m_s), (img_t, m_t) = (project(p, model.cfg.sensor) for p in (src, tgt))
+    return img_s, m_s, img_t, m_t
 
 
 def _log_progress(text: str) -> None:
@@ -165,17 +191,22 @@ def build(model: RegFormer, device: torch.device, cache_dir: Optional[Path] = No
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
+        src, _ = example_points(model, device)
         img_s, m_s, img_t, m_t = example_images(model, device)
         t_start = time.perf_counter()
         graphs = {}
+        n_points = torch.export.Dim("points", min=PROJECTION_POINTS[0], max=PROJECTION_POINTS[1])
         with torch.no_grad():
             enc = _EncoderGraph(model).eval()
             fs, ft = enc(img_s, m_s), enc(img_t, m_t)
-            for name, mod, args, fname in (("encoder", enc, (img_s, m_s), ENCODER_FILE),
-                                           ("pair", _PairGraph(model).eval(), fs + ft, PAIR_FILE)):
+            for name, mod, args, dyn, fname in (
+                    ("projection", _ProjectionGraph(model).eval(), (src,), {"points": {1: n_points}},
+                     PROJECTION_FILE),
+                    ("encoder", enc, (img_s, m_s), None, ENCODER_FILE),
+                    ("pair", _PairGraph(model).eval(), fs + ft, None, PAIR_FILE)):
                 t0 = time.perf_counter()
                 progress(f"{name}: torch.export ...")
-                ep = torch.export.export(mod, tuple(args), strict=False)
+                ep = torch.export.export(mod, tuple(args), dynamic_shapes=dyn, strict=False)
                 progress(f"{name}: AOTInductor compile (about a minute on 2 cores) ...")
                 aoti_compile_and_package(ep, package_path=str(tmp / fname),
                                          inductor_configs=dict(INDUCTOR_CONFIGS))
@@ -209,6 +240,7 @@ class CompiledNetwork:
 
         t0 = time.perf_counter()
         try:
+            self._project = aoti_load_package(str(self.directory / PROJECTION_FILE))
             self._encoder = aoti_load_package(str(self.directory / ENCODER_FILE))
             self._pair = aoti_load_package(str(self.directory / PAIR_FILE))
         except Exception as exc:  # noqa: BLE001 - truncated / foreign package
@@ -216,6 +248,14 @@ class CompiledNetwork:
                                 f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
                                 ) from None
         self.load_s = time.perf_counter() - t0
+
+    def project(self, points: torch.Tensor, sensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """points (1, N, 3) -> image (1, H, W, 3), mask (1, H, W); eager outside
+        ``PROJECTION_POINTS``."""
+        if not PROJECTION_POINTS[0] <= points.shape[1] <= PROJECTION_POINTS[1]:
+            return project(points, sensor)
+        image, mask = self._project(points)
+        return image, mask
 
     def encode_images(self, image: torch.Tensor, mask: torch.Tensor) -> List[Tuple[torch.Tensor, ...]]:
         """image (1, H, W, 3), mask (1, H, W) -> 4 stages of (feat, xyz, valid), batch 1."""
@@ -230,11 +270,13 @@ class CompiledNetwork:
     def verify(self, model: RegFormer, tolerance: float = VERIFY_TOLERANCE) -> float:
         """Compare with the eager network on a synthetic pair -> max |difference| of the
         level transforms; raises CompiledError above ``tolerance``."""
-        img_s, m_s, img_t, m_t = example_images(model, self.device, seed=1)
+        src, tgt = example_points(model, self.device, seed=1)
+        sensor = model.cfg.sensor
         with torch.inference_mode():
-            ref_s, ref_t = model.encoder(img_s, m_s), model.encoder(img_t, m_t)
+            ref_s, ref_t = model.encode(src), model.encode(tgt)
             ref = torch.stack(model.forward_features(ref_s, ref_t).level_transforms(), 1)
-            got = self.pair(self.encode_images(img_s, m_s), self.encode_images(img_t, m_t))
+            got = self.pair(self.encode_images(*self.project(src, sensor)),
+                            self.encode_images(*self.project(tgt, sensor)))
         diff = float((got - ref).abs().max())
         if not diff <= tolerance:  # NaN fails too
             raise CompiledError(f"compiled network in {self.directory} disagrees with the eager "

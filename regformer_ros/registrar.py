@@ -303,7 +303,8 @@ class Registrar:
 
         t0 = time.perf_counter()
         if self.compiled is not None:      # batch of one: the compiled graphs' static shape
-            imgs = [project(pad_batch([c], self.device)[0], self.sensor) for c in clouds]
+            imgs = [self.compiled.project(pad_batch([c], self.device)[0], self.sensor)
+                    for c in clouds]
             t1 = time.perf_counter()
             out = [self.compiled.encode_images(img, mask) for img, mask in imgs]
         else:

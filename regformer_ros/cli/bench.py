@@ -177,7 +177,8 @@ def run(args) -> int:
         torch.cuda.reset_peak_memory_stats(device)
     s1 = torch.from_numpy(src).to(device).unsqueeze(0)
     with torch.inference_mode():
-        proj_ms = timeit(lambda: project(s1, sensor))
+        proj = reg.compiled.project if reg.compiled is not None else project
+        proj_ms = timeit(lambda: proj(s1, sensor))
         enc_ms = timeit(lambda: reg.encode([src]))
         es, et = reg.encode([src])[0], reg.encode([tgt])[0]
         pair_ms = timeit(lambda: reg.register_encoded(es, et))

@@ -34,6 +34,7 @@ def run(args) -> int:
     import torch
 
     from .. import compiled as aot
+    from ..model.projection import project
     from ..protocol import sensor_preset
     from .main import load_registrar
 
@@ -53,6 +54,7 @@ def run(args) -> int:
           f"matches eager PyTorch to {net.verify_diff:.1e} (tolerance {aot.VERIFY_TOLERANCE:g})")
     if args.runs > 0:
         img_s, m_s, img_t, m_t = aot.example_images(reg.model, reg.device)
+        pts, _ = aot.example_points(reg.model, reg.device)
         model = reg.model
 
         def timed(fn):
@@ -68,12 +70,14 @@ def run(args) -> int:
         with torch.inference_mode():
             es, et = model.encoder(img_s, m_s), model.encoder(img_t, m_t)
             cs, ct = net.encode_images(img_s, m_s), net.encode_images(img_t, m_t)
-            rows = [("encoder (one scan)", timed(lambda: model.encoder(img_s, m_s)),
+            rows = [("projection (60k points)", timed(lambda: project(pts, model.cfg.sensor)),
+                     timed(lambda: net.project(pts, model.cfg.sensor))),
+                    ("encoder (one scan)", timed(lambda: model.encoder(img_s, m_s)),
                      timed(lambda: net.encode_images(img_s, m_s))),
                     ("BAT + heads (pair)", timed(lambda: model.forward_features(es, et)),
                      timed(lambda: net.pair(cs, ct)))]
         print(f"[compile] median of {args.runs}, threads {torch.get_num_threads()}:"
               f"{'eager':>12s} {'compiled':>10s}")
         for name, e, c in rows:
-            print(f"[compile]   {name:22s} {e:8.2f} ms {c:8.2f} ms  ({e / c:.2f}x)")
+            print(f"[compile]   {name:24s} {e:8.2f} ms {c:8.2f} ms  ({e / c:.2f}x)")
     return 0
