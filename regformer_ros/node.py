@@ -233,20 +233,11 @@ class RegistrationNode(Node):
         self.cfg = p
         self._log = self.get_logger()
 
-        if p["torch_threads"] > 0:
-            import torch
-            torch.set_num_threads(p["torch_threads"])
-        self.registrar = self._load_registrar(p)
-        try:
-            self.pipeline = RegistrationPipeline(self.registrar, refine=p["refine"],
-                                                 refine_config=p["refine_config"],
-                                                 odometry=p["odometry_mode"])
-        except (ValueError, RuntimeError) as exc:
-            raise ConfigError(f"cannot build the registration pipeline: {exc}") from None
-        self.odometry = Odometry(self.pipeline, gap=p["gap"], extrinsic=p["extrinsic"],
-                                 relative_fallback=p["relative_cov"],
-                                 relative_floor=p["relative_floor"],
-                                 max_prior_gap_s=p["max_prior_gap"], deskew=p["deskew"])
+        # The network is loaded, warmed up and run in the worker thread only: torch (eager
+        # and compiled) run from another thread than the one that loaded it measured 1.4-3x
+        # slower per scan (each thread gets its own OpenMP pool); see _start_worker.
+        self._stop = threading.Event()
+        self._start_worker(p)
         self.stats = Stats()
         self._slot: LatestSlot[_Scan] = LatestSlot(p["queue_size"])
         self._lock = threading.Lock()
@@ -281,9 +272,7 @@ class RegistrationNode(Node):
         self._last_estimate = None
         self._stages: Dict[str, float] = {}
         self.n_resets = 0
-        self._stop = threading.Event()
-        self._worker = threading.Thread(target=self._work, name="regformer-worker", daemon=True)
-        self._worker.start()
+        self._initialised.set()     # the worker may take scans now
         self.sub_points = self.create_subscription(PointCloud2, TOPIC_POINTS, self._on_cloud,
                                                    in_qos)
 
@@ -534,10 +523,52 @@ class RegistrationNode(Node):
                             "(latest wins; counts in regformer/diagnostics)")
 
     # --------------------------------------------------------------------------- worker thread
-    def _work(self) -> None:
+    def _start_worker(self, p: Dict[str, Any]) -> None:
+        """Start the worker thread; it builds registrar, pipeline and odometry, then serves.
+
+        Returns once they are built; raises what building raised (ConfigError ...)."""
+        ready = threading.Event()
+        self._initialised = threading.Event()
+        self._init_error: Optional[BaseException] = None
+        self._worker = threading.Thread(target=self._work, args=(p, ready),
+                                        name="regformer-worker", daemon=True)
+        self._worker.start()
+        ready.wait()
+        if self._init_error is not None:
+            self._worker.join(timeout=5.0)
+            raise self._init_error
+
+    def _build(self, p: Dict[str, Any]) -> None:
+        """Worker thread: registrar (loaded and warmed up here), pipeline, odometry."""
         from .registrar import flush_denormals
 
         flush_denormals()   # this thread's OpenMP pool inherits FTZ / DAZ (see flush_denormals)
+        if p["torch_threads"] > 0:
+            import torch
+            torch.set_num_threads(p["torch_threads"])
+        self.registrar = self._load_registrar(p)
+        try:
+            self.pipeline = RegistrationPipeline(self.registrar, refine=p["refine"],
+                                                 refine_config=p["refine_config"],
+                                                 odometry=p["odometry_mode"])
+        except (ValueError, RuntimeError) as exc:
+            raise ConfigError(f"cannot build the registration pipeline: {exc}") from None
+        self.odometry = Odometry(self.pipeline, gap=p["gap"], extrinsic=p["extrinsic"],
+                                 relative_fallback=p["relative_cov"],
+                                 relative_floor=p["relative_floor"],
+                                 max_prior_gap_s=p["max_prior_gap"], deskew=p["deskew"])
+
+    def _work(self, p: Dict[str, Any], ready: threading.Event) -> None:
+        try:
+            self._build(p)
+        except BaseException as exc:  # noqa: BLE001 - handed to __init__, which raises it
+            self._init_error = exc
+            ready.set()
+            return
+        ready.set()
+        while not self._initialised.wait(0.1):   # publishers and slot come after the build
+            if self._stop.is_set():
+                return
         while not self._stop.is_set():
             scan = self._slot.get(timeout=0.2)
             if scan is None:
@@ -703,6 +734,8 @@ class RegistrationNode(Node):
             "window_processed": snap.window_processed, "window_dropped": snap.window_dropped,
             "latency_ms_mean": f"{snap.latency_ms_mean:.2f}",
             "latency_ms_max": f"{snap.latency_ms_max:.2f}",
+            "latency_ms_median": f"{snap.latency_ms_median:.2f}",
+            "latency_ms_median_total": f"{snap.latency_ms_median_total:.2f}",
             "registration_ms_mean": f"{snap.registration_ms_mean:.2f}",
             "registration_ms_max": f"{snap.registration_ms_max:.2f}",
             "frames": self.odometry.n_frames, "gap": self.cfg["gap"],

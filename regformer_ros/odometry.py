@@ -904,7 +904,8 @@ class StatsSnapshot:
         rejected: total rejected scans; ``rejected_by_kind`` per kind (bad input, stamps ...).
         window_s: length of the window the timings cover.
         window_processed, window_dropped, window_received: counts inside the window.
-        latency_ms_mean / _max: receive -> outputs published, over the window.
+        latency_ms_mean / _median / _max: receive -> outputs published, over the window.
+        latency_ms_median_total: the same median over the last 10,000 processed scans.
         registration_ms_mean / _max: network time per pair, over the window.
         drop_rate: dropped / received over all time (0 when nothing was received).
     """
@@ -922,6 +923,8 @@ class StatsSnapshot:
     latency_ms_max: float
     registration_ms_mean: float
     registration_ms_max: float
+    latency_ms_median: float = 0.0
+    latency_ms_median_total: float = 0.0
 
     @property
     def drop_rate(self) -> float:
@@ -931,7 +934,8 @@ class StatsSnapshot:
         """One log line."""
         rej = ", ".join(f"{k} {v}" for k, v in sorted(self.rejected_by_kind.items()) if v)
         return (f"{self.window_processed} scans in {self.window_s:.1f} s; latency mean "
-                f"{self.latency_ms_mean:.1f} ms max {self.latency_ms_max:.1f} ms (network "
+                f"{self.latency_ms_mean:.1f} ms median {self.latency_ms_median:.1f} ms max "
+                f"{self.latency_ms_max:.1f} ms (network "
                 f"{self.registration_ms_mean:.1f} ms); totals: received {self.received}, "
                 f"processed {self.processed}, dropped {self.dropped} "
                 f"({100 * self.drop_rate:.1f}%), rejected {self.rejected}"
@@ -952,6 +956,7 @@ class Stats:
         self._w_received = self._w_processed = self._w_dropped = 0
         self._lat: List[float] = []
         self._reg: List[float] = []
+        self._lat_total: Deque[float] = deque(maxlen=10_000)
 
     def add_received(self, n: int = 1) -> None:
         with self._lock:
@@ -972,6 +977,7 @@ class Stats:
             self.processed += 1
             self._w_processed += 1
             self._lat.append(float(latency_ms))
+            self._lat_total.append(float(latency_ms))
             if registration_ms is not None:
                 self._reg.append(float(registration_ms))
 
@@ -987,7 +993,10 @@ class Stats:
                 latency_ms_mean=float(np.mean(lat)) if lat else 0.0,
                 latency_ms_max=float(np.max(lat)) if lat else 0.0,
                 registration_ms_mean=float(np.mean(reg)) if reg else 0.0,
-                registration_ms_max=float(np.max(reg)) if reg else 0.0)
+                registration_ms_max=float(np.max(reg)) if reg else 0.0,
+                latency_ms_median=float(np.median(lat)) if lat else 0.0,
+                latency_ms_median_total=(float(np.median(self._lat_total))
+                                         if self._lat_total else 0.0))
             if reset_window:
                 self._window_start = now
                 self._w_received = self._w_processed = self._w_dropped = 0

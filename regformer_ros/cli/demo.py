@@ -37,6 +37,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache", default=".cache/demo", help="where the sequence and bag are cached")
     p.add_argument("--out", default="demo_out", help="output folder (plot, trajectory, summary)")
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: from the pid)")
+    p.add_argument("--backend", choices=("aoti", "auto", "eager"), default="aoti",
+                   help="the node's network backend: aoti (default) builds the compiled network "
+                        "first if it is not built yet (once, about 1.5 minutes on 2 cores), then "
+                        "the node uses it; auto: whatever is built; eager: plain PyTorch")
     p.add_argument("--refine", choices=REFINE_MODES, default="gicp",
                    help="node parameter refine (default gicp: network proposes, GICP refines "
                         "and verifies)")
@@ -44,6 +48,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _log(msg: str) -> None:
     print(f"[demo] {msg}", flush=True)
+
+
+def _prepare_compiled(args) -> None:
+    """Build the compiled network for the node's weights and device unless it is built."""
+    from .. import compiled as aot
+    from .main import load_registrar
+
+    reg = load_registrar(args.weights, args.device, backend="eager")
+    directory, _ = aot.artifact_dir(reg.model, reg.device)
+    if (directory / aot.MANIFEST).is_file():
+        _log(f"compiled network: {directory}")
+        return
+    _log("building the compiled network once (about 1.5 minutes on 2 cores; later runs and "
+         "node starts reuse it) ...")
+    aot.build(reg.model, reg.device)
 
 
 def _prepare_data(args) -> Path:
@@ -124,6 +143,8 @@ def run(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     bag = _prepare_data(args)
+    if args.backend == "aoti":
+        _prepare_compiled(args)
     domain = args.domain_id if args.domain_id is not None else 1 + os.getpid() % 100
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), RMW_IMPLEMENTATION="rmw_fastrtps_cpp",
                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
@@ -132,20 +153,23 @@ def run(args) -> int:
     node_cmd = [sys.executable, "-m", "regformer_ros.node", "--ros-args",
                 "-p", f"weights:={args.weights}", "-p", f"device:={args.device}",
                 "-p", f"gap:={args.gap}", "-p", f"refine:={args.refine}",
+                "-p", f"backend:={'auto' if args.backend == 'aoti' else args.backend}",
                 "-p", "qos_reliability:=reliable",
                 "-p", "stats_interval:=2.0", "-p", "path_interval:=0.0"]
     _log(f"starting registration_node (ROS_DOMAIN_ID={domain}): {' '.join(node_cmd[1:])}")
     node_log = open(out / "node.log", "w")
     node = subprocess.Popen(node_cmd, env=env, stdout=node_log, stderr=subprocess.STDOUT,
                             start_new_session=True)
+    t_start = time.time()
     rec = _Recorder()
     try:
-        deadline = time.time() + 60
+        deadline = time.time() + 120
         while not rec.node_ready():
             if node.poll() is not None or time.time() > deadline:
                 raise CliError(f"the node did not start (see {out / 'node.log'})")
-            time.sleep(0.2)
-        _log(f"node up; replaying {bag} at {10 * args.rate:.0f} Hz ...")
+            time.sleep(0.1)
+        startup_s = time.time() - t_start
+        _log(f"node up in {startup_s:.1f} s; replaying {bag} at {10 * args.rate:.0f} Hz ...")
         t0 = time.time()
         rep = subprocess.run([sys.executable, "-m", "regformer_ros.cli.main", "replay", str(bag),
                               "--topics", "/points", "--rate", str(args.rate), "--reliable",
@@ -205,7 +229,9 @@ def run(args) -> int:
         "end_point_error_pct": 100 * end_err / max(path_len, 1e-9),
         "consecutive_pairs": pairs["pairs"], "pair_rr": pairs["rr"],
         "pair_rte_mean_m": pairs["rte_mean"], "pair_rre_mean_deg": pairs["rre_mean"],
-        "wall_s": wall,
+        "wall_s": wall, "node_startup_s": startup_s, "backend": diag.get("backend"),
+        "processed_pct": 100.0 * int(diag.get("processed", 0)) / max(int(diag.get("received", 0)), 1),
+        "latency_ms_median": float(diag.get("latency_ms_median_total", "nan")),
     }
     windows = [_diag_values(d) for d in rec.diag]
     windows = [w for w in windows if int(w.get("window_processed", 0)) > 0]
@@ -223,17 +249,19 @@ def run(args) -> int:
     if trained != "true":
         print("  NOTE: the weights are UNTRAINED (no shipped weights found): the poses are noise; "
               "the demo still shows the whole pipeline working")
-    print(f"  weights                 {summary['weights']}  (refine {summary['refine']})")
+    print(f"  weights                 {summary['weights']}  (refine {summary['refine']}, network "
+          f"backend {summary['backend']}; node up in {startup_s:.1f} s)")
     print(f"  scans in bag            {summary['scans_in_bag']}")
     print(f"  node: received {summary['node_received']}, processed {summary['node_processed']}, "
           f"dropped {summary['node_dropped']} ({100 * summary['drop_rate']:.1f} %), "
-          f"rejected {summary['node_rejected']}")
+          f"rejected {summary['node_rejected']}; {summary['processed_pct']:.1f} % processed")
     n_rej = summary["pairs_rejected_by_verification"]
     if summary["refine"] == "gicp":
         print(f"  pairs: accepted {summary['relative_pose_messages']}, rejected by verification "
               f"{n_rej}, re-anchored {summary['reanchored']} times")
     if n_win:
-        print(f"  latency per scan        {summary['latency_ms_mean']:.1f} ms mean, receive -> odometry "
+        print(f"  latency per scan        {summary['latency_ms_median']:.1f} ms median, "
+              f"{summary['latency_ms_mean']:.1f} ms mean, receive -> odometry "
               f"published (registration {summary['network_ms_mean']:.1f} ms per pair: network"
               f"{' + GICP' if summary['refine'] == 'gicp' else ''})")
     print(f"  odometry messages       {summary['odometry_messages']} (relative poses {summary['relative_pose_messages']})")
