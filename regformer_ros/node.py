@@ -573,6 +573,7 @@ class RegistrationNode(Node):
             scan = self._slot.get(timeout=0.2)
             if scan is None:
                 continue
+            taken = time.monotonic()
             try:
                 with self._lock:
                     if scan.generation != self._generation:
@@ -596,10 +597,15 @@ class RegistrationNode(Node):
                             self._publish(step, scan)
                         continue
                     self._stages = self._stage_split(scan, step, (time.perf_counter() - t0) * 1e3)
+                    # arrival -> taken by this thread, beyond decoding and cleaning
+                    self._stages["queue_ms"] = max(0.0, (taken - scan.received) * 1e3
+                                                   - scan.decode_ms - scan.clean_ms)
                     if step.reanchored:
                         self._log.info(f"tracking re-anchored at {scan.stamp_ns * 1e-9:.3f} s "
                                        "after rejected scans")
+                    t_pub = time.perf_counter()
                     latency_ms = self._publish(step, scan)
+                    self._stages["publish_ms"] = (time.perf_counter() - t_pub) * 1e3
                     self.stats.add_processed(latency_ms, step.registration_ms
                                              if step.relative is not None else None)
                     self._last_estimate = step.estimate

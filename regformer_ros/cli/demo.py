@@ -232,6 +232,8 @@ def run(args) -> int:
         "wall_s": wall, "node_startup_s": startup_s, "backend": diag.get("backend"),
         "processed_pct": 100.0 * int(diag.get("processed", 0)) / max(int(diag.get("received", 0)), 1),
         "latency_ms_median": float(diag.get("latency_ms_median_total", "nan")),
+        "last_scan_stages_ms": {k[5:]: float(v) for k, v in diag.items()
+                                if k.startswith("last_") and k.endswith("_ms")},
     }
     windows = [_diag_values(d) for d in rec.diag]
     windows = [w for w in windows if int(w.get("window_processed", 0)) > 0]
