@@ -120,3 +120,38 @@ def test_verify_catches_a_network_that_disagrees(cache):
         reg.model.head.fc_t.bias.add_(0.5)             # the eager translation moves by 0.5 m
     with pytest.raises(aot.CompiledError, match="disagrees"):
         net.verify(reg.model)
+
+
+def test_bench_prints_every_stage_and_the_odometry_loop(tmp_path, capsys):
+    """regformer bench: network stages, the node's per-scan path (decode ... local map) and
+    peak RSS, as text and JSON; the stages add up to about the whole scan."""
+    import json
+
+    from regformer_ros.cli.bench import ODOMETRY_STAGES
+    from regformer_ros.cli.main import main
+
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--backend", "eager", "--points", "20000", "--runs", "1",
+                 "--warmup", "0", "--scans", "3", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    for _, label in ODOMETRY_STAGES:
+        assert label in text
+    fig = json.loads(out.read_text())
+    odo = fig["odometry"]
+    assert fig["backend"] == "eager" and fig["peak_rss_mb"] > 100
+    assert fig["encoder_ms_per_scan"] > 0 and fig["bat_heads_ms_per_pair"] > 0
+    assert odo["scans"] == 3 and odo["accepted"] == 3
+    for key, _ in ODOMETRY_STAGES:
+        assert odo[key] >= 0, key
+    assert odo["encoder_ms"] > 0 and odo["bat_heads_ms"] > 0 and odo["refine_ms"] > 0
+    parts = sum(odo[k] for k, _ in ODOMETRY_STAGES)
+    assert 0.7 * odo["scan_ms"] < parts <= 1.2 * odo["scan_ms"], (parts, odo["scan_ms"])
+
+
+def test_compile_cli_help():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "regformer_ros.cli.main", "compile", "--help"],
+                         capture_output=True, text=True)
+    assert out.returncode == 0 and "--cache-dir" in out.stdout and "--force" in out.stdout

@@ -50,6 +50,17 @@ def _log(msg: str) -> None:
     print(f"[demo] {msg}", flush=True)
 
 
+def _peak_rss_mb(pid: int) -> float:
+    """Peak resident memory (VmHWM) of a running process in MB; NaN where unreadable."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError):
+        pass
+    return float("nan")
+
+
 def _prepare_compiled(args) -> None:
     """Build the compiled network for the node's weights and device unless it is built."""
     from .. import compiled as aot
@@ -184,6 +195,7 @@ def run(args) -> int:
             time.sleep(0.2)
         wall = time.time() - t0
     finally:
+        node_rss_mb = _peak_rss_mb(node.pid)
         if node.poll() is None:
             os.killpg(node.pid, signal.SIGINT)
             try:
@@ -229,7 +241,8 @@ def run(args) -> int:
         "end_point_error_pct": 100 * end_err / max(path_len, 1e-9),
         "consecutive_pairs": pairs["pairs"], "pair_rr": pairs["rr"],
         "pair_rte_mean_m": pairs["rte_mean"], "pair_rre_mean_deg": pairs["rre_mean"],
-        "wall_s": wall, "node_startup_s": startup_s, "backend": diag.get("backend"),
+        "wall_s": wall, "node_startup_s": startup_s, "node_peak_rss_mb": node_rss_mb,
+        "backend": diag.get("backend"),
         "processed_pct": 100.0 * int(diag.get("processed", 0)) / max(int(diag.get("received", 0)), 1),
         "latency_ms_median": float(diag.get("latency_ms_median_total", "nan")),
         "last_scan_stages_ms": {k[5:]: float(v) for k, v in diag.items()
@@ -252,7 +265,8 @@ def run(args) -> int:
         print("  NOTE: the weights are UNTRAINED (no shipped weights found): the poses are noise; "
               "the demo still shows the whole pipeline working")
     print(f"  weights                 {summary['weights']}  (refine {summary['refine']}, network "
-          f"backend {summary['backend']}; node up in {startup_s:.1f} s)")
+          f"backend {summary['backend']}; node up in {startup_s:.1f} s, peak RSS "
+          f"{node_rss_mb:.0f} MB)")
     print(f"  scans in bag            {summary['scans_in_bag']}")
     print(f"  node: received {summary['node_received']}, processed {summary['node_processed']}, "
           f"dropped {summary['node_dropped']} ({100 * summary['drop_rate']:.1f} %), "
