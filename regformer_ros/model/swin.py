@@ -227,12 +227,10 @@ class PatchEmbed(nn.Module):
         ph, pw = self.patch
         Ht, Wt = H // ph, W // pw
         patches = image.view(B, Ht, ph, Wt, pw, 3).permute(0, 1, 3, 2, 4, 5).reshape(B, Ht, Wt, ph * pw, 3)
-        pv = pix_valid.view(B, Ht, ph, Wt, pw).permute(0, 1, 3, 2, 4).reshape(B, Ht, Wt, ph * pw)
-        valid = pv.any(-1)
         if self.token_xyz == "mean":
-            n = pv.sum(-1, keepdim=True).clamp_min(1).to(image.dtype)
-            xyz = (patches * pv.unsqueeze(-1)).sum(-2) / n
+            xyz, valid = patch_mean(image, pix_valid, ph, pw)
         else:
+            valid = pix_valid.view(B, Ht, ph, Wt, pw).any(4).any(2)
             xyz = patches[..., 0, :]
         tokens = self.norm(self.proj(patches.reshape(B, Ht, Wt, -1) * self.xyz_scale))
         return tokens * valid.unsqueeze(-1), xyz, valid
@@ -245,13 +243,29 @@ def group_tokens(x: torch.Tensor, fh: int, fw: int) -> torch.Tensor:
         B, H // fh, W // fw, fh * fw, C)
 
 
+def patch_mean(xyz: torch.Tensor, valid: torch.Tensor, fh: int, fw: int
+               ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Mean xyz of the valid cells of each (fh x fw) patch, and whether it has any.
+
+    (B, H, W, 3), (B, H, W) bool -> (B, H/fh, W/fw, 3), (B, H/fh, W/fw) bool. The patch sums
+    are a matmul with a ones vector: compiled (AOTInductor) a reduction or pooling over the
+    regrouped patch cells opened one OpenMP region per output token (4.8 ms for the KITTI
+    grid on 2 cores, 0.3 ms this way; eager 0.5 ms either way).
+    """
+    B, H, W, _ = xyz.shape
+    v = valid.unsqueeze(-1).to(xyz.dtype)
+    both = torch.cat((xyz * v, v), -1)                                  # (B, H, W, 4)
+    cells = both.view(B, H // fh, fh, W // fw, fw, 4).permute(0, 1, 3, 5, 2, 4).reshape(-1, fh * fw)
+    s = (cells @ torch.ones(fh * fw, 1, dtype=xyz.dtype, device=xyz.device)).view(
+        B, H // fh, W // fw, 4)
+    n = s[..., 3]
+    return s[..., :3] / n.clamp_min(1).unsqueeze(-1), n > 0
+
+
 def downsample_xyz(xyz: torch.Tensor, valid: torch.Tensor, fh: int, fw: int
                    ) -> Tuple[torch.Tensor, torch.Tensor]:
     """Mean of valid children's xyz and any-valid. (B,H,W,3),(B,H,W) -> (B,H',W',3),(B,H',W')."""
-    g = group_tokens(xyz, fh, fw)
-    v = group_tokens(valid.unsqueeze(-1).to(xyz.dtype), fh, fw)
-    n = v.sum(-2)
-    return (g * v).sum(-2) / n.clamp_min(1), n.squeeze(-1) > 0
+    return patch_mean(xyz, valid, fh, fw)
 
 
 class PatchMerging(nn.Module):
