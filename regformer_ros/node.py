@@ -234,8 +234,8 @@ class RegistrationNode(Node):
         self._log = self.get_logger()
 
         # The network is loaded, warmed up and run in the worker thread only: torch (eager
-        # and compiled) run from another thread than the one that loaded it measured 1.4-3x
-        # slower per scan (each thread gets its own OpenMP pool); see _start_worker.
+        # and compiled) run from another thread than the one that loaded it measured 1.3-1.6x
+        # slower per scan (benchmarks/thread_check.py); see _start_worker.
         self._stop = threading.Event()
         self._start_worker(p)
         self.stats = Stats()
@@ -596,16 +596,17 @@ class RegistrationNode(Node):
                         if self.cfg["on_reject"] == "inflate":
                             self._publish(step, scan)
                         continue
-                    self._stages = self._stage_split(scan, step, (time.perf_counter() - t0) * 1e3)
+                    stages = self._stage_split(scan, step, (time.perf_counter() - t0) * 1e3)
                     # arrival -> taken by this thread, beyond decoding and cleaning
-                    self._stages["queue_ms"] = max(0.0, (taken - scan.received) * 1e3
-                                                   - scan.decode_ms - scan.clean_ms)
+                    stages["queue_ms"] = max(0.0, (taken - scan.received) * 1e3
+                                             - scan.decode_ms - scan.clean_ms)
                     if step.reanchored:
                         self._log.info(f"tracking re-anchored at {scan.stamp_ns * 1e-9:.3f} s "
                                        "after rejected scans")
                     t_pub = time.perf_counter()
                     latency_ms = self._publish(step, scan)
-                    self._stages["publish_ms"] = (time.perf_counter() - t_pub) * 1e3
+                    stages["publish_ms"] = (time.perf_counter() - t_pub) * 1e3
+                    self._stages = stages   # replaced whole: the stats timer reads it
                     self.stats.add_processed(latency_ms, step.registration_ms
                                              if step.relative is not None else None)
                     self._last_estimate = step.estimate
