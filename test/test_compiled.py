@@ -20,6 +20,9 @@ from regformer_ros.registrar import Registrar
 
 REPO = Path(__file__).resolve().parents[1]
 REAL = REPO.parent / "shared" / "data" / "kitti00_frames0-5"
+# AOTInductor compiles C++: without a compiler the product runs eager (test_auto_without_...)
+needs_cxx = pytest.mark.skipif(not any(shutil.which(c) for c in ("g++", "c++", "clang++")),
+                               reason="no C++ compiler for AOTInductor on this machine")
 
 
 @pytest.fixture(scope="module")
@@ -43,6 +46,7 @@ def scans():
     return [clean_points(sim.scan(i), 100) for i in range(6)]
 
 
+@needs_cxx
 def test_compiled_network_matches_eager_on_real_pairs(cache, scans):
     eager = Registrar.load("default", backend="eager")
     fast = Registrar.load("default", backend="auto", compiled_dir=cache)
@@ -58,6 +62,7 @@ def test_compiled_network_matches_eager_on_real_pairs(cache, scans):
     assert fast.timing["encoder_ms"] > 0 and fast.timing["pair_ms"] > 0
 
 
+@needs_cxx
 def test_compiled_pipeline_odometry_matches_eager(cache, scans):
     """Network + GICP + local map: the same relative poses from both backends."""
     out = []
@@ -79,6 +84,7 @@ def test_auto_without_an_artifact_is_eager_and_says_how_to_build(tmp_path):
     assert "regformer compile" in reg.backend_note
 
 
+@needs_cxx
 def test_other_weights_do_not_use_the_artifact(cache):
     import torch
 
@@ -92,6 +98,7 @@ def test_other_weights_do_not_use_the_artifact(cache):
     assert key_a != key_b and key_b.is_dir() and not key_a.exists()
 
 
+@needs_cxx
 def test_broken_artifact_falls_back_or_raises(cache, tmp_path):
     reg = Registrar.load("default", backend="eager")
     good, _ = aot.artifact_dir(reg.model, reg.device, cache)
@@ -108,6 +115,7 @@ def test_broken_artifact_falls_back_or_raises(cache, tmp_path):
         reg.use_backend("onnx")
 
 
+@needs_cxx
 def test_verify_catches_a_network_that_disagrees(cache):
     """An artifact checked against a network with other weights (same key forced) fails."""
     import torch
