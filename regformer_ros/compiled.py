@@ -219,7 +219,13 @@ def build(model: RegFormer, device: torch.device, cache_dir: Optional[Path] = No
         if out.exists():
             shutil.rmtree(out)
         os.replace(tmp, out)
-    except BaseException:
+    except Exception as exc:  # export / C++ compiler failures: one clear line
+        shutil.rmtree(tmp, ignore_errors=True)
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise CompiledError(f"building the compiled network failed ({type(exc).__name__}: "
+                            f"{first[:300]}); eager PyTorch still works (backend eager / auto)"
+                            ) from exc
+    except BaseException:   # interrupted: nothing half-written is left behind
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     progress(f"built {out} in {manifest['build_s']:.0f} s")

@@ -163,3 +163,18 @@ def test_compile_cli_help():
     out = subprocess.run([sys.executable, "-m", "regformer_ros.cli.main", "compile", "--help"],
                          capture_output=True, text=True)
     assert out.returncode == 0 and "--cache-dir" in out.stdout and "--force" in out.stdout
+
+
+def test_a_failed_build_is_one_clear_error_and_leaves_nothing(tmp_path, monkeypatch):
+    """No C++ compiler (CXX points at a missing program): CompiledError, no artifact folder;
+    backend auto still gives a working eager registrar."""
+    import torch._inductor.config as inductor_config
+
+    reg = Registrar.load("default", backend="eager")
+    monkeypatch.setattr(inductor_config.cpp, "cxx", ("/nonexistent/c++",))
+    with pytest.raises(aot.CompiledError, match="building the compiled network failed"):
+        aot.build(reg.model, reg.device, tmp_path, progress=lambda text: None)
+    directory, _ = aot.artifact_dir(reg.model, reg.device, tmp_path)
+    assert not directory.exists()
+    assert not [p for p in (tmp_path / "compiled").iterdir()]   # no half-written temp folder
+    assert reg.use_backend("auto", tmp_path).startswith("network backend: eager")

@@ -73,7 +73,10 @@ def _prepare_compiled(args) -> None:
         return
     _log("building the compiled network once (about 1.5 minutes on 2 cores; later runs and "
          "node starts reuse it) ...")
-    aot.build(reg.model, reg.device)
+    try:
+        aot.build(reg.model, reg.device)
+    except aot.CompiledError as exc:   # no C++ compiler, an inductor failure ...
+        _log(f"{exc}: the node runs eager PyTorch")
 
 
 def _prepare_data(args) -> Path:
