@@ -233,11 +233,13 @@ def build(model: RegFormer, device: torch.device, cache_dir: Optional[Path] = No
 
 
 class CompiledNetwork:
-    """The two compiled graphs of one network on one device (batch of one scan)."""
+    """The three compiled graphs (projection, encoder, pair) of one network on one device,
+    for a batch of one scan."""
 
     def __init__(self, directory: Path, device: torch.device):
         self.directory = Path(directory)
         self.device = device
+        self.verify_diff = float("nan")   # set by ``load`` (the check against eager)
         try:
             self.manifest = json.loads((self.directory / MANIFEST).read_text())
         except (OSError, ValueError) as exc:
