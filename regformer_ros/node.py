@@ -618,18 +618,9 @@ class RegistrationNode(Node):
     @staticmethod
     def _stage_split(scan: _Scan, step: OdometryStep, process_ms: float) -> Dict[str, float]:
         """Milliseconds of one processed scan per stage (what ``regformer bench`` prints)."""
-        est = step.estimate
-        split = dict(getattr(est, "network_split", None) or {})
-        out = {"decode_ms": scan.decode_ms, "clean_ms": scan.clean_ms,
-               "deskew_ms": step.deskew_ms,
-               "projection_ms": split.get("projection_ms", 0.0),
-               "encoder_ms": split.get("encoder_ms", 0.0),
-               "bat_heads_ms": split.get("pair_ms", 0.0),
-               "refine_preprocess_ms": getattr(est, "preprocess_ms", 0.0),
-               "refine_ms": getattr(est, "refine_ms", 0.0), "map_ms": step.map_ms,
-               "process_ms": process_ms}
-        out["scan_ms"] = scan.decode_ms + scan.clean_ms + process_ms
-        return out
+        return {"decode_ms": scan.decode_ms, "clean_ms": scan.clean_ms, **step.stage_ms(),
+                "process_ms": process_ms,
+                "scan_ms": scan.decode_ms + scan.clean_ms + process_ms}
 
     def _child_frame(self, step: OdometryStep) -> str:
         return self.cfg["base_frame"] or step.frame_id

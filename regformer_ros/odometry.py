@@ -470,6 +470,19 @@ class OdometryStep:
     estimate: Any = None
     info: Any = None
 
+    def stage_ms(self) -> Dict[str, float]:
+        """Milliseconds of this scan per stage of ``Odometry.process``: deskew, projection,
+        encoder, BAT + heads, GICP preprocessing, refine + verify, local map (0 where a stage
+        did not run; what ``regformer bench`` and the node's diagnostics report)."""
+        est = self.estimate
+        split = getattr(est, "network_split", None) or {}
+        return {"deskew_ms": self.deskew_ms,
+                "projection_ms": split.get("projection_ms", 0.0),
+                "encoder_ms": split.get("encoder_ms", 0.0),
+                "bat_heads_ms": split.get("pair_ms", 0.0),
+                "refine_preprocess_ms": getattr(est, "preprocess_ms", 0.0),
+                "refine_ms": getattr(est, "refine_ms", 0.0), "map_ms": self.map_ms}
+
 
 RegisterFn = Callable[[np.ndarray, np.ndarray], Any]
 
