@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import time
 from concurrent.futures import ThreadPoolExecutor
 
 
@@ -27,7 +26,7 @@ def main() -> int:
     args = ap.parse_args()
     import torch
 
-    from regformer_ros.cli.bench import _sim_pair
+    from regformer_ros.cli.bench import _sim_pair, time_ms
     from regformer_ros.pipeline import clean_points
     from regformer_ros.refine import GeometricRefiner, RefineConfig
     from regformer_ros.registrar import Registrar
@@ -39,15 +38,8 @@ def main() -> int:
     pool = ThreadPoolExecutor(1)
     eb = reg.encode([b])[0]
 
-    def timed(fn, n=15, warmup=3):
-        for _ in range(warmup):
-            fn()
-        ts = []
-        for _ in range(n):
-            t0 = time.perf_counter()
-            fn()
-            ts.append((time.perf_counter() - t0) * 1e3)
-        return statistics.median(ts)
+    def timed(fn):
+        return statistics.median(time_ms(fn, 15, 3))
 
     def sequential():
         r2.preprocess(a)

@@ -19,6 +19,7 @@ import json
 import resource
 import statistics
 import time
+from typing import List
 
 from ..data.simulate import synthetic_scan  # noqa: F401 (re-exported)
 from .main import CliError
@@ -100,21 +101,36 @@ def bench_odometry(reg, refine: str, refine_config, scans: int, warmup: int,
         t3 = time.perf_counter()
         if i <= warmup:  # scan 0 has no pair; then the warm-up pairs
             continue
-        est = step.estimate
-        split = est.network_split
         accepted += bool(step.accepted)
         rows.append({"decode_ms": (t1 - t0) * 1e3, "clean_ms": (t2 - t1) * 1e3,
-                     "deskew_ms": step.deskew_ms, "projection_ms": split.get("projection_ms", 0.0),
-                     "encoder_ms": split.get("encoder_ms", 0.0),
-                     "bat_heads_ms": split.get("pair_ms", 0.0),
-                     "refine_preprocess_ms": est.preprocess_ms, "refine_ms": est.refine_ms,
-                     "map_ms": step.map_ms, "scan_ms": (t3 - t0) * 1e3})
+                     **step.stage_ms(), "scan_ms": (t3 - t0) * 1e3})
     fig = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
     fig["scan_ms_p90"] = float(np.percentile([r["scan_ms"] for r in rows], 90))
     fig["scans"] = len(rows)
     fig["accepted"] = accepted
     fig["points_per_scan"] = float(np.median([len(m.data) // m.point_step for m in msgs]))
     return fig
+
+
+def time_ms(fn, runs: int, warmup: int, device=None) -> List[float]:
+    """Call ``fn`` ``warmup`` times untimed, then ``runs`` times -> wall ms of each call
+    (synchronised on a CUDA ``device``, so the GPU's work is inside the time)."""
+    import torch
+
+    def sync():
+        if device is not None and device.type == "cuda":
+            torch.cuda.synchronize(device)
+
+    for _ in range(warmup):
+        fn()
+    sync()
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        fn()
+        sync()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return times
 
 
 def _peak_rss_mb() -> float:
@@ -156,21 +172,8 @@ def run(args) -> int:
     T[:3, 3] = (2.0, 0.3, 0.05)
     src = (tgt @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
 
-    def sync():
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-
-    def timeit(fn, runs=args.runs, warmup=args.warmup):
-        for _ in range(warmup):
-            fn()
-        sync()
-        times = []
-        for _ in range(runs):
-            t0 = time.perf_counter()
-            fn()
-            sync()
-            times.append((time.perf_counter() - t0) * 1e3)
-        return times
+    def timeit(fn):
+        return time_ms(fn, args.runs, args.warmup, device)
 
     rss_before = _peak_rss_mb()
     if device.type == "cuda":

@@ -36,6 +36,7 @@ def run(args) -> int:
     from .. import compiled as aot
     from ..model.projection import project
     from ..protocol import sensor_preset
+    from .bench import time_ms
     from .main import load_registrar
 
     try:
@@ -58,14 +59,7 @@ def run(args) -> int:
         model = reg.model
 
         def timed(fn):
-            for _ in range(2):
-                fn()
-            ts = []
-            for _ in range(args.runs):
-                t = time.perf_counter()
-                fn()
-                ts.append((time.perf_counter() - t) * 1e3)
-            return statistics.median(ts)
+            return statistics.median(time_ms(fn, args.runs, 2, reg.device))
 
         with torch.inference_mode():
             es, et = model.encoder(img_s, m_s), model.encoder(img_t, m_t)
