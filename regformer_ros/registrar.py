@@ -21,7 +21,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 import torch
 
-from .model.projection import pad_batch
+from .model.projection import pad_batch, project
 from .model.regformer import RegFormer, RegFormerConfig
 from .pipeline import InsufficientPointsError, clean_points  # noqa: F401 (re-exported)
 from .protocol import SensorConfig
@@ -299,8 +299,6 @@ class Registrar:
             K encodings, each a list of per-stage tuples of (1, ...) tensors on the device,
             for :meth:`register_encoded`.
         """
-        from .model.projection import project
-
         t0 = time.perf_counter()
         if self.compiled is not None:      # batch of one: the compiled graphs' static shape
             imgs = [self.compiled.project(pad_batch([c], self.device)[0], self.sensor)

@@ -262,12 +262,6 @@ def patch_mean(xyz: torch.Tensor, valid: torch.Tensor, fh: int, fw: int
     return s[..., :3] / n.clamp_min(1).unsqueeze(-1), n > 0
 
 
-def downsample_xyz(xyz: torch.Tensor, valid: torch.Tensor, fh: int, fw: int
-                   ) -> Tuple[torch.Tensor, torch.Tensor]:
-    """Mean of valid children's xyz and any-valid. (B,H,W,3),(B,H,W) -> (B,H',W',3),(B,H',W')."""
-    return patch_mean(xyz, valid, fh, fw)
-
-
 class PatchMerging(nn.Module):
     """Concatenate (fh x fw) neighbours, Linear to out_dim, LayerNorm (spec order).
 
@@ -286,7 +280,7 @@ class PatchMerging(nn.Module):
         x = x * valid.unsqueeze(-1)
         g = group_tokens(x, fh, fw)
         out = self.norm(self.reduction(g.flatten(-2)))
-        xyz2, valid2 = downsample_xyz(xyz, valid, fh, fw)
+        xyz2, valid2 = patch_mean(xyz, valid, fh, fw)
         return out * valid2.unsqueeze(-1), xyz2, valid2
 
 
