@@ -72,12 +72,26 @@ def default_cache_dir() -> Path:
     return (Path(xdg).expanduser() if xdg else Path.home() / ".cache") / "regformer_ros"
 
 
+#: CPU feature flags that decide which vector code the compiled kernels may use.
+_ISA_FLAGS = ("avx", "avx2", "fma", "f16c", "avx512f", "avx512dq", "avx512bw", "avx512vl",
+              "avx512_vnni", "avx512_bf16", "avx512_fp16", "avx_vnni", "amx_tile", "amx_bf16",
+              "amx_int8", "sve", "asimd")
+
+
 def _cpu_isa() -> str:
+    """The vector instruction set the kernels are built for: ATen's CPU capability and the
+    CPU's vector feature flags. (Cheap: inductor's own ``pick_vec_isa`` compiles probe
+    programs, 2.5 s at every start-up, artifact or not.)"""
+    flags: set = set()
     try:
-        from torch._inductor.cpu_vec_isa import pick_vec_isa
-        return str(pick_vec_isa())
-    except Exception:  # noqa: BLE001 - private API; fall back to the machine name
-        return "unknown"
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                flags = set(line.split(":", 1)[1].split())
+                break
+    except OSError:
+        pass
+    return " ".join([torch.backends.cpu.get_cpu_capability(),
+                     *sorted(f for f in _ISA_FLAGS if f in flags)])
 
 
 def artifact_info(model: RegFormer, device: torch.device) -> dict:
