@@ -7,8 +7,9 @@ sequence (``--frames``, seed ``--sim-seed``) forwards, then backwards, and so on
 that keep increasing at ``--rate`` Hz, for ``--duration`` seconds. Every ``--sample`` seconds
 it records the node's RSS and CPU (from /proc), the end-to-end latency percentiles (cloud
 published -> its odometry received, over the window), and the node's own counters from
-``regformer/diagnostics`` (received, processed, dropped, rejected). Writes a JSON summary and
-a PNG of those curves.
+``regformer/diagnostics`` (received, processed, dropped, rejected), the last scan's time per
+stage, and the CPU of each of the node's threads. Writes a JSON summary and a PNG of those
+curves.
 
     .venv/bin/python benchmarks/soak.py --duration 1800 --out docs/reliability/soak_30min
 
@@ -48,6 +49,21 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _thread_cpu_s(pid: int) -> dict:
+    """{"name/tid": CPU seconds} of each thread of ``pid`` (from /proc/PID/task)."""
+    out = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            raw = (task / "stat").read_text()
+        except OSError:
+            continue
+        name = raw[raw.index("(") + 1:raw.rindex(")")]
+        fields = raw.rsplit(")", 1)[1].split()
+        out[f"{name}/{task.name}"] = (int(fields[11]) + int(fields[12])) / os.sysconf(
+            "SC_CLK_TCK")
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -58,6 +74,9 @@ def main(argv=None) -> int:
     p.add_argument("--sample", type=float, default=10.0, help="seconds per sample window")
     p.add_argument("--out", default="soak_out", help="output folder (soak.json, soak.png, "
                                                      "node.log)")
+    p.add_argument("--qos", choices=("reliable", "best_effort"), default="reliable",
+                   help="input QoS of the published clouds and the node's subscription")
+    p.add_argument("--pub-depth", type=int, default=50, help="publisher history depth")
     p.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
                    help="extra node parameter (repeatable)")
     args = p.parse_args(argv)
@@ -80,12 +99,14 @@ def main(argv=None) -> int:
     scans = [sim.scan(i)[:, :3].copy() for i in range(args.frames)]
     max_step = float(np.linalg.norm(np.diff(sim.poses_lidar[:, :3, 3], axis=0), axis=1).max())
 
-    node, log = start_node(out / "node.log", ["qos_reliability:=reliable", "stats_interval:=2.0"]
-                           + list(args.param))
+    node, log = start_node(out / "node.log", [f"qos_reliability:={args.qos}",
+                                              "stats_interval:=2.0"] + list(args.param))
     rclpy.init()
     peer = rclpy.create_node("regformer_soak")
     qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
-    pub = peer.create_publisher(PointCloud2, "points", qos)
+    pub = peer.create_publisher(PointCloud2, "points", QoSProfile(
+        depth=args.pub_depth, reliability=(ReliabilityPolicy.RELIABLE if args.qos == "reliable"
+                                           else ReliabilityPolicy.BEST_EFFORT)))
     sent, arrivals, poses, diag, frame_of = {}, [], [], {}, {}
 
     traces = []
@@ -116,6 +137,7 @@ def main(argv=None) -> int:
     base = 1_700_000_000 * NS
     rss0 = _rss_mb(node.pid)
     cpu_prev, t_prev, n_arr_prev = _cpu_s(node.pid), t_start, 0
+    threads_prev = _thread_cpu_s(node.pid)
     bar = tqdm(total=int(args.duration), unit="s", desc="soak")
     while time.monotonic() - t_start < args.duration and node.poll() is None:
         now = time.monotonic()
@@ -133,6 +155,10 @@ def main(argv=None) -> int:
             window = arrivals[n_arr_prev:]
             lat = np.array([(t - sent[s]) * 1e3 for s, t in window if s in sent])
             cpu = _cpu_s(node.pid)
+            threads = _thread_cpu_s(node.pid)
+            busy = {k2: 100 * (v - threads_prev.get(k2, 0.0)) / max(now - t_prev, 1e-9)
+                    for k2, v in threads.items()}
+            threads_prev = threads
             samples.append({
                 "t_s": now - t_start, "rss_mb": _rss_mb(node.pid),
                 "cpu_pct": 100 * (cpu - cpu_prev) / max(now - t_prev, 1e-9),
@@ -140,7 +166,12 @@ def main(argv=None) -> int:
                 "latency_p50_ms": float(np.percentile(lat, 50)) if len(lat) else None,
                 "latency_p99_ms": float(np.percentile(lat, 99)) if len(lat) else None,
                 **{key: int(diag.get(key, -1)) for key in
-                   ("received", "processed", "dropped", "rejected", "rejected_verification")}})
+                   ("received", "processed", "dropped", "rejected", "rejected_verification")},
+                # the node's last scan per stage, and its busiest threads (% of one core)
+                "stages_ms": {key[5:-3]: float(v) for key, v in diag.items()
+                              if key.startswith("last_") and key.endswith("_ms")},
+                "threads_pct": dict(sorted(((k2, round(v, 1)) for k2, v in busy.items()
+                                           if v >= 1.0), key=lambda kv: -kv[1]))})
             cpu_prev, t_prev, n_arr_prev = cpu, now, len(arrivals)
             next_sample += args.sample
             bar.update(int(args.sample))
@@ -173,7 +204,8 @@ def main(argv=None) -> int:
         step_err.append((float(rte(T_est, T_gt)), float(rre_deg(T_est, T_gt)), a, b))
     bad_steps = [e for e in step_err if e[0] > 2.0 or e[1] > 5.0]
     res = {
-        "duration_s": args.duration, "rate_hz": args.rate, "sent": k,
+        "duration_s": args.duration, "rate_hz": args.rate, "qos": args.qos,
+        "pub_depth": args.pub_depth, "params": list(args.param), "sent": k,
         "odometry": len(arrivals), "processed_fraction": len(arrivals) / max(k, 1),
         "rss_mb_start": rss0, "rss_mb_after_1min": after[0]["rss_mb"] if after else None,
         "rss_mb_end": samples[-1]["rss_mb"] if samples else None,

@@ -83,6 +83,10 @@
     # timestamp, Livox offset_time) with the last motion, to mid-sweep, before registration;
     # clouds without times are untouched
     deskew: true
+    # 1: deskew with the previous velocity only; 2: again with the pair's own motion before
+    # the local-map refinement (about 33 ms more per scan on 2 cores, 2-3x smaller rotation
+    # error on rolling-shutter scans)
+    deskew_passes: 2
     # seconds: after a larger gap in the stream the constant-velocity prior is not used (the
     # motion since is unknown); the network and the identity still propose
     max_prior_gap: 1.0

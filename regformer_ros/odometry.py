@@ -239,24 +239,29 @@ def motion_compensate(points: np.ndarray, times: np.ndarray, xi: np.ndarray) -> 
     Returns:
         (N, 3) float32 points in the frame at the reference time.
     """
-    p = np.asarray(points, dtype=np.float64)[:, :3]
-    t = np.asarray(times, dtype=np.float64).reshape(-1, 1)
+    p = np.asarray(points, dtype=np.float32)[:, :3]
+    t = np.asarray(times, dtype=np.float64).reshape(-1)
     v, w = np.asarray(xi[:3], dtype=np.float64), np.asarray(xi[3:], dtype=np.float64)
     a = float(np.linalg.norm(w))
-    tv = t * v                                           # (N, 3)
     if a < 1e-9:
-        return (p + tv).astype(np.float32)
-    k = w / a
-    th = t * a                                           # (N, 1)
+        return p + (t[:, None] * v).astype(np.float32)
+    # exp(t xi) p = R(t) p + V(t) t v with R = I + sin K + (1 - cos) K^2 (Rodrigues, K the
+    # skew matrix of the unit axis) and V t v = t (v + c1 K v + c2 K^2 v): per-point scalars on
+    # fixed vectors, so two small matrix products instead of four cross products. The
+    # scalars in float64, the products in float32 (the points' own precision).
+    K = _skew(w / a)
+    K2 = K @ K
+    th = t * a
     s, c = np.sin(th), np.cos(th)
-    kp = np.cross(k, p)
-    Rp = p + s * kp + (1.0 - c) * np.cross(k, kp)
-    ktv = np.cross(k, tv)
     with np.errstate(invalid="ignore", divide="ignore"):
-        c1 = np.where(np.abs(th) > 1e-9, (1.0 - c) / th, 0.5 * th)
-        c2 = np.where(np.abs(th) > 1e-9, (th - s) / th, th * th / 6.0)
-    Vtv = tv + c1 * ktv + c2 * np.cross(k, ktv)
-    return (Rp + Vtv).astype(np.float32)
+        big = np.abs(th) > 1e-9
+        c1 = np.where(big, (1.0 - c) / th, 0.5 * th)
+        c2 = np.where(big, (th - s) / th, th * th / 6.0)
+    out = p + s.astype(np.float32)[:, None] * (p @ K.T.astype(np.float32))
+    out += (1.0 - c).astype(np.float32)[:, None] * (p @ K2.T.astype(np.float32))
+    sc = np.stack([t, t * c1, t * c2], 1).astype(np.float32)           # (N, 3)
+    out += sc @ np.stack([v, K @ v, K2 @ v]).astype(np.float32)       # (3, 3)
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -515,9 +520,10 @@ class Odometry:
         max_prior_gap_s: no constant-velocity prior for a scan more than this many seconds
             after the last accepted one (the motion since is unknown).
         deskew: motion-compensate scans that carry per-point times (``Scan.times``) to their
-            stamp, with the constant-velocity twist of the last two accepted scans, before
-            they are registered (as KISS-ICP does), at mid-sweep (see ``_deskew``). Scans
-            without times are untouched.
+            stamp, with the twist of the last accepted scans (``sweep_twist``: their
+            velocity, extrapolated to the sweep's centre once three are known), before they
+            are registered (as KISS-ICP does), at mid-sweep (see ``_deskew``). Scans without
+            times are untouched.
 
     Local map: when the pipeline keeps one (``RegistrationPipeline(odometry="local_map")``),
     each verified pair estimate is refined against a local map of recent accepted scans (the
@@ -542,7 +548,8 @@ class Odometry:
                  relative_floor: Sequence[float] = DEFAULT_RELATIVE_FLOOR,
                  reject_inflation: float = 100.0,
                  reject_covariance: Sequence[float] = (1.0, 1.0, 1.0, 0.1, 0.1, 0.1),
-                 max_prior_gap_s: float = 1.0, deskew: bool = True):
+                 max_prior_gap_s: float = 1.0, deskew: bool = True,
+                 deskew_passes: int = 2):
         if hasattr(pipeline, "admit") and hasattr(pipeline, "register"):
             if prepare is not None:
                 raise ValueError("prepare is for plain register functions; a pipeline admits "
@@ -570,6 +577,9 @@ class Odometry:
             raise ValueError(f"max_prior_gap_s must be >= 0, got {max_prior_gap_s}")
         self.max_prior_gap_ns = int(max_prior_gap_s * 1e9)
         self.deskew = bool(deskew)
+        if int(deskew_passes) not in (1, 2):
+            raise ValueError(f"deskew_passes must be 1 or 2, got {deskew_passes}")
+        self.deskew_passes = int(deskew_passes)
         self.reset()
 
     @staticmethod
@@ -629,7 +639,7 @@ class Odometry:
         """(6,) body twist (v, w) of the last two accepted scans, or None (unknown / stale)."""
         if len(self._history) < 2:
             return None
-        a, b = self._history
+        a, b = self._history[-2], self._history[-1]
         dt = (b.stamp_ns - a.stamp_ns) * 1e-9
         if dt <= 0 or stamp_ns - b.stamp_ns > self.max_prior_gap_ns:
             return None
@@ -659,6 +669,7 @@ class Odometry:
             if s.times is None or s.deskewed or not len(s.times):
                 continue
             t_mid = 0.5 * float(s.times.min() + s.times.max())
+            s.raw_points = s.points
             s.points = motion_compensate(s.points, s.times - t_mid, xi)
             s.to_stamp = se3_exp(-t_mid * xi)
             s.deskewed = True
@@ -672,6 +683,32 @@ class Odometry:
             for f in self.buffer._frames:
                 self.pipeline.map_insert(f.scan, f.pose_lidar)
         self._map_dirty = False
+
+    def _redeskew(self, scan: Scan, T: np.ndarray, dt_s: float) -> bool:
+        """Second deskew pass: the scan deskewed again from its raw points with the twist of
+        the pair just estimated (``T``: target -> scan over ``dt_s``), its GICP preprocessing
+        redone, for the local-map refinement that follows -> whether it ran.
+
+        The first pass used the velocity of the two scans before, which lags the sweep by
+        one or more frame periods; the current pair's motion is the sweep's own for
+        end-stamped sweeps (Velodyne) and one period closer for start-stamped ones (Ouster).
+        The network encoding is kept (the proposal is made; the correction is millimetres).
+        Only with a local map (the pair estimate itself is not redone) and ``deskew_passes``
+        2."""
+        if (self.deskew_passes < 2 or not scan.deskewed or scan.raw_points is None
+                or dt_s <= 0 or not hasattr(self.pipeline, "map_refine")
+                or getattr(self.pipeline, "local_map", None) is None):
+            return False
+        xi = se3_log(T) / dt_s
+        t_mid = 0.5 * float(scan.times.min() + scan.times.max())
+        scan.points = motion_compensate(scan.raw_points, scan.times - t_mid, xi)
+        scan.to_stamp = se3_exp(-t_mid * xi)
+        scan.geometry = None
+        try:
+            self.pipeline.preprocess(scan)
+        except ValueError:
+            return False    # the map refinement is skipped (map_refine needs the geometry)
+        return True
 
     @staticmethod
     def _at_stamp(pose: np.ndarray, scan: Scan) -> np.ndarray:
@@ -756,6 +793,9 @@ class Odometry:
             if hasattr(self.pipeline, "map_refine"):
                 # odometry mode local_map: refine the verified pair estimate against the map
                 t0 = time.perf_counter()
+                if self._redeskew(scan, T, (scan.stamp_ns - target.stamp_ns) * 1e-9):
+                    self._deskew_ms += (time.perf_counter() - t0) * 1e3
+                    t0 = time.perf_counter()
                 refined, used = self.pipeline.map_refine(scan, target.pose_lidar @ T)
                 if used:
                     T = invert_transform(target.pose_lidar) @ refined

@@ -93,6 +93,7 @@ class Scan:
         times: (N,) float64 per-point times, seconds from the stamp (None when the driver
             sent none); odometry deskews the points with them once, before registration.
         deskewed: True once the points were motion-compensated (to mid-sweep).
+        raw_points: (N, 3) the points as measured, kept once deskewed (for a second pass).
         to_stamp: (4, 4) from the frame the points are expressed in to the sensor frame at
             the stamp (None: the same frame). Deskewed scans are expressed at mid-sweep,
             which keeps velocity errors out of the scan's estimated pose.
@@ -107,6 +108,7 @@ class Scan:
     geometry: Any = None
     times: Optional[np.ndarray] = None
     deskewed: bool = False
+    raw_points: Optional[np.ndarray] = None
     to_stamp: Optional[np.ndarray] = None
 
     def __len__(self) -> int:
@@ -251,6 +253,18 @@ class RegistrationPipeline:
             split.update(projection_ms=timing.get("projection_ms", 0.0),
                          encoder_ms=timing.get("encoder_ms", 0.0))
         return (time.perf_counter() - t0) * 1e3
+
+    def preprocess(self, scan: Scan) -> float:
+        """The scan's GICP preprocessing (``scan.geometry``) when it has none -> ms.
+
+        Raises:
+            InsufficientPointsError: too few points for GICP.
+        """
+        from .refine import RefineError
+        try:
+            return self._preprocess((scan,))
+        except RefineError as exc:
+            raise InsufficientPointsError(str(exc)) from None
 
     def _preprocess(self, scans: Sequence[Scan]) -> float:
         ms = 0.0

@@ -563,6 +563,14 @@ def test_motion_compensation_matches_the_exponential_and_undoes_a_rolling_shutte
     xi = se3_log(invert_transform(sim.poses_lidar[1]) @ sim.poses_lidar[2]) * 10.0
     np.testing.assert_allclose(motion_compensate(raw[:, :3], times, xi), static[:, :3],
                                atol=1e-4)
+    # end-stamped (Velodyne): the sweep came from frame 0, times before the stamp
+    raw, times = sim.scan_with_times(1, stamp="end")
+    assert times.min() >= -0.1 and times.max() < 0
+    xi = se3_log(invert_transform(sim.poses_lidar[0]) @ sim.poses_lidar[1]) * 10.0
+    np.testing.assert_allclose(motion_compensate(raw[:, :3], times, xi), static[:, :3],
+                               atol=1e-4)
+    with pytest.raises(ValueError, match="stamp"):
+        sim.scan_with_times(1, stamp="middle")
 
 
 def test_deskew_on_rolling_shutter_scans_stays_stable_and_accurate():
@@ -587,3 +595,34 @@ def test_deskew_on_rolling_shutter_scans_stays_stable_and_accurate():
             assert scan.deskewed and scan.to_stamp is not None
     assert max(errs) < 0.02, errs
     assert max(errs[-4:]) < 0.02                     # no growth towards the end
+
+
+@pytest.mark.parametrize("stamp", ["start", "end"])
+def test_second_deskew_pass_with_the_pairs_own_motion_beats_the_previous_velocity(stamp):
+    """Deskewing with the previous velocity lags the sweep; the second pass (the pair's own
+    motion, then the local-map refinement) must cut the rotation error of rolling-shutter
+    pairs, for start- and end-stamped sweeps, and stay stable."""
+    from regformer_ros.data.simulate import SimConfig, Simulator
+    from regformer_ros.metrics import rre_deg
+    from regformer_ros.pipeline import RegistrationPipeline
+
+    sim = Simulator(SimConfig(seed=5503, frames=16, speed_min=9.0, speed_max=11.0,
+                              speed_typical=10.0, stop_prob=0.0))
+    scans = [sim.scan_with_times(i, stamp=stamp) for i in range(16)]
+    if stamp == "end":
+        assert scans[3][1].max() <= 0 and scans[3][1].min() >= -0.1
+    errs = {}
+    for passes in (1, 2):
+        pipe = RegistrationPipeline(None, seeds=("prior", "identity"))
+        odo = Odometry(pipe, gap=1, deskew=True, deskew_passes=passes)
+        e = []
+        for i, (pts, times) in enumerate(scans):
+            scan = pipe.admit(pts, int(sim.times[i] * 1e9) + 1, "l", times=times)
+            s = odo.process(scan, scan.stamp_ns, "l")
+            assert s.accepted, s.reason
+            if i >= 4:
+                e.append(rre_deg(s.relative_lidar, sim.pair_gt(i - 1, i)))
+                assert (scan.raw_points is not None) and scan.deskewed
+        errs[passes] = np.array(e)
+    assert errs[2].mean() < 0.7 * errs[1].mean(), errs
+    assert errs[2][-4:].max() < 0.1, errs                   # stable to the end

@@ -888,28 +888,38 @@ class Simulator:
         """Scan i -> (M, 4) float32 (x, y, z, intensity) in the sensor frame at world_poses[i]."""
         return self.scan_with_labels(i)[0]
 
-    def scan_with_times(self, i: int, rolling_shutter: bool = True
+    def scan_with_times(self, i: int, rolling_shutter: bool = True, stamp: str = "start"
                         ) -> Tuple[np.ndarray, np.ndarray]:
         """Scan i as a spinning sensor moving during its sweep measures it.
 
-        The sweep starts at the frame's stamp (azimuth -pi, behind the sensor) and turns
-        through 360 degrees in 1 / rate_hz seconds; each point's time is its azimuth's. With
-        ``rolling_shutter`` the points are where a sensor moving at the frame's constant twist
-        (towards frame i + 1) sees them, so only deskewing recovers the scan of ``scan(i)``;
-        the ground truth stays the pose at the stamp.
+        The sweep turns through 360 degrees in 1 / rate_hz seconds from azimuth -pi (behind
+        the sensor); each point's time is its azimuth's. ``stamp`` says where the frame's
+        stamp lies: at the sweep's start ("start", as Ouster drivers stamp; the sweep runs
+        towards frame i + 1, times in [0, T)) or at its end ("end", as the Velodyne driver
+        stamps its last packet; the sweep comes from frame i - 1, times in [-T, 0)). With
+        ``rolling_shutter`` the points are where a sensor moving at that sweep's constant
+        twist sees them, so only deskewing recovers the scan of ``scan(i)``; the ground truth
+        stays the pose at the stamp.
 
         Returns:
             (M, 4) float32 (x, y, z, intensity) and (M,) float64 seconds from the stamp.
         """
         from ..odometry import motion_compensate, se3_log
 
+        if stamp not in ("start", "end"):
+            raise ValueError(f"stamp must be 'start' or 'end', got {stamp!r}")
         i = self._check_index(i)
         pts = self.scan(i)
         period = 1.0 / self.config.rate_hz
         az = np.arctan2(pts[:, 1], pts[:, 0]).astype(np.float64)
         times = (az + math.pi) / (2 * math.pi) * period
+        if stamp == "end":
+            times = times - period
         if rolling_shutter and len(self) > 1:
-            j, k = (i, i + 1) if i + 1 < len(self) else (i - 1, i)
+            if stamp == "end":
+                j, k = (i - 1, i) if i >= 1 else (i, i + 1)
+            else:
+                j, k = (i, i + 1) if i + 1 < len(self) else (i - 1, i)
             xi = se3_log(invert_transform(self.poses_lidar[j]) @ self.poses_lidar[k]) / period
             out = pts.copy()
             out[:, :3] = motion_compensate(pts[:, :3], -times, xi)
