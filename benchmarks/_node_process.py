@@ -7,14 +7,17 @@ import signal
 import subprocess
 import sys
 from pathlib import Path
-from typing import Sequence, Tuple
+from typing import Optional, Sequence, Tuple
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def start_node(log_path, params: Sequence[str]) -> Tuple[subprocess.Popen, object]:
+def start_node(log_path, params: Sequence[str], profile: Optional[str] = None,
+               profile_period_s: float = 60.0) -> Tuple[subprocess.Popen, object]:
     """Start ``registration_node`` with ``-p NAME:=VALUE`` ``params``, its output to
-    ``log_path``; sets this process's ROS environment to the same private domain.
+    ``log_path``; sets this process's ROS environment to the same private domain. With
+    ``profile`` (a JSON path) the node runs under ``_stack_sampler.py`` (where each thread
+    spends its time, per ``profile_period_s`` window).
 
     Returns (process, open log file)."""
     domain = 1 + os.getpid() % 100
@@ -24,6 +27,9 @@ def start_node(log_path, params: Sequence[str]) -> Tuple[subprocess.Popen, objec
                                            "ROS_AUTOMATIC_DISCOVERY_RANGE")})
     log = open(log_path, "w")
     cmd = [sys.executable, "-m", "regformer_ros.node", "--ros-args"]
+    if profile:
+        cmd = [sys.executable, str(REPO / "benchmarks" / "_stack_sampler.py"), str(profile),
+               str(profile_period_s), "--", "--ros-args"]
     for kv in params:
         cmd += ["-p", kv]
     node = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=REPO,

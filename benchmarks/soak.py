@@ -77,11 +77,22 @@ def main(argv=None) -> int:
     p.add_argument("--qos", choices=("reliable", "best_effort"), default="reliable",
                    help="input QoS of the published clouds and the node's subscription")
     p.add_argument("--pub-depth", type=int, default=50, help="publisher history depth")
+    p.add_argument("--dds-profile", metavar="XML",
+                   help="Fast DDS profile for the node and this process "
+                        "(FASTRTPS_DEFAULT_PROFILES_FILE), e.g. config/fastdds_large_data.xml")
+    p.add_argument("--profile", action="store_true",
+                   help="run the node under benchmarks/_stack_sampler.py: OUT/profile.json "
+                        "says where each of its threads spends its time, per minute")
     p.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
                    help="extra node parameter (repeatable)")
     args = p.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.dds_profile:
+        xml = Path(args.dds_profile).resolve()
+        if not xml.is_file():
+            p.error(f"--dds-profile: no such file {xml}")
+        os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(xml)
 
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
@@ -100,7 +111,8 @@ def main(argv=None) -> int:
     max_step = float(np.linalg.norm(np.diff(sim.poses_lidar[:, :3, 3], axis=0), axis=1).max())
 
     node, log = start_node(out / "node.log", [f"qos_reliability:={args.qos}",
-                                              "stats_interval:=2.0"] + list(args.param))
+                                              "stats_interval:=2.0"] + list(args.param),
+                           profile=str(out / "profile.json") if args.profile else None)
     rclpy.init()
     peer = rclpy.create_node("regformer_soak")
     qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
@@ -138,6 +150,7 @@ def main(argv=None) -> int:
     rss0 = _rss_mb(node.pid)
     cpu_prev, t_prev, n_arr_prev = _cpu_s(node.pid), t_start, 0
     threads_prev = _thread_cpu_s(node.pid)
+    late, own_prev = [], time.process_time()   # publisher: ms behind its schedule; its CPU
     bar = tqdm(total=int(args.duration), unit="s", desc="soak")
     while time.monotonic() - t_start < args.duration and node.poll() is None:
         now = time.monotonic()
@@ -145,6 +158,7 @@ def main(argv=None) -> int:
             s = base + int(k * period * NS)
             pub.publish(encode(scans[idx], "velodyne", s))
             sent[s] = time.monotonic()
+            late.append((sent[s] - next_pub) * 1e3)
             frame_of[s] = idx
             k += 1
             if not 0 <= idx + direction < len(scans):
@@ -170,9 +184,15 @@ def main(argv=None) -> int:
                 # the node's last scan per stage, and its busiest threads (% of one core)
                 "stages_ms": {key[5:-3]: float(v) for key, v in diag.items()
                               if key.startswith("last_") and key.endswith("_ms")},
+                # the publisher (this process): how late it published, its own CPU
+                "publish_late_ms_p50": float(np.percentile(late, 50)) if late else None,
+                "publish_late_ms_p99": float(np.percentile(late, 99)) if late else None,
+                "publisher_cpu_pct": 100 * (time.process_time() - own_prev) / max(
+                    now - t_prev, 1e-9),
                 "threads_pct": dict(sorted(((k2, round(v, 1)) for k2, v in busy.items()
                                            if v >= 1.0), key=lambda kv: -kv[1]))})
             cpu_prev, t_prev, n_arr_prev = cpu, now, len(arrivals)
+            late, own_prev = [], time.process_time()
             next_sample += args.sample
             bar.update(int(args.sample))
         rclpy.spin_once(peer, timeout_sec=max(0.0, min(next_pub, next_sample)
@@ -205,7 +225,8 @@ def main(argv=None) -> int:
     bad_steps = [e for e in step_err if e[0] > 2.0 or e[1] > 5.0]
     res = {
         "duration_s": args.duration, "rate_hz": args.rate, "qos": args.qos,
-        "pub_depth": args.pub_depth, "params": list(args.param), "sent": k,
+        "pub_depth": args.pub_depth, "params": list(args.param),
+        "dds_profile": args.dds_profile, "sent": k,
         "odometry": len(arrivals), "processed_fraction": len(arrivals) / max(k, 1),
         "rss_mb_start": rss0, "rss_mb_after_1min": after[0]["rss_mb"] if after else None,
         "rss_mb_end": samples[-1]["rss_mb"] if samples else None,

@@ -96,7 +96,10 @@ def weighted_alignment(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor
 
     Finds (q, t) minimising sum_i w_i |R(q) a_i + t - b_i|^2. The quaternion is the top
     eigenvector of Horn's 4 x 4 matrix, so no SVD sign fix is needed; computed in float64.
-    Args: a, b (B, N, 3) corresponding points; w (B, N) non-negative weights (sum > 0).
+    A row with fewer than 3 positively weighted points, or with coincident points, gets the
+    identity rotation (and the translation between the weighted centroids), with finite
+    gradients.
+    Args: a, b (B, N, 3) corresponding points; w (B, N) non-negative weights.
     Returns: q (B, 4) unit quaternion (w >= 0), t (B, 3), in the dtype of ``a``.
     """
     dt = a.dtype
@@ -115,9 +118,19 @@ def weighted_alignment(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor
         torch.stack((Szx - Sxz, Sxy + Syx, -Sxx + Syy - Szz, Syz + Szy), -1),
         torch.stack((Sxy - Syx, Szx + Sxz, Syz + Szy, -Sxx - Syy + Szz), -1),
     ), -2)
-    # a tiny diagonal ramp separates eigenvalues of degenerate inputs (eigh's gradient has
-    # 1 / (l_i - l_j) terms) and favours the identity among equally good rotations
-    N = N + torch.diag(torch.tensor([1e-9, 0.0, 0.0, 0.0], dtype=N.dtype, device=N.device))
+    # eigh's gradient has 1 / (l_i - l_j) terms: a diagonal ramp relative to the entries'
+    # scale (m^2; an absolute 1e-9 was nothing next to them) separates the eigenvalues of
+    # degenerate inputs and favours the identity among equally good rotations. Rows without
+    # support (fewer than 3 weighted points, or coincident ones: S ~ 0) are not solved: they
+    # get the identity rotation from a constant matrix, so no NaN reaches their gradient
+    # (a torch.where on the output would still multiply the NaN by 0).
+    ramp = torch.tensor([1.0, 0.5, 0.25, 0.0], dtype=N.dtype, device=N.device)
+    scale = S.detach().abs().flatten(1).amax(-1)                                     # (B,)
+    spread = (w.detach().unsqueeze(-1) * (a.detach() - ca.detach().unsqueeze(1)) ** 2).sum(
+        (1, 2))
+    support = ((w > 0).sum(-1) >= 3) & (scale > 1e-9 * spread.clamp_min(1e-12))
+    N = torch.where(support[:, None, None], N + torch.diag_embed(1e-6 * scale[:, None] * ramp),
+                    torch.diag(ramp).expand_as(N))
     _, vecs = torch.linalg.eigh(N)
     q = vecs[..., -1]
     q = q * torch.where(q[:, :1] < 0, -1.0, 1.0)

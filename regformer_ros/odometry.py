@@ -696,7 +696,8 @@ class Odometry:
         Only with a local map (the pair estimate itself is not redone) and ``deskew_passes``
         2."""
         if (self.deskew_passes < 2 or not scan.deskewed or scan.raw_points is None
-                or dt_s <= 0 or not hasattr(self.pipeline, "map_refine")
+                or not 0 < dt_s * 1e9 <= self.max_prior_gap_ns   # a stale pair's average
+                or not hasattr(self.pipeline, "map_refine")
                 or getattr(self.pipeline, "local_map", None) is None):
             return False
         xi = se3_log(T) / dt_s

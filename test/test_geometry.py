@@ -85,3 +85,31 @@ def test_weighted_alignment_recovers_a_transform_and_ignores_zero_weight_outlier
     qe, te = weighted_alignment(a, b, w)
     (qe.sum() + te.sum()).backward()
     assert torch.isfinite(a.grad).all()
+
+
+def test_weighted_alignment_has_finite_gradients_on_degenerate_rows():
+    """One point, coincident points and two points have no (unique) rotation: identity, the
+    centroid translation, and finite gradients (the old where-fallback let 0 x NaN through)."""
+    from regformer_ros.geometry import weighted_alignment
+    gen = torch.Generator().manual_seed(1)
+    a = torch.randn(4, 30, 3, generator=gen, dtype=torch.float64) * 5
+    b = a + torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
+    w = torch.ones(4, 30, dtype=torch.float64)
+    w[0, 1:] = 0                                  # one point
+    a = a.clone()
+    a[1] = a[1, :1].expand(30, 3)                 # coincident points
+    b[1] = a[1] + 1.0
+    w[2, 2:] = 0                                  # two points
+    a.requires_grad_(True)
+    wg = w.clone().requires_grad_(True)
+    q, t = weighted_alignment(a, b, wg)
+    (q.sum() + t.sum()).backward()
+    assert torch.isfinite(a.grad).all() and torch.isfinite(wg.grad).all()
+    ident = torch.tensor([1.0, 0, 0, 0], dtype=torch.float64)
+    for row in range(3):
+        assert torch.allclose(q[row], ident), row
+    assert torch.allclose(t[0], b[0, 0] - a[0, 0].detach())
+    assert torch.allclose(t[1], torch.ones(3, dtype=torch.float64))
+    # the supported row is still solved exactly (translation only here)
+    assert torch.allclose(q[3], ident, atol=1e-9)
+    assert torch.allclose(t[3], torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64), atol=1e-6)

@@ -456,6 +456,8 @@ def test_gap2_lidar_frame_odometry_with_sim_time(ros_domain_id, weights, tmp_pat
     (dict(base_frame="odom"), "both 'odom'"),
     (dict(sensor="hdl32"), "unknown sensor preset"),
     (dict(publish_tf="yes"), "publish_tf must be true or false"),
+    (dict(deskew_passes=3), "deskew_passes must be 1 or 2"),
+    (dict(deskew_passes=0), "deskew_passes must be an integer >= 1"),
     (dict(weights="/nonexistent/w.pt"), "weight file not found"),
 ])
 def test_bad_parameters_are_refused_with_a_reason(ros_domain_id, weights, params, words):

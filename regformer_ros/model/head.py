@@ -71,9 +71,9 @@ class PoseHead(nn.Module):
         logits = self.weight_mlp(torch.cat(parts, -1))
         w = masked_softmax_tokens(logits, valid)
         v = (fe * w).sum(1)
-        h = self.fc(self.drop(v))
-        q = quat_normalize(self.fc_q(self.drop(h)))
-        t = self.fc_t(self.drop(h))
+        h = self.fc(self.drop(v))           # dropout once, before the FCs (spec section 4)
+        q = quat_normalize(self.fc_q(h))
+        t = self.fc_t(h)
         return q, t, logits
 
 
@@ -95,10 +95,9 @@ def procrustes_step(dq: torch.Tensor, dt: torch.Tensor, x: torch.Tensor, match: 
     c = conf_logits.squeeze(-1).float()
     c = c.masked_fill(~ok, mask_value(c.dtype))
     wgt = torch.softmax(c, -1) * ok
-    some = ok.any(-1, keepdim=True)                                      # (B, 1)
-    qa, ta = weighted_alignment(x.float(), match.float(), torch.where(some, wgt, 1.0))
-    qa = torch.where(some, qa, torch.tensor([1.0, 0.0, 0.0, 0.0], device=qa.device))
-    ta = torch.where(some, ta, 0.0)
+    # rows without 3 matched tokens have zero weights: weighted_alignment gives them the
+    # identity (rotation and, with no weighted centroid, translation) with finite gradients
+    qa, ta = weighted_alignment(x.float(), match.float(), wgt)
     return compose_qt(dq, dt, qa.to(dq.dtype), ta.to(dt.dtype))
 
 
