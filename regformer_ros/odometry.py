@@ -519,11 +519,13 @@ class Odometry:
         reject_covariance: (6,) diagonal floor of a rejected scan's pose covariance.
         max_prior_gap_s: no constant-velocity prior for a scan more than this many seconds
             after the last accepted one (the motion since is unknown).
-        deskew: motion-compensate scans that carry per-point times (``Scan.times``) to their
-            stamp, with the twist of the last accepted scans (``sweep_twist``: their
-            velocity, extrapolated to the sweep's centre once three are known), before they
-            are registered (as KISS-ICP does), at mid-sweep (see ``_deskew``). Scans without
+        deskew: motion-compensate scans that carry per-point times (``Scan.times``) with
+            the constant-velocity twist of the last two accepted scans before they are
+            registered (as KISS-ICP does), to mid-sweep (see ``_deskew``). Scans without
             times are untouched.
+        deskew_passes: 2 (default) deskews each scan a second time from its raw points with
+            the verified pair's own motion before the local-map refinement (``_redeskew``);
+            1 keeps the first pass only.
 
     Local map: when the pipeline keeps one (``RegistrationPipeline(odometry="local_map")``),
     each verified pair estimate is refined against a local map of recent accepted scans (the

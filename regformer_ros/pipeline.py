@@ -91,7 +91,8 @@ class Scan:
         stamp_ns: header stamp, integer nanoseconds (0 when unknown).
         frame_id: header frame id.
         times: (N,) float64 per-point times, seconds from the stamp (None when the driver
-            sent none); odometry deskews the points with them once, before registration.
+            sent none); odometry deskews the points with them before registration (and, with
+            deskew_passes 2, again before the local-map refinement).
         deskewed: True once the points were motion-compensated (to mid-sweep).
         raw_points: (N, 3) the points as measured, kept once deskewed (for a second pass).
         to_stamp: (4, 4) from the frame the points are expressed in to the sensor frame at
