@@ -11,7 +11,11 @@ published -> its odometry received, over the window), and the node's own counter
 stage, and the CPU of each of the node's threads. Writes a JSON summary and a PNG of those
 curves.
 
-    .venv/bin/python benchmarks/soak.py --duration 1800 --out docs/reliability/soak_30min
+    .venv/bin/python benchmarks/soak.py --duration 1800 \
+        --dds-profile config/fastdds_large_data.xml --out docs/reliability/soak_30min_shm
+
+Without ``--dds-profile`` Fast DDS's default transports fragment every 2 MB cloud, and after
+a few minutes the clouds reach the node in bunches (README, "Reliability").
 
 Checks (printed): RSS growth after the first minute, p99 / p50 latency, crashes (node alive, no
 Traceback), garbage poses (non-finite, a jump larger than 10x the sequence's largest step, or
