@@ -52,6 +52,13 @@ SENSOR_PRESETS: Dict[str, SensorConfig] = {
 }
 
 
+#: Nominal laser elevations of the Velodyne HDL-64E S2 (KITTI's sensor), degrees, top first:
+#: the upper block of 32 lasers from +2.0 to -8.33 deg at 1/3 deg, the lower block of 32 from
+#: -8.83 to -24.33 deg at 1/2 deg (the manual's nominal values; each unit is calibrated).
+HDL64E_ELEVATIONS_DEG: Tuple[float, ...] = tuple(
+    [2.0 - k / 3.0 for k in range(32)] + [-8.0 - 5.0 / 6.0 - k / 2.0 for k in range(32)])
+
+
 def sensor_preset(name: str, **overrides) -> SensorConfig:
     """Return the named preset, optionally with some fields overridden."""
     try:

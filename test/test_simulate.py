@@ -315,3 +315,31 @@ def test_cli_writes_and_refuses_to_mix_sequences(tmp_path):
     assert len(seq) == 2 and len(seq.poses_cam) == 2
     expect = Simulator(SimConfig(seed=3, frames=2, sensor=sensor_preset("vlp16", width=90)))
     np.testing.assert_array_equal(seq.scan(1), expect.scan(1))
+
+
+def test_hdl64e_laser_table_two_blocks_and_cli(tmp_path):
+    """beam_profile 'hdl64e': the HDL-64E S2's two laser blocks (1/3 deg then 1/2 deg), inside
+    the KITTI FOV; a sensor with another beam count is refused."""
+    from regformer_ros.cli.main import main
+    from regformer_ros.protocol import HDL64E_ELEVATIONS_DEG
+
+    kitti = sensor_preset("kitti")
+    el = np.degrees(beam_elevations(kitti, "hdl64e"))
+    assert el.shape == (64,) and (np.diff(el) < 0).all()
+    np.testing.assert_allclose(np.diff(el[1:32]), -1.0 / 3.0, atol=1e-9)
+    np.testing.assert_allclose(np.diff(el[32:]), -0.5, atol=1e-9)
+    assert kitti.fov_down_deg < el[-1] and el[0] < kitti.fov_up_deg
+    np.testing.assert_allclose(el[1:], HDL64E_ELEVATIONS_DEG[1:])
+    with pytest.raises(ValueError, match="hdl64e"):
+        beam_elevations(MEDIUM, "hdl64e")
+    with pytest.raises(ValueError, match="beam_profile"):
+        SimConfig(beam_profile="hdl32")
+    sim = Simulator(SimConfig(seed=5151, frames=2, beam_profile="hdl64e"))
+    pts = sim.scan(0)
+    ang = np.degrees(np.arctan2(pts[:, 2], np.hypot(pts[:, 0], pts[:, 1])))
+    assert ang.max() < 2.5 and ang.min() > -25.0 and len(pts) > 10000
+    # the CLI: a KITTI-layout sequence with the table, and a clear error for a wrong value
+    assert main(["simulate", str(tmp_path), "--seq", "0", "--frames", "1", "--seed", "5151",
+                 "--beam-profile", "hdl64e", "--quiet"]) == 0
+    assert (tmp_path / "sequences" / "00" / "velodyne" / "000000.bin").is_file()
+    assert main(["simulate", str(tmp_path / "b"), "--beam-profile", "steep", "--quiet"]) != 0

@@ -35,6 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--fov-down", type=float, default=None,
                    help="bottom of the vertical FOV, degrees")
     g.add_argument("--columns", type=int, default=None, help="columns (firings) per revolution")
+    g.add_argument("--beam-profile", default=None, metavar="A|hdl64e",
+                   help="beam elevation spacing: a number in (0, 1] (1 = uniform; default 0.6 "
+                        "for 64 beams, else 1) or hdl64e (the real HDL-64E S2 laser table)")
     s = parser.add_argument_group("simulation")
     s.add_argument("--noise-std", type=float, default=defaults["noise_std"],
                    help="Gaussian range noise, metres (default: %(default)s)")
@@ -78,12 +81,23 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--beams must be >= 2, got {args.beams}")
     if args.columns is not None and args.columns < 8:
         raise CliError(f"--columns must be >= 8, got {args.columns}")
+    profile = args.beam_profile
+    if profile is not None and profile != "hdl64e":
+        try:
+            profile = float(profile)
+        except ValueError:
+            raise CliError(f"--beam-profile must be a number in (0, 1] or hdl64e, got "
+                           f"{args.beam_profile!r}") from None
     try:
         sensor = sensor_preset(args.sensor, height=args.beams, width=args.columns,
                                fov_up_deg=args.fov_up, fov_down_deg=args.fov_down)
         config = SimConfig(seed=args.seed, frames=args.frames, sensor=sensor,
                            noise_std=args.noise_std, dropout=args.dropout, max_range=args.max_range,
-                           speed_min=args.speed_min, speed_max=args.speed_max)
+                           speed_min=args.speed_min, speed_max=args.speed_max,
+                           beam_profile=profile)
+        if profile == "hdl64e":
+            from ..data.simulate import beam_elevations
+            beam_elevations(sensor, profile)      # a sensor the table does not fit: an error now
     except ValueError as exc:
         raise CliError(str(exc)) from None
     t0 = time.perf_counter()

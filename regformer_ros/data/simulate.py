@@ -31,14 +31,14 @@ import os
 import re
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
-from typing import List, Optional, Tuple
+from typing import List, Optional, Tuple, Union
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from ..fileio import atomic_write
 from ..geometry import euler_to_matrix, invert_transform, make_transform
-from ..protocol import LIDAR_RATE_HZ, SENSOR_PRESETS, SensorConfig
+from ..protocol import HDL64E_ELEVATIONS_DEG, LIDAR_RATE_HZ, SENSOR_PRESETS, SensorConfig
 from .kitti import lidar_to_cam_poses, write_calib, write_poses, write_scan
 
 #: Surface class of each returned point (``Simulator.scan_with_labels``), index = label value.
@@ -79,7 +79,8 @@ class SimConfig:
         moving_cars_per_km: traffic density per lane (3 traffic lanes beside the ego lane).
         terrain_amplitude: amplitude scale of the terrain undulation, metres (0: flat).
         beam_profile: elevation spacing, 1.0 = uniform, < 1 denser near the top;
-            None: 0.6 (HDL-64E-like) for 64 beams, uniform otherwise.
+            None: 0.6 (HDL-64E-like) for 64 beams, uniform otherwise; "hdl64e": the real
+            HDL-64E S2 laser table (64 beams).
         rate_hz: scan rate (frame period = 1 / rate_hz).
     """
 
@@ -99,7 +100,7 @@ class SimConfig:
     stop_prob: float = 0.05
     moving_cars_per_km: float = 10.0
     terrain_amplitude: float = 0.6
-    beam_profile: Optional[float] = None
+    beam_profile: Union[float, str, None] = None
     rate_hz: float = LIDAR_RATE_HZ
 
     def __post_init__(self) -> None:
@@ -119,8 +120,9 @@ class SimConfig:
             (0 <= self.stop_prob <= 1, f"stop_prob must be in [0, 1], got {self.stop_prob}"),
             (self.moving_cars_per_km >= 0, "moving_cars_per_km must be >= 0"),
             (self.terrain_amplitude >= 0, "terrain_amplitude must be >= 0"),
-            (self.beam_profile is None or 0 < self.beam_profile <= 1,
-             f"beam_profile must be in (0, 1], got {self.beam_profile}"),
+            (self.beam_profile is None or self.beam_profile == "hdl64e"
+             or (not isinstance(self.beam_profile, str) and 0 < self.beam_profile <= 1),
+             f"beam_profile must be in (0, 1] or 'hdl64e', got {self.beam_profile!r}"),
             (self.rate_hz > 0, f"rate_hz must be positive, got {self.rate_hz}"),
             (self.sensor.fov_up_deg < 90 and self.sensor.fov_down_deg > -90,
              "sensor FOV must lie within (-90, 90) degrees"),
@@ -149,14 +151,27 @@ def normalize_seq(seq) -> str:
     return f"{int(s):02d}"
 
 
-def beam_elevations(sensor: SensorConfig, profile: Optional[float] = None) -> np.ndarray:
+def beam_elevations(sensor: SensorConfig, profile: Union[float, str, None] = None
+                    ) -> np.ndarray:
     """Beam elevations (H,) radians, row 0 at the top, strictly decreasing, inside the FOV.
 
     ``profile`` a in (0, 1]: elevation = up - span * (a u + (1 - a) u^2), u = row / (H - 1);
     a = 1 is uniform, a = 0.6 puts about 40 % of the span in the upper half of the beams
-    (the HDL-64E's two laser blocks). None: 0.6 for 64 beams, else 1.
+    (the HDL-64E's two laser blocks). None: 0.6 for 64 beams, else 1. "hdl64e": the HDL-64E
+    S2's nominal laser table (``protocol.HDL64E_ELEVATIONS_DEG``, 64 beams), kept inside the
+    sensor's FOV.
     """
     H = sensor.height
+    if isinstance(profile, str):
+        if profile != "hdl64e" or H != len(HDL64E_ELEVATIONS_DEG):
+            raise ValueError(f"beam_profile {profile!r}: only 'hdl64e' (64 beams) is a named "
+                             f"table; this sensor has {H} beams")
+        el = np.clip(np.asarray(HDL64E_ELEVATIONS_DEG),
+                     sensor.fov_down_deg + _BEAM_INSET_DEG, sensor.fov_up_deg - _BEAM_INSET_DEG)
+        if not (np.diff(el) < 0).all():
+            raise ValueError("the HDL-64E table does not fit this sensor's FOV "
+                             f"({sensor.fov_down_deg} .. {sensor.fov_up_deg} deg)")
+        return np.radians(el)
     a = (0.6 if H == 64 else 1.0) if profile is None else float(profile)
     up = sensor.fov_up_deg - _BEAM_INSET_DEG
     down = sensor.fov_down_deg + _BEAM_INSET_DEG
