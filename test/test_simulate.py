@@ -343,3 +343,22 @@ def test_hdl64e_laser_table_two_blocks_and_cli(tmp_path):
                  "--beam-profile", "hdl64e", "--quiet"]) == 0
     assert (tmp_path / "sequences" / "00" / "velodyne" / "000000.bin").is_file()
     assert main(["simulate", str(tmp_path / "b"), "--beam-profile", "steep", "--quiet"]) != 0
+
+
+def test_beam_dropout_silences_whole_lasers_and_leaves_the_default_unchanged():
+    base = Simulator(SimConfig(seed=5151, frames=2, sensor=MEDIUM))
+    same = Simulator(SimConfig(seed=5151, frames=2, sensor=MEDIUM, beam_dropout=0.0))
+    np.testing.assert_array_equal(base.scan(1), same.scan(1))
+    sim = Simulator(SimConfig(seed=5151, frames=2, sensor=MEDIUM, beam_dropout=0.5))
+    el = sim.elevations
+
+    def rows(pts):
+        ang = np.arctan2(pts[:, 2], np.hypot(pts[:, 0], pts[:, 1]))
+        return set(np.abs(ang[:, None] - el[None, :]).argmin(1).tolist())
+
+    full, some = rows(base.scan(1)), rows(sim.scan(1))
+    assert len(full) >= 0.9 * len(el)
+    assert some < full and 0.25 * len(el) < len(some) < 0.75 * len(el), (len(some), len(full))
+    assert rows(sim.scan(0)) != some                   # other lasers drop in another scan
+    with pytest.raises(ValueError, match="beam_dropout"):
+        SimConfig(beam_dropout=1.0)

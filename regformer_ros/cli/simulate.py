@@ -43,6 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="Gaussian range noise, metres (default: %(default)s)")
     s.add_argument("--dropout", type=float, default=defaults["dropout"],
                    help="fraction of returns dropped at random (default: %(default)s)")
+    s.add_argument("--beam-dropout", type=float, default=defaults["beam_dropout"],
+                   help="chance per beam and scan that a whole laser returns nothing "
+                        "(default: %(default)s)")
     s.add_argument("--max-range", type=float, default=defaults["max_range"],
                    help="no return beyond this range, metres (default: %(default)s)")
     s.add_argument("--speed-min", type=float, default=defaults["speed_min"],
@@ -64,7 +67,8 @@ def _defaults() -> dict:
 
     c = SimConfig()
     return {k: getattr(c, k) for k in
-            ("frames", "seed", "noise_std", "dropout", "max_range", "speed_min", "speed_max")}
+            ("frames", "seed", "noise_std", "dropout", "beam_dropout", "max_range", "speed_min",
+             "speed_max")}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -94,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
         config = SimConfig(seed=args.seed, frames=args.frames, sensor=sensor,
                            noise_std=args.noise_std, dropout=args.dropout, max_range=args.max_range,
                            speed_min=args.speed_min, speed_max=args.speed_max,
-                           beam_profile=profile)
+                           beam_profile=profile, beam_dropout=args.beam_dropout)
         if profile == "hdl64e":
             from ..data.simulate import beam_elevations
             beam_elevations(sensor, profile)      # a sensor the table does not fit: an error now

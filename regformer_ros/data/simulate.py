@@ -72,6 +72,8 @@ class SimConfig:
         mount_height: sensor height above the ground, metres.
         noise_std: Gaussian range noise (1 sigma), metres.
         dropout: fraction of returns removed at random, in [0, 1).
+        beam_dropout: chance, per beam and scan, that a whole laser returns nothing, in
+            [0, 1) (0 by default).
         max_range: no return beyond this range (3D), metres.
         speed_min, speed_max: ego speed limits, m/s; speed_typical: mean cruising speed.
         max_accel, max_decel, max_lateral_accel: drive dynamics, m/s^2.
@@ -90,6 +92,7 @@ class SimConfig:
     mount_height: float = 1.73
     noise_std: float = 0.02
     dropout: float = 0.07
+    beam_dropout: float = 0.0
     max_range: float = 100.0
     speed_min: float = 0.0
     speed_max: float = 15.0
@@ -111,6 +114,8 @@ class SimConfig:
             (self.mount_height > 0, f"mount_height must be positive, got {self.mount_height}"),
             (self.noise_std >= 0, f"noise_std must be >= 0, got {self.noise_std}"),
             (0 <= self.dropout < 1, f"dropout must be in [0, 1), got {self.dropout}"),
+            (0 <= self.beam_dropout < 1,
+             f"beam_dropout must be in [0, 1), got {self.beam_dropout}"),
             (self.max_range > 1, f"max_range must be > 1 m, got {self.max_range}"),
             (0 <= self.speed_min <= self.speed_max,
              f"need 0 <= speed_min <= speed_max, got {self.speed_min}, {self.speed_max}"),
@@ -851,6 +856,11 @@ class Simulator:
 
         rng = np.random.default_rng([int(cfg.seed), 10, i])
         keep = rng.random(len(valid)) >= cfg.dropout
+        if cfg.beam_dropout > 0:
+            # whole lasers that return nothing in this scan (a stream of its own: the other
+            # draws, and so every scan without beam dropout, stay as they were)
+            dead = np.random.default_rng([int(cfg.seed), 11, i]).random(self.H) < cfg.beam_dropout
+            keep &= ~dead[valid // self.W]
         valid = valid[keep]
         t = best[valid]
         kind, obj = w_kind[valid], w_obj[valid]
