@@ -22,8 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from regformer_ros.cli.main import add_pipeline_arguments, load_pipeline  # noqa: E402
 from regformer_ros.data.simulate import SimConfig, Simulator  # noqa: E402
 from regformer_ros.metrics import registration_summary  # noqa: E402
-from regformer_ros.geometry import invert_transform  # noqa: E402
-from regformer_ros.odometry import Odometry, motion_compensate, se3_log  # noqa: E402
+from regformer_ros.odometry import Odometry, motion_compensate  # noqa: E402
 
 
 def run(pipe, sim, scans, use_times: bool, **odometry_kw):
@@ -75,13 +74,8 @@ def main(argv=None) -> int:
     static = [(sim.scan(i), None) for i in range(args.frames)]
     oracle = []
     for i, (pts, times) in enumerate(scans):
-        if args.stamp == "end":
-            j, k = (i - 1, i) if i >= 1 else (i, i + 1)
-        else:
-            j, k = (i, i + 1) if i + 1 < args.frames else (i - 1, i)
-        xi = se3_log(invert_transform(sim.poses_lidar[j]) @ sim.poses_lidar[k]) * sim.config.rate_hz
         out = pts.copy()
-        out[:, :3] = motion_compensate(pts[:, :3], times, xi)
+        out[:, :3] = motion_compensate(pts[:, :3], times, sim.sweep_twist(i, args.stamp))
         oracle.append((out, None))
     rows = [("static scans (no rolling shutter)", static, False, {}),
             ("true twist (oracle)", oracle, False, {}),

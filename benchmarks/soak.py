@@ -48,9 +48,14 @@ def _rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def _cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+def _stat_cpu_s(raw: str) -> float:
+    """utime + stime in seconds from a /proc/.../stat line."""
+    fields = raw.rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_s(pid: int) -> float:
+    return _stat_cpu_s(Path(f"/proc/{pid}/stat").read_text())
 
 
 def _thread_cpu_s(pid: int) -> dict:
@@ -62,9 +67,7 @@ def _thread_cpu_s(pid: int) -> dict:
         except OSError:
             continue
         name = raw[raw.index("(") + 1:raw.rindex(")")]
-        fields = raw.rsplit(")", 1)[1].split()
-        out[f"{name}/{task.name}"] = (int(fields[11]) + int(fields[12])) / os.sysconf(
-            "SC_CLK_TCK")
+        out[f"{name}/{task.name}"] = _stat_cpu_s(raw)
     return out
 
 

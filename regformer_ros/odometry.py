@@ -226,6 +226,11 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
     return T
 
 
+def _sweep_mid(times: np.ndarray) -> float:
+    """Seconds from the stamp to the middle of the sweep that ``times`` (N,) span."""
+    return 0.5 * float(times.min() + times.max())
+
+
 def motion_compensate(points: np.ndarray, times: np.ndarray, xi: np.ndarray) -> np.ndarray:
     """Move each point to the scan's reference time under a constant body twist (deskew).
 
@@ -641,7 +646,7 @@ class Odometry:
         """(6,) body twist (v, w) of the last two accepted scans, or None (unknown / stale)."""
         if len(self._history) < 2:
             return None
-        a, b = self._history[-2], self._history[-1]
+        a, b = self._history
         dt = (b.stamp_ns - a.stamp_ns) * 1e-9
         if dt <= 0 or stamp_ns - b.stamp_ns > self.max_prior_gap_ns:
             return None
@@ -670,7 +675,7 @@ class Odometry:
             s = scan if f is None else f.scan
             if s.times is None or s.deskewed or not len(s.times):
                 continue
-            t_mid = 0.5 * float(s.times.min() + s.times.max())
+            t_mid = _sweep_mid(s.times)
             s.raw_points = s.points
             s.points = motion_compensate(s.points, s.times - t_mid, xi)
             s.to_stamp = se3_exp(-t_mid * xi)
@@ -703,7 +708,7 @@ class Odometry:
                 or getattr(self.pipeline, "local_map", None) is None):
             return False
         xi = se3_log(T) / dt_s
-        t_mid = 0.5 * float(scan.times.min() + scan.times.max())
+        t_mid = _sweep_mid(scan.times)
         scan.points = motion_compensate(scan.raw_points, scan.times - t_mid, xi)
         scan.to_stamp = se3_exp(-t_mid * xi)
         scan.geometry = None

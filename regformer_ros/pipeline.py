@@ -343,12 +343,10 @@ class RegistrationPipeline:
         not yet: it is the next pair's target anyway)."""
         if self.local_map is None:
             return
-        from .refine import RefineError
-        if scan.geometry is None:
-            try:
-                scan.geometry = self.refiner.preprocess(scan.points)
-            except RefineError:
-                return
+        try:
+            self.preprocess(scan)
+        except InsufficientPointsError:
+            return
         self.local_map.insert(scan.geometry, pose)
 
     def map_reset(self) -> None:

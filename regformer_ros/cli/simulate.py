@@ -99,9 +99,6 @@ def run(args: argparse.Namespace) -> int:
                            noise_std=args.noise_std, dropout=args.dropout, max_range=args.max_range,
                            speed_min=args.speed_min, speed_max=args.speed_max,
                            beam_profile=profile, beam_dropout=args.beam_dropout)
-        if profile == "hdl64e":
-            from ..data.simulate import beam_elevations
-            beam_elevations(sensor, profile)      # a sensor the table does not fit: an error now
     except ValueError as exc:
         raise CliError(str(exc)) from None
     t0 = time.perf_counter()

@@ -135,6 +135,8 @@ class SimConfig:
         for ok, msg in checks:
             if not ok:
                 raise ValueError(msg)
+        if self.beam_profile == "hdl64e":
+            beam_elevations(self.sensor, "hdl64e")   # 64 beams inside this sensor's FOV
 
 
 def default_calibration() -> np.ndarray:
@@ -168,9 +170,11 @@ def beam_elevations(sensor: SensorConfig, profile: Union[float, str, None] = Non
     """
     H = sensor.height
     if isinstance(profile, str):
-        if profile != "hdl64e" or H != len(HDL64E_ELEVATIONS_DEG):
-            raise ValueError(f"beam_profile {profile!r}: only 'hdl64e' (64 beams) is a named "
-                             f"table; this sensor has {H} beams")
+        if profile != "hdl64e":
+            raise ValueError(f"beam_profile {profile!r}: the only named table is 'hdl64e'")
+        if H != len(HDL64E_ELEVATIONS_DEG):
+            raise ValueError(f"beam_profile 'hdl64e' has {len(HDL64E_ELEVATIONS_DEG)} beams; "
+                             f"this sensor has {H}")
         el = np.clip(np.asarray(HDL64E_ELEVATIONS_DEG),
                      sensor.fov_down_deg + _BEAM_INSET_DEG, sensor.fov_up_deg - _BEAM_INSET_DEG)
         if not (np.diff(el) < 0).all():
@@ -929,7 +933,7 @@ class Simulator:
         Returns:
             (M, 4) float32 (x, y, z, intensity) and (M,) float64 seconds from the stamp.
         """
-        from ..odometry import motion_compensate, se3_log
+        from ..odometry import motion_compensate
 
         if stamp not in ("start", "end"):
             raise ValueError(f"stamp must be 'start' or 'end', got {stamp!r}")
@@ -941,15 +945,26 @@ class Simulator:
         if stamp == "end":
             times = times - period
         if rolling_shutter and len(self) > 1:
-            if stamp == "end":
-                j, k = (i - 1, i) if i >= 1 else (i, i + 1)
-            else:
-                j, k = (i, i + 1) if i + 1 < len(self) else (i - 1, i)
-            xi = se3_log(invert_transform(self.poses_lidar[j]) @ self.poses_lidar[k]) / period
             out = pts.copy()
-            out[:, :3] = motion_compensate(pts[:, :3], -times, xi)
+            out[:, :3] = motion_compensate(pts[:, :3], -times, self.sweep_twist(i, stamp))
             pts = out
         return pts, times
+
+    def sweep_twist(self, i: int, stamp: str = "start") -> np.ndarray:
+        """(6,) constant body twist (v m/s, w rad/s) of scan i's sweep in ``scan_with_times``:
+        the motion towards frame i + 1 for start-stamped sweeps, from frame i - 1 for
+        end-stamped ones (the neighbour on the other side at the ends of the sequence)."""
+        from ..odometry import se3_log
+
+        if stamp not in ("start", "end"):
+            raise ValueError(f"stamp must be 'start' or 'end', got {stamp!r}")
+        i = self._check_index(i)
+        if stamp == "end":
+            j, k = (i - 1, i) if i >= 1 else (i, i + 1)
+        else:
+            j, k = (i, i + 1) if i + 1 < len(self) else (i - 1, i)
+        period = 1.0 / self.config.rate_hz
+        return se3_log(invert_transform(self.poses_lidar[j]) @ self.poses_lidar[k]) / period
 
     def pair_gt(self, i: int, j: int) -> np.ndarray:
         """(4, 4) transform mapping scan j's points into scan i's frame: P_i^-1 P_j."""
