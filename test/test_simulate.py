@@ -9,7 +9,8 @@ from scipy.spatial import cKDTree
 
 from regformer_ros.cli.main import main
 from regformer_ros.data.kitti import KittiSequence, read_calib_tr
-from regformer_ros.data.simulate import (BUILDING, GROUND, MOVING_CAR, SimConfig,
+from regformer_ros.data.simulate import (BUILDING, BUSH, FENCE, GROUND, KERB, MOVING_CAR,
+                                         SceneStyle, SimConfig,
                                          Simulator, beam_elevations, default_calibration,
                                          normalize_seq, simulate_sequence)
 from regformer_ros.geometry import (euler_to_matrix, invert_transform, make_transform,
@@ -362,3 +363,120 @@ def test_beam_dropout_silences_whole_lasers_and_leaves_the_default_unchanged():
     assert rows(sim.scan(0)) != some                   # other lasers drop in another scan
     with pytest.raises(ValueError, match="beam_dropout"):
         SimConfig(beam_dropout=1.0)
+
+
+# ------------------------------------------------------------------ layouts, randomisation
+
+
+@pytest.mark.parametrize("scene,expect", [("canyon", {KERB}), ("grid", {KERB}),
+                                          ("suburb", {KERB, FENCE, BUSH}),
+                                          ("open", {FENCE, BUSH})])
+def test_layouts_have_their_clutter_and_are_deterministic(scene, expect):
+    cfg = SimConfig(seed=5701, frames=3, sensor=MEDIUM, scene=scene)
+    sim = Simulator(cfg)
+    assert sim.style.layout == scene and sim.config == cfg      # no randomisation asked
+    labels = set()
+    for i in range(3):
+        pts, lab = sim.scan_with_labels(i)
+        labels |= set(np.unique(lab).tolist())
+        assert np.isfinite(pts).all() and len(pts) > 1000
+    assert expect <= labels, (scene, labels)
+    again = Simulator(cfg)
+    np.testing.assert_array_equal(again.scan(2), sim.scan(2))
+    np.testing.assert_array_equal(again.poses_lidar, sim.poses_lidar)
+
+
+def test_street_without_randomisation_is_the_original_simulator():
+    sim = Simulator(SimConfig(seed=5701, frames=3, sensor=MEDIUM))
+    assert sim.style == SceneStyle() and sim.config is sim.requested_config
+    labels = set(np.unique(sim.scan_with_labels(1)[1]).tolist())
+    assert not labels & {BUSH, FENCE, KERB}
+
+
+def test_random_scene_and_randomize_draw_per_seed():
+    layouts, noise = set(), set()
+    for seed in range(5710, 5730):
+        sim = Simulator(SimConfig(seed=seed, frames=2, scene="random", randomize=True))
+        layouts.add(sim.style.layout)
+        noise.add(round(sim.config.noise_std, 6))
+        c = sim.config
+        assert 0.01 <= c.noise_std <= 0.035 and 1.5 <= c.mount_height <= 2.1
+        assert c.beam_profile == "hdl64e" or 0.5 <= c.beam_profile <= 0.8
+        assert sim.requested_config.noise_std == SimConfig().noise_std
+    assert len(layouts) >= 4 and len(noise) == 20
+
+
+def test_mount_tilt_and_glass_keep_the_ground_truth_and_lose_returns():
+    """A tilted mount turns the sensor (the ground is no longer level in its frame) while
+    static surfaces still align under pair_gt; glass windows and weak returns drop points."""
+    base = dict(seed=5702, frames=8, sensor=MEDIUM, scene="canyon", noise_std=0.0,
+                terrain_amplitude=0.0)
+    flat = Simulator(SimConfig(**base))
+    tilted = Simulator(SimConfig(**base, mount_roll_deg=2.0, mount_pitch_deg=-1.5))
+    R = np.linalg.inv(flat.world_poses[0][:3, :3]) @ tilted.world_poses[0][:3, :3]
+    assert abs(rotation_angle_deg(R) - math.hypot(2.0, 1.5)) < 0.05
+
+    def misfit(sim, T=None):
+        """Median nearest-neighbour distance of scan 6's static points moved into scan 1."""
+        pi, li = sim.scan_with_labels(1)
+        pj, lj = sim.scan_with_labels(6)
+        ki, kj = np.isin(li, [GROUND, BUILDING]), np.isin(lj, [GROUND, BUILDING])
+        q = transform_points_np(sim.pair_gt(1, 6) if T is None else T,
+                                pj[kj, :3].astype(np.float64))
+        return float(np.median(cKDTree(pi[ki, :3]).query(q)[0]))
+
+    # as good as the level mount's (the 32-beam scans' sampling sets the floor)
+    assert misfit(tilted) < 1.3 * misfit(flat)
+
+    def ground_tilt_deg(sim):
+        pts, lab = sim.scan_with_labels(0)
+        g = pts[(lab == GROUND) & (np.hypot(pts[:, 0], pts[:, 1]) < 15.0), :3]
+        a, b, _ = np.linalg.lstsq(np.c_[g[:, :2], np.ones(len(g))], g[:, 2], rcond=None)[0]
+        return math.degrees(math.atan(math.hypot(a, b)))
+
+    assert ground_tilt_deg(flat) < 0.3 and abs(ground_tilt_deg(tilted) - 2.5) < 0.3
+    # glass: facade hits of the canyon's buildings fall in a window grid without returns
+    clear = Simulator(SimConfig(**base))
+    clear._boxes.glass[:] = False
+    n_glass = (flat.scan_with_labels(3)[1] == BUILDING).sum()
+    n_clear = (clear.scan_with_labels(3)[1] == BUILDING).sum()
+    assert flat._boxes.glass.any() and n_glass < 0.95 * n_clear, (n_glass, n_clear)
+    weak = Simulator(SimConfig(**base, intensity_range_m=40.0, min_intensity=0.1))
+    a, b = flat.scan(3), weak.scan(3)
+    assert len(b) < 0.98 * len(a), (len(a), len(b))
+    rng_a, rng_b = np.linalg.norm(a[:, :3], axis=1), np.linalg.norm(b[:, :3], axis=1)
+    assert np.percentile(rng_b, 90) < np.percentile(rng_a, 90)   # far, weak returns go first
+
+
+def test_culling_matches_brute_force_with_layout_clutter_and_tilt():
+    """Kerbs, fences, porous foliage, glass and a tilted mount: culling still loses nothing."""
+
+    class Brute(Simulator):
+        def _windows(self, az_c, *args):
+            z = np.zeros(len(az_c), np.int64)
+            return z, np.full(len(az_c), self.W), z, np.full(len(az_c), self.H)
+
+    cfg = SimConfig(seed=5703, frames=30, sensor=sensor_preset("nuscenes", width=180),
+                    scene="suburb", terrain_amplitude=1.5, mount_roll_deg=2.5,
+                    mount_pitch_deg=-2.0, min_intensity=0.03, intensity_range_m=60.0)
+    fast, brute = Simulator(cfg), Brute(cfg)
+    for index in brute._index:
+        index.reach = 1e9
+    for i in (0, 29):
+        a, la = fast.scan_with_labels(i)
+        b, lb = brute.scan_with_labels(i)
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(la, lb)
+
+
+def test_cli_scene_and_randomize_record_their_settings(tmp_path):
+    import json
+
+    assert main(["simulate", str(tmp_path), "--seq", "4", "--frames", "2", "--seed", "5704",
+                 "--scene", "random", "--randomize", "--beams", "16", "--columns", "256",
+                 "--quiet"]) == 0
+    rec = json.loads((tmp_path / "sequences" / "04" / "sim.json").read_text())
+    assert rec["layout"] in ("street", "canyon", "grid", "suburb", "open")
+    assert rec["config"]["randomize"] and rec["config"]["noise_std"] != rec["requested"]["noise_std"]
+    assert len(KittiSequence(tmp_path, "04")) == 2
+    assert main(["simulate", str(tmp_path / "b"), "--scene", "moon", "--quiet"]) != 0

@@ -4,6 +4,7 @@ Example::
 
     regformer simulate /tmp/sim --seq 00 --frames 200 --seed 1
     regformer simulate /tmp/sim --seq 01 --sensor nuscenes --columns 1024
+    regformer simulate /tmp/sim --seq 02 --seed 7 --scene random --randomize
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ _DEFAULT_SENSOR = "kitti"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from ..data.simulate import SCENES
     from ..protocol import SENSOR_PRESETS
 
     defaults = _defaults()
@@ -39,6 +41,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="beam elevation spacing: a number in (0, 1] (1 = uniform; default 0.6 "
                         "for 64 beams, else 1) or hdl64e (the real HDL-64E S2 laser table)")
     s = parser.add_argument_group("simulation")
+    s.add_argument("--scene", default="street", choices=list(SCENES) + ["random"],
+                   help="world layout: street (the original city street), canyon, grid, suburb, "
+                        "open, or random (one per seed) (default: %(default)s)")
+    s.add_argument("--randomize", action="store_true",
+                   help="domain randomisation: draw range noise, dropouts, beam table, mount "
+                        "height and tilt, terrain, intensity falloff, drive dynamics and traffic "
+                        "from the seed (replacing the values given here)")
     s.add_argument("--noise-std", type=float, default=defaults["noise_std"],
                    help="Gaussian range noise, metres (default: %(default)s)")
     s.add_argument("--dropout", type=float, default=defaults["dropout"],
@@ -98,7 +107,8 @@ def run(args: argparse.Namespace) -> int:
         config = SimConfig(seed=args.seed, frames=args.frames, sensor=sensor,
                            noise_std=args.noise_std, dropout=args.dropout, max_range=args.max_range,
                            speed_min=args.speed_min, speed_max=args.speed_max,
-                           beam_profile=profile, beam_dropout=args.beam_dropout)
+                           beam_profile=profile, beam_dropout=args.beam_dropout,
+                           scene=args.scene, randomize=args.randomize)
     except ValueError as exc:
         raise CliError(str(exc)) from None
     t0 = time.perf_counter()
@@ -111,6 +121,8 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"cannot write {args.out_root}: {exc.strerror or exc}") from None
     dt = time.perf_counter() - t0
     if not args.quiet:
-        print(f"wrote {config.frames} scans ({sensor.height} x {sensor.width} rays) to {seq_dir} "
-              f"in {dt:.1f} s ({dt / config.frames:.3f} s/frame)")
+        print(f"wrote {config.frames} scans ({sensor.height} x {sensor.width} rays, scene "
+              f"{config.scene}{', randomised' if config.randomize else ''}) to {seq_dir} "
+              f"in {dt:.1f} s ({dt / config.frames:.3f} s/frame); settings in "
+              f"{seq_dir / 'sim.json'}")
     return 0

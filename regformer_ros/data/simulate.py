@@ -22,14 +22,22 @@ noise from a generator seeded by ``(seed, i)``, so scans can be generated in any
 sequence of the same seed starts with the same drive (poses identical) and, save for objects
 near a place where the longer road crosses itself, the same scans.
 
-Speed: about 0.1-0.2 s per full-resolution KITTI scan (64 x 1792 rays) on two shared CPU cores.
+Layouts and domain randomisation (``SimConfig.scene``, ``SimConfig.randomize``): besides the
+original street, urban canyons, block grids with right-angle turns, suburbs and open roads, with
+kerbs, fences, bushes, foliage and fences that rays partly pass through, glass windows and weak
+returns that come back empty; per seed, the sensor (noise, dropouts, beam table, mount height and
+tilt) and the drive (acceleration, braking, turn rates, stops, traffic). Every draw has a random
+stream of its own, so the original street's seeds give the same data as before.
+
+Speed: about 0.06-0.2 s per full-resolution KITTI scan (64 x 1792 rays) on two shared CPU cores.
 """
 from __future__ import annotations
 
+import json
 import math
 import os
 import re
-from dataclasses import dataclass, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import List, Optional, Tuple, Union
 
@@ -43,10 +51,15 @@ from .kitti import lidar_to_cam_poses, write_calib, write_poses, write_scan
 
 #: Surface class of each returned point (``Simulator.scan_with_labels``), index = label value.
 SURFACE_CLASSES: Tuple[str, ...] = (
-    "ground", "building", "pole", "trunk", "crown", "parked_car", "moving_car")
-GROUND, BUILDING, POLE, TRUNK, CROWN, PARKED_CAR, MOVING_CAR = range(len(SURFACE_CLASSES))
+    "ground", "building", "pole", "trunk", "crown", "parked_car", "moving_car", "bush", "fence",
+    "kerb")
+(GROUND, BUILDING, POLE, TRUNK, CROWN, PARKED_CAR, MOVING_CAR, BUSH, FENCE,
+ KERB) = range(len(SURFACE_CLASSES))
 #: Labels of surfaces that do not move (everything but moving cars).
-STATIC_LABELS: Tuple[int, ...] = (GROUND, BUILDING, POLE, TRUNK, CROWN, PARKED_CAR)
+STATIC_LABELS: Tuple[int, ...] = (GROUND, BUILDING, POLE, TRUNK, CROWN, PARKED_CAR, BUSH, FENCE,
+                                  KERB)
+#: Scene layouts (``SimConfig.scene``); "random" draws one per seed.
+SCENES: Tuple[str, ...] = ("street", "canyon", "grid", "suburb", "open")
 
 # Street cross-section (lateral offset from the road centre line, metres; left positive).
 _EGO_LANE = -1.75
@@ -84,6 +97,24 @@ class SimConfig:
             None: 0.6 (HDL-64E-like) for 64 beams, uniform otherwise; "hdl64e": the real
             HDL-64E S2 laser table (64 beams).
         rate_hz: scan rate (frame period = 1 / rate_hz).
+        mount_roll_deg, mount_pitch_deg: fixed tilt of the sensor on the vehicle, degrees.
+        intensity_range_m: intensity falls off as 1 / (1 + (r / intensity_range_m)^2);
+            0 = no falloff.
+        min_intensity: weak returns (dark paint, far grazing surfaces) below this intensity
+            are lost, with a chance growing as the intensity falls; 0 = none lost.
+        scene: layout of the world (``SCENES``): "street" (the original city street, the
+            default), "canyon" (tall facades close to the road), "grid" (blocks with
+            right-angle turns at intersections), "suburb" (low houses behind fences, gardens,
+            bushes), "open" (open road, few buildings, vegetation, faster and hillier), or
+            "random" (one of them per seed). Every layout but "street" adds kerbs, fences,
+            bushes, foliage and fences that rays partly pass through, and glass windows that
+            return nothing, each in its own measure.
+        randomize: draw the sensor and drive settings per seed (domain randomisation): range
+            noise, dropouts, per-beam dropouts, beam table (64-beam sensors: the HDL-64E table
+            or a spacing in [0.5, 0.8]), mount height and tilt, terrain amplitude, intensity
+            falloff and weak-return loss, acceleration, braking, lateral acceleration (yaw
+            rates up to about 35 deg/s in the sharpest turns), stops and traffic. The drawn
+            values replace the config's own (``Simulator.config`` holds what was used).
     """
 
     seed: int = 0
@@ -105,6 +136,12 @@ class SimConfig:
     terrain_amplitude: float = 0.6
     beam_profile: Union[float, str, None] = None
     rate_hz: float = LIDAR_RATE_HZ
+    mount_roll_deg: float = 0.0
+    mount_pitch_deg: float = 0.0
+    intensity_range_m: float = 0.0
+    min_intensity: float = 0.0
+    scene: str = "street"
+    randomize: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.sensor, SensorConfig):
@@ -129,6 +166,13 @@ class SimConfig:
              or (not isinstance(self.beam_profile, str) and 0 < self.beam_profile <= 1),
              f"beam_profile must be in (0, 1] or 'hdl64e', got {self.beam_profile!r}"),
             (self.rate_hz > 0, f"rate_hz must be positive, got {self.rate_hz}"),
+            (abs(self.mount_roll_deg) <= 10 and abs(self.mount_pitch_deg) <= 10,
+             "mount tilt must be within +-10 degrees"),
+            (self.intensity_range_m >= 0, "intensity_range_m must be >= 0"),
+            (0 <= self.min_intensity < 1, f"min_intensity must be in [0, 1), got "
+                                          f"{self.min_intensity}"),
+            (self.scene in SCENES + ("random",),
+             f"scene must be one of {', '.join(SCENES + ('random',))}, got {self.scene!r}"),
             (self.sensor.fov_up_deg < 90 and self.sensor.fov_down_deg > -90,
              "sensor FOV must lie within (-90, 90) degrees"),
         ]
@@ -189,6 +233,121 @@ def beam_elevations(sensor: SensorConfig, profile: Union[float, str, None] = Non
 
 
 # ------------------------------------------------------------------------------------------------
+# Scene layouts and domain randomisation
+# ------------------------------------------------------------------------------------------------
+
+Range = Tuple[float, float]
+
+
+@dataclass(frozen=True)
+class SceneStyle:
+    """What a layout varies: road shape, building rows and clutter. Defaults: the "street".
+
+    Ranges are (low, high) of uniform draws; lateral offsets are from the road centre line.
+    """
+
+    layout: str = "street"
+    # road: a share of gentle bends, the rest sharp turns of these radii and angles
+    gentle_prob: float = 0.5
+    sharp_radius: Range = (25.0, 120.0)
+    sharp_angle_deg: Range = (30.0, 95.0)
+    sharp_ramp: Range = (8.0, 25.0)
+    straight: Range = (30.0, 200.0)
+    terrain_wavelength: Range = (150.0, 400.0)
+    # buildings: rows of facades with gaps
+    building_gap_prob: float = 0.25
+    building_length: Range = (8.0, 35.0)
+    building_depth: Range = (8.0, 20.0)
+    building_height: Range = (4.0, 22.0)
+    building_setback: Range = (13.0, 20.0)
+    building_clearance: float = 11.0
+    window_prob: float = 0.0         # chance that a building's facades have glass windows
+    parked_gap_prob: float = 0.3
+    pole_spacing: Range = (20.0, 45.0)
+    tree_offset: Range = (10.5, 12.5)
+    tree_spacing: Range = (5.0, 30.0)
+    # clutter the original street does not have
+    bushes_per_100m: float = 0.0     # per side
+    bush_offset: Range = (9.5, 20.0)
+    fence_prob: float = 0.0          # chance per 30-100 m stretch and side
+    fence_offset: Range = (11.0, 12.5)
+    kerbs: bool = False
+    porosity: float = 0.0            # chance that a ray passes through foliage or a fence
+
+
+#: The layouts besides "street" (which is ``SceneStyle()``): keyword overrides.
+_LAYOUTS = {
+    "canyon": dict(gentle_prob=0.6, sharp_radius=(15.0, 40.0), sharp_angle_deg=(60.0, 95.0),
+                   sharp_ramp=(5.0, 12.0), straight=(40.0, 150.0), building_gap_prob=0.08,
+                   building_length=(15.0, 50.0), building_depth=(10.0, 25.0),
+                   building_height=(10.0, 40.0), building_setback=(10.5, 12.5),
+                   building_clearance=9.8, window_prob=0.7, tree_spacing=(20.0, 60.0),
+                   pole_spacing=(15.0, 35.0), kerbs=True, porosity=0.3),
+    "grid": dict(gentle_prob=0.3, sharp_radius=(9.0, 20.0), sharp_angle_deg=(80.0, 95.0),
+                 sharp_ramp=(3.0, 8.0), straight=(30.0, 120.0), building_gap_prob=0.3,
+                 building_length=(8.0, 30.0), building_depth=(8.0, 18.0),
+                 building_height=(5.0, 25.0), building_setback=(11.5, 16.0),
+                 building_clearance=10.5, window_prob=0.5, bushes_per_100m=1.0,
+                 fence_prob=0.2, kerbs=True, porosity=0.4),
+    "suburb": dict(gentle_prob=0.6, sharp_radius=(15.0, 60.0), sharp_ramp=(5.0, 15.0),
+                   straight=(40.0, 200.0), building_gap_prob=0.45,
+                   building_length=(8.0, 18.0), building_depth=(8.0, 14.0),
+                   building_height=(3.0, 9.0), building_setback=(16.0, 35.0),
+                   building_clearance=13.0, window_prob=0.3, parked_gap_prob=0.5,
+                   pole_spacing=(25.0, 60.0), tree_offset=(11.0, 16.0),
+                   tree_spacing=(4.0, 20.0), bushes_per_100m=6.0, bush_offset=(9.5, 25.0),
+                   fence_prob=0.6, fence_offset=(12.0, 15.0), kerbs=True, porosity=0.5),
+    "open": dict(gentle_prob=0.8, sharp_radius=(30.0, 150.0), sharp_angle_deg=(15.0, 70.0),
+                 straight=(80.0, 300.0), terrain_wavelength=(80.0, 300.0),
+                 building_gap_prob=0.85, building_length=(10.0, 40.0),
+                 building_depth=(10.0, 30.0), building_height=(4.0, 12.0),
+                 building_setback=(25.0, 60.0), building_clearance=20.0, window_prob=0.1,
+                 parked_gap_prob=0.9, pole_spacing=(30.0, 80.0), tree_offset=(11.0, 25.0),
+                 tree_spacing=(8.0, 50.0), bushes_per_100m=10.0, bush_offset=(9.5, 35.0),
+                 fence_prob=0.4, fence_offset=(10.5, 14.0), porosity=0.5),
+}
+
+
+def _draw_style(cfg: SimConfig) -> Tuple[SceneStyle, dict]:
+    """The layout of ``cfg.scene`` and, with ``cfg.randomize``, the drawn config overrides.
+
+    Draws come from a stream of their own ([seed, 20]), so a "street" config without
+    randomisation is exactly the original simulator.
+    """
+    if cfg.scene == "street" and not cfg.randomize:
+        return SceneStyle(), {}
+    rng = np.random.default_rng([int(cfg.seed), 20])
+    layout = SCENES[int(rng.integers(len(SCENES)))] if cfg.scene == "random" else cfg.scene
+    style = SceneStyle(layout=layout, **_LAYOUTS.get(layout, {}))
+    if not cfg.randomize:
+        return style, {}
+    u = rng.uniform
+    over = dict(
+        noise_std=u(0.01, 0.035), dropout=u(0.02, 0.12),
+        beam_dropout=u(0.0, 0.03) if rng.random() < 0.5 else 0.0,
+        mount_height=u(1.5, 2.1),
+        mount_roll_deg=float(np.clip(rng.normal(0.0, 1.0), -2.5, 2.5)),
+        mount_pitch_deg=float(np.clip(rng.normal(0.0, 1.0), -2.5, 2.5)),
+        terrain_amplitude=u(0.0, 2.5), intensity_range_m=u(30.0, 120.0),
+        min_intensity=u(0.0, 0.08), max_accel=u(1.5, 3.5), max_decel=u(2.0, 6.0),
+        max_lateral_accel=u(2.0, 4.0), stop_prob=u(0.02, 0.12),
+        moving_cars_per_km=u(0.0, 25.0))
+    if layout == "open":
+        over.update(speed_typical=u(10.0, 17.0), speed_max=max(cfg.speed_max, 20.0))
+    else:
+        over.update(speed_typical=u(5.0, 12.0))
+    hdl = rng.random() < 0.5
+    spacing = u(0.5, 0.8)
+    if cfg.beam_profile is None and cfg.sensor.height == len(HDL64E_ELEVATIONS_DEG):
+        over["beam_profile"] = "hdl64e" if hdl else spacing
+        try:
+            beam_elevations(cfg.sensor, "hdl64e")
+        except ValueError:                      # the table does not fit this FOV
+            over["beam_profile"] = spacing
+    return style, over
+
+
+# ------------------------------------------------------------------------------------------------
 # World: terrain, road, ego drive
 # ------------------------------------------------------------------------------------------------
 
@@ -196,10 +355,11 @@ def beam_elevations(sensor: SensorConfig, profile: Union[float, str, None] = Non
 class _Terrain:
     """Ground height z = g(x, y): a sum of three long-wavelength sinusoids."""
 
-    def __init__(self, rng: np.random.Generator, amplitude: float):
+    def __init__(self, rng: np.random.Generator, amplitude: float,
+                 wavelength: Range = (150.0, 400.0)):
         n = 3
         self.A = amplitude * rng.uniform(0.4, 1.0, n)
-        lam = rng.uniform(150.0, 400.0, n)
+        lam = rng.uniform(*wavelength, n)
         ang = rng.uniform(0.0, 2 * math.pi, n)
         self.kx = 2 * math.pi / lam * np.cos(ang)
         self.ky = 2 * math.pi / lam * np.sin(ang)
@@ -257,20 +417,21 @@ class _Road:
     heading is smooth.
     """
 
-    def __init__(self, rng: np.random.Generator, length: float):
+    def __init__(self, rng: np.random.Generator, length: float, style: SceneStyle = SceneStyle()):
         ks, kk = [-_ROAD_PRE, rng.uniform(20.0, 120.0)], [0.0, 0.0]
         s = ks[-1]
         while s < length:
-            gentle = rng.random() < 0.5
-            R = rng.uniform(150.0, 500.0) if gentle else rng.uniform(25.0, 120.0)
-            angle = math.radians(rng.uniform(5.0, 25.0) if gentle else rng.uniform(30.0, 95.0))
+            gentle = rng.random() < style.gentle_prob
+            R = rng.uniform(150.0, 500.0) if gentle else rng.uniform(*style.sharp_radius)
+            angle = math.radians(rng.uniform(5.0, 25.0) if gentle
+                                 else rng.uniform(*style.sharp_angle_deg))
             k = rng.choice([-1.0, 1.0]) / R
-            ramp = rng.uniform(8.0, 25.0)
+            ramp = rng.uniform(8.0, 25.0) if gentle else rng.uniform(*style.sharp_ramp)
             arc = max(angle * R - ramp, 0.0)
             ks += [s + ramp, s + ramp + arc, s + 2 * ramp + arc]
             kk += [k, k, 0.0]
             s += 2 * ramp + arc
-            s += rng.uniform(30.0, 200.0)
+            s += rng.uniform(*style.straight)
             ks.append(s)
             kk.append(0.0)
         self.s = np.arange(-_ROAD_PRE, length + _ROAD_DS, _ROAD_DS)
@@ -322,6 +483,7 @@ class Boxes:
     label: np.ndarray
     albedo: np.ndarray
     ident: Optional[np.ndarray] = None   # (K,) stable ids (moving cars: index in the traffic)
+    glass: Optional[np.ndarray] = None   # (K,) bool: facades with glass windows (None: none)
 
     def __len__(self) -> int:
         return len(self.yaw)
@@ -386,8 +548,12 @@ def _stack_boxes(rows: List[Tuple], label: int) -> Boxes:
 
 
 def _concat_boxes(parts: List[Boxes]) -> Boxes:
-    return Boxes(*(np.concatenate([getattr(p, f) for p in parts])
-                   for f in ("center", "half", "yaw", "label", "albedo")))
+    out = Boxes(*(np.concatenate([getattr(p, f) for p in parts])
+                  for f in ("center", "half", "yaw", "label", "albedo")))
+    if any(p.glass is not None for p in parts):
+        out.glass = np.concatenate([p.glass if p.glass is not None else np.zeros(len(p), bool)
+                                    for p in parts])
+    return out
 
 
 def _take(objs, idx: np.ndarray):
@@ -418,36 +584,42 @@ def _box_footprint(cx, cy, yaw, hx, hy) -> np.ndarray:
     return np.stack([cx + c * u - s * v, cy + s * u + c * v], 1)
 
 
-def _build_scene(seed: int, road: _Road, terrain: _Terrain, cfg: SimConfig):
+def _build_scene(seed: int, road: _Road, terrain: _Terrain, cfg: SimConfig,
+                 st: SceneStyle = SceneStyle()):
     """Static boxes, cylinders, ellipsoids and the traffic along the whole road."""
     s_lo, s_hi = road.s_min + 5.0, road.s_max - 5.0
     buildings, parked, poles, trunks, crowns = [], [], [], [], []
+    glass, bushes, fences, kerbs = [], [], [], []
     for side_i, side in enumerate((-1.0, 1.0)):
         # Buildings: a row of facades with gaps (side streets, open lots).
         rng = np.random.default_rng([seed, 4, side_i])
+        rng_glass = np.random.default_rng([seed, 21, side_i])
         s = s_lo
         while s < s_hi:
-            if rng.random() < 0.25:
+            if rng.random() < st.building_gap_prob:
                 s += rng.uniform(6.0, 25.0)
                 continue
-            L, depth = rng.uniform(8.0, 35.0), rng.uniform(8.0, 20.0)
-            height = rng.uniform(4.0, 22.0)
-            setback = rng.uniform(13.0, 20.0)
+            L, depth = rng.uniform(*st.building_length), rng.uniform(*st.building_depth)
+            height = rng.uniform(*st.building_height)
+            setback = rng.uniform(*st.building_setback)
             albedo = rng.uniform(0.15, 0.6)
             sc = s + L / 2
             x, y, th = road.at(sc, side * (setback + depth / 2))
-            if road.clearance(_box_footprint(x, y, th, L / 2, depth / 2)).min() > 11.0:
+            has_glass = st.window_prob > 0 and rng_glass.random() < st.window_prob
+            if (road.clearance(_box_footprint(x, y, th, L / 2, depth / 2)).min()
+                    > st.building_clearance):
                 g = terrain.height(x, y)
                 bottom = g - 1.0 - 0.08 * L
                 top = g + height
                 buildings.append((x, y, (bottom + top) / 2, L / 2, depth / 2, (top - bottom) / 2,
                                   th, albedo))
+                glass.append(has_glass)
             s += L + rng.uniform(0.0, 2.0)
         # Parked cars in the parking lane.
         rng = np.random.default_rng([seed, 5, side_i])
         s = s_lo
         while s < s_hi:
-            if rng.random() < 0.3:
+            if rng.random() < st.parked_gap_prob:
                 s += rng.uniform(5.0, 30.0)
                 continue
             L, W = rng.uniform(3.8, 4.9), rng.uniform(1.65, 1.9)
@@ -470,26 +642,35 @@ def _build_scene(seed: int, road: _Road, terrain: _Terrain, cfg: SimConfig):
             if road.clearance(np.array([x, y])) > 9.0:
                 g = terrain.height(x, y)
                 poles.append((x, y, r, g - 0.5, g + h, rng.uniform(0.4, 0.7)))
-            s += rng.uniform(20.0, 45.0)
+            s += rng.uniform(*st.pole_spacing)
         # Trees: trunk cylinder + ellipsoid crown.
         rng = np.random.default_rng([seed, 7, side_i])
         s = s_lo + rng.uniform(0.0, 10.0)
         while s < s_hi:
-            x, y, _ = road.at(s, side * rng.uniform(10.5, 12.5))
+            x, y, _ = road.at(s, side * rng.uniform(*st.tree_offset))
             r, h = rng.uniform(0.12, 0.3), rng.uniform(1.8, 3.5)
             rh, rv = rng.uniform(1.2, 3.2), rng.uniform(1.2, 3.0)
             if road.clearance(np.array([x, y])) > 9.5:
                 g = terrain.height(x, y)
                 trunks.append((x, y, r, g - 0.5, g + h + 0.3 * rv, rng.uniform(0.25, 0.4)))
                 crowns.append((x, y, g + h + 0.7 * rv, rh, rh, rv, rng.uniform(0.08, 0.2)))
-            s += rng.uniform(5.0, 30.0) if rng.random() < 0.8 else rng.uniform(30.0, 80.0)
+            s += (rng.uniform(*st.tree_spacing) if rng.random() < 0.8
+                  else rng.uniform(30.0, 80.0))
+        _clutter(seed, side_i, side, road, terrain, st, bushes, fences, kerbs)
 
-    boxes = _concat_boxes([_stack_boxes(buildings, BUILDING), _stack_boxes(parked, PARKED_CAR)])
+    parts = [_stack_boxes(buildings, BUILDING), _stack_boxes(parked, PARKED_CAR)]
+    if fences or kerbs:
+        parts += [_stack_boxes(fences, FENCE), _stack_boxes(kerbs, KERB)]
+    boxes = _concat_boxes(parts)
+    if any(glass):
+        boxes.glass = np.zeros(len(boxes), bool)
+        boxes.glass[:len(glass)] = glass
     cyl_rows = [(*p, POLE) for p in poles] + [(*t, TRUNK) for t in trunks]
     a = np.asarray(cyl_rows, float).reshape(-1, 7)
     cylinders = _Cylinders(a[:, 0:2], a[:, 2], a[:, 3], a[:, 4], a[:, 6].astype(np.int8), a[:, 5])
-    e = np.asarray(crowns, float).reshape(-1, 7)
-    ellipsoids = _Ellipsoids(e[:, 0:3], e[:, 3:6], np.full(len(e), CROWN, np.int8), e[:, 6])
+    e = np.asarray([(*c, CROWN) for c in crowns] + [(*b, BUSH) for b in bushes],
+                   float).reshape(-1, 8)
+    ellipsoids = _Ellipsoids(e[:, 0:3], e[:, 3:6], e[:, 7].astype(np.int8), e[:, 6])
 
     # Traffic: per lane one speed (no overtaking within a lane), cars spaced along the road.
     s0, speed, offset, half, albedo = [], [], [], [], []
@@ -510,6 +691,48 @@ def _build_scene(seed: int, road: _Road, terrain: _Terrain, cfg: SimConfig):
     traffic = _Traffic(np.asarray(s0, float), np.asarray(speed, float), np.asarray(offset, float),
                        np.asarray(half, float).reshape(-1, 3), np.asarray(albedo, float))
     return boxes, cylinders, ellipsoids, traffic
+
+
+def _clutter(seed: int, side_i: int, side: float, road: _Road, terrain: _Terrain,
+             st: SceneStyle, bushes: list, fences: list, kerbs: list) -> None:
+    """Append one side's bushes (ellipsoid rows), fences and kerbs (box rows) of the layout.
+
+    Each kind draws from a stream of its own, so the original street objects stay as they were.
+    """
+    s_lo, s_hi = road.s_min + 5.0, road.s_max - 5.0
+    if st.bushes_per_100m > 0:
+        rng = np.random.default_rng([seed, 22, side_i])
+        n = rng.poisson(st.bushes_per_100m * (s_hi - s_lo) / 100.0)
+        for s in np.sort(rng.uniform(s_lo, s_hi, n)):
+            x, y, _ = road.at(s, side * rng.uniform(*st.bush_offset))
+            rh, rv = rng.uniform(0.4, 1.6), rng.uniform(0.4, 1.2)
+            if road.clearance(np.array([x, y])) > 8.5 + rh:
+                g = terrain.height(x, y)
+                bushes.append((x, y, g + 0.6 * rv, rh, rh, rv, rng.uniform(0.08, 0.25)))
+    if st.fence_prob > 0:
+        rng = np.random.default_rng([seed, 23, side_i])
+        s = s_lo
+        while s < s_hi:
+            run = rng.uniform(30.0, 100.0)
+            if rng.random() < st.fence_prob:
+                off, h = rng.uniform(*st.fence_offset), rng.uniform(1.0, 2.0)
+                albedo = rng.uniform(0.2, 0.6)
+                for s0 in np.arange(s, min(s + run, s_hi) - 4.0, 4.0):
+                    x, y, th = road.at(s0 + 2.0, side * off)
+                    if road.clearance(_box_footprint(x, y, th, 2.0, 0.03)).min() > 9.5:
+                        g = terrain.height(x, y)
+                        fences.append((x, y, g + (h - 0.3) / 2, 2.0, 0.03, (h + 0.3) / 2, th,
+                                       albedo))
+            s += run
+    if st.kerbs:
+        rng = np.random.default_rng([seed, 24, side_i])
+        off = rng.uniform(9.6, 10.0)
+        albedo = rng.uniform(0.2, 0.4)
+        for s0 in np.arange(s_lo, s_hi - 4.0, 4.0):
+            x, y, th = road.at(s0 + 2.0, side * off)
+            if road.clearance(_box_footprint(x, y, th, 2.0, 0.15)).min() > off - 0.6:
+                g = terrain.height(x, y)
+                kerbs.append((x, y, g - 0.075, 2.0, 0.15, 0.225, th, albedo))
 
 
 class _LaneWander:
@@ -581,7 +804,9 @@ class Simulator:
     """Procedural street + spinning LiDAR for one sequence.
 
     Attributes:
-        config: the SimConfig.
+        config: the SimConfig used: the one given, with ``randomize``'s draws in place.
+        requested_config: the SimConfig given.
+        style: the SceneStyle of the layout.
         elevations: (H,) beam elevations, radians, row 0 at the top.
         azimuths: (W,) column azimuths, radians, in (-pi, pi).
         times: (N,) scan timestamps, seconds (frame i at i / rate_hz).
@@ -592,7 +817,9 @@ class Simulator:
     """
 
     def __init__(self, config: SimConfig = SimConfig()):
-        cfg = self.config = config
+        self.requested_config = config
+        self.style, overrides = _draw_style(config)
+        cfg = self.config = replace(config, **overrides) if overrides else config
         sensor = cfg.sensor
         self.H, self.W = sensor.height, sensor.width
         self.elevations = beam_elevations(sensor, cfg.beam_profile)
@@ -610,17 +837,19 @@ class Simulator:
         self.times = np.arange(cfg.frames, dtype=np.float64) / cfg.rate_hz
 
         seed = int(cfg.seed)
-        self.terrain = _Terrain(np.random.default_rng([seed, 1]), cfg.terrain_amplitude)
+        st = self.style
+        self.terrain = _Terrain(np.random.default_rng([seed, 1]), cfg.terrain_amplitude,
+                                st.terrain_wavelength)
         duration = cfg.frames / cfg.rate_hz
         # Road (and scene) far enough ahead that nothing beyond its end can come into view:
         # the ego's reach (on curves the centre line runs up to ~7 % faster than the ego in its
         # lane) plus the oncoming traffic's travel plus a margin beyond max_range.
         reach = duration * (1.1 * cfg.speed_max + _TRAFFIC_SPEED[1])
         self.road = _Road(np.random.default_rng([seed, 2]),
-                          reach + max(_ROAD_POST, cfg.max_range + 100.0))
+                          reach + max(_ROAD_POST, cfg.max_range + 100.0), st)
         self._lane = _LaneWander(np.random.default_rng([seed, 11]))
         S, self.speeds, accel = _drive(np.random.default_rng([seed, 3]), self.road, self._lane, cfg)
-        scene = _build_scene(seed, self.road, self.terrain, cfg)
+        scene = _build_scene(seed, self.road, self.terrain, cfg, st)
         self._boxes, self._cyl, self._ell, self._traffic = scene
         self._index = (_Index(self._boxes.center[:, :2], np.hypot(self._boxes.half[:, 0],
                                                                   self._boxes.half[:, 1])),
@@ -652,9 +881,16 @@ class Simulator:
         for i in range(cfg.frames):
             T[i] = make_transform(euler_to_matrix(roll[i], pitch[i], yaw[i]),
                                   [x[i], y[i], g[i] + cfg.mount_height])
+        mounted = cfg.mount_roll_deg != 0 or cfg.mount_pitch_deg != 0
+        if mounted:       # the sensor sits tilted on the vehicle (about its own origin)
+            M = euler_to_matrix(math.radians(cfg.mount_roll_deg),
+                                math.radians(cfg.mount_pitch_deg), 0.0)
+            T[:, :3, :3] = T[:, :3, :3] @ M
         self._yaw, self._tilt = yaw, np.empty(cfg.frames)
         for i in range(cfg.frames):
-            Rl = euler_to_matrix(roll[i], pitch[i], 0.0)
+            # the rotation left after the yaw bounds how far any ray moves off its window
+            Rl = (euler_to_matrix(0.0, 0.0, yaw[i]).T @ T[i, :3, :3] if mounted
+                  else euler_to_matrix(roll[i], pitch[i], 0.0))
             self._tilt[i] = math.acos(min(1.0, max(-1.0, (np.trace(Rl) - 1) / 2)))
         return T
 
@@ -842,6 +1078,8 @@ class Simulator:
         results = (self._cast_boxes(boxes, o, D, tilt, yaw),
                    self._cast_cylinders(cyl, o, D, tilt, yaw),
                    self._cast_ellipsoids(ell, o, D, tilt, yaw))
+        if self.style.porosity > 0:
+            results = self._porous(results, boxes, near, len(D), i)
         n_rays = len(D)
         best = np.full(n_rays, np.inf)
         for obj, ray, t in results:
@@ -871,6 +1109,7 @@ class Simulator:
         d = D[valid]
         p = o + t[:, None] * d                          # world hit points
         normal = np.zeros_like(p)
+        lost = np.zeros(len(valid), bool)          # returns that never come back
         label = np.zeros(len(valid), np.int8)
         albedo = np.zeros(len(valid))
         sel = kind == 0
@@ -885,6 +1124,13 @@ class Simulator:
             normal[sel] = np.stack([c * nl[:, 0] - s * nl[:, 1], s * nl[:, 0] + c * nl[:, 1],
                                     nl[:, 2]], 1)
             label[sel], albedo[sel] = boxes.label[ob], boxes.albedo[ob]
+            if boxes.glass is not None:
+                # window panes in a floor grid of the facades (not the roof) return nothing
+                along = np.where(ax == 0, ql[:, 1], ql[:, 0])
+                up = ql[:, 2] + boxes.half[ob, 2]
+                pane = (boxes.glass[ob] & (ax != 2) & (np.mod(along, 2.8) < 1.5)
+                        & (np.mod(up, 3.3) > 1.3) & (np.mod(up, 3.3) < 2.7))
+                lost[np.nonzero(sel)[0][pane]] = True
         sel = kind == 1
         if sel.any():
             ob = obj[sel]
@@ -906,12 +1152,45 @@ class Simulator:
 
         r = t + rng.normal(0.0, cfg.noise_std, len(t)) if cfg.noise_std > 0 else t
         ok = (r > 0.1) & (r <= cfg.max_range)
-        intensity = albedo * (0.35 + 0.65 * cos_inc) + rng.normal(0.0, 0.02, len(t))
+        signal = albedo * (0.35 + 0.65 * cos_inc)
+        if cfg.intensity_range_m > 0:
+            signal = signal / (1.0 + (t / cfg.intensity_range_m) ** 2)
+        intensity = signal + rng.normal(0.0, 0.02, len(t))
         intensity = np.clip(intensity, 0.0, 1.0)
+        if cfg.min_intensity > 0:
+            # weak returns drop out, the weaker the likelier
+            weak = np.random.default_rng([int(cfg.seed), 13, i]).random(len(t))
+            lost |= weak < 1.0 - signal / cfg.min_intensity
+        ok &= ~lost
         pts = np.empty((int(ok.sum()), 4), np.float32)
         pts[:, :3] = self.directions[valid[ok]] * r[ok, None]
         pts[:, 3] = intensity[ok]
         return pts, label[ok]
+
+    def _porous(self, results, boxes: Boxes, near, n_rays: int, i: int):
+        """Foliage and fences let a share ``style.porosity`` of their rays through; a ray that
+        stops in foliage does so a little inside it (exponential, mean 0.2 m, at most 1 m).
+
+        results: ((obj, ray, t), ...) of boxes, cylinders, ellipsoids -> the same, thinned.
+        Whether a ray passes an object depends on the ray's draw and the object's index in the
+        whole scene only, so culling (which candidates are tested) cannot change a scan.
+        """
+        rng = np.random.default_rng([int(self.config.seed), 12, i])
+        u, depth = rng.random(n_rays), np.minimum(rng.exponential(0.2, n_rays), 1.0)
+        phi = 0.6180339887498949                     # golden-ratio offsets between objects
+
+        def passes(ray, scene_index):
+            return (u[ray] + phi * scene_index) % 1.0 < self.style.porosity
+
+        (bo, br, bt), cyl, (eo, er, et) = results
+        static = bo < len(near[0])
+        gid = np.zeros(len(bo), np.int64)
+        gid[static] = near[0][bo[static]]
+        keep_b = ~(static & (boxes.label[bo] == FENCE) & passes(br, gid))
+        keep_e = ~passes(er, near[2][eo])
+        et = et + depth[er]
+        return ((bo[keep_b], br[keep_b], bt[keep_b]), cyl,
+                (eo[keep_e], er[keep_e], et[keep_e]))
 
     def scan(self, i: int) -> np.ndarray:
         """Scan i -> (M, 4) float32 (x, y, z, intensity) in the sensor frame at world_poses[i]."""
@@ -981,8 +1260,9 @@ def simulate_sequence(out_root: str | os.PathLike, seq, config: SimConfig = SimC
                       progress: bool = True, overwrite: bool = False) -> Path:
     """Simulate ``config.frames`` scans and write them as KITTI sequence ``seq`` under out_root.
 
-    Writes ROOT/sequences/XX/{velodyne/NNNNNN.bin, calib.txt, times.txt} and ROOT/poses/XX.txt
-    (camera-frame poses ``Tr P_lidar Tr^-1``, identity at frame 0). Refuses (FileExistsError)
+    Writes ROOT/sequences/XX/{velodyne/NNNNNN.bin, calib.txt, times.txt, sim.json} and
+    ROOT/poses/XX.txt (camera-frame poses ``Tr P_lidar Tr^-1``, identity at frame 0); sim.json
+    records the settings used (randomised draws included) and the layout. Refuses (FileExistsError)
     to write into a sequence that already holds scans unless ``overwrite``, which first removes
     the old scans. Returns the sequence directory.
     """
@@ -1003,6 +1283,9 @@ def simulate_sequence(out_root: str | os.PathLike, seq, config: SimConfig = SimC
     for p in old:
         p.unlink()
     write_calib(seq_dir / "calib.txt", sim.Tr)
+    record = {"config": asdict(sim.config), "requested": asdict(sim.requested_config),
+              "layout": sim.style.layout}
+    (seq_dir / "sim.json").write_text(json.dumps(record, indent=1) + "\n")
     (seq_dir / "times.txt").write_text("".join(f"{t:.6e}\n" for t in sim.times))
     poses_cam = lidar_to_cam_poses(sim.poses_lidar, sim.Tr)
     poses_cam[0] = np.eye(4)                          # exactly, not to round-off
