@@ -479,4 +479,6 @@ def test_cli_scene_and_randomize_record_their_settings(tmp_path):
     assert rec["layout"] in ("street", "canyon", "grid", "suburb", "open")
     assert rec["config"]["randomize"] and rec["config"]["noise_std"] != rec["requested"]["noise_std"]
     assert len(KittiSequence(tmp_path, "04")) == 2
-    assert main(["simulate", str(tmp_path / "b"), "--scene", "moon", "--quiet"]) != 0
+    with pytest.raises(SystemExit) as exc:
+        main(["simulate", str(tmp_path / "b"), "--scene", "moon", "--quiet"])
+    assert exc.value.code == 2
