@@ -31,6 +31,7 @@ import math
 import os
 import random
 import signal
+import sys
 import threading
 import time
 from contextlib import nullcontext
@@ -118,6 +119,9 @@ class TrainConfig:
     model_config: Optional[RegFormerConfig] = None
     time_limit_s: Optional[float] = None         # stop (and save) after this wall time
     progress: bool = True
+    pseudo_labels: bool = False                  # train sequences without poses on the
+    teacher: Optional[str] = None                # pipeline's verified poses (teacher: these
+                                                 # weights; default: init, else the shipped)
 
     def validate(self) -> None:
         checks = [
@@ -623,6 +627,57 @@ def train(cfg: TrainConfig) -> TrainResult:
             dist.destroy_process_group()
 
 
+def _pseudo_labels(cfg: TrainConfig, out: Path, d: _Dist) -> Dict[str, Any]:
+    """Teacher poses of the training sequences that have none (``data.pseudo``).
+
+    Computed once with the full pipeline on the CPU and cached in OUT/pseudo_labels/XX.npz,
+    so that a resumed run (and every DDP rank after rank 0) reads the same labels.
+    """
+    from .data.kitti import KittiFormatError, KittiSequence
+    from .data.pseudo import PseudoLabels, pseudo_label_sequence
+
+    labels: Dict[str, Any] = {}
+    pipe = None
+    for seq_id in cfg.train_seqs:
+        try:
+            seq = KittiSequence(cfg.root, seq_id)
+        except KittiFormatError:
+            continue                              # PairDataset reports it
+        if seq.has_ground_truth:
+            continue
+        path = out / "pseudo_labels" / f"{seq.seq}.npz"
+        if d.enabled and d.rank != 0:
+            dist.barrier()                        # rank 0 writes them first
+        if not path.is_file():
+            if pipe is None:
+                from .pipeline import RegistrationPipeline
+                from .registrar import Registrar, WeightsError
+
+                teacher = cfg.teacher or cfg.init or "default"
+                try:
+                    reg = Registrar.load(teacher, device="cpu")
+                except (WeightsError, RuntimeError, ValueError) as exc:
+                    raise TrainError(f"teacher weights {teacher}: {exc}") from None
+                pipe = RegistrationPipeline(reg, refine="gicp")
+                log.info("pseudo labels: teacher %s (%s)", teacher, pipe.describe())
+            lab = pseudo_label_sequence(seq, pipe, progress=cfg.progress)
+            lab.save(path)
+        else:
+            lab = PseudoLabels.load(path)
+        if d.enabled and d.rank == 0:
+            dist.barrier()
+        n = max(len(lab) - 1, 1)
+        msg = (f"pseudo labels {seq.seq}: {lab.accepted} of {len(lab) - 1} steps accepted "
+               f"({100 * lab.accepted / n:.1f} %), rejected steps left out ({path})")
+        log.info(msg)
+        if cfg.progress:
+            print(msg, file=sys.stderr)
+        labels[seq.seq] = lab
+    if not labels:
+        log.info("pseudo labels: every training sequence has poses; none needed")
+    return labels
+
+
 def _train(cfg: TrainConfig, d: _Dist, device: torch.device) -> TrainResult:
     from tqdm import tqdm
 
@@ -655,9 +710,11 @@ def _train(cfg: TrainConfig, d: _Dist, device: torch.device) -> TrainResult:
     model, loss_fn = _build(cfg, ckpt)
     sensor = model.cfg.sensor
     proj_sensor = sensor if cfg.project_in_workers else None
+    labels = _pseudo_labels(cfg, out, d) if cfg.pseudo_labels else None
     try:
         train_ds = PairDataset(cfg.root, cfg.train_seqs, cfg.gaps,
-                               cfg.augmentation if cfg.augment else None, proj_sensor, cfg.seed)
+                               cfg.augmentation if cfg.augment else None, proj_sensor, cfg.seed,
+                               labels=labels)
         val_ds = (PairDataset(cfg.root, cfg.val_seqs, cfg.val_gaps, None, proj_sensor,
                               max_pairs=cfg.val_pairs) if cfg.val_seqs else None)
     except DatasetError as exc:

@@ -334,3 +334,56 @@ def test_ddp_two_processes_on_cpu(root, tmp_path):
     w1, w2 = ck["model"], read_weights(single / "last.pt")["model"]
     diff = max(float((w1[k].float() - w2[k].float()).abs().max()) for k in w1)
     assert diff < 1e-3, diff
+
+
+# ------------------------------------------------------------------ self-supervised adaptation
+
+
+@pytest.fixture(scope="module")
+def unlabelled(tmp_path_factory):
+    """A 7-scan full-resolution town whose poses are withheld, and its true poses."""
+    r = tmp_path_factory.mktemp("unlabelled")
+    simulate_sequence(r, "00", SimConfig(seed=5801, frames=7, scene="suburb"), progress=False)
+    from regformer_ros.data.kitti import KittiSequence
+
+    truth = KittiSequence(r, "00").poses_lidar
+    (r / "poses" / "00.txt").unlink()
+    return r, truth
+
+
+def test_pseudo_labels_follow_the_truth_and_leave_rejected_steps_out(unlabelled, tmp_path):
+    from regformer_ros.data.kitti import KittiSequence
+    from regformer_ros.data.pseudo import PseudoLabels, pseudo_label_sequence
+    from regformer_ros.pipeline import RegistrationPipeline
+
+    r, truth = unlabelled
+    seq = KittiSequence(r, "00")
+    assert not seq.has_ground_truth
+    with pytest.raises(DatasetError, match="pseudo-labels"):
+        PairDataset(r, ["00"], gaps=[1], augmentation=None)
+    reg = Registrar.load("default", backend="eager")
+    with pytest.raises(ValueError, match="GICP"):
+        pseudo_label_sequence(seq, RegistrationPipeline(reg, refine="none"), progress=False)
+    lab = pseudo_label_sequence(seq, RegistrationPipeline(reg, refine="gicp"), progress=False)
+    assert len(lab) == 7 and lab.accepted == 6 and not lab.step_ok[0]
+    for i, j in ((0, 1), (0, 6), (2, 5)):
+        T_true = invert_transform(truth[i]) @ truth[j]
+        err = np.linalg.norm(lab.pair_gt(i, j)[:3, 3] - T_true[:3, 3])
+        assert err < 0.02, (i, j, err)                     # the teacher is centimetre-true
+    lab.save(tmp_path / "00.npz")
+    back = PseudoLabels.load(tmp_path / "00.npz")
+    np.testing.assert_array_equal(back.poses_lidar, lab.poses_lidar)
+    back.step_ok[3] = False                                 # as if verification rejected 2 -> 3
+    ds = PairDataset(r, ["00"], gaps=[1, 2], augmentation=None, labels={"0": back})
+    assert ("00", 3, 4) in ds.pairs and ("00", 0, 2) in ds.pairs
+    assert not [p for p in ds.pairs if p[1] < 3 <= p[2]]    # no pair across the rejected step
+    np.testing.assert_allclose(ds.sample(0)["T"], back.pair_gt(*ds.pairs[0][1:]))
+
+
+def test_cli_trains_on_pseudo_labels(unlabelled, tmp_path):
+    r, _ = unlabelled
+    out = tmp_path / "run"
+    assert main(["train", "--root", str(r), "--train-seqs", "00", "--val-seqs", "--gaps", "2",
+                 "--pseudo-labels", "--max-steps", "2", "--batch-size", "2", "--workers", "0",
+                 "--threads", "1", "--out", str(out), "--quiet", *TINY_CLI]) == 0
+    assert (out / "pseudo_labels" / "00.npz").is_file() and (out / "last.pt").is_file()

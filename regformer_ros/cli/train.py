@@ -52,6 +52,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="DataLoader worker processes (read + project scans; default %(default)s)")
     d.add_argument("--project-on-device", action="store_true",
                    help="project points on the training device instead of in the workers")
+    d.add_argument("--pseudo-labels", action="store_true",
+                   help="self-supervised adaptation: training sequences without poses/XX.txt "
+                        "are registered first with the full pipeline (network + GICP + "
+                        "verification) and trained on its verified poses; pairs across a "
+                        "rejected step are left out (cached in RUN_DIR/pseudo_labels)")
+    d.add_argument("--teacher", default=None, metavar="WEIGHTS",
+                   help="weights of the pseudo-label pipeline (default: --init, else the "
+                        "shipped weights)")
 
     m = p.add_argument_group("model (fresh or --init; a resumed run keeps its checkpoint's)")
     m.add_argument("--sensor", default=None, choices=sorted(SENSOR_PRESETS),
@@ -192,7 +200,8 @@ def run(args: argparse.Namespace) -> int:
         amp=args.amp, amp_dtype=args.amp_dtype, threads=args.threads, seed=args.seed,
         resume=args.resume, init=args.init, sensor=_sensor(args), dropout=args.dropout,
         pose_solver=args.pose_solver, corr_loss_weight=args.corr_loss,
-        time_limit_s=time_limit, progress=not args.quiet)
+        time_limit_s=time_limit, progress=not args.quiet, pseudo_labels=args.pseudo_labels,
+        teacher=args.teacher)
     try:
         res = train(cfg)
     except (TrainError, WeightsError) as exc:

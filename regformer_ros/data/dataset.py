@@ -63,6 +63,9 @@ class PairDataset(Dataset):
             raw points (projection then runs in the DataLoader workers).
         seed: augmentation seed.
         max_pairs: keep at most this many pairs, evenly spaced over the list (validation).
+        labels: pseudo ground truth (``data.pseudo.PseudoLabels``) by sequence id, for
+            sequences without poses; only pairs that rest on accepted steps are kept. A
+            sequence's own poses, where present, win.
 
     Raises:
         DatasetError: missing root or sequence, no poses, bad gap, or no pair at all.
@@ -71,7 +74,7 @@ class PairDataset(Dataset):
     def __init__(self, root, seqs: Sequence, gaps: Sequence[int] = (PAPER_GAP,),
                  augmentation: Optional[Augmentation] = PAPER_AUGMENTATION,
                  sensor: Optional[SensorConfig] = None, seed: int = 0,
-                 max_pairs: Optional[int] = None):
+                 max_pairs: Optional[int] = None, labels: Optional[Dict[str, object]] = None):
         self.root = Path(root)
         if not self.root.is_dir():
             raise DatasetError(f"dataset root not found: {self.root}")
@@ -87,19 +90,31 @@ class PairDataset(Dataset):
         self.seed = int(seed)
         self.epoch = 0
         self.sequences: Dict[str, KittiSequence] = {}
+        self.pseudo: Dict[str, object] = {}       # sequences trained on pseudo labels
         self.pairs: List[Pair] = []
+        labels = {_norm_seq(k): v for k, v in (labels or {}).items()}
         for seq in dict.fromkeys(seqs):
             try:
                 s = KittiSequence(self.root, seq)
             except KittiFormatError as exc:
                 raise DatasetError(f"sequence {seq} under {self.root}: {exc}") from None
+            lab = None
             if not s.has_ground_truth:
-                raise DatasetError(f"sequence {seq} under {self.root} has no ground-truth poses "
-                                   f"({self.root / 'poses' / (s.seq + '.txt')})")
+                lab = labels.get(s.seq)
+                if lab is None:
+                    raise DatasetError(
+                        f"sequence {seq} under {self.root} has no ground-truth poses "
+                        f"({self.root / 'poses' / (s.seq + '.txt')}); --pseudo-labels trains "
+                        "on the pipeline's verified poses instead")
+                if len(lab) != len(s):
+                    raise DatasetError(f"pseudo labels of sequence {seq} cover {len(lab)} "
+                                       f"scans, the sequence has {len(s)}")
+                self.pseudo[s.seq] = lab
             self.sequences[s.seq] = s
             for g in gaps:
                 if g < len(s):
-                    self.pairs.extend((s.seq, i, j) for i, j in s.pairs(g))
+                    self.pairs.extend((s.seq, i, j) for i, j in s.pairs(g)
+                                      if lab is None or lab.pair_ok(i, j))
         if not self.pairs:
             lens = {k: len(v) for k, v in self.sequences.items()}
             raise DatasetError(f"no pairs at gaps {gaps} in sequences {lens} (scans per sequence)")
@@ -118,7 +133,7 @@ class PairDataset(Dataset):
     def describe(self) -> Dict[str, object]:
         """Plain-data summary (for checkpoints and model cards)."""
         return {"root": str(self.root), "seqs": list(self.sequences), "gaps": list(self.gaps),
-                "pairs": len(self.pairs),
+                "pairs": len(self.pairs), "pseudo_labelled": sorted(self.pseudo),
                 "scans": {k: len(v) for k, v in self.sequences.items()},
                 "augmentation": (None if self.augmentation is None
                                  else dataclasses.asdict(self.augmentation))}
@@ -145,7 +160,7 @@ class PairDataset(Dataset):
         s = self.sequences[seq]
         target = np.ascontiguousarray(s.scan(i)[:, :3], dtype=np.float32)
         source = s.scan(j)[:, :3].astype(np.float64)
-        T_raw = s.pair_gt(i, j)
+        T_raw = self.pseudo[seq].pair_gt(i, j) if seq in self.pseudo else s.pair_gt(i, j)
         R = self.rotation(index, epoch)
         source = (source @ R.T).astype(np.float32)
         T = T_raw @ invert_transform(make_transform(R))

@@ -1,0 +1,109 @@
+"""Pseudo ground truth for unlabelled sequences: the registration pipeline is the teacher.
+
+Self-supervised adaptation (``regformer train --pseudo-labels``): a recording without poses (a
+KITTI-layout sequence without ``poses/XX.txt``, e.g. a bag written out by ``regformer
+bag2kitti``) is registered scan by scan with the full pipeline (network proposal, GICP
+refinement against the local map, verification), exactly as ``regformer run`` does. The
+accumulated odometry poses become the training targets; every pair whose span contains a step
+that verification rejected (or a scan that was skipped as malformed) is left out.
+
+The teacher's relative poses are millimetre-accurate where verification accepts them
+(README, "Accuracy"), so over a training gap of 10 they carry centimetres of drift at most,
+against the network's decimetres; the network learns the sensor and the streets, not the
+teacher's errors.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from ..geometry import invert_transform
+
+
+@dataclass
+class PseudoLabels:
+    """The teacher's trajectory of one sequence.
+
+    Attributes:
+        poses_lidar: (N, 4, 4) float64 scan -> first-scan frame (LiDAR), NaN where a scan was
+            skipped.
+        step_ok: (N,) bool, ``step_ok[k]``: scan k was registered to the scan before it and
+            verification accepted the pair (False at k = 0 and for skipped scans).
+        teacher: description of the pipeline that made them.
+    """
+
+    poses_lidar: np.ndarray
+    step_ok: np.ndarray
+    teacher: str = ""
+
+    def __len__(self) -> int:
+        return len(self.step_ok)
+
+    def pair_ok(self, i: int, j: int) -> bool:
+        """Whether pair (i, j), i < j, rests on accepted steps only."""
+        return bool(self.step_ok[i + 1:j + 1].all()) and np.isfinite(
+            self.poses_lidar[[i, j]]).all()
+
+    def pair_gt(self, i: int, j: int) -> np.ndarray:
+        """(4, 4) pseudo ground truth mapping scan j's points into scan i's frame."""
+        return invert_transform(self.poses_lidar[i]) @ self.poses_lidar[j]
+
+    @property
+    def accepted(self) -> int:
+        return int(self.step_ok.sum())
+
+    def save(self, path) -> None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, poses_lidar=self.poses_lidar, step_ok=self.step_ok,
+                 teacher=np.array(self.teacher))
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path) -> "PseudoLabels":
+        with np.load(path) as z:
+            poses, ok = z["poses_lidar"], z["step_ok"]
+            teacher = str(z["teacher"]) if "teacher" in z else ""
+        if poses.ndim != 3 or poses.shape[1:] != (4, 4) or ok.shape != (len(poses),):
+            raise ValueError(f"{path}: not a pseudo-label file (poses {poses.shape}, "
+                             f"step_ok {ok.shape})")
+        return cls(poses.astype(np.float64), ok.astype(bool), teacher)
+
+
+def pseudo_label_sequence(seq, pipeline, progress: bool = True,
+                          stop: Optional[int] = None) -> PseudoLabels:
+    """Register a KittiSequence with ``pipeline`` at gap 1 and keep what verification accepts.
+
+    Args:
+        seq: a ``KittiSequence`` (its poses, if any, are not read).
+        pipeline: a ``RegistrationPipeline`` with geometric refinement (``mode == "gicp"``):
+            the network alone cannot verify its own estimates, so it cannot be the teacher.
+        stop: label scans [0, stop) only.
+    Raises:
+        ValueError: the pipeline does not refine.
+    """
+    from tqdm import tqdm
+
+    from ..odometry import Odometry, ScanRejected
+
+    if pipeline.mode != "gicp":
+        raise ValueError("pseudo labels need the pipeline with GICP refinement and "
+                         f"verification (refine gicp), not refine {pipeline.mode!r}")
+    n = len(seq) if stop is None else min(stop, len(seq))
+    poses = np.full((n, 4, 4), np.nan)
+    ok = np.zeros(n, bool)
+    odo = Odometry(pipeline, gap=1)
+    last = None                                  # index of the previous admitted scan
+    for k in tqdm(range(n), desc=f"pseudo labels {seq.seq}", unit="scan", disable=not progress):
+        try:
+            step = odo.process(seq.scan(k), int(round(seq.times[k] * 1e9)), "velodyne")
+        except ScanRejected:
+            continue
+        poses[k] = step.pose_lidar
+        ok[k] = step.target_index is not None and step.accepted and last == k - 1
+        last = k
+    return PseudoLabels(poses, ok, pipeline.describe())
