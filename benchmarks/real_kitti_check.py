@@ -40,17 +40,22 @@ def main(argv=None) -> int:
     print(f"{'pair':>6} {'network m':>10} {'deg':>7} {'pipeline m':>11} {'deg':>7} {'accepted':>9} "
           f"{'sigma x m':>10}")
     worst = [0.0, 0.0]
+    net = []
     for i in range(len(seq)):
         s = odo.process(seq.scan(i), int(seq.times[i] * 1e9) + 1, "velodyne")
         if s.target_index is None:
             continue
         R = ref[(i - 1, i)]
         en = err(s.estimate.levels[-1], R)
+        net.append(en)
         ep = err(s.relative_lidar, R) if s.accepted else (float("nan"), float("nan"))
         worst = [max(worst[0], ep[0]), max(worst[1], ep[1])]
         sig = np.sqrt(s.relative_cov[0, 0]) if s.relative_cov is not None else float("nan")
         print(f"{i - 1}-{i:<4} {en[0]:>10.4f} {en[1]:>7.3f} {ep[0]:>11.4f} {ep[1]:>7.3f} "
               f"{str(s.accepted):>9} {sig:>10.4f}")
+    net = np.asarray(net)
+    print(f"network alone: RTE mean {net[:, 0].mean():.4f} m (max {net[:, 0].max():.4f}), RRE mean "
+          f"{net[:, 1].mean():.4f} deg over {len(net)} pairs (issue 10 target: RTE <= 0.10 m)")
     print(f"worst pipeline pair: {worst[0]:.4f} m, {worst[1]:.4f} deg (target 0.05 m / 0.1 deg)")
     return 0
 

@@ -322,3 +322,29 @@ def test_match_stamps_exact_only():
     assert idx[ok].tolist() == [1, 2]
     idx, ok = bag.match_stamps(np.array([], dtype=np.int64), np.array([1, 2]))
     assert not ok.any() and len(idx) == 2
+
+
+def test_bag2kitti_round_trip_with_and_without_poses(seq, written, tmp_path, capsys):
+    """kitti2bag -> bag2kitti gives back the scans, their spacing in time and the poses."""
+    from regformer_ros.cli.main import main
+
+    bag_dir = written[1]
+    out = tmp_path / "back"
+    assert main(["bag2kitti", str(bag_dir), str(out), "--seq", "3", "--no-progress"]) == 0
+    assert f"{len(seq)} scans" in capsys.readouterr().out
+    back = KittiSequence(out, "03")
+    assert len(back) == len(seq) and back.has_ground_truth
+    for i in (0, len(seq) - 1):
+        np.testing.assert_array_equal(back.scan(i), seq.scan(i))
+    np.testing.assert_allclose(back.times - back.times[0], seq.times - seq.times[0], atol=1e-6)
+    np.testing.assert_allclose(back.pair_gt(0, len(seq) - 1), seq.pair_gt(0, len(seq) - 1),
+                               atol=1e-6)
+    # an unlabelled recording: no poses file, so training asks for --pseudo-labels
+    assert main(["bag2kitti", str(bag_dir), str(out), "--seq", "4", "--no-poses",
+                 "--no-progress"]) == 0
+    assert not KittiSequence(out, "04").has_ground_truth
+    assert "no poses" in capsys.readouterr().out
+    rc = main(["bag2kitti", str(bag_dir), str(out), "--seq", "4", "--no-progress"])
+    assert rc == 2 and "--overwrite" in capsys.readouterr().err
+    rc = main(["bag2kitti", str(bag_dir), str(out), "--topic", "/nope", "--no-progress"])
+    assert rc == 2 and "topic" in capsys.readouterr().err
