@@ -102,8 +102,7 @@ def artifact_info(model: RegFormer, device: torch.device) -> dict:
         h.update(t.detach().to("cpu", torch.float32 if t.is_floating_point() else t.dtype)
                  .contiguous().numpy().tobytes())
     code = hashlib.sha256()   # the network's source: a code change means a rebuild
-    for f in sorted((Path(__file__).parent / "model").glob("*.py")) + [Path(__file__),
-                                                                        Path(__file__).parent / "geometry.py"]:
+    for f in sorted((Path(__file__).parent / "model").glob("*.py")) + [Path(__file__)]:
         code.update(f.read_bytes())
     dev = device.type
     if device.type == "cuda":

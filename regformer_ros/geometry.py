@@ -1,151 +1,23 @@
-"""Quaternions and SE(3): the single home for rotation and transform helpers.
+"""SE(3) in numpy: the single home for rotation, transform, Lie-group and pose-covariance maths.
 
 Conventions:
-    * quaternions are (w, x, y, z), Hamilton product, unit norm for rotations;
-    * a transform T (4 x 4) maps points p -> R p + t;
-    * torch functions take batch-first tensors (..., 4) / (..., 3) / (..., 4, 4);
-      numpy functions take arrays of the same shapes.
+    * quaternions are (w, x, y, z), Hamilton product, unit norm for rotations (ROS messages
+      order theirs x, y, z, w: the conversions say so where they take one);
+    * a transform T (4 x 4) maps points p -> R p + t; arrays are float64 (..., 4, 4);
+    * twists are (6,) (v_x, v_y, v_z, w_x, w_y, w_z);
+    * pose covariances are 6 x 6 in ROS order (x, y, z, rotX, rotY, rotZ), as a perturbation
+      of the pose in its parent frame: p' = p + dp, R' = exp(dtheta) R (what
+      nav_msgs/Odometry's pose covariance in header.frame_id means).
+
+numpy only, so the ROS-free core (odometry, data, metrics, the node's glue) loads without
+torch; the differentiable torch half is ``regformer_ros.model.quaternion``.
 """
 from __future__ import annotations
 
 import math
-from typing import Tuple
+from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
-import torch
-
-# ---------------------------------------------------------------------------------------------
-# torch (differentiable, batched)
-# ---------------------------------------------------------------------------------------------
-
-
-def quat_normalize(q: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
-    """(..., 4) -> (..., 4) unit quaternions."""
-    return q / q.norm(dim=-1, keepdim=True).clamp_min(eps)
-
-
-def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Hamilton product a * b. (..., 4) x (..., 4) -> (..., 4)."""
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack(
-        (
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ),
-        dim=-1,
-    )
-
-
-def quat_conj(q: torch.Tensor) -> torch.Tensor:
-    """Conjugate (the inverse of a unit quaternion). (..., 4) -> (..., 4)."""
-    return q * q.new_tensor([1.0, -1.0, -1.0, -1.0])
-
-
-def quat_rotate(q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-    """Rotate points by unit quaternions: q p q^-1.
-
-    Args:
-        q: (B, 4) unit quaternions.
-        p: (B, ..., 3) points.
-    Returns:
-        (B, ..., 3) rotated points.
-    """
-    dt = torch.promote_types(q.dtype, p.dtype)  # autocast may hand over mixed precisions
-    q, p = q.to(dt), p.to(dt)
-    shape = (q.shape[0],) + (1,) * (p.dim() - 2) + (4,)
-    q = q.reshape(shape)
-    w, v = q[..., :1], q[..., 1:]
-    # Rodrigues form of q p q^-1 (cheaper than two Hamilton products).
-    uv = torch.cross(v.expand_as(p), p, dim=-1)
-    uuv = torch.cross(v.expand_as(p), uv, dim=-1)
-    return p + 2.0 * (w * uv + uuv)
-
-
-def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """(..., 4) unit quaternions -> (..., 3, 3) rotation matrices."""
-    q = quat_normalize(q)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        (
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ),
-        dim=-1,
-    ).reshape(q.shape[:-1] + (3, 3))
-
-
-def compose_qt(q_a: torch.Tensor, t_a: torch.Tensor, q_b: torch.Tensor, t_b: torch.Tensor
-               ) -> Tuple[torch.Tensor, torch.Tensor]:
-    """Compose (q_a, t_a) after (q_b, t_b): p -> R_a (R_b p + t_b) + t_a.
-
-    This is the refinement update of the spec (section 5) with a = residual, b = coarser
-    estimate: q = dq * q_b, t = dq t_b dq^-1 + dt.  Shapes (B, 4), (B, 3).
-    """
-    q = quat_mul(q_a, q_b)
-    t = quat_rotate(q_a, t_b.unsqueeze(1)).squeeze(1) + t_a
-    return q, t
-
-
-def weighted_alignment(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor
-                       ) -> Tuple[torch.Tensor, torch.Tensor]:
-    """Weighted least-squares rigid alignment (Horn's closed form with quaternions).
-
-    Finds (q, t) minimising sum_i w_i |R(q) a_i + t - b_i|^2. The quaternion is the top
-    eigenvector of Horn's 4 x 4 matrix, so no SVD sign fix is needed; computed in float64.
-    A row with fewer than 3 positively weighted points, or with coincident points, gets the
-    identity rotation (and the translation between the weighted centroids), with finite
-    gradients.
-    Args: a, b (B, N, 3) corresponding points; w (B, N) non-negative weights.
-    Returns: q (B, 4) unit quaternion (w >= 0), t (B, 3), in the dtype of ``a``.
-    """
-    dt = a.dtype
-    a, b = a.double(), b.double()
-    w = w.double()
-    w = w / w.sum(-1, keepdim=True).clamp_min(1e-12)
-    ca = (w.unsqueeze(-1) * a).sum(1)
-    cb = (w.unsqueeze(-1) * b).sum(1)
-    S = torch.einsum("bn,bni,bnj->bij", w, a - ca.unsqueeze(1), b - cb.unsqueeze(1))  # (B,3,3)
-    Sxx, Sxy, Sxz = S[:, 0, 0], S[:, 0, 1], S[:, 0, 2]
-    Syx, Syy, Syz = S[:, 1, 0], S[:, 1, 1], S[:, 1, 2]
-    Szx, Szy, Szz = S[:, 2, 0], S[:, 2, 1], S[:, 2, 2]
-    N = torch.stack((
-        torch.stack((Sxx + Syy + Szz, Syz - Szy, Szx - Sxz, Sxy - Syx), -1),
-        torch.stack((Syz - Szy, Sxx - Syy - Szz, Sxy + Syx, Szx + Sxz), -1),
-        torch.stack((Szx - Sxz, Sxy + Syx, -Sxx + Syy - Szz, Syz + Szy), -1),
-        torch.stack((Sxy - Syx, Szx + Sxz, Syz + Szy, -Sxx - Syy + Szz), -1),
-    ), -2)
-    # eigh's gradient has 1 / (l_i - l_j) terms: a diagonal ramp relative to the entries'
-    # scale (m^2; an absolute 1e-9 was nothing next to them) separates the eigenvalues of
-    # degenerate inputs and favours the identity among equally good rotations. Rows without
-    # support (fewer than 3 weighted points, or coincident ones: S ~ 0) are not solved: they
-    # get the identity rotation from a constant matrix, so no NaN reaches their gradient
-    # (a torch.where on the output would still multiply the NaN by 0).
-    ramp = torch.tensor([1.0, 0.5, 0.25, 0.0], dtype=N.dtype, device=N.device)
-    scale = S.detach().abs().flatten(1).amax(-1)                                     # (B,)
-    spread = (w.detach().unsqueeze(-1) * (a.detach() - ca.detach().unsqueeze(1)) ** 2).sum(
-        (1, 2))
-    support = ((w > 0).sum(-1) >= 3) & (scale > 1e-9 * spread.clamp_min(1e-12))
-    N = torch.where(support[:, None, None], N + torch.diag_embed(1e-6 * scale[:, None] * ramp),
-                    torch.diag(ramp).expand_as(N))
-    _, vecs = torch.linalg.eigh(N)
-    q = vecs[..., -1]
-    q = q * torch.where(q[:, :1] < 0, -1.0, 1.0)
-    t = cb - quat_rotate(q, ca.unsqueeze(1)).squeeze(1)
-    return q.to(dt), t.to(dt)
-
-
-def qt_to_matrix(q: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """(B, 4), (B, 3) -> (B, 4, 4) homogeneous transforms."""
-    T = torch.zeros(q.shape[:-1] + (4, 4), dtype=q.dtype, device=q.device)
-    T[..., :3, :3] = quat_to_matrix(q)
-    T[..., :3, 3] = t
-    T[..., 3, 3] = 1.0
-    return T
-
 
 # ---------------------------------------------------------------------------------------------
 # numpy (float64, for poses, metrics and I/O)
@@ -178,8 +50,21 @@ def matrix_to_quat_np(R: np.ndarray) -> np.ndarray:
 
 
 def quat_to_matrix_np(q: np.ndarray) -> np.ndarray:
-    """(..., 4) quaternions (w, x, y, z) -> (..., 3, 3)."""
-    return quat_to_matrix(torch.as_tensor(np.asarray(q, dtype=np.float64))).numpy()
+    """(..., 4) quaternions (w, x, y, z), normalised here -> (..., 3, 3).
+
+    The same expression, term for term, as ``model.quaternion.quat_to_matrix``.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    q = q / np.maximum(np.sqrt((q * q).sum(-1, keepdims=True)), 1e-12)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack(
+        (
+            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        ),
+        axis=-1,
+    ).reshape(q.shape[:-1] + (3, 3))
 
 
 def make_transform(R: np.ndarray | None = None, t: np.ndarray | None = None) -> np.ndarray:
@@ -230,3 +115,214 @@ def rotation_angle_deg(R: np.ndarray) -> float:
 def transform_points_np(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Apply a 4 x 4 transform to (N, 3) points."""
     return p @ T[:3, :3].T + T[:3, 3]
+
+
+# ---------------------------------------------------------------------------------------------
+# Lie group: exp / log, twists, frames
+# ---------------------------------------------------------------------------------------------
+
+def extrinsic_matrix(translation: Sequence[float] = (0.0, 0.0, 0.0),
+                     rotation: Sequence[float] = (0.0, 0.0, 0.0)) -> np.ndarray:
+    """LiDAR -> base transform E from a translation and a rotation.
+
+    Args:
+        translation: (3,) x, y, z of the LiDAR origin in the base frame, metres.
+        rotation: (3,) roll, pitch, yaw in radians (R = Rz(yaw) Ry(pitch) Rx(roll), REP-103),
+            or (4,) a quaternion in ROS order x, y, z, w (normalised here; must not be zero).
+    Returns:
+        (4, 4) float64 E with ``p_base = E @ p_lidar``.
+    Raises:
+        ValueError: wrong lengths, non-finite values or a zero quaternion.
+    """
+    t = np.asarray(translation, dtype=np.float64).reshape(-1)
+    r = np.asarray(rotation, dtype=np.float64).reshape(-1)
+    if t.shape != (3,):
+        raise ValueError(f"extrinsic translation needs 3 values (x, y, z), got {len(t)}")
+    if not (np.isfinite(t).all() and np.isfinite(r).all()):
+        raise ValueError("extrinsic values must be finite")
+    if r.shape == (3,):
+        R = euler_to_matrix(float(r[0]), float(r[1]), float(r[2]))
+    elif r.shape == (4,):
+        n = float(np.linalg.norm(r))
+        if n < 1e-9:
+            raise ValueError("extrinsic quaternion is zero")
+        x, y, z, w = r / n
+        R = quat_to_matrix_np(np.array([w, x, y, z]))
+    else:
+        raise ValueError(f"extrinsic rotation needs 3 values (roll, pitch, yaw) or 4 "
+                         f"(quaternion x, y, z, w), got {len(r)}")
+    return make_transform(R, t)
+
+
+def conjugate(T: np.ndarray, E: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) T expressed in the LiDAR frame -> ``E T E^-1`` expressed in the base frame."""
+    return E @ np.asarray(T, dtype=np.float64) @ invert_transform(E)
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation -> (3,) rotation vector (axis * angle, angle in [0, pi])."""
+    c = float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))
+    angle = math.acos(c)
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if angle < 1e-6:
+        return 0.5 * w  # sin(a)/a -> 1
+    if math.pi - angle < 1e-4:
+        # Near pi the antisymmetric part vanishes: take the axis from R + I.
+        M = (R + np.eye(3)) / 2.0
+        k = int(np.argmax(np.diag(M)))
+        axis = M[:, k] / math.sqrt(max(M[k, k], 1e-12))
+        axis /= np.linalg.norm(axis)
+        if np.dot(axis, w) < 0:
+            axis = -axis
+        return axis * angle
+    return w * (angle / (2.0 * math.sin(angle)))
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """(3,) -> (3, 3) cross-product matrix: skew(v) @ p = v x p."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """(4, 4) rigid transform -> (6,) twist coordinates (v_x, v_y, v_z, w_x, w_y, w_z).
+
+    The inverse of the exponential map: ``T = exp(hat(xi))`` with xi = (v, w).
+    """
+    T = np.asarray(T, dtype=np.float64)
+    w = so3_log(T[:3, :3])
+    t = T[:3, 3]
+    a = float(np.linalg.norm(w))
+    W = skew(w)
+    if a < 1e-6:
+        V_inv = np.eye(3) - 0.5 * W + W @ W / 12.0
+    else:
+        half = a / 2.0
+        coef = (1.0 - half * math.cos(half) / math.sin(half)) / (a * a)
+        V_inv = np.eye(3) - 0.5 * W + coef * (W @ W)
+    return np.concatenate([V_inv @ t, w])
+
+
+def twist_from_relative(T_rel: np.ndarray, dt_s: float) -> np.ndarray:
+    """(4, 4) relative motion over ``dt_s`` seconds -> (6,) body twist (linear, angular).
+
+    ``T_rel`` maps the child frame at the newer time into the child frame at the older time
+    (pose_new = pose_old @ T_rel); the result is expressed in the child frame.
+    """
+    if not dt_s > 0:
+        raise ValueError(f"twist needs a positive time step, got {dt_s}")
+    return se3_log(T_rel) / float(dt_s)
+
+
+def so3_exp(w: np.ndarray) -> np.ndarray:
+    """(3,) rotation vector -> (3, 3) rotation (Rodrigues)."""
+    w = np.asarray(w, dtype=np.float64)
+    a = float(np.linalg.norm(w))
+    W = skew(w)
+    if a < 1e-9:
+        return np.eye(3) + W
+    return np.eye(3) + math.sin(a) / a * W + (1.0 - math.cos(a)) / (a * a) * (W @ W)
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """(6,) twist coordinates (v, w) -> (4, 4) rigid transform; the inverse of se3_log."""
+    xi = np.asarray(xi, dtype=np.float64)
+    v, w = xi[:3], xi[3:]
+    a = float(np.linalg.norm(w))
+    W = skew(w)
+    if a < 1e-6:
+        V = np.eye(3) + 0.5 * W + (W @ W) / 6.0
+    else:
+        V = (np.eye(3) + (1.0 - math.cos(a)) / (a * a) * W
+             + (a - math.sin(a)) / (a ** 3) * (W @ W))
+    T = np.eye(4)
+    T[:3, :3] = so3_exp(w)
+    T[:3, 3] = V @ v
+    return T
+
+
+# ---------------------------------------------------------------------------------------------
+# pose covariances (ROS order, parent-frame perturbation; see the module docstring)
+# ---------------------------------------------------------------------------------------------
+
+def perturb(T: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """(4, 4) pose, (6,) (dp, dtheta) -> the perturbed pose (parent-frame perturbation)."""
+    out = np.array(T, dtype=np.float64)
+    out[:3, :3] = so3_exp(delta[3:]) @ out[:3, :3]
+    out[:3, 3] = out[:3, 3] + delta[:3]
+    return out
+
+
+def pose_difference(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """(6,) (dp, dtheta) with ``A = perturb(B, delta)`` (exact inverse of :func:`perturb`)."""
+    return np.concatenate([A[:3, 3] - B[:3, 3], so3_log(A[:3, :3] @ B[:3, :3].T)])
+
+
+def _jacobian(f: Callable[[np.ndarray], np.ndarray], X: np.ndarray, h: float = 1e-6
+              ) -> np.ndarray:
+    Y = f(X)
+    J = np.empty((6, 6))
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = h
+        J[:, k] = (pose_difference(f(perturb(X, d)), Y)
+                   - pose_difference(f(perturb(X, -d)), Y)) / (2 * h)
+    return J
+
+
+def compose_covariance(P: np.ndarray, cov_P: np.ndarray, T: np.ndarray, cov_T: np.ndarray
+                       ) -> np.ndarray:
+    """Covariance of ``P @ T`` (6, 6) from independent covariances of P and of T.
+
+    ``cov_P`` perturbs P in the odom frame; ``cov_T`` perturbs T in P's frame (the target
+    frame of a relative pose), both in ROS order.
+    """
+    J_P = _jacobian(lambda X: X @ T, P)
+    J_T = _jacobian(lambda X: P @ X, T)
+    out = J_P @ cov_P @ J_P.T + J_T @ cov_T @ J_T.T
+    return 0.5 * (out + out.T)
+
+
+def conjugate_covariance(T: np.ndarray, cov: np.ndarray, E: np.ndarray) -> np.ndarray:
+    """Covariance of ``E T E^-1`` from that of T (the LiDAR -> base change of frame)."""
+    E_inv = invert_transform(E)
+    J = _jacobian(lambda X: E @ X @ E_inv, T)
+    out = J @ cov @ J.T
+    return 0.5 * (out + out.T)
+
+
+def floor_covariance(cov: np.ndarray, floor: Sequence[float]) -> np.ndarray:
+    """Raise the diagonal of ``cov`` to at least ``floor`` (6,) by adding a diagonal (PSD)."""
+    cov = np.array(cov, dtype=np.float64)
+    d = np.diag(cov)
+    cov[np.diag_indices(6)] = d + np.clip(np.asarray(floor, dtype=np.float64) - d, 0.0, None)
+    return cov
+
+
+def check_transform(T: Any, tol: float = 1e-3) -> Optional[str]:
+    """Why ``T`` is not a usable rigid transform (None when it is)."""
+    try:
+        T = np.asarray(T, dtype=np.float64)
+    except (TypeError, ValueError):
+        return f"registration returned a non-numeric transform ({type(T).__name__})"
+    if T.shape != (4, 4):
+        return f"registration returned shape {T.shape}, expected (4, 4)"
+    if not np.isfinite(T).all():
+        return "registration returned a non-finite transform"
+    R = T[:3, :3]
+    if not np.allclose(T[3], (0.0, 0.0, 0.0, 1.0), atol=tol):
+        return "registration returned a transform whose last row is not (0, 0, 0, 1)"
+    if np.abs(R.T @ R - np.eye(3)).max() > tol or np.linalg.det(R) < 0:
+        return "registration returned a rotation that is not orthonormal"
+    return None
+
+
+def orthonormalize(T: np.ndarray) -> np.ndarray:
+    """Project the rotation block back onto SO(3) (stops round-off drift over long runs)."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        U[:, -1] = -U[:, -1]
+        R = U @ Vt
+    out = T.copy()
+    out[:3, :3] = R
+    return out

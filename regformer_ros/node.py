@@ -66,10 +66,11 @@ from nav_msgs.msg import Path
 from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 
-from .geometry import matrix_to_quat_np
-from .odometry import (DEFAULT_RELATIVE_FALLBACK, DEFAULT_RELATIVE_FLOOR, LatestSlot, Odometry,
-                       OdometryStep, ScanRejected, Stats, extrinsic_matrix, floor_covariance,
-                       frame_problem, stamp_problem)
+from .geometry import extrinsic_matrix, floor_covariance, matrix_to_quat_np
+from .odometry import (DEFAULT_RELATIVE_FALLBACK, DEFAULT_RELATIVE_FLOOR, Odometry,
+                       OdometryStep, ScanRejected, frame_problem, stamp_problem)
+from .slot import LatestSlot
+from .stats import Stats
 from .pipeline import ODOMETRY_MODES, RegistrationPipeline, Scan
 from .compiled import BACKENDS
 from .refine import REFINE_MODES, RefineConfig

@@ -29,23 +29,23 @@ Time and frames
     (``reset()`` forgets both). Rejections raise :class:`ScanRejected` with a one-line reason
     and a ``kind`` ("stamp", "frame", "points", "registration"); the state is left unchanged.
 
-Drop policy (``LatestSlot``) and statistics (``Stats``)
-    A bounded, thread-safe "latest wins" queue between the receiving thread and the worker
-    that runs the network: putting into a full slot drops the oldest pending scan (counted),
-    so the worker always takes the newest scan and the queue never grows.
+Where the rest lives: SE(3), twists and pose covariances in ``geometry``; deskewing in
+``deskew``; the node's latest-wins slot and statistics in ``slot`` and ``stats``.
 """
 from __future__ import annotations
 
 import math
-import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Any, Callable, Deque, Dict, Generic, List, Optional, Sequence, TypeVar
+from typing import Any, Callable, Deque, Dict, List, Optional, Sequence
 
 import numpy as np
 
-from .geometry import euler_to_matrix, invert_transform, make_transform, quat_to_matrix_np
+from .deskew import motion_compensate, sweep_mid
+from .geometry import (check_transform, compose_covariance, conjugate_covariance,
+                       floor_covariance, invert_transform, orthonormalize, se3_exp, se3_log,
+                       twist_from_relative)
 from .pipeline import FunctionPipeline, Scan
 
 __all__ = [
@@ -54,16 +54,8 @@ __all__ = [
     "OdometryStep",
     "PairBuffer",
     "Odometry",
-    "LatestSlot",
-    "Stats",
-    "StatsSnapshot",
     "stamp_problem",
     "frame_problem",
-    "extrinsic_matrix",
-    "conjugate",
-    "se3_log",
-    "twist_from_relative",
-    "check_transform",
 ]
 
 #: Kinds of rejection reported by ScanRejected.kind (and counted by Stats).
@@ -107,256 +99,6 @@ def _fmt_ns(ns: int) -> str:
     sec, nsec = divmod(int(ns), 1_000_000_000)
     return f"{sec}.{nsec:09d}"
 
-
-def extrinsic_matrix(translation: Sequence[float] = (0.0, 0.0, 0.0),
-                     rotation: Sequence[float] = (0.0, 0.0, 0.0)) -> np.ndarray:
-    """LiDAR -> base transform E from a translation and a rotation.
-
-    Args:
-        translation: (3,) x, y, z of the LiDAR origin in the base frame, metres.
-        rotation: (3,) roll, pitch, yaw in radians (R = Rz(yaw) Ry(pitch) Rx(roll), REP-103),
-            or (4,) a quaternion in ROS order x, y, z, w (normalised here; must not be zero).
-    Returns:
-        (4, 4) float64 E with ``p_base = E @ p_lidar``.
-    Raises:
-        ValueError: wrong lengths, non-finite values or a zero quaternion.
-    """
-    t = np.asarray(translation, dtype=np.float64).reshape(-1)
-    r = np.asarray(rotation, dtype=np.float64).reshape(-1)
-    if t.shape != (3,):
-        raise ValueError(f"extrinsic translation needs 3 values (x, y, z), got {len(t)}")
-    if not (np.isfinite(t).all() and np.isfinite(r).all()):
-        raise ValueError("extrinsic values must be finite")
-    if r.shape == (3,):
-        R = euler_to_matrix(float(r[0]), float(r[1]), float(r[2]))
-    elif r.shape == (4,):
-        n = float(np.linalg.norm(r))
-        if n < 1e-9:
-            raise ValueError("extrinsic quaternion is zero")
-        x, y, z, w = r / n
-        R = quat_to_matrix_np(np.array([w, x, y, z]))
-    else:
-        raise ValueError(f"extrinsic rotation needs 3 values (roll, pitch, yaw) or 4 "
-                         f"(quaternion x, y, z, w), got {len(r)}")
-    return make_transform(R, t)
-
-
-def conjugate(T: np.ndarray, E: np.ndarray) -> np.ndarray:
-    """(..., 4, 4) T expressed in the LiDAR frame -> ``E T E^-1`` expressed in the base frame."""
-    return E @ np.asarray(T, dtype=np.float64) @ invert_transform(E)
-
-
-def _so3_log(R: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation -> (3,) rotation vector (axis * angle, angle in [0, pi])."""
-    c = float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))
-    angle = math.acos(c)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if angle < 1e-6:
-        return 0.5 * w  # sin(a)/a -> 1
-    if math.pi - angle < 1e-4:
-        # Near pi the antisymmetric part vanishes: take the axis from R + I.
-        M = (R + np.eye(3)) / 2.0
-        k = int(np.argmax(np.diag(M)))
-        axis = M[:, k] / math.sqrt(max(M[k, k], 1e-12))
-        axis /= np.linalg.norm(axis)
-        if np.dot(axis, w) < 0:
-            axis = -axis
-        return axis * angle
-    return w * (angle / (2.0 * math.sin(angle)))
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-def se3_log(T: np.ndarray) -> np.ndarray:
-    """(4, 4) rigid transform -> (6,) twist coordinates (v_x, v_y, v_z, w_x, w_y, w_z).
-
-    The inverse of the exponential map: ``T = exp(hat(xi))`` with xi = (v, w).
-    """
-    T = np.asarray(T, dtype=np.float64)
-    w = _so3_log(T[:3, :3])
-    t = T[:3, 3]
-    a = float(np.linalg.norm(w))
-    W = _skew(w)
-    if a < 1e-6:
-        V_inv = np.eye(3) - 0.5 * W + W @ W / 12.0
-    else:
-        half = a / 2.0
-        coef = (1.0 - half * math.cos(half) / math.sin(half)) / (a * a)
-        V_inv = np.eye(3) - 0.5 * W + coef * (W @ W)
-    return np.concatenate([V_inv @ t, w])
-
-
-def twist_from_relative(T_rel: np.ndarray, dt_s: float) -> np.ndarray:
-    """(4, 4) relative motion over ``dt_s`` seconds -> (6,) body twist (linear, angular).
-
-    ``T_rel`` maps the child frame at the newer time into the child frame at the older time
-    (pose_new = pose_old @ T_rel); the result is expressed in the child frame.
-    """
-    if not dt_s > 0:
-        raise ValueError(f"twist needs a positive time step, got {dt_s}")
-    return se3_log(T_rel) / float(dt_s)
-
-
-def so3_exp(w: np.ndarray) -> np.ndarray:
-    """(3,) rotation vector -> (3, 3) rotation (Rodrigues)."""
-    w = np.asarray(w, dtype=np.float64)
-    a = float(np.linalg.norm(w))
-    W = _skew(w)
-    if a < 1e-9:
-        return np.eye(3) + W
-    return np.eye(3) + math.sin(a) / a * W + (1.0 - math.cos(a)) / (a * a) * (W @ W)
-
-
-def se3_exp(xi: np.ndarray) -> np.ndarray:
-    """(6,) twist coordinates (v, w) -> (4, 4) rigid transform; the inverse of se3_log."""
-    xi = np.asarray(xi, dtype=np.float64)
-    v, w = xi[:3], xi[3:]
-    a = float(np.linalg.norm(w))
-    W = _skew(w)
-    if a < 1e-6:
-        V = np.eye(3) + 0.5 * W + (W @ W) / 6.0
-    else:
-        V = (np.eye(3) + (1.0 - math.cos(a)) / (a * a) * W
-             + (a - math.sin(a)) / (a ** 3) * (W @ W))
-    T = np.eye(4)
-    T[:3, :3] = so3_exp(w)
-    T[:3, 3] = V @ v
-    return T
-
-
-def _sweep_mid(times: np.ndarray) -> float:
-    """Seconds from the stamp to the middle of the sweep that ``times`` (N,) span."""
-    return 0.5 * float(times.min() + times.max())
-
-
-def motion_compensate(points: np.ndarray, times: np.ndarray, xi: np.ndarray) -> np.ndarray:
-    """Move each point to the scan's reference time under a constant body twist (deskew).
-
-    A point measured ``t`` seconds after the reference time was seen from the pose
-    ``P(ref) exp(t xi)``; in the reference frame it is ``exp(t xi) p``.
-
-    Args:
-        points: (N, 3) points in the sensor frame at their own times.
-        times: (N,) seconds from the reference time (negative = before it).
-        xi: (6,) body twist (v m/s, w rad/s) in the sensor frame (``se3_log(inc) / dt``).
-    Returns:
-        (N, 3) float32 points in the frame at the reference time.
-    """
-    p = np.asarray(points, dtype=np.float32)[:, :3]
-    t = np.asarray(times, dtype=np.float64).reshape(-1)
-    v, w = np.asarray(xi[:3], dtype=np.float64), np.asarray(xi[3:], dtype=np.float64)
-    a = float(np.linalg.norm(w))
-    if a < 1e-9:
-        return p + (t[:, None] * v).astype(np.float32)
-    # exp(t xi) p = R(t) p + V(t) t v with R = I + sin K + (1 - cos) K^2 (Rodrigues, K the
-    # skew matrix of the unit axis) and V t v = t (v + c1 K v + c2 K^2 v): per-point scalars on
-    # fixed vectors, so two small matrix products instead of four cross products. The
-    # scalars in float64, the products in float32 (the points' own precision).
-    K = _skew(w / a)
-    K2 = K @ K
-    th = t * a
-    s, c = np.sin(th), np.cos(th)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        big = np.abs(th) > 1e-9
-        c1 = np.where(big, (1.0 - c) / th, 0.5 * th)
-        c2 = np.where(big, (th - s) / th, th * th / 6.0)
-    out = p + s.astype(np.float32)[:, None] * (p @ K.T.astype(np.float32))
-    out += (1.0 - c).astype(np.float32)[:, None] * (p @ K2.T.astype(np.float32))
-    sc = np.stack([t, t * c1, t * c2], 1).astype(np.float32)           # (N, 3)
-    out += sc @ np.stack([v, K @ v, K2 @ v]).astype(np.float32)       # (3, 3)
-    return out
-
-
-# --------------------------------------------------------------------------------------------
-# pose covariances: 6 x 6 in ROS order (x, y, z, rotX, rotY, rotZ), as a perturbation of the
-# pose in its parent frame: p' = p + dp, R' = exp(dtheta) R (what nav_msgs/Odometry's pose
-# covariance in header.frame_id means).
-# --------------------------------------------------------------------------------------------
-
-def perturb(T: np.ndarray, delta: np.ndarray) -> np.ndarray:
-    """(4, 4) pose, (6,) (dp, dtheta) -> the perturbed pose (parent-frame perturbation)."""
-    out = np.array(T, dtype=np.float64)
-    out[:3, :3] = so3_exp(delta[3:]) @ out[:3, :3]
-    out[:3, 3] = out[:3, 3] + delta[:3]
-    return out
-
-
-def pose_difference(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """(6,) (dp, dtheta) with ``A = perturb(B, delta)`` (exact inverse of :func:`perturb`)."""
-    return np.concatenate([A[:3, 3] - B[:3, 3], _so3_log(A[:3, :3] @ B[:3, :3].T)])
-
-
-def _jacobian(f: Callable[[np.ndarray], np.ndarray], X: np.ndarray, h: float = 1e-6
-              ) -> np.ndarray:
-    Y = f(X)
-    J = np.empty((6, 6))
-    for k in range(6):
-        d = np.zeros(6)
-        d[k] = h
-        J[:, k] = (pose_difference(f(perturb(X, d)), Y)
-                   - pose_difference(f(perturb(X, -d)), Y)) / (2 * h)
-    return J
-
-
-def compose_covariance(P: np.ndarray, cov_P: np.ndarray, T: np.ndarray, cov_T: np.ndarray
-                       ) -> np.ndarray:
-    """Covariance of ``P @ T`` (6, 6) from independent covariances of P and of T.
-
-    ``cov_P`` perturbs P in the odom frame; ``cov_T`` perturbs T in P's frame (the target
-    frame of a relative pose), both in ROS order.
-    """
-    J_P = _jacobian(lambda X: X @ T, P)
-    J_T = _jacobian(lambda X: P @ X, T)
-    out = J_P @ cov_P @ J_P.T + J_T @ cov_T @ J_T.T
-    return 0.5 * (out + out.T)
-
-
-def conjugate_covariance(T: np.ndarray, cov: np.ndarray, E: np.ndarray) -> np.ndarray:
-    """Covariance of ``E T E^-1`` from that of T (the LiDAR -> base change of frame)."""
-    E_inv = invert_transform(E)
-    J = _jacobian(lambda X: E @ X @ E_inv, T)
-    out = J @ cov @ J.T
-    return 0.5 * (out + out.T)
-
-
-def floor_covariance(cov: np.ndarray, floor: Sequence[float]) -> np.ndarray:
-    """Raise the diagonal of ``cov`` to at least ``floor`` (6,) by adding a diagonal (PSD)."""
-    cov = np.array(cov, dtype=np.float64)
-    d = np.diag(cov)
-    cov[np.diag_indices(6)] = d + np.clip(np.asarray(floor, dtype=np.float64) - d, 0.0, None)
-    return cov
-
-
-def check_transform(T: Any, tol: float = 1e-3) -> Optional[str]:
-    """Why ``T`` is not a usable rigid transform (None when it is)."""
-    try:
-        T = np.asarray(T, dtype=np.float64)
-    except (TypeError, ValueError):
-        return f"registration returned a non-numeric transform ({type(T).__name__})"
-    if T.shape != (4, 4):
-        return f"registration returned shape {T.shape}, expected (4, 4)"
-    if not np.isfinite(T).all():
-        return "registration returned a non-finite transform"
-    R = T[:3, :3]
-    if not np.allclose(T[3], (0.0, 0.0, 0.0, 1.0), atol=tol):
-        return "registration returned a transform whose last row is not (0, 0, 0, 1)"
-    if np.abs(R.T @ R - np.eye(3)).max() > tol or np.linalg.det(R) < 0:
-        return "registration returned a rotation that is not orthonormal"
-    return None
-
-
-def _orthonormalize(T: np.ndarray) -> np.ndarray:
-    """Project the rotation block back onto SO(3) (stops round-off drift over long runs)."""
-    U, _, Vt = np.linalg.svd(T[:3, :3])
-    R = U @ Vt
-    if np.linalg.det(R) < 0:
-        U[:, -1] = -U[:, -1]
-        R = U @ Vt
-    out = T.copy()
-    out[:3, :3] = R
-    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -675,7 +417,7 @@ class Odometry:
             s = scan if f is None else f.scan
             if s.times is None or s.deskewed or not len(s.times):
                 continue
-            t_mid = _sweep_mid(s.times)
+            t_mid = sweep_mid(s.times)
             s.raw_points = s.points
             s.points = motion_compensate(s.points, s.times - t_mid, xi)
             s.to_stamp = se3_exp(-t_mid * xi)
@@ -708,7 +450,7 @@ class Odometry:
                 or getattr(self.pipeline, "local_map", None) is None):
             return False
         xi = se3_log(T) / dt_s
-        t_mid = _sweep_mid(scan.times)
+        t_mid = sweep_mid(scan.times)
         scan.points = motion_compensate(scan.raw_points, scan.times - t_mid, xi)
         scan.to_stamp = se3_exp(-t_mid * xi)
         scan.geometry = None
@@ -813,7 +555,7 @@ class Odometry:
             cov_T = (self.relative_fallback if est.covariance is None
                      else floor_covariance(est.covariance, self.relative_floor))
             self._typical_rel = cov_T
-            pose_lidar = _orthonormalize(target.pose_lidar @ T)
+            pose_lidar = orthonormalize(target.pose_lidar @ T)
             pose_cov = compose_covariance(target.pose_lidar, target.pose_cov, T, cov_T)
             # what is published: poses of the sensor at the stamps (deskewed scans are
             # registered at mid-sweep)
@@ -847,7 +589,7 @@ class Odometry:
         E, E_inv = self.extrinsic, self._extrinsic_inv
         last = self.buffer.newest()
         pose_lidar = predicted if predicted is not None else last.pose_lidar
-        pose_lidar = _orthonormalize(pose_lidar)      # the registration frame's pose
+        pose_lidar = orthonormalize(pose_lidar)      # the registration frame's pose
         pub = self._at_stamp(pose_lidar, scan)
         # inflated from the last ACCEPTED pose (consecutive rejects do not compound): the
         # last pose covariance and pair covariance times reject_inflation, then floored
@@ -878,188 +620,3 @@ class Odometry:
         self.pose_cov = pose_cov
         self.last_step = step
         return step
-
-
-# --------------------------------------------------------------------------------------------
-# drop policy
-# --------------------------------------------------------------------------------------------
-
-T_item = TypeVar("T_item")
-
-
-class LatestSlot(Generic[T_item]):
-    """Bounded thread-safe "latest wins" queue (capacity >= 1, default 1).
-
-    ``put`` never blocks: when the slot is full the OLDEST pending item is dropped (counted in
-    ``dropped``). ``get`` blocks until an item is there, the timeout passes, or ``close()``.
-    Items come out oldest first, so with capacity 1 the consumer always gets the newest.
-    """
-
-    def __init__(self, capacity: int = 1):
-        if isinstance(capacity, bool) or int(capacity) != capacity or capacity < 1:
-            raise ValueError(f"capacity must be an integer >= 1, got {capacity!r}")
-        self.capacity = int(capacity)
-        self._items: Deque[T_item] = deque()
-        self._cond = threading.Condition()
-        self._closed = False
-        self.put_count = 0
-        self.dropped = 0
-
-    def put(self, item: T_item) -> Optional[T_item]:
-        """Queue ``item``; returns the item dropped to make room (None if nothing was dropped)."""
-        with self._cond:
-            if self._closed:
-                raise RuntimeError("LatestSlot is closed")
-            dropped = None
-            if len(self._items) >= self.capacity:
-                dropped = self._items.popleft()
-                self.dropped += 1
-            self._items.append(item)
-            self.put_count += 1
-            self._cond.notify()
-            return dropped
-
-    def get(self, timeout: Optional[float] = None) -> Optional[T_item]:
-        """Oldest pending item, or None after ``timeout`` seconds or once closed and empty."""
-        with self._cond:
-            deadline = None if timeout is None else time.monotonic() + timeout
-            while not self._items:
-                if self._closed:
-                    return None
-                remaining = None if deadline is None else deadline - time.monotonic()
-                if remaining is not None and remaining <= 0:
-                    return None
-                self._cond.wait(remaining)
-            return self._items.popleft()
-
-    def clear(self) -> int:
-        """Discard pending items (not counted as dropped); returns how many."""
-        with self._cond:
-            n = len(self._items)
-            self._items.clear()
-            return n
-
-    def close(self) -> None:
-        """Wake every waiting ``get``; later ``put`` calls raise."""
-        with self._cond:
-            self._closed = True
-            self._cond.notify_all()
-
-    def __len__(self) -> int:
-        with self._cond:
-            return len(self._items)
-
-
-# --------------------------------------------------------------------------------------------
-# statistics
-# --------------------------------------------------------------------------------------------
-
-@dataclass
-class StatsSnapshot:
-    """Counters since start (totals) and timings over the last window.
-
-    Attributes:
-        received: scans that reached the node and decoded (before the drop policy).
-        processed: scans the odometry accepted (each produced outputs).
-        dropped: scans discarded unprocessed by the latest-wins policy.
-        rejected: total rejected scans; ``rejected_by_kind`` per kind (bad input, stamps ...).
-        window_s: length of the window the timings cover.
-        window_processed, window_dropped, window_received: counts inside the window.
-        latency_ms_mean / _median / _max: receive -> outputs published, over the window.
-        latency_ms_median_total: the same median over the last 10,000 processed scans.
-        registration_ms_mean / _max: network time per pair, over the window.
-        drop_rate: dropped / received over all time (0 when nothing was received).
-    """
-
-    received: int
-    processed: int
-    dropped: int
-    rejected: int
-    rejected_by_kind: Dict[str, int]
-    window_s: float
-    window_received: int
-    window_processed: int
-    window_dropped: int
-    latency_ms_mean: float
-    latency_ms_max: float
-    registration_ms_mean: float
-    registration_ms_max: float
-    latency_ms_median: float = 0.0
-    latency_ms_median_total: float = 0.0
-
-    @property
-    def drop_rate(self) -> float:
-        return self.dropped / self.received if self.received else 0.0
-
-    def summary(self) -> str:
-        """One log line."""
-        rej = ", ".join(f"{k} {v}" for k, v in sorted(self.rejected_by_kind.items()) if v)
-        return (f"{self.window_processed} scans in {self.window_s:.1f} s; latency mean "
-                f"{self.latency_ms_mean:.1f} ms median {self.latency_ms_median:.1f} ms max "
-                f"{self.latency_ms_max:.1f} ms (network "
-                f"{self.registration_ms_mean:.1f} ms); totals: received {self.received}, "
-                f"processed {self.processed}, dropped {self.dropped} "
-                f"({100 * self.drop_rate:.1f}%), rejected {self.rejected}"
-                + (f" ({rej})" if rej else ""))
-
-
-class Stats:
-    """Thread-safe counters and latency window for the node's reports."""
-
-    def __init__(self, clock: Callable[[], float] = time.monotonic):
-        self._clock = clock
-        self._lock = threading.Lock()
-        self.received = 0
-        self.processed = 0
-        self.dropped = 0
-        self.rejected: Dict[str, int] = {k: 0 for k in REJECT_KINDS}
-        self._window_start = clock()
-        self._w_received = self._w_processed = self._w_dropped = 0
-        self._lat: List[float] = []
-        self._reg: List[float] = []
-        self._lat_total: Deque[float] = deque(maxlen=10_000)
-
-    def add_received(self, n: int = 1) -> None:
-        with self._lock:
-            self.received += n
-            self._w_received += n
-
-    def add_dropped(self, n: int = 1) -> None:
-        with self._lock:
-            self.dropped += n
-            self._w_dropped += n
-
-    def add_rejected(self, kind: str) -> None:
-        with self._lock:
-            self.rejected[kind] = self.rejected.get(kind, 0) + 1
-
-    def add_processed(self, latency_ms: float, registration_ms: Optional[float] = None) -> None:
-        with self._lock:
-            self.processed += 1
-            self._w_processed += 1
-            self._lat.append(float(latency_ms))
-            self._lat_total.append(float(latency_ms))
-            if registration_ms is not None:
-                self._reg.append(float(registration_ms))
-
-    def snapshot(self, reset_window: bool = True) -> StatsSnapshot:
-        with self._lock:
-            now = self._clock()
-            lat, reg = self._lat, self._reg
-            snap = StatsSnapshot(
-                received=self.received, processed=self.processed, dropped=self.dropped,
-                rejected=sum(self.rejected.values()), rejected_by_kind=dict(self.rejected),
-                window_s=now - self._window_start, window_received=self._w_received,
-                window_processed=self._w_processed, window_dropped=self._w_dropped,
-                latency_ms_mean=float(np.mean(lat)) if lat else 0.0,
-                latency_ms_max=float(np.max(lat)) if lat else 0.0,
-                registration_ms_mean=float(np.mean(reg)) if reg else 0.0,
-                registration_ms_max=float(np.max(reg)) if reg else 0.0,
-                latency_ms_median=float(np.median(lat)) if lat else 0.0,
-                latency_ms_median_total=(float(np.median(self._lat_total))
-                                         if self._lat_total else 0.0))
-            if reset_window:
-                self._window_start = now
-                self._w_received = self._w_processed = self._w_dropped = 0
-                self._lat, self._reg = [], []
-            return snap

@@ -4,6 +4,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from regformer_ros import geometry as g
+from regformer_ros.model import quaternion as gq
 
 
 def _rand_quats(n, seed=0):
@@ -13,7 +14,7 @@ def _rand_quats(n, seed=0):
 
 def test_quat_to_matrix_matches_scipy():
     q = _rand_quats(50)
-    R = g.quat_to_matrix(torch.tensor(q)).numpy()
+    R = gq.quat_to_matrix(torch.tensor(q)).numpy()
     R_ref = Rotation.from_quat(np.concatenate([q[:, 1:], q[:, :1]], 1)).as_matrix()
     np.testing.assert_allclose(R, R_ref, atol=1e-12)
 
@@ -30,26 +31,26 @@ def test_matrix_to_quat_round_trip_and_hemisphere():
 
 def test_quat_mul_is_rotation_composition():
     a, b = torch.tensor(_rand_quats(20, 2)), torch.tensor(_rand_quats(20, 3))
-    Rab = g.quat_to_matrix(g.quat_mul(a, b))
-    np.testing.assert_allclose(Rab.numpy(), (g.quat_to_matrix(a) @ g.quat_to_matrix(b)).numpy(), atol=1e-12)
+    Rab = gq.quat_to_matrix(gq.quat_mul(a, b))
+    np.testing.assert_allclose(Rab.numpy(), (gq.quat_to_matrix(a) @ gq.quat_to_matrix(b)).numpy(), atol=1e-12)
 
 
 def test_conj_inverts_and_rotate_matches_matrix():
     q = torch.tensor(_rand_quats(10, 4))
-    ident = g.quat_mul(q, g.quat_conj(q))
+    ident = gq.quat_mul(q, gq.quat_conj(q))
     np.testing.assert_allclose(ident.numpy(), np.tile([1.0, 0, 0, 0], (10, 1)), atol=1e-12)
     p = torch.randn(10, 7, 3, dtype=torch.float64)
-    ref = p @ g.quat_to_matrix(q).transpose(1, 2)
-    np.testing.assert_allclose(g.quat_rotate(q, p).numpy(), ref.numpy(), atol=1e-12)
+    ref = p @ gq.quat_to_matrix(q).transpose(1, 2)
+    np.testing.assert_allclose(gq.quat_rotate(q, p).numpy(), ref.numpy(), atol=1e-12)
 
 
 def test_refinement_composition_matches_4x4_product():
     """q_l = dq q_{l+1}; t_l = dq t_{l+1} dq^-1 + dt  ==  T(dq, dt) @ T(q_{l+1}, t_{l+1})."""
     dq, q = torch.tensor(_rand_quats(8, 5)), torch.tensor(_rand_quats(8, 6))
     dt, t = torch.randn(8, 3, dtype=torch.float64), torch.randn(8, 3, dtype=torch.float64)
-    qc, tc = g.compose_qt(dq, dt, q, t)
-    ref = g.qt_to_matrix(dq, dt) @ g.qt_to_matrix(q, t)
-    np.testing.assert_allclose(g.qt_to_matrix(qc, tc).numpy(), ref.numpy(), atol=1e-12)
+    qc, tc = gq.compose_qt(dq, dt, q, t)
+    ref = gq.qt_to_matrix(dq, dt) @ gq.qt_to_matrix(q, t)
+    np.testing.assert_allclose(gq.qt_to_matrix(qc, tc).numpy(), ref.numpy(), atol=1e-12)
 
 
 def test_invert_transform_and_euler():
@@ -61,7 +62,7 @@ def test_invert_transform_and_euler():
 
 
 def test_weighted_alignment_recovers_a_transform_and_ignores_zero_weight_outliers():
-    from regformer_ros.geometry import quat_normalize, quat_rotate, weighted_alignment
+    from regformer_ros.model.quaternion import quat_normalize, quat_rotate, weighted_alignment
     gen = torch.Generator().manual_seed(0)
     q = quat_normalize(torch.randn(4, 4, generator=gen))
     q = q * torch.where(q[:, :1] < 0, -1.0, 1.0)
@@ -90,7 +91,7 @@ def test_weighted_alignment_recovers_a_transform_and_ignores_zero_weight_outlier
 def test_weighted_alignment_has_finite_gradients_on_degenerate_rows():
     """One point, coincident points and two points have no (unique) rotation: identity, the
     centroid translation, and finite gradients (the old where-fallback let 0 x NaN through)."""
-    from regformer_ros.geometry import weighted_alignment
+    from regformer_ros.model.quaternion import weighted_alignment
     gen = torch.Generator().manual_seed(1)
     a = torch.randn(4, 30, 3, generator=gen, dtype=torch.float64) * 5
     b = a + torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
@@ -113,3 +114,25 @@ def test_weighted_alignment_has_finite_gradients_on_degenerate_rows():
     # the supported row is still solved exactly (translation only here)
     assert torch.allclose(q[3], ident, atol=1e-9)
     assert torch.allclose(t[3], torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64), atol=1e-6)
+
+
+def test_numpy_quaternions_match_the_torch_half_bit_for_bit():
+    q = _rand_quats(50, 7) * 3.0                           # not normalised: both normalise
+    np.testing.assert_array_equal(g.quat_to_matrix_np(q),
+                                  gq.quat_to_matrix(torch.tensor(q)).numpy())
+
+
+def test_the_ros_free_core_loads_without_torch():
+    """geometry, odometry, pipeline, refinement, data I/O and metrics are numpy-only: torch
+    is confined to model/ and the network half (registrar, compiled, training)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import regformer_ros.geometry, regformer_ros.odometry, "
+            "regformer_ros.pipeline, regformer_ros.refine, regformer_ros.deskew, "
+            "regformer_ros.slot, regformer_ros.stats, regformer_ros.pointcloud2, "
+            "regformer_ros.data.kitti, regformer_ros.data.bag, regformer_ros.data.simulate, "
+            "regformer_ros.data.pseudo, regformer_ros.metrics; "
+            "print(sorted(m for m in sys.modules if m == 'torch' or m.startswith('torch.')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout[:300]

@@ -279,7 +279,7 @@ def test_procrustes_solver_gives_unit_quaternions_and_its_correspondence_loss_is
     # zero when every match is exact, and exactly the offset when all are shifted by it
     q_gt, t_gt = gt_qt(T)
     x, _, ok = out.matches[-1]
-    from regformer_ros.geometry import quat_rotate
+    from regformer_ros.model.quaternion import quat_rotate
     exact = quat_rotate(q_gt, x) + t_gt.unsqueeze(1)
     lf = RegFormerLoss(corr_weight=1.0)
     _, st = lf(out.quats, out.trans, q_gt, t_gt, [(x, exact, ok)])

@@ -32,8 +32,9 @@ from std_srvs.srv import Trigger  # noqa: E402
 
 from regformer_ros.data.bag import pose_msg_to_matrix  # noqa: E402
 from regformer_ros.geometry import euler_to_matrix, invert_transform, make_transform  # noqa: E402
-from regformer_ros.odometry import (DEFAULT_RELATIVE_FALLBACK, conjugate_covariance,  # noqa: E402
-                                    extrinsic_matrix, twist_from_relative)
+from regformer_ros.geometry import (conjugate_covariance, extrinsic_matrix,  # noqa: E402
+                                    twist_from_relative)
+from regformer_ros.odometry import DEFAULT_RELATIVE_FALLBACK  # noqa: E402
 from regformer_ros.pointcloud2 import encode, stamp_to_ns  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]

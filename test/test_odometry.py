@@ -13,9 +13,11 @@ import pytest
 from scipy.linalg import expm
 
 from regformer_ros.geometry import euler_to_matrix, invert_transform, make_transform
-from regformer_ros.odometry import (LatestSlot, Odometry, PairBuffer, ScanRejected, Stats,
-                                    check_transform, conjugate, extrinsic_matrix, frame_problem,
-                                    se3_log, stamp_problem, twist_from_relative)
+from regformer_ros.geometry import (check_transform, conjugate, extrinsic_matrix, se3_log,
+                                    twist_from_relative)
+from regformer_ros.odometry import Odometry, PairBuffer, ScanRejected, frame_problem, stamp_problem
+from regformer_ros.slot import LatestSlot
+from regformer_ros.stats import Stats
 
 NS = 1_000_000_000
 DT_NS = 100_000_000  # 10 Hz
@@ -507,7 +509,7 @@ def test_pose_covariance_accumulates_the_pair_covariances():
     tr = [np.trace(s.pose_cov[:3, :3]) for s in steps]
     assert all(b > a for a, b in zip(tr[1:], tr[2:]))
     # the accumulated covariance matches a Monte Carlo of the perturbed composition
-    from regformer_ros.odometry import perturb, pose_difference
+    from regformer_ros.geometry import perturb, pose_difference
     rng = np.random.default_rng(0)
     L = np.linalg.cholesky(cov)
     samples = []
@@ -547,7 +549,8 @@ def test_consecutive_rejects_do_not_compound_the_inflation():
 
 def test_motion_compensation_matches_the_exponential_and_undoes_a_rolling_shutter():
     from regformer_ros.data.simulate import SimConfig, Simulator
-    from regformer_ros.odometry import motion_compensate, se3_exp
+    from regformer_ros.deskew import motion_compensate
+    from regformer_ros.geometry import se3_exp
     rng = np.random.default_rng(0)
     p = rng.normal(size=(40, 3)) * 10
     t = rng.uniform(-0.1, 0.1, 40)

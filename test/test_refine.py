@@ -12,7 +12,8 @@ import pytest
 from regformer_ros.data.kitti import KittiSequence, read_reference_increments
 from regformer_ros.data.simulate import SimConfig, Simulator
 from regformer_ros.geometry import make_transform, rotation_angle_deg
-from regformer_ros.odometry import Odometry, pose_difference
+from regformer_ros.geometry import pose_difference
+from regformer_ros.odometry import Odometry
 from regformer_ros.pipeline import (InsufficientPointsError, PairEstimate, RegistrationPipeline,
                                     clean_points)
 from regformer_ros.refine import GeometricRefiner, RefineConfig

@@ -1212,7 +1212,7 @@ class Simulator:
         Returns:
             (M, 4) float32 (x, y, z, intensity) and (M,) float64 seconds from the stamp.
         """
-        from ..odometry import motion_compensate
+        from ..deskew import motion_compensate
 
         if stamp not in ("start", "end"):
             raise ValueError(f"stamp must be 'start' or 'end', got {stamp!r}")
@@ -1233,7 +1233,7 @@ class Simulator:
         """(6,) constant body twist (v m/s, w rad/s) of scan i's sweep in ``scan_with_times``:
         the motion towards frame i + 1 for start-stamped sweeps, from frame i - 1 for
         end-stamped ones (the neighbour on the other side at the ends of the sequence)."""
-        from ..odometry import se3_log
+        from ..geometry import se3_log
 
         if stamp not in ("start", "end"):
             raise ValueError(f"stamp must be 'start' or 'end', got {stamp!r}")

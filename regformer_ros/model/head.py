@@ -6,7 +6,7 @@ from typing import Optional, Sequence, Tuple
 import torch
 import torch.nn as nn
 
-from ..geometry import compose_qt, quat_normalize, quat_rotate, weighted_alignment
+from .quaternion import compose_qt, quat_normalize, quat_rotate, weighted_alignment
 from ..protocol import SensorConfig
 from .projection import mask_value, pixel_coords
 

@@ -14,7 +14,7 @@ from typing import Dict, Sequence, Tuple
 import torch
 import torch.nn as nn
 
-from ..geometry import quat_normalize, quat_rotate
+from .quaternion import quat_normalize, quat_rotate
 
 
 class RegFormerLoss(nn.Module):

@@ -14,7 +14,7 @@ from typing import Any, Dict, List, Optional, Tuple
 import torch
 import torch.nn as nn
 
-from ..geometry import qt_to_matrix
+from .quaternion import qt_to_matrix
 from ..protocol import SENSOR_PRESETS, SensorConfig
 from .bat import AllToAllGather, CrossAssociation, neighbourhood_mean
 from .head import PoseHead, RefineLevel, procrustes_step
