@@ -117,7 +117,8 @@ def main(argv=None) -> int:
     from sensor_msgs.msg import PointCloud2
 
     from regformer_ros.data.simulate import SimConfig, Simulator
-    from regformer_ros.pointcloud2 import encode, stamp_to_ns
+    from regformer_ros.msgconv import stamp_to_ns
+    from regformer_ros.pointcloud2 import encode
 
     rng = np.random.default_rng(args.seed)
     print(f"simulating {args.cycles} valid scans (seed {args.sim_seed}) ...", flush=True)

@@ -108,9 +108,9 @@ def main(argv=None) -> int:
     from sensor_msgs.msg import PointCloud2
     from tqdm import tqdm
 
-    from regformer_ros.data.bag import pose_msg_to_matrix
     from regformer_ros.data.simulate import SimConfig, Simulator
-    from regformer_ros.pointcloud2 import encode, stamp_to_ns
+    from regformer_ros.msgconv import pose_msg_to_matrix, stamp_to_ns
+    from regformer_ros.pointcloud2 import encode
 
     print(f"simulating {args.frames} scans (seed {args.sim_seed}) ...", flush=True)
     sim = Simulator(SimConfig(seed=args.sim_seed, frames=args.frames))

@@ -66,7 +66,8 @@ from nav_msgs.msg import Path
 from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 
-from .geometry import extrinsic_matrix, floor_covariance, matrix_to_quat_np
+from .geometry import extrinsic_matrix, floor_covariance
+from .msgconv import set_pose, stamp_to_ns
 from .odometry import (DEFAULT_RELATIVE_FALLBACK, DEFAULT_RELATIVE_FLOOR, Odometry,
                        OdometryStep, ScanRejected, frame_problem, stamp_problem)
 from .slot import LatestSlot
@@ -74,7 +75,7 @@ from .stats import Stats
 from .pipeline import ODOMETRY_MODES, RegistrationPipeline, Scan
 from .compiled import BACKENDS
 from .refine import REFINE_MODES, RefineConfig
-from .pointcloud2 import PointCloud2Error, decode_scan, stamp_to_ns
+from .pointcloud2 import PointCloud2Error, decode_scan
 
 NODE_NAME = "registration_node"
 TOPIC_POINTS = "points"
@@ -218,14 +219,6 @@ def _cov36(cov: np.ndarray) -> List[float]:
     """(6, 6) -> the 36 row-major floats of a ROS covariance field (symmetrised)."""
     cov = 0.5 * (np.asarray(cov, dtype=np.float64) + np.asarray(cov, dtype=np.float64).T)
     return [float(v) for v in cov.reshape(-1)]
-
-
-def _set_pose(pose: Any, T: np.ndarray) -> None:
-    """geometry_msgs/Pose <- (4, 4)."""
-    w, x, y, z = matrix_to_quat_np(T[:3, :3])
-    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in T[:3, 3])
-    pose.orientation.x, pose.orientation.y = float(x), float(y)
-    pose.orientation.z, pose.orientation.w = float(z), float(w)
 
 
 class RegistrationNode(Node):
@@ -643,7 +636,7 @@ class RegistrationNode(Node):
             rel = PoseWithCovarianceStamped()
             rel.header.stamp = scan.stamp
             rel.header.frame_id = child
-            _set_pose(rel.pose.pose, step.relative)
+            set_pose(rel.pose.pose, step.relative)
             rel.pose.covariance = _cov36(step.relative_cov)
             self.pub_relative.publish(rel)
 
@@ -651,7 +644,7 @@ class RegistrationNode(Node):
         odo.header.stamp = scan.stamp
         odo.header.frame_id = odom_frame
         odo.child_frame_id = child
-        _set_pose(odo.pose.pose, step.pose)
+        set_pose(odo.pose.pose, step.pose)
         odo.pose.covariance = _cov36(floor_covariance(step.pose_cov, self.cfg["pose_cov"]))
         v = step.twist
         odo.twist.twist.linear.x, odo.twist.twist.linear.y, odo.twist.twist.linear.z = (

@@ -28,8 +28,6 @@ Public API::
     decode_xyz(msg, intensity=False, skip_nans=True) -> (N, 3) or (N, 4) float32
     decode_scan(msg) -> DecodedScan(xyz (N, 3) float32, times (N,) float64 s or None, ...)
     encode(points, frame_id="", stamp=0, fields=None, msg_cls=None, typestore=None) -> msg
-    stamp_to_ns(stamp) -> int
-    ns_to_sec_nanosec(ns) -> (sec, nanosec)
     field_names(msg) -> tuple of str
 """
 from __future__ import annotations
@@ -38,6 +36,8 @@ import sys
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
+
+from .msgconv import ns_to_sec_nanosec, stamp_to_ns
 
 __all__ = [
     "PointCloud2Error",
@@ -50,8 +50,6 @@ __all__ = [
     "TIME_FIELDS",
     "encode",
     "field_names",
-    "stamp_to_ns",
-    "ns_to_sec_nanosec",
 ]
 
 
@@ -396,38 +394,6 @@ def decode_scan(msg: Any) -> DecodedScan:
         note = (f"time field {tfield!r} spans {t.min():+.3f} .. {t.max():+.3f} s around the "
                 f"stamp (beyond +-{MAX_POINT_TIME_S:g} s): not used")
     return DecodedScan(xyz, None if note else t, tfield, note)
-
-
-# --------------------------------------------------------------------------------------------
-# Time stamps
-# --------------------------------------------------------------------------------------------
-
-def stamp_to_ns(stamp: Any) -> int:
-    """Integer nanoseconds of a ROS time stamp.
-
-    Accepts a ``builtin_interfaces/Time`` of rclpy or rosbags (``sec``, ``nanosec``), a ROS 1
-    style stamp (``secs``, ``nsecs``), an ``rclpy.time.Time`` (``nanoseconds``), a header or
-    message with a ``stamp`` / ``header.stamp``, or an int (returned as is).
-    """
-    if isinstance(stamp, (int, np.integer)) and not isinstance(stamp, (bool, np.bool_)):
-        return int(stamp)
-    if hasattr(stamp, "sec") and hasattr(stamp, "nanosec"):
-        return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-    if hasattr(stamp, "secs") and hasattr(stamp, "nsecs"):
-        return int(stamp.secs) * 1_000_000_000 + int(stamp.nsecs)
-    if hasattr(stamp, "nanoseconds"):
-        return int(stamp.nanoseconds)
-    if hasattr(stamp, "header"):
-        return stamp_to_ns(stamp.header)
-    if hasattr(stamp, "stamp"):
-        return stamp_to_ns(stamp.stamp)
-    raise TypeError(f"stamp_to_ns: not a time stamp: {type(stamp).__name__}")
-
-
-def ns_to_sec_nanosec(ns: int) -> Tuple[int, int]:
-    """Split integer nanoseconds into ``(sec, nanosec)`` with ``0 <= nanosec < 1e9``."""
-    sec, nanosec = divmod(int(ns), 1_000_000_000)
-    return int(sec), int(nanosec)
 
 
 # --------------------------------------------------------------------------------------------

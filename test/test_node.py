@@ -30,12 +30,12 @@ from nav_msgs.msg import Odometry, Path as PathMsg  # noqa: E402
 from sensor_msgs.msg import PointCloud2, PointField  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
-from regformer_ros.data.bag import pose_msg_to_matrix  # noqa: E402
 from regformer_ros.geometry import euler_to_matrix, invert_transform, make_transform  # noqa: E402
 from regformer_ros.geometry import (conjugate_covariance, extrinsic_matrix,  # noqa: E402
                                     twist_from_relative)
 from regformer_ros.odometry import DEFAULT_RELATIVE_FALLBACK  # noqa: E402
-from regformer_ros.pointcloud2 import encode, stamp_to_ns  # noqa: E402
+from regformer_ros.msgconv import pose_msg_to_matrix, stamp_to_ns  # noqa: E402
+from regformer_ros.pointcloud2 import encode  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 NS = 1_000_000_000

@@ -28,9 +28,8 @@ from regformer_ros.pointcloud2 import (
     decode_xyz,
     encode,
     field_names,
-    ns_to_sec_nanosec,
-    stamp_to_ns,
 )
+from regformer_ros.msgconv import ns_to_sec_nanosec, stamp_to_ns
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 RB_CLOUD = TS.types["sensor_msgs/msg/PointCloud2"]

@@ -20,7 +20,8 @@ from sensor_msgs.msg import PointCloud2  # noqa: E402
 
 from regformer_ros.cli.main import main as cli_main  # noqa: E402
 from regformer_ros.data.bag import ODOMETRY, POINTCLOUD2, cloud_to_cdr, jazzy_typestore  # noqa: E402
-from regformer_ros.pointcloud2 import decode, field_names, stamp_to_ns  # noqa: E402
+from regformer_ros.msgconv import stamp_to_ns  # noqa: E402
+from regformer_ros.pointcloud2 import decode, field_names  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 NS = 1_000_000_000

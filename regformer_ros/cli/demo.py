@@ -147,10 +147,10 @@ def _diag_values(msg) -> dict:
 def run(args) -> int:
     import numpy as np
 
-    from ..data.bag import match_stamps, pose_msg_to_matrix, read_bag_odometry
+    from ..data.bag import match_stamps, read_bag_odometry
+    from ..msgconv import pose_msg_to_matrix, stamp_to_ns
     from ..geometry import invert_transform
     from ..metrics import (ate_rmse, registration_summary, trajectory_plot, write_tum_traj)
-    from ..pointcloud2 import stamp_to_ns
 
     if args.frames < 3 or args.gap < 1 or args.rate <= 0:
         raise CliError("--frames must be >= 3, --gap >= 1 and --rate > 0")

@@ -20,7 +20,6 @@ pose being the LiDAR-frame KITTI pose ``Tr^-1 P_cam Tr`` (identity at KITTI fram
 from __future__ import annotations
 
 import functools
-import math
 import shutil
 import sqlite3
 import struct
@@ -30,7 +29,7 @@ from typing import Any, Dict, Iterator, List, NamedTuple, Optional, Sequence, Tu
 
 import numpy as np
 
-from ..geometry import matrix_to_quat_np, quat_to_matrix_np
+from ..msgconv import ns_to_sec_nanosec, pose_fields, pose_msg_to_matrix, pose_of, stamp_to_ns
 from .kitti import KittiSequence
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
@@ -275,7 +274,7 @@ def iter_bag_clouds(bag_path: Union[str, Path], topic: str = "/points",
                 has_i = "intensity" in pc2.field_names(msg)
                 want_i = has_i if intensity == "auto" else bool(intensity) and has_i
                 pts = pc2.decode_xyz(msg, intensity=want_i, skip_nans=skip_nans)
-                stamp_ns = pc2.stamp_to_ns(msg.header.stamp)
+                stamp_ns = stamp_to_ns(msg.header.stamp)
                 frame_id = str(msg.header.frame_id)
             except Exception as exc:  # noqa: BLE001 - report and skip, never crash
                 warnings.warn(f"{topic} message {i}: cannot decode PointCloud2, skipped: "
@@ -289,27 +288,6 @@ def iter_bag_clouds(bag_path: Union[str, Path], topic: str = "/points",
                     warned_no_intensity = True
                 pts = np.concatenate([pts, np.zeros((len(pts), 1), np.float32)], axis=1)
             yield stamp_ns, frame_id, pts
-
-
-def _pose_of(msg: Any) -> Any:
-    """geometry_msgs/Pose of an Odometry, PoseStamped or PoseWithCovarianceStamped."""
-    p = msg.pose
-    return p.pose if hasattr(p, "pose") else p
-
-
-def pose_msg_to_matrix(pose: Any) -> np.ndarray:
-    """geometry_msgs/Pose (rosbags or rclpy) -> (4, 4) float64 (quaternion normalised)."""
-    q = np.array([pose.orientation.w, pose.orientation.x, pose.orientation.y,
-                  pose.orientation.z], dtype=np.float64)
-    n = float(np.linalg.norm(q))
-    if not math.isfinite(n) or n < 1e-9:
-        raise ValueError(f"invalid orientation quaternion {q.tolist()}")
-    T = np.eye(4)
-    T[:3, :3] = quat_to_matrix_np(q / n)
-    T[:3, 3] = (pose.position.x, pose.position.y, pose.position.z)
-    if not np.all(np.isfinite(T)):
-        raise ValueError("non-finite position")
-    return T
 
 
 def match_stamps(ref_stamps_ns: np.ndarray, stamps_ns: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
@@ -347,8 +325,8 @@ def read_bag_odometry(bag_path: Union[str, Path], topic: str = "/ground_truth"
         for i, (conn, _stamp, raw) in enumerate(_messages(reader, path, conns)):
             try:
                 msg = reader.deserialize(raw, conn.msgtype)
-                T = pose_msg_to_matrix(_pose_of(msg))
-                s = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+                T = pose_msg_to_matrix(pose_of(msg))
+                s = stamp_to_ns(msg.header.stamp)
             except Exception as exc:  # noqa: BLE001
                 warnings.warn(f"{topic} message {i}: cannot decode {conn.msgtype}, skipped: "
                               f"{_describe(exc)}", BagWarning, stacklevel=2)
@@ -398,14 +376,14 @@ def _odometry_msg(ts, T: np.ndarray, stamp_ns: int, odom_frame: str, child_frame
     PoseWithCovariance = ty["geometry_msgs/msg/PoseWithCovariance"]
     TwistWithCovariance = ty["geometry_msgs/msg/TwistWithCovariance"]
     Odometry = ty[ODOMETRY]
-    w, x, y, z = matrix_to_quat_np(T[:3, :3])
-    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    (px, py, pz), (x, y, z, w) = pose_fields(T)
+    sec, nanosec = ns_to_sec_nanosec(stamp_ns)
     return Odometry(
         header=Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=odom_frame),
         child_frame_id=child_frame,
         pose=PoseWithCovariance(
-            pose=Pose(position=Point(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
-                      orientation=Quaternion(x=float(x), y=float(y), z=float(z), w=float(w))),
+            pose=Pose(position=Point(x=px, y=py, z=pz),
+                      orientation=Quaternion(x=x, y=y, z=z, w=w)),
             covariance=np.zeros(36, dtype=np.float64)),
         twist=TwistWithCovariance(
             twist=Twist(linear=Vector3(x=0.0, y=0.0, z=0.0),
