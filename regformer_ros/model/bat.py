@@ -28,7 +28,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .projection import mask_value
-from .swin import SwinBlock
+from .swin import swin_blocks
 
 
 def neighbourhood_mean(x: torch.Tensor, valid: torch.Tensor, size: int = 3) -> torch.Tensor:
@@ -51,15 +51,14 @@ def neighbourhood_mean(x: torch.Tensor, valid: torch.Tensor, size: int = 3) -> t
 class CrossAssociation(nn.Module):
     """Rough association: ``depth`` cross-attention blocks run both ways, shared weights."""
 
-    def __init__(self, dim: int, heads: int, grid: Tuple[int, int], window: Optional[Tuple[int, int]],
-                 depth: int, mlp_ratio: float, qkv_bias: bool, wrap_width: bool):
+    def __init__(self, *, dim: int, heads: int, grid: Tuple[int, int],
+                 window: Optional[Tuple[int, int]], depth: int, mlp_ratio: float, qkv_bias: bool,
+                 wrap_width: bool):
         super().__init__()
         window = window or grid
-        shift = (window[0] // 2, window[1] // 2)
-        self.blocks = nn.ModuleList(
-            SwinBlock(dim, heads, grid, window, shift if i % 2 else (0, 0), mlp_ratio, qkv_bias,
-                      wrap_width)
-            for i in range(depth))
+        self.blocks = swin_blocks(depth, dim=dim, heads=heads, grid=grid, window=window,
+                                  shift=(window[0] // 2, window[1] // 2), mlp_ratio=mlp_ratio,
+                                  qkv_bias=qkv_bias, wrap_width=wrap_width)
 
     def forward(self, fs: torch.Tensor, vs: torch.Tensor, ft: torch.Tensor, vt: torch.Tensor
                 ) -> Tuple[torch.Tensor, torch.Tensor]:

@@ -43,7 +43,7 @@ class PoseHead(nn.Module):
     untrained residual head leaves the coarser estimate unchanged.
     """
 
-    def __init__(self, fe_dim: int, feat_dim: int, hidden: Sequence[int], fc_dim: int,
+    def __init__(self, *, fe_dim: int, feat_dim: int, hidden: Sequence[int], fc_dim: int,
                  dropout: float, extra_dim: int = 0):
         super().__init__()
         self.weight_mlp = mlp([fe_dim + feat_dim + extra_dim, *hidden, fe_dim])
@@ -204,7 +204,7 @@ class RefineLevel(nn.Module):
     softmax-normalised over tokens), then applies the pose head's residual on top.
     """
 
-    def __init__(self, dim: int, coarse_fe_dim: int, fe_dim: int, factor: Tuple[int, int],
+    def __init__(self, *, dim: int, coarse_fe_dim: int, fe_dim: int, factor: Tuple[int, int],
                  stride: Tuple[int, int], window: Tuple[int, int], k: int, xyz_scale: float,
                  head_hidden: Sequence[int], fc_dim: int, dropout: float, sensor: SensorConfig,
                  procrustes: bool = False):
@@ -215,7 +215,8 @@ class RefineLevel(nn.Module):
         window = (window[0], min(window[1], grid_w if grid_w % 2 else grid_w - 1))
         self.cost = CostVolume(dim, fe_dim, window, k, xyz_scale, matches=procrustes)
         self.fe_mlp = mlp([fe_dim + coarse_fe_dim + dim, fe_dim, fe_dim])
-        self.head = PoseHead(fe_dim, dim, head_hidden, fc_dim, dropout, extra_dim=coarse_fe_dim)
+        self.head = PoseHead(fe_dim=fe_dim, feat_dim=dim, hidden=head_hidden, fc_dim=fc_dim,
+                             dropout=dropout, extra_dim=coarse_fe_dim)
         # per-token alignment weights (softmax over tokens: no bias)
         self.confidence = nn.Linear(fe_dim, 1, bias=False) if procrustes else None
 

@@ -152,9 +152,10 @@ class Encoder(nn.Module):
         for i in range(4):
             if i > 0:
                 self.merges.append(PatchMerging(cfg.dims[i - 1], cfg.dims[i], cfg.merge[i - 1]))
-            self.stages.append(SwinStage(cfg.dims[i], cfg.depths[i], cfg.heads[i], grids[i],
-                                         cfg.window, cfg.shift, cfg.mlp_ratio, cfg.qkv_bias,
-                                         cfg.wrap_width))
+            self.stages.append(SwinStage(
+                dim=cfg.dims[i], depth=cfg.depths[i], heads=cfg.heads[i], grid=grids[i],
+                window=cfg.window, shift=cfg.shift, mlp_ratio=cfg.mlp_ratio,
+                qkv_bias=cfg.qkv_bias, wrap_width=cfg.wrap_width))
 
     def forward(self, image: torch.Tensor, mask: torch.Tensor):
         """image (B, H, W, 3), mask (B, H, W) -> list of 4 (feat (B,h,w,C), xyz (B,h,w,3), valid)."""
@@ -177,12 +178,15 @@ class RegFormer(nn.Module):
         grids, strides = cfg.grids(), cfg.strides()
         self.encoder = Encoder(cfg)
         c3 = cfg.dims[3]
-        self.bat = CrossAssociation(c3, cfg.heads[3], grids[3], cfg.bat_window, cfg.bat_depth,
-                                    cfg.mlp_ratio, cfg.qkv_bias, cfg.wrap_width)
+        self.bat = CrossAssociation(dim=c3, heads=cfg.heads[3], grid=grids[3],
+                                    window=cfg.bat_window, depth=cfg.bat_depth,
+                                    mlp_ratio=cfg.mlp_ratio, qkv_bias=cfg.qkv_bias,
+                                    wrap_width=cfg.wrap_width)
         procrustes = cfg.pose_solver == "procrustes"
         self.gather = AllToAllGather(c3, cfg.gather_mlp, cfg.xyz_scale, cfg.gather_k, procrustes)
         fe3 = self.gather.out_dim
-        self.head = PoseHead(fe3, c3, cfg.head_hidden, cfg.head_fc, cfg.dropout)
+        self.head = PoseHead(fe_dim=fe3, feat_dim=c3, hidden=cfg.head_hidden, fc_dim=cfg.head_fc,
+                             dropout=cfg.dropout)
         # per-token alignment weights (softmax over tokens: no bias)
         self.confidence = nn.Linear(fe3, 1, bias=False) if procrustes else None
         self.refine = nn.ModuleList()
@@ -190,9 +194,10 @@ class RegFormer(nn.Module):
         for j, stage in enumerate((2, 1, 0)):
             fe = cfg.refine_fe_dims[j]
             self.refine.append(RefineLevel(
-                cfg.dims[stage], coarse, fe, cfg.merge[stage], strides[stage],
-                cfg.refine_windows[j], cfg.refine_k, cfg.xyz_scale, cfg.head_hidden, cfg.head_fc,
-                cfg.dropout, cfg.sensor, procrustes))
+                dim=cfg.dims[stage], coarse_fe_dim=coarse, fe_dim=fe, factor=cfg.merge[stage],
+                stride=strides[stage], window=cfg.refine_windows[j], k=cfg.refine_k,
+                xyz_scale=cfg.xyz_scale, head_hidden=cfg.head_hidden, fc_dim=cfg.head_fc,
+                dropout=cfg.dropout, sensor=cfg.sensor, procrustes=procrustes))
             coarse = fe
 
     def forward(self, source: torch.Tensor, target: torch.Tensor,

@@ -148,7 +148,7 @@ class SwinBlock(nn.Module):
     x, keys / values from the context grid at the same windows (BAT's rough association).
     """
 
-    def __init__(self, dim: int, heads: int, grid: Tuple[int, int], window: Tuple[int, int],
+    def __init__(self, *, dim: int, heads: int, grid: Tuple[int, int], window: Tuple[int, int],
                  shift: Tuple[int, int], mlp_ratio: float = 4.0, qkv_bias: bool = True,
                  wrap_width: bool = True):
         super().__init__()
@@ -284,17 +284,23 @@ class PatchMerging(nn.Module):
         return out * valid2.unsqueeze(-1), xyz2, valid2
 
 
+def swin_blocks(depth: int, *, shift: Tuple[int, int], **block) -> nn.ModuleList:
+    """``depth`` SwinBlocks alternating unshifted (W-MSA) and ``shift``-ed (SW-MSA) windows;
+    ``block``: the other SwinBlock arguments, by keyword."""
+    return nn.ModuleList(SwinBlock(shift=shift if i % 2 else (0, 0), **block)
+                         for i in range(depth))
+
+
 class SwinStage(nn.Module):
     """``depth`` Swin blocks alternating W-MSA and SW-MSA on one grid. (B,H,W,C) -> same."""
 
-    def __init__(self, dim: int, depth: int, heads: int, grid: Tuple[int, int],
+    def __init__(self, *, dim: int, depth: int, heads: int, grid: Tuple[int, int],
                  window: Tuple[int, int], shift: Tuple[int, int], mlp_ratio: float,
                  qkv_bias: bool, wrap_width: bool):
         super().__init__()
-        self.blocks = nn.ModuleList(
-            SwinBlock(dim, heads, grid, window, shift if i % 2 else (0, 0), mlp_ratio, qkv_bias,
-                      wrap_width)
-            for i in range(depth))
+        self.blocks = swin_blocks(depth, dim=dim, heads=heads, grid=grid, window=window,
+                                  shift=shift, mlp_ratio=mlp_ratio, qkv_bias=qkv_bias,
+                                  wrap_width=wrap_width)
 
     def forward(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         for blk in self.blocks:
