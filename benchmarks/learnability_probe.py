@@ -16,6 +16,9 @@ predicted forward translation. A collapsed run predicts one constant translation
     .venv/bin/python benchmarks/learnability_probe.py proc_rc 150       # Procrustes solver + corr. loss
     .venv/bin/python benchmarks/learnability_probe.py g12_proc_rc 150   # same, gaps 1-2 only
     .venv/bin/python benchmarks/learnability_probe.py g12 150           # paper head, gaps 1-2 only
+    .venv/bin/python benchmarks/learnability_probe.py proc_rc_crop80 150  # 80 m crop, not 50 m
+    .venv/bin/python benchmarks/learnability_probe.py proc_rc_nodist 150  # no distance penalty
+    (a third argument, an integer, changes the seed of the initialisation and the batches)
 
 Measured on 2026-12-13 (2-core CPU, 150 steps each, about 90 s): base, k16, ts10, xs0.5 and wd0
 all collapse (std tx 0.00 m, val RTE 3.37 m = the mean predictor); bn escapes the collapse in
@@ -46,9 +49,11 @@ from regformer_ros.protocol import Augmentation, SensorConfig
 from regformer_ros.train import run_model
 
 
-def main(variant: str = "base", steps: int = 150, root: str = ".cache/sim_train") -> None:
-    torch.manual_seed(0)
-    sensor = SensorConfig(height=64, width=512)
+def main(variant: str = "base", steps: int = 150, seed: int = 0,
+         root: str = ".cache/sim_train") -> None:
+    torch.manual_seed(seed)
+    # crop80: the projection's horizontal crop (SensorConfig.max_range) at 80 m, not 50 m
+    sensor = SensorConfig(height=64, width=512, max_range=80.0 if "crop80" in variant else 50.0)
     kw = dict(sensor=sensor, dropout=0.0)
     if "k16" in variant:
         kw["gather_k"] = 16
@@ -57,6 +62,9 @@ def main(variant: str = "base", steps: int = 150, root: str = ".cache/sim_train"
     if "xs" in variant:
         kw["xyz_scale"] = float(variant.split("xs")[1].split("_")[0])
     model = RegFormer(RegFormerConfig(**kw))
+    if "nodist" in variant:   # the coarse matching without its learned distance penalty
+        model.gather.match_dist_scale.data.zero_()
+        model.gather.match_dist_scale.requires_grad_(False)
     tscale = float(variant.split("ts")[1]) if "ts" in variant else 1.0
     if tscale != 1.0:
         for head in [model.head] + [r.head for r in model.refine]:
@@ -91,7 +99,7 @@ def main(variant: str = "base", steps: int = 150, root: str = ".cache/sim_train"
     val = PairDataset(root, ["16"], gaps=[1, 2] if "g12" in variant else [1, 5, 10],
                      augmentation=noaug, sensor=sensor, seed=1)
     vb = collate_pairs([val[int(i)] for i in np.linspace(0, len(val) - 1, 24).astype(int)])
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     t0 = time.time()
     for it in range(steps):
         b = collate_pairs([ds[int(i)] for i in rng.integers(0, len(ds), 4)])
@@ -131,4 +139,5 @@ def report(variant, out, vb, t0, steps):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else "base", int(sys.argv[2]) if len(sys.argv) > 2 else 150)
+    main(sys.argv[1] if len(sys.argv) > 1 else "base", int(sys.argv[2]) if len(sys.argv) > 2 else 150,
+         int(sys.argv[3]) if len(sys.argv) > 3 else 0)
