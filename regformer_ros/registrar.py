@@ -69,13 +69,20 @@ def resolve_device(device: str) -> torch.device:
     return dev
 
 
+def weights_blob(model: RegFormer, meta: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
+    """The weight format, its one home: format tag, version, model config, state dict (CPU)
+    and meta. Training checkpoints are this blob plus the training state."""
+    return {"format": WEIGHTS_FORMAT, "version": WEIGHTS_VERSION,
+            "config": model.cfg.to_dict(),
+            "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+            "meta": dict(meta or {})}
+
+
 def save_weights(path: PathLike, model: RegFormer, meta: Optional[Dict[str, Any]] = None) -> None:
-    """Write a self-describing weight file: format tag, model config and state dict."""
+    """Write a self-describing weight file (``weights_blob``)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-    torch.save({"format": WEIGHTS_FORMAT, "version": WEIGHTS_VERSION,
-                "config": model.cfg.to_dict(), "model": state, "meta": dict(meta or {})}, path)
+    torch.save(weights_blob(model, meta), path)
 
 
 def read_weights(path: PathLike) -> Dict[str, Any]:

@@ -245,7 +245,7 @@ def test_time_limit_stops_and_saves_and_init_loads_weights(root, tmp_path):
 def test_mixed_precision_step_on_cpu_autocast(root):
     """The AMP code path (autocast around the network, fp32 loss) on CPU bf16 autocast."""
     from regformer_ros.model.loss import RegFormerLoss
-    from regformer_ros.train import TrainStep
+    from regformer_ros.train.model import TrainStep
 
     ds = PairDataset(root, ["00"], gaps=[2], sensor=TINY)
     batch = collate_pairs([ds[0], ds[1]])

@@ -1,0 +1,121 @@
+"""Training configuration: ``TrainConfig`` (every option, one place that validates it),
+``TrainError`` and ``TrainResult``."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple
+
+from .. import protocol
+from ..model.regformer import RegFormerConfig
+from ..protocol import PAPER_AUGMENTATION, PAPER_GAP, Augmentation, OptimConfig, SensorConfig
+
+_OPT = OptimConfig()
+
+class TrainError(RuntimeError):
+    """Bad training input (data, checkpoint, options) or a diverged run; one-line message."""
+
+
+@dataclass
+class TrainConfig:
+    """Every option of a training run (defaults: the paper's recipe, protocol.OptimConfig).
+
+    Model: a fresh network uses ``model_config`` (default ``RegFormerConfig()``) with the
+    ``sensor`` / ``dropout`` overrides; ``init`` starts from a weight file's network (same
+    overrides); ``resume`` takes the checkpoint's network (overrides must agree).
+    """
+
+    root: str
+    out: str
+    train_seqs: Sequence[str] = protocol.KITTI_TRAIN_SEQS
+    val_seqs: Sequence[str] = protocol.KITTI_VAL_SEQS
+    gaps: Sequence[int] = (PAPER_GAP,)
+    val_gaps: Sequence[int] = (PAPER_GAP,)
+    augment: bool = True
+    augmentation: Augmentation = PAPER_AUGMENTATION   # source rotation ranges when augment
+    epochs: int = _OPT.epochs
+    max_steps: Optional[int] = None
+    batch_size: int = _OPT.batch_size            # per process
+    lr: float = _OPT.lr
+    betas: Tuple[float, float] = _OPT.betas
+    weight_decay: float = _OPT.weight_decay
+    lr_decay: float = _OPT.lr_decay
+    lr_step_epochs: float = _OPT.lr_decay_epochs
+    lr_floor: float = _OPT.lr_floor
+    warmup_steps: int = 0
+    clip_grad: float = 10.0                      # max gradient norm; 0 = no clipping
+    val_every: Optional[int] = None              # steps; None = at the end of every epoch
+    val_pairs: Optional[int] = 200               # evenly spaced subset; None = all
+    save_every: int = 200                        # steps
+    log_every: int = 10                          # steps
+    workers: int = 2
+    project_in_workers: bool = True              # False: project on the training device
+    device: str = "cpu"
+    amp: bool = False
+    amp_dtype: str = "auto"                      # 'auto' (bf16 if supported), 'bf16', 'fp16'
+    threads: Optional[int] = None
+    seed: int = 0
+    resume: Optional[str] = None                 # checkpoint path or 'auto' (OUT/last.pt)
+    init: Optional[str] = None                   # weight file to start from
+    sensor: Optional[SensorConfig] = None
+    dropout: Optional[float] = None
+    pose_solver: Optional[str] = None            # override RegFormerConfig.pose_solver
+    corr_loss_weight: Optional[float] = None     # override RegFormerConfig.corr_loss_weight
+    model_config: Optional[RegFormerConfig] = None
+    time_limit_s: Optional[float] = None         # stop (and save) after this wall time
+    progress: bool = True
+    pseudo_labels: bool = False                  # train sequences without poses on the
+    teacher: Optional[str] = None                # pipeline's verified poses (teacher: these
+                                                 # weights; default: init, else the shipped)
+
+    def validate(self) -> None:
+        checks = [
+            (self.epochs >= 1, f"epochs must be >= 1, got {self.epochs}"),
+            (self.max_steps is None or self.max_steps >= 1,
+             f"max_steps must be >= 1, got {self.max_steps}"),
+            (self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}"),
+            (self.lr > 0, f"lr must be positive, got {self.lr}"),
+            (0 < self.lr_decay <= 1, f"lr_decay must be in (0, 1], got {self.lr_decay}"),
+            (self.lr_step_epochs > 0, f"lr_step_epochs must be positive, got {self.lr_step_epochs}"),
+            (self.lr_floor >= 0, f"lr_floor must be >= 0, got {self.lr_floor}"),
+            (self.warmup_steps >= 0, "warmup_steps must be >= 0"),
+            (self.clip_grad >= 0, f"clip_grad must be >= 0, got {self.clip_grad}"),
+            (self.val_every is None or self.val_every >= 1, "val_every must be >= 1"),
+            (self.val_pairs is None or self.val_pairs >= 1, "val_pairs must be >= 1"),
+            (self.save_every >= 1, "save_every must be >= 1"),
+            (self.log_every >= 1, "log_every must be >= 1"),
+            (self.workers >= 0, "workers must be >= 0"),
+            (self.amp_dtype in ("auto", "bf16", "fp16"),
+             f"amp_dtype must be auto, bf16 or fp16, got {self.amp_dtype!r}"),
+            (self.threads is None or self.threads >= 1, "threads must be >= 1"),
+            (self.time_limit_s is None or self.time_limit_s > 0, "time_limit_s must be > 0"),
+            (self.dropout is None or 0 <= self.dropout < 1, "dropout must be in [0, 1)"),
+            (len(self.train_seqs) > 0, "no training sequences"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise TrainError(msg)
+
+
+@dataclass
+class TrainResult:
+    """What a call to ``train`` did.
+
+    Attributes:
+        step, epoch: global optimiser step and epoch reached.
+        history: one dict per step run in this call: step, loss (this rank's batch) and the
+            per-level terms of RegFormerLoss.
+        validations: one dict per validation (step, level 3 / level 0 summaries' scalars).
+        last, best: checkpoint paths (rank 0; None where not written).
+        stopped: 'max_steps', 'epochs', 'time_limit' or 'signal'.
+        wall_time_s: training wall time, summed over resumed sessions.
+    """
+
+    step: int
+    epoch: int
+    history: List[Dict[str, float]] = field(default_factory=list)
+    validations: List[Dict[str, float]] = field(default_factory=list)
+    last: Optional[Path] = None
+    best: Optional[Path] = None
+    stopped: str = ""
+    wall_time_s: float = 0.0

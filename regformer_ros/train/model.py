@@ -1,0 +1,99 @@
+"""The network and loss of a run: config overrides, fresh / ``init`` / resumed models, the
+step module that DDP wraps, and the forward pass on a batch of points or images."""
+from __future__ import annotations
+
+import dataclasses
+import logging
+from contextlib import nullcontext
+from typing import Any, Callable, Dict, Optional, Tuple
+
+import torch
+import torch.nn as nn
+
+from ..model.loss import RegFormerLoss
+from ..model.regformer import RegFormer, RegFormerConfig, RegFormerOutput
+from ..registrar import WeightsError, build_model, read_weights
+from .config import TrainConfig, TrainError
+
+log = logging.getLogger("regformer_ros.train")
+
+class TrainStep(nn.Module):
+    """Network + loss as one module (what DistributedDataParallel wraps).
+
+    ``forward(batch)`` -> (total loss, per-level stats dict, RegFormerOutput). The network
+    runs under ``autocast`` when given; the loss is computed in fp32.
+    """
+
+    def __init__(self, model: RegFormer, loss: RegFormerLoss,
+                 autocast: Callable[[], Any] = nullcontext):
+        super().__init__()
+        self.model = model
+        self.loss = loss
+        self.autocast = autocast
+
+    def forward(self, batch: Dict[str, torch.Tensor]):
+        with self.autocast():
+            out = run_model(self.model, batch)
+        quats = [q.float() for q in out.quats]
+        trans = [t.float() for t in out.trans]
+        matches = [tuple(m.float() if m.is_floating_point() else m for m in lv) for lv in out.matches]
+        total, stats = self.loss(quats, trans, batch["q"], batch["t"], matches)
+        return total, stats, RegFormerOutput(quats, trans)
+
+
+def run_model(model: RegFormer, batch: Dict[str, torch.Tensor]) -> RegFormerOutput:
+    """Forward a collated batch: images (projected in the workers) or padded points."""
+    if "img_s" in batch:
+        return model.forward_images(batch["img_s"], batch["m_s"], batch["img_t"], batch["m_t"])
+    return model(batch["source"], batch["target"], batch["source_valid"], batch["target_valid"])
+
+
+def with_overrides(mc: RegFormerConfig, cfg: TrainConfig) -> RegFormerConfig:
+    kw = {}
+    if cfg.sensor is not None:
+        kw["sensor"] = cfg.sensor
+    if cfg.dropout is not None:
+        kw["dropout"] = cfg.dropout
+    if cfg.pose_solver is not None:
+        kw["pose_solver"] = cfg.pose_solver
+    if cfg.corr_loss_weight is not None:
+        kw["corr_loss_weight"] = cfg.corr_loss_weight
+    try:
+        return dataclasses.replace(mc, **kw) if kw else mc
+    except ValueError as exc:
+        raise TrainError(f"model config: {exc}") from None
+
+
+def make_loss(mc: RegFormerConfig) -> RegFormerLoss:
+    """The loss that goes with a network config (level weights, k_t / k_r, correspondence)."""
+    return RegFormerLoss(mc.loss_weights, mc.k_t_init, mc.k_r_init, mc.corr_loss_weight)
+
+
+def build(cfg: TrainConfig, ckpt: Optional[Dict[str, Any]]) -> Tuple[RegFormer, RegFormerLoss]:
+    if ckpt is not None:
+        model = build_model(ckpt, source="checkpoint")
+        for name, want in (("sensor", cfg.sensor), ("dropout", cfg.dropout),
+                           ("pose_solver", cfg.pose_solver), ("corr_loss_weight", cfg.corr_loss_weight)):
+            have = getattr(model.cfg, name)
+            if want is not None and want != have:
+                raise TrainError(f"--{name} {want} differs from the checkpoint's {have}")
+        loss = make_loss(model.cfg)
+        loss.load_state_dict(ckpt["loss"])
+        return model, loss
+    torch.manual_seed(cfg.seed)
+    if cfg.init is not None:
+        try:
+            blob = read_weights(cfg.init)
+            base = build_model(blob, source=str(cfg.init))
+            mc = with_overrides(base.cfg, cfg)
+            model = build_model({"config": mc.to_dict(), "model": blob["model"]},
+                                source=str(cfg.init))
+        except WeightsError as exc:
+            raise TrainError(str(exc)) from None
+        loss = make_loss(mc)
+        if isinstance(blob.get("loss"), dict):
+            loss.load_state_dict(blob["loss"])
+        return model, loss
+    mc = with_overrides(cfg.model_config or RegFormerConfig(), cfg)
+    model = RegFormer(mc)
+    return model, make_loss(mc)
