@@ -39,24 +39,129 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_pipeline_arguments(p)
 
 
-def _frames_kitti(seq, start, stop):
-    for i in range(start, len(seq) if stop is None else min(stop, len(seq))):
-        yield i, int(round(seq.times[i] * 1e9)), "velodyne", seq.scan(i)
+def _open_input(args):
+    """--kitti / --bag -> (frames, total, ground truth lookup, Tr, trajectory format)."""
+    from ..data import bag as bagio
+    from ..data.kitti import KittiFormatError, KittiSequence
+    from ..runner import kitti_frames
+
+    if args.kitti:
+        if not args.seq:
+            raise CliError("--kitti needs --seq")
+        try:
+            seq = KittiSequence(args.kitti, args.seq)
+        except KittiFormatError as exc:
+            raise CliError(str(exc)) from None
+        total = (len(seq) if args.stop is None else min(args.stop, len(seq))) - args.start
+        gt = None if seq.poses_lidar is None else (lambda rec: seq.poses_lidar[rec.indices])
+        return kitti_frames(seq, args.start, args.stop), total, gt, seq.Tr, args.format or "kitti"
+    try:
+        topics = bagio.bag_topics(args.bag)
+    except bagio.BagError as exc:
+        raise CliError(str(exc)) from None
+    if args.topic not in topics:
+        raise CliError(f"topic {args.topic} not in bag; topics: {', '.join(sorted(topics))}")
+    total = topics[args.topic].count - args.start
+    if args.stop is not None:
+        total = min(total, args.stop - args.start)
+
+    def frames():
+        for k, (stamp, frame_id, pts) in enumerate(bagio.iter_bag_clouds(args.bag, args.topic)):
+            if args.stop is not None and k >= args.stop:
+                break
+            if k >= args.start:
+                yield k, stamp, frame_id, pts
+
+    gt = None
+    if args.gt_topic in topics:
+        gt_stamps, gt_poses = bagio.read_bag_odometry(args.bag, args.gt_topic)
+
+        def gt(rec):
+            if not len(gt_stamps):
+                return None
+            pos, ok = bagio.match_stamps(gt_stamps, rec.stamps)
+            if ok.all():
+                return gt_poses[pos]
+            print(f"note: {int((~ok).sum())} scans have no ground truth with the same stamp; "
+                  "trajectory error not computed")
+            return None
+    return frames(), total, gt, None, args.format or "tum"
+
+
+def _write_trajectory(args, rec, Tr, fmt) -> None:
+    from ..data.kitti import lidar_to_cam_poses
+    from ..metrics import write_kitti_traj, write_tum_traj
+
+    out_poses = lidar_to_cam_poses(rec.poses, Tr) if (args.kitti and fmt == "kitti") else rec.poses
+    out = Path(args.out)
+    if fmt == "kitti":
+        write_kitti_traj(out, out_poses)
+    else:
+        write_tum_traj(out, rec.stamps * 1e-9, out_poses)
+    frame_note = "camera frame (compare with poses/%s.txt)" % args.seq if args.kitti and fmt == "kitti" \
+        else "LiDAR odom frame"
+    print(f"wrote {len(rec.poses)} poses to {out} ({fmt}, {frame_note}); {len(rec.skipped)} scans "
+          "skipped")
+    return out_poses
+
+
+def _report(args, pipe, rec, gt, Tr, out_poses, fmt) -> None:
+    """Pair metrics and trajectory error (network alone and pipeline) where ground truth
+    exists, and the plot."""
+    import numpy as np
+
+    from ..data.kitti import lidar_to_cam_poses
+    from ..geometry import invert_transform
+    from ..metrics import ate_rmse, kitti_drift, registration_summary, trajectory_plot
+
+    def cam(P):
+        return lidar_to_cam_poses(P, Tr) if args.kitti else P
+
+    if gt is None:
+        if args.plot:
+            trajectory_plot(args.plot, None, out_poses, f"regformer run, gap {args.gap}",
+                            axes=(0, 2) if args.kitti and fmt == "kitti" else (0, 1))
+            print(f"wrote {args.plot}")
+        return
+    gt = invert_transform(gt[0]) @ gt          # re-based at the first admitted scan
+    gt_by_idx = dict(zip(rec.indices.tolist(), gt))
+    T_gt = np.stack([invert_transform(gt_by_idx[i]) @ gt_by_idx[j] for i, j in rec.pairs])
+    gt_eval = cam(gt)
+    rows = [("network", rec.rel_net, rec.net_poses)]
+    if pipe.mode == "gicp":
+        rows.append(("pipeline", rec.rel_est, rec.poses))
+    for name, rel, traj in rows:
+        s = registration_summary(rel, T_gt)
+        print(f"{name:>8} pairs: RR {100 * s['rr']:.2f} % ({s['successes']}/{s['pairs']}), "
+              f"RTE {s['rte_mean']:.4f} ± {s['rte_std']:.4f} m, RRE {s['rre_mean']:.4f} ± "
+              f"{s['rre_std']:.4f} deg (over successes"
+              + ("; rejected pairs count as failures)" if name == "pipeline" else ")"))
+        est_eval = cam(traj)
+        d = kitti_drift(gt_eval, est_eval)
+        ate = ate_rmse(gt_eval, est_eval)
+        if d["valid"]:
+            print(f"{name:>8} trajectory: KITTI drift {d['t_err_pct']:.3f} %, "
+                  f"{d['r_err_deg_per_100m']:.4f} deg/100m over {d['segments']} segments; "
+                  f"ATE {ate:.3f} m; path {d['path_length_m']:.0f} m")
+        else:
+            print(f"{name:>8} trajectory: ATE {ate:.3f} m over a {d['path_length_m']:.0f} m "
+                  f"path (KITTI drift needs >= 100 m: {d['reason']})")
+    if args.plot:
+        curves = {"network alone": cam(rec.net_poses)}
+        if pipe.mode == "gicp":
+            curves[f"pipeline ({pipe.odometry_mode})"] = cam(rec.poses)
+        trajectory_plot(args.plot, gt_eval, curves,
+                        f"regformer run, gap {args.gap}, refine {pipe.mode}",
+                        axes=(0, 2) if args.kitti else (0, 1))
+        print(f"wrote {args.plot}")
 
 
 def run(args) -> int:
-    import warnings
-
     import numpy as np
     import torch
-    from tqdm import tqdm
 
-    from ..data import bag as bagio
-    from ..data.kitti import KittiFormatError, KittiSequence, lidar_to_cam_poses
-    from ..geometry import invert_transform
-    from ..metrics import (ate_rmse, kitti_drift, registration_summary, trajectory_plot,
-                           write_kitti_traj, write_tum_traj)
-    from ..odometry import Odometry, ScanRejected
+    from ..odometry import Odometry
+    from ..runner import run_odometry
 
     if bool(args.kitti) == bool(args.bag):
         raise CliError("give exactly one input: --kitti ROOT --seq XX, or --bag BAG")
@@ -65,147 +170,16 @@ def run(args) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     pipe = load_pipeline(args)
-
-    gt_lidar = None   # (N_all, 4, 4) ground truth by scan index, LiDAR frame
-    Tr = None
-    if args.kitti:
-        if not args.seq:
-            raise CliError("--kitti needs --seq")
-        try:
-            seq = KittiSequence(args.kitti, args.seq)
-        except KittiFormatError as exc:
-            raise CliError(str(exc)) from None
-        frames = _frames_kitti(seq, args.start, args.stop)
-        total = (len(seq) if args.stop is None else min(args.stop, len(seq))) - args.start
-        gt_lidar, Tr = seq.poses_lidar, seq.Tr
-        fmt = args.format or "kitti"
-    else:
-        try:
-            topics = bagio.bag_topics(args.bag)
-        except bagio.BagError as exc:
-            raise CliError(str(exc)) from None
-        if args.topic not in topics:
-            raise CliError(f"topic {args.topic} not in bag; topics: {', '.join(sorted(topics))}")
-        total = topics[args.topic].count - args.start
-        if args.stop is not None:
-            total = min(total, args.stop - args.start)
-
-        def _frames_bag():
-            for k, (stamp, frame_id, pts) in enumerate(bagio.iter_bag_clouds(args.bag, args.topic)):
-                if args.stop is not None and k >= args.stop:
-                    break
-                if k >= args.start:
-                    yield k, stamp, frame_id, pts
-        frames = _frames_bag()
-        gt_stamps = None
-        if args.gt_topic in topics:
-            gt_stamps, gt_poses = bagio.read_bag_odometry(args.bag, args.gt_topic)
-        fmt = args.format or "tum"
-
+    frames, total, gt_of, Tr, fmt = _open_input(args)
     odo = Odometry(pipe, gap=args.gap)
-    idx, stamps, poses, rel_est, rel_net, rel_pairs, reg_ms = [], [], [], [], [], [], []
-    net_poses = []          # the network alone: its level-0 estimates accumulated the same way
-    skipped = rejected = 0
-    bar = tqdm(total=max(total, 0), desc="registering", unit="scan", disable=args.no_progress)
-    with warnings.catch_warnings():
-        warnings.simplefilter("always")
-        for k, stamp, frame_id, pts in frames:
-            bar.update(1)
-            try:
-                step = odo.process(pts, stamp, frame_id)
-            except ScanRejected as exc:
-                skipped += 1
-                tqdm.write(f"WARNING: scan {k} skipped: {exc}")
-                continue
-            idx.append(k)
-            stamps.append(stamp)
-            poses.append(step.pose_lidar)
-            est = step.estimate
-            if step.target_index is None:
-                net_poses.append(np.eye(4) if not net_poses else net_poses[-1])
-            else:
-                T_net = est.levels[-1] if est is not None and est.levels is not None else None
-                base = net_poses[step.target_index]
-                net_poses.append(base @ T_net if T_net is not None else base)
-                rel_pairs.append((idx[step.target_index], k))
-                rel_est.append(step.relative_lidar if step.accepted else np.full((4, 4), np.nan))
-                rel_net.append(T_net if T_net is not None else np.full((4, 4), np.nan))
-                reg_ms.append(step.registration_ms)
-                if not step.accepted:
-                    rejected += 1
-                    tqdm.write(f"WARNING: scan {k} rejected by verification: {step.reason}")
-            bar.set_postfix(ms=f"{step.registration_ms:.0f}", rejected=rejected)
-    bar.close()
-    if len(poses) < 2:
-        raise CliError(f"fewer than 2 usable scans ({len(poses)}; {skipped} skipped)")
-    poses = np.stack(poses)
-    net_poses = np.stack(net_poses)
-    stamps = np.asarray(stamps, dtype=np.int64)
-
-    # ground truth aligned to the accepted scans, re-based at the first one
-    gt = None
-    if args.kitti and gt_lidar is not None:
-        gt = gt_lidar[idx]
-    elif args.bag and gt_stamps is not None and len(gt_stamps):
-        pos, ok = bagio.match_stamps(gt_stamps, stamps)
-        if ok.all():
-            gt = gt_poses[pos]
-        else:
-            print(f"note: {int((~ok).sum())} scans have no ground truth with the same stamp; "
-                  "trajectory error not computed")
-    if gt is not None:
-        gt = invert_transform(gt[0]) @ gt
-
-    out_poses = lidar_to_cam_poses(poses, Tr) if (args.kitti and fmt == "kitti") else poses
-    out = Path(args.out)
-    if fmt == "kitti":
-        write_kitti_traj(out, out_poses)
-    else:
-        write_tum_traj(out, stamps * 1e-9, out_poses)
-    frame_note = "camera frame (compare with poses/%s.txt)" % args.seq if args.kitti and fmt == "kitti" \
-        else "LiDAR odom frame"
-    print(f"wrote {len(poses)} poses to {out} ({fmt}, {frame_note}); {skipped} scans skipped")
-    ms = np.asarray(reg_ms)
+    rec = run_odometry(odo, frames, total, progress=not args.no_progress)
+    if len(rec.poses) < 2:
+        raise CliError(f"fewer than 2 usable scans ({len(rec.poses)}; {len(rec.skipped)} skipped)")
+    out_poses = _write_trajectory(args, rec, Tr, fmt)
+    ms = rec.reg_ms
     print(f"pipeline: {pipe.describe()}")
     print(f"registration: {len(ms)} pairs at gap {args.gap}, median {np.median(ms):.1f} ms per "
-          f"pair; accepted {len(ms) - rejected}, rejected {rejected} (published with inflated "
-          f"covariance), re-anchored {odo.n_reanchored} times")
-
-    if gt is not None:
-        gt_by_idx = dict(zip(idx, gt))
-        T_gt = np.stack([invert_transform(gt_by_idx[i]) @ gt_by_idx[j] for i, j in rel_pairs])
-        gt_eval = lidar_to_cam_poses(gt, Tr) if args.kitti else gt
-        rows = [("network", np.stack(rel_net), net_poses)]
-        if pipe.mode == "gicp":
-            rows.append(("pipeline", np.stack(rel_est), poses))
-        for name, rel, traj in rows:
-            s = registration_summary(rel, T_gt)
-            print(f"{name:>8} pairs: RR {100 * s['rr']:.2f} % ({s['successes']}/{s['pairs']}), "
-                  f"RTE {s['rte_mean']:.4f} ± {s['rte_std']:.4f} m, RRE {s['rre_mean']:.4f} ± "
-                  f"{s['rre_std']:.4f} deg (over successes"
-                  + ("; rejected pairs count as failures)" if name == "pipeline" else ")"))
-            est_eval = lidar_to_cam_poses(traj, Tr) if args.kitti else traj
-            d = kitti_drift(gt_eval, est_eval)
-            ate = ate_rmse(gt_eval, est_eval)
-            if d["valid"]:
-                print(f"{name:>8} trajectory: KITTI drift {d['t_err_pct']:.3f} %, "
-                      f"{d['r_err_deg_per_100m']:.4f} deg/100m over {d['segments']} segments; "
-                      f"ATE {ate:.3f} m; path {d['path_length_m']:.0f} m")
-            else:
-                print(f"{name:>8} trajectory: ATE {ate:.3f} m over a {d['path_length_m']:.0f} m "
-                      f"path (KITTI drift needs >= 100 m: {d['reason']})")
-        if args.plot:
-            def cam(P):
-                return lidar_to_cam_poses(P, Tr) if args.kitti else P
-            curves = {"network alone": cam(net_poses)}
-            if pipe.mode == "gicp":
-                curves[f"pipeline ({pipe.odometry_mode})"] = cam(poses)
-            trajectory_plot(args.plot, gt_eval, curves,
-                            f"regformer run, gap {args.gap}, refine {pipe.mode}",
-                            axes=(0, 2) if args.kitti else (0, 1))
-            print(f"wrote {args.plot}")
-    elif args.plot:
-        trajectory_plot(args.plot, None, out_poses, f"regformer run, gap {args.gap}",
-                        axes=(0, 2) if args.kitti and fmt == "kitti" else (0, 1))
-        print(f"wrote {args.plot}")
-    return 0 if math.isfinite(float(poses.sum())) else 1
+          f"pair; accepted {len(ms) - len(rec.rejected)}, rejected {len(rec.rejected)} "
+          f"(published with inflated covariance), re-anchored {rec.reanchored} times")
+    _report(args, pipe, rec, gt_of(rec) if gt_of is not None else None, Tr, out_poses, fmt)
+    return 0 if math.isfinite(float(rec.poses.sum())) else 1

@@ -86,24 +86,18 @@ def pseudo_label_sequence(seq, pipeline, progress: bool = True,
     Raises:
         ValueError: the pipeline does not refine.
     """
-    from tqdm import tqdm
-
-    from ..odometry import Odometry, ScanRejected
+    from ..odometry import Odometry
+    from ..runner import kitti_frames, run_odometry
 
     if pipeline.mode != "gicp":
         raise ValueError("pseudo labels need the pipeline with GICP refinement and "
                          f"verification (refine gicp), not refine {pipeline.mode!r}")
     n = len(seq) if stop is None else min(stop, len(seq))
+    rec = run_odometry(Odometry(pipeline, gap=1), kitti_frames(seq, 0, n), total=n,
+                       progress=progress, desc=f"pseudo labels {seq.seq}")
     poses = np.full((n, 4, 4), np.nan)
+    poses[rec.indices] = rec.poses
     ok = np.zeros(n, bool)
-    odo = Odometry(pipeline, gap=1)
-    last = None                                  # index of the previous admitted scan
-    for k in tqdm(range(n), desc=f"pseudo labels {seq.seq}", unit="scan", disable=not progress):
-        try:
-            step = odo.process(seq.scan(k), int(round(seq.times[k] * 1e9)), "velodyne")
-        except ScanRejected:
-            continue
-        poses[k] = step.pose_lidar
-        ok[k] = step.target_index is not None and step.accepted and last == k - 1
-        last = k
+    for (i, j), good in zip(rec.pairs, rec.accepted):
+        ok[j] = bool(good) and i == j - 1          # a step over a skipped scan is not kept
     return PseudoLabels(poses, ok, pipeline.describe())
