@@ -42,6 +42,12 @@ def ns_to_sec_nanosec(ns: int) -> Tuple[int, int]:
     return int(sec), int(nanosec)
 
 
+def covariance_field(cov: np.ndarray) -> list:
+    """(6, 6) -> the 36 row-major floats of a ROS covariance field (symmetrised)."""
+    cov = 0.5 * (np.asarray(cov, dtype=np.float64) + np.asarray(cov, dtype=np.float64).T)
+    return [float(v) for v in cov.reshape(-1)]
+
+
 def pose_fields(T: np.ndarray) -> Tuple[Tuple[float, float, float],
                                         Tuple[float, float, float, float]]:
     """(4, 4) -> position (x, y, z) and orientation (x, y, z, w) as ROS messages order them."""

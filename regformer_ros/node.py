@@ -39,17 +39,16 @@ it into a latest-wins slot (``queue_size`` scans; a full slot drops the oldest, 
 worker thread takes the newest scan, runs the network and publishes. The reset service and
 the worker are serialised by a lock, so nothing computed before a reset is published after it.
 
-Every parameter, its default and meaning: ``PARAMETERS`` below (mirrored by
+Every parameter, its default and meaning: ``node_config.PARAMETERS`` (mirrored by
 ``config/registration_node.yaml``; a test checks they agree).
 """
 from __future__ import annotations
 
-import math
 import sys
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -66,15 +65,13 @@ from nav_msgs.msg import Path
 from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 
-from .geometry import extrinsic_matrix, floor_covariance
-from .msgconv import set_pose, stamp_to_ns
-from .odometry import (DEFAULT_RELATIVE_FALLBACK, DEFAULT_RELATIVE_FLOOR, Odometry,
-                       OdometryStep, ScanRejected, frame_problem, stamp_problem)
+from .geometry import floor_covariance
+from .msgconv import covariance_field, set_pose, stamp_to_ns
+from .node_config import PARAMETERS, ConfigError, NodeConfig
+from .odometry import Odometry, OdometryStep, ScanRejected, frame_problem, stamp_problem
 from .slot import LatestSlot
 from .stats import Stats
-from .pipeline import ODOMETRY_MODES, RegistrationPipeline, Scan
-from .compiled import BACKENDS
-from .refine import REFINE_MODES, RefineConfig
+from .pipeline import RegistrationPipeline, Scan
 from .pointcloud2 import PointCloud2Error, decode_scan
 
 NODE_NAME = "registration_node"
@@ -84,104 +81,6 @@ TOPIC_ODOMETRY = "regformer/odometry"
 TOPIC_PATH = "regformer/path"
 TOPIC_DIAGNOSTICS = "regformer/diagnostics"
 SERVICE_RESET = "regformer/reset"
-
-#: name -> (default, meaning). The single list of the node's parameters (README table source).
-PARAMETERS: Dict[str, Tuple[Any, str]] = {
-    "weights": ("default", "weight file path; 'default' = the shipped weights (an untrained "
-                           "network with a warning if that file is missing); 'untrained' = a "
-                           "seeded untrained network (tests, benchmarks)"),
-    "device": ("cpu", "torch device: cpu, cuda, cuda:N or auto"),
-    "sensor": ("", "projection preset (kitti, nuscenes, vlp16, ouster64) replacing the one "
-                   "stored with the weights; '' keeps the weights' own"),
-    "min_points": (100, "scans with fewer finite, non-zero points are skipped"),
-    "gap": (1, "pair each scan with the scan this many accepted scans before it (10 = the "
-               "paper's protocol); the first scans pair with the first scan"),
-    "odom_frame": ("odom", "header.frame_id of odometry, path and TF (REP-105)"),
-    "base_frame": ("base_link", "child_frame_id of odometry and TF; '' = report the LiDAR "
-                                "frame itself (extrinsic must then be identity)"),
-    "lidar_frame": ("", "frame id of the clouds; '' = take each cloud's header.frame_id (a "
-                        "change is rejected); set = override whatever the header says"),
-    "extrinsic_translation": ([0.0, 0.0, 0.0], "LiDAR origin in the base frame, x y z metres"),
-    "extrinsic_rotation": ([0.0, 0.0, 0.0], "LiDAR orientation in the base frame: 3 values "
-                                            "roll pitch yaw (rad) or 4 values quaternion "
-                                            "x y z w"),
-    "backend": ("auto", "how the network runs: auto = the compiled network (AOTInductor) if "
-                        "`regformer compile` built one for these weights, sensor and device, "
-                        "else eager PyTorch; aoti = build it at start if missing (about 1.5 "
-                        "minutes on 2 cores, once); eager = plain PyTorch"),
-    "compiled_dir": ("", "cache folder of compiled networks; '' = $REGFORMER_CACHE or "
-                         "~/.cache/regformer_ros"),
-    "refine": ("gicp", "gicp: the network proposes, GICP refines and verifies each pair; "
-                       "none: publish the network's estimate unverified"),
-    "odometry_mode": ("local_map", "local_map: refine each verified pair against a local map "
-                                   "of recent scans (less drift); pairs: chain the pair "
-                                   "estimates"),
-    "fine_voxel": (RefineConfig.fine_voxel, "GICP fine-stage voxel size, metres"),
-    "refine_max_range": (RefineConfig.max_range, "GICP uses points within this horizontal "
-                                                 "range, metres"),
-    "refine_threads": (RefineConfig.threads, "small_gicp threads"),
-    "min_structure_inliers": (RefineConfig.min_structure_inliers,
-                              "verification: reject a pair when fewer of the source's structure "
-                              "points (walls, poles: not ground) lie within inlier_distance of "
-                              "the target"),
-    "inlier_distance": (RefineConfig.inlier_distance, "verification inlier distance, metres"),
-    "max_sigma_m": (RefineConfig.max_sigma_m, "verification: reject a degenerate pair whose "
-                                              "translation sigma exceeds this, metres"),
-    "max_sigma_deg": (RefineConfig.max_sigma_deg, "verification: reject a degenerate pair "
-                                                  "whose rotation sigma exceeds this, degrees"),
-    "on_reject": ("inflate", "odometry of a scan whose pair fails verification: inflate = "
-                             "publish the constant-velocity prediction with a covariance >= 100x "
-                             "the last one; skip = publish nothing"),
-    "pose_covariance_diagonal": ([1e-6, 1e-6, 1e-6, 1e-8, 1e-8, 1e-8],
-                                 "floor of the odometry pose covariance diagonal (x y z rotX "
-                                 "rotY rotZ); the covariance itself accumulates the pairs'"),
-    "twist_covariance_diagonal": ([1e-4, 1e-4, 1e-4, 1e-6, 1e-6, 1e-6],
-                                  "floor of the odometry twist covariance diagonal"),
-    "relative_covariance_diagonal": (list(DEFAULT_RELATIVE_FALLBACK),
-                                     "relative pose covariance diagonal where the registration "
-                                     "gives none (refine none)"),
-    "relative_covariance_floor": (list(DEFAULT_RELATIVE_FLOOR),
-                                  "floor of the relative pose covariance diagonal (GICP's "
-                                  "Hessian covariance can be optimistic)"),
-    "on_time_jump": ("reset", "a cloud stamped more than time_jump_threshold s BEFORE the last "
-                              "one (a bag that loops or restarts): reset = reset the odometry "
-                              "and start over from it; reject = skip it (and every cloud until "
-                              "the stamps pass the last one again)"),
-    "time_jump_threshold": (1.0, "seconds: a smaller backward step or a duplicate stamp is "
-                                 "always skipped"),
-    "on_frame_change": ("reject", "a cloud whose frame id differs from the stream's: reject = "
-                                  "skip it until the reset service is called; reset = reset "
-                                  "the odometry and start over in the new frame"),
-    "deskew": (True, "motion-compensate clouds that carry per-point times (Velodyne time, "
-                     "Ouster t, Hesai timestamp, Livox offset_time) with the last motion, to "
-                     "mid-sweep, before registration; clouds without times are untouched"),
-    "deskew_passes": (2, "1: deskew with the previous velocity only; 2: again with the pair's "
-                         "own motion before the local-map refinement (about 33 ms more per "
-                         "scan on 2 cores, 2-3x smaller rotation error on rolling-shutter "
-                         "scans)"),
-    "max_prior_gap": (1.0, "seconds: after a larger gap in the stream the constant-velocity "
-                           "prior is not used (the motion since is unknown); the network and "
-                           "the identity still propose"),
-    "publish_tf": (True, "broadcast odom -> base on /tf (needs tf2_ros; off with a log line "
-                         "where it is not installed)"),
-    "qos_reliability": ("best_effort", "input QoS: best_effort (sensor data) or reliable "
-                                       "(bag replays of big clouds)"),
-    "qos_depth": (5, "input QoS history depth"),
-    "queue_size": (1, "scans waiting for the network; when full the oldest is dropped "
-                      "(latest wins)"),
-    "path_max_poses": (5000, "poses kept in regformer/path (oldest trimmed)"),
-    "path_interval": (1.0, "publish regformer/path at most once per this many seconds of scan "
-                           "time (a long Path costs ms to send); 0 = after every scan"),
-    "stats_interval": (5.0, "seconds between latency/drop log lines and diagnostics (wall "
-                            "clock; 0 = off)"),
-    "warn_throttle": (2.0, "seconds between repeated warnings of one kind"),
-    "torch_threads": (0, "torch intra-op threads; 0 = torch's default"),
-}
-
-
-class ConfigError(ValueError):
-    """A parameter value is unusable: the node logs one line and exits non-zero."""
-
 
 @dataclass
 class _Scan:
@@ -193,32 +92,6 @@ class _Scan:
     generation: int
     decode_ms: float = 0.0  # PointCloud2 -> arrays
     clean_ms: float = 0.0   # admit: finite / range checks
-
-
-def _as_float_list(name: str, value: Any, lengths: Sequence[int]) -> List[float]:
-    try:
-        out = [float(v) for v in value]
-    except (TypeError, ValueError):
-        raise ConfigError(f"parameter {name} must be a list of numbers, got {value!r}") from None
-    if len(out) not in lengths:
-        want = " or ".join(str(n) for n in lengths)
-        raise ConfigError(f"parameter {name} needs {want} values, got {len(out)}")
-    if not all(math.isfinite(v) for v in out):
-        raise ConfigError(f"parameter {name} has non-finite values: {out}")
-    return out
-
-
-def _diag6(name: str, value: Any) -> List[float]:
-    d = _as_float_list(name, value, (6,))
-    if any(v < 0 for v in d):
-        raise ConfigError(f"parameter {name} must be non-negative, got {d}")
-    return d
-
-
-def _cov36(cov: np.ndarray) -> List[float]:
-    """(6, 6) -> the 36 row-major floats of a ROS covariance field (symmetrised)."""
-    cov = 0.5 * (np.asarray(cov, dtype=np.float64) + np.asarray(cov, dtype=np.float64).T)
-    return [float(v) for v in cov.reshape(-1)]
 
 
 class RegistrationNode(Node):
@@ -237,13 +110,13 @@ class RegistrationNode(Node):
         self._stop = threading.Event()
         self._start_worker(p)
         self.stats = Stats()
-        self._slot: LatestSlot[_Scan] = LatestSlot(p["queue_size"])
+        self._slot: LatestSlot[_Scan] = LatestSlot(p.queue_size)
         self._lock = threading.Lock()
         self._generation = 0
         self._last_enqueued_stamp: Optional[int] = None
         self._enqueued_frame: Optional[str] = None
         self._path = Path()
-        self._path.header.frame_id = p["odom_frame"]
+        self._path.header.frame_id = p.odom_frame
         self._path_sent_ns: Optional[int] = None
 
         out_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
@@ -254,18 +127,18 @@ class RegistrationNode(Node):
         self.pub_odometry = self.create_publisher(OdometryMsg, TOPIC_ODOMETRY, out_qos)
         self.pub_path = self.create_publisher(Path, TOPIC_PATH, out_qos)
         self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, out_qos)
-        self.tf_broadcaster = self._make_tf_broadcaster(p["publish_tf"])
+        self.tf_broadcaster = self._make_tf_broadcaster(p.publish_tf)
         self.srv_reset = self.create_service(Trigger, SERVICE_RESET, self._on_reset)
 
-        in_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=p["qos_depth"],
+        in_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=p.qos_depth,
                             reliability=(ReliabilityPolicy.RELIABLE
-                                         if p["qos_reliability"] == "reliable"
+                                         if p.qos_reliability == "reliable"
                                          else ReliabilityPolicy.BEST_EFFORT),
                             durability=DurabilityPolicy.VOLATILE)
         self._stats_timer = None
-        if p["stats_interval"] > 0:
+        if p.stats_interval > 0:
             # Wall (steady) clock: reports keep coming with use_sim_time and a paused /clock.
-            self._stats_timer = self.create_timer(p["stats_interval"], self._report_stats,
+            self._stats_timer = self.create_timer(p.stats_interval, self._report_stats,
                                                   clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._last_estimate = None
         self._stages: Dict[str, float] = {}
@@ -277,10 +150,10 @@ class RegistrationNode(Node):
         s = self.registrar.sensor
         self._log.info(
             f"ready: weights {self._weights_label} ({'trained' if self.registrar.trained else 'UNTRAINED'}), "
-            f"sensor {s.height}x{s.width}, device {self.registrar.device}, gap {p['gap']}; "
-            f"subscribed to {self.sub_points.topic_name} ({p['qos_reliability']}, depth "
-            f"{p['qos_depth']}); odometry {p['odom_frame']} -> "
-            f"{p['base_frame'] or '<lidar frame>'}; TF {'on' if self.tf_broadcaster else 'off'}; "
+            f"sensor {s.height}x{s.width}, device {self.registrar.device}, gap {p.gap}; "
+            f"subscribed to {self.sub_points.topic_name} ({p.qos_reliability}, depth "
+            f"{p.qos_depth}); odometry {p.odom_frame} -> "
+            f"{p.base_frame or '<lidar frame>'}; TF {'on' if self.tf_broadcaster else 'off'}; "
             f"registration: {self.pipeline.describe()}")
 
     # ------------------------------------------------------------------------------ parameters
@@ -289,125 +162,29 @@ class RegistrationNode(Node):
             self.declare_parameter(name, default, ParameterDescriptor(
                 description=meaning, dynamic_typing=True))
 
-    def _read_parameters(self) -> Dict[str, Any]:
-        g = {name: self.get_parameter(name).value for name in PARAMETERS}
-        p: Dict[str, Any] = {}
+    def _read_parameters(self) -> NodeConfig:
+        return NodeConfig.from_parameters(
+            {name: self.get_parameter(name).value for name in PARAMETERS})
 
-        def as_int(name: str, lo: int) -> int:
-            v = g[name]
-            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-                raise ConfigError(f"parameter {name} must be an integer >= {lo}, got {v!r}")
-            return int(v)
-
-        def as_float(name: str, lo: float) -> float:
-            v = g[name]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
-                    or v < lo:
-                raise ConfigError(f"parameter {name} must be a number >= {lo}, got {v!r}")
-            return float(v)
-
-        def as_str(name: str) -> str:
-            v = g[name]
-            if not isinstance(v, str):
-                raise ConfigError(f"parameter {name} must be a string, got {v!r}")
-            return v.strip()
-
-        def as_choice(name: str, choices: Sequence[str], listing: str = "") -> str:
-            v = as_str(name).lower()
-            if v not in choices:
-                raise ConfigError(f"parameter {name} must be {listing or ' or '.join(choices)}, "
-                                  f"got {g[name]!r}")
-            return v
-
-        def as_bool(name: str) -> bool:
-            v = g[name]
-            if not isinstance(v, bool):
-                raise ConfigError(f"parameter {name} must be true or false, got {v!r}")
-            return v
-
-        p["weights"] = as_str("weights") or "default"
-        p["device"] = as_str("device") or "cpu"
-        p["sensor"] = as_str("sensor")
-        p["min_points"] = as_int("min_points", 1)
-        p["gap"] = as_int("gap", 1)
-        p["odom_frame"] = as_str("odom_frame")
-        if not p["odom_frame"]:
-            raise ConfigError("parameter odom_frame must not be empty")
-        p["base_frame"] = as_str("base_frame")
-        p["lidar_frame"] = as_str("lidar_frame")
-        t = _as_float_list("extrinsic_translation", g["extrinsic_translation"], (3,))
-        r = _as_float_list("extrinsic_rotation", g["extrinsic_rotation"], (3, 4))
-        try:
-            p["extrinsic"] = extrinsic_matrix(t, r)
-        except ValueError as exc:
-            raise ConfigError(f"extrinsic: {exc}") from None
-        if not p["base_frame"] and not np.allclose(p["extrinsic"], np.eye(4)):
-            raise ConfigError("base_frame is empty (odometry of the LiDAR frame itself) but an "
-                              "extrinsic is set: set base_frame or leave the extrinsic identity")
-        if p["base_frame"] and p["base_frame"] == p["odom_frame"]:
-            raise ConfigError(f"base_frame and odom_frame are both {p['odom_frame']!r}")
-        p["pose_cov"] = _diag6("pose_covariance_diagonal", g["pose_covariance_diagonal"])
-        p["twist_cov"] = _diag6("twist_covariance_diagonal", g["twist_covariance_diagonal"])
-        p["relative_cov"] = _diag6("relative_covariance_diagonal",
-                                   g["relative_covariance_diagonal"])
-        p["relative_floor"] = _diag6("relative_covariance_floor", g["relative_covariance_floor"])
-        p["refine"] = as_choice("refine", REFINE_MODES, f"one of {', '.join(REFINE_MODES)}")
-        p["backend"] = as_choice("backend", BACKENDS, f"one of {', '.join(BACKENDS)}")
-        p["compiled_dir"] = as_str("compiled_dir")
-        p["on_time_jump"] = as_choice("on_time_jump", ("reset", "reject"))
-        p["on_frame_change"] = as_choice("on_frame_change", ("reset", "reject"))
-        p["time_jump_threshold"] = as_float("time_jump_threshold", 0.0)
-        p["deskew"] = as_bool("deskew")
-        p["deskew_passes"] = as_int("deskew_passes", 1)
-        if p["deskew_passes"] > 2:
-            raise ConfigError(f"parameter deskew_passes must be 1 or 2, got "
-                              f"{g['deskew_passes']!r}")
-        p["max_prior_gap"] = as_float("max_prior_gap", 0.0)
-        p["odometry_mode"] = as_choice("odometry_mode", ODOMETRY_MODES)
-        p["on_reject"] = as_choice("on_reject", ("inflate", "skip"))
-        try:
-            p["refine_config"] = RefineConfig(
-                fine_voxel=as_float("fine_voxel", 0.0), max_range=as_float("refine_max_range", 0.0),
-                threads=as_int("refine_threads", 1),
-                min_structure_inliers=as_float("min_structure_inliers", 0.0),
-                inlier_distance=as_float("inlier_distance", 0.0),
-                max_sigma_m=as_float("max_sigma_m", 0.0),
-                max_sigma_deg=as_float("max_sigma_deg", 0.0))
-        except ValueError as exc:
-            raise ConfigError(f"parameter {exc}") from None
-        p["publish_tf"] = as_bool("publish_tf")
-        p["qos_reliability"] = as_str("qos_reliability").lower().replace("-", "_")
-        if p["qos_reliability"] not in ("best_effort", "reliable"):
-            raise ConfigError(f"parameter qos_reliability must be best_effort or reliable, got "
-                              f"{g['qos_reliability']!r}")
-        p["qos_depth"] = as_int("qos_depth", 1)
-        p["queue_size"] = as_int("queue_size", 1)
-        p["path_max_poses"] = as_int("path_max_poses", 1)
-        p["path_interval"] = as_float("path_interval", 0.0)
-        p["stats_interval"] = as_float("stats_interval", 0.0)
-        p["warn_throttle"] = as_float("warn_throttle", 0.0)
-        p["torch_threads"] = as_int("torch_threads", 0)
-        return p
-
-    def _load_registrar(self, p: Dict[str, Any]):
+    def _load_registrar(self, p: NodeConfig):
         from .protocol import sensor_preset
         from .registrar import Registrar, WeightsError
 
         sensor = None
-        if p["sensor"]:
+        if p.sensor:
             try:
-                sensor = sensor_preset(p["sensor"])
+                sensor = sensor_preset(p.sensor)
             except ValueError as exc:
                 raise ConfigError(f"parameter sensor: {exc}") from None
-        weights = p["weights"]
+        weights = p.weights
         try:
             if weights == "untrained":
-                reg = Registrar.load(None, p["device"], sensor, p["min_points"],
-                                     backend=p["backend"], compiled_dir=p["compiled_dir"] or None)
+                reg = Registrar.load(None, p.device, sensor, p.min_points,
+                                     backend=p.backend, compiled_dir=p.compiled_dir or None)
                 self._weights_label = "untrained (seeded)"
             else:
-                reg = Registrar.load(weights, p["device"], sensor, p["min_points"],
-                                     backend=p["backend"], compiled_dir=p["compiled_dir"] or None)
+                reg = Registrar.load(weights, p.device, sensor, p.min_points,
+                                     backend=p.backend, compiled_dir=p.compiled_dir or None)
                 self._weights_label = str(reg.weights_path) if reg.weights_path else weights
         except (WeightsError, RuntimeError, ValueError) as exc:
             raise ConfigError(f"cannot load the network: {exc}") from None
@@ -418,7 +195,7 @@ class RegistrationNode(Node):
                 "weights:=untrained): the node runs, but its poses are meaningless")
         # Warm-up pass: the first forward pass pays one-off initialisation costs.
         rng = np.random.default_rng(0)
-        pts = rng.normal(size=(max(2000, 2 * p["min_points"]), 3)).astype(np.float32) * 10.0
+        pts = rng.normal(size=(max(2000, 2 * p.min_points), 3)).astype(np.float32) * 10.0
         try:
             reg.register(pts, pts)
         except Exception as exc:  # noqa: BLE001 - a warm-up failure is reported, not fatal
@@ -442,22 +219,22 @@ class RegistrationNode(Node):
         self.stats.add_rejected(kind)
 
     def _warn_decode(self, text: str) -> None:
-        self._log.warning(text, throttle_duration_sec=self.cfg["warn_throttle"])
+        self._log.warning(text, throttle_duration_sec=self.cfg.warn_throttle)
 
     def _warn_points(self, text: str) -> None:
-        self._log.warning(text, throttle_duration_sec=self.cfg["warn_throttle"])
+        self._log.warning(text, throttle_duration_sec=self.cfg.warn_throttle)
 
     def _warn_stamp(self, text: str) -> None:
-        self._log.warning(text, throttle_duration_sec=self.cfg["warn_throttle"])
+        self._log.warning(text, throttle_duration_sec=self.cfg.warn_throttle)
 
     def _warn_frame(self, text: str) -> None:
-        self._log.warning(text, throttle_duration_sec=self.cfg["warn_throttle"])
+        self._log.warning(text, throttle_duration_sec=self.cfg.warn_throttle)
 
     def _warn_registration(self, text: str) -> None:
-        self._log.warning(text, throttle_duration_sec=self.cfg["warn_throttle"])
+        self._log.warning(text, throttle_duration_sec=self.cfg.warn_throttle)
 
     def _warn_drop(self, text: str) -> None:
-        self._log.info(text, throttle_duration_sec=max(self.cfg["warn_throttle"], 1.0))
+        self._log.info(text, throttle_duration_sec=max(self.cfg.warn_throttle, 1.0))
 
     def _on_cloud(self, msg: PointCloud2) -> None:
         """Executor thread: decode, check, hand the newest scan to the worker."""
@@ -465,7 +242,7 @@ class RegistrationNode(Node):
         self.stats.add_received()
         try:
             stamp_ns = stamp_to_ns(msg.header.stamp)
-            frame_id = self.cfg["lidar_frame"] or str(msg.header.frame_id)
+            frame_id = self.cfg.lidar_frame or str(msg.header.frame_id)
             t_decode = time.perf_counter()
             try:
                 decoded = decode_scan(msg)   # x, y, z and the driver's per-point times
@@ -475,7 +252,7 @@ class RegistrationNode(Node):
                 return
             if decoded.note:
                 self._log.warning(f"cloud at {stamp_ns * 1e-9:.3f} s: {decoded.note}",
-                                  throttle_duration_sec=self.cfg["warn_throttle"])
+                                  throttle_duration_sec=self.cfg.warn_throttle)
             t_clean = time.perf_counter()
             try:
                 admitted = self.pipeline.admit(decoded.xyz, stamp_ns, frame_id,
@@ -486,8 +263,8 @@ class RegistrationNode(Node):
                 return
             last = self._last_enqueued_stamp
             problem = stamp_problem(last, stamp_ns)
-            if problem and self.cfg["on_time_jump"] == "reset" and \
-                    last - stamp_ns > self.cfg["time_jump_threshold"] * 1e9:
+            if problem and self.cfg.on_time_jump == "reset" and \
+                    last - stamp_ns > self.cfg.time_jump_threshold * 1e9:
                 self._reset_state(f"stamps jumped back by {(last - stamp_ns) * 1e-9:.3f} s (a "
                                   "bag that loops or restarts?)")
                 problem = None
@@ -496,7 +273,7 @@ class RegistrationNode(Node):
                 self._warn_stamp(f"skipping a cloud: {problem}")
                 return
             problem = frame_problem(self._enqueued_frame, frame_id)
-            if problem and self.cfg["on_frame_change"] == "reset":
+            if problem and self.cfg.on_frame_change == "reset":
                 self._reset_state(f"frame id changed from {self._enqueued_frame!r} to "
                                   f"{frame_id!r}")
                 problem = None
@@ -504,10 +281,10 @@ class RegistrationNode(Node):
                 self._skip("frame")
                 self._warn_frame(f"skipping a cloud: {problem}")
                 return
-            if last is not None and stamp_ns - last > self.cfg["max_prior_gap"] * 1e9:
+            if last is not None and stamp_ns - last > self.cfg.max_prior_gap * 1e9:
                 self._log.warning(f"a gap of {(stamp_ns - last) * 1e-9:.3f} s in the stream: "
                                   "the motion prior is not used for the next pair",
-                                  throttle_duration_sec=self.cfg["warn_throttle"])
+                                  throttle_duration_sec=self.cfg.warn_throttle)
             self._last_enqueued_stamp = stamp_ns
             self._enqueued_frame = frame_id
             t_done = time.perf_counter()
@@ -525,7 +302,7 @@ class RegistrationNode(Node):
                             "(latest wins; counts in regformer/diagnostics)")
 
     # --------------------------------------------------------------------------- worker thread
-    def _start_worker(self, p: Dict[str, Any]) -> None:
+    def _start_worker(self, p: NodeConfig) -> None:
         """Start the worker thread; it builds registrar, pipeline and odometry, then serves.
 
         Returns once they are built; raises what building raised (ConfigError ...)."""
@@ -540,28 +317,28 @@ class RegistrationNode(Node):
             self._worker.join(timeout=5.0)
             raise self._init_error
 
-    def _build(self, p: Dict[str, Any]) -> None:
+    def _build(self, p: NodeConfig) -> None:
         """Worker thread: registrar (loaded and warmed up here), pipeline, odometry."""
         from .registrar import flush_denormals
 
         flush_denormals()   # this thread's OpenMP pool inherits FTZ / DAZ (see flush_denormals)
-        if p["torch_threads"] > 0:
+        if p.torch_threads > 0:
             import torch
-            torch.set_num_threads(p["torch_threads"])
+            torch.set_num_threads(p.torch_threads)
         self.registrar = self._load_registrar(p)
         try:
-            self.pipeline = RegistrationPipeline(self.registrar, refine=p["refine"],
-                                                 refine_config=p["refine_config"],
-                                                 odometry=p["odometry_mode"])
+            self.pipeline = RegistrationPipeline(self.registrar, refine=p.refine,
+                                                 refine_config=p.refine_config,
+                                                 odometry=p.odometry_mode)
         except (ValueError, RuntimeError) as exc:
             raise ConfigError(f"cannot build the registration pipeline: {exc}") from None
-        self.odometry = Odometry(self.pipeline, gap=p["gap"], extrinsic=p["extrinsic"],
-                                 relative_fallback=p["relative_cov"],
-                                 relative_floor=p["relative_floor"],
-                                 max_prior_gap_s=p["max_prior_gap"], deskew=p["deskew"],
-                                 deskew_passes=p["deskew_passes"])
+        self.odometry = Odometry(self.pipeline, gap=p.gap, extrinsic=p.extrinsic,
+                                 relative_fallback=p.relative_cov,
+                                 relative_floor=p.relative_floor,
+                                 max_prior_gap_s=p.max_prior_gap, deskew=p.deskew,
+                                 deskew_passes=p.deskew_passes)
 
-    def _work(self, p: Dict[str, Any], ready: threading.Event) -> None:
+    def _work(self, p: NodeConfig, ready: threading.Event) -> None:
         try:
             self._build(p)
         except BaseException as exc:  # noqa: BLE001 - handed to __init__, which raises it
@@ -594,9 +371,9 @@ class RegistrationNode(Node):
                         self._warn_registration(
                             f"pair at {scan.stamp_ns * 1e-9:.3f} s rejected by verification: "
                             f"{step.reason}; " + ("odometry published with inflated covariance"
-                                                  if self.cfg["on_reject"] == "inflate"
+                                                  if self.cfg.on_reject == "inflate"
                                                   else "no odometry published"))
-                        if self.cfg["on_reject"] == "inflate":
+                        if self.cfg.on_reject == "inflate":
                             self._publish(step, scan)
                         continue
                     stages = self._stage_split(scan, step, (time.perf_counter() - t0) * 1e3)
@@ -626,18 +403,18 @@ class RegistrationNode(Node):
                 "scan_ms": scan.decode_ms + scan.clean_ms + process_ms}
 
     def _child_frame(self, step: OdometryStep) -> str:
-        return self.cfg["base_frame"] or step.frame_id
+        return self.cfg.base_frame or step.frame_id
 
     def _publish(self, step: OdometryStep, scan: _Scan) -> float:
         """Publish the outputs of one scan -> latency (ms) from arrival to odometry sent."""
         child = self._child_frame(step)
-        odom_frame = self.cfg["odom_frame"]
+        odom_frame = self.cfg.odom_frame
         if step.relative is not None:
             rel = PoseWithCovarianceStamped()
             rel.header.stamp = scan.stamp
             rel.header.frame_id = child
             set_pose(rel.pose.pose, step.relative)
-            rel.pose.covariance = _cov36(step.relative_cov)
+            rel.pose.covariance = covariance_field(step.relative_cov)
             self.pub_relative.publish(rel)
 
         odo = OdometryMsg()
@@ -645,7 +422,7 @@ class RegistrationNode(Node):
         odo.header.frame_id = odom_frame
         odo.child_frame_id = child
         set_pose(odo.pose.pose, step.pose)
-        odo.pose.covariance = _cov36(floor_covariance(step.pose_cov, self.cfg["pose_cov"]))
+        odo.pose.covariance = covariance_field(floor_covariance(step.pose_cov, self.cfg.pose_cov))
         v = step.twist
         odo.twist.twist.linear.x, odo.twist.twist.linear.y, odo.twist.twist.linear.z = (
             float(v[0]), float(v[1]), float(v[2]))
@@ -655,10 +432,10 @@ class RegistrationNode(Node):
             twist_cov = step.relative_cov / (step.dt_s ** 2)
         else:
             twist_cov = np.zeros((6, 6))
-        twist_cov = floor_covariance(twist_cov, self.cfg["twist_cov"])
+        twist_cov = floor_covariance(twist_cov, self.cfg.twist_cov)
         if not step.accepted:
             twist_cov = twist_cov * self.odometry.reject_inflation
-        odo.twist.covariance = _cov36(twist_cov)
+        odo.twist.covariance = covariance_field(twist_cov)
         self.pub_odometry.publish(odo)
         latency_ms = (time.monotonic() - scan.received) * 1e3
         if not step.accepted:
@@ -678,11 +455,11 @@ class RegistrationNode(Node):
         ps.header = odo.header
         ps.pose = odo.pose.pose
         self._path.poses.append(ps)
-        excess = len(self._path.poses) - self.cfg["path_max_poses"]
+        excess = len(self._path.poses) - self.cfg.path_max_poses
         if excess > 0:
             del self._path.poses[:excess]
         last = self._path_sent_ns
-        if last is None or scan.stamp_ns - last >= self.cfg["path_interval"] * 1e9:
+        if last is None or scan.stamp_ns - last >= self.cfg.path_interval * 1e9:
             self._path.header.stamp = scan.stamp
             self.pub_path.publish(self._path)
             self._path_sent_ns = scan.stamp_ns
@@ -700,7 +477,7 @@ class RegistrationNode(Node):
             self._last_enqueued_stamp = None
             self._enqueued_frame = None
             self._path = Path()
-            self._path.header.frame_id = self.cfg["odom_frame"]
+            self._path.header.frame_id = self.cfg.odom_frame
             self._path_sent_ns = None
             self.n_resets += 1
         self._log.warning(f"{why}: odometry reset ({forgotten} scans and {pending} pending "
@@ -720,7 +497,7 @@ class RegistrationNode(Node):
         self._log.info(snap.summary())
         status = DiagnosticStatus()
         status.name = f"{self.get_fully_qualified_name()}: odometry"
-        status.hardware_id = self._enqueued_frame or self.cfg["lidar_frame"] or ""
+        status.hardware_id = self._enqueued_frame or self.cfg.lidar_frame or ""
         problems = []
         if snap.window_dropped:
             problems.append(f"{snap.window_dropped} scans dropped")
@@ -739,8 +516,8 @@ class RegistrationNode(Node):
             "latency_ms_median_total": f"{snap.latency_ms_median_total:.2f}",
             "registration_ms_mean": f"{snap.registration_ms_mean:.2f}",
             "registration_ms_max": f"{snap.registration_ms_max:.2f}",
-            "frames": self.odometry.n_frames, "gap": self.cfg["gap"],
-            "refine": self.cfg["refine"], "reanchored": self.odometry.n_reanchored,
+            "frames": self.odometry.n_frames, "gap": self.cfg.gap,
+            "refine": self.cfg.refine, "reanchored": self.odometry.n_reanchored,
             "odometry_mode": self.pipeline.odometry_mode, "resets": self.n_resets,
             "map_refined": self.odometry.n_map_refined,
             "weights": self._weights_label, "trained": str(self.registrar.trained).lower(),

@@ -463,7 +463,8 @@ def test_gap2_lidar_frame_odometry_with_sim_time(ros_domain_id, weights, tmp_pat
 ])
 def test_bad_parameters_are_refused_with_a_reason(ros_domain_id, weights, params, words):
     from rclpy.parameter import Parameter
-    from regformer_ros.node import ConfigError, RegistrationNode
+    from regformer_ros.node import RegistrationNode
+    from regformer_ros.node_config import ConfigError
 
     ctx = Context()
     rclpy.init(context=ctx, domain_id=ros_domain_id)
@@ -489,7 +490,7 @@ def test_bad_parameters_exit_non_zero_with_one_fatal_line(ros_domain_id, tmp_pat
 # ---------------------------------------------------------------------- files for ROS installs
 
 def test_yaml_defaults_match_the_node_parameters():
-    from regformer_ros.node import PARAMETERS
+    from regformer_ros.node_config import PARAMETERS
 
     doc = yaml.safe_load((REPO / "config" / "registration_node.yaml").read_text())
     params = doc["/**"]["ros__parameters"]

@@ -1,0 +1,287 @@
+"""The node's configuration, typed: ``PARAMETERS`` (every ROS parameter, its default and its
+meaning: the one place that documents them, mirrored by the README table) and ``NodeConfig``
+(the validated values, built in one place, ``NodeConfig.from_parameters``).
+
+ROS-free: the node declares ``PARAMETERS``, reads their values and hands them over; every
+check and conversion (lists to matrices, choices, ranges) happens here and raises
+``ConfigError`` with a one-line reason.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Dict, List, Mapping, Sequence, Tuple
+
+import numpy as np
+
+from .geometry import extrinsic_matrix
+from .odometry import DEFAULT_RELATIVE_FALLBACK, DEFAULT_RELATIVE_FLOOR
+from .pipeline import ODOMETRY_MODES
+from .refine import REFINE_MODES, RefineConfig
+
+#: name -> (default, meaning). The single list of the node's parameters (README table source).
+PARAMETERS: Dict[str, Tuple[Any, str]] = {
+    "weights": ("default", "weight file path; 'default' = the shipped weights (an untrained "
+                           "network with a warning if that file is missing); 'untrained' = a "
+                           "seeded untrained network (tests, benchmarks)"),
+    "device": ("cpu", "torch device: cpu, cuda, cuda:N or auto"),
+    "sensor": ("", "projection preset (kitti, nuscenes, vlp16, ouster64) replacing the one "
+                   "stored with the weights; '' keeps the weights' own"),
+    "min_points": (100, "scans with fewer finite, non-zero points are skipped"),
+    "gap": (1, "pair each scan with the scan this many accepted scans before it (10 = the "
+               "paper's protocol); the first scans pair with the first scan"),
+    "odom_frame": ("odom", "header.frame_id of odometry, path and TF (REP-105)"),
+    "base_frame": ("base_link", "child_frame_id of odometry and TF; '' = report the LiDAR "
+                                "frame itself (extrinsic must then be identity)"),
+    "lidar_frame": ("", "frame id of the clouds; '' = take each cloud's header.frame_id (a "
+                        "change is rejected); set = override whatever the header says"),
+    "extrinsic_translation": ([0.0, 0.0, 0.0], "LiDAR origin in the base frame, x y z metres"),
+    "extrinsic_rotation": ([0.0, 0.0, 0.0], "LiDAR orientation in the base frame: 3 values "
+                                            "roll pitch yaw (rad) or 4 values quaternion "
+                                            "x y z w"),
+    "backend": ("auto", "how the network runs: auto = the compiled network (AOTInductor) if "
+                        "`regformer compile` built one for these weights, sensor and device, "
+                        "else eager PyTorch; aoti = build it at start if missing (about 1.5 "
+                        "minutes on 2 cores, once); eager = plain PyTorch"),
+    "compiled_dir": ("", "cache folder of compiled networks; '' = $REGFORMER_CACHE or "
+                         "~/.cache/regformer_ros"),
+    "refine": ("gicp", "gicp: the network proposes, GICP refines and verifies each pair; "
+                       "none: publish the network's estimate unverified"),
+    "odometry_mode": ("local_map", "local_map: refine each verified pair against a local map "
+                                   "of recent scans (less drift); pairs: chain the pair "
+                                   "estimates"),
+    "fine_voxel": (RefineConfig.fine_voxel, "GICP fine-stage voxel size, metres"),
+    "refine_max_range": (RefineConfig.max_range, "GICP uses points within this horizontal "
+                                                 "range, metres"),
+    "refine_threads": (RefineConfig.threads, "small_gicp threads"),
+    "min_structure_inliers": (RefineConfig.min_structure_inliers,
+                              "verification: reject a pair when fewer of the source's structure "
+                              "points (walls, poles: not ground) lie within inlier_distance of "
+                              "the target"),
+    "inlier_distance": (RefineConfig.inlier_distance, "verification inlier distance, metres"),
+    "max_sigma_m": (RefineConfig.max_sigma_m, "verification: reject a degenerate pair whose "
+                                              "translation sigma exceeds this, metres"),
+    "max_sigma_deg": (RefineConfig.max_sigma_deg, "verification: reject a degenerate pair "
+                                                  "whose rotation sigma exceeds this, degrees"),
+    "on_reject": ("inflate", "odometry of a scan whose pair fails verification: inflate = "
+                             "publish the constant-velocity prediction with a covariance >= 100x "
+                             "the last one; skip = publish nothing"),
+    "pose_covariance_diagonal": ([1e-6, 1e-6, 1e-6, 1e-8, 1e-8, 1e-8],
+                                 "floor of the odometry pose covariance diagonal (x y z rotX "
+                                 "rotY rotZ); the covariance itself accumulates the pairs'"),
+    "twist_covariance_diagonal": ([1e-4, 1e-4, 1e-4, 1e-6, 1e-6, 1e-6],
+                                  "floor of the odometry twist covariance diagonal"),
+    "relative_covariance_diagonal": (list(DEFAULT_RELATIVE_FALLBACK),
+                                     "relative pose covariance diagonal where the registration "
+                                     "gives none (refine none)"),
+    "relative_covariance_floor": (list(DEFAULT_RELATIVE_FLOOR),
+                                  "floor of the relative pose covariance diagonal (GICP's "
+                                  "Hessian covariance can be optimistic)"),
+    "on_time_jump": ("reset", "a cloud stamped more than time_jump_threshold s BEFORE the last "
+                              "one (a bag that loops or restarts): reset = reset the odometry "
+                              "and start over from it; reject = skip it (and every cloud until "
+                              "the stamps pass the last one again)"),
+    "time_jump_threshold": (1.0, "seconds: a smaller backward step or a duplicate stamp is "
+                                 "always skipped"),
+    "on_frame_change": ("reject", "a cloud whose frame id differs from the stream's: reject = "
+                                  "skip it until the reset service is called; reset = reset "
+                                  "the odometry and start over in the new frame"),
+    "deskew": (True, "motion-compensate clouds that carry per-point times (Velodyne time, "
+                     "Ouster t, Hesai timestamp, Livox offset_time) with the last motion, to "
+                     "mid-sweep, before registration; clouds without times are untouched"),
+    "deskew_passes": (2, "1: deskew with the previous velocity only; 2: again with the pair's "
+                         "own motion before the local-map refinement (about 33 ms more per "
+                         "scan on 2 cores, 2-3x smaller rotation error on rolling-shutter "
+                         "scans)"),
+    "max_prior_gap": (1.0, "seconds: after a larger gap in the stream the constant-velocity "
+                           "prior is not used (the motion since is unknown); the network and "
+                           "the identity still propose"),
+    "publish_tf": (True, "broadcast odom -> base on /tf (needs tf2_ros; off with a log line "
+                         "where it is not installed)"),
+    "qos_reliability": ("best_effort", "input QoS: best_effort (sensor data) or reliable "
+                                       "(bag replays of big clouds)"),
+    "qos_depth": (5, "input QoS history depth"),
+    "queue_size": (1, "scans waiting for the network; when full the oldest is dropped "
+                      "(latest wins)"),
+    "path_max_poses": (5000, "poses kept in regformer/path (oldest trimmed)"),
+    "path_interval": (1.0, "publish regformer/path at most once per this many seconds of scan "
+                           "time (a long Path costs ms to send); 0 = after every scan"),
+    "stats_interval": (5.0, "seconds between latency/drop log lines and diagnostics (wall "
+                            "clock; 0 = off)"),
+    "warn_throttle": (2.0, "seconds between repeated warnings of one kind"),
+    "torch_threads": (0, "torch intra-op threads; 0 = torch's default"),
+}
+
+
+class ConfigError(ValueError):
+    """A parameter value is unusable: the node logs one line and exits non-zero."""
+
+
+def _as_float_list(name: str, value: Any, lengths: Sequence[int]) -> List[float]:
+    try:
+        out = [float(v) for v in value]
+    except (TypeError, ValueError):
+        raise ConfigError(f"parameter {name} must be a list of numbers, got {value!r}") from None
+    if len(out) not in lengths:
+        want = " or ".join(str(n) for n in lengths)
+        raise ConfigError(f"parameter {name} needs {want} values, got {len(out)}")
+    if not all(math.isfinite(v) for v in out):
+        raise ConfigError(f"parameter {name} has non-finite values: {out}")
+    return out
+
+
+def _diag6(name: str, value: Any) -> List[float]:
+    d = _as_float_list(name, value, (6,))
+    if any(v < 0 for v in d):
+        raise ConfigError(f"parameter {name} must be non-negative, got {d}")
+    return d
+
+
+@dataclass(frozen=True)
+class NodeConfig:
+    """The node's validated parameters (see ``PARAMETERS`` for each one's meaning)."""
+
+    weights: str
+    device: str
+    sensor: str
+    min_points: int
+    gap: int
+    odom_frame: str
+    base_frame: str
+    lidar_frame: str
+    extrinsic: np.ndarray    # (4, 4) LiDAR -> base, from extrinsic_translation / _rotation
+    pose_cov: List[float]    # pose_covariance_diagonal
+    twist_cov: List[float]    # twist_covariance_diagonal
+    relative_cov: List[float]    # relative_covariance_diagonal
+    relative_floor: List[float]    # relative_covariance_floor
+    refine: str
+    backend: str
+    compiled_dir: str
+    on_time_jump: str
+    on_frame_change: str
+    time_jump_threshold: float
+    deskew: bool
+    deskew_passes: int
+    max_prior_gap: float
+    odometry_mode: str
+    on_reject: str
+    refine_config: RefineConfig    # fine_voxel, refine_max_range, refine_threads, min_structure_inliers, inlier_distance, max_sigma_m, max_sigma_deg
+    publish_tf: bool
+    qos_reliability: str
+    qos_depth: int
+    queue_size: int
+    path_max_poses: int
+    path_interval: float
+    stats_interval: float
+    warn_throttle: float
+    torch_threads: int
+
+    @classmethod
+    def from_parameters(cls, g: Mapping[str, Any]) -> "NodeConfig":
+        """Parameter values by name (every name of ``PARAMETERS``) -> NodeConfig.
+
+        Raises:
+            ConfigError: a value is unusable (one line naming the parameter).
+        """
+        from .compiled import BACKENDS
+
+        missing = [n for n in PARAMETERS if n not in g]
+        if missing:
+            raise ConfigError(f"parameters missing: {', '.join(missing)}")
+        p: Dict[str, Any] = {}
+
+        def as_int(name: str, lo: int) -> int:
+            v = g[name]
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ConfigError(f"parameter {name} must be an integer >= {lo}, got {v!r}")
+            return int(v)
+
+        def as_float(name: str, lo: float) -> float:
+            v = g[name]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                    or v < lo:
+                raise ConfigError(f"parameter {name} must be a number >= {lo}, got {v!r}")
+            return float(v)
+
+        def as_str(name: str) -> str:
+            v = g[name]
+            if not isinstance(v, str):
+                raise ConfigError(f"parameter {name} must be a string, got {v!r}")
+            return v.strip()
+
+        def as_choice(name: str, choices: Sequence[str], listing: str = "") -> str:
+            v = as_str(name).lower()
+            if v not in choices:
+                raise ConfigError(f"parameter {name} must be {listing or ' or '.join(choices)}, "
+                                  f"got {g[name]!r}")
+            return v
+
+        def as_bool(name: str) -> bool:
+            v = g[name]
+            if not isinstance(v, bool):
+                raise ConfigError(f"parameter {name} must be true or false, got {v!r}")
+            return v
+
+        p["weights"] = as_str("weights") or "default"
+        p["device"] = as_str("device") or "cpu"
+        p["sensor"] = as_str("sensor")
+        p["min_points"] = as_int("min_points", 1)
+        p["gap"] = as_int("gap", 1)
+        p["odom_frame"] = as_str("odom_frame")
+        if not p["odom_frame"]:
+            raise ConfigError("parameter odom_frame must not be empty")
+        p["base_frame"] = as_str("base_frame")
+        p["lidar_frame"] = as_str("lidar_frame")
+        t = _as_float_list("extrinsic_translation", g["extrinsic_translation"], (3,))
+        r = _as_float_list("extrinsic_rotation", g["extrinsic_rotation"], (3, 4))
+        try:
+            p["extrinsic"] = extrinsic_matrix(t, r)
+        except ValueError as exc:
+            raise ConfigError(f"extrinsic: {exc}") from None
+        if not p["base_frame"] and not np.allclose(p["extrinsic"], np.eye(4)):
+            raise ConfigError("base_frame is empty (odometry of the LiDAR frame itself) but an "
+                              "extrinsic is set: set base_frame or leave the extrinsic identity")
+        if p["base_frame"] and p["base_frame"] == p["odom_frame"]:
+            raise ConfigError(f"base_frame and odom_frame are both {p['odom_frame']!r}")
+        p["pose_cov"] = _diag6("pose_covariance_diagonal", g["pose_covariance_diagonal"])
+        p["twist_cov"] = _diag6("twist_covariance_diagonal", g["twist_covariance_diagonal"])
+        p["relative_cov"] = _diag6("relative_covariance_diagonal",
+                                   g["relative_covariance_diagonal"])
+        p["relative_floor"] = _diag6("relative_covariance_floor", g["relative_covariance_floor"])
+        p["refine"] = as_choice("refine", REFINE_MODES, f"one of {', '.join(REFINE_MODES)}")
+        p["backend"] = as_choice("backend", BACKENDS, f"one of {', '.join(BACKENDS)}")
+        p["compiled_dir"] = as_str("compiled_dir")
+        p["on_time_jump"] = as_choice("on_time_jump", ("reset", "reject"))
+        p["on_frame_change"] = as_choice("on_frame_change", ("reset", "reject"))
+        p["time_jump_threshold"] = as_float("time_jump_threshold", 0.0)
+        p["deskew"] = as_bool("deskew")
+        p["deskew_passes"] = as_int("deskew_passes", 1)
+        if p["deskew_passes"] > 2:
+            raise ConfigError(f"parameter deskew_passes must be 1 or 2, got "
+                              f"{g['deskew_passes']!r}")
+        p["max_prior_gap"] = as_float("max_prior_gap", 0.0)
+        p["odometry_mode"] = as_choice("odometry_mode", ODOMETRY_MODES)
+        p["on_reject"] = as_choice("on_reject", ("inflate", "skip"))
+        try:
+            p["refine_config"] = RefineConfig(
+                fine_voxel=as_float("fine_voxel", 0.0), max_range=as_float("refine_max_range", 0.0),
+                threads=as_int("refine_threads", 1),
+                min_structure_inliers=as_float("min_structure_inliers", 0.0),
+                inlier_distance=as_float("inlier_distance", 0.0),
+                max_sigma_m=as_float("max_sigma_m", 0.0),
+                max_sigma_deg=as_float("max_sigma_deg", 0.0))
+        except ValueError as exc:
+            raise ConfigError(f"parameter {exc}") from None
+        p["publish_tf"] = as_bool("publish_tf")
+        p["qos_reliability"] = as_str("qos_reliability").lower().replace("-", "_")
+        if p["qos_reliability"] not in ("best_effort", "reliable"):
+            raise ConfigError(f"parameter qos_reliability must be best_effort or reliable, got "
+                              f"{g['qos_reliability']!r}")
+        p["qos_depth"] = as_int("qos_depth", 1)
+        p["queue_size"] = as_int("queue_size", 1)
+        p["path_max_poses"] = as_int("path_max_poses", 1)
+        p["path_interval"] = as_float("path_interval", 0.0)
+        p["stats_interval"] = as_float("stats_interval", 0.0)
+        p["warn_throttle"] = as_float("warn_throttle", 0.0)
+        p["torch_threads"] = as_int("torch_threads", 0)
+        return cls(**p)

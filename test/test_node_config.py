@@ -1,0 +1,57 @@
+"""The node's typed configuration, without ROS: defaults, conversions and one-line errors."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from regformer_ros.node_config import PARAMETERS, ConfigError, NodeConfig
+
+
+def _values(**kw):
+    v = {name: default for name, (default, _meaning) in PARAMETERS.items()}
+    v.update(kw)
+    return v
+
+
+def test_defaults_give_a_typed_config():
+    c = NodeConfig.from_parameters(_values())
+    assert c.gap == 1 and c.refine == "gicp" and c.odom_frame == "odom" and c.deskew is True
+    np.testing.assert_array_equal(c.extrinsic, np.eye(4))
+    assert c.refine_config.threads == PARAMETERS["refine_threads"][0]
+    with pytest.raises(Exception):
+        c.gap = 3                                        # frozen: one place builds it
+
+
+def test_conversions():
+    c = NodeConfig.from_parameters(_values(extrinsic_translation=[1.0, 0.0, 2.0],
+                                           extrinsic_rotation=[0.0, 0.0, math.pi / 2],
+                                           refine="NONE", qos_reliability="Best-Effort",
+                                           weights="  "))
+    np.testing.assert_allclose(c.extrinsic[:3, 3], [1.0, 0.0, 2.0])
+    np.testing.assert_allclose(c.extrinsic[:3, :3] @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0],
+                               atol=1e-12)
+    assert c.refine == "none" and c.qos_reliability == "best_effort" and c.weights == "default"
+
+
+@pytest.mark.parametrize("name,value,words", [
+    ("gap", 0, "gap must be an integer >= 1"),
+    ("gap", True, "gap must be an integer"),
+    ("refine", "icp", "refine must be one of"),
+    ("extrinsic_rotation", [0.0, 1.0], "needs 3 or 4 values"),
+    ("pose_covariance_diagonal", [1.0] * 5, "needs 6 values"),
+    ("odom_frame", "", "odom_frame must not be empty"),
+    ("deskew_passes", 3, "deskew_passes must be 1 or 2"),
+    ("min_structure_inliers", -1.0, "min_structure_inliers"),
+])
+def test_bad_values_name_the_parameter(name, value, words):
+    with pytest.raises(ConfigError, match=words):
+        NodeConfig.from_parameters(_values(**{name: value}))
+
+
+def test_missing_parameters_are_named():
+    v = _values()
+    del v["gap"]
+    with pytest.raises(ConfigError, match="missing: gap"):
+        NodeConfig.from_parameters(v)
