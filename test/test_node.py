@@ -22,7 +22,6 @@ import yaml
 
 rclpy = pytest.importorskip("rclpy")
 from rclpy.context import Context  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from geometry_msgs.msg import PoseWithCovarianceStamped  # noqa: E402
@@ -36,6 +35,7 @@ from regformer_ros.geometry import (conjugate_covariance, extrinsic_matrix,  # n
 from regformer_ros.odometry import DEFAULT_RELATIVE_FALLBACK  # noqa: E402
 from regformer_ros.msgconv import pose_msg_to_matrix, stamp_to_ns  # noqa: E402
 from regformer_ros.pointcloud2 import encode  # noqa: E402
+from conftest import RosTestNode  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 NS = 1_000_000_000
@@ -103,12 +103,8 @@ class Peer:
     """The test side of the graph: publishes clouds, records the node's outputs."""
 
     def __init__(self, domain, ns):
-        self.ctx = Context()
-        rclpy.init(context=self.ctx, domain_id=domain)
-        self.node = rclpy.create_node(f"test_peer_{os.getpid()}_{ns.strip('/')}",
-                                      context=self.ctx)
-        self.executor = SingleThreadedExecutor(context=self.ctx)
-        self.executor.add_node(self.node)
+        self.ros = RosTestNode(domain, f"test_peer_{ns.strip('/')}")
+        self.ctx, self.node, self.executor = self.ros.ctx, self.ros.node, self.ros.executor
         qos = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE)
         self.ns = ns
         self.pub = self.node.create_publisher(PointCloud2, f"{ns}/points", qos)
@@ -123,19 +119,15 @@ class Peer:
         self.reset_client = n.create_client(Trigger, f"{ns}/regformer/reset")
 
     def close(self):
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.ctx)
+        self.ros.close()
 
     def spin_until(self, pred, timeout, proc=None, what="condition"):
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if pred():
-                return
-            self.executor.spin_once(timeout_sec=0.02)
-            if proc is not None and proc.poll() is not None:
-                pytest.fail(f"node exited (rc {proc.returncode}) while waiting for {what}")
-        if not pred():
-            pytest.fail(f"timed out after {timeout} s waiting for {what}")
+        died = (lambda: proc.poll() is not None) if proc is not None else None
+        if self.ros.spin_until(pred, timeout, step=0.02, stop=died):
+            return
+        if died is not None and died():
+            pytest.fail(f"node exited (rc {proc.returncode}) while waiting for {what}")
+        pytest.fail(f"timed out after {timeout} s waiting for {what}")
 
     def wait_ready(self, proc, timeout=60):
         odom_topic = f"{self.ns}/regformer/odometry"
@@ -145,9 +137,9 @@ class Peer:
                         and self.node.count_publishers(f"{self.ns}/regformer/relative_pose") > 0
                         and self.reset_client.service_is_ready(),
                         timeout, proc, "the node to appear on the graph")
-        end = time.monotonic() + 1.0  # let the reader <-> writer matches settle
-        while time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=0.02)
+        # This side sees the node's endpoints before the node's side has matched ours, and
+        # rclpy shows no remote reader's / writer's match state: one second for it.
+        self.ros.spin_until(lambda: False, 1.0, step=0.02)
 
     def send(self, points, stamp_ns, frame=FRAME):
         self.pub.publish(encode(points, frame, stamp_ns))

@@ -4,15 +4,12 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 rclpy = pytest.importorskip("rclpy")
-from rclpy.context import Context  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
@@ -75,13 +72,10 @@ def tiny_bag(tmp_path_factory):
     return path, clouds, stamps
 
 
-def test_replay_publishes_the_recorded_messages(tiny_bag, ros_domain_id):
+def test_replay_publishes_the_recorded_messages(tiny_bag, ros_test_node):
     path, clouds, stamps = tiny_bag
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=ros_domain_id)
-    node = rclpy.create_node(f"replay_test_{os.getpid()}", context=ctx)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
+    ros = ros_test_node("replay_test")
+    node = ros.node
     qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
     got_pts, got_gt, got_clock = [], [], []
     node.create_subscription(PointCloud2, "/replay_t/points", got_pts.append, qos)
@@ -93,17 +87,12 @@ def test_replay_publishes_the_recorded_messages(tiny_bag, ros_domain_id):
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=dict(os.environ), cwd=REPO)
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not (len(got_pts) == N and len(got_gt) == N):
-            ex.spin_once(timeout_sec=0.05)
-            if proc.poll() is not None and proc.returncode != 0:
-                break
+        ros.spin_until(lambda: len(got_pts) == N and len(got_gt) == N, 60,
+                       stop=lambda: proc.poll() is not None and proc.returncode != 0)
         out, err = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
-        node.destroy_node()
-        rclpy.try_shutdown(context=ctx)
     assert proc.returncode == 0, err
     assert f"published {2 * N} messages" in err
     assert len(got_pts) == N and len(got_gt) == N
@@ -157,7 +146,7 @@ def test_replay_help():
         assert flag in out.stdout
 
 
-def test_replay_a_bag_into_the_node(tiny_bag, ros_domain_id, tmp_path):
+def test_replay_a_bag_into_the_node(tiny_bag, ros_test_node, tmp_path):
     """End to end: bag -> regformer replay (--clock) -> registration_node (use_sim_time)."""
     import signal
 
@@ -179,11 +168,8 @@ def test_replay_a_bag_into_the_node(tiny_bag, ros_domain_id, tmp_path):
          "-p", "refine:=none",  # random clouds: this test is about the replay plumbing
          "-p", "qos_reliability:=reliable", "-p", "qos_depth:=20", "-p", "queue_size:=10"],
         stdout=open(log, "w"), stderr=subprocess.STDOUT, env=env, cwd=REPO)
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=ros_domain_id)
-    node = rclpy.create_node(f"replay_e2e_{os.getpid()}", context=ctx)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
+    ros = ros_test_node("replay_e2e")
+    node = ros.node
     qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
     odom, rel = [], []
     node.create_subscription(Odometry, "/t_rep/regformer/odometry", odom.append, qos)
@@ -193,35 +179,26 @@ def test_replay_a_bag_into_the_node(tiny_bag, ros_domain_id, tmp_path):
     try:
         # Our subscriptions must be matched with the node's publishers before any scan goes
         # out (volatile durability: what is published before matching is never delivered).
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not (
-                node.count_publishers("/t_rep/regformer/odometry")
-                and node.count_publishers("/t_rep/regformer/relative_pose")):
-            ex.spin_once(timeout_sec=0.05)
-            assert node_proc.poll() is None, log.read_text()
-        settle = time.monotonic() + 1.0
-        while time.monotonic() < settle:
-            ex.spin_once(timeout_sec=0.05)
+        died = lambda: node_proc.poll() is not None  # noqa: E731
+        ros.spin_until(lambda: node.count_publishers("/t_rep/regformer/odometry")
+                       and node.count_publishers("/t_rep/regformer/relative_pose"), 60, stop=died)
+        assert not died(), log.read_text()
+        # This side sees the node's publishers before their side has matched our readers, and
+        # rclpy shows no publisher's matched count from here: one second for the other side.
+        ros.spin_until(lambda: False, 1.0)
         # The replay waits for the node's subscription (the node needs a few s to start).
         replay = subprocess.Popen(
             [sys.executable, "-m", "regformer_ros.cli.main", "replay", str(path), "--topics",
              "/points", "--remap", "/points:=/t_rep/points", "--reliable", "--clock",
              "--wait-for-subscribers", "60", "--start-delay", "0.5", "--quiet"],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline and len(odom) < N:
-            ex.spin_once(timeout_sec=0.05)
-            assert node_proc.poll() is None, log.read_text()
-        end = time.monotonic() + 0.5
-        while time.monotonic() < end:
-            ex.spin_once(timeout_sec=0.05)
+        ros.spin_until(lambda: len(odom) >= N and len(rel) >= N - 1, 90, stop=died)
+        assert not died(), log.read_text()
         _out, err = replay.communicate(timeout=30)
         assert replay.returncode == 0, err
     finally:
         if replay is not None and replay.poll() is None:
             replay.kill()
-        node.destroy_node()
-        rclpy.try_shutdown(context=ctx)
         if node_proc.poll() is None:
             node_proc.send_signal(signal.SIGINT)
             node_proc.wait(10)
