@@ -261,6 +261,10 @@ class RegistrationNode(Node):
                 self._skip("points")
                 self._warn_points(f"skipping a cloud at {stamp_ns * 1e-9:.3f} s: {exc}")
                 return
+            # Stamp and frame are checked here against what was ENQUEUED, so that a bad cloud
+            # never displaces a good pending one in the latest-wins slot; Odometry checks them
+            # again against what it ACCEPTED, the state of record (and the only check for its
+            # other users: run, eval, the pseudo labels).
             last = self._last_enqueued_stamp
             problem = stamp_problem(last, stamp_ns)
             if problem and self.cfg.on_time_jump == "reset" and \

@@ -277,6 +277,10 @@ class Registrar:
         """Forget the cached scan encodings."""
         self._cache.clear()
 
+    # The cache below serves the array API only (``register(source, target)`` on bare arrays:
+    # eval, benchmarks, custom pipelines), where a scan comes back as the same array object
+    # for its next pair. The pipeline does not rely on it: a ``pipeline.Scan`` carries its
+    # encoding explicitly (``Scan.encoding``).
     def _cached(self, arr) -> Optional[list]:
         hit = self._cache.get(id(arr))
         if hit is not None and hit[0]() is arr:
