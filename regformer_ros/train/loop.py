@@ -95,6 +95,70 @@ def train(cfg: TrainConfig) -> TrainResult:
 
 
 
+def _checkpoint_to_resume(cfg: TrainConfig, out: Path) -> Optional[Path]:
+    """The checkpoint ``cfg.resume`` names (auto: OUT/last.pt if there); refuses to start a
+    fresh run over an existing one."""
+    if cfg.resume == "auto":
+        return out / "last.pt" if (out / "last.pt").is_file() else None
+    if cfg.resume:
+        path = Path(cfg.resume)
+        if not path.is_file():
+            raise TrainError(f"checkpoint not found: {path}")
+        return path
+    if (out / "last.pt").is_file():
+        raise TrainError(f"{out} already holds a run (last.pt): pass --resume auto to continue "
+                         "it, or choose another --out")
+    return None
+
+
+def _datasets(cfg: TrainConfig, out: Path, d: Dist, proj_sensor):
+    """Training pairs (augmented; pseudo-labelled where poses are missing and asked for) and
+    the validation subset (None without validation sequences)."""
+    labels = pseudo_labels(cfg, out, d) if cfg.pseudo_labels else None
+    try:
+        train_ds = PairDataset(cfg.root, cfg.train_seqs, cfg.gaps,
+                               cfg.augmentation if cfg.augment else None, proj_sensor, cfg.seed,
+                               labels=labels)
+        val_ds = (PairDataset(cfg.root, cfg.val_seqs, cfg.val_gaps, None, proj_sensor,
+                              max_pairs=cfg.val_pairs) if cfg.val_seqs else None)
+    except DatasetError as exc:
+        raise TrainError(str(exc)) from None
+    return train_ds, val_ds
+
+
+def _restore(ckpt, opt, sched, scaler, cfg: TrainConfig, d: Dist, device: torch.device,
+             steps_per_epoch: int):
+    """Optimiser, schedule, scaler, position and RNG streams from ``ckpt`` (or a fresh start)
+    -> (step, epoch, epoch_step, wall_before, best_val, best_key)."""
+    step = epoch = epoch_step = 0
+    wall_before = 0.0
+    best_key = (-math.inf, -math.inf)
+    best_val: Optional[Dict[str, float]] = None
+    if ckpt is None:
+        torch.manual_seed(cfg.seed + 1 + d.rank)   # dropout stream per rank
+        return step, epoch, epoch_step, wall_before, best_val, best_key
+    opt.load_state_dict(ckpt["optimizer"])
+    sched.load_state_dict(ckpt["scheduler"])
+    if ckpt.get("scaler"):
+        scaler.load_state_dict(ckpt["scaler"])
+    step, epoch, epoch_step = int(ckpt["step"]), int(ckpt["epoch"]), int(ckpt["epoch_step"])
+    wall_before = float(ckpt.get("wall_time_s", 0.0))
+    if ckpt.get("best_val"):
+        best_val = dict(ckpt["best_val"])
+        best_key = (best_val["rr0"], -best_val["rte0"] if math.isfinite(best_val["rte0"])
+                    else -math.inf)
+    states = ckpt.get("rng") or []
+    if len(states) == d.world and ckpt.get("steps_per_epoch") == steps_per_epoch:
+        set_rng_state(states[d.rank], device)
+    else:
+        log.warning("resume: world size or data differ from the checkpoint's; the run "
+                    "continues but not bit-exactly")
+        torch.manual_seed(cfg.seed + 7919 * step + d.rank)
+    if epoch_step >= steps_per_epoch:
+        epoch, epoch_step = epoch + 1, 0
+    return step, epoch, epoch_step, wall_before, best_val, best_key
+
+
 def _train(cfg: TrainConfig, d: Dist, device: torch.device) -> TrainResult:
     from tqdm import tqdm
 
@@ -106,17 +170,7 @@ def _train(cfg: TrainConfig, d: Dist, device: torch.device) -> TrainResult:
     if out.exists() and not out.is_dir():
         raise TrainError(f"--out is not a directory: {out}")
 
-    # ---- checkpoint to resume
-    ckpt_path: Optional[Path] = None
-    if cfg.resume == "auto":
-        ckpt_path = out / "last.pt" if (out / "last.pt").is_file() else None
-    elif cfg.resume:
-        ckpt_path = Path(cfg.resume)
-        if not ckpt_path.is_file():
-            raise TrainError(f"checkpoint not found: {ckpt_path}")
-    elif (out / "last.pt").is_file():
-        raise TrainError(f"{out} already holds a run (last.pt): pass --resume auto to continue "
-                         "it, or choose another --out")
+    ckpt_path = _checkpoint_to_resume(cfg, out)
     ckpt = load_checkpoint(ckpt_path) if ckpt_path else None
 
     amp_dtype = resolve_amp_dtype(cfg, device)
@@ -127,15 +181,7 @@ def _train(cfg: TrainConfig, d: Dist, device: torch.device) -> TrainResult:
     model, loss_fn = build(cfg, ckpt)
     sensor = model.cfg.sensor
     proj_sensor = sensor if cfg.project_in_workers else None
-    labels = pseudo_labels(cfg, out, d) if cfg.pseudo_labels else None
-    try:
-        train_ds = PairDataset(cfg.root, cfg.train_seqs, cfg.gaps,
-                               cfg.augmentation if cfg.augment else None, proj_sensor, cfg.seed,
-                               labels=labels)
-        val_ds = (PairDataset(cfg.root, cfg.val_seqs, cfg.val_gaps, None, proj_sensor,
-                              max_pairs=cfg.val_pairs) if cfg.val_seqs else None)
-    except DatasetError as exc:
-        raise TrainError(str(exc)) from None
+    train_ds, val_ds = _datasets(cfg, out, d, proj_sensor)
     model.to(device).train()
     loss_fn.to(device).train()
     step_mod = TrainStep(model, loss_fn, autocast)
@@ -172,32 +218,8 @@ def _train(cfg: TrainConfig, d: Dist, device: torch.device) -> TrainResult:
     scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
     max_steps = cfg.max_steps or cfg.epochs * steps_per_epoch
 
-    step = epoch = epoch_step = 0
-    wall_before = 0.0
-    best_key = (-math.inf, -math.inf)
-    best_val: Optional[Dict[str, float]] = None
-    if ckpt is not None:
-        opt.load_state_dict(ckpt["optimizer"])
-        sched.load_state_dict(ckpt["scheduler"])
-        if ckpt.get("scaler"):
-            scaler.load_state_dict(ckpt["scaler"])
-        step, epoch, epoch_step = int(ckpt["step"]), int(ckpt["epoch"]), int(ckpt["epoch_step"])
-        wall_before = float(ckpt.get("wall_time_s", 0.0))
-        if ckpt.get("best_val"):
-            best_val = dict(ckpt["best_val"])
-            best_key = (best_val["rr0"], -best_val["rte0"] if math.isfinite(best_val["rte0"])
-                        else -math.inf)
-        states = ckpt.get("rng") or []
-        if len(states) == d.world and ckpt.get("steps_per_epoch") == steps_per_epoch:
-            set_rng_state(states[d.rank], device)
-        else:
-            log.warning("resume: world size or data differ from the checkpoint's; the run "
-                        "continues but not bit-exactly")
-            torch.manual_seed(cfg.seed + 7919 * step + d.rank)
-        if epoch_step >= steps_per_epoch:
-            epoch, epoch_step = epoch + 1, 0
-    else:
-        torch.manual_seed(cfg.seed + 1 + d.rank)   # dropout stream per rank
+    step, epoch, epoch_step, wall_before, best_val, best_key = _restore(
+        ckpt, opt, sched, scaler, cfg, d, device, steps_per_epoch)
 
     data_info = {"train": train_ds.describe(), "val": val_ds.describe() if val_ds else None}
     result = TrainResult(step=step, epoch=epoch)
