@@ -200,16 +200,19 @@ def test_dropout_and_noise():
     assert abs(dr.std() - 0.05) < 0.005 and abs(dr.mean()) < 0.005
 
 
+class _Brute(Simulator):
+    """The simulator testing every ray against every object (no angular windows)."""
+
+    def _windows(self, az_c, *args):
+        z = np.zeros(len(az_c), np.int64)
+        return z, np.full(len(az_c), self.W), z, np.full(len(az_c), self.H)
+
+
 def test_culling_matches_brute_force():
     """The angular-window culling never loses a hit: same scan as testing every ray."""
 
-    class Brute(Simulator):
-        def _windows(self, az_c, *args):
-            z = np.zeros(len(az_c), np.int64)
-            return z, np.full(len(az_c), self.W), z, np.full(len(az_c), self.H)
-
     cfg = _cfg(sensor=sensor_preset("nuscenes", width=180), frames=40, terrain_amplitude=1.5)
-    fast, brute = Simulator(cfg), Brute(cfg)
+    fast, brute = Simulator(cfg), _Brute(cfg)
     for index in brute._index:                             # and no range pre-filter either
         index.reach = 1e9
     for i in (0, 39):
@@ -451,15 +454,10 @@ def test_mount_tilt_and_glass_keep_the_ground_truth_and_lose_returns():
 def test_culling_matches_brute_force_with_layout_clutter_and_tilt():
     """Kerbs, fences, porous foliage, glass and a tilted mount: culling still loses nothing."""
 
-    class Brute(Simulator):
-        def _windows(self, az_c, *args):
-            z = np.zeros(len(az_c), np.int64)
-            return z, np.full(len(az_c), self.W), z, np.full(len(az_c), self.H)
-
     cfg = SimConfig(seed=5703, frames=30, sensor=sensor_preset("nuscenes", width=180),
                     scene="suburb", terrain_amplitude=1.5, mount_roll_deg=2.5,
                     mount_pitch_deg=-2.0, min_intensity=0.03, intensity_range_m=60.0)
-    fast, brute = Simulator(cfg), Brute(cfg)
+    fast, brute = Simulator(cfg), _Brute(cfg)
     for index in brute._index:
         index.reach = 1e9
     for i in (0, 29):
