@@ -106,9 +106,9 @@ class SimConfig:
             default), "canyon" (tall facades close to the road), "grid" (blocks with
             right-angle turns at intersections), "suburb" (low houses behind fences, gardens,
             bushes), "open" (open road, few buildings, vegetation, faster and hillier), or
-            "random" (one of them per seed). Every layout but "street" adds kerbs, fences,
-            bushes, foliage and fences that rays partly pass through, and glass windows that
-            return nothing, each in its own measure.
+            "random" (one of them per seed). The layouts other than "street" add, each in
+            its own measure (``SceneStyle``), kerbs, fences, bushes, foliage and fences that
+            rays partly pass through, and glass windows that return nothing.
         randomize: draw the sensor and drive settings per seed (domain randomisation): range
             noise, dropouts, per-beam dropouts, beam table (64-beam sensors: the HDL-64E table
             or a spacing in [0.5, 0.8]), mount height and tilt, terrain amplitude, intensity
