@@ -58,3 +58,7 @@ def test_eval_runs_with_the_shipped_weights(sim_root, tmp_path, capsys):
     assert "UNTRAINED" not in captured.out + captured.err
     res = json.loads((out / "eval.json").read_text())
     assert res["overall"]["levels"]["0"]["pairs"] == FRAMES - 1
+    # an accuracy bound, not just finite numbers: the network alone at gap 1 on a street it
+    # never saw (an untrained network is about 1 m off; the shipped one about 0.1-0.2 m)
+    lvl0 = res["overall"]["levels"]["0"]
+    assert lvl0["rr"] == 1.0 and lvl0["rte_mean"] < 0.35 and lvl0["rre_mean"] < 0.6, lvl0
