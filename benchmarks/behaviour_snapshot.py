@@ -22,7 +22,8 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-DEFAULT_WEIGHTS = REPO / "regformer_ros" / "weights" / "regformer_synthetic.pt"
+# the weights the snapshot before the redesign was recorded with (v3, the default then)
+DEFAULT_WEIGHTS = REPO / "docs" / "training_runs" / "sim_v3" / "regformer_synthetic_v3.pt"
 
 
 def _steps(odo, clouds, tag):
