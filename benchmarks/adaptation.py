@@ -29,28 +29,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from regformer_ros.data.kitti import lidar_to_cam_poses, write_calib, write_poses, write_scan  # noqa: E402
-from regformer_ros.data.simulate import SimConfig, Simulator  # noqa: E402
+from regformer_ros.data.simulate import SimConfig, Simulator, simulate_sequence  # noqa: E402
 from regformer_ros.geometry import invert_transform, rotation_angle_deg  # noqa: E402
 
 R = [str(REPO / ".venv" / "bin" / "regformer")]
-
-
-def write_half(sim: Simulator, root: Path, frames: range, with_poses: bool) -> None:
-    """Frames of ``sim`` as KITTI sequence 00 under root (poses re-based at the first)."""
-    seq = root / "sequences" / "00"
-    (seq / "velodyne").mkdir(parents=True, exist_ok=True)
-    write_calib(seq / "calib.txt", sim.Tr)
-    t = sim.times[list(frames)]
-    (seq / "times.txt").write_text("".join(f"{x - t[0]:.6e}\n" for x in t))
-    for k, i in enumerate(frames):
-        write_scan(seq / "velodyne" / f"{k:06d}.bin", sim.scan(i))
-    if with_poses:
-        P = sim.poses_lidar[list(frames)]
-        P = invert_transform(P[0]) @ P
-        cam = lidar_to_cam_poses(P, sim.Tr)
-        cam[0] = np.eye(4)
-        write_poses(root / "poses" / "00.txt", cam)
 
 
 def evaluate(root: Path, weights: str, gap: int, out: Path) -> dict:
@@ -89,9 +71,11 @@ def main(argv=None) -> int:
         sim = Simulator(cfg)
         print(f"town: seed {args.seed}, layout {sim.style.layout}, {args.frames} scans "
               f"({'randomised' if cfg.randomize else 'fixed settings'})")
-        write_half(sim, work / "unlabelled", range(0, half), with_poses=False)
-        write_half(sim, work / "firsthalf", range(0, half), with_poses=True)
-        write_half(sim, work / "heldout", range(half, args.frames), with_poses=True)
+        for name, part, poses in (("unlabelled", range(0, half), False),
+                                  ("firsthalf", range(0, half), True),
+                                  ("heldout", range(half, args.frames), True)):
+            simulate_sequence(work / name, "00", cfg, progress=False, overwrite=True,
+                              frames=part, poses=poses, sim=sim)
     print(f"data ready in {time.perf_counter() - t0:.0f} s")
 
     res = {"seed": args.seed, "frames": args.frames, "scene": args.scene,

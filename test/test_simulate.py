@@ -208,18 +208,23 @@ class _Brute(Simulator):
         return z, np.full(len(az_c), self.W), z, np.full(len(az_c), self.H)
 
 
-def test_culling_matches_brute_force():
-    """The angular-window culling never loses a hit: same scan as testing every ray."""
-
-    cfg = _cfg(sensor=sensor_preset("nuscenes", width=180), frames=40, terrain_amplitude=1.5)
+def _assert_culling_loses_nothing(cfg: SimConfig, frames) -> None:
+    """Scans (points and labels) of ``frames`` equal with and without culling."""
     fast, brute = Simulator(cfg), _Brute(cfg)
     for index in brute._index:                             # and no range pre-filter either
         index.reach = 1e9
-    for i in (0, 39):
+    for i in frames:
         a, la = fast.scan_with_labels(i)
         b, lb = brute.scan_with_labels(i)
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(la, lb)
+
+
+def test_culling_matches_brute_force():
+    """The angular-window culling never loses a hit: same scan as testing every ray."""
+
+    cfg = _cfg(sensor=sensor_preset("nuscenes", width=180), frames=40, terrain_amplitude=1.5)
+    _assert_culling_loses_nothing(cfg, (0, 39))
 
 
 # ------------------------------------------------------------------ motion
@@ -457,14 +462,7 @@ def test_culling_matches_brute_force_with_layout_clutter_and_tilt():
     cfg = SimConfig(seed=5703, frames=30, sensor=sensor_preset("nuscenes", width=180),
                     scene="suburb", terrain_amplitude=1.5, mount_roll_deg=2.5,
                     mount_pitch_deg=-2.0, min_intensity=0.03, intensity_range_m=60.0)
-    fast, brute = Simulator(cfg), _Brute(cfg)
-    for index in brute._index:
-        index.reach = 1e9
-    for i in (0, 29):
-        a, la = fast.scan_with_labels(i)
-        b, lb = brute.scan_with_labels(i)
-        np.testing.assert_array_equal(a, b)
-        np.testing.assert_array_equal(la, lb)
+    _assert_culling_loses_nothing(cfg, (0, 29))
 
 
 def test_cli_scene_and_randomize_record_their_settings(tmp_path):
@@ -480,3 +478,19 @@ def test_cli_scene_and_randomize_record_their_settings(tmp_path):
     with pytest.raises(SystemExit) as exc:
         main(["simulate", str(tmp_path / "b"), "--scene", "moon", "--quiet"])
     assert exc.value.code == 2
+
+
+def test_part_of_a_drive_is_re_based_and_can_be_unlabelled(tmp_path):
+    cfg = SimConfig(seed=5705, frames=8, sensor=SMALL)
+    sim = Simulator(cfg)
+    simulate_sequence(tmp_path, "0", cfg, progress=False, frames=range(3, 7), sim=sim)
+    part = KittiSequence(tmp_path, "00")
+    assert len(part) == 4 and part.times[0] == 0.0
+    np.testing.assert_allclose(part.times, sim.times[3:7] - sim.times[3], atol=1e-6)
+    np.testing.assert_allclose(part.pair_gt(0, 3), sim.pair_gt(3, 6), atol=1e-6)
+    np.testing.assert_array_equal(part.scan(1), sim.scan(4))
+    simulate_sequence(tmp_path, "0", cfg, progress=False, overwrite=True, frames=range(0, 4),
+                      poses=False, sim=sim)
+    assert not KittiSequence(tmp_path, "00").has_ground_truth
+    with pytest.raises(ValueError, match="step-1 part"):
+        simulate_sequence(tmp_path, "1", cfg, progress=False, frames=range(0, 9))

@@ -20,6 +20,7 @@ from typing import Optional
 
 import numpy as np
 
+from ..fileio import atomic_write
 from ..geometry import invert_transform
 
 
@@ -56,12 +57,12 @@ class PseudoLabels:
         return int(self.step_ok.sum())
 
     def save(self, path) -> None:
+        """Write an .npz (atomically: ``fileio.atomic_write``)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, poses_lidar=self.poses_lidar, step_ok=self.step_ok,
-                 teacher=np.array(self.teacher))
-        tmp.replace(path)
+        with atomic_write(path) as tmp, open(tmp, "wb") as f:
+            np.savez(f, poses_lidar=self.poses_lidar, step_ok=self.step_ok,
+                     teacher=np.array(self.teacher))
 
     @classmethod
     def load(cls, path) -> "PseudoLabels":

@@ -1257,8 +1257,14 @@ class Simulator:
 
 
 def simulate_sequence(out_root: str | os.PathLike, seq, config: SimConfig = SimConfig(),
-                      progress: bool = True, overwrite: bool = False) -> Path:
+                      progress: bool = True, overwrite: bool = False, *,
+                      frames: Optional[range] = None, poses: bool = True,
+                      sim: Optional["Simulator"] = None) -> Path:
     """Simulate ``config.frames`` scans and write them as KITTI sequence ``seq`` under out_root.
+
+    ``frames`` writes only that part of the drive (a step-1 range; times and poses re-based
+    at its first frame), ``poses=False`` writes no poses file (an unlabelled recording), and
+    ``sim`` reuses a ``Simulator(config)`` already built (several parts of one drive).
 
     Writes ROOT/sequences/XX/{velodyne/NNNNNN.bin, calib.txt, times.txt, sim.json} and
     ROOT/poses/XX.txt (camera-frame poses ``Tr P_lidar Tr^-1``, identity at frame 0); sim.json
@@ -1278,7 +1284,10 @@ def simulate_sequence(out_root: str | os.PathLike, seq, config: SimConfig = SimC
     if old and not overwrite:
         raise FileExistsError(f"{vel} already holds {len(old)} scans "
                               "(overwrite=True / --overwrite replaces them)")
-    sim = Simulator(config)
+    sim = Simulator(config) if sim is None else sim
+    frames = range(len(sim)) if frames is None else frames
+    if frames.step != 1 or not 0 <= frames.start < frames.stop <= len(sim):
+        raise ValueError(f"frames {frames} is not a step-1 part of the {len(sim)} frames")
     vel.mkdir(parents=True, exist_ok=True)
     for p in old:
         p.unlink()
@@ -1286,12 +1295,21 @@ def simulate_sequence(out_root: str | os.PathLike, seq, config: SimConfig = SimC
     record = {"config": asdict(sim.config), "requested": asdict(sim.requested_config),
               "layout": sim.style.layout}
     (seq_dir / "sim.json").write_text(json.dumps(record, indent=1) + "\n")
-    (seq_dir / "times.txt").write_text("".join(f"{t:.6e}\n" for t in sim.times))
-    poses_cam = lidar_to_cam_poses(sim.poses_lidar, sim.Tr)
-    poses_cam[0] = np.eye(4)                          # exactly, not to round-off
-    write_poses(root / "poses" / f"{seq}.txt", poses_cam)
-    for i in tqdm(range(len(sim)), desc=f"simulate seq {seq}", unit="scan", disable=not progress):
-        with atomic_write(vel / f"{i:06d}.bin") as tmp:
+    times, poses_lidar = sim.times[frames.start:frames.stop], sim.poses_lidar[frames.start:frames.stop]
+    if frames.start:                                  # re-based at the part's first frame
+        times = times - times[0]
+        poses_lidar = invert_transform(poses_lidar[0]) @ poses_lidar
+    (seq_dir / "times.txt").write_text("".join(f"{t:.6e}\n" for t in times))
+    pose_file = root / "poses" / f"{seq}.txt"
+    if poses:
+        poses_cam = lidar_to_cam_poses(poses_lidar, sim.Tr)
+        poses_cam[0] = np.eye(4)                      # exactly, not to round-off
+        write_poses(pose_file, poses_cam)
+    elif pose_file.is_file():
+        pose_file.unlink()                            # the old scans' poses would not match
+    for k, i in enumerate(tqdm(frames, desc=f"simulate seq {seq}", unit="scan",
+                               disable=not progress)):
+        with atomic_write(vel / f"{k:06d}.bin") as tmp:
             write_scan(tmp, sim.scan(i))
     return seq_dir
 
