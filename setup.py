@@ -29,7 +29,7 @@ setup(
     tests_require=["pytest"],
     entry_points={
         "console_scripts": [
-            "registration_node = regformer_ros.node:main",
+            "registration_node = regformer_ros.ros.node:main",
             "regformer = regformer_ros.cli.main:main",
         ],
     },

@@ -26,7 +26,7 @@ def start_node(log_path, params: Sequence[str], profile: Optional[str] = None,
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "RMW_IMPLEMENTATION",
                                            "ROS_AUTOMATIC_DISCOVERY_RANGE")})
     log = open(log_path, "w")
-    cmd = [sys.executable, "-m", "regformer_ros.node", "--ros-args"]
+    cmd = [sys.executable, "-m", "regformer_ros.ros.node", "--ros-args"]
     if profile:
         cmd = [sys.executable, str(REPO / "benchmarks" / "_stack_sampler.py"), str(profile),
                str(profile_period_s), "--", "--ros-args"]

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Run ``regformer_ros.node`` with a sampling profiler thread (a diagnostic for the soak).
+"""Run ``regformer_ros.ros.node`` with a sampling profiler thread (a diagnostic for the soak).
 
     python benchmarks/_stack_sampler.py OUT.json PERIOD_S -- --ros-args ...
 
@@ -52,7 +52,7 @@ def main() -> None:
                     json.dump(windows, f)
 
     threading.Thread(target=sample, daemon=True, name="sampler").start()
-    runpy.run_module("regformer_ros.node", run_name="__main__")
+    runpy.run_module("regformer_ros.ros.node", run_name="__main__")
 
 
 if __name__ == "__main__":

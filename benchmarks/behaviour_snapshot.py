@@ -47,10 +47,10 @@ def snapshot(weights) -> dict:
 
     from regformer_ros.data.kitti import KittiSequence
     from regformer_ros.data.simulate import SimConfig, Simulator
-    from regformer_ros.odometry import Odometry
-    from regformer_ros.pipeline import RegistrationPipeline
-    from regformer_ros.refine import RefineConfig
-    from regformer_ros.registrar import Registrar
+    from regformer_ros.odometry.odometry import Odometry
+    from regformer_ros.registration.pipeline import RegistrationPipeline
+    from regformer_ros.registration.refine import RefineConfig
+    from regformer_ros.registration.registrar import Registrar
 
     torch.set_num_threads(1)
     reg = Registrar.load(str(weights), backend="eager")

@@ -46,7 +46,7 @@ def bad_cloud(kind: str, rng: np.random.Generator, stamp_ns: int, last_valid_ns:
     """(message, stamp it carries) of one bad kind."""
     from sensor_msgs.msg import PointField
 
-    from regformer_ros.pointcloud2 import encode
+    from regformer_ros.ros.pointcloud2 import encode
 
     n = int(rng.integers(50, 3000))
     if kind == "duplicate_stamp":
@@ -117,8 +117,8 @@ def main(argv=None) -> int:
     from sensor_msgs.msg import PointCloud2
 
     from regformer_ros.data.simulate import SimConfig, Simulator
-    from regformer_ros.msgconv import stamp_to_ns
-    from regformer_ros.pointcloud2 import encode
+    from regformer_ros.ros.msgconv import stamp_to_ns
+    from regformer_ros.ros.pointcloud2 import encode
 
     rng = np.random.default_rng(args.seed)
     print(f"simulating {args.cycles} valid scans (seed {args.sim_seed}) ...", flush=True)

@@ -27,9 +27,9 @@ def main() -> int:
     import torch
 
     from regformer_ros.cli.bench import _sim_pair, time_ms
-    from regformer_ros.pipeline import clean_points
-    from regformer_ros.refine import GeometricRefiner, RefineConfig
-    from regformer_ros.registrar import Registrar
+    from regformer_ros.registration.pipeline import clean_points
+    from regformer_ros.registration.refine import GeometricRefiner, RefineConfig
+    from regformer_ros.registration.registrar import Registrar
 
     reg = Registrar.load("default")
     a, b, _ = _sim_pair()

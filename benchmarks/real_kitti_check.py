@@ -17,7 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from regformer_ros.cli.main import add_pipeline_arguments, load_pipeline  # noqa: E402
 from regformer_ros.data.kitti import KittiSequence, read_reference_increments  # noqa: E402
 from regformer_ros.geometry import rotation_angle_deg  # noqa: E402
-from regformer_ros.odometry import Odometry  # noqa: E402
+from regformer_ros.odometry.odometry import Odometry  # noqa: E402
 
 
 def err(T, R):

@@ -109,8 +109,8 @@ def main(argv=None) -> int:
     from tqdm import tqdm
 
     from regformer_ros.data.simulate import SimConfig, Simulator
-    from regformer_ros.msgconv import pose_msg_to_matrix, stamp_to_ns
-    from regformer_ros.pointcloud2 import encode
+    from regformer_ros.ros.msgconv import pose_msg_to_matrix, stamp_to_ns
+    from regformer_ros.ros.pointcloud2 import encode
 
     print(f"simulating {args.frames} scans (seed {args.sim_seed}) ...", flush=True)
     sim = Simulator(SimConfig(seed=args.sim_seed, frames=args.frames))

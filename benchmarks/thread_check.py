@@ -19,8 +19,8 @@ import sys
 CHILD = r"""
 import json, sys, threading
 from regformer_ros.cli.bench import bench_odometry
-from regformer_ros.refine import RefineConfig
-from regformer_ros.registrar import Registrar
+from regformer_ros.registration.refine import RefineConfig
+from regformer_ros.registration.registrar import Registrar
 layout, backend, scans = sys.argv[1], sys.argv[2], int(sys.argv[3])
 out = {}
 def load():

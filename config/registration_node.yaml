@@ -1,7 +1,7 @@
 # registration_node parameters: every parameter with its default.
 # Use: ros2 run regformer_ros registration_node --ros-args --params-file <this file>
 # '/**' applies to the node under any name or namespace.
-# Generated from regformer_ros/node_config.py PARAMETERS by scripts/write_node_config.py.
+# Generated from regformer_ros/ros/node_config.py PARAMETERS by scripts/write_node_config.py.
 /**:
   ros__parameters:
     # weight file path; 'default' = the shipped weights (an untrained network with a warning

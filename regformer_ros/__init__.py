@@ -1,6 +1,17 @@
 """regformer_ros: RegFormer LiDAR registration and odometry for ROS 2.
 
-The registration core (``model``, ``registrar``, ``odometry``, ``data``, ``metrics``)
-imports without rclpy; only ``node`` and the replay tool need ROS.
+Layers, each importing only the ones above it:
+
+- ``protocol``, ``geometry``, ``fileio``, ``metrics``: constants, SE(3) in numpy, files,
+  the paper's evaluation protocol (numpy only).
+- ``model/``: the RegFormer network (torch).
+- ``registration/``: one pair of scans. The network proposes (``registrar``, ``compiled``:
+  the only torch here), GICP refines and verifies (``refine``), ``pipeline`` ties them.
+- ``odometry/``: a stream of scans. Pairing, deskewing, accumulation, statistics, and
+  ``runner`` over a whole recording (numpy only).
+- ``ros/``: ROS 2 messages and the node. ``pointcloud2``, ``msgconv`` and ``node_config``
+  are ROS-free; only ``ros.node`` imports rclpy.
+- ``data/``: KITTI, rosbag2, the simulator, training sets. ``train/``: training.
+- ``cli/``: the ``regformer`` tools.
 """
 __version__ = "0.1.0"

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Regenerate config/registration_node.yaml from regformer_ros.node_config.PARAMETERS (the one list
+"""Regenerate config/registration_node.yaml from regformer_ros.ros.node_config.PARAMETERS (the one list
 of the node's parameters). Run after adding or changing a parameter; a test checks they agree.
 
     .venv/bin/python scripts/write_node_config.py
@@ -8,12 +8,12 @@ import json
 import textwrap
 from pathlib import Path
 
-from regformer_ros.node_config import PARAMETERS
+from regformer_ros.ros.node_config import PARAMETERS
 
 HEADER = """# registration_node parameters: every parameter with its default.
 # Use: ros2 run regformer_ros registration_node --ros-args --params-file <this file>
 # '/**' applies to the node under any name or namespace.
-# Generated from regformer_ros/node_config.py PARAMETERS by scripts/write_node_config.py.
+# Generated from regformer_ros/ros/node_config.py PARAMETERS by scripts/write_node_config.py.
 /**:
   ros__parameters:
 """

@@ -114,7 +114,7 @@ def test_raw_messages_are_time_ordered_and_rclpy_readable(seq, written):
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import PointCloud2
     from nav_msgs.msg import Odometry
-    from regformer_ros import pointcloud2 as pc2
+    from regformer_ros.ros import pointcloud2 as pc2
     rmsg = deserialize_message(raw_only[2].rawdata, PointCloud2)
     assert rmsg.header.frame_id == "velodyne" and rmsg.width == 220
     assert [f.name for f in rmsg.fields] == ["x", "y", "z", "intensity"]
@@ -239,7 +239,7 @@ def _hand_written_bag(path: Path, raw_messages):
 
 
 def test_undecodable_cloud_is_warned_and_skipped(tmp_path):
-    from regformer_ros import pointcloud2 as pc2
+    from regformer_ros.ros import pointcloud2 as pc2
     ts = bag.jazzy_typestore()
     rng = np.random.default_rng(7)
     good0 = rng.normal(size=(50, 4)).astype(np.float32)

@@ -1,4 +1,4 @@
-"""The AOTInductor-compiled network (regformer_ros.compiled) against eager PyTorch.
+"""The AOTInductor-compiled network (regformer_ros.registration.compiled) against eager PyTorch.
 
 One build of the shipped weights at the KITTI sensor (about 1.5 minutes on 2 cores), into a
 temporary cache, shared by the module. Every path must give the same transforms within 1e-4:
@@ -11,12 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from regformer_ros import compiled as aot
+from regformer_ros.registration import compiled as aot
 from regformer_ros.data.kitti import KittiSequence
 from regformer_ros.data.simulate import SimConfig, Simulator
-from regformer_ros.odometry import Odometry
-from regformer_ros.pipeline import RegistrationPipeline, clean_points
-from regformer_ros.registrar import Registrar
+from regformer_ros.odometry.odometry import Odometry
+from regformer_ros.registration.pipeline import RegistrationPipeline, clean_points
+from regformer_ros.registration.registrar import Registrar
 
 REPO = Path(__file__).resolve().parents[1]
 REAL = REPO.parent / "shared" / "data" / "kitti00_frames0-5"

@@ -8,7 +8,7 @@ from regformer_ros.geometry import euler_to_matrix, matrix_to_quat_np
 from regformer_ros.model.loss import RegFormerLoss
 from regformer_ros.model.regformer import RegFormer, RegFormerConfig
 from regformer_ros.protocol import SENSOR_PRESETS, SensorConfig
-from regformer_ros.registrar import (InsufficientPointsError, Registrar, WeightsError,
+from regformer_ros.registration.registrar import (InsufficientPointsError, Registrar, WeightsError,
                                      read_weights, save_weights)
 
 TINY = SensorConfig(height=16, width=256, fov_up_deg=2.0, fov_down_deg=-24.8)

@@ -8,7 +8,7 @@ from nav_msgs.msg import Odometry
 from rosbags.typesys import Stores, get_typestore
 
 from regformer_ros.geometry import euler_to_matrix, make_transform
-from regformer_ros.msgconv import pose_fields, pose_msg_to_matrix, pose_of, set_pose
+from regformer_ros.ros.msgconv import pose_fields, pose_msg_to_matrix, pose_of, set_pose
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 

@@ -31,9 +31,9 @@ from std_srvs.srv import Trigger  # noqa: E402
 from regformer_ros.geometry import euler_to_matrix, invert_transform, make_transform  # noqa: E402
 from regformer_ros.geometry import (conjugate_covariance, extrinsic_matrix,  # noqa: E402
                                     twist_from_relative)
-from regformer_ros.odometry import DEFAULT_RELATIVE_FALLBACK  # noqa: E402
-from regformer_ros.msgconv import pose_msg_to_matrix, stamp_to_ns  # noqa: E402
-from regformer_ros.pointcloud2 import encode  # noqa: E402
+from regformer_ros.odometry.odometry import DEFAULT_RELATIVE_FALLBACK  # noqa: E402
+from regformer_ros.ros.msgconv import pose_msg_to_matrix, stamp_to_ns  # noqa: E402
+from regformer_ros.ros.pointcloud2 import encode  # noqa: E402
 from conftest import RosTestNode  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -73,7 +73,7 @@ def fmt(v):
 
 
 def start_node(log_path, ns, **params):
-    cmd = [sys.executable, "-m", "regformer_ros.node", "--ros-args", "-r", f"__ns:={ns}"]
+    cmd = [sys.executable, "-m", "regformer_ros.ros.node", "--ros-args", "-r", f"__ns:={ns}"]
     for k, v in params.items():
         cmd += ["-p", f"{k}:={fmt(v)}"]
     log = open(log_path, "w")
@@ -203,7 +203,7 @@ def weights(tmp_path_factory):
     import torch
     from regformer_ros.model.regformer import RegFormer, RegFormerConfig
     from regformer_ros.protocol import sensor_preset
-    from regformer_ros.registrar import save_weights
+    from regformer_ros.registration.registrar import save_weights
 
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("weights") / "untrained_16x256.pt"
@@ -215,7 +215,7 @@ def weights(tmp_path_factory):
 @pytest.fixture(scope="module")
 def registrar(weights):
     import torch
-    from regformer_ros.registrar import Registrar
+    from regformer_ros.registration.registrar import Registrar
     torch.set_num_threads(1)  # 2 shared cores: more threads only make it slower and erratic
     return Registrar.load(weights)
 
@@ -454,8 +454,8 @@ def test_gap2_lidar_frame_odometry_with_sim_time(ros_domain_id, weights, tmp_pat
 ])
 def test_bad_parameters_are_refused_with_a_reason(ros_domain_id, weights, params, words):
     from rclpy.parameter import Parameter
-    from regformer_ros.node import RegistrationNode
-    from regformer_ros.node_config import ConfigError
+    from regformer_ros.ros.node import RegistrationNode
+    from regformer_ros.ros.node_config import ConfigError
 
     ctx = Context()
     rclpy.init(context=ctx, domain_id=ros_domain_id)
@@ -481,7 +481,7 @@ def test_bad_parameters_exit_non_zero_with_one_fatal_line(ros_domain_id, tmp_pat
 # ---------------------------------------------------------------------- files for ROS installs
 
 def test_yaml_defaults_match_the_node_parameters():
-    from regformer_ros.node_config import PARAMETERS
+    from regformer_ros.ros.node_config import PARAMETERS
 
     doc = yaml.safe_load((REPO / "config" / "registration_node.yaml").read_text())
     params = doc["/**"]["ros__parameters"]

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from regformer_ros.node_config import PARAMETERS, ConfigError, NodeConfig
+from regformer_ros.ros.node_config import PARAMETERS, ConfigError, NodeConfig
 
 
 def _values(**kw):

@@ -1,4 +1,4 @@
-"""Unit tests of the ROS-free odometry core (regformer_ros.odometry).
+"""Unit tests of the ROS-free odometry core (regformer_ros.odometry.odometry).
 
 The register function is injected: scans carry their index in their coordinates and the
 function returns the ground-truth motion between the two scans it is given, so the pairing,
@@ -15,9 +15,9 @@ from scipy.linalg import expm
 from regformer_ros.geometry import euler_to_matrix, invert_transform, make_transform
 from regformer_ros.geometry import (check_transform, conjugate, extrinsic_matrix, se3_log,
                                     twist_from_relative)
-from regformer_ros.odometry import Odometry, PairBuffer, ScanRejected, frame_problem, stamp_problem
-from regformer_ros.slot import LatestSlot
-from regformer_ros.stats import Stats
+from regformer_ros.odometry.odometry import Odometry, PairBuffer, ScanRejected, frame_problem, stamp_problem
+from regformer_ros.odometry.slot import LatestSlot
+from regformer_ros.odometry.stats import Stats
 
 NS = 1_000_000_000
 DT_NS = 100_000_000  # 10 Hz
@@ -98,8 +98,8 @@ def test_gap_pairs_with_scan_gap_before_and_first_scans_with_the_oldest(gap):
 def test_pair_buffer_is_bounded_by_gap():
     buf = PairBuffer(3)
     assert buf.target() is None
-    from regformer_ros.odometry import Frame
-    from regformer_ros.pipeline import Scan
+    from regformer_ros.odometry.odometry import Frame
+    from regformer_ros.registration.pipeline import Scan
     for i in range(10):
         buf.push(Frame(i, Scan(scan(i), i, "f"), np.eye(4), np.zeros((6, 6))))
         assert len(buf) == min(i + 1, 3)
@@ -404,7 +404,7 @@ def test_stats_counts_and_windows():
 def test_odometry_over_the_real_registrar_on_a_small_sensor():
     """The real network (untrained, small image) plugged in: types and bookkeeping line up."""
     from regformer_ros.protocol import sensor_preset
-    from regformer_ros.registrar import Registrar, RegistrationResult
+    from regformer_ros.registration.registrar import Registrar, RegistrationResult
 
     reg = Registrar.load(None, sensor=sensor_preset("vlp16", width=256), min_points=50)
     rng = np.random.default_rng(0)
@@ -436,7 +436,7 @@ class Verified:
         self.cov = np.diag([1e-3] * 3 + [1e-5] * 3) if cov is None else cov
 
     def __call__(self, source, target):
-        from regformer_ros.pipeline import PairEstimate
+        from regformer_ros.registration.pipeline import PairEstimate
         i, j = int(source[0, 0]), int(target[0, 0])
         T = self.gt(source, target)
         ok = self.place[i] == self.place[j] and not ({i, j} & self.garbage)
@@ -549,7 +549,7 @@ def test_consecutive_rejects_do_not_compound_the_inflation():
 
 def test_motion_compensation_matches_the_exponential_and_undoes_a_rolling_shutter():
     from regformer_ros.data.simulate import SimConfig, Simulator
-    from regformer_ros.deskew import motion_compensate
+    from regformer_ros.odometry.deskew import motion_compensate
     from regformer_ros.geometry import se3_exp
     rng = np.random.default_rng(0)
     p = rng.normal(size=(40, 3)) * 10
@@ -580,7 +580,7 @@ def test_deskew_on_rolling_shutter_scans_stays_stable_and_accurate():
     """The velocity -> deskew -> registration loop must not feed back (it did when scans
     were deskewed to the stamp instead of mid-sweep: errors doubled every few scans)."""
     from regformer_ros.data.simulate import SimConfig, Simulator
-    from regformer_ros.pipeline import RegistrationPipeline
+    from regformer_ros.registration.pipeline import RegistrationPipeline
 
     sim = Simulator(SimConfig(seed=5502, frames=14, speed_min=9.0, speed_max=11.0,
                               speed_typical=10.0, stop_prob=0.0))
@@ -607,7 +607,7 @@ def test_second_deskew_pass_with_the_pairs_own_motion_beats_the_previous_velocit
     pairs, for start- and end-stamped sweeps, and stay stable."""
     from regformer_ros.data.simulate import SimConfig, Simulator
     from regformer_ros.metrics import rre_deg
-    from regformer_ros.pipeline import RegistrationPipeline
+    from regformer_ros.registration.pipeline import RegistrationPipeline
 
     sim = Simulator(SimConfig(seed=5503, frames=16, speed_min=9.0, speed_max=11.0,
                               speed_typical=10.0, stop_prob=0.0))

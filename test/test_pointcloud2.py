@@ -1,4 +1,4 @@
-"""Tests of regformer_ros.pointcloud2 on real rclpy and rosbags PointCloud2 messages.
+"""Tests of regformer_ros.ros.pointcloud2 on real rclpy and rosbags PointCloud2 messages.
 
 Test clouds are packed point by point with ``struct`` (independent of the numpy views the
 decoder uses), with padding bytes filled with 0xFF (a NaN pattern for floats) so that a decoder
@@ -21,7 +21,7 @@ from rosbags.typesys import Stores, get_typestore
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
-from regformer_ros.pointcloud2 import (
+from regformer_ros.ros.pointcloud2 import (
     PointCloud2Error,
     decode,
     decode_scan,
@@ -29,7 +29,7 @@ from regformer_ros.pointcloud2 import (
     encode,
     field_names,
 )
-from regformer_ros.msgconv import ns_to_sec_nanosec, stamp_to_ns
+from regformer_ros.ros.msgconv import ns_to_sec_nanosec, stamp_to_ns
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 RB_CLOUD = TS.types["sensor_msgs/msg/PointCloud2"]
@@ -555,7 +555,7 @@ def test_imports_and_decodes_without_rclpy():
             sys.modules[name] = None  # any import of these now fails
         import numpy as np
         from rosbags.typesys import Stores, get_typestore
-        from regformer_ros import pointcloud2 as pc2
+        from regformer_ros.ros import pointcloud2 as pc2
         cls = get_typestore(Stores.ROS2_JAZZY).types["sensor_msgs/msg/PointCloud2"]
         pts = np.arange(12, dtype=np.float32).reshape(4, 3)
         assert (pc2.decode(pc2.encode(pts, "f", 5, msg_cls=cls)) == pts).all()

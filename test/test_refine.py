@@ -13,10 +13,10 @@ from regformer_ros.data.kitti import KittiSequence, read_reference_increments
 from regformer_ros.data.simulate import SimConfig, Simulator
 from regformer_ros.geometry import make_transform, rotation_angle_deg
 from regformer_ros.geometry import pose_difference
-from regformer_ros.odometry import Odometry
-from regformer_ros.pipeline import (InsufficientPointsError, PairEstimate, RegistrationPipeline,
+from regformer_ros.odometry.odometry import Odometry
+from regformer_ros.registration.pipeline import (InsufficientPointsError, PairEstimate, RegistrationPipeline,
                                     clean_points)
-from regformer_ros.refine import GeometricRefiner, RefineConfig
+from regformer_ros.registration.refine import GeometricRefiner, RefineConfig
 
 REPO = Path(__file__).resolve().parents[1]
 REAL = REPO.parent / "shared" / "data" / "kitti00_frames0-5"
@@ -28,7 +28,7 @@ needs_real = pytest.mark.skipif(not (REAL / "sequences" / "00").is_dir(),
 def pipeline():
     import torch
 
-    from regformer_ros.registrar import Registrar
+    from regformer_ros.registration.registrar import Registrar
     torch.set_num_threads(2)
     return RegistrationPipeline(Registrar.load("default"))
 

@@ -17,8 +17,8 @@ from sensor_msgs.msg import PointCloud2  # noqa: E402
 
 from regformer_ros.cli.main import main as cli_main  # noqa: E402
 from regformer_ros.data.bag import ODOMETRY, POINTCLOUD2, cloud_to_cdr, jazzy_typestore  # noqa: E402
-from regformer_ros.msgconv import stamp_to_ns  # noqa: E402
-from regformer_ros.pointcloud2 import decode, field_names  # noqa: E402
+from regformer_ros.ros.msgconv import stamp_to_ns  # noqa: E402
+from regformer_ros.ros.pointcloud2 import decode, field_names  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 NS = 1_000_000_000
@@ -154,7 +154,7 @@ def test_replay_a_bag_into_the_node(tiny_bag, ros_test_node, tmp_path):
     from geometry_msgs.msg import PoseWithCovarianceStamped
     from regformer_ros.model.regformer import RegFormer, RegFormerConfig
     from regformer_ros.protocol import sensor_preset
-    from regformer_ros.registrar import save_weights
+    from regformer_ros.registration.registrar import save_weights
 
     path, clouds, stamps = tiny_bag
     torch.manual_seed(0)
@@ -163,7 +163,7 @@ def test_replay_a_bag_into_the_node(tiny_bag, ros_test_node, tmp_path):
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     log = tmp_path / "node.log"
     node_proc = subprocess.Popen(
-        [sys.executable, "-m", "regformer_ros.node", "--ros-args", "-r", "__ns:=/t_rep",
+        [sys.executable, "-m", "regformer_ros.ros.node", "--ros-args", "-r", "__ns:=/t_rep",
          "-p", f"weights:={weights}", "-p", "use_sim_time:=true", "-p", "torch_threads:=1",
          "-p", "refine:=none",  # random clouds: this test is about the replay plumbing
          "-p", "qos_reliability:=reliable", "-p", "qos_depth:=20", "-p", "queue_size:=10"],

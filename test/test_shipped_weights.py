@@ -8,7 +8,7 @@ from conftest import simulate_root
 
 from regformer_ros.cli.main import main
 from regformer_ros.data.kitti import KittiSequence
-from regformer_ros.registrar import DEFAULT_WEIGHTS, Registrar, read_weights
+from regformer_ros.registration.registrar import DEFAULT_WEIGHTS, Registrar, read_weights
 
 FRAMES = 8
 

@@ -21,7 +21,7 @@ from regformer_ros.geometry import (invert_transform, matrix_to_quat_np, rotatio
 from regformer_ros.model.projection import project
 from regformer_ros.model.regformer import RegFormer, RegFormerConfig
 from regformer_ros.protocol import PAPER_AUGMENTATION, SensorConfig
-from regformer_ros.registrar import Registrar, read_weights
+from regformer_ros.registration.registrar import Registrar, read_weights
 from regformer_ros.train import (TrainConfig, TrainError, export_weights, lr_factor,
                                  read_metrics, run_model, train)
 
@@ -354,7 +354,7 @@ def unlabelled(tmp_path_factory):
 def test_pseudo_labels_follow_the_truth_and_leave_rejected_steps_out(unlabelled, tmp_path):
     from regformer_ros.data.kitti import KittiSequence
     from regformer_ros.data.pseudo import PseudoLabels, pseudo_label_sequence
-    from regformer_ros.pipeline import RegistrationPipeline
+    from regformer_ros.registration.pipeline import RegistrationPipeline
 
     r, truth = unlabelled
     seq = KittiSequence(r, "00")

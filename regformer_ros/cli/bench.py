@@ -26,8 +26,8 @@ from .main import CliError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from ..compiled import BACKENDS
-    from ..refine import REFINE_MODES
+    from ..registration.compiled import BACKENDS
+    from ..registration.refine import REFINE_MODES
 
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (default: cpu)")
     p.add_argument("--points", type=int, default=120_000, help="points per scan (default 120000)")
@@ -82,9 +82,9 @@ def bench_odometry(reg, refine: str, refine_config, scans: int, warmup: int,
     import numpy as np
 
     from ..data.simulate import SimConfig, Simulator
-    from ..odometry import Odometry
-    from ..pipeline import RegistrationPipeline
-    from ..pointcloud2 import decode_scan, encode
+    from ..odometry.odometry import Odometry
+    from ..registration.pipeline import RegistrationPipeline
+    from ..ros.pointcloud2 import decode_scan, encode
 
     sim = Simulator(SimConfig(seed=seed, frames=scans + warmup + 1))
     msgs = [encode(sim.scan(i), "velodyne", stamp=int(i * 1e8)) for i in range(len(sim))]
@@ -141,11 +141,11 @@ def run(args) -> int:
     import numpy as np
     import torch
 
-    from ..compiled import CompiledError
+    from ..registration.compiled import CompiledError
     from ..geometry import euler_to_matrix
     from ..model.projection import project
     from ..protocol import sensor_preset
-    from ..registrar import Registrar, WeightsError, resolve_device
+    from ..registration.registrar import Registrar, WeightsError, resolve_device
     from .main import refine_config_from_args
 
     if (args.points < 1000 or args.runs < 1 or args.batch < 1 or args.warmup < 0

@@ -1,4 +1,4 @@
-"""``regformer compile``: build the AOTInductor-compiled network once (``regformer_ros.compiled``).
+"""``regformer compile``: build the AOTInductor-compiled network once (``regformer_ros.registration.compiled``).
 
     regformer compile                       # shipped weights, KITTI sensor, CPU
     regformer compile --weights run/best.pt --sensor kitti --device cuda
@@ -33,7 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     import torch
 
-    from .. import compiled as aot
+    from ..registration import compiled as aot
     from ..model.projection import project
     from ..protocol import sensor_preset
     from .bench import time_ms

@@ -26,7 +26,7 @@ DEMO_SEED = 4242  # never used by the training data (seeds 1000-1015, 2000-2001,
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from ..refine import REFINE_MODES
+    from ..registration.refine import REFINE_MODES
 
     p.add_argument("--frames", type=int, default=60, help="scans in the demo sequence (default 60)")
     p.add_argument("--seed", type=int, default=DEMO_SEED, help=f"simulation seed (default {DEMO_SEED})")
@@ -63,7 +63,7 @@ def _peak_rss_mb(pid: int) -> float:
 
 def _prepare_compiled(args) -> None:
     """Build the compiled network for the node's weights and device unless it is built."""
-    from .. import compiled as aot
+    from ..registration import compiled as aot
     from .main import load_registrar
 
     reg = load_registrar(args.weights, args.device, backend="eager")
@@ -148,7 +148,7 @@ def run(args) -> int:
     import numpy as np
 
     from ..data.bag import match_stamps, read_bag_odometry
-    from ..msgconv import pose_msg_to_matrix, stamp_to_ns
+    from ..ros.msgconv import pose_msg_to_matrix, stamp_to_ns
     from ..geometry import invert_transform
     from ..metrics import (ate_rmse, registration_summary, trajectory_plot, write_tum_traj)
 
@@ -164,7 +164,7 @@ def run(args) -> int:
                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "RMW_IMPLEMENTATION",
                                            "ROS_AUTOMATIC_DISCOVERY_RANGE")})
-    node_cmd = [sys.executable, "-m", "regformer_ros.node", "--ros-args",
+    node_cmd = [sys.executable, "-m", "regformer_ros.ros.node", "--ros-args",
                 "-p", f"weights:={args.weights}", "-p", f"device:={args.device}",
                 "-p", f"gap:={args.gap}", "-p", f"refine:={args.refine}",
                 "-p", f"backend:={'auto' if args.backend == 'aoti' else args.backend}",

@@ -65,7 +65,7 @@ def _evaluate_sequence(pipe, seq, pairs, args):
     import numpy as np
     from tqdm import tqdm
 
-    from ..pipeline import InsufficientPointsError
+    from ..registration.pipeline import InsufficientPointsError
 
     P = len(pairs)
     levels = np.full((P, 4, 4, 4), np.nan)

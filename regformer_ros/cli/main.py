@@ -33,7 +33,7 @@ class CliError(Exception):
 
 def load_registrar(weights: str, device: str, **kwargs):
     """Registrar.load for a CLI tool: bad weights / device -> CliError; warns when untrained."""
-    from ..registrar import Registrar, WeightsError
+    from ..registration.registrar import Registrar, WeightsError
 
     try:
         reg = Registrar.load(weights, device=device, **kwargs)
@@ -47,9 +47,9 @@ def load_registrar(weights: str, device: str, **kwargs):
 
 def add_pipeline_arguments(p: argparse.ArgumentParser) -> None:
     """--backend, --refine, --seeds and --refine-set: how the registration pipeline is built."""
-    from ..compiled import BACKENDS
-    from ..pipeline import ODOMETRY_MODES, SEED_KINDS
-    from ..refine import REFINE_MODES
+    from ..registration.compiled import BACKENDS
+    from ..registration.pipeline import ODOMETRY_MODES, SEED_KINDS
+    from ..registration.refine import REFINE_MODES
 
     g = p.add_argument_group("registration pipeline")
     g.add_argument("--backend", choices=BACKENDS, default="auto",
@@ -67,7 +67,7 @@ def add_pipeline_arguments(p: argparse.ArgumentParser) -> None:
                    help="odometry (run): local_map (default) refines each verified pair against "
                         "a local map of recent scans; pairs chains the pair estimates")
     g.add_argument("--refine-set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a refinement setting (regformer_ros.refine.RefineConfig), "
+                   help="override a refinement setting (regformer_ros.registration.refine.RefineConfig), "
                         "e.g. --refine-set fine_voxel=0.4; repeatable")
 
 
@@ -75,7 +75,7 @@ def refine_config_from_args(args):
     """RefineConfig from --refine-set KEY=VALUE items (CliError on unknown keys or values)."""
     from dataclasses import fields
 
-    from ..refine import RefineConfig
+    from ..registration.refine import RefineConfig
 
     types = {f.name: f.type for f in fields(RefineConfig)}
     kw = {}
@@ -98,7 +98,7 @@ def refine_config_from_args(args):
 def load_pipeline(args, **kwargs):
     """Registrar + RegistrationPipeline from the CLI arguments (--weights, --device, --refine,
     --seeds, --refine-set)."""
-    from ..pipeline import RegistrationPipeline
+    from ..registration.pipeline import RegistrationPipeline
 
     kwargs.setdefault("backend", getattr(args, "backend", "auto"))
     reg = load_registrar(args.weights, args.device, **kwargs)

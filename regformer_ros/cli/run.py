@@ -43,7 +43,7 @@ def _open_input(args):
     """--kitti / --bag -> (frames, total, ground truth lookup, Tr, trajectory format)."""
     from ..data import bag as bagio
     from ..data.kitti import KittiFormatError, KittiSequence
-    from ..runner import kitti_frames
+    from ..odometry.runner import kitti_frames
 
     if args.kitti:
         if not args.seq:
@@ -160,8 +160,8 @@ def run(args) -> int:
     import numpy as np
     import torch
 
-    from ..odometry import Odometry
-    from ..runner import run_odometry
+    from ..odometry.odometry import Odometry
+    from ..odometry.runner import run_odometry
 
     if bool(args.kitti) == bool(args.bag):
         raise CliError("give exactly one input: --kitti ROOT --seq XX, or --bag BAG")

@@ -156,7 +156,7 @@ def _sensor(args):
 
 def run(args: argparse.Namespace) -> int:
     from ..protocol import PAPER_AUGMENTATION
-    from ..registrar import WeightsError
+    from ..registration.registrar import WeightsError
     from ..train import TrainConfig, TrainError, export_weights, train
 
     if args.export:

@@ -13,7 +13,7 @@ Errors:
       topic and the message's index on it) and reading goes on.
 
 Clouds are ``sensor_msgs/msg/PointCloud2`` with float32 ``x, y, z, intensity`` fields, built and
-decoded by :mod:`regformer_ros.pointcloud2`. Ground truth is ``nav_msgs/msg/Odometry`` with
+decoded by :mod:`regformer_ros.ros.pointcloud2`. Ground truth is ``nav_msgs/msg/Odometry`` with
 ``header.frame_id`` = the odom frame and ``child_frame_id`` = the LiDAR frame (REP-105), the
 pose being the LiDAR-frame KITTI pose ``Tr^-1 P_cam Tr`` (identity at KITTI frame 0).
 """
@@ -29,7 +29,7 @@ from typing import Any, Dict, Iterator, List, NamedTuple, Optional, Sequence, Tu
 
 import numpy as np
 
-from ..msgconv import ns_to_sec_nanosec, pose_fields, pose_msg_to_matrix, pose_of, stamp_to_ns
+from ..ros.msgconv import ns_to_sec_nanosec, pose_fields, pose_msg_to_matrix, pose_of, stamp_to_ns
 from .kitti import KittiSequence
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
@@ -85,7 +85,7 @@ def jazzy_typestore():
 
 
 def _pc2():
-    from .. import pointcloud2  # another module of the package; imported lazily
+    from ..ros import pointcloud2  # another module of the package; imported lazily
     return pointcloud2
 
 

@@ -87,8 +87,8 @@ def pseudo_label_sequence(seq, pipeline, progress: bool = True,
     Raises:
         ValueError: the pipeline does not refine.
     """
-    from ..odometry import Odometry
-    from ..runner import kitti_frames, run_odometry
+    from ..odometry.odometry import Odometry
+    from ..odometry.runner import kitti_frames, run_odometry
 
     if pipeline.mode != "gicp":
         raise ValueError("pseudo labels need the pipeline with GICP refinement and "

@@ -1212,7 +1212,7 @@ class Simulator:
         Returns:
             (M, 4) float32 (x, y, z, intensity) and (M,) float64 seconds from the stamp.
         """
-        from ..deskew import motion_compensate
+        from ..odometry.deskew import motion_compensate
 
         if stamp not in ("start", "end"):
             raise ValueError(f"stamp must be 'start' or 'end', got {stamp!r}")

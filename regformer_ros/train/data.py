@@ -65,8 +65,8 @@ def pseudo_labels(cfg: TrainConfig, out: Path, d: Dist) -> Dict[str, Any]:
             dist.barrier()                        # rank 0 writes them first
         if not path.is_file():
             if pipe is None:
-                from ..pipeline import RegistrationPipeline
-                from ..registrar import Registrar, WeightsError
+                from ..registration.pipeline import RegistrationPipeline
+                from ..registration.registrar import Registrar, WeightsError
 
                 teacher = cfg.teacher or cfg.init or "default"
                 try:

@@ -8,7 +8,7 @@ from typing import Any, List, Sequence, Tuple
 import torch
 import torch.distributed as dist
 
-from ..registrar import resolve_device
+from ..registration.registrar import resolve_device
 from .config import TrainError
 
 @dataclass

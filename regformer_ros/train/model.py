@@ -12,7 +12,7 @@ import torch.nn as nn
 
 from ..model.loss import RegFormerLoss
 from ..model.regformer import RegFormer, RegFormerConfig, RegFormerOutput
-from ..registrar import WeightsError, build_model, read_weights
+from ..registration.registrar import WeightsError, build_model, read_weights
 from .config import TrainConfig, TrainError
 
 log = logging.getLogger("regformer_ros.train")

@@ -10,7 +10,7 @@ from typing import Any, Tuple
 
 import numpy as np
 
-from .geometry import matrix_to_quat_np, quat_to_matrix_np
+from ..geometry import matrix_to_quat_np, quat_to_matrix_np
 
 
 

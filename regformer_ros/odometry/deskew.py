@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import skew
+from ..geometry import skew
 
 
 def sweep_mid(times: np.ndarray) -> float:

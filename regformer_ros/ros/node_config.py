@@ -14,10 +14,10 @@ from typing import Any, Dict, List, Mapping, Sequence, Tuple
 
 import numpy as np
 
-from .geometry import extrinsic_matrix
-from .odometry import DEFAULT_RELATIVE_FALLBACK, DEFAULT_RELATIVE_FLOOR
-from .pipeline import ODOMETRY_MODES
-from .refine import REFINE_MODES, RefineConfig
+from ..geometry import extrinsic_matrix
+from ..odometry.odometry import DEFAULT_RELATIVE_FALLBACK, DEFAULT_RELATIVE_FLOOR
+from ..registration.pipeline import ODOMETRY_MODES
+from ..registration.refine import REFINE_MODES, RefineConfig
 
 #: name -> (default, meaning). The single list of the node's parameters (README table source).
 PARAMETERS: Dict[str, Tuple[Any, str]] = {
@@ -183,7 +183,7 @@ class NodeConfig:
         Raises:
             ConfigError: a value is unusable (one line naming the parameter).
         """
-        from .compiled import BACKENDS
+        from ..registration.compiled import BACKENDS
 
         missing = [n for n in PARAMETERS if n not in g]
         if missing:

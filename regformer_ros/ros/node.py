@@ -1,7 +1,7 @@
 """``registration_node``: RegFormer LiDAR odometry as a ROS 2 node (thin glue over the core).
 
     ros2 run regformer_ros registration_node --ros-args -p gap:=1 -r points:=/velodyne_points
-    python -m regformer_ros.node --ros-args --params-file config/registration_node.yaml
+    python -m regformer_ros.ros.node --ros-args --params-file config/registration_node.yaml
 
 Topics and services (relative names, so namespaces and remapping work):
     sub  points                     sensor_msgs/PointCloud2 (QoS: qos_reliability, qos_depth)
@@ -13,7 +13,7 @@ Topics and services (relative names, so namespaces and remapping work):
     srv  regformer/reset            std_srvs/Trigger: forget all scans, restart at identity
 
 Registration (``refine``): the network proposes, GICP refines from each proposal and verifies
-(``regformer_ros.pipeline``); ``refine:=none`` publishes the network's own estimate.
+(``regformer_ros.registration.pipeline``); ``refine:=none`` publishes the network's own estimate.
 
 Relative pose: ``geometry_msgs/PoseWithCovarianceStamped`` with header.stamp = the newer scan's
 stamp and header.frame_id = the child (base) frame: the pose of the base frame at the newer
@@ -65,13 +65,13 @@ from nav_msgs.msg import Path
 from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 
-from .geometry import floor_covariance
+from ..geometry import floor_covariance
 from .msgconv import covariance_field, set_pose, stamp_to_ns
 from .node_config import PARAMETERS, ConfigError, NodeConfig
-from .odometry import Odometry, OdometryStep, ScanRejected, frame_problem, stamp_problem
-from .slot import LatestSlot
-from .stats import Stats
-from .pipeline import RegistrationPipeline, Scan
+from ..odometry.odometry import Odometry, OdometryStep, ScanRejected, frame_problem, stamp_problem
+from ..odometry.slot import LatestSlot
+from ..odometry.stats import Stats
+from ..registration.pipeline import RegistrationPipeline, Scan
 from .pointcloud2 import PointCloud2Error, decode_scan
 
 NODE_NAME = "registration_node"
@@ -167,8 +167,8 @@ class RegistrationNode(Node):
             {name: self.get_parameter(name).value for name in PARAMETERS})
 
     def _load_registrar(self, p: NodeConfig):
-        from .protocol import sensor_preset
-        from .registrar import Registrar, WeightsError
+        from ..protocol import sensor_preset
+        from ..registration.registrar import Registrar, WeightsError
 
         sensor = None
         if p.sensor:
@@ -323,7 +323,7 @@ class RegistrationNode(Node):
 
     def _build(self, p: NodeConfig) -> None:
         """Worker thread: registrar (loaded and warmed up here), pipeline, odometry."""
-        from .registrar import flush_denormals
+        from ..registration.registrar import flush_denormals
 
         flush_denormals()   # this thread's OpenMP pool inherits FTZ / DAZ (see flush_denormals)
         if p.torch_threads > 0:

@@ -21,17 +21,17 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 import torch
 
-from .model.projection import pad_batch, project
-from .model.regformer import RegFormer, RegFormerConfig
+from ..model.projection import pad_batch, project
+from ..model.regformer import RegFormer, RegFormerConfig
 from .pipeline import InsufficientPointsError, clean_points  # noqa: F401 (re-exported)
-from .protocol import SensorConfig
+from ..protocol import SensorConfig
 
 log = logging.getLogger(__name__)
 
 WEIGHTS_FORMAT = "regformer_ros.weights"
 WEIGHTS_VERSION = 1
 #: Weights shipped with the package (trained on the synthetic sequences; see the model card).
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "regformer_synthetic.pt"
+DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "regformer_synthetic.pt"
 
 PathLike = Union[str, Path]
 
@@ -350,7 +350,7 @@ class Registrar:
 
         The encoding of each input array is cached (``cache_size`` scans), so registering
         (a, b) then (c, a) encodes ``a`` once. (The pipeline keeps encodings on its Scan
-        objects instead: ``regformer_ros.pipeline``.)
+        objects instead: ``regformer_ros.registration.pipeline``.)
         """
         t0 = time.perf_counter()
         src = self.clean(source, "source")

@@ -34,8 +34,8 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from .model.projection import project
-from .model.regformer import RegFormer
+from ..model.projection import project
+from ..model.regformer import RegFormer
 
 log = logging.getLogger(__name__)
 
@@ -102,7 +102,8 @@ def artifact_info(model: RegFormer, device: torch.device) -> dict:
         h.update(t.detach().to("cpu", torch.float32 if t.is_floating_point() else t.dtype)
                  .contiguous().numpy().tobytes())
     code = hashlib.sha256()   # the network's source: a code change means a rebuild
-    for f in sorted((Path(__file__).parent / "model").glob("*.py")) + [Path(__file__)]:
+    model_dir = Path(__file__).resolve().parents[1] / "model"
+    for f in sorted(model_dir.glob("*.py")) + [Path(__file__)]:
         code.update(f.read_bytes())
     dev = device.type
     if device.type == "cuda":
@@ -166,8 +167,8 @@ class _PairGraph(nn.Module):
 def example_points(model: RegFormer, device: torch.device, seed: int = 0
                    ) -> Tuple[torch.Tensor, torch.Tensor]:
     """A synthetic street scan and a moved copy: (1, N, 3) float32 each, on ``device``."""
-    from .data.simulate import synthetic_scan
-    from .geometry import euler_to_matrix
+    from ..data.simulate import synthetic_scan
+    from ..geometry import euler_to_matrix
 
     tgt = synthetic_scan(60_000, model.cfg.sensor, seed)
     R = euler_to_matrix(0.0, 0.0, 0.05)

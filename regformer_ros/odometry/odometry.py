@@ -1,6 +1,6 @@
 """Scan-to-scan odometry on top of any pair registration: the ROS-free core of the node.
 
-Nothing here imports rclpy: the node (``regformer_ros.node``) is glue around these pieces,
+Nothing here imports rclpy: the node (``regformer_ros.ros.node``) is glue around these pieces,
 and they are unit-tested on their own with an injected ``register`` function.
 
 Pairing (``PairBuffer``)
@@ -43,10 +43,10 @@ from typing import Any, Callable, Deque, Dict, List, Optional, Sequence
 import numpy as np
 
 from .deskew import motion_compensate, sweep_mid
-from .geometry import (check_transform, compose_covariance, conjugate_covariance,
+from ..geometry import (check_transform, compose_covariance, conjugate_covariance,
                        floor_covariance, invert_transform, orthonormalize, se3_exp, se3_log,
                        twist_from_relative)
-from .pipeline import FunctionPipeline, Scan
+from ..registration.pipeline import FunctionPipeline, Scan
 
 __all__ = [
     "ScanRejected",
