@@ -23,16 +23,36 @@ class TrainConfig:
     Model: a fresh network uses ``model_config`` (default ``RegFormerConfig()``) with the
     ``sensor`` / ``dropout`` overrides; ``init`` starts from a weight file's network (same
     overrides); ``resume`` takes the checkpoint's network (overrides must agree).
+
+    Flat on purpose: each field is a ``regformer train`` flag of the same name
+    (``lr_step_epochs`` is ``--lr-step-epochs``; the exceptions are noted beside them) and is
+    recorded under that name in every checkpoint's ``train_config``, so a run's flags, its
+    checkpoint and this class use one set of names. The fields are grouped as the CLI's
+    ``--help`` groups them; ``validate`` is the one place that checks them.
     """
 
     root: str
     out: str
+    # ---- data (the CLI's "data" group)
     train_seqs: Sequence[str] = protocol.KITTI_TRAIN_SEQS
     val_seqs: Sequence[str] = protocol.KITTI_VAL_SEQS
     gaps: Sequence[int] = (PAPER_GAP,)
     val_gaps: Sequence[int] = (PAPER_GAP,)
-    augment: bool = True
-    augmentation: Augmentation = PAPER_AUGMENTATION   # source rotation ranges when augment
+    augment: bool = True                         # --no-augment: False
+    augmentation: Augmentation = PAPER_AUGMENTATION   # --aug-yaw / --aug-tilt, when augment
+    workers: int = 2
+    project_in_workers: bool = True              # --project-on-device: False
+    pseudo_labels: bool = False                  # train sequences without poses on the
+    teacher: Optional[str] = None                # pipeline's verified poses (teacher: these
+                                                 # weights; default: init, else the shipped)
+    # ---- model ("model": a fresh network or --init; a resumed run keeps its checkpoint's)
+    sensor: Optional[SensorConfig] = None        # --sensor / --beams / --columns / --fov-*
+    dropout: Optional[float] = None
+    pose_solver: Optional[str] = None            # override RegFormerConfig.pose_solver
+    corr_loss_weight: Optional[float] = None     # --corr-loss: RegFormerConfig.corr_loss_weight
+    init: Optional[str] = None                   # weight file to start from
+    model_config: Optional[RegFormerConfig] = None   # library only: a whole network config
+    # ---- optimisation ("optimisation"; defaults: the authors', protocol.OptimConfig)
     epochs: int = _OPT.epochs
     max_steps: Optional[int] = None
     batch_size: int = _OPT.batch_size            # per process
@@ -44,29 +64,19 @@ class TrainConfig:
     lr_floor: float = _OPT.lr_floor
     warmup_steps: int = 0
     clip_grad: float = 10.0                      # max gradient norm; 0 = no clipping
-    val_every: Optional[int] = None              # steps; None = at the end of every epoch
-    val_pairs: Optional[int] = 200               # evenly spaced subset; None = all
-    save_every: int = 200                        # steps
-    log_every: int = 10                          # steps
-    workers: int = 2
-    project_in_workers: bool = True              # False: project on the training device
+    seed: int = 0
+    # ---- run ("run")
+    resume: Optional[str] = None                 # checkpoint path or 'auto' (OUT/last.pt)
     device: str = "cpu"
     amp: bool = False
     amp_dtype: str = "auto"                      # 'auto' (bf16 if supported), 'bf16', 'fp16'
     threads: Optional[int] = None
-    seed: int = 0
-    resume: Optional[str] = None                 # checkpoint path or 'auto' (OUT/last.pt)
-    init: Optional[str] = None                   # weight file to start from
-    sensor: Optional[SensorConfig] = None
-    dropout: Optional[float] = None
-    pose_solver: Optional[str] = None            # override RegFormerConfig.pose_solver
-    corr_loss_weight: Optional[float] = None     # override RegFormerConfig.corr_loss_weight
-    model_config: Optional[RegFormerConfig] = None
-    time_limit_s: Optional[float] = None         # stop (and save) after this wall time
-    progress: bool = True
-    pseudo_labels: bool = False                  # train sequences without poses on the
-    teacher: Optional[str] = None                # pipeline's verified poses (teacher: these
-                                                 # weights; default: init, else the shipped)
+    val_every: Optional[int] = None              # steps; None = at the end of every epoch
+    val_pairs: Optional[int] = 200               # evenly spaced subset; None = all
+    save_every: int = 200                        # steps
+    log_every: int = 10                          # steps
+    time_limit_s: Optional[float] = None         # --time-limit: stop (and save) after this
+    progress: bool = True                        # --quiet: False
 
     def validate(self) -> None:
         checks = [

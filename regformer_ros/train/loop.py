@@ -1,5 +1,7 @@
 """The training loop: schedule, steps, logging, validation, checkpoints, signals and the
-time limit, on one process or under torchrun (DDP)."""
+time limit, on one process or under torchrun (DDP). ``train(cfg)`` validates the config and
+runs a ``Trainer``: set-up in ``__init__``, then ``run`` -> ``_epoch`` -> ``_step`` and, after
+a step, ``_log`` / ``_validate`` / ``save``."""
 from __future__ import annotations
 
 import logging
@@ -10,7 +12,7 @@ import threading
 import time
 from contextlib import nullcontext
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -86,13 +88,11 @@ def train(cfg: TrainConfig) -> TrainResult:
     threads = torch.get_num_threads()
     d, device = setup_distributed(cfg.device)
     try:
-        return _train(cfg, d, device)
+        return Trainer(cfg, d, device).run()
     finally:
         torch.set_num_threads(threads)      # train() as a library call leaves no trace
         if d.initialised_here and dist.is_initialized():
             dist.destroy_process_group()
-
-
 
 
 def _checkpoint_to_resume(cfg: TrainConfig, out: Path) -> Optional[Path]:
@@ -159,246 +159,299 @@ def _restore(ckpt, opt, sched, scaler, cfg: TrainConfig, d: Dist, device: torch.
     return step, epoch, epoch_step, wall_before, best_val, best_key
 
 
-def _train(cfg: TrainConfig, d: Dist, device: torch.device) -> TrainResult:
-    from tqdm import tqdm
+class Trainer:
+    """One training run on this process: ``Trainer(cfg, d, device).run()``.
 
-    out = Path(cfg.out)
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    elif d.enabled and device.type == "cpu":
-        torch.set_num_threads(max(1, (os.cpu_count() or 1) // max(d.local_world, 1)))
-    if out.exists() and not out.is_dir():
-        raise TrainError(f"--out is not a directory: {out}")
+    ``__init__`` sets the run up (checkpoint to resume, network and loss, data, optimiser,
+    schedule, restored position and RNG streams); ``run`` is the epoch loop; ``_step`` one
+    optimiser step; ``_log`` / ``_validate`` / ``save`` what happens after a step. The loop's
+    position (``step``, ``epoch``, ``epoch_step``) and the best validation are attributes, so
+    a checkpoint written at any point holds the state of that point.
+    """
 
-    ckpt_path = _checkpoint_to_resume(cfg, out)
-    ckpt = load_checkpoint(ckpt_path) if ckpt_path else None
+    def __init__(self, cfg: TrainConfig, d: Dist, device: torch.device):
+        from tqdm import tqdm
 
-    amp_dtype = resolve_amp_dtype(cfg, device)
-    autocast = ((lambda: torch.autocast(device.type, dtype=amp_dtype)) if amp_dtype
-                else nullcontext)
+        self.cfg, self.d, self.device = cfg, d, device
+        self.out = out = Path(cfg.out)
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        elif d.enabled and device.type == "cpu":
+            torch.set_num_threads(max(1, (os.cpu_count() or 1) // max(d.local_world, 1)))
+        if out.exists() and not out.is_dir():
+            raise TrainError(f"--out is not a directory: {out}")
 
-    # ---- model, loss, data
-    model, loss_fn = build(cfg, ckpt)
-    sensor = model.cfg.sensor
-    proj_sensor = sensor if cfg.project_in_workers else None
-    train_ds, val_ds = _datasets(cfg, out, d, proj_sensor)
-    model.to(device).train()
-    loss_fn.to(device).train()
-    step_mod = TrainStep(model, loss_fn, autocast)
-    if d.enabled:
-        from torch.nn.parallel import DistributedDataParallel as DDP
+        self.ckpt_path = _checkpoint_to_resume(cfg, out)
+        ckpt = load_checkpoint(self.ckpt_path) if self.ckpt_path else None
 
-        engine = DDP(step_mod, device_ids=[device.index] if device.type == "cuda" else None)
-    else:
-        engine = step_mod
-    params = list(model.parameters()) + list(loss_fn.parameters())
-    opt = torch.optim.Adam(params, lr=cfg.lr, betas=tuple(cfg.betas),
-                           weight_decay=cfg.weight_decay)
+        self.amp_dtype = amp_dtype = resolve_amp_dtype(cfg, device)
+        self.autocast = ((lambda: torch.autocast(device.type, dtype=amp_dtype)) if amp_dtype
+                         else nullcontext)
 
-    sampler = ResumableSampler(train_ds, d.world, d.rank, cfg.seed)
-    steps_per_epoch = sampler.num_samples // cfg.batch_size
-    if steps_per_epoch < 1:
-        raise TrainError(f"{len(train_ds)} training pairs are fewer than one batch "
-                         f"({cfg.batch_size} per process x {d.world} processes)")
-    pin = device.type == "cuda"
-    loader_kw = dict(collate_fn=collate_pairs, num_workers=cfg.workers, pin_memory=pin,
-                     worker_init_fn=worker_init if cfg.workers else None)
-    # persistent workers: forking a trainer of a few GB every epoch costs seconds (copy on write)
-    loader = DataLoader(train_ds, batch_size=cfg.batch_size, sampler=sampler, drop_last=True,
-                        generator=torch.Generator().manual_seed(cfg.seed),
-                        persistent_workers=cfg.workers > 0, **loader_kw)
-    val_loader = None
-    if val_ds is not None:
-        shard = Subset(val_ds, list(range(d.rank, len(val_ds), d.world)))
-        val_loader = DataLoader(shard, batch_size=cfg.batch_size, shuffle=False,
-                                generator=torch.Generator().manual_seed(cfg.seed), **loader_kw)
+        # ---- model, loss, data
+        self.model, self.loss_fn = model, loss_fn = build(cfg, ckpt)
+        proj_sensor = model.cfg.sensor if cfg.project_in_workers else None
+        self.train_ds, self.val_ds = train_ds, val_ds = _datasets(cfg, out, d, proj_sensor)
+        model.to(device).train()
+        loss_fn.to(device).train()
+        step_mod = TrainStep(model, loss_fn, self.autocast)
+        if d.enabled:
+            from torch.nn.parallel import DistributedDataParallel as DDP
 
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: lr_factor(s, steps_per_epoch, cfg))
-    scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
-    max_steps = cfg.max_steps or cfg.epochs * steps_per_epoch
+            self.engine = DDP(step_mod,
+                              device_ids=[device.index] if device.type == "cuda" else None)
+        else:
+            self.engine = step_mod
+        self.params = list(model.parameters()) + list(loss_fn.parameters())
+        self.opt = torch.optim.Adam(self.params, lr=cfg.lr, betas=tuple(cfg.betas),
+                                    weight_decay=cfg.weight_decay)
 
-    step, epoch, epoch_step, wall_before, best_val, best_key = _restore(
-        ckpt, opt, sched, scaler, cfg, d, device, steps_per_epoch)
+        self.sampler = ResumableSampler(train_ds, d.world, d.rank, cfg.seed)
+        self.steps_per_epoch = self.sampler.num_samples // cfg.batch_size
+        if self.steps_per_epoch < 1:
+            raise TrainError(f"{len(train_ds)} training pairs are fewer than one batch "
+                             f"({cfg.batch_size} per process x {d.world} processes)")
+        loader_kw = dict(collate_fn=collate_pairs, num_workers=cfg.workers,
+                         pin_memory=device.type == "cuda",
+                         worker_init_fn=worker_init if cfg.workers else None)
+        # persistent workers: forking a trainer of a few GB every epoch costs seconds (copy
+        # on write)
+        self.loader = DataLoader(train_ds, batch_size=cfg.batch_size, sampler=self.sampler,
+                                 drop_last=True,
+                                 generator=torch.Generator().manual_seed(cfg.seed),
+                                 persistent_workers=cfg.workers > 0, **loader_kw)
+        self.val_loader = None
+        if val_ds is not None:
+            shard = Subset(val_ds, list(range(d.rank, len(val_ds), d.world)))
+            self.val_loader = DataLoader(shard, batch_size=cfg.batch_size, shuffle=False,
+                                         generator=torch.Generator().manual_seed(cfg.seed),
+                                         **loader_kw)
 
-    data_info = {"train": train_ds.describe(), "val": val_ds.describe() if val_ds else None}
-    result = TrainResult(step=step, epoch=epoch)
-    csv_path, png_path = out / "metrics.csv", out / "curves.png"
-    if d.main:
-        out.mkdir(parents=True, exist_ok=True)
-        if ckpt is not None:
-            csv_truncate(csv_path, step)
-        n_val = len(val_ds) if val_ds else 0
-        tqdm.write(
-            f"regformer train: {len(train_ds)} training pairs (seqs {' '.join(train_ds.sequences)}, "
-            f"gaps {' '.join(map(str, train_ds.gaps))}), {n_val} validation pairs; "
-            f"{steps_per_epoch} steps/epoch x batch {cfg.batch_size} x {d.world} process(es); "
-            f"{model.num_parameters():,} parameters; device {device}"
-            f"{' amp ' + str(amp_dtype).replace('torch.', '') if amp_dtype else ''}; "
-            f"{'resuming ' + str(ckpt_path) + ' at step ' + str(step) if ckpt else 'fresh start'}")
+        spe = self.steps_per_epoch
+        self.sched = torch.optim.lr_scheduler.LambdaLR(
+            self.opt, lambda s: lr_factor(s, spe, cfg))
+        self.scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
+        self.max_steps = cfg.max_steps or cfg.epochs * spe
 
-    t_start = time.perf_counter()
+        (self.step, self.epoch, self.epoch_step, self.wall_before, self.best_val,
+         self.best_key) = _restore(ckpt, self.opt, self.sched, self.scaler, cfg, d, device, spe)
 
-    def save(path_name: str, val: Optional[Dict[str, float]]) -> Path:
-        rngs = gather_objects(d, rng_state(device))
-        path = out / path_name
+        self.data_info = {"train": train_ds.describe(),
+                          "val": val_ds.describe() if val_ds else None}
+        self.result = TrainResult(step=self.step, epoch=self.epoch)
+        self.csv_path, self.png_path = out / "metrics.csv", out / "curves.png"
         if d.main:
-            wall = wall_before + time.perf_counter() - t_start
-            meta = {"data": data_info, "steps": step, "epochs": step / steps_per_epoch,
-                    "batch_size": cfg.batch_size, "world_size": d.world, "wall_time_s": wall,
-                    "val": val, "best_val": best_val, "torch": torch.__version__,
-                    "device": device.type}
+            out.mkdir(parents=True, exist_ok=True)
+            if ckpt is not None:
+                csv_truncate(self.csv_path, self.step)
+            n_val = len(val_ds) if val_ds else 0
+            tqdm.write(
+                f"regformer train: {len(train_ds)} training pairs (seqs "
+                f"{' '.join(train_ds.sequences)}, gaps {' '.join(map(str, train_ds.gaps))}), "
+                f"{n_val} validation pairs; {spe} steps/epoch x batch {cfg.batch_size} x "
+                f"{d.world} process(es); {model.num_parameters():,} parameters; device {device}"
+                f"{' amp ' + str(amp_dtype).replace('torch.', '') if amp_dtype else ''}; "
+                f"{'resuming ' + str(self.ckpt_path) + ' at step ' + str(self.step) if ckpt else 'fresh start'}")
+
+        self.t_start = time.perf_counter()
+        self.window: List[Dict[str, float]] = []     # steps since the last metrics.csv row
+        self.t_window = time.perf_counter()
+        self.bad_steps = 0                           # consecutive non-finite steps
+        self.last_val: Optional[Dict[str, float]] = None
+
+    # ---- after a step
+    def save(self, path_name: str, val: Optional[Dict[str, float]]) -> Path:
+        """Write the training state to OUT/``path_name`` (rank 0; collective under DDP)."""
+        d, device = self.d, self.device
+        rngs = gather_objects(d, rng_state(device))
+        path = self.out / path_name
+        if d.main:
+            wall = self.wall_before + time.perf_counter() - self.t_start
+            meta = {"data": self.data_info, "steps": self.step,
+                    "epochs": self.step / self.steps_per_epoch,
+                    "batch_size": self.cfg.batch_size, "world_size": d.world,
+                    "wall_time_s": wall, "val": val, "best_val": self.best_val,
+                    "torch": torch.__version__, "device": device.type}
             atomic_save(checkpoint_blob(
-                model=model, loss_fn=loss_fn, opt=opt, sched=sched, scaler=scaler, step=step,
-                epoch=epoch, epoch_step=epoch_step, steps_per_epoch=steps_per_epoch, rngs=rngs,
-                wall_time_s=wall, best_val=best_val, train_config=cfg, meta=meta), path)
+                model=self.model, loss_fn=self.loss_fn, opt=self.opt, sched=self.sched,
+                scaler=self.scaler, step=self.step, epoch=self.epoch,
+                epoch_step=self.epoch_step, steps_per_epoch=self.steps_per_epoch, rngs=rngs,
+                wall_time_s=wall, best_val=self.best_val, train_config=self.cfg, meta=meta),
+                path)
         return path
 
-    window: List[Dict[str, float]] = []
-    t_window = time.perf_counter()
-    bad_steps = 0
-    stopped = ""
-    bar = tqdm(total=max_steps, initial=step, unit="step", dynamic_ncols=True,
-               disable=not (cfg.progress and d.main), desc="train")
-    last_val: Optional[Dict[str, float]] = None
-    try:
-        with StopFlag() as stop_flag:
-            while not stopped:
-                if step >= max_steps:
-                    stopped = "max_steps"
-                    break
-                if epoch >= cfg.epochs:
-                    stopped = "epochs"
-                    break
-                sampler.set_epoch(epoch)
-                train_ds.set_epoch(epoch)
-                sampler.skip = epoch_step * cfg.batch_size
-                batches = iter(loader)
-                while True:
-                    try:
-                        batch = next(batches)
-                    except StopIteration:
-                        break
-                    except RuntimeError:
-                        if not stop_flag.set:
-                            raise
-                        stopped = "signal"     # a worker died of the same signal
-                        if not d.enabled:       # (save() is collective under DDP)
-                            result.last = save("last.pt", last_val)
-                        break
-                    b = to_device(batch, device)
-                    total, stats, _ = engine(b)
-                    opt.zero_grad(set_to_none=True)
-                    scaler.scale(total).backward()
-                    scaler.unscale_(opt)
-                    gnorm = torch.nn.utils.clip_grad_norm_(
-                        params, cfg.clip_grad if cfg.clip_grad > 0 else math.inf)
-                    gnorm = float(gnorm)
-                    if scaler.is_enabled():
-                        scaler.step(opt)
-                        scaler.update()
-                    elif math.isfinite(gnorm):
-                        opt.step()
-                    lr_now = opt.param_groups[0]["lr"]
-                    sched.step()
-                    loss_val = float(total.detach())
-                    finite = math.isfinite(loss_val) and math.isfinite(gnorm)
-                    bad_steps = 0 if finite or scaler.is_enabled() else bad_steps + 1
-                    if bad_steps >= 20:
-                        raise TrainError(f"training diverged: 20 consecutive non-finite steps "
-                                         f"(at step {step + 1}); lower --lr or use --clip-grad")
-                    step += 1
-                    epoch_step += 1
-                    end_of_epoch = epoch_step >= steps_per_epoch
-                    if end_of_epoch:
-                        epoch, epoch_step = epoch + 1, 0
-                    rec = {"step": step, "loss": loss_val, "grad_norm": gnorm, "lr": lr_now,
-                           **stats}
-                    result.history.append(rec)
-                    window.append(rec)
-                    bar.update(1)
+    def _log(self, stats: Dict[str, float], lr_now: float, elapsed: float) -> None:
+        """One metrics.csv row: the means of the steps since the last row (all ranks)."""
+        d = self.d
+        keys = ["loss", "grad_norm"] + [k for k in stats]
+        means = all_reduce(d, [float(np.mean([w[k] for w in self.window])) for k in keys],
+                           self.device, mean=True)
+        dt = max(time.perf_counter() - self.t_window, 1e-9)
+        row = dict(zip(keys, means), step=self.step,
+                   epoch=round(self.step / self.steps_per_epoch, 4), lr=lr_now,
+                   pairs_per_s=len(self.window) * self.cfg.batch_size * d.world / dt,
+                   wall_s=self.wall_before + elapsed)
+        if d.main:
+            csv_write(self.csv_path, [row])
+            self.bar.set_postfix(loss=f"{row['loss']:.3f}", lr=f"{lr_now:.2e}",
+                                 pairs_s=f"{row['pairs_per_s']:.2f}")
+        self.window, self.t_window = [], time.perf_counter()
 
-                    finished = step >= max_steps or epoch >= cfg.epochs
-                    elapsed = time.perf_counter() - t_start
-                    flags = all_reduce(d, [float(stop_flag.set), float(
-                        cfg.time_limit_s is not None and elapsed >= cfg.time_limit_s)], device)
-                    halt = "signal" if flags[0] else ("time_limit" if flags[1] else "")
+    def _validate(self, stop_flag: StopFlag) -> None:
+        """Validate, log, rank against the best so far (and save best.pt when better)."""
+        from tqdm import tqdm
 
-                    if step % cfg.log_every == 0 or finished or halt:
-                        keys = ["loss", "grad_norm"] + [k for k in stats]
-                        means = all_reduce(
-                            d, [float(np.mean([w[k] for w in window])) for k in keys], device,
-                            mean=True)
-                        dt = max(time.perf_counter() - t_window, 1e-9)
-                        row = dict(zip(keys, means), step=step, epoch=round(step / steps_per_epoch, 4),
-                                   lr=lr_now, pairs_per_s=len(window) * cfg.batch_size * d.world / dt,
-                                   wall_s=wall_before + elapsed)
-                        if d.main:
-                            csv_write(csv_path, [row])
-                            bar.set_postfix(loss=f"{row['loss']:.3f}", lr=f"{lr_now:.2e}",
-                                            pairs_s=f"{row['pairs_per_s']:.2f}")
-                        window, t_window = [], time.perf_counter()
+        d = self.d
+        s = validate(self.model, self.val_loader, self.device, self.autocast, d,
+                     lambda: stop_flag.set)
+        if s is None:
+            return
+        step = self.step
+        last_val = {"step": step, "pairs": s["0"]["pairs"]}
+        for lvl in ("3", "0"):
+            last_val.update({f"rr{lvl}": s[lvl]["rr"], f"rte{lvl}": s[lvl]["rte_mean"],
+                             f"rre{lvl}": s[lvl]["rre_mean"]})
+        self.last_val = last_val
+        self.result.validations.append(last_val)
+        key = val_score(s["0"])
+        improved = key > self.best_key
+        if improved:
+            self.best_key, self.best_val = key, dict(last_val)
+        if d.main:
+            csv_write(self.csv_path, [{
+                "step": step, "epoch": round(step / self.steps_per_epoch, 4),
+                "wall_s": self.wall_before + time.perf_counter() - self.t_start,
+                "val_pairs": last_val["pairs"],
+                **{f"val_{k}": v for k, v in last_val.items() if k not in ("step", "pairs")}}])
+            tqdm.write(f"step {step} val {format_summary(s['3'], 'level 3')}")
+            tqdm.write(f"step {step} val {format_summary(s['0'], 'level 0')}"
+                       f"{'  (best)' if improved else ''}")
+            self._plot()
+        if improved:
+            self.result.best = self.save("best.pt", last_val)
 
-                    do_val = val_loader is not None and (
-                        (cfg.val_every and step % cfg.val_every == 0)
-                        or (not cfg.val_every and end_of_epoch) or finished or halt)
-                    s = (validate(model, val_loader, device, autocast, d,
-                                   lambda: stop_flag.set) if do_val else None)
-                    if s is not None:
-                        last_val = {"step": step, "pairs": s["0"]["pairs"]}
-                        for lvl in ("3", "0"):
-                            last_val.update({f"rr{lvl}": s[lvl]["rr"],
-                                             f"rte{lvl}": s[lvl]["rte_mean"],
-                                             f"rre{lvl}": s[lvl]["rre_mean"]})
-                        result.validations.append(last_val)
-                        key = val_score(s["0"])
-                        improved = key > best_key
-                        if improved:
-                            best_key, best_val = key, dict(last_val)
-                        if d.main:
-                            csv_write(csv_path, [{
-                                "step": step, "epoch": round(step / steps_per_epoch, 4),
-                                "wall_s": wall_before + time.perf_counter() - t_start,
-                                "val_pairs": last_val["pairs"],
-                                **{f"val_{k}": v for k, v in last_val.items()
-                                   if k not in ("step", "pairs")}}])
-                            tqdm.write(f"step {step} val {format_summary(s['3'], 'level 3')}")
-                            tqdm.write(f"step {step} val {format_summary(s['0'], 'level 0')}"
-                                       f"{'  (best)' if improved else ''}")
-                            try:
-                                plot_curves(csv_path, png_path)
-                            except Exception as exc:  # a plot must never stop training
-                                log.warning("could not draw %s: %s", png_path, exc)
-                        if improved:
-                            result.best = save("best.pt", last_val)
-                    if step % cfg.save_every == 0 or do_val or finished or halt:
-                        result.last = save("last.pt", last_val)
-                    if not window:                  # pairs/s: not counting validation, saving
-                        t_window = time.perf_counter()
-                    if finished or halt:
-                        stopped = halt or ("max_steps" if step >= max_steps else "epochs")
-                        break
-                    if end_of_epoch:
-                        break
-                del batches
-    finally:
-        bar.close()
-        # persistent workers: stop them now, not at interpreter exit (no public API for it)
-        it = getattr(loader, "_iterator", None)
-        if it is not None and hasattr(it, "_shutdown_workers"):
-            it._shutdown_workers()
-        loader._iterator = None
-    if d.main and csv_path.is_file():
+    def _plot(self) -> None:
         try:
-            plot_curves(csv_path, png_path)
-        except Exception as exc:
-            log.warning("could not draw %s: %s", png_path, exc)
-    if result.last is None and d.main:
-        result.last = out / "last.pt" if (out / "last.pt").is_file() else None
-    if result.best is None and d.main and (out / "best.pt").is_file():
-        result.best = out / "best.pt"
-    result.step, result.epoch, result.stopped = step, epoch, stopped
-    result.wall_time_s = wall_before + time.perf_counter() - t_start
-    if d.enabled:
-        dist.barrier()
-    return result
+            plot_curves(self.csv_path, self.png_path)
+        except Exception as exc:  # a plot must never stop training
+            log.warning("could not draw %s: %s", self.png_path, exc)
+
+    # ---- the loop
+    def _step(self, batch) -> Tuple[Dict[str, float], Dict[str, float]]:
+        """One optimiser step on ``batch``; advances the position.
+
+        Returns:
+            the step's record (step, loss, grad_norm, lr and the loss terms) and the loss
+            terms alone.
+        """
+        cfg, opt, scaler = self.cfg, self.opt, self.scaler
+        b = to_device(batch, self.device)
+        total, stats, _ = self.engine(b)
+        opt.zero_grad(set_to_none=True)
+        scaler.scale(total).backward()
+        scaler.unscale_(opt)
+        gnorm = float(torch.nn.utils.clip_grad_norm_(
+            self.params, cfg.clip_grad if cfg.clip_grad > 0 else math.inf))
+        if scaler.is_enabled():
+            scaler.step(opt)
+            scaler.update()
+        elif math.isfinite(gnorm):
+            opt.step()
+        lr_now = opt.param_groups[0]["lr"]
+        self.sched.step()
+        loss_val = float(total.detach())
+        finite = math.isfinite(loss_val) and math.isfinite(gnorm)
+        self.bad_steps = 0 if finite or scaler.is_enabled() else self.bad_steps + 1
+        if self.bad_steps >= 20:
+            raise TrainError(f"training diverged: 20 consecutive non-finite steps "
+                             f"(at step {self.step + 1}); lower --lr or use --clip-grad")
+        self.step += 1
+        self.epoch_step += 1
+        if self.epoch_step >= self.steps_per_epoch:
+            self.epoch, self.epoch_step = self.epoch + 1, 0
+        rec = {"step": self.step, "loss": loss_val, "grad_norm": gnorm, "lr": lr_now, **stats}
+        self.result.history.append(rec)
+        self.window.append(rec)
+        self.bar.update(1)
+        return rec, stats
+
+    def _epoch(self, stop_flag: StopFlag) -> str:
+        """The rest of the current epoch -> why the run stopped ('' to go on)."""
+        cfg, d = self.cfg, self.d
+        self.sampler.set_epoch(self.epoch)
+        self.train_ds.set_epoch(self.epoch)
+        self.sampler.skip = self.epoch_step * cfg.batch_size
+        batches = iter(self.loader)
+        while True:
+            try:
+                batch = next(batches)
+            except StopIteration:
+                return ""
+            except RuntimeError:
+                if not stop_flag.set:
+                    raise
+                # a worker died of the same signal; save() is collective under DDP, where
+                # the other ranks may not reach it
+                if not d.enabled:
+                    self.result.last = self.save("last.pt", self.last_val)
+                return "signal"
+            epoch_before = self.epoch
+            rec, stats = self._step(batch)
+            end_of_epoch = self.epoch != epoch_before
+
+            finished = self.step >= self.max_steps or self.epoch >= cfg.epochs
+            elapsed = time.perf_counter() - self.t_start
+            flags = all_reduce(d, [float(stop_flag.set), float(
+                cfg.time_limit_s is not None and elapsed >= cfg.time_limit_s)], self.device)
+            halt = "signal" if flags[0] else ("time_limit" if flags[1] else "")
+
+            if self.step % cfg.log_every == 0 or finished or halt:
+                self._log(stats, rec["lr"], elapsed)
+            do_val = self.val_loader is not None and (
+                (cfg.val_every and self.step % cfg.val_every == 0)
+                or (not cfg.val_every and end_of_epoch) or finished or halt)
+            if do_val:
+                self._validate(stop_flag)
+            if self.step % cfg.save_every == 0 or do_val or finished or halt:
+                self.result.last = self.save("last.pt", self.last_val)
+            if not self.window:                  # pairs/s: not counting validation, saving
+                self.t_window = time.perf_counter()
+            if finished or halt:
+                return halt or ("max_steps" if self.step >= self.max_steps else "epochs")
+            if end_of_epoch:
+                return ""
+
+    def run(self) -> TrainResult:
+        from tqdm import tqdm
+
+        cfg, d, out, result = self.cfg, self.d, self.out, self.result
+        stopped = ""
+        self.bar = tqdm(total=self.max_steps, initial=self.step, unit="step",
+                        dynamic_ncols=True, disable=not (cfg.progress and d.main), desc="train")
+        try:
+            with StopFlag() as stop_flag:
+                while not stopped:
+                    if self.step >= self.max_steps:
+                        stopped = "max_steps"
+                    elif self.epoch >= cfg.epochs:
+                        stopped = "epochs"
+                    else:
+                        stopped = self._epoch(stop_flag)
+        finally:
+            self.bar.close()
+            # persistent workers: stop them now, not at interpreter exit (no public API)
+            it = getattr(self.loader, "_iterator", None)
+            if it is not None and hasattr(it, "_shutdown_workers"):
+                it._shutdown_workers()
+            self.loader._iterator = None
+        if d.main and self.csv_path.is_file():
+            self._plot()
+        if result.last is None and d.main:
+            result.last = out / "last.pt" if (out / "last.pt").is_file() else None
+        if result.best is None and d.main and (out / "best.pt").is_file():
+            result.best = out / "best.pt"
+        result.step, result.epoch, result.stopped = self.step, self.epoch, stopped
+        result.wall_time_s = self.wall_before + time.perf_counter() - self.t_start
+        if d.enabled:
+            dist.barrier()
+        return result
