@@ -3,12 +3,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from geometry_msgs.msg import Pose, PoseStamped
+from geometry_msgs.msg import Pose, PoseStamped, TransformStamped
 from nav_msgs.msg import Odometry
 from rosbags.typesys import Stores, get_typestore
 
 from regformer_ros.geometry import euler_to_matrix, make_transform
-from regformer_ros.ros.msgconv import pose_fields, pose_msg_to_matrix, pose_of, set_pose
+from regformer_ros.ros.msgconv import (pose_fields, pose_msg_to_matrix, pose_of, set_pose,
+                                       tf_of_odometry, transform_msg_to_matrix)
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 
@@ -37,3 +38,24 @@ def test_bad_orientation_is_an_error():
     msg.orientation.w, msg.position.x = 1.0, float("nan")
     with pytest.raises(ValueError, match="non-finite"):
         pose_msg_to_matrix(msg)
+
+
+def test_tf_of_odometry_is_the_odometry_pose_in_its_frames():
+    """What the node broadcasts on /tf (where tf2_ros exists) is the odometry message's pose:
+    same stamp, parent and child frames, the same floats."""
+    T = make_transform(euler_to_matrix(-0.1, 0.05, 1.2), [10.0, -3.5, 0.4])
+    odo = Odometry()
+    odo.header.frame_id, odo.child_frame_id = "odom", "base_link"
+    odo.header.stamp.sec, odo.header.stamp.nanosec = 1700000000, 123456789
+    set_pose(odo.pose.pose, T)
+    tf = tf_of_odometry(odo, TransformStamped())
+    assert isinstance(tf, TransformStamped)
+    assert (tf.header.frame_id, tf.child_frame_id) == ("odom", "base_link")
+    assert (tf.header.stamp.sec, tf.header.stamp.nanosec) == (1700000000, 123456789)
+    np.testing.assert_array_equal(transform_msg_to_matrix(tf.transform),
+                                  pose_msg_to_matrix(odo.pose.pose))
+    np.testing.assert_allclose(transform_msg_to_matrix(tf.transform), T, atol=1e-12)
+    bad = TransformStamped()
+    bad.transform.rotation.w = 0.0
+    with pytest.raises(ValueError, match="quaternion"):
+        transform_msg_to_matrix(bad.transform)

@@ -6,12 +6,12 @@ names). Quaternions: ROS messages order them x, y, z, w; ``geometry`` uses (w, x
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 from typing import Any, Tuple
 
 import numpy as np
 
 from ..geometry import matrix_to_quat_np, quat_to_matrix_np
-
 
 
 def stamp_to_ns(stamp: Any) -> int:
@@ -83,3 +83,24 @@ def pose_msg_to_matrix(pose: Any) -> np.ndarray:
     if not np.all(np.isfinite(T)):
         raise ValueError("non-finite position")
     return T
+
+
+def tf_of_odometry(odom: Any, tf: Any) -> Any:
+    """The odom -> base transform of a nav_msgs/Odometry, written into ``tf`` (a fresh
+    geometry_msgs/TransformStamped) and returned: the same header (stamp, parent frame), child
+    frame id, and the pose's position and orientation as translation and rotation, the very
+    floats the Odometry carries (what the node broadcasts on /tf)."""
+    tf.header = odom.header
+    tf.child_frame_id = odom.child_frame_id
+    p, q = odom.pose.pose.position, odom.pose.pose.orientation
+    tf.transform.translation.x, tf.transform.translation.y = p.x, p.y
+    tf.transform.translation.z = p.z
+    tf.transform.rotation = q
+    return tf
+
+
+def transform_msg_to_matrix(transform: Any) -> np.ndarray:
+    """geometry_msgs/Transform (rosbags or rclpy) -> (4, 4) float64 (quaternion normalised)."""
+    # a Transform's translation / rotation are a Pose's position / orientation
+    return pose_msg_to_matrix(SimpleNamespace(position=transform.translation,
+                                              orientation=transform.rotation))

@@ -66,7 +66,7 @@ from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 
 from ..geometry import floor_covariance
-from .msgconv import covariance_field, set_pose, stamp_to_ns
+from .msgconv import covariance_field, set_pose, stamp_to_ns, tf_of_odometry
 from .node_config import PARAMETERS, ConfigError, NodeConfig
 from ..odometry.odometry import Odometry, OdometryStep, ScanRejected, frame_problem, stamp_problem
 from ..odometry.slot import LatestSlot
@@ -203,6 +203,9 @@ class RegistrationNode(Node):
         return reg
 
     def _make_tf_broadcaster(self, enabled: bool):
+        # The broadcast itself is not under test in this repository: tf2_ros and tf2_msgs
+        # exist as no wheel. The transform it sends is (msgconv.tf_of_odometry, in
+        # test_msgconv); a colcon workspace with tf2_ros gets the broadcaster below.
         if not enabled:
             self.get_logger().info("publish_tf is false: odom -> base TF is not broadcast")
             return None
@@ -446,14 +449,7 @@ class RegistrationNode(Node):
             return latency_ms  # a prediction: no TF, no path entry
 
         if self.tf_broadcaster is not None:
-            tf = TransformStamped()
-            tf.header = odo.header
-            tf.child_frame_id = child
-            p, q = odo.pose.pose.position, odo.pose.pose.orientation
-            tf.transform.translation.x, tf.transform.translation.y = p.x, p.y
-            tf.transform.translation.z = p.z
-            tf.transform.rotation = q
-            self.tf_broadcaster.sendTransform(tf)
+            self.tf_broadcaster.sendTransform(tf_of_odometry(odo, TransformStamped()))
 
         ps = PoseStamped()
         ps.header = odo.header
