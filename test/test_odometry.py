@@ -342,8 +342,8 @@ def test_latest_slot_close_wakes_a_waiting_consumer():
     got = []
     t = threading.Thread(target=lambda: got.append(slot.get()))
     t.start()
-    time.sleep(0.05)
-    slot.close()
+    time.sleep(0.05)  # most likely blocked in get() by now; if not, get() on a closed
+    slot.close()      # empty slot returns None at once: the assertions hold either way
     t.join(2.0)
     assert not t.is_alive() and got == [None]
     with pytest.raises(RuntimeError):
