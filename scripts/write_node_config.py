@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
-"""Regenerate config/registration_node.yaml from regformer_ros.ros.node_config.PARAMETERS (the one list
-of the node's parameters). Run after adding or changing a parameter; a test checks they agree.
+"""Regenerate config/registration_node.yaml from regformer_ros.ros.node_config.PARAMETERS (the
+one list of the node's parameters). Run after adding or changing a parameter; a test checks
+they agree.
 
     .venv/bin/python scripts/write_node_config.py
 """

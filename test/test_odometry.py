@@ -15,7 +15,8 @@ from scipy.linalg import expm
 from regformer_ros.geometry import euler_to_matrix, invert_transform, make_transform
 from regformer_ros.geometry import (check_transform, conjugate, extrinsic_matrix, se3_log,
                                     twist_from_relative)
-from regformer_ros.odometry.odometry import Odometry, PairBuffer, ScanRejected, frame_problem, stamp_problem
+from regformer_ros.odometry.odometry import (Odometry, PairBuffer, ScanRejected, frame_problem,
+                                             stamp_problem)
 from regformer_ros.odometry.slot import LatestSlot
 from regformer_ros.odometry.stats import Stats
 

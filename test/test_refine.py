@@ -14,8 +14,8 @@ from regformer_ros.data.simulate import SimConfig, Simulator
 from regformer_ros.geometry import make_transform, rotation_angle_deg
 from regformer_ros.geometry import pose_difference
 from regformer_ros.odometry.odometry import Odometry
-from regformer_ros.registration.pipeline import (InsufficientPointsError, PairEstimate, RegistrationPipeline,
-                                    clean_points)
+from regformer_ros.registration.pipeline import (InsufficientPointsError, PairEstimate,
+                                                 RegistrationPipeline, clean_points)
 from regformer_ros.registration.refine import GeometricRefiner, RefineConfig
 
 REPO = Path(__file__).resolve().parents[1]

@@ -1,4 +1,5 @@
-"""``regformer compile``: build the AOTInductor-compiled network once (``regformer_ros.registration.compiled``).
+"""``regformer compile``: build the AOTInductor-compiled network once
+(``regformer_ros.registration.compiled``).
 
     regformer compile                       # shipped weights, KITTI sensor, CPU
     regformer compile --weights run/best.pt --sensor kitti --device cuda

@@ -67,8 +67,8 @@ def add_pipeline_arguments(p: argparse.ArgumentParser) -> None:
                    help="odometry (run): local_map (default) refines each verified pair against "
                         "a local map of recent scans; pairs chains the pair estimates")
     g.add_argument("--refine-set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a refinement setting (regformer_ros.registration.refine.RefineConfig), "
-                        "e.g. --refine-set fine_voxel=0.4; repeatable")
+                   help="override a refinement setting (regformer_ros.registration.refine"
+                        ".RefineConfig), e.g. --refine-set fine_voxel=0.4; repeatable")
 
 
 def refine_config_from_args(args):

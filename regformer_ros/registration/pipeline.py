@@ -10,7 +10,7 @@ Stages, as KISS-ICP's ``register_frame`` reads top to bottom::
     admit(points)              -> Scan      clean once (finite, non-zero, in range)
     propose(source, target)    -> seeds     network levels 0-3, the caller's prior
                                             (constant velocity in odometry), the identity
-    refine(seeds)              -> candidates  coarse-to-fine GICP (regformer_ros.registration.refine)
+    refine(seeds)              -> candidates  coarse-to-fine GICP (registration.refine)
     verify(candidates)         -> estimate | reject, with a 6 x 6 covariance
 
 A :class:`Scan` carries what was computed from it (its network encoding, its GICP
@@ -163,7 +163,7 @@ class RegistrationPipeline:
     """Propose (network, prior, identity) -> refine (GICP) -> verify, over :class:`Scan` s.
 
     Args:
-        registrar: a ``regformer_ros.registration.registrar.Registrar`` (the network), or None for a
+        registrar: a ``registration.registrar.Registrar`` (the network), or None for a
             geometry-only pipeline (then ``seeds`` must not need the network).
         refine: "gicp" (default) or "none" (the network's level 0 is the result).
         refine_config: settings of the geometric stage.

@@ -1,7 +1,7 @@
 """Geometric refinement and verification of a pair estimate: small_gicp GICP, coarse to fine.
 
-Nothing here imports torch or rclpy. The pipeline (``regformer_ros.registration.pipeline``) hands this
-module *seeds* (the network's level estimates, the constant-velocity prediction, the identity);
+Nothing here imports torch or rclpy. The pipeline (``registration.pipeline``) hands this module
+*seeds* (the network's level estimates, the constant-velocity prediction, the identity);
 this module turns them into one verified estimate with a covariance, or a reject.
 
 Stages (``GeometricRefiner.refine``)::

@@ -17,7 +17,8 @@ import numpy as np
 import torch
 
 from ..fileio import atomic_write
-from ..registration.registrar import WeightsError, build_model, read_weights, save_weights, weights_blob
+from ..registration.registrar import (WeightsError, build_model, read_weights, save_weights,
+                                      weights_blob)
 from .config import TrainError
 
 CHECKPOINT_KIND = "regformer_ros.train_checkpoint"
