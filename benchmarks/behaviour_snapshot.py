@@ -22,6 +22,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from _snapshot import record_or_compare  # noqa: E402  (benchmarks/, beside this file)
 # the weights the snapshot before the redesign was recorded with (v3, the default then)
 DEFAULT_WEIGHTS = REPO / "docs" / "training_runs" / "sim_v3" / "regformer_synthetic_v3.pt"
 
@@ -85,23 +86,7 @@ def main(argv=None) -> int:
     p.add_argument("file")
     p.add_argument("--weights", default=str(DEFAULT_WEIGHTS))
     args = p.parse_args(argv)
-    snap = snapshot(args.weights)
-    if args.mode == "record":
-        np.savez(args.file, **snap)
-        print(f"recorded {len(snap)} arrays to {args.file}")
-        return 0
-    with np.load(args.file) as ref:
-        keys = set(ref.files)
-        missing, extra = keys - set(snap), set(snap) - keys
-        diff = [k for k in sorted(keys & set(snap))
-                if ref[k].shape != snap[k].shape or not np.array_equal(ref[k], snap[k])]
-        worst = max((float(np.nanmax(np.abs(ref[k] - snap[k]))) for k in diff
-                     if ref[k].shape == snap[k].shape), default=0.0)
-    print(f"{len(keys & set(snap))} arrays compared: {len(diff)} differ (largest difference "
-          f"{worst:.3g}), {len(missing)} missing, {len(extra)} new")
-    for k in diff[:20]:
-        print(f"  differs: {k}")
-    return 0 if not diff and not missing and not extra else 1
+    return record_or_compare(args.mode, args.file, snapshot(args.weights))
 
 
 if __name__ == "__main__":

@@ -28,13 +28,14 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from _snapshot import record_or_compare  # noqa: E402  (benchmarks/, beside this file)
 
 
 def _flatten(prefix: str, obj, out: dict) -> None:
     import torch
 
     if isinstance(obj, torch.Tensor):
-        _put(prefix, obj.detach().cpu().numpy(), out)
+        out[prefix] = obj.detach().cpu().numpy()
     elif isinstance(obj, dict):
         for k, v in obj.items():
             _flatten(f"{prefix}/{k}", v, out)
@@ -42,11 +43,7 @@ def _flatten(prefix: str, obj, out: dict) -> None:
         for i, v in enumerate(obj):
             _flatten(f"{prefix}/{i}", v, out)
     elif isinstance(obj, (int, float, bool, np.number, np.ndarray)):
-        _put(prefix, np.asarray(obj), out)
-
-
-def _put(key: str, a: np.ndarray, out: dict) -> None:
-    out[key] = a
+        out[prefix] = np.asarray(obj)
 
 
 def _digest(prefix: str, flat: dict, out: dict) -> None:
@@ -129,27 +126,7 @@ def main() -> int:
     ap.add_argument("mode", choices=("record", "compare"))
     ap.add_argument("file", type=Path)
     args = ap.parse_args()
-    snap = snapshot()
-    if args.mode == "record":
-        args.file.parent.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(args.file, **snap)
-        print(f"recorded {len(snap)} arrays to {args.file}")
-        return 0
-    ref = dict(np.load(args.file))
-    missing = sorted(set(ref) - set(snap))
-    new = sorted(set(snap) - set(ref))
-    differ, worst = [], 0.0
-    for k in sorted(set(ref) & set(snap)):
-        a, b = ref[k], snap[k]
-        if a.shape != b.shape or not np.array_equal(a, b, equal_nan=a.dtype.kind == "f"):
-            differ.append(k)
-            if a.shape == b.shape and a.dtype.kind in "fiu":
-                worst = max(worst, float(np.nanmax(np.abs(a.astype(np.float64) - b))))
-    print(f"{len(ref)} arrays compared: {len(differ)} differ (largest difference {worst:g}), "
-          f"{len(missing)} missing, {len(new)} new")
-    for k in (differ + missing + new)[:20]:
-        print("  ", k)
-    return 1 if differ or missing or new else 0
+    return record_or_compare(args.mode, args.file, snapshot())
 
 
 if __name__ == "__main__":
