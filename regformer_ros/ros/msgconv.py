@@ -6,7 +6,6 @@ names). Quaternions: ROS messages order them x, y, z, w; ``geometry`` uses (w, x
 from __future__ import annotations
 
 import math
-from types import SimpleNamespace
 from typing import Any, Tuple
 
 import numpy as np
@@ -72,14 +71,19 @@ def pose_of(msg: Any) -> Any:
 
 def pose_msg_to_matrix(pose: Any) -> np.ndarray:
     """geometry_msgs/Pose (rosbags or rclpy) -> (4, 4) float64 (quaternion normalised)."""
-    q = np.array([pose.orientation.w, pose.orientation.x, pose.orientation.y,
-                  pose.orientation.z], dtype=np.float64)
+    return _matrix(pose.position, pose.orientation)
+
+
+def _matrix(position: Any, orientation: Any) -> np.ndarray:
+    """A Point / Vector3 and a Quaternion message -> (4, 4) float64 (quaternion normalised)."""
+    q = np.array([orientation.w, orientation.x, orientation.y, orientation.z],
+                 dtype=np.float64)
     n = float(np.linalg.norm(q))
     if not math.isfinite(n) or n < 1e-9:
         raise ValueError(f"invalid orientation quaternion {q.tolist()}")
     T = np.eye(4)
     T[:3, :3] = quat_to_matrix_np(q / n)
-    T[:3, 3] = (pose.position.x, pose.position.y, pose.position.z)
+    T[:3, 3] = (position.x, position.y, position.z)
     if not np.all(np.isfinite(T)):
         raise ValueError("non-finite position")
     return T
@@ -101,6 +105,4 @@ def tf_of_odometry(odom: Any, tf: Any) -> Any:
 
 def transform_msg_to_matrix(transform: Any) -> np.ndarray:
     """geometry_msgs/Transform (rosbags or rclpy) -> (4, 4) float64 (quaternion normalised)."""
-    # a Transform's translation / rotation are a Pose's position / orientation
-    return pose_msg_to_matrix(SimpleNamespace(position=transform.translation,
-                                              orientation=transform.rotation))
+    return _matrix(transform.translation, transform.rotation)
