@@ -29,10 +29,16 @@ CHILD = r"""
 import inspect, json, sys, time, resource
 import numpy as np
 from regformer_ros.data.simulate import SimConfig, Simulator
-from regformer_ros.odometry.odometry import Odometry
-from regformer_ros.registration.pipeline import RegistrationPipeline
-from regformer_ros.ros.pointcloud2 import decode_scan, encode
-from regformer_ros.registration.registrar import Registrar
+try:
+    from regformer_ros.odometry.odometry import Odometry
+    from regformer_ros.registration.pipeline import RegistrationPipeline
+    from regformer_ros.registration.registrar import Registrar
+    from regformer_ros.ros.pointcloud2 import decode_scan, encode
+except ImportError:  # a checkout from before the modules moved into subpackages (issue 13)
+    from regformer_ros.odometry import Odometry
+    from regformer_ros.pipeline import RegistrationPipeline
+    from regformer_ros.registrar import Registrar
+    from regformer_ros.pointcloud2 import decode_scan, encode
 backend, scans, warmup = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 kw = {"backend": backend} if "backend" in inspect.signature(Registrar.load).parameters else {}
 t_load = time.perf_counter()
