@@ -51,6 +51,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="refinement in the odometry loop: gicp (default) or none")
     p.add_argument("--refine-set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a refinement setting (as for regformer run / eval)")
+    p.add_argument("--kitti", default=None, metavar="ROOT",
+                   help="run the odometry part over this KITTI-layout sequence's scans (real "
+                        "scans: e.g. ../shared/data/kitti00_frames0-5) instead of the "
+                        "simulated street")
+    p.add_argument("--seq", default="00", help="sequence of --kitti (default 00)")
 
 
 def _sim_pair(gap: int = 1):
@@ -71,13 +76,14 @@ ODOMETRY_STAGES = (
 
 
 def bench_odometry(reg, refine: str, refine_config, scans: int, warmup: int,
-                   seed: int = 9090) -> dict:
+                   seed: int = 9090, kitti=None) -> dict:
     """Run the node's per-scan path over a simulated street sequence -> stage medians (ms).
 
     Each scan goes through what the node does with it: encoded as a PointCloud2 (xyz +
     intensity, 10 Hz stamps), decoded, admitted, then ``Odometry.process`` (network with the
     target's encoding cached, GICP preprocessing of the new scan, refinement + verification,
-    local map). The first ``warmup`` pairs are not counted.
+    local map). The first ``warmup`` pairs are not counted. ``kitti`` (a
+    ``data.kitti.KittiSequence``) replaces the simulated street by its first scans.
     """
     import numpy as np
 
@@ -86,8 +92,15 @@ def bench_odometry(reg, refine: str, refine_config, scans: int, warmup: int,
     from ..registration.pipeline import RegistrationPipeline
     from ..ros.pointcloud2 import decode_scan, encode
 
-    sim = Simulator(SimConfig(seed=seed, frames=scans + warmup + 1))
-    msgs = [encode(sim.scan(i), "velodyne", stamp=int(i * 1e8)) for i in range(len(sim))]
+    n = scans + warmup + 1
+    if kitti is not None:
+        if len(kitti) < warmup + 2:
+            raise CliError(f"--kitti: {len(kitti)} scans, fewer than the {warmup + 2} needed")
+        msgs = [encode(kitti.scan(i), "velodyne", stamp=int(i * 1e8))
+                for i in range(min(n, len(kitti)))]
+    else:
+        sim = Simulator(SimConfig(seed=seed, frames=n))
+        msgs = [encode(sim.scan(i), "velodyne", stamp=int(i * 1e8)) for i in range(n)]
     pipe = RegistrationPipeline(reg, refine=refine, refine_config=refine_config)
     odo = Odometry(pipe, gap=1)
     rows, accepted = [], 0
@@ -194,7 +207,15 @@ def run(args) -> int:
                    if args.amp else torch.autocast("cpu", enabled=False))
             with ctx:
                 batched = timeit(lambda: model(s, t))
-    odo = bench_odometry(reg, args.refine, refine_config, args.scans, max(args.warmup, 1))
+    kitti = None
+    if args.kitti:
+        from ..data.kitti import KittiFormatError, KittiSequence
+        try:
+            kitti = KittiSequence(args.kitti, args.seq)
+        except KittiFormatError as exc:
+            raise CliError(str(exc)) from None
+    odo = bench_odometry(reg, args.refine, refine_config, args.scans, max(args.warmup, 1),
+                         kitti=kitti)
     fig = {
         "device": str(device) + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""),
         "torch": torch.__version__,
@@ -231,7 +252,8 @@ def run(args) -> int:
     if batched is not None:
         print(f"    eager batch {args.batch:<3d}        {fig['batched_network_ms_per_pair']:8.2f} ms per pair "
               f"({fig['precision']})")
-    print(f"  per scan in odometry (node path, refine {args.refine}, simulated street, "
+    where = f"{args.kitti} seq {args.seq}" if args.kitti else "simulated street"
+    print(f"  per scan in odometry (node path, refine {args.refine}, {where}, "
           f"{odo['points_per_scan']:.0f} points; median of {odo['scans']} scans, "
           f"{odo['accepted']} accepted):")
     for key, label in ODOMETRY_STAGES:

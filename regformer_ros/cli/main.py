@@ -20,6 +20,7 @@ SUBCOMMANDS: Dict[str, str] = {
     "simulate": "generate a synthetic KITTI-layout LiDAR sequence with ground truth",
     "kitti2bag": "convert a KITTI odometry sequence to a rosbag2 bag",
     "bag2kitti": "write a bag's scans (and ground truth, if any) as a KITTI-layout sequence",
+    "pcd2kitti": "write a folder of PCD scans (and reference poses, if any) as a KITTI-layout sequence",
     "run": "run registration + odometry over a KITTI sequence or a bag, write a trajectory",
     "eval": "evaluate pair registration with the paper's protocol (RR, RTE, RRE)",
     "train": "train the network on KITTI-layout data",

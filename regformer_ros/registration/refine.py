@@ -98,6 +98,12 @@ class RefineConfig:
         map_horizon: voxels not seen by the last this many inserted scans are forgotten.
         map_max_correction_m, map_max_correction_deg: a map alignment that moves the pair's
             estimate farther than this is not trusted (the pair's estimate is kept).
+        clear_structure_inliers: early exit. The first proposal (the network's level 0, or
+            the first seed given) is refined alone first; when it verifies with at least
+            this structure inlier fraction (and passes every other check), the other
+            proposals are not refined at all. Below it, every proposal is refined and the
+            best selected, exactly as without the early exit. > 1 turns it off. Real gap-1
+            pairs verify at 0.85-0.95, so the early exit saves 4-5 coarse alignments there.
         covariance_scale: calibration of the Hessian covariance: the residual-scaled inverse
             Hessian treats neighbouring voxels as independent and under-states the spread of
             the estimates under re-noised, thinned, grid-shifted inputs by 1.6-11x in sigma
@@ -133,6 +139,7 @@ class RefineConfig:
     map_horizon: int = 30
     map_max_correction_m: float = 0.3
     map_max_correction_deg: float = 1.0
+    clear_structure_inliers: float = 0.6
 
     def __post_init__(self) -> None:
         positive = ("coarse_voxel", "coarse_max_corr", "fine_voxel", "fine_max_corr",
@@ -159,6 +166,10 @@ class RefineConfig:
             raise ValueError("refine structure_max_normal_z must be in (0, 1]")
         if not 0 <= self.min_structure_inliers <= 1:
             raise ValueError("refine min_structure_inliers must be in [0, 1]")
+        if not (math.isfinite(self.clear_structure_inliers)
+                and self.clear_structure_inliers >= self.min_structure_inliers):
+            raise ValueError("refine clear_structure_inliers must be >= min_structure_inliers "
+                             "(> 1 turns the early exit off)")
         if not 0 <= self.min_seed_overlap <= 1:
             raise ValueError("refine min_seed_overlap must be in [0, 1]")
         if not (math.isfinite(self.min_constraint) and self.min_constraint >= 0):
@@ -416,6 +427,10 @@ class GeometricRefiner:
                seeds: Sequence[Tuple[str, np.ndarray]]) -> RefineResult:
         """Refine every distinct seed coarse to fine, verify, select one.
 
+        With the early exit (``clear_structure_inliers`` <= 1) the first distinct seed is
+        refined alone first and, when it verifies clearly, selected without refining the
+        others; otherwise (and with the early exit off) the result is that of refining all.
+
         Args:
             source, target: preprocessed scans; the estimate maps source into target.
             seeds: (name, (4, 4) T_ts) in order of preference (the first wins ties).
@@ -433,48 +448,79 @@ class GeometricRefiner:
                     break
             else:
                 distinct.append((name, T, [name]))
+        memo: Dict[Tuple[str, int], Any] = {}    # (stage, seed index) -> result, both passes
+        if c.clear_structure_inliers <= 1.0 and len(distinct) > 1:
+            quick = self._refine_seeds(source, target, distinct[:1], memo, t0)
+            if quick.accepted and quick.best.structure_inliers >= c.clear_structure_inliers:
+                return quick
+        return self._refine_seeds(source, target, distinct, memo, t0)
+
+    def _overlap(self, source: GeoCloud, target: GeoCloud, T: np.ndarray) -> float:
+        """Fraction of the source's coarse points with a target point within coarse_max_corr
+        under T (one nearest-neighbour query)."""
+        c = self.cfg
+        q = np.asarray(source.coarse.points())[:, :3] @ T[:3, :3].T + T[:3, 3]
+        _, d2 = target.coarse_tree.batch_nearest_neighbor_search(q, num_threads=c.threads)
+        return float((np.asarray(d2) < c.coarse_max_corr ** 2).mean())
+
+    def _refine_seeds(self, source: GeoCloud, target: GeoCloud,
+                      distinct: Sequence[Tuple[str, np.ndarray, List[str]]],
+                      memo: Dict[Tuple[str, int], Any], t0: float) -> RefineResult:
+        """Overlap check, coarse, fine and verification of these distinct seeds -> result.
+
+        ``memo`` keeps each seed's overlap and coarse result and each coarse result's fine
+        one (by the seed's index in ``distinct``), so a second call over more seeds repeats
+        no alignment."""
+        c = self.cfg
         # stage 0: drop hopeless seeds (one nearest-neighbour query each)
-        src_c = np.asarray(source.coarse.points())[:, :3]
         kept = []
-        for name, T, names in distinct:
-            q = src_c @ T[:3, :3].T + T[:3, 3]
-            _, d2 = target.coarse_tree.batch_nearest_neighbor_search(q, num_threads=c.threads)
-            overlap = float((np.asarray(d2) < c.coarse_max_corr ** 2).mean())
-            if overlap >= c.min_seed_overlap:
-                kept.append((name, T, names))
+        for k, (name, T, names) in enumerate(distinct):
+            if ("overlap", k) not in memo:
+                memo[("overlap", k)] = self._overlap(source, target, T)
+            if memo[("overlap", k)] >= c.min_seed_overlap:
+                kept.append((k, name, T, names))
         if not kept:
             ms = (time.perf_counter() - t0) * 1e3
             return RefineResult(np.eye(4), False, f"no overlap: under every seed fewer than "
                                 f"{c.min_seed_overlap:.0%} of the points have a neighbour "
                                 f"within {c.coarse_max_corr:g} m", None, None, [], ms)
         # stage 1: coarse GICP from each kept seed; merge the results that coincide
-        coarse: List[Tuple[str, np.ndarray, np.ndarray, float, List[str]]] = []
-        for name, T, names in kept:
-            r = self._align(target.coarse, target.coarse_tree, source.coarse, T, c.coarse_max_corr)
-            Tc = np.asarray(r.T_target_source)
+        coarse: List[Tuple[int, str, np.ndarray, np.ndarray, float, List[str]]] = []
+        for k, name, T, names in kept:
+            if ("coarse", k) not in memo:
+                r = self._align(target.coarse, target.coarse_tree, source.coarse, T,
+                                c.coarse_max_corr)
+                memo[("coarse", k)] = (np.asarray(r.T_target_source),
+                                       r.num_inliers / max(source.coarse.size(), 1))
+            Tc, frac = memo[("coarse", k)]
             if not np.isfinite(Tc).all():
                 continue
-            frac = r.num_inliers / max(source.coarse.size(), 1)
-            for _, _, U, _, nm in coarse:
+            for _, _, _, U, _, nm in coarse:
                 if _close(U, Tc, c.seed_merge_m, c.seed_merge_deg):
                     nm.extend(names)
                     break
             else:
-                coarse.append((name, T, Tc, frac, list(names)))
+                coarse.append((k, name, T, Tc, frac, list(names)))
         # stage 2: fine GICP from the best distinct coarse results (seed order breaks ties)
-        order = sorted(range(len(coarse)), key=lambda k: -coarse[k][3])[: c.max_candidates]
+        order = sorted(range(len(coarse)), key=lambda j: -coarse[j][4])[: c.max_candidates]
         cands: List[Candidate] = []
-        for k in sorted(order):
-            name, T, Tc, _, names = coarse[k]
-            r = self._align(target.fine, target.fine_tree, source.fine, Tc, c.fine_max_corr)
-            if c.polish_max_corr > 0 and np.isfinite(r.T_target_source).all():
-                r = self._align(target.fine, target.fine_tree, source.fine, r.T_target_source,
-                                c.polish_max_corr)
-            Tf = np.asarray(r.T_target_source)
-            if not np.isfinite(Tf).all():
+        for j in sorted(order):
+            k, name, T, Tc, _, names = coarse[j]
+            if ("fine", k) not in memo:
+                r = self._align(target.fine, target.fine_tree, source.fine, Tc, c.fine_max_corr)
+                if c.polish_max_corr > 0 and np.isfinite(r.T_target_source).all():
+                    r = self._align(target.fine, target.fine_tree, source.fine,
+                                    r.T_target_source, c.polish_max_corr)
+                Tf = np.asarray(r.T_target_source)
+                if np.isfinite(Tf).all():
+                    memo[("fine", k)] = (Tf, self.score(source, target, Tf),
+                                         hessian_covariance(r.H, Tf, r.error, r.num_inliers,
+                                                            c.covariance_scale))
+                else:
+                    memo[("fine", k)] = None
+            if memo[("fine", k)] is None:
                 continue
-            sc = self.score(source, target, Tf)
-            cov = hessian_covariance(r.H, Tf, r.error, r.num_inliers, c.covariance_scale)
+            Tf, sc, cov = memo[("fine", k)]
             merged = next((x for x in cands if _close(x.transform, Tf, _SAME_SOLUTION_M,
                                                       _SAME_SOLUTION_DEG)), None)
             if merged is not None:

@@ -1,0 +1,301 @@
+#!/usr/bin/env python3
+"""Does the node keep a 10 Hz LiDAR, on real scans, also when the CPU is shared?
+
+For each input and each load, a fresh ``registration_node`` (its own process, default
+parameters unless ``--param``) is fed the input's scans at ``--rate`` Hz over DDS, reliable
+QoS, as Velodyne-like 32-byte points (x y z intensity ring + 3 reserved floats). Meanwhile
+``--busy`` other processes each keep one core busy (a plain busy loop, as another node on a
+robot would). Printed per run, and written to OUT/node_rate.json:
+
+- processed: scans that got an ordinary odometry message (verified; an inflated
+  prediction after a rejected pair does not count) / scans published;
+- latency p50 / p99: cloud published -> its odometry received (ms);
+- the node's own stage split: medians over the run of the per-scan stage times the node
+  reports in ``regformer/diagnostics`` (every 1 s);
+- accuracy: every two consecutive published poses against the reference of the two scans
+  they connect: RTE / RRE medians and the share within 0.5 m / 1 deg (a wrong pose counts
+  however fast it came).
+
+Inputs (``--input NAME=ROOT[:SEQ]``, repeatable; default: every one of these that exists):
+  kitti64     ../shared/data/kitti00_frames0-5 (6 real HDL-64E scans, played forwards then
+              backwards so that a run lasts ``--scans`` scans)
+  kitti_raw   .cache/real/kitti_raw (154 real HDL-64E scans; scripts/real_drives.sh)
+  hdl32e      .cache/real/hdl32e (97 real HDL-32E scans; scripts/real_drives.sh)
+  sim         a simulated street (seed 9090, generated here: no training or test seed)
+
+    .venv/bin/python benchmarks/node_rate.py --busy 0 1 2 --scans 100 --out docs/speed/node_rate
+    .venv/bin/python benchmarks/node_rate.py --input kitti_raw=.cache/real/kitti_raw --busy 1
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+from _node_process import start_node, stop_node  # noqa: E402
+
+NS = 1_000_000_000
+SHARED = REPO.parent / "shared" / "data"
+DEFAULT_INPUTS = {
+    "kitti64": f"{SHARED / 'kitti00_frames0-5'}:00",
+    "kitti_raw": f"{REPO / '.cache/real/kitti_raw'}:00",
+    "hdl32e": f"{REPO / '.cache/real/hdl32e'}:00",
+    "sim": "sim",
+}
+#: the node's per-scan stages as its diagnostics name them (``last_<stage>_ms``)
+STAGES = ("decode", "clean", "queue", "deskew", "projection", "encoder", "bat_heads",
+          "refine_preprocess", "refine", "map", "publish", "scan")
+
+
+def load_input(spec: str, n: int):
+    """-> (scans [(N, 4) float32], reference poses (M, 4, 4) in the LiDAR frame, frame index
+    of each published scan)."""
+    if spec == "sim":
+        from regformer_ros.data.simulate import SimConfig, Simulator
+        sim = Simulator(SimConfig(seed=9090, frames=n))
+        return [sim.scan(i) for i in range(n)], sim.poses_lidar, list(range(n))
+    from regformer_ros.data.kitti import KittiSequence
+    root, _, seq = spec.rpartition(":")
+    ks = KittiSequence(root, seq or "00")
+    m = min(len(ks), n)
+    scans = [ks.scan(i) for i in range(m)]
+    order, i, d = [], 0, 1
+    while len(order) < n:          # short sets: forwards, then backwards, ...
+        order.append(i)
+        if not 0 <= i + d < m:
+            d = -d
+        i += d
+    return scans, ks.poses_lidar, order
+
+
+def velodyne_points(scan: np.ndarray) -> np.ndarray:
+    """(N, 4) -> (N, 8) float32: x y z intensity ring and 3 reserved floats (32 bytes)."""
+    out = np.zeros((len(scan), 8), dtype=np.float32)
+    out[:, :4] = scan[:, :4]
+    elev = np.degrees(np.arctan2(scan[:, 2], np.hypot(scan[:, 0], scan[:, 1])))
+    out[:, 4] = np.clip(np.round((elev + 25.0) / 0.42), 0, 127)   # a plausible ring number
+    return out
+
+
+VELODYNE_FIELDS = ("x", "y", "z", "intensity", "ring", "reserved0", "reserved1", "reserved2")
+
+
+def thread_cpu_s(pid: int) -> dict:
+    """{"name/tid": CPU seconds} of each thread of ``pid`` (from /proc/PID/task)."""
+    out = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            raw = (task / "stat").read_text()
+        except OSError:
+            continue
+        name = raw[raw.index("(") + 1:raw.rindex(")")]
+        f = raw.rsplit(")", 1)[1].split()
+        out[f"{name}/{task.name}"] = (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+    return out
+
+
+def busy_loops(n: int):
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+
+
+def one_run(name: str, spec: str, busy: int, args, out: Path) -> dict:
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+
+    from regformer_ros.geometry import invert_transform
+    from regformer_ros.metrics import rre_deg, rte
+    from regformer_ros.ros.msgconv import pose_msg_to_matrix, stamp_to_ns
+    from regformer_ros.ros.pointcloud2 import encode
+
+    scans, poses_ref, order = load_input(spec, args.scans)
+    msgs_pts = [velodyne_points(s) for s in scans]
+    tag = f"{name}_busy{busy}"
+    node, log = start_node(out / f"{tag}.log", ["qos_reliability:=reliable",
+                                                "stats_interval:=1.0"] + list(args.param))
+    rclpy.init()
+    peer = rclpy.create_node("regformer_node_rate")
+    qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+    pub = peer.create_publisher(PointCloud2, "points", QoSProfile(
+        depth=10, reliability=ReliabilityPolicy.RELIABLE))
+    sent, arrivals, diags = {}, [], []
+    frame_of = {}
+
+    def on_odom(m):
+        cov = np.array(m.pose.covariance).reshape(6, 6)
+        arrivals.append((stamp_to_ns(m.header.stamp), time.monotonic(),
+                         pose_msg_to_matrix(m.pose.pose), float(np.trace(cov))))
+
+    def on_diag(m):
+        diags.append({kv.key: kv.value for kv in m.status[0].values})
+
+    peer.create_subscription(Odometry, "regformer/odometry", on_odom, qos)
+    peer.create_subscription(DiagnosticArray, "regformer/diagnostics", on_diag, qos)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (pub.get_subscription_count() > 0 and diags):
+        rclpy.spin_once(peer, timeout_sec=0.05)
+    if not diags:
+        stop_node(node, log)
+        peer.destroy_node()
+        rclpy.try_shutdown()
+        raise RuntimeError(f"the node did not come up; see {out / (tag + '.log')}")
+    loads = busy_loops(busy)
+    time.sleep(1.0 if busy else 0.0)
+    n_diag0 = len(diags)
+    cpu0, own0 = thread_cpu_s(node.pid), time.process_time()
+    period = 1.0 / args.rate
+    base = 1_700_000_000 * NS
+    t0 = time.monotonic()
+    try:
+        for k, idx in enumerate(order):
+            target = t0 + k * period
+            while time.monotonic() < target:
+                rclpy.spin_once(peer, timeout_sec=max(0.0, target - time.monotonic()))
+            s = base + int(k * period * NS)
+            pub.publish(encode(msgs_pts[idx], "velodyne", s, fields=VELODYNE_FIELDS))
+            sent[s] = time.monotonic()
+            frame_of[s] = idx
+        t_pub = time.monotonic() - t0
+        cpu1, own1 = thread_cpu_s(node.pid), time.process_time()
+        end = time.monotonic() + 3.0
+        while time.monotonic() < end:
+            rclpy.spin_once(peer, timeout_sec=0.05)
+    finally:
+        for p in loads:
+            p.kill()
+            p.wait()
+        alive = stop_node(node, log)
+        peer.destroy_node()
+        rclpy.try_shutdown()
+
+    # ordinary odometry only: an inflated prediction (>= 100x the covariance before it) is
+    # not a scan with odometry, nor is the step out of it an increment to score
+    ordinary, prev_trace = [], None
+    for s, t, P, tr in arrivals:
+        if prev_trace is not None and tr >= 99.0 * prev_trace:
+            prev_trace = tr
+            continue
+        ordinary.append((s, t, P))
+        prev_trace = tr
+    lat = np.array([(t - sent[s]) * 1e3 for s, t, _ in ordinary if s in sent])
+    err = []
+    for (s0, _, P0), (s1, _, P1) in zip(ordinary, ordinary[1:]):
+        a, b = frame_of.get(s0), frame_of.get(s1)
+        if a is None or b is None or poses_ref is None or a == b:
+            continue
+        T_est = invert_transform(P0) @ P1
+        T_ref = invert_transform(poses_ref[a]) @ poses_ref[b]
+        err.append((float(rte(T_est, T_ref)), float(rre_deg(T_est, T_ref))))
+    err = np.array(err).reshape(-1, 2)
+    window = diags[n_diag0:] or diags
+    stages = {}
+    for st in STAGES:
+        v = [float(d[f"last_{st}_ms"]) for d in window if f"last_{st}_ms" in d]
+        if v:
+            stages[st] = round(float(np.median(v)), 2)
+    last = diags[-1] if diags else {}
+    res = {
+        "input": name, "spec": spec, "busy_cores": busy, "rate_hz": args.rate,
+        "points_per_scan": int(np.median([len(s) for s in scans])),
+        "published": len(order), "odometry_messages": len(arrivals),
+        "processed": len(ordinary), "processed_pct": 100.0 * len(ordinary) / max(len(order), 1),
+        "latency_p50_ms": float(np.percentile(lat, 50)) if len(lat) else None,
+        "latency_p99_ms": float(np.percentile(lat, 99)) if len(lat) else None,
+        "node_stage_ms": stages,
+        "node_dropped": int(last.get("dropped", -1)),
+        "node_rejected": int(last.get("rejected", -1)),
+        "increments_scored": len(err),
+        "rte_median_m": float(np.median(err[:, 0])) if len(err) else None,
+        "rre_median_deg": float(np.median(err[:, 1])) if len(err) else None,
+        "increments_ok_pct": (100.0 * float(((err[:, 0] < 0.5) & (err[:, 1] < 1.0)).mean())
+                              if len(err) else None),
+        "node_alive_at_end": alive,
+        # while publishing: % of one core per node thread (>= 2 %), and this publisher's own
+        "node_threads_pct": dict(sorted(((k, round(100 * (v - cpu0.get(k, 0.0)) / t_pub, 1))
+                                         for k, v in cpu1.items()
+                                         if 100 * (v - cpu0.get(k, 0.0)) / t_pub >= 2.0),
+                                        key=lambda kv: -kv[1])),
+        "publisher_cpu_pct": round(100 * (own1 - own0) / t_pub, 1),
+        "params": list(args.param),
+    }
+    return res
+
+
+def fmt(r: dict) -> str:
+    st = r["node_stage_ms"]
+    split = " ".join(f"{k} {st[k]:.0f}" for k in ("queue", "encoder", "bat_heads",
+                                                    "refine_preprocess", "refine", "map")
+                     if k in st)
+    lat = (f"{r['latency_p50_ms']:6.0f} / {r['latency_p99_ms']:6.0f} ms"
+           if r["latency_p50_ms"] is not None else "      - /      - ms")
+    acc = (f"RTE {r['rte_median_m']:.3f} m, RRE {r['rre_median_deg']:.3f} deg, "
+           f"{r['increments_ok_pct']:.0f} % ok" if r["rte_median_m"] is not None else "no increments")
+    return (f"{r['input']:10s} busy {r['busy_cores']}  {r['points_per_scan']:>6d} pts  "
+            f"processed {r['processed']:3d}/{r['published']:3d} ({r['processed_pct']:5.1f} %)  "
+            f"latency p50/p99 {lat}  scan {st.get('scan', float('nan')):.0f} ms "
+            f"[{split}]  {acc}")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__.split("\n\n", 1)[1])
+    p.add_argument("--input", action="append", default=[], metavar="NAME=ROOT[:SEQ]",
+                   help="a KITTI-layout sequence (or NAME=sim); default: kitti64, kitti_raw, "
+                        "hdl32e (where converted) and sim")
+    p.add_argument("--busy", type=int, nargs="+", default=[0, 1, 2],
+                   help="cores kept busy by other processes, one run each (default 0 1 2)")
+    p.add_argument("--scans", type=int, default=60, help="scans published per run (default 60)")
+    p.add_argument("--rate", type=float, default=10.0, help="publish rate, Hz (default 10)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
+                   help="node parameter (repeatable), e.g. --param network:=on_demand")
+    p.add_argument("--dds-profile", metavar="XML",
+                   help="Fast DDS profile for the node and this process")
+    p.add_argument("--out", default="node_rate_out", help="output folder (default %(default)s)")
+    args = p.parse_args(argv)
+    if args.scans < 2 or args.rate <= 0 or any(b < 0 for b in args.busy):
+        p.error("--scans >= 2, --rate > 0 and --busy >= 0 are needed")
+    if args.dds_profile:
+        xml = Path(args.dds_profile).resolve()
+        if not xml.is_file():
+            p.error(f"--dds-profile: no such file {xml}")
+        os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(xml)
+    inputs = {}
+    for item in args.input:
+        name, sep, spec = item.partition("=")
+        if not sep:
+            p.error(f"--input {item!r}: expected NAME=ROOT[:SEQ] or NAME=sim")
+        inputs[name] = spec if spec == "sim" or ":" in spec else f"{spec}:00"
+    if not inputs:
+        inputs = {k: v for k, v in DEFAULT_INPUTS.items()
+                  if v == "sim" or Path(v.rpartition(":")[0]).is_dir()}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = []
+    for name, spec in inputs.items():
+        for busy in args.busy:
+            r = one_run(name, spec, busy, args, out)
+            results.append(r)
+            print(fmt(r), flush=True)
+            print(f"{'':10s} node threads (% of a core): "
+                  + ", ".join(f"{k} {v:.0f}" for k, v in r["node_threads_pct"].items())
+                  + f"; publisher {r['publisher_cpu_pct']:.0f}", flush=True)
+            (out / "node_rate.json").write_text(json.dumps(results, indent=2))
+    print(f"wrote {out / 'node_rate.json'} and the node logs beside it")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
