@@ -44,7 +44,17 @@ Every parameter, its default and meaning: ``node_config.PARAMETERS`` (mirrored b
 """
 from __future__ import annotations
 
-import sys
+import os
+
+# OpenMP threads that finish a parallel region sleep instead of spinning. torch and small_gicp
+# each bring a libgomp, and each reads OMP_WAIT_POLICY once, when it is loaded: so it is set
+# here, before either is imported (the user's own value wins). Spinning threads hold a core
+# that the DDS reader, the decoder or another process on the robot needs; with one core busy
+# elsewhere the network then ran 6-10x slower: 5 % of 10 Hz scans processed against 32 %
+# passive (benchmarks/node_rate.py --input sim=sim --busy 1; README, "Speed").
+OMP_WAIT_POLICY = os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import sys  # noqa: E402  (after the OpenMP policy above)
 import threading
 import time
 from dataclasses import dataclass
@@ -154,7 +164,8 @@ class RegistrationNode(Node):
             f"subscribed to {self.sub_points.topic_name} ({p.qos_reliability}, depth "
             f"{p.qos_depth}); odometry {p.odom_frame} -> "
             f"{p.base_frame or '<lidar frame>'}; TF {'on' if self.tf_broadcaster else 'off'}; "
-            f"registration: {self.pipeline.describe()}")
+            f"registration: {self.pipeline.describe()}; OpenMP wait policy "
+            f"{os.environ.get('OMP_WAIT_POLICY', '?')}")
 
     # ------------------------------------------------------------------------------ parameters
     def _declare_parameters(self) -> None:
