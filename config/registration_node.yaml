@@ -39,6 +39,13 @@
     # gicp: the network proposes, GICP refines and verifies each pair; none: publish the
     # network's estimate unverified
     refine: "gicp"
+    # always: RegFormer proposes on every pair (the default); on_demand: the constant-velocity
+    # prior alone where it verifies clearly, the network where it does not, at the start,
+    # after a stamp gap, a drop or a rejected pair, and every network_every-th pair (less CPU;
+    # README, 'Speed')
+    network: "always"
+    # with network on_demand: run the network at least every this many pairs
+    network_every: 10
     # local_map: refine each verified pair against a local map of recent scans (less drift);
     # pairs: chain the pair estimates
     odometry_mode: "local_map"

@@ -35,6 +35,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--format", choices=("kitti", "tum"), default=None,
                    help="trajectory format (default: kitti for --kitti, tum for --bag)")
     p.add_argument("--plot", default=None, help="also write a top-down trajectory plot (PNG)")
+    p.add_argument("--network", choices=("always", "on_demand"), default="always",
+                   help="always (default): the network proposes on every pair; on_demand: "
+                        "the constant-velocity prior alone where it verifies clearly, the "
+                        "network where it does not (as the node's network parameter)")
+    p.add_argument("--network-every", type=int, default=10,
+                   help="with --network on_demand: the network at least every N pairs "
+                        "(default 10)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_pipeline_arguments(p)
 
@@ -128,14 +135,21 @@ def _report(args, pipe, rec, gt, Tr, out_poses, fmt) -> None:
     T_gt = np.stack([invert_transform(gt_by_idx[i]) @ gt_by_idx[j] for i, j in rec.pairs])
     gt_eval = cam(gt)
     rows = [("network", rec.rel_net, rec.net_poses)]
+    if args.network == "on_demand":   # the network alone is measured where it ran
+        ran = np.isfinite(rec.rel_net).all(axis=(1, 2))
+        rows = [("network", rec.rel_net[ran], None)] if ran.any() else []
+        T_gt_net = T_gt[ran]
     if pipe.mode == "gicp":
         rows.append(("pipeline", rec.rel_est, rec.poses))
     for name, rel, traj in rows:
-        s = registration_summary(rel, T_gt)
+        s = registration_summary(rel, T_gt if traj is not None or name != "network"
+                                 else T_gt_net)
         print(f"{name:>8} pairs: RR {100 * s['rr']:.2f} % ({s['successes']}/{s['pairs']}), "
               f"RTE {s['rte_mean']:.4f} ± {s['rte_std']:.4f} m, RRE {s['rre_mean']:.4f} ± "
               f"{s['rre_std']:.4f} deg (over successes"
               + ("; rejected pairs count as failures)" if name == "pipeline" else ")"))
+        if traj is None:
+            continue
         est_eval = cam(traj)
         d = kitti_drift(gt_eval, est_eval)
         ate = ate_rmse(gt_eval, est_eval)
@@ -147,7 +161,7 @@ def _report(args, pipe, rec, gt, Tr, out_poses, fmt) -> None:
             print(f"{name:>8} trajectory: ATE {ate:.3f} m over a {d['path_length_m']:.0f} m "
                   f"path (KITTI drift needs >= 100 m: {d['reason']})")
     if args.plot:
-        curves = {"network alone": cam(rec.net_poses)}
+        curves = {"network alone": cam(rec.net_poses)} if args.network == "always" else {}
         if pipe.mode == "gicp":
             curves[f"pipeline ({pipe.odometry_mode})"] = cam(rec.poses)
         trajectory_plot(args.plot, gt_eval, curves,
@@ -171,7 +185,11 @@ def run(args) -> int:
         torch.set_num_threads(args.threads)
     pipe = load_pipeline(args)
     frames, total, gt_of, Tr, fmt = _open_input(args)
-    odo = Odometry(pipe, gap=args.gap)
+    try:
+        odo = Odometry(pipe, gap=args.gap, network=args.network,
+                       network_every=args.network_every)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
     rec = run_odometry(odo, frames, total, progress=not args.no_progress)
     if len(rec.poses) < 2:
         raise CliError(f"fewer than 2 usable scans ({len(rec.poses)}; {len(rec.skipped)} skipped)")
@@ -180,6 +198,7 @@ def run(args) -> int:
     print(f"pipeline: {pipe.describe()}")
     print(f"registration: {len(ms)} pairs at gap {args.gap}, median {np.median(ms):.1f} ms per "
           f"pair; accepted {len(ms) - len(rec.rejected)}, rejected {len(rec.rejected)} "
-          f"(published with inflated covariance), re-anchored {rec.reanchored} times")
+          f"(published with inflated covariance), re-anchored {rec.reanchored} times; the "
+          f"network ran on {odo.n_network} of them (--network {args.network})")
     _report(args, pipe, rec, gt_of(rec) if gt_of is not None else None, Tr, out_poses, fmt)
     return 0 if math.isfinite(float(rec.poses.sum())) else 1

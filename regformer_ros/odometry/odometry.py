@@ -46,7 +46,7 @@ from .deskew import motion_compensate, sweep_mid
 from ..geometry import (check_transform, compose_covariance, conjugate_covariance,
                        floor_covariance, invert_transform, orthonormalize, se3_exp, se3_log,
                        twist_from_relative)
-from ..registration.pipeline import FunctionPipeline, Scan
+from ..registration.pipeline import NETWORK_MODES, FunctionPipeline, Scan
 
 __all__ = [
     "ScanRejected",
@@ -273,6 +273,13 @@ class Odometry:
         deskew_passes: 2 (default) deskews each scan a second time from its raw points with
             the verified pair's own motion before the local-map refinement (``_redeskew``);
             1 keeps the first pass only.
+        network: "always" (default) runs the network on every pair; "on_demand" lets the
+            constant-velocity prior alone register a pair when it verifies clearly, and runs
+            the network where it does not, where there is no prior (start, a stamp gap
+            beyond ``max_prior_gap_s``, re-anchoring), after a drop (the pair spans more
+            than 1.5 times the previous pair's time), after a rejected pair, and at least
+            every ``network_every``-th pair (see ``pipeline.NETWORK_MODES``).
+        network_every: see ``network`` (>= 1; 1 = on every pair, as "always").
 
     Local map: when the pipeline keeps one (``RegistrationPipeline(odometry="local_map")``),
     each verified pair estimate is refined against a local map of recent accepted scans (the
@@ -298,7 +305,7 @@ class Odometry:
                  reject_inflation: float = 100.0,
                  reject_covariance: Sequence[float] = (1.0, 1.0, 1.0, 0.1, 0.1, 0.1),
                  max_prior_gap_s: float = 1.0, deskew: bool = True,
-                 deskew_passes: int = 2):
+                 deskew_passes: int = 2, network: str = "always", network_every: int = 10):
         if hasattr(pipeline, "admit") and hasattr(pipeline, "register"):
             if prepare is not None:
                 raise ValueError("prepare is for plain register functions; a pipeline admits "
@@ -329,6 +336,14 @@ class Odometry:
         if int(deskew_passes) not in (1, 2):
             raise ValueError(f"deskew_passes must be 1 or 2, got {deskew_passes}")
         self.deskew_passes = int(deskew_passes)
+        if network not in NETWORK_MODES:
+            raise ValueError(f"network must be one of {', '.join(NETWORK_MODES)}, got "
+                             f"{network!r}")
+        if isinstance(network_every, bool) or int(network_every) != network_every \
+                or network_every < 1:
+            raise ValueError(f"network_every must be an integer >= 1, got {network_every!r}")
+        self.network = network
+        self.network_every = int(network_every)
         self.reset()
 
     @staticmethod
@@ -357,6 +372,8 @@ class Odometry:
         self.n_rejected = 0
         self.n_reanchored = 0
         self.n_map_refined = 0
+        self.n_network = 0            # pairs on which the network ran
+        self._pairs_since_network = 0
         self._deskew_ms = 0.0
         self._map_dirty = False
         if hasattr(self.pipeline, "map_reset"):
@@ -465,15 +482,33 @@ class Odometry:
         """A scan's registration-frame pose -> the pose of the sensor at its stamp."""
         return pose if scan.to_stamp is None else pose @ scan.to_stamp
 
+    def _network_needed(self, scan: Scan, predicted: Optional[np.ndarray]) -> bool:
+        """Whether this pair must run the network (always, unless ``network="on_demand"``
+        finds a fresh prior on a regular stream; see the class docstring)."""
+        if self.network == "always" or predicted is None or len(self._history) < 2:
+            return True
+        if self.last_step is None or not self.last_step.accepted:
+            return True                   # after a rejected pair (or re-anchoring)
+        if self._pairs_since_network + 1 >= self.network_every:
+            return True
+        a, b = self._history
+        return scan.stamp_ns - b.stamp_ns > 1.5 * (b.stamp_ns - a.stamp_ns)   # a drop / gap
+
     def _register(self, scan: Scan, target: Frame, predicted: Optional[np.ndarray]):
         prior = None if predicted is None else invert_transform(target.pose_lidar) @ predicted
+        kw = {} if self._network_needed(scan, predicted) else {"network": False}
         t0 = time.perf_counter()
         try:
-            est = self.pipeline.register(scan, target.scan, prior)
+            est = self.pipeline.register(scan, target.scan, prior, **kw)
         except (ValueError, ArithmeticError, RuntimeError) as exc:
             raise ScanRejected("registration", f"registration failed: "
                                                f"{type(exc).__name__}: {exc}") from None
         ms = (time.perf_counter() - t0) * 1e3
+        if getattr(est, "levels", None) is not None:
+            self.n_network += 1
+            self._pairs_since_network = 0
+        else:
+            self._pairs_since_network += 1
         problem = check_transform(est.transform)
         if problem:
             raise ScanRejected("registration", problem)

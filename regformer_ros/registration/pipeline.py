@@ -46,6 +46,12 @@ SEED_KINDS = ("network", "prior", "identity")
 #: Odometry modes: "local_map" refines each verified pair estimate against a local map of
 #: recent scans (default, measured better); "pairs" chains the pair estimates.
 ODOMETRY_MODES = ("local_map", "pairs")
+#: When odometry runs the network (``odometry.Odometry(network=...)``, node parameter
+#: ``network``): "always" on every pair (default: the product's promise); "on_demand" only
+#: where the constant-velocity prior does not verify clearly, where there is none (start, a
+#: stamp gap, re-anchoring), after a drop or a rejected pair, and every ``network_every``-th
+#: pair.
+NETWORK_MODES = ("always", "on_demand")
 
 
 class InsufficientPointsError(ValueError):
@@ -301,19 +307,29 @@ class RegistrationPipeline:
             seeds.append(("identity", np.eye(4)))
         return seeds, levels, ms
 
-    def register(self, source: Any, target: Any, prior: Optional[np.ndarray] = None
-                 ) -> PairEstimate:
+    def register(self, source: Any, target: Any, prior: Optional[np.ndarray] = None,
+                 network: bool = True) -> PairEstimate:
         """Estimate T_ts for a pair of Scans (or raw arrays, cleaned here, not cached).
 
         Args:
             source: the newer scan; target: the older one.
             prior: optional (4, 4) guess of T_ts (odometry's constant-velocity prediction).
+            network: False (odometry's ``network="on_demand"``) tries the prior alone first,
+                without running the network: its refinement is the answer when it verifies
+                clearly (``RefineConfig.clear_structure_inliers``); otherwise the network
+                proposes and every seed is refined, as with True (the default). Ignored
+                without a prior or without GICP.
         Raises:
             ValueError: a scan is unusable (too few points for the network or GICP).
             FloatingPointError: the network produced a non-finite pose.
         """
         source = self._as_scan(source, "source")
         target = self._as_scan(target, "target")
+        tried_ms = (0.0, 0.0)     # preprocessing / refinement spent on a prior that did not do
+        if not network and prior is not None and self.mode != "none" and "prior" in self.seeds:
+            quick, tried_ms = self._register_prior(source, target, prior)
+            if quick is not None:
+                return quick
         split: Dict[str, float] = {}
         seeds, levels, net_ms = self.propose(source, target, prior, split)
         if self.mode == "none":
@@ -328,7 +344,26 @@ class RegistrationPipeline:
         best = res.best
         return PairEstimate(res.transform, res.accepted, res.reason, res.covariance, levels,
                             best.seed_name if best else "", best.structure_inliers if best
-                            else 0.0, net_ms, pre_ms, res.ms, res, network_split=split)
+                            else 0.0, net_ms, pre_ms + tried_ms[0], res.ms + tried_ms[1], res,
+                            network_split=split)
+
+    def _register_prior(self, source: Scan, target: Scan, prior: np.ndarray
+                        ) -> Tuple[Optional[PairEstimate], Tuple[float, float]]:
+        """The prior alone refined and verified -> (the estimate when it verifies clearly,
+        else None: the caller then asks the network; (preprocessing ms, refinement ms))."""
+        from .refine import RefineError
+        try:
+            pre_ms = self._preprocess((target, source))
+        except RefineError as exc:
+            raise InsufficientPointsError(str(exc)) from None
+        res = self.refiner.refine(source.geometry, target.geometry,
+                                  [("prior", np.asarray(prior, dtype=np.float64))])
+        best = res.best
+        if not (res.accepted and best.structure_inliers
+                >= self.refiner.cfg.clear_structure_inliers):
+            return None, (pre_ms, res.ms)
+        return PairEstimate(res.transform, True, "", res.covariance, None, "prior",
+                            best.structure_inliers, 0.0, pre_ms, res.ms, res), (0.0, 0.0)
 
 
     # ----------------------------------------------------------------------- local map
@@ -380,8 +415,8 @@ class FunctionPipeline:
             raise ValueError(f"expected a non-empty (N, 3|4) array, got shape {pts.shape}")
         return Scan(pts, int(stamp_ns), str(frame_id))
 
-    def register(self, source: Scan, target: Scan, prior: Optional[np.ndarray] = None
-                 ) -> PairEstimate:
+    def register(self, source: Scan, target: Scan, prior: Optional[np.ndarray] = None,
+                 network: bool = True) -> PairEstimate:
         t0 = time.perf_counter()
         out = self.fn(source.points, target.points)
         ms = (time.perf_counter() - t0) * 1e3

@@ -354,7 +354,8 @@ class RegistrationNode(Node):
                                  relative_fallback=p.relative_cov,
                                  relative_floor=p.relative_floor,
                                  max_prior_gap_s=p.max_prior_gap, deskew=p.deskew,
-                                 deskew_passes=p.deskew_passes)
+                                 deskew_passes=p.deskew_passes, network=p.network,
+                                 network_every=p.network_every)
 
     def _work(self, p: NodeConfig, ready: threading.Event) -> None:
         try:
@@ -531,6 +532,7 @@ class RegistrationNode(Node):
             "refine": self.cfg.refine, "reanchored": self.odometry.n_reanchored,
             "odometry_mode": self.pipeline.odometry_mode, "resets": self.n_resets,
             "map_refined": self.odometry.n_map_refined,
+            "network": self.cfg.network, "network_runs": self.odometry.n_network,
             "weights": self._weights_label, "trained": str(self.registrar.trained).lower(),
         }
         for kind, n in snap.rejected_by_kind.items():

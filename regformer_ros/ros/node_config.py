@@ -16,7 +16,7 @@ import numpy as np
 
 from ..geometry import extrinsic_matrix
 from ..odometry.odometry import DEFAULT_RELATIVE_FALLBACK, DEFAULT_RELATIVE_FLOOR
-from ..registration.pipeline import ODOMETRY_MODES
+from ..registration.pipeline import NETWORK_MODES, ODOMETRY_MODES
 from ..registration.refine import REFINE_MODES, RefineConfig
 
 #: name -> (default, meaning). The single list of the node's parameters (README table source).
@@ -47,6 +47,13 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
                          "~/.cache/regformer_ros"),
     "refine": ("gicp", "gicp: the network proposes, GICP refines and verifies each pair; "
                        "none: publish the network's estimate unverified"),
+    "network": ("always", "always: RegFormer proposes on every pair (the default); on_demand: "
+                          "the constant-velocity prior alone where it verifies clearly, the "
+                          "network where it does not, at the start, after a stamp gap, a drop "
+                          "or a rejected pair, and every network_every-th pair (less CPU; "
+                          "README, 'Speed')"),
+    "network_every": (10, "with network on_demand: run the network at least every this many "
+                          "pairs"),
     "odometry_mode": ("local_map", "local_map: refine each verified pair against a local map "
                                    "of recent scans (less drift); pairs: chain the pair "
                                    "estimates"),
@@ -164,6 +171,8 @@ class NodeConfig:
     deskew_passes: int
     max_prior_gap: float
     odometry_mode: str
+    network: str
+    network_every: int
     on_reject: str
     refine_config: RefineConfig    # fine_voxel, refine_max_range, refine_threads, min_structure_inliers, inlier_distance, max_sigma_m, max_sigma_deg
     publish_tf: bool
@@ -261,6 +270,8 @@ class NodeConfig:
                               f"{g['deskew_passes']!r}")
         p["max_prior_gap"] = as_float("max_prior_gap", 0.0)
         p["odometry_mode"] = as_choice("odometry_mode", ODOMETRY_MODES)
+        p["network"] = as_choice("network", NETWORK_MODES)
+        p["network_every"] = as_int("network_every", 1)
         p["on_reject"] = as_choice("on_reject", ("inflate", "skip"))
         try:
             p["refine_config"] = RefineConfig(
