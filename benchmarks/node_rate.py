@@ -125,7 +125,7 @@ def one_run(name: str, spec: str, busy: int, args, out: Path) -> dict:
     tag = f"{name}_busy{busy}"
     node, log = start_node(out / f"{tag}.log", ["qos_reliability:=reliable",
                                                 "stats_interval:=1.0"] + list(args.param))
-    rclpy.init()
+    rclpy.init(args=[])   # not this script's argv (its --param items look like remaps)
     peer = rclpy.create_node("regformer_node_rate")
     qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
     pub = peer.create_publisher(PointCloud2, "points", QoSProfile(

@@ -44,6 +44,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refine", choices=REFINE_MODES, default="gicp",
                    help="node parameter refine (default gicp: network proposes, GICP refines "
                         "and verifies)")
+    p.add_argument("--network", choices=("always", "on_demand"), default="always",
+                   help="node parameter network (default always: the network on every pair; "
+                        "on_demand: where the motion prior does not verify clearly)")
 
 
 def _log(msg: str) -> None:
@@ -167,6 +170,7 @@ def run(args) -> int:
     node_cmd = [sys.executable, "-m", "regformer_ros.ros.node", "--ros-args",
                 "-p", f"weights:={args.weights}", "-p", f"device:={args.device}",
                 "-p", f"gap:={args.gap}", "-p", f"refine:={args.refine}",
+                "-p", f"network:={args.network}",
                 "-p", f"backend:={'auto' if args.backend == 'aoti' else args.backend}",
                 "-p", "qos_reliability:=reliable",
                 "-p", "stats_interval:=2.0", "-p", "path_interval:=0.0"]
@@ -259,6 +263,14 @@ def run(args) -> int:
     if n_win:
         summary["latency_ms_mean"] = float(np.sum(lat) / n_win)
         summary["network_ms_mean"] = float(np.sum(net) / n_win)
+        summary["latency_ms_max"] = max(float(w.get("latency_ms_max", "nan")) for w in windows)
+    # the node's per-scan stage split: medians over its diagnostics (one scan per report)
+    stages = {}
+    for key in ("queue", "encoder", "bat_heads", "refine_preprocess", "refine", "map", "scan"):
+        v = [float(w[f"last_{key}_ms"]) for w in windows if f"last_{key}_ms" in w]
+        if v:
+            stages[key] = float(np.median(v))
+    summary["stage_ms_median"] = stages
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
 
     print()
@@ -280,9 +292,13 @@ def run(args) -> int:
               f"{n_rej}, re-anchored {summary['reanchored']} times")
     if n_win:
         print(f"  latency per scan        {summary['latency_ms_median']:.1f} ms median, "
-              f"{summary['latency_ms_mean']:.1f} ms mean, receive -> odometry "
+              f"{summary['latency_ms_mean']:.1f} ms mean, {summary['latency_ms_max']:.0f} ms "
+              "max, receive -> odometry "
               f"published (registration {summary['network_ms_mean']:.1f} ms per pair: network"
               f"{' + GICP' if summary['refine'] == 'gicp' else ''})")
+    if stages:
+        print("  node stages per scan    " + ", ".join(f"{k} {v:.0f}" for k, v in stages.items())
+              + " ms (medians of its diagnostics)")
     print(f"  odometry messages       {summary['odometry_messages']} (relative poses {summary['relative_pose_messages']})")
     print(f"  trajectory              path {path_len:.1f} m, ATE {ate:.3f} m, end-point error "
           f"{end_err:.2f} m ({summary['end_point_error_pct']:.2f} % of the path)")
