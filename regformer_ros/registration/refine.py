@@ -363,10 +363,12 @@ class GeometricRefiner:
         sg = _need_sg()
         c = self.cfg
         t0 = time.perf_counter()
-        xyz = np.asarray(points)[:, :3].astype(np.float64, copy=False)
-        r_h = np.hypot(xyz[:, 0], xyz[:, 1])
-        keep = (r_h < c.max_range) & (np.einsum("ij,ij->i", xyz, xyz) > c.min_range ** 2)
-        xyz = np.ascontiguousarray(xyz[keep])
+        # the crop in the points' own dtype, one float64 copy of what is kept (7 -> 4 ms on
+        # a 123k-point real scan)
+        p = np.asarray(points)[:, :3]
+        h2 = p[:, 0] * p[:, 0] + p[:, 1] * p[:, 1]
+        keep = (h2 < c.max_range ** 2) & (h2 + p[:, 2] * p[:, 2] > c.min_range ** 2)
+        xyz = np.ascontiguousarray(p[keep], dtype=np.float64)
         if len(xyz) < 2 * c.num_neighbors:
             raise RefineError(f"{len(xyz)} points within {c.min_range}-{c.max_range} m: too few "
                               "to refine")
