@@ -630,3 +630,54 @@ def test_second_deskew_pass_with_the_pairs_own_motion_beats_the_previous_velocit
         errs[passes] = np.array(e)
     assert errs[2].mean() < 0.7 * errs[1].mean(), errs
     assert errs[2][-4:].max() < 0.1, errs                   # stable to the end
+
+
+class _RecordingPipeline:
+    """A pipeline that returns the true motion and records whether the network was asked
+    for (``network`` keyword of ``RegistrationPipeline.register``)."""
+
+    def __init__(self, poses):
+        from regformer_ros.registration.pipeline import FunctionPipeline
+        self.poses = poses
+        self.asked = []
+        self._inner = FunctionPipeline(lambda s, t: None)
+
+    def admit(self, points, stamp_ns=0, frame_id="", times=None):
+        return self._inner.admit(points, stamp_ns, frame_id)
+
+    def register(self, source, target, prior=None, network=True):
+        from regformer_ros.registration.pipeline import PairEstimate
+        self.asked.append(network)
+        i, j = int(target.points[0, 0]), int(source.points[0, 0])
+        T = invert_transform(self.poses[i]) @ self.poses[j]
+        return PairEstimate(T, levels=np.stack([T] * 4) if network else None,
+                            seed="net0" if network else "prior")
+
+
+def test_network_on_demand_asks_for_the_network_at_start_after_drops_and_every_nth():
+    poses = trajectory(30)
+    pipe = _RecordingPipeline(poses)
+    odo = Odometry(pipe, gap=1, network="on_demand", network_every=4)
+    stamps = [k * DT_NS for k in range(12)] + [20 * DT_NS + k * DT_NS for k in range(8)]
+    for k, s in enumerate(stamps):          # a 0.9 s drop between the 12th and 13th scan
+        odo.process(np.full((10, 3), float(k)), s, "lidar")
+    asked = pipe.asked                      # one entry per pair (scan 0 has none)
+    assert asked[0] and not asked[1]        # no prior for scan 1; scans 0 and 1 give one
+    assert asked[11]                        # the pair across the drop
+    for k in range(2, len(asked)):
+        if not asked[k]:                    # never more than network_every - 1 without it
+            assert any(asked[max(0, k - 3):k]), asked
+    assert asked.count(False) >= 8
+    assert odo.n_network == asked.count(True)
+    always = _RecordingPipeline(poses)
+    o2 = Odometry(always, gap=1)
+    for k, s in enumerate(stamps):
+        o2.process(np.full((10, 3), float(k)), s, "lidar")
+    assert all(always.asked)
+
+
+@pytest.mark.parametrize("kw, words", [(dict(network="sometimes"), "network must be one of"),
+                                       (dict(network_every=0), "network_every")])
+def test_network_options_are_validated(kw, words):
+    with pytest.raises(ValueError, match=words):
+        Odometry(lambda s, t: np.eye(4), **kw)

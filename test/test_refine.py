@@ -186,3 +186,78 @@ def test_the_refine_none_result_is_the_network_level_0(pipeline, towns):
     assert enc[0] is not None and enc[1] is not None
     np.testing.assert_allclose(none.register(src, tgt).transform, e.transform, atol=1e-9)
     assert (src.encoding, tgt.encoding) == enc
+
+
+# ------------------------------------------------------------------------------ early exit
+def _count_aligns(refiner):
+    """Wrap the refiner's GICP call to count alignments (our own method, not a library)."""
+    calls = []
+    inner = refiner._align
+
+    def counted(*a, **kw):
+        calls.append(a[-1])
+        return inner(*a, **kw)
+    refiner._align = counted
+    return calls
+
+
+@needs_real
+def test_early_exit_takes_the_first_clear_proposal_and_falls_back_to_the_full_search():
+    """A real gap-1 pair: the first proposal verifies clearly, so only it is refined, and the
+    result is the full search's. A first proposal 25 m off does not verify: the full search
+    runs and gives exactly what it gives with the early exit off."""
+    seq = KittiSequence(REAL, "00")
+    ref = read_reference_increments(REAL / "reference_increments.txt")
+    # one thread: small_gicp's parallel reductions are not bit-reproducible across runs
+    on, off = GeometricRefiner(RefineConfig(threads=1)), GeometricRefiner(
+        RefineConfig(threads=1, clear_structure_inliers=2.0))
+    src, tgt = on.preprocess(seq.scan(2)), on.preprocess(seq.scan(1))
+    T_ref = ref[(1, 2)]
+    seeds = [("near", T_ref @ make_transform(np.eye(3), [0.4, -0.2, 0.0])),
+             ("identity", np.eye(4)), ("other", make_transform(np.eye(3), [1.0, 0.5, 0.0]))]
+    calls_on, calls_off = _count_aligns(on), _count_aligns(off)
+    r_on, r_off = on.refine(src, tgt, seeds), off.refine(src, tgt, seeds)
+    assert r_on.accepted and r_on.best.structure_inliers >= 0.6
+    assert len(calls_on) == 3                        # coarse, fine, polish of one seed
+    assert len(calls_off) > len(calls_on)
+    assert np.linalg.norm(r_on.transform[:3, 3] - T_ref[:3, 3]) < 0.05
+    assert np.linalg.norm(r_on.transform[:3, 3] - r_off.transform[:3, 3]) < 0.01
+
+    flip = np.diag([-1.0, -1.0, 1.0])              # turned around and 25 m off: hopeless
+    far = [("far", make_transform(flip, [25.0, 0.0, 0.0]))] + seeds
+    calls_on.clear(), calls_off.clear()
+    r_on, r_off = on.refine(src, tgt, far), off.refine(src, tgt, far)
+    assert r_on.best.seed_name != "far"
+    np.testing.assert_array_equal(r_on.transform, r_off.transform)
+    assert r_on.accepted == r_off.accepted and r_on.best.seed_name == r_off.best.seed_name
+    assert len(calls_on) == len(calls_off)          # the memo repeats no alignment
+
+
+def test_clear_structure_inliers_is_validated():
+    with pytest.raises(ValueError, match="clear_structure_inliers"):
+        RefineConfig(clear_structure_inliers=0.2)    # below min_structure_inliers
+
+
+@needs_real
+def test_network_on_demand_registers_the_real_scans_as_well_with_fewer_network_runs(pipeline):
+    """network="on_demand": the prior alone registers the real pairs where it verifies
+    clearly; the network runs on the first pair and every network_every-th; every pair is
+    still within 5 cm / 0.1 deg of the reference."""
+    seq = KittiSequence(REAL, "00")
+    ref = read_reference_increments(REAL / "reference_increments.txt")
+    pipeline.map_reset()
+    odo = Odometry(pipeline, gap=1, network="on_demand", network_every=3)
+    steps = [odo.process(seq.scan(i), int(seq.times[i] * 1e9) + 1, "velodyne")
+             for i in range(len(seq))]
+    ran = [s.estimate.levels is not None for s in steps[1:]]
+    assert ran[0] and not all(ran), ran        # the first pair has no prior
+    assert odo.n_network == sum(ran)
+    for k in range(1, 6):
+        s = steps[k]
+        assert s.accepted, s.reason
+        if not ran[k - 1]:
+            assert s.estimate.seed == "prior" and s.estimate.network_ms == 0.0
+        T_ref = ref[(k - 1, k)]
+        dt = np.linalg.norm(s.relative_lidar[:3, 3] - T_ref[:3, 3])
+        dr = rotation_angle_deg(s.relative_lidar[:3, :3] @ T_ref[:3, :3].T)
+        assert dt < 0.05 and dr < 0.1, (k, dt, dr)
