@@ -10,6 +10,13 @@ Arguments:
     points        the PointCloud2 topic to register (remaps the node's 'points')
     use_sim_time  true when replaying a bag with /clock (regformer replay BAG --clock)
     rviz          true to start RViz2 with config/regformer.rviz
+    dds_profile   Fast DDS profile of the node (default: share/regformer_ros/config/
+                  fastdds_large_data.xml: shared memory, clouds travel whole instead of in
+                  64 KB fragments; '' = Fast DDS's defaults, which a node on another machine
+                  needs). Give the LiDAR driver the same FASTRTPS_DEFAULT_PROFILES_FILE.
+
+The node runs with OMP_WAIT_POLICY=PASSIVE (OpenMP threads sleep instead of spinning when a
+parallel region ends; the node sets it itself too): README, "Speed".
 """
 import os
 
@@ -35,6 +42,9 @@ def generate_launch_description():
         DeclareLaunchArgument("use_sim_time", default_value="false",
                               description="use /clock (bag replay)"),
         DeclareLaunchArgument("rviz", default_value="false", description="start RViz2"),
+        DeclareLaunchArgument(
+            "dds_profile", default_value=os.path.join(share, "config", "fastdds_large_data.xml"),
+            description="Fast DDS profile of the node ('' = Fast DDS defaults)"),
         Node(
             package="regformer_ros",
             executable="registration_node",
@@ -42,6 +52,8 @@ def generate_launch_description():
             namespace=LaunchConfiguration("namespace"),
             parameters=[LaunchConfiguration("params_file"), {"use_sim_time": use_sim_time}],
             remappings=[("points", LaunchConfiguration("points"))],
+            additional_env={"FASTRTPS_DEFAULT_PROFILES_FILE": LaunchConfiguration("dds_profile"),
+                            "OMP_WAIT_POLICY": "PASSIVE"},
             output="screen",
             emulate_tty=True,
         ),

@@ -63,6 +63,32 @@ def test_compiled_network_matches_eager_on_real_pairs(cache, scans):
 
 
 @needs_cxx
+def test_the_compiled_network_runs_without_holding_the_gil(cache, scans):
+    """The no-GIL runner (registration.nogil) is built with the artifact and used: another
+    Python thread, woken just before the pair graph starts, runs while it is still running
+    (the plain AOTInductor runner holds the GIL for the whole pass, 100+ ms)."""
+    import threading
+    import time
+
+    fast = Registrar.load("default", backend="auto", compiled_dir=cache)
+    assert fast.compiled is not None and fast.compiled.releases_gil, fast.backend_note
+    assert "without holding the GIL" in fast.backend_note
+    es, et = fast.encode([scans[1], scans[0]])
+    fast.register_encoded(es, et)               # warm
+    go, ran = threading.Event(), []
+    t = threading.Thread(target=lambda: (go.wait(), ran.append(time.perf_counter())))
+    t.start()
+    time.sleep(0.05)
+    go.set()                                    # the thread needs the GIL to record its time
+    t0 = time.perf_counter()
+    fast.register_encoded(es, et)
+    t1 = time.perf_counter()
+    t.join()
+    assert t1 - t0 > 0.02, "the pair graph took too little time to tell"
+    assert ran and ran[0] < t1, (ran, t0, t1)
+
+
+@needs_cxx
 def test_compiled_pipeline_odometry_matches_eager(cache, scans):
     """Network + GICP + local map: the same relative poses from both backends."""
     out = []

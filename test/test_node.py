@@ -393,6 +393,10 @@ def test_latest_wins_drops_are_counted_and_reported(main_node):
     assert dropped > 0 and processed + dropped == n
     assert float(v["latency_ms_max"]) >= 0 and "window_dropped" in v
     assert any(m.status[0].level == DiagnosticStatus.WARN and "dropped" in m.status[0].message for m in peer.diags)
+    # the load policy is visible: the policy itself, and input vs processed rate
+    assert v["drop_policy"].startswith("latest wins")
+    assert float(v["input_rate_hz"]) >= float(v["processed_rate_hz"]) >= 0
+    assert any("falling behind" in m.status[0].message for m in peer.diags)
     # Accepted scans still compose one after the other (pairing is over accepted scans).
     got = peer.odom_stamps()
     assert got == sorted(got) and set(got) <= set(stamps)

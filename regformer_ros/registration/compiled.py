@@ -28,7 +28,7 @@ import shutil
 import tempfile
 import time
 from pathlib import Path
-from typing import Callable, List, Optional, Sequence, Tuple
+from typing import Any, Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -196,8 +196,11 @@ def build(model: RegFormer, device: torch.device, cache_dir: Optional[Path] = No
     nothing half-written behind). Reuses a complete artifact unless ``force``.
     """
     out, info = artifact_dir(model, device, cache_dir)
+    from . import nogil
     if (out / MANIFEST).is_file() and not force:
         progress(f"already built: {out}")
+        nogil.load_extension(Path(cache_dir or default_cache_dir()), build=True,
+                             progress=progress)
         return out
     from torch._inductor import aoti_compile_and_package
 
@@ -243,6 +246,7 @@ def build(model: RegFormer, device: torch.device, cache_dir: Optional[Path] = No
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     progress(f"built {out} in {manifest['build_s']:.0f} s")
+    nogil.load_extension(Path(cache_dir or default_cache_dir()), build=True, progress=progress)
     return out
 
 
@@ -250,7 +254,7 @@ class CompiledNetwork:
     """The three compiled graphs (projection, encoder, pair) of one network on one device,
     for a batch of one scan."""
 
-    def __init__(self, directory: Path, device: torch.device):
+    def __init__(self, directory: Path, device: torch.device, nogil_ext: Any = None):
         self.directory = Path(directory)
         self.device = device
         self.verify_diff = float("nan")   # set by ``load`` (the check against eager)
@@ -269,6 +273,20 @@ class CompiledNetwork:
             raise CompiledError(f"cannot load the compiled network in {self.directory}: "
                                 f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
                                 ) from None
+        # run without holding the GIL where the extension is built (``nogil``; verified
+        # against eager by ``verify`` like the plain runner)
+        self.releases_gil = False
+        if nogil_ext is not None:
+            from .nogil import NoGilModel
+            try:
+                self._project, self._encoder, self._pair = (
+                    NoGilModel(m, nogil_ext, self.directory / f)
+                    for m, f in ((self._project, PROJECTION_FILE), (self._encoder, ENCODER_FILE),
+                                 (self._pair, PAIR_FILE)))
+                self.releases_gil = True
+            except Exception as exc:  # noqa: BLE001 - keep the runner that holds the GIL
+                log.warning("the no-GIL runner failed to load the compiled network (%s: %s); "
+                            "it runs holding the GIL", type(exc).__name__, exc)
         self.load_s = time.perf_counter() - t0
 
     def project(self, points: torch.Tensor, sensor) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -315,7 +333,9 @@ def load(model: RegFormer, device: torch.device, cache_dir: Optional[Path] = Non
     directory, _ = artifact_dir(model, device, cache_dir)
     if not (directory / MANIFEST).is_file():
         return None
-    net = CompiledNetwork(directory, device)
+    from .nogil import load_extension
+    net = CompiledNetwork(directory, device,
+                          load_extension(Path(cache_dir or default_cache_dir())))
     if verify:
         net.verify_diff = net.verify(model)
     return net

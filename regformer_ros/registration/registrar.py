@@ -202,6 +202,10 @@ class Registrar:
             return "network backend: eager PyTorch"
         cache = Path(cache_dir) if cache_dir else None
         try:
+            if backend == "aoti":   # the no-GIL runner too, where it is missing (nogil)
+                from .nogil import load_extension
+                load_extension(cache or aot.default_cache_dir(), build=True,
+                               **({"progress": progress} if progress else {}))
             net = aot.load(self.model, self.device, cache)
             if net is None and backend == "aoti":
                 aot.build(self.model, self.device, cache, **({"progress": progress} if progress else {}))
@@ -216,8 +220,10 @@ class Registrar:
             return ("network backend: eager PyTorch (no compiled network for these weights at "
                     f"{where}; `regformer compile` builds one, about 1.5x faster)")
         self.compiled = net
+        gil = ("runs without holding the GIL" if net.releases_gil else
+               "holds the GIL while it runs: `regformer compile` builds the no-GIL runner")
         return (f"network backend: AOTInductor, {net.directory} (loaded in {net.load_s:.1f} s, "
-                f"matches eager to {net.verify_diff:.1e})")
+                f"matches eager to {net.verify_diff:.1e}; {gil})")
 
     @classmethod
     def load(cls, weights: Optional[PathLike] = "default", device: str = "cpu",

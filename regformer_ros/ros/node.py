@@ -511,8 +511,13 @@ class RegistrationNode(Node):
         status.name = f"{self.get_fully_qualified_name()}: odometry"
         status.hardware_id = self._enqueued_frame or self.cfg.lidar_frame or ""
         problems = []
+        rate_in = snap.window_received / snap.window_s if snap.window_s > 0 else 0.0
+        rate_out = snap.window_processed / snap.window_s if snap.window_s > 0 else 0.0
         if snap.window_dropped:
-            problems.append(f"{snap.window_dropped} scans dropped")
+            # the load policy: the newest scan is processed, stale ones are dropped (never
+            # queued), so the output lags by at most one scan's processing
+            problems.append(f"falling behind: {rate_out:.1f} of {rate_in:.1f} Hz processed, "
+                            f"{snap.window_dropped} stale scans dropped (latest wins)")
         if not self.registrar.trained:
             problems.append("weights untrained")
         status.level = DiagnosticStatus.WARN if problems else DiagnosticStatus.OK
@@ -522,6 +527,9 @@ class RegistrationNode(Node):
             "rejected": snap.rejected, "drop_rate": f"{snap.drop_rate:.4f}",
             "window_s": f"{snap.window_s:.3f}", "window_received": snap.window_received,
             "window_processed": snap.window_processed, "window_dropped": snap.window_dropped,
+            "input_rate_hz": f"{rate_in:.2f}", "processed_rate_hz": f"{rate_out:.2f}",
+            "drop_policy": f"latest wins (queue_size {self.cfg.queue_size}): stale scans are "
+                           "dropped, the newest is processed next",
             "latency_ms_mean": f"{snap.latency_ms_mean:.2f}",
             "latency_ms_max": f"{snap.latency_ms_max:.2f}",
             "latency_ms_median": f"{snap.latency_ms_median:.2f}",
