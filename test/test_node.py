@@ -395,7 +395,11 @@ def test_latest_wins_drops_are_counted_and_reported(main_node):
     assert any(m.status[0].level == DiagnosticStatus.WARN and "dropped" in m.status[0].message for m in peer.diags)
     # the load policy is visible: the policy itself, and input vs processed rate
     assert v["drop_policy"].startswith("latest wins")
-    assert float(v["input_rate_hz"]) >= float(v["processed_rate_hz"]) >= 0
+    rates = [{kv.key: kv.value for kv in m.status[0].values} for m in peer.diags]
+    rates = [(float(r["input_rate_hz"]), float(r["processed_rate_hz"])) for r in rates
+             if "input_rate_hz" in r]
+    assert rates and all(i >= 0 and p >= 0 for i, p in rates)
+    assert any(i > p for i, p in rates)          # a window in which the input outran it
     assert any("falling behind" in m.status[0].message for m in peer.diags)
     # Accepted scans still compose one after the other (pairing is over accepted scans).
     got = peer.odom_stamps()
