@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import hashlib
 import importlib.util
+import os
+import sys
 from pathlib import Path
 from typing import Any, Callable, Optional
 
@@ -89,6 +91,9 @@ def load_extension(cache_dir: Path, build: bool = False,
     d.mkdir(parents=True, exist_ok=True)
     progress("building the no-GIL runner of the compiled network (about a minute, once per "
              "torch version) ...")
+    # ninja comes with the environment (requirements.txt): its bin folder may not be on PATH
+    path = os.environ.get("PATH", "")
+    os.environ["PATH"] = str(Path(sys.executable).parent) + os.pathsep + path
     try:
         load_inline(_key(), cpp_sources=[SOURCE], build_directory=str(d),
                     extra_cflags=["-O2"], verbose=False)
@@ -97,6 +102,8 @@ def load_extension(cache_dir: Path, build: bool = False,
         progress(f"the no-GIL runner could not be built ({type(exc).__name__}: {first[:200]}); "
                  "the compiled network runs holding the GIL")
         return None
+    finally:
+        os.environ["PATH"] = path
     return _import(so) if so.is_file() else None
 
 
