@@ -1,5 +1,6 @@
 """The registration node in its own process, for the benchmarks that feed it over DDS
-(``fuzz.py``, ``soak.py``): one private ROS domain, Fast DDS, discovery on this machine."""
+(``fuzz.py``, ``soak.py``, ``node_rate.py``): one private ROS domain, Fast DDS, discovery on
+this machine; and its RSS and CPU, per process and per thread, from /proc."""
 from __future__ import annotations
 
 import os
@@ -48,3 +49,34 @@ def stop_node(node: subprocess.Popen, log) -> bool:
             os.killpg(node.pid, signal.SIGKILL)
     log.close()
     return alive
+
+
+# ---------------------------------------------------------- the node's CPU and memory (/proc)
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def _stat_cpu_s(raw: str) -> float:
+    """utime + stime in seconds from a /proc/.../stat line."""
+    fields = raw.rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def cpu_s(pid: int) -> float:
+    return _stat_cpu_s(Path(f"/proc/{pid}/stat").read_text())
+
+
+def thread_cpu_s(pid: int) -> dict:
+    """{"name/tid": CPU seconds} of each thread of ``pid`` (from /proc/PID/task)."""
+    out = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            raw = (task / "stat").read_text()
+        except OSError:
+            continue
+        name = raw[raw.index("(") + 1:raw.rindex(")")]
+        out[f"{name}/{task.name}"] = _stat_cpu_s(raw)
+    return out

@@ -42,7 +42,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from _node_process import start_node, stop_node  # noqa: E402
+from _node_process import start_node, stop_node, thread_cpu_s  # noqa: E402
 
 NS = 1_000_000_000
 SHARED = REPO.parent / "shared" / "data"
@@ -88,20 +88,6 @@ def velodyne_points(scan: np.ndarray) -> np.ndarray:
 
 
 VELODYNE_FIELDS = ("x", "y", "z", "intensity", "ring", "reserved0", "reserved1", "reserved2")
-
-
-def thread_cpu_s(pid: int) -> dict:
-    """{"name/tid": CPU seconds} of each thread of ``pid`` (from /proc/PID/task)."""
-    out = {}
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        try:
-            raw = (task / "stat").read_text()
-        except OSError:
-            continue
-        name = raw[raw.index("(") + 1:raw.rindex(")")]
-        f = raw.rsplit(")", 1)[1].split()
-        out[f"{name}/{task.name}"] = (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
-    return out
 
 
 def busy_loops(n: int):

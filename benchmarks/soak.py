@@ -36,39 +36,10 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from _node_process import start_node, stop_node  # noqa: E402
+from _node_process import (cpu_s, rss_mb, start_node, stop_node,  # noqa: E402
+                           thread_cpu_s)
 
 NS = 1_000_000_000
-
-
-def _rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024.0
-    return float("nan")
-
-
-def _stat_cpu_s(raw: str) -> float:
-    """utime + stime in seconds from a /proc/.../stat line."""
-    fields = raw.rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def _cpu_s(pid: int) -> float:
-    return _stat_cpu_s(Path(f"/proc/{pid}/stat").read_text())
-
-
-def _thread_cpu_s(pid: int) -> dict:
-    """{"name/tid": CPU seconds} of each thread of ``pid`` (from /proc/PID/task)."""
-    out = {}
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        try:
-            raw = (task / "stat").read_text()
-        except OSError:
-            continue
-        name = raw[raw.index("(") + 1:raw.rindex(")")]
-        out[f"{name}/{task.name}"] = _stat_cpu_s(raw)
-    return out
 
 
 def main(argv=None) -> int:
@@ -154,9 +125,9 @@ def main(argv=None) -> int:
     next_pub, next_sample = t_start, t_start + args.sample
     k, direction, idx = 0, 1, 0
     base = 1_700_000_000 * NS
-    rss0 = _rss_mb(node.pid)
-    cpu_prev, t_prev, n_arr_prev = _cpu_s(node.pid), t_start, 0
-    threads_prev = _thread_cpu_s(node.pid)
+    rss0 = rss_mb(node.pid)
+    cpu_prev, t_prev, n_arr_prev = cpu_s(node.pid), t_start, 0
+    threads_prev = thread_cpu_s(node.pid)
     late, own_prev = [], time.process_time()   # publisher: ms behind its schedule; its CPU
     bar = tqdm(total=int(args.duration), unit="s", desc="soak")
     while time.monotonic() - t_start < args.duration and node.poll() is None:
@@ -175,13 +146,13 @@ def main(argv=None) -> int:
         if now >= next_sample:
             window = arrivals[n_arr_prev:]
             lat = np.array([(t - sent[s]) * 1e3 for s, t in window if s in sent])
-            cpu = _cpu_s(node.pid)
-            threads = _thread_cpu_s(node.pid)
+            cpu = cpu_s(node.pid)
+            threads = thread_cpu_s(node.pid)
             busy = {k2: 100 * (v - threads_prev.get(k2, 0.0)) / max(now - t_prev, 1e-9)
                     for k2, v in threads.items()}
             threads_prev = threads
             samples.append({
-                "t_s": now - t_start, "rss_mb": _rss_mb(node.pid),
+                "t_s": now - t_start, "rss_mb": rss_mb(node.pid),
                 "cpu_pct": 100 * (cpu - cpu_prev) / max(now - t_prev, 1e-9),
                 "sent": k, "odometry": len(arrivals),
                 "latency_p50_ms": float(np.percentile(lat, 50)) if len(lat) else None,
