@@ -118,11 +118,16 @@ def artifact_key(info: dict) -> str:
     return hashlib.sha256(json.dumps(info, sort_keys=True).encode()).hexdigest()[:20]
 
 
+def cache_root(cache_dir: Optional[Path] = None) -> Path:
+    """The cache folder in use: ``cache_dir``, else :func:`default_cache_dir`."""
+    return Path(cache_dir or default_cache_dir())
+
+
 def artifact_dir(model: RegFormer, device: torch.device, cache_dir: Optional[Path] = None
                  ) -> Tuple[Path, dict]:
     """-> (folder the artifact for this network and device lives in, its info)."""
     info = artifact_info(model, device)
-    return Path(cache_dir or default_cache_dir()) / "compiled" / artifact_key(info), info
+    return cache_root(cache_dir) / "compiled" / artifact_key(info), info
 
 
 class _ProjectionGraph(nn.Module):
@@ -190,17 +195,25 @@ def _log_progress(text: str) -> None:
 
 def build(model: RegFormer, device: torch.device, cache_dir: Optional[Path] = None,
           progress: Callable[[str], None] = _log_progress, force: bool = False) -> Path:
-    """Export and compile both graphs for ``model`` on ``device`` -> the artifact folder.
+    """Export and compile both graphs for ``model`` on ``device`` -> the artifact folder,
+    and the no-GIL runner (``nogil``) where it is missing.
 
     Written into a temporary folder and moved into place when complete (a killed build leaves
     nothing half-written behind). Reuses a complete artifact unless ``force``.
     """
+    from .nogil import load_extension
+
+    out = _build_graphs(model, device, cache_dir, progress, force)
+    load_extension(cache_root(cache_dir), build=True, progress=progress)
+    return out
+
+
+def _build_graphs(model: RegFormer, device: torch.device, cache_dir: Optional[Path],
+                  progress: Callable[[str], None], force: bool) -> Path:
+    """The three graphs of :func:`build` -> the artifact folder."""
     out, info = artifact_dir(model, device, cache_dir)
-    from . import nogil
     if (out / MANIFEST).is_file() and not force:
         progress(f"already built: {out}")
-        nogil.load_extension(Path(cache_dir or default_cache_dir()), build=True,
-                             progress=progress)
         return out
     from torch._inductor import aoti_compile_and_package
 
@@ -246,7 +259,6 @@ def build(model: RegFormer, device: torch.device, cache_dir: Optional[Path] = No
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     progress(f"built {out} in {manifest['build_s']:.0f} s")
-    nogil.load_extension(Path(cache_dir or default_cache_dir()), build=True, progress=progress)
     return out
 
 
@@ -334,8 +346,7 @@ def load(model: RegFormer, device: torch.device, cache_dir: Optional[Path] = Non
     if not (directory / MANIFEST).is_file():
         return None
     from .nogil import load_extension
-    net = CompiledNetwork(directory, device,
-                          load_extension(Path(cache_dir or default_cache_dir())))
+    net = CompiledNetwork(directory, device, load_extension(cache_root(cache_dir)))
     if verify:
         net.verify_diff = net.verify(model)
     return net

@@ -119,9 +119,7 @@ class NoGilModel:
     """
 
     def __init__(self, model: Any, ext: Any, package_path: Path):
-        spec = model.loader.get_call_spec()
-        self._in_spec = pytree.treespec_loads(spec[0])
-        self._out_spec = pytree.treespec_loads(spec[1])
+        self._out_spec = pytree.treespec_loads(model.loader.get_call_spec()[1])
         self._runner = ext.NoGilLoader(str(package_path))
 
     def __call__(self, *args: torch.Tensor) -> Any:

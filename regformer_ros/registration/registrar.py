@@ -202,14 +202,9 @@ class Registrar:
             return "network backend: eager PyTorch"
         cache = Path(cache_dir) if cache_dir else None
         try:
-            if backend == "aoti":   # the no-GIL runner too, where it is missing (nogil)
-                from .nogil import load_extension
-                load_extension(cache or aot.default_cache_dir(), build=True,
-                               **({"progress": progress} if progress else {}))
-            net = aot.load(self.model, self.device, cache)
-            if net is None and backend == "aoti":
+            if backend == "aoti":   # builds what is missing: the graphs, the no-GIL runner
                 aot.build(self.model, self.device, cache, **({"progress": progress} if progress else {}))
-                net = aot.load(self.model, self.device, cache)
+            net = aot.load(self.model, self.device, cache)
         except aot.CompiledError as exc:
             if backend == "aoti":
                 raise
