@@ -26,6 +26,7 @@ DEMO_SEED = 4242  # never used by the training data (seeds 1000-1015, 2000-2001,
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from ..registration.pipeline import NETWORK_MODES
     from ..registration.refine import REFINE_MODES
 
     p.add_argument("--frames", type=int, default=60, help="scans in the demo sequence (default 60)")
@@ -44,7 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refine", choices=REFINE_MODES, default="gicp",
                    help="node parameter refine (default gicp: network proposes, GICP refines "
                         "and verifies)")
-    p.add_argument("--network", choices=("always", "on_demand"), default="always",
+    p.add_argument("--network", choices=NETWORK_MODES, default="always",
                    help="node parameter network (default always: the network on every pair; "
                         "on_demand: where the motion prior does not verify clearly)")
 

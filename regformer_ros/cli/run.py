@@ -18,6 +18,8 @@ from .main import CliError, add_pipeline_arguments, load_pipeline
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from ..registration.pipeline import NETWORK_MODES
+
     src = p.add_argument_group("input (one of)")
     src.add_argument("--kitti", metavar="ROOT", help="KITTI-layout dataset root (with --seq)")
     src.add_argument("--seq", help="KITTI sequence id")
@@ -35,7 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--format", choices=("kitti", "tum"), default=None,
                    help="trajectory format (default: kitti for --kitti, tum for --bag)")
     p.add_argument("--plot", default=None, help="also write a top-down trajectory plot (PNG)")
-    p.add_argument("--network", choices=("always", "on_demand"), default="always",
+    p.add_argument("--network", choices=NETWORK_MODES, default="always",
                    help="always (default): the network proposes on every pair; on_demand: "
                         "the constant-velocity prior alone where it verifies clearly, the "
                         "network where it does not (as the node's network parameter)")
@@ -134,16 +136,15 @@ def _report(args, pipe, rec, gt, Tr, out_poses, fmt) -> None:
     gt_by_idx = dict(zip(rec.indices.tolist(), gt))
     T_gt = np.stack([invert_transform(gt_by_idx[i]) @ gt_by_idx[j] for i, j in rec.pairs])
     gt_eval = cam(gt)
-    rows = [("network", rec.rel_net, rec.net_poses)]
+    # (name, estimated pairs, their ground truth, trajectory or None)
+    rows = [("network", rec.rel_net, T_gt, rec.net_poses)]
     if args.network == "on_demand":   # the network alone is measured where it ran
         ran = np.isfinite(rec.rel_net).all(axis=(1, 2))
-        rows = [("network", rec.rel_net[ran], None)] if ran.any() else []
-        T_gt_net = T_gt[ran]
+        rows = [("network", rec.rel_net[ran], T_gt[ran], None)] if ran.any() else []
     if pipe.mode == "gicp":
-        rows.append(("pipeline", rec.rel_est, rec.poses))
-    for name, rel, traj in rows:
-        s = registration_summary(rel, T_gt if traj is not None or name != "network"
-                                 else T_gt_net)
+        rows.append(("pipeline", rec.rel_est, T_gt, rec.poses))
+    for name, rel, rel_gt, traj in rows:
+        s = registration_summary(rel, rel_gt)
         print(f"{name:>8} pairs: RR {100 * s['rr']:.2f} % ({s['successes']}/{s['pairs']}), "
               f"RTE {s['rte_mean']:.4f} ± {s['rte_std']:.4f} m, RRE {s['rre_mean']:.4f} ± "
               f"{s['rre_std']:.4f} deg (over successes"

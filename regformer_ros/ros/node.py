@@ -165,7 +165,7 @@ class RegistrationNode(Node):
             f"{p.qos_depth}); odometry {p.odom_frame} -> "
             f"{p.base_frame or '<lidar frame>'}; TF {'on' if self.tf_broadcaster else 'off'}; "
             f"registration: {self.pipeline.describe()}; OpenMP wait policy "
-            f"{os.environ.get('OMP_WAIT_POLICY', '?')}")
+            f"{OMP_WAIT_POLICY}")
 
     # ------------------------------------------------------------------------------ parameters
     def _declare_parameters(self) -> None:
