@@ -121,6 +121,10 @@ def test_pcd2kitti_writes_a_sequence_in_natural_order_with_its_poses(tmp_path, c
     np.testing.assert_allclose(seq.poses_lidar, poses, atol=1e-9)    # identity Tr
     # a second run refuses to overwrite; poses of the wrong length are a usage error
     assert regformer(["pcd2kitti", str(src), str(root), "--seq", "3", "--no-progress"]) == 2
+    # --overwrite without --poses: the old poses go with the old scans
+    assert regformer(["pcd2kitti", str(src), str(root), "--seq", "3", "--overwrite",
+                      "--no-progress"]) == 0
+    assert not (root / "poses" / "03.txt").exists() and len(KittiSequence(root, "03")) == 3
     write_poses(tmp_path / "short.txt", poses[:2])
     assert regformer(["pcd2kitti", str(src), str(tmp_path / "k2"), "--poses",
                       str(tmp_path / "short.txt"), "--no-progress"]) == 2

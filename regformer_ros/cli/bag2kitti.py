@@ -19,7 +19,7 @@ import argparse
 import sys
 import warnings
 
-from .main import CliError
+from .main import CliError, prepare_sequence_dir
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -49,7 +49,6 @@ def run(args: argparse.Namespace) -> int:
     from ..data.simulate import normalize_seq
     from ..fileio import atomic_write
     from ..geometry import invert_transform
-    from pathlib import Path
 
     try:
         seq = normalize_seq(args.seq)
@@ -58,20 +57,7 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     if args.topic not in topics:
         raise CliError(f"topic {args.topic} not in the bag; topics: {', '.join(sorted(topics))}")
-    seq_dir = Path(args.out_root) / "sequences" / seq
-    vel = seq_dir / "velodyne"
-    old = sorted(vel.glob("*.bin")) if vel.is_dir() else []
-    if old and not args.overwrite:
-        raise CliError(f"{vel} already holds {len(old)} scans (--overwrite replaces them)")
-    try:
-        vel.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise CliError(f"cannot write {args.out_root}: {exc.strerror or exc}") from None
-    for p in old:
-        p.unlink()
-    pose_file = Path(args.out_root) / "poses" / f"{seq}.txt"
-    if pose_file.is_file():
-        pose_file.unlink()                 # poses of the old scans would not match
+    seq_dir, vel, pose_file = prepare_sequence_dir(args.out_root, seq, args.overwrite)
 
     stamps, skipped = [], 0
     bar = tqdm(total=topics[args.topic].count, desc=f"bag2kitti {seq}", unit="scan",

@@ -112,6 +112,34 @@ def load_pipeline(args, **kwargs):
         raise CliError(str(exc)) from None
 
 
+def prepare_sequence_dir(out_root, seq: str, overwrite: bool):
+    """The output folders of a converter (bag2kitti, pcd2kitti) writing sequence ``seq``
+    under the KITTI-layout root ``out_root`` -> (sequence folder, its velodyne folder, the
+    poses file). Refuses a sequence that already holds scans unless ``overwrite``; with it,
+    removes the old scans and the old poses (they would not match the new scans).
+
+    Raises:
+        CliError: scans there without ``overwrite``, or the folder cannot be written.
+    """
+    from pathlib import Path
+
+    seq_dir = Path(out_root) / "sequences" / seq
+    vel = seq_dir / "velodyne"
+    old = sorted(vel.glob("*.bin")) if vel.is_dir() else []
+    if old and not overwrite:
+        raise CliError(f"{vel} already holds {len(old)} scans (--overwrite replaces them)")
+    try:
+        vel.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CliError(f"cannot write {out_root}: {exc.strerror or exc}") from None
+    for f in old:
+        f.unlink()
+    pose_file = Path(out_root) / "poses" / f"{seq}.txt"
+    if pose_file.is_file():
+        pose_file.unlink()
+    return seq_dir, vel, pose_file
+
+
 def _load(name: str):
     return importlib.import_module(f"regformer_ros.cli.{name}")
 

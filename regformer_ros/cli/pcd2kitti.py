@@ -24,7 +24,7 @@ import re
 from pathlib import Path
 from typing import List
 
-from .main import CliError
+from .main import CliError, prepare_sequence_dir
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -115,15 +115,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         times = np.arange(n, dtype=np.float64) / args.rate
 
-    root = Path(args.out_root)
-    seq_dir = root / "sequences" / seq
-    vel = seq_dir / "velodyne"
-    if vel.is_dir() and any(vel.glob("*.bin")):
-        if not args.overwrite:
-            raise CliError(f"{vel} already holds scans (use --overwrite to replace them)")
-        for f in vel.glob("*.bin"):
-            f.unlink()
-    vel.mkdir(parents=True, exist_ok=True)
+    seq_dir, vel, pose_file = prepare_sequence_dir(args.out_root, seq, args.overwrite)
     counts = []
     for i, f in enumerate(tqdm(files, desc="pcd2kitti", unit="scan", disable=args.no_progress)):
         try:
@@ -135,13 +127,14 @@ def run(args: argparse.Namespace) -> int:
             raise CliError(f"{f}: {int(ok.sum())} finite points, fewer than "
                            f"--min-points={args.min_points}")
         pts = np.concatenate([cloud.xyz[ok], intensity_0_1(cloud)[ok, None]], axis=1)
-        write_scan(vel / f"{i:06d}.bin", pts)
+        with atomic_write(vel / f"{i:06d}.bin") as tmp:
+            write_scan(tmp, pts)
         counts.append(int(ok.sum()))
     write_calib(seq_dir / "calib.txt", np.eye(4))
     with atomic_write(seq_dir / "times.txt") as tmp:
         tmp.write_text("".join(f"{t:.6f}\n" for t in times))
     if poses is not None:
-        write_poses(root / "poses" / f"{seq}.txt", poses)
+        write_poses(pose_file, poses)
     print(f"wrote {n} scans ({min(counts)}-{max(counts)} points) to {seq_dir}"
-          + (f" and {n} poses to {root / 'poses' / (seq + '.txt')}" if poses is not None else ""))
+          + (f" and {n} poses to {pose_file}" if poses is not None else ""))
     return 0
