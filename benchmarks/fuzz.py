@@ -15,7 +15,8 @@ Reports: crashes (the node died or logged a Traceback: must be 0), relative pose
 for bad input (must be 0), ordinary odometry for bad input (covariance not inflated: must be
 0), inflated-covariance predictions for bad input (allowed: a verification reject's
 published prediction), a bad cloud that became odometry's origin (the very first scan has
-nothing to be verified against), and the valid scans' success rate (odometry published).
+nothing to be verified against), and the valid scans' success rate (verified odometry: a
+relative pose published for them; an inflated prediction is counted apart, not as a success).
 
     .venv/bin/python benchmarks/fuzz.py --cycles 100 --per-cycle 100 --json fuzz.json
 """
@@ -173,15 +174,20 @@ def main(argv=None) -> int:
         if node.poll() is not None:
             break
         if (c + 1) % 10 == 0:
-            got = {stamp_to_ns(m.header.stamp) for m in odom}
+            got = {stamp_to_ns(m.header.stamp) for m in rel}
             print(f"cycle {c + 1}/{args.cycles}: {sum(v in got for v in valid_stamps)} of "
-                  f"{len(valid_stamps)} valid scans have odometry", flush=True)
+                  f"{len(valid_stamps)} valid scans have verified odometry", flush=True)
     spin(3.0)
     alive = stop_node(node, log)
     text = Path(args.log).read_text()
     got_odom = {stamp_to_ns(m.header.stamp): m for m in odom}
     got_rel = {stamp_to_ns(m.header.stamp) for m in rel}
-    valid_ok = sum(s in got_odom for s in valid_stamps)
+    # a valid scan "has odometry" when its pair verified (a relative pose was published for
+    # it); an inflated prediction published for it is counted apart, not as a success. The
+    # first scan (the origin) has no pair.
+    valid_ok = sum(s in got_rel for s in valid_stamps[1:]) + int(
+        bool(valid_stamps) and valid_stamps[0] in got_odom)
+    valid_predicted = sum(s in got_odom and s not in got_rel for s in valid_stamps[1:])
     def trace(s):
         return float(np.trace(np.array(got_odom[s].pose.covariance).reshape(6, 6)))
 
@@ -203,6 +209,7 @@ def main(argv=None) -> int:
         "bad_clouds": int(sum(counts.values())), "by_kind": counts,
         "valid_scans": len(valid_stamps), "valid_with_odometry": int(valid_ok),
         "valid_success_rate": valid_ok / max(len(valid_stamps), 1),
+        "valid_with_inflated_prediction_only": int(valid_predicted),
         "crashes": int((not alive) or ("Traceback" in text)),
         "node_exit_code": node.returncode,
         "relative_poses_from_bad_input": int(len(got_rel & bad_stamps)),

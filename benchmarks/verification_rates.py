@@ -1,20 +1,36 @@
 #!/usr/bin/env python3
-"""False-accept and false-reject rates of the pipeline's verification.
+"""False accepts and false rejects of the pipeline's verification, on real and simulated pairs.
 
-True pairs: (i, i + gap) of each sequence, for every gap given. Unrelated pairs: scans of one
-sequence more than ``--far`` frames apart, and scans of two different sequences (different
-towns / drives). A true pair is falsely rejected when the pipeline rejects it; an unrelated
-pair is falsely accepted when the pipeline accepts it. Also prints the score distributions
-(structure inlier fraction of the selected hypothesis) so the margin to the threshold shows.
+What is registered (every set for every seed set given with ``--seed-sets``):
 
-    .venv/bin/python benchmarks/verification_rates.py --kitti .cache/sim_heldout \\
-        --seqs 00 01 02 --gaps 1 10 --stride 5 --json verification.json
+- ``true_gapG``: the pairs (i, i + G) of each sequence, for every gap G of ``--gaps``
+  (every ``--stride``-th).
+- ``adversarial``: wrong hypotheses. From each ``--adv-gap`` true pair (every
+  ``--adv-stride``-th) the refiner starts from deliberately wrong transforms alone: the true
+  motion shifted along the direction of travel by +-1, 3, 5 m, yawed by +-5, 15, 30 deg,
+  mirrored (yawed by 180 deg) and reversed (the inverse motion). A start that GICP brings
+  back to the truth is not a wrong hypothesis (counted as "converged"); every other one is,
+  and accepting it is a false accept.
+- ``unrelated_far`` / ``unrelated_cross``: scans ``--far`` frames apart in one sequence, and
+  scans of two different sequences: nothing to register; accepting is a false accept.
+
+A registered pair is *wrong* when it is farther from the reference than
+``protocol.WRONG_POSE_M`` / ``WRONG_POSE_DEG``; an accepted wrong pair is a false accept, a
+rejected right one a false reject (a rejected wrong one is a true reject: the proposals
+failed, and it still counts as a failure in RR). ``>1deg`` counts the accepted right pairs
+more than 1 deg from the reference (within what the reference can rule on). Score distributions (structure inlier
+fraction, free-space fraction) of right and wrong hypotheses show the margins.
+
+    .venv/bin/python benchmarks/verification_rates.py \\
+        --seq .cache/real/kitti_raw:00 --seq .cache/real/hdl32e:00 \\
+        --gaps 1 5 10 --stride 3 --seed-sets all identity network --json out.json
 """
 from __future__ import annotations
 
 import argparse
 import itertools
 import json
+import math
 import sys
 import time
 from collections import OrderedDict
@@ -26,87 +42,218 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from regformer_ros.cli.main import add_pipeline_arguments, load_pipeline  # noqa: E402
 from regformer_ros.data.kitti import KittiSequence  # noqa: E402
+from regformer_ros.geometry import invert_transform  # noqa: E402
 from regformer_ros.metrics import rre_deg, rte  # noqa: E402
+from regformer_ros.protocol import WRONG_POSE_DEG, WRONG_POSE_M  # noqa: E402
+from regformer_ros.registration.pipeline import RegistrationPipeline  # noqa: E402
+
+#: Seed sets: name -> the pipeline's proposal kinds (pairs have no odometry prior).
+SEED_SETS = {"all": ("network", "identity"), "identity": ("identity",),
+             "network": ("network",)}
+
+
+def _yaw(deg: float) -> np.ndarray:
+    a = math.radians(deg)
+    T = np.eye(4)
+    T[:2, :2] = [[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]
+    return T
+
+
+def adversarial_starts(T_gt: np.ndarray):
+    """(name, (4, 4) start) wrong starts built from a true T_ts (see the module doc)."""
+    t = T_gt[:3, 3]
+    d = t / np.linalg.norm(t) if np.linalg.norm(t) > 0.05 else np.array([1.0, 0.0, 0.0])
+    out = []
+    for m in (-5, -3, -1, 1, 3, 5):
+        S = np.eye(4)
+        S[:3, 3] = m * d
+        out.append((f"shift{m:+d}m", S @ T_gt))
+    for a in (-30, -15, -5, 5, 15, 30):
+        out.append((f"yaw{a:+d}", T_gt @ _yaw(a)))
+    out.append(("mirrored", T_gt @ _yaw(180.0)))
+    out.append(("reversed", invert_transform(T_gt)))
+    return out
+
+
+def is_wrong(T: np.ndarray, T_gt: np.ndarray) -> bool:
+    return bool(rte(T, T_gt) > WRONG_POSE_M or rre_deg(T, T_gt) > WRONG_POSE_DEG)
+
+
+def parse_seq(text: str):
+    root, sep, seq = text.rpartition(":")
+    if not sep or not root or not seq:
+        raise argparse.ArgumentTypeError(f"--seq {text!r}: expected ROOT:SEQ")
+    return root, seq
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--kitti", required=True, help="KITTI-layout root")
-    p.add_argument("--seqs", nargs="+", required=True, help="sequences (>= 2 for cross pairs)")
-    p.add_argument("--gaps", nargs="+", type=int, default=[1, 10], help="true-pair gaps")
-    p.add_argument("--stride", type=int, default=5, help="every STRIDE-th true pair")
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__.split("\n\n", 1)[1])
+    p.add_argument("--seq", type=parse_seq, action="append", required=True,
+                   help="a KITTI-layout sequence with poses, ROOT:SEQ; repeatable (two or "
+                        "more give cross-sequence unrelated pairs)")
+    p.add_argument("--gaps", nargs="+", type=int, default=[1, 5, 10], help="true-pair gaps")
+    p.add_argument("--stride", type=int, default=3, help="every STRIDE-th true pair")
+    p.add_argument("--seed-sets", nargs="+", choices=sorted(SEED_SETS), default=["all"],
+                   help="proposal sets to verify (default all)")
+    p.add_argument("--adv-gap", type=int, nargs="+", default=[1, 10],
+                   help="gaps of the true pairs the wrong starts are built from")
+    p.add_argument("--adv-stride", type=int, default=10,
+                   help="every N-th true pair gives wrong starts (0 = none)")
     p.add_argument("--far", type=int, default=150, help="frames apart for same-sequence "
                                                        "unrelated pairs (default 150)")
     p.add_argument("--unrelated-stride", type=int, default=15,
                    help="every N-th scan for unrelated pairs (default 15)")
     p.add_argument("--weights", default="default")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--json", default=None, help="write the figures as JSON")
+    p.add_argument("--json", default=None, help="write the figures and every row as JSON")
     add_pipeline_arguments(p)
     args = p.parse_args(argv)
-    pipe = load_pipeline(args)
-    seqs = OrderedDict((s, KittiSequence(args.kitti, s)) for s in args.seqs)
+    base = load_pipeline(args)
+    if base.refiner is None:
+        p.error("verification needs --refine gicp")
+    pipes = {name: RegistrationPipeline(base.registrar, refine_config=base.refine_config,
+                                        seeds=SEED_SETS[name])
+             for name in args.seed_sets}
+    seqs = OrderedDict((f"{Path(r).name}:{s}", KittiSequence(r, s)) for r, s in args.seq)
+    for name, seq in seqs.items():
+        if not seq.has_ground_truth:
+            p.error(f"{name} has no poses: the benchmark needs a reference")
 
     cache: "OrderedDict[tuple, object]" = OrderedDict()
 
     def scan(s, i):
         key = (s, i)
         if key not in cache:
-            cache[key] = pipe.admit(seqs[s].scan(i))
-            while len(cache) > 64:
+            cache[key] = base.admit(seqs[s].scan(i))
+            while len(cache) > 48:
                 cache.popitem(last=False)
         return cache[key]
 
     rows = []
     t0 = time.time()
 
-    def do(kind, s_a, i, s_b, j, gt=None):
-        est = pipe.register(scan(s_b, j), scan(s_a, i))
-        row = {"kind": kind, "a": f"{s_a}:{i}", "b": f"{s_b}:{j}", "accepted": est.accepted,
-               "score": est.score, "reason": est.reason, "seed": est.seed}
+    def row_of(kind, seeds, s_a, i, s_b, j, accepted, reason, best, T, gt):
+        row = {"kind": kind, "seeds": seeds, "a": f"{s_a}:{i}", "b": f"{s_b}:{j}",
+               "accepted": bool(accepted), "reason": reason,
+               "seed": best.seed_name if best else "",
+               "score": best.structure_inliers if best else 0.0,
+               "free_space": best.free_space if best else float("nan"),
+               "constraint": best.constraint if best else 0.0}
         if gt is not None:
-            row["rte"] = float(rte(est.transform, gt))
-            row["rre"] = float(rre_deg(est.transform, gt))
+            row.update(rte=float(rte(T, gt)), rre=float(rre_deg(T, gt)),
+                       wrong=is_wrong(T, gt))
+        else:
+            row["wrong"] = True
         rows.append(row)
+        return row
 
+    def pair(kind, s_a, i, s_b, j, gt=None):
+        for name, pipe in pipes.items():
+            est = pipe.register(scan(s_b, j), scan(s_a, i))
+            row_of(kind, name, s_a, i, s_b, j, est.accepted, est.reason,
+                   est.refine.best if est.refine else None, est.transform, gt)
+
+    def adversarial(s, i, j, gt):
+        src, tgt = scan(s, j), scan(s, i)
+        base.preprocess(src)
+        base.preprocess(tgt)
+        for name, T0 in adversarial_starts(gt):
+            res = base.refiner.refine(src.geometry, tgt.geometry, [(name, T0)])
+            row_of("adversarial", name, s, i, s, j, res.accepted, res.reason, res.best,
+                   res.transform, gt)
+
+    todo = []
     for s, seq in seqs.items():
         for gap in args.gaps:
-            for i in range(0, len(seq) - gap, args.stride):
-                do(f"true_gap{gap}", s, i, s, i + gap, seq.pair_gt(i, i + gap))
-        for i in range(0, len(seq) - args.far, args.unrelated_stride):
-            do("unrelated_far", s, i, s, i + args.far)
+            todo += [("true", s, i, i + gap, gap) for i in range(0, len(seq) - gap,
+                                                                 args.stride)]
+        if args.adv_stride > 0:
+            for gap in args.adv_gap:
+                todo += [("adv", s, i, i + gap, gap) for i in range(0, len(seq) - gap,
+                                                                    args.adv_stride)]
+        todo += [("far", s, i, i + args.far, 0) for i in
+                 range(0, len(seq) - args.far, args.unrelated_stride)]
     for (sa, a), (sb, b) in itertools.combinations(seqs.items(), 2):
-        for i in range(0, min(len(a), len(b)), args.unrelated_stride):
-            do("unrelated_cross", sa, i, sb, i)
+        todo += [("cross", sa, i, sb, i) for i in range(0, min(len(a), len(b)),
+                                                        args.unrelated_stride)]
+    for n, job in enumerate(todo, 1):
+        what, s = job[0], job[1]
+        if what == "true":
+            _, _, i, j, gap = job
+            pair(f"true_gap{gap}", s, i, s, j, seqs[s].pair_gt(i, j))
+        elif what == "adv":
+            _, _, i, j, gap = job
+            adversarial(s, i, j, seqs[s].pair_gt(i, j))
+        elif what == "far":
+            _, _, i, j, _ = job
+            pair("unrelated_far", s, i, s, j)
+        else:
+            _, sa, i, sb, j = job
+            pair("unrelated_cross", sa, i, sb, j)
+        if n % 10 == 0 or n == len(todo):
+            print(f"\r[{n}/{len(todo)}] {time.time() - t0:.0f} s", end="", file=sys.stderr,
+                  flush=True)
+    print(file=sys.stderr)
 
-    out = {"root": args.kitti, "seqs": args.seqs, "pipeline": pipe.describe(),
-           "wall_s": time.time() - t0, "kinds": {}}
-    print(f"pipeline: {pipe.describe()}")
-    print(f"{'kind':>18} {'pairs':>6} {'accepted':>9} {'rate':>8} {'score min':>10} "
-          f"{'p5':>6} {'median':>7} {'max':>6}   notes")
-    for kind in sorted({r["kind"] for r in rows}):
-        rs = [r for r in rows if r["kind"] == kind]
-        acc = sum(r["accepted"] for r in rs)
-        sc = np.array([r["score"] for r in rs], dtype=np.float64)
-        true = kind.startswith("true")
-        rate = (len(rs) - acc) / len(rs) if true else acc / len(rs)
-        name = "false-reject" if true else "false-accept"
-        note = ""
-        if true:
-            bad = [r for r in rs if r["accepted"] and (r["rte"] > 2.0 or r["rre"] > 5.0)]
-            note = f"accepted but wrong (RTE > 2 m or RRE > 5 deg): {len(bad)}"
-        print(f"{kind:>18} {len(rs):>6} {acc:>9} {100 * rate:>7.2f}% {sc.min():>10.3f} "
-              f"{np.percentile(sc, 5):>6.3f} {np.median(sc):>7.3f} {sc.max():>6.3f}   "
-              f"{name}; {note}")
-        out["kinds"][kind] = {"pairs": len(rs), "accepted": int(acc), name: rate,
-                              "score_min": float(sc.min()), "score_p5": float(np.percentile(sc, 5)),
-                              "score_median": float(np.median(sc)),
-                              "score_max": float(sc.max())}
+    out = {"seqs": list(seqs), "pipeline": base.describe(), "wall_s": time.time() - t0,
+           "wrong_pose": [WRONG_POSE_M, WRONG_POSE_DEG], "summary": summarize(rows)}
+    print(f"pipeline: {base.describe()}")
+    print(f"wrong = farther than {WRONG_POSE_M:g} m or {WRONG_POSE_DEG:g} deg from the reference")
+    print_summary(out["summary"])
     if args.json:
-        Path(args.json).write_text(json.dumps({**out, "rows": rows}, indent=2))
+        Path(args.json).write_text(json.dumps({**out, "rows": rows}, indent=1))
         print(f"wrote {args.json}")
     return 0
+
+
+def summarize(rows):
+    """Per (sequence, kind, seed set): counts and score quantiles of right / wrong hypotheses."""
+    groups = OrderedDict()
+    for r in rows:
+        seq = r["a"].rsplit(":", 1)[0] if r["kind"] != "unrelated_cross" else "cross"
+        seeds = "adversarial" if r["kind"] == "adversarial" else r["seeds"]
+        groups.setdefault((seq, r["kind"], seeds), []).append(r)
+    out = []
+    for (seq, kind, seeds), rs in groups.items():
+        right = [r for r in rs if not r["wrong"]]
+        wrong = [r for r in rs if r["wrong"]]
+        g = {"seq": seq, "kind": kind, "seeds": seeds, "pairs": len(rs),
+             "accepted": sum(r["accepted"] for r in rs),
+             "false_accepts": sum(r["accepted"] for r in wrong),
+             "false_rejects": sum(not r["accepted"] for r in right),
+             "true_rejects": sum(not r["accepted"] for r in wrong),
+             "right": len(right), "wrong": len(wrong),
+             "accepted_over_1deg": sum(r["accepted"] and r["rre"] > 1.0 for r in right)}
+        for name, sub in (("right", right), ("wrong", wrong)):
+            for key in ("score", "free_space"):
+                v = np.array([r[key] for r in sub], dtype=np.float64)
+                v = v[np.isfinite(v)]
+                if len(v):
+                    g[f"{name}_{key}"] = [float(np.min(v)), float(np.percentile(v, 5)),
+                                          float(np.median(v)), float(np.percentile(v, 95)),
+                                          float(np.max(v))]
+        out.append(g)
+    return out
+
+
+def print_summary(summary):
+    print(f"{'sequence':>14} {'kind':>16} {'seeds':>11} {'pairs':>5} {'acc':>4} {'right':>5} "
+          f"{'FA':>3} {'FR':>3} {'FR %':>6} {'TRej':>4} {'>1deg':>5}   right: inliers min/p5, free p95/max"
+          f" | wrong: inliers p95/max, free min/p5")
+    for g in summary:
+        fr = 100.0 * g["false_rejects"] / g["right"] if g["right"] else float("nan")
+        rs, rf = g.get("right_score"), g.get("right_free_space")
+        ws, wf = g.get("wrong_score"), g.get("wrong_free_space")
+        a = (f"{rs[0]:.2f}/{rs[1]:.2f}" if rs else "-") + ", " + \
+            (f"{rf[3]:.3f}/{rf[4]:.3f}" if rf else "-")
+        b = (f"{ws[3]:.2f}/{ws[4]:.2f}" if ws else "-") + ", " + \
+            (f"{wf[0]:.3f}/{wf[1]:.3f}" if wf else "-")
+        print(f"{g['seq']:>14} {g['kind']:>16} {g['seeds']:>11} {g['pairs']:>5} "
+              f"{g['accepted']:>4} {g['right']:>5} {g['false_accepts']:>3} "
+              f"{g['false_rejects']:>3} {fr:>6.1f} {g['true_rejects']:>4} "
+              f"{g['accepted_over_1deg']:>5}   {a} | {b}")
 
 
 if __name__ == "__main__":

@@ -64,9 +64,16 @@
     max_sigma_m: 0.5
     # verification: reject a degenerate pair whose rotation sigma exceeds this, degrees
     max_sigma_deg: 2.0
+    # verification: reject a pair when more than this fraction of the source's structure lies
+    # where the target scan saw through (free space; 1 = off)
+    max_free_space: 0.1
     # odometry of a scan whose pair fails verification: inflate = publish the constant-
-    # velocity prediction with a covariance >= 100x the last one; skip = publish nothing
+    # velocity prediction with a covariance >= 100x the last one, growing with the time since
+    # the last verified scan; skip = publish nothing
     on_reject: "inflate"
+    # seconds: once no pair has verified for longer, odometry is not published at all
+    # (whatever on_reject says) and the diagnostics report ERROR, until a pair verifies again
+    max_outage: 1.0
     # floor of the odometry pose covariance diagonal (x y z rotX rotY rotZ); the covariance
     # itself accumulates the pairs'
     pose_covariance_diagonal: [1.0e-06, 1.0e-06, 1.0e-06, 1.0e-08, 1.0e-08, 1.0e-08]

@@ -74,6 +74,16 @@ def sensor_preset(name: str, **overrides) -> SensorConfig:
 RTE_THRESHOLD_M: float = 2.0
 RRE_THRESHOLD_DEG: float = 5.0
 
+#: Verification (benchmarks/verification_rates.py, the node's safety claim): a pose farther
+#: than this from the reference is wrong, and publishing it as verified is a false accept.
+#: Far tighter than the RR success thresholds above: a 2 m error is an RR success and a
+#: broken odometry. The rotation bound is what the real references can rule on: on the real
+#: HDL-32E drive (reference: chained GICP, 0.85 deg KISS-vs-GICP spread at gap 10) direct
+#: gap-5/10 estimates differ from it by 1.0-2.0 deg in roll / pitch while scoring higher than
+#: the reference pose itself (structure inliers 0.59 against 0.44 at frames 48-58).
+WRONG_POSE_M: float = 0.5
+WRONG_POSE_DEG: float = 2.5
+
 #: The paper's KITTI pair protocol: target frame i, source frame i + PAPER_GAP.
 PAPER_GAP: int = 10
 

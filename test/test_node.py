@@ -635,3 +635,75 @@ def test_on_time_jump_reject_keeps_skipping_until_the_stamps_pass(ros_domain_id,
     assert rc == 0, text
     assert peer.odom_stamps() == stamps + [later]
     assert int(v["rejected_stamp"]) == 3 and int(v["resets"]) == 0
+
+
+def test_an_outage_over_dds_never_jumps_back_grows_goes_silent_and_resumes(ros_domain_id,
+                                                                          weights, tmp_path):
+    """A 10 Hz stream (stamps) whose sensor is blinded for 2 s (20 unregistrable clouds)
+    between simulated street scans: the published pose never moves back, its covariance never
+    shrinks during the outage and is >= 100x the last verified one, the diagnostics report
+    WARN then ERROR with the reason and the odometry falls silent after max_outage; tracking
+    resumes within 3 scans after the outage."""
+    from regformer_ros.data.simulate import SimConfig, Simulator
+
+    town = Simulator(SimConfig(seed=5701, frames=30))
+    rng = np.random.default_rng(5)
+    blind = set(range(5, 25))
+    clouds = [rng.uniform(-30, 30, (3000, 3)).astype(np.float32) if i in blind
+              else town.scan(i) for i in range(30)]
+    log = tmp_path / "outage.log"
+    ns = "/t_outage"
+    proc = start_node(log, ns, weights=str(weights), gap=1, qos_reliability="reliable",
+                      qos_depth=50, stats_interval=0.2, torch_threads=1, warn_throttle=0.0,
+                      max_outage=1.0)
+    peer = Peer(ros_domain_id, ns)
+    levels = []
+    peer.node.create_subscription(
+        DiagnosticArray, f"{ns}/regformer/diagnostics",
+        lambda m: levels.append((m.status[0].level, m.status[0].message)),
+        QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE))
+    stamps = [T0 + k * DT for k in range(30)]
+    try:
+        peer.wait_ready(proc)
+        for k, (cloud, s) in enumerate(zip(clouds, stamps)):
+            peer.send(cloud, s)
+
+            def done(s=s, k=k):
+                if s in peer.odom_stamps():
+                    return True
+                v = diag_values(peer.diags[-1]) if peer.diags else {}
+                return int(v.get("processed", 0)) + int(v.get("rejected_verification", 0)) \
+                    >= k + 1
+            peer.spin_until(done, 60, proc, f"scan {k} processed")
+        peer.wait_diag(lambda v: int(v["processed"]) + int(v.get("rejected_verification", 0))
+                       == 30, proc)
+    finally:
+        peer.close()
+        rc, text = stop_node(proc, log)
+    assert rc == 0, text
+    by_stamp = {stamp_to_ns(m.header.stamp): m for m in peer.odom}
+    rel = {stamp_to_ns(m.header.stamp) for m in peer.rel}
+    # verified before the outage, resumed within 3 scans after it
+    assert all(stamps[k] in rel for k in range(1, 5))
+    assert any(stamps[k] in rel for k in (25, 26, 27)), sorted(rel)
+    assert not any(stamps[k] in rel for k in blind)
+    # the pose never moves back along the drive (more than 0.5 m)
+    published = [by_stamp[s] for s in stamps if s in by_stamp]
+    x = [pose_msg_to_matrix(m.pose.pose)[:3, 3] for m in published]
+    heading = town.pair_gt(0, 4)[:3, 3] / np.linalg.norm(town.pair_gt(0, 4)[:3, 3])
+    along = np.array([p @ heading for p in x])
+    assert (np.diff(along) > -0.5).all(), along
+    # during the outage: published while inside max_outage, >= 100x, growing; then silent
+    out = [by_stamp[stamps[k]] for k in sorted(blind) if stamps[k] in by_stamp]
+    assert 5 <= len(out) <= 11, len(out)
+    assert all(stamps[k] not in by_stamp for k in range(17, 25))
+    tr = [np.trace(np.array(m.pose.covariance).reshape(6, 6)) for m in out]
+    last_ok = np.trace(np.array(by_stamp[stamps[4]].pose.covariance).reshape(6, 6))
+    assert min(tr) >= 100 * last_ok and (np.diff(tr) >= 0).all(), tr
+    # the diagnostics said so, with the reason, and recovered
+    msgs = [m for lvl, m in levels if lvl != DiagnosticStatus.OK]
+    assert any(lvl == DiagnosticStatus.ERROR and "no verified pair" in m and "silent" in m
+               for lvl, m in levels), levels
+    assert any(lvl == DiagnosticStatus.WARN and "no verified pair" in m for lvl, m in levels)
+    assert "no verified pair" not in levels[-1][1] and msgs
+    assert "no odometry published" in text

@@ -13,8 +13,8 @@ import pytest
 from scipy.linalg import expm
 
 from regformer_ros.geometry import euler_to_matrix, invert_transform, make_transform
-from regformer_ros.geometry import (check_transform, conjugate, extrinsic_matrix, se3_log,
-                                    twist_from_relative)
+from regformer_ros.geometry import (check_transform, conjugate, extrinsic_matrix, se3_exp,
+                                    se3_log, twist_from_relative)
 from regformer_ros.odometry.odometry import (Odometry, PairBuffer, ScanRejected, frame_problem,
                                              stamp_problem)
 from regformer_ros.odometry.slot import LatestSlot
@@ -535,17 +535,36 @@ def test_refine_none_estimates_get_the_fallback_covariance_with_floors():
         Odometry(GroundTruth(P), reject_inflation=10.0)
 
 
-def test_consecutive_rejects_do_not_compound_the_inflation():
+def test_an_outage_grows_the_covariance_with_time_and_never_moves_the_pose_back():
+    """Rejected scans after verified ones: the pose is extrapolated up to max_prior_gap_s,
+    then held (never back towards the last verified pose); the covariance is inflated once
+    (consecutive rejects do not compound the factor 100) and then grows with the outage's
+    length exactly as the model says; the twist is zeroed once the pose is held."""
     P = trajectory(30)
     place = ["a"] * 5 + ["garbage"] * 25     # never verifies again (each scan its own place)
     reg = Verified(P, {i: (p if p == "a" else f"g{i}") for i, p in enumerate(place)})
-    odo = Odometry(reg, gap=1)
+    odo = Odometry(reg, gap=1, max_prior_gap_s=1.0, outage_accel=(3.0, 1.0))
     steps = run(odo, range(30))
     rejected = [s for s in steps if not s.accepted]
     assert len(rejected) == 25 and odo.n_reanchored == 0
-    tr = [np.trace(s.pose_cov) for s in rejected]
-    assert min(tr) >= 100 * np.trace(steps[4].pose_cov)
-    assert np.isfinite(tr).all() and max(tr) < 10 * min(tr)
+    tr = np.array([np.trace(s.pose_cov) for s in rejected])
+    assert tr.min() >= 100 * np.trace(steps[4].pose_cov)
+    assert np.isfinite(tr).all() and (np.diff(tr) > 0).all()
+    # growth: (a t^2 / 2)^2 + (|v| (t - 1 s)+)^2 per translation axis, the same in rotation
+    t = np.array([s.outage_s for s in rejected])
+    np.testing.assert_allclose(t, (np.arange(25) + 1) * 0.1, atol=1e-9)
+    xi = se3_log(invert_transform(P[3]) @ P[4]) / 0.1
+    held = np.maximum(t - 1.0, 0.0)
+    g = (3 * ((1.5 * t * t) ** 2 + (np.linalg.norm(xi[:3]) * held) ** 2)
+         + 3 * ((0.5 * t * t) ** 2 + (np.linalg.norm(xi[3:]) * held) ** 2))
+    np.testing.assert_allclose(tr - tr[0], g - g[0], rtol=1e-6, atol=1e-9)
+    # the pose: extrapolated at constant velocity for 1 s, then held
+    along = [float(np.linalg.norm(s.pose[:3, 3] - steps[4].pose[:3, 3])) for s in rejected]
+    assert (np.diff(along) >= -1e-9).all()
+    np.testing.assert_allclose(rejected[9].pose, rejected[-1].pose, atol=1e-9)
+    np.testing.assert_allclose(rejected[9].pose, steps[4].pose @ se3_exp(xi * 1.0), atol=1e-6)
+    assert np.linalg.norm(rejected[0].twist) > 0 and not rejected[-1].twist.any()
+    assert np.diag(rejected[-1].twist_cov)[0] >= float(xi[:3] @ xi[:3])
 
 
 def test_motion_compensation_matches_the_exponential_and_undoes_a_rolling_shutter():

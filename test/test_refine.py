@@ -261,3 +261,137 @@ def test_network_on_demand_registers_the_real_scans_as_well_with_fewer_network_r
         dt = np.linalg.norm(s.relative_lidar[:3, 3] - T_ref[:3, 3])
         dr = rotation_angle_deg(s.relative_lidar[:3, :3] @ T_ref[:3, :3].T)
         assert dt < 0.05 and dr < 0.1, (k, dt, dr)
+
+
+# ------------------------------------------------------------------------------- free space
+
+def _street(rng, n=40000):
+    """A street along x: ground, two facades (y = +-10 m) and poles every 12 m on both kerbs."""
+    k = n // 4
+    ground = np.c_[rng.uniform(-60, 60, (k, 2)) * [1, 0.16], np.full(k, -1.7)]
+    facades = np.c_[rng.uniform(-60, 60, k), rng.choice([-10.0, 10.0], k),
+                    rng.uniform(-1.7, 6.0, k)]
+    xs = np.arange(-60, 60, 12.0)
+    m = 2 * k // len(xs)
+    poles = np.concatenate([np.c_[np.full(m, x) + rng.normal(0, 0.1, m),
+                                  rng.choice([-6.0, 6.0], m) + rng.normal(0, 0.1, m),
+                                  rng.uniform(-1.7, 3.0, m)] for x in xs])
+    return np.concatenate([ground, facades, poles]) + rng.normal(0, 0.01, (len(poles) + 2 * k,
+                                                                         3))
+
+
+def _seen_from(world, x):
+    """The world's points visible from (x, 0, 0): the nearest return per 0.3 deg direction."""
+    p = world - [x, 0.0, 0.0]
+    r = np.linalg.norm(p, axis=1)
+    az = np.floor(np.degrees(np.arctan2(p[:, 1], p[:, 0])) / 0.3).astype(int)
+    el = np.floor(np.degrees(np.arcsin(p[:, 2] / r)) / 0.3).astype(int)
+    key = az * 10000 + el
+    order = np.lexsort((r, key))
+    first = np.r_[True, key[order][1:] != key[order][:-1]]
+    keep = order[first]
+    return p[keep][(r[keep] > 2) & (r[keep] < 60)].astype(np.float32)
+
+
+def test_free_space_rejects_a_slide_along_the_street_that_keeps_facades_on_facades():
+    """Two scans 6 m apart in a street of facades and poles. Under the true motion almost
+    nothing lies in the other scan's free space; slid 3-4 m along the street, the facades
+    stay on the facades but the poles land in the road the other scan saw through, and the
+    verifier says so."""
+    from regformer_ros.registration.refine import free_space_fraction, free_space_image
+
+    rng = np.random.default_rng(3)
+    world = _street(rng)
+    tgt, src = _seen_from(world, 0.0), _seen_from(world, 6.0)
+    cfg = RefineConfig()
+    img = free_space_image(tgt.astype(np.float64), cfg.free_space_cell_deg)
+    assert np.isinf(img).any() and np.isfinite(img).any()
+
+    def free(dx):
+        T = make_transform(None, [6.0 + dx, 0.0, 0.0])
+        p = src @ T[:3, :3].T + T[:3, 3]
+        return free_space_fraction(img, p, cfg.free_space_cell_deg, cfg.free_space_margin_m,
+                                   cfg.free_space_margin_frac)
+
+    assert free(0.0) < 0.02
+    for dx in (-4.0, -3.0, 3.0, 4.0):
+        assert free(dx) > cfg.max_free_space, (dx, free(dx))
+    # on the fine voxels the pipeline verifies with: thin poles are few voxels beside the
+    # facades, so the fraction is smaller (0.05-0.07 here, 0.13-0.17 for the slides of the
+    # simulated dev towns); the default rejects this slide for its lack of constraint, and a
+    # threshold under it for the free space
+    refiner = GeometricRefiner(cfg)
+    s, t = refiner.preprocess(src), refiner.preprocess(tgt)
+    truth = make_transform(None, [6.0, 0.0, 0.0])
+    assert refiner.score(s, t, truth).free_space < 0.01
+    assert not refiner.verify_transform(s, t, truth)
+    slid = make_transform(None, [9.0, 0.0, 0.0])
+    assert refiner.score(s, t, slid).free_space > 0.04
+    assert refiner.verify_transform(s, t, slid)
+    strict = GeometricRefiner(cfg.with_overrides(max_free_space=0.04))
+    assert "free space" in strict.verify_transform(s, t, slid)
+    assert not strict.verify_transform(s, t, truth)
+    # off (max_free_space 1): the measure is not computed and nothing is rejected for it
+    off = GeometricRefiner(cfg.with_overrides(max_free_space=1.0))
+    assert np.isnan(off.score(s, t, slid).free_space)
+
+
+SHARED = REPO.parent / "shared" / "data"
+
+
+@pytest.mark.parametrize("name", ["kitti00_frames0-5", "hdl32e_frames0-7"])
+def test_wrong_starts_on_real_pairs_are_rejected_or_brought_back_to_the_reference(name):
+    """The benchmark's adversarial set on the real frames in ../shared/data (geometry only):
+    from the true motion shifted along the travel by +-1..5 m, yawed by +-5..30 deg,
+    mirrored and reversed, GICP either returns to the reference or the verifier rejects:
+    no false accept (wrong = farther than protocol.WRONG_POSE_M / _DEG)."""
+    import importlib.util
+    root = SHARED / name
+    if not (root / "sequences" / "00").is_dir():
+        pytest.skip(f"{root} not found")
+    spec = importlib.util.spec_from_file_location("vr", REPO / "benchmarks" /
+                                                  "verification_rates.py")
+    vr = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(vr)
+    seq = KittiSequence(root, "00")
+    refiner = GeometricRefiner(RefineConfig())
+    geo = [refiner.preprocess(clean_points(seq.scan(i))) for i in range(len(seq))]
+    wrong = accepted_right = 0
+    for i in range(len(seq) - 1):
+        gt = seq.pair_gt(i, i + 1)
+        for what, T0 in vr.adversarial_starts(gt):
+            res = refiner.refine(geo[i + 1], geo[i], [(what, T0)])
+            if vr.is_wrong(res.transform, gt):
+                wrong += 1
+                assert not res.accepted, (i, what, res.best.structure_inliers,
+                                          res.best.free_space)
+            else:
+                accepted_right += res.accepted
+    assert wrong >= 10 and accepted_right >= len(seq) - 1
+
+
+# ------------------------------------------------------------------------------- local map
+
+def test_the_map_survives_a_stamp_gap_and_refused_corrections_stay_out_of_it(towns):
+    sim = towns[0]
+    pts = [sim.scan(i) for i in range(8)]
+    stamps = [k * 100_000_000 for k in range(4)] + [3_000_000_000 + k * 100_000_000
+                                                    for k in range(4)]
+    pipe = RegistrationPipeline(None, seeds=("identity", "prior"))
+    odo = Odometry(pipe, gap=1, max_prior_gap_s=1.0)
+    steps = [odo.process(p, s, "lidar") for p, s in zip(pts, stamps)]
+    assert all(s.accepted for s in steps)
+    assert len(pipe.local_map) == 8 and odo.n_map_refined >= 6   # no restart at the gap
+    # every correction refused (a trusted correction of 1 um): no scan after the first
+    # enters the map until MAP_RESTART_REFUSALS refusals in a row restart it
+    from regformer_ros.odometry.odometry import MAP_RESTART_REFUSALS
+    strict = RegistrationPipeline(None, seeds=("identity",), refine_config=RefineConfig(
+        map_max_correction_m=1e-6, map_max_correction_deg=1e-6))
+    odo = Odometry(strict, gap=1)
+    sizes = []
+    for k, p in enumerate(pts):
+        assert odo.process(p, k * 100_000_000, "lidar").accepted
+        sizes.append(len(strict.local_map))
+    assert odo.n_map_refined == 0 and odo.n_map_refused == 7
+    assert sizes[:MAP_RESTART_REFUSALS] == [1] * MAP_RESTART_REFUSALS
+    assert sizes[MAP_RESTART_REFUSALS] == 1 and strict.local_map.scans == 1

@@ -195,6 +195,10 @@ class OdometryStep:
         deskew_ms, map_ms: time spent on motion compensation and on the local map (refinement
             against it and inserting the scan).
         reanchored: True when this scan re-anchored tracking after rejected scans.
+        outage_s: seconds since the last verified scan (0 when this one is verified): how long
+            the published pose has been a prediction.
+        twist_cov: (6, 6) covariance of ``twist`` during an outage (None when verified: the
+            node derives it from the relative covariance).
         estimate: the pipeline's ``PairEstimate`` (None for scan 0).
         info: a custom registration function's own result (``FunctionPipeline``), else the
             estimate.
@@ -219,6 +223,8 @@ class OdometryStep:
     deskew_ms: float = 0.0
     map_ms: float = 0.0
     reanchored: bool = False
+    outage_s: float = 0.0
+    twist_cov: Optional[np.ndarray] = None
     estimate: Any = None
     info: Any = None
 
@@ -238,6 +244,9 @@ class OdometryStep:
 
 RegisterFn = Callable[[np.ndarray, np.ndarray], Any]
 
+#: After this many verified pairs in a row whose map correction was refused, the local map
+#: restarts from the newest scan (the pairs agree with each other, not with the map).
+MAP_RESTART_REFUSALS = 3
 #: Default relative-pose covariance diagonal when the registration gives none (refine none).
 DEFAULT_RELATIVE_FALLBACK = (0.0025, 0.0025, 0.0025, 2.5e-5, 2.5e-5, 2.5e-5)
 #: Default floor of every relative-pose covariance diagonal (GICP's can be optimistic).
@@ -266,6 +275,8 @@ class Odometry:
         reject_covariance: (6,) diagonal floor of a rejected scan's pose covariance.
         max_prior_gap_s: no constant-velocity prior for a scan more than this many seconds
             after the last accepted one (the motion since is unknown).
+        outage_accel: (m/s^2, rad/s^2) the unknown acceleration an outage's covariance allows
+            for (see "Outages" below).
         deskew: motion-compensate scans that carry per-point times (``Scan.times``) with
             the constant-velocity twist of the last two accepted scans before they are
             registered (as KISS-ICP does), to mid-sweep (see ``_deskew``). Scans without
@@ -284,7 +295,10 @@ class Odometry:
     Local map: when the pipeline keeps one (``RegistrationPipeline(odometry="local_map")``),
     each verified pair estimate is refined against a local map of recent accepted scans (the
     published relative pose is then ``pose_target^-1 @ pose_new``, so poses still compose) and
-    the scan is inserted at its pose; re-anchoring and reset restart the map.
+    the scan is inserted at its pose; re-anchoring and reset restart the map. The map's
+    correction is verified like a pair (``pipeline.map_refine``); a scan whose correction is
+    refused keeps its pair estimate and stays out of the map, and after
+    ``MAP_RESTART_REFUSALS`` refusals in a row the map restarts from the newest scan.
 
     Verification rejects and re-anchoring: a pair the pipeline does not accept yields a step
     with ``accepted=False`` (pose = constant-velocity prediction, inflated covariance, no
@@ -295,6 +309,16 @@ class Odometry:
     kidnapped sensor, a bag that skips to another place) instead of failing forever, while a
     single bad scan between good ones is simply skipped.
 
+    Outages (rejected scans): the published pose is the constant-velocity extrapolation from
+    the last verified scan for up to ``max_prior_gap_s``, then held there: it never moves back
+    (the last verified pose lies behind it). Its covariance grows with the time t since the
+    last verified scan: on top of the inflated floor above, each translation variance gains
+    (a t^2 / 2)^2 + (|v| max(0, t - max_prior_gap_s))^2 (a = outage_accel[0], v the last
+    velocity: the motion the held pose no longer follows), each rotation variance the same
+    with the angular terms. The twist is the last velocity while extrapolating, zero once
+    the pose is held, with a covariance that covers the difference ((a t)^2 + v^2). A
+    rejected scan never enters the local map.
+
     Not thread-safe: the node serialises :meth:`process` and :meth:`reset` with a lock.
     """
 
@@ -304,7 +328,8 @@ class Odometry:
                  relative_floor: Sequence[float] = DEFAULT_RELATIVE_FLOOR,
                  reject_inflation: float = 100.0,
                  reject_covariance: Sequence[float] = (1.0, 1.0, 1.0, 0.1, 0.1, 0.1),
-                 max_prior_gap_s: float = 1.0, deskew: bool = True,
+                 max_prior_gap_s: float = 1.0, outage_accel: Sequence[float] = (3.0, 1.0),
+                 deskew: bool = True,
                  deskew_passes: int = 2, network: str = "always", network_every: int = 10):
         if hasattr(pipeline, "admit") and hasattr(pipeline, "register"):
             if prepare is not None:
@@ -332,6 +357,11 @@ class Odometry:
         if not (math.isfinite(max_prior_gap_s) and max_prior_gap_s >= 0):
             raise ValueError(f"max_prior_gap_s must be >= 0, got {max_prior_gap_s}")
         self.max_prior_gap_ns = int(max_prior_gap_s * 1e9)
+        acc = np.asarray(outage_accel, dtype=np.float64).reshape(-1)
+        if acc.shape != (2,) or not np.isfinite(acc).all() or (acc < 0).any():
+            raise ValueError(f"outage_accel needs 2 finite non-negative values (m/s^2, "
+                             f"rad/s^2), got {list(acc)}")
+        self.outage_accel = acc
         self.deskew = bool(deskew)
         if int(deskew_passes) not in (1, 2):
             raise ValueError(f"deskew_passes must be 1 or 2, got {deskew_passes}")
@@ -367,6 +397,10 @@ class Odometry:
         self.pose_cov = np.zeros((6, 6))
         self.last_step: Optional[OdometryStep] = None
         self._history: Deque[Frame] = deque(maxlen=2)   # last two accepted frames (velocity)
+        self.last_verified_ns: Optional[int] = None     # stamp of the newest accepted scan
+        self._last_twist = np.zeros(6)                  # its twist (base frame)
+        self._map_refusals = 0                          # map corrections refused in a row
+        self.n_map_refused = 0
         self._anchor: Optional[Frame] = None            # newest rejected scan
         self._typical_rel = np.diag(self.relative_floor)
         self.n_rejected = 0
@@ -581,10 +615,19 @@ class Odometry:
                 if self._redeskew(scan, T, (scan.stamp_ns - target.stamp_ns) * 1e-9):
                     self._deskew_ms += (time.perf_counter() - t0) * 1e3
                     t0 = time.perf_counter()
-                refined, used = self.pipeline.map_refine(scan, target.pose_lidar @ T)
-                if used:
+                refined, outcome = self.pipeline.map_refine(scan, target.pose_lidar @ T)
+                if outcome == "refined" and hasattr(self.pipeline, "verify"):
+                    # the map's correction verified like a pair, against the pair's target
+                    T_map = invert_transform(target.pose_lidar) @ refined
+                    if self.pipeline.verify(scan, target.scan, T_map):
+                        outcome = "refused"
+                if outcome == "refined":
                     T = invert_transform(target.pose_lidar) @ refined
                     self.n_map_refined += 1
+                    self._map_refusals = 0
+                elif outcome == "refused":
+                    self.n_map_refused += 1
+                    self._map_refusals += 1
                 map_ms = (time.perf_counter() - t0) * 1e3
                 ms += map_ms
             cov_T = (self.relative_fallback if est.covariance is None
@@ -612,34 +655,67 @@ class Odometry:
         self.buffer.push(frame)
         self._history.append(frame)
         self._anchor = None
+        self.last_verified_ns = scan.stamp_ns
+        self._last_twist = step.twist
         if hasattr(self.pipeline, "map_insert"):
             t0 = time.perf_counter()
-            self.pipeline.map_insert(scan, pose_lidar)
+            if self._map_refusals == 0:
+                self.pipeline.map_insert(scan, pose_lidar)
+            elif self._map_refusals >= MAP_RESTART_REFUSALS:
+                # the map disagrees with every verified pair: it is the map that is wrong
+                self.pipeline.map_reset()
+                self.pipeline.map_insert(scan, pose_lidar)
+                self._map_refusals = 0
+            # else: a scan whose map correction was refused stays out of the map
             map_ms += (time.perf_counter() - t0) * 1e3
         step.map_ms = map_ms
         return self._advance(step, scan, pose_lidar, pose_cov)
 
+    def outage_s(self, stamp_ns: int) -> float:
+        """Seconds from the last verified scan to ``stamp_ns`` (0 before any)."""
+        if self.last_verified_ns is None:
+            return 0.0
+        return max(0.0, (int(stamp_ns) - self.last_verified_ns) * 1e-9)
+
     def _reject(self, scan: Scan, target: Frame, predicted: Optional[np.ndarray], est: Any,
                 ms: float) -> OdometryStep:
         E, E_inv = self.extrinsic, self._extrinsic_inv
-        last = self.buffer.newest()
-        pose_lidar = predicted if predicted is not None else last.pose_lidar
-        pose_lidar = orthonormalize(pose_lidar)      # the registration frame's pose
+        last = self._history[-1] if self._history else self.buffer.newest()
+        t = max(0.0, (scan.stamp_ns - last.stamp_ns) * 1e-9)
+        horizon = self.max_prior_gap_ns * 1e-9
+        xi = self.velocity(last.stamp_ns)     # the last velocity (None: unknown)
+        if xi is None:
+            xi = np.zeros(6)
+        # extrapolated up to the horizon, then held: never back towards the last verified pose
+        pose_lidar = orthonormalize(last.pose_lidar @ se3_exp(xi * min(t, horizon)))
         pub = self._at_stamp(pose_lidar, scan)
         # inflated from the last ACCEPTED pose (consecutive rejects do not compound): the
-        # last pose covariance and pair covariance times reject_inflation, then floored
+        # last pose covariance and pair covariance times reject_inflation, then floored; then
+        # the outage's growth (see the class docstring), isotropic per block
+        acc, ang = self.outage_accel
+        held = max(0.0, t - horizon)
+        var_p = (0.5 * acc * t * t) ** 2 + (np.linalg.norm(xi[:3]) * held) ** 2
+        var_r = (0.5 * ang * t * t) ** 2 + (np.linalg.norm(xi[3:]) * held) ** 2
+        growth = np.diag([var_p] * 3 + [var_r] * 3)
         lidar_cov = floor_covariance(self.reject_inflation * (self.pose_cov + self._typical_rel),
                                      self.reject_covariance)
         last_cov = conjugate_covariance(self.pose_lidar, self.pose_cov, E)
         pose_cov = floor_covariance(conjugate_covariance(pose_lidar, lidar_cov, E)
-                                    + self.reject_inflation * last_cov, self.reject_covariance)
+                                    + self.reject_inflation * last_cov,
+                                    self.reject_covariance) + growth
+        lidar_cov = lidar_cov + growth
         dt = (scan.stamp_ns - target.stamp_ns) * 1e-9
-        twist = self.last_step.twist.copy() if self.last_step is not None else np.zeros(6)
+        v = self._last_twist
+        twist = v.copy() if held == 0.0 else np.zeros(6)
+        vv = float(v[:3] @ v[:3]) if held > 0.0 else 0.0
+        ww = float(v[3:] @ v[3:]) if held > 0.0 else 0.0
+        twist_cov = np.diag([(acc * t) ** 2 + vv] * 3 + [(ang * t) ** 2 + ww] * 3)
         step = OdometryStep(
             index=self.n_frames, stamp_ns=scan.stamp_ns, frame_id=scan.frame_id,
             pose_lidar=pub, pose=E @ pub @ E_inv, pose_cov=pose_cov, twist=twist,
             accepted=False, reason=est.reason or "rejected", target_index=target.index,
             target_stamp_ns=target.stamp_ns, dt_s=dt, registration_ms=float(ms),
+            outage_s=self.outage_s(scan.stamp_ns), twist_cov=twist_cov,
             estimate=est, info=est.extra if getattr(est, "extra", None) is not None else est)
         self._anchor = Frame(self.n_frames, scan, pose_lidar, lidar_cov)
         self.n_rejected += 1

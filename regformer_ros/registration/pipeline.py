@@ -367,11 +367,25 @@ class RegistrationPipeline:
 
 
     # ----------------------------------------------------------------------- local map
-    def map_refine(self, scan: Scan, guess: np.ndarray) -> Tuple[np.ndarray, bool]:
-        """Refine a scan's odom pose (4, 4) against the local map -> (pose, used)."""
+    def map_refine(self, scan: Scan, guess: np.ndarray) -> Tuple[np.ndarray, str]:
+        """Refine a scan's odom pose (4, 4) against the local map -> (pose, outcome).
+
+        outcome: "refined" (pose is the map's), "empty" (no map, or the scan has no
+        geometry: ``guess``) or "refused" (``guess``: the alignment diverged or moved farther
+        than the trusted correction; see ``LocalMap.align``).
+        """
         if self.local_map is None or scan.geometry is None:
-            return guess, False
+            return guess, "empty"
         return self.local_map.align(scan.geometry, guess)
+
+    def verify(self, source: Scan, target: Scan, T: np.ndarray) -> str:
+        """Why T_ts (4, 4) would be rejected as this pair's estimate ("" when it passes): the
+        pair verification (``GeometricRefiner.verify_transform``) of a transform that did
+        not come from the refinement, such as a local-map correction."""
+        if self.refiner is None:
+            return ""
+        self._preprocess((target, source))
+        return self.refiner.verify_transform(source.geometry, target.geometry, T)
 
     def map_insert(self, scan: Scan, pose: np.ndarray) -> None:
         """Add an accepted scan to the local map at its odom pose (preprocessing it if it was

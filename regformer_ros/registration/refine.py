@@ -108,6 +108,19 @@ class RefineConfig:
             Hessian treats neighbouring voxels as independent and under-states the spread of
             the estimates under re-noised, thinned, grid-shifted inputs by 1.6-11x in sigma
             (development towns, worst along z); 50 (sigma x 7) covers the worst axis.
+        free_space_cell_deg: cell of the free-space image (azimuth x elevation, degrees).
+            The target's fine points are binned by direction from its sensor; each cell keeps
+            the nearest return, eroded over the 3 x 3 neighbourhood, so a cell is "seen
+            through up to r" only where every ray around it reached r. Cells without a return
+            (sky, beyond range, between the beams of a sparse sensor) are unknown.
+        free_space_margin_m, free_space_margin_frac: a source point lies in the target's free
+            space when it is nearer than the cell's range minus (margin_m + margin_frac *
+            range): in front of what the target sensor saw through.
+        max_free_space: reject when more than this fraction of the overlapping source
+            structure points (with a known cell) lies in the target's free space (1 = off).
+            A hypothesis that slides scans along a street keeps facades on facades (the
+            inlier fraction stays high) but moves poles, trunks and cars into the road the
+            other scan saw through.
     """
 
     min_range: float = 2.0
@@ -140,12 +153,17 @@ class RefineConfig:
     map_max_correction_m: float = 0.3
     map_max_correction_deg: float = 1.0
     clear_structure_inliers: float = 0.6
+    free_space_cell_deg: float = 1.0
+    free_space_margin_m: float = 0.5
+    free_space_margin_frac: float = 0.05
+    max_free_space: float = 0.1
 
     def __post_init__(self) -> None:
         positive = ("coarse_voxel", "coarse_max_corr", "fine_voxel", "fine_max_corr",
                     "max_range", "seed_merge_m", "seed_merge_deg", "inlier_distance",
                     "max_sigma_m", "max_sigma_deg", "covariance_scale", "map_voxel",
-                    "map_max_corr", "map_max_correction_m", "map_max_correction_deg")
+                    "map_max_corr", "map_max_correction_m", "map_max_correction_deg",
+                    "free_space_cell_deg")
         for name in positive:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -170,6 +188,13 @@ class RefineConfig:
                 and self.clear_structure_inliers >= self.min_structure_inliers):
             raise ValueError("refine clear_structure_inliers must be >= min_structure_inliers "
                              "(> 1 turns the early exit off)")
+        if not (math.isfinite(self.free_space_margin_m) and self.free_space_margin_m >= 0
+                and math.isfinite(self.free_space_margin_frac)
+                and self.free_space_margin_frac >= 0):
+            raise ValueError("refine free_space_margin_m and free_space_margin_frac must be "
+                             ">= 0")
+        if not 0 <= self.max_free_space <= 1:
+            raise ValueError("refine max_free_space must be in [0, 1] (1 = off)")
         if not 0 <= self.min_seed_overlap <= 1:
             raise ValueError("refine min_seed_overlap must be in [0, 1]")
         if not (math.isfinite(self.min_constraint) and self.min_constraint >= 0):
@@ -204,6 +229,8 @@ class GeoCloud:
         structure: (Nf,) bool, fine points on non-horizontal surfaces.
         max_range: the horizontal crop radius the scan was cut to.
         ms: preprocessing time, milliseconds.
+        free: (rows, cols) float32 free-space image (see ``RefineConfig.free_space_cell_deg``),
+            built the first time the scan is a target of a verification (None until then).
     """
 
     fine: Any
@@ -215,6 +242,7 @@ class GeoCloud:
     structure: np.ndarray
     max_range: float
     ms: float
+    free: Optional[np.ndarray] = None
 
     def __len__(self) -> int:
         return int(self.fine_xyz.shape[0])
@@ -232,12 +260,16 @@ class Score:
         constraint: smallest eigenvalue of sum n n^T over the inliers' normals, times
             fine_voxel^2: the inlier surface (m^2) that constrains the weakest translation
             direction (a corridor: about 2 m^2; streets: 100-800 m^2).
+        free_space: of the overlapping source structure points whose direction the target
+            saw, the fraction lying in the target's free space (NaN when none could be
+            checked).
     """
 
     structure_inliers: float
     inliers: float
     n_structure: int
     constraint: float
+    free_space: float = float("nan")
 
 
 @dataclass
@@ -251,7 +283,7 @@ class Candidate:
         structure_inliers: structure inlier fraction (the verification score), in [0, 1].
         inliers: inlier fraction over all overlapping source points.
         n_structure: structure points of the source that overlap the target disc.
-        constraint: see :class:`Score`.
+        constraint, free_space: see :class:`Score`.
         covariance: (6, 6) ROS-order covariance of transform (target frame); None if singular.
         support: seeds that converged to this hypothesis (itself included).
     """
@@ -265,6 +297,7 @@ class Candidate:
     constraint: float
     covariance: Optional[np.ndarray]
     support: List[str] = field(default_factory=list)
+    free_space: float = float("nan")
 
 
 @dataclass
@@ -346,6 +379,63 @@ def hessian_covariance(H: np.ndarray, T: np.ndarray, error: float, n_inliers: in
     return 0.5 * (cov + cov.T)
 
 
+#: Elevations covered by the free-space image (degrees): every common spinning LiDAR's FOV
+#: (an OS0's +-45 deg included); directions outside are unknown.
+_FREE_ELEV_DEG = (-50.0, 50.0)
+
+
+def _cells(p: np.ndarray, cell_deg: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 3) points -> (flat cell index (N,) int64, -1 outside the image; range (N,) float32;
+    (rows, cols))."""
+    q = np.asarray(p, dtype=np.float32)
+    r = np.sqrt(np.einsum("ij,ij->i", q, q))
+    rows = int(round((_FREE_ELEV_DEG[1] - _FREE_ELEV_DEG[0]) / cell_deg))
+    cols = int(round(360.0 / cell_deg))
+    k = np.float32(180.0 / math.pi / cell_deg)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        el = np.arcsin(np.clip(q[:, 2] / r, -1.0, 1.0)) * k
+        az = np.arctan2(q[:, 1], q[:, 0]) * k
+    row = np.floor(el - np.float32(_FREE_ELEV_DEG[0] / cell_deg)).astype(np.int64)
+    col = np.floor(az + np.float32(180.0 / cell_deg)).astype(np.int64) % cols
+    idx = row * cols + col
+    idx[(row < 0) | (row >= rows) | ~(r > 0)] = -1
+    return idx, r, (rows, cols)
+
+
+def free_space_image(xyz: np.ndarray, cell_deg: float) -> np.ndarray:
+    """(N, 3) points in their sensor's frame -> (rows, cols) float32: per direction cell the
+    nearest return, eroded (minimum) over the 3 x 3 neighbourhood (azimuth wraps); inf where
+    no return is known."""
+    idx, r, (rows, cols) = _cells(xyz, cell_deg)
+    ok = idx >= 0
+    img = np.full(rows * cols, np.inf, dtype=np.float32)
+    np.minimum.at(img, idx[ok], r[ok])
+    img = img.reshape(rows, cols)
+    # an empty neighbour is unknown, not free: the erosion must not let inf win
+    m = np.minimum(img, np.minimum(np.roll(img, 1, axis=1), np.roll(img, -1, axis=1)))
+    e = m.copy()
+    e[1:] = np.minimum(e[1:], m[:-1])
+    e[:-1] = np.minimum(e[:-1], m[1:])
+    return e
+
+
+def free_space_fraction(image: np.ndarray, p: np.ndarray, cell_deg: float, margin_m: float,
+                        margin_frac: float) -> float:
+    """Fraction of the points ``p`` (M, 3), in the image's sensor frame, that lie in its free
+    space (nearer than the cell's range minus the margin), among those whose cell holds a
+    return; NaN when none does."""
+    if len(p) == 0:
+        return float("nan")
+    idx, r, _ = _cells(p, cell_deg)
+    ok = idx >= 0
+    seen = image.reshape(-1)[idx[ok]]
+    known = np.isfinite(seen)
+    if not known.any():
+        return float("nan")
+    seen, r = seen[known], r[ok][known]
+    return float((r < seen - (margin_m + margin_frac * seen)).mean())
+
+
 class GeometricRefiner:
     """small_gicp coarse-to-fine GICP with verification, on :class:`GeoCloud` scans."""
 
@@ -416,7 +506,13 @@ class GeometricRefiner:
         info = n.T @ n
         # in m^2 of surface: each fine point stands for about fine_voxel^2 of it
         constraint = float(np.linalg.eigvalsh(info)[0]) * c.fine_voxel ** 2 if len(n) else 0.0
-        return Score(frac_st, float(ok.mean()), n_st, constraint)
+        free = float("nan")
+        if c.max_free_space < 1.0 and n_st:
+            if target.free is None:
+                target.free = free_space_image(target.fine_xyz, c.free_space_cell_deg)
+            free = free_space_fraction(target.free, p[inside][st], c.free_space_cell_deg,
+                                       c.free_space_margin_m, c.free_space_margin_frac)
+        return Score(frac_st, float(ok.mean()), n_st, constraint, free)
 
     # ------------------------------------------------------------------ refinement
     def _align(self, target_cloud, target_tree, source_cloud, T0, max_corr):
@@ -529,7 +625,7 @@ class GeometricRefiner:
                 merged.support.extend(names)
                 continue
             cands.append(Candidate(name, T, Tf, sc.structure_inliers, sc.inliers, sc.n_structure,
-                                   sc.constraint, cov, list(names)))
+                                   sc.constraint, cov, list(names), sc.free_space))
         ms = (time.perf_counter() - t0) * 1e3
         if not cands:
             return RefineResult(np.eye(4), False, "GICP diverged from every seed", None, None,
@@ -541,8 +637,20 @@ class GeometricRefiner:
         return RefineResult(best.transform, not reason, reason,
                             None if reason else best.covariance, best, cands, ms)
 
-    def reject_reason(self, cand: Candidate) -> str:
-        """Why ``cand`` cannot be accepted ("" when it can)."""
+    def verify_transform(self, source: GeoCloud, target: GeoCloud, T: np.ndarray) -> str:
+        """Why T_ts (4, 4) fails the checks on the scans themselves ("" when it passes): the
+        structure overlap and inlier fraction, free space and constraint of
+        :meth:`reject_reason`. The covariance bound is left out: T did not come from this
+        pair's GICP, so there is no Hessian."""
+        T = np.asarray(T, dtype=np.float64)
+        sc = self.score(source, target, T)
+        cand = Candidate("check", T, T, sc.structure_inliers, sc.inliers, sc.n_structure,
+                         sc.constraint, None, [], sc.free_space)
+        return self.reject_reason(cand, covariance=False)
+
+    def reject_reason(self, cand: Candidate, covariance: bool = True) -> str:
+        """Why ``cand`` cannot be accepted ("" when it can); ``covariance`` False skips the
+        covariance checks."""
         c = self.cfg
         if cand.n_structure < c.min_structure_points:
             return (f"too little structure overlaps ({cand.n_structure} points < "
@@ -550,9 +658,14 @@ class GeometricRefiner:
         if cand.structure_inliers < c.min_structure_inliers:
             return (f"structure inlier fraction {cand.structure_inliers:.2f} < "
                     f"{c.min_structure_inliers:.2f}")
+        if cand.free_space > c.max_free_space:
+            return (f"inconsistent with free space ({cand.free_space:.0%} of the structure "
+                    f"lies where the other scan saw through > {c.max_free_space:.0%})")
         if cand.constraint < c.min_constraint:
             return (f"degenerate alignment (only {cand.constraint:.1f} m^2 of surface constrain "
                     f"the weakest direction < {c.min_constraint:g})")
+        if not covariance:
+            return ""
         if cand.covariance is None:
             return "degenerate alignment (singular Hessian)"
         w = np.linalg.eigvalsh(cand.covariance[:3, :3])
@@ -594,16 +707,17 @@ class LocalMap:
         self._map.insert(geo.fine, np.asarray(pose, dtype=np.float64))
         self.scans += 1
 
-    def align(self, geo: GeoCloud, guess: np.ndarray) -> Tuple[np.ndarray, bool]:
+    def align(self, geo: GeoCloud, guess: np.ndarray) -> Tuple[np.ndarray, str]:
         """Refine a scan's odom pose against the map, starting at ``guess`` (4, 4).
 
         Returns:
-            (pose, used): the refined pose and True, or ``guess`` and False when the map is
-            empty, the alignment diverged or it moved farther than the trusted correction.
+            (pose, outcome): the refined pose and "refined"; ``guess`` and "empty" when the
+            map holds no scan; ``guess`` and "refused" when the alignment diverged or moved
+            farther than the trusted correction (counted in ``corrections_refused``).
         """
         c = self.cfg
         if self.scans == 0:
-            return guess, False
+            return guess, "empty"
         sg = _need_sg()
         r = sg.align(self._map, geo.fine, np.asarray(guess, dtype=np.float64),
                      max_correspondence_distance=c.map_max_corr, num_threads=c.threads,
@@ -612,5 +726,5 @@ class LocalMap:
         if not np.isfinite(T).all() or not _close(guess, T, c.map_max_correction_m,
                                                    c.map_max_correction_deg):
             self.corrections_refused += 1
-            return guess, False
-        return T, True
+            return guess, "refused"
+        return T, "refined"

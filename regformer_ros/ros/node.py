@@ -30,9 +30,12 @@ pose covariance is that covariance propagated along the trajectory (in the odom 
 (``twist_covariance_diagonal`` as a floor).
 
 Rejected pairs (verification failed): no relative pose, no TF, no path entry; the odometry is
-the constant-velocity prediction with a pose covariance at least 100 times the last one
-(``on_reject:=inflate``, default) or nothing (``on_reject:=skip``); counted in the diagnostics
-(``rejected_verification``). The next scans re-anchor tracking (see ``odometry.Odometry``).
+the constant-velocity prediction (held after ``max_prior_gap``: it never moves back) with a
+pose covariance at least 100 times the last one that grows with the time since the last
+verified scan (``on_reject:=inflate``, default) or nothing (``on_reject:=skip``); counted in
+the diagnostics (``rejected_verification``), which report WARN with the reason during the
+outage. After ``max_outage`` seconds without a verified pair nothing is published and the
+diagnostics report ERROR. The next scans re-anchor tracking (see ``odometry.Odometry``).
 
 Threads: the subscription callback (executor thread) decodes and checks each cloud, then puts
 it into a latest-wins slot (``queue_size`` scans; a full slot drops the oldest, counted); a
@@ -151,6 +154,7 @@ class RegistrationNode(Node):
             self._stats_timer = self.create_timer(p.stats_interval, self._report_stats,
                                                   clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._last_estimate = None
+        self._outage: Optional[Tuple[float, str]] = None   # (seconds, reason) while rejected
         self._stages: Dict[str, float] = {}
         self.n_resets = 0
         self._initialised.set()     # the worker may take scans now
@@ -387,14 +391,20 @@ class RegistrationNode(Node):
                         continue
                     if not step.accepted:
                         self._skip("verification")
+                        self._outage = (step.outage_s, step.reason)
+                        silent = step.outage_s > self.cfg.max_outage
+                        publish = self.cfg.on_reject == "inflate" and not silent
                         self._warn_registration(
                             f"pair at {scan.stamp_ns * 1e-9:.3f} s rejected by verification: "
-                            f"{step.reason}; " + ("odometry published with inflated covariance"
-                                                  if self.cfg.on_reject == "inflate"
-                                                  else "no odometry published"))
-                        if self.cfg.on_reject == "inflate":
+                            f"{step.reason}; " + (
+                                "odometry published with inflated covariance" if publish else
+                                f"no verified pair for {step.outage_s:.1f} s > max_outage "
+                                f"{self.cfg.max_outage:g} s: no odometry published" if silent
+                                else "no odometry published"))
+                        if publish:
                             self._publish(step, scan)
                         continue
+                    self._outage = None
                     stages = self._stage_split(scan, step, (time.perf_counter() - t0) * 1e3)
                     # arrival -> taken by this thread, beyond decoding and cleaning
                     stages["queue_ms"] = max(0.0, (taken - scan.received) * 1e3
@@ -454,6 +464,8 @@ class RegistrationNode(Node):
         twist_cov = floor_covariance(twist_cov, self.cfg.twist_cov)
         if not step.accepted:
             twist_cov = twist_cov * self.odometry.reject_inflation
+            if step.twist_cov is not None:       # the outage's own (grows with its length)
+                twist_cov = twist_cov + step.twist_cov
         odo.twist.covariance = covariance_field(twist_cov)
         self.pub_odometry.publish(odo)
         latency_ms = (time.monotonic() - scan.received) * 1e3
@@ -491,6 +503,7 @@ class RegistrationNode(Node):
             self._path = Path()
             self._path.header.frame_id = self.cfg.odom_frame
             self._path_sent_ns = None
+            self._outage = None
             self.n_resets += 1
         self._log.warning(f"{why}: odometry reset ({forgotten} scans and {pending} pending "
                           "forgotten; the next scan starts at the identity pose)")
@@ -520,7 +533,17 @@ class RegistrationNode(Node):
                             f"{snap.window_dropped} stale scans dropped (latest wins)")
         if not self.registrar.trained:
             problems.append("weights untrained")
-        status.level = DiagnosticStatus.WARN if problems else DiagnosticStatus.OK
+        outage = self._outage
+        error = False
+        if outage is not None:
+            t, why = outage
+            error = t > self.cfg.max_outage
+            problems.append(f"no verified pair for {t:.1f} s (last reason: {why}); " + (
+                f"odometry silent (> max_outage {self.cfg.max_outage:g} s)" if error else
+                "odometry is a prediction with inflated covariance"
+                if self.cfg.on_reject == "inflate" else "odometry not published"))
+        status.level = (DiagnosticStatus.ERROR if error else
+                        DiagnosticStatus.WARN if problems else DiagnosticStatus.OK)
         status.message = "; ".join(problems) if problems else "ok"
         values = {
             "received": snap.received, "processed": snap.processed, "dropped": snap.dropped,
@@ -540,6 +563,8 @@ class RegistrationNode(Node):
             "refine": self.cfg.refine, "reanchored": self.odometry.n_reanchored,
             "odometry_mode": self.pipeline.odometry_mode, "resets": self.n_resets,
             "map_refined": self.odometry.n_map_refined,
+            "map_corrections_refused": self.odometry.n_map_refused,
+            "outage_s": f"{outage[0]:.2f}" if outage is not None else "0",
             "network": self.cfg.network, "network_runs": self.odometry.n_network,
             "weights": self._weights_label, "trained": str(self.registrar.trained).lower(),
         }

@@ -72,7 +72,15 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
                                                   "whose rotation sigma exceeds this, degrees"),
     "on_reject": ("inflate", "odometry of a scan whose pair fails verification: inflate = "
                              "publish the constant-velocity prediction with a covariance >= 100x "
-                             "the last one; skip = publish nothing"),
+                             "the last one, growing with the time since the last verified "
+                             "scan; skip = publish nothing"),
+    "max_outage": (1.0, "seconds: once no pair has verified for longer, odometry is not "
+                        "published at all (whatever on_reject says) and the diagnostics "
+                        "report ERROR, until a pair verifies again"),
+    "max_free_space": (RefineConfig.max_free_space,
+                       "verification: reject a pair when more than this fraction of the "
+                       "source's structure lies where the target scan saw through (free "
+                       "space; 1 = off)"),
     "pose_covariance_diagonal": ([1e-6, 1e-6, 1e-6, 1e-8, 1e-8, 1e-8],
                                  "floor of the odometry pose covariance diagonal (x y z rotX "
                                  "rotY rotZ); the covariance itself accumulates the pairs'"),
@@ -174,7 +182,8 @@ class NodeConfig:
     network: str
     network_every: int
     on_reject: str
-    refine_config: RefineConfig    # fine_voxel, refine_max_range, refine_threads, min_structure_inliers, inlier_distance, max_sigma_m, max_sigma_deg
+    max_outage: float
+    refine_config: RefineConfig    # fine_voxel, refine_max_range, refine_threads, min_structure_inliers, inlier_distance, max_sigma_m, max_sigma_deg, max_free_space
     publish_tf: bool
     qos_reliability: str
     qos_depth: int
@@ -273,6 +282,7 @@ class NodeConfig:
         p["network"] = as_choice("network", NETWORK_MODES)
         p["network_every"] = as_int("network_every", 1)
         p["on_reject"] = as_choice("on_reject", ("inflate", "skip"))
+        p["max_outage"] = as_float("max_outage", 0.0)
         try:
             p["refine_config"] = RefineConfig(
                 fine_voxel=as_float("fine_voxel", 0.0), max_range=as_float("refine_max_range", 0.0),
@@ -280,7 +290,8 @@ class NodeConfig:
                 min_structure_inliers=as_float("min_structure_inliers", 0.0),
                 inlier_distance=as_float("inlier_distance", 0.0),
                 max_sigma_m=as_float("max_sigma_m", 0.0),
-                max_sigma_deg=as_float("max_sigma_deg", 0.0))
+                max_sigma_deg=as_float("max_sigma_deg", 0.0),
+                max_free_space=as_float("max_free_space", 0.0))
         except ValueError as exc:
             raise ConfigError(f"parameter {exc}") from None
         p["publish_tf"] = as_bool("publish_tf")

@@ -1,0 +1,127 @@
+#!/usr/bin/env python3
+"""Consistency of the published covariances: NEES per axis, and the calibration factor.
+
+For every verified pair (i, i + gap) of each sequence the error of the pipeline's relative
+pose against the reference, e = (dp, dtheta) with ``T = perturb(T_ref, e)`` (the covariance's
+own convention: target frame, ROS order), is compared with the published covariance C:
+NEES per axis is the mean of e_k^2 / C_kk over the pairs (1 = consistent; above 1 the
+covariance is optimistic, below 1 conservative). The factor that would make an axis
+consistent is ``covariance_scale * NEES``; the script prints it per axis and the largest.
+
+The odometry (``regformer run``'s loop, local map) is checked the same way: at every scan
+the accumulated pose's error against the reference pose, over the published pose
+covariance.
+
+Reference quality matters: on real drives the references are registration chains (1.7-17 cm
+agreement, ``../shared/data/README.md``), so there the NEES also holds the reference's own
+error; simulated towns have exact truth.
+
+    .venv/bin/python benchmarks/covariance_calibration.py \\
+        --seq .cache/sim_test21:00 --seq .cache/real/kitti_raw:00 --gaps 1 10 --stride 2
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from regformer_ros.cli.main import add_pipeline_arguments, load_pipeline  # noqa: E402
+from regformer_ros.data.kitti import KittiSequence  # noqa: E402
+from regformer_ros.geometry import invert_transform, pose_difference  # noqa: E402
+from regformer_ros.odometry.odometry import Odometry  # noqa: E402
+
+AXES = ("x", "y", "z", "rotX", "rotY", "rotZ")
+
+
+def nees(errors: np.ndarray, covs: np.ndarray) -> np.ndarray:
+    """(N, 6) errors, (N, 6, 6) covariances -> (6,) mean e_k^2 / C_kk per axis."""
+    var = np.einsum("nkk->nk", covs)
+    return np.mean(errors ** 2 / var, axis=0)
+
+
+def pair_nees(pipe, seq: KittiSequence, gap: int, stride: int):
+    """(errors (N, 6), covariances (N, 6, 6)) of the verified pairs at this gap."""
+    errs, covs = [], []
+    cache = {}
+
+    def scan(i):
+        if i not in cache:
+            cache[i] = pipe.admit(seq.scan(i))
+            for k in [k for k in cache if k < i - gap]:
+                del cache[k]
+        return cache[i]
+
+    for i in range(0, len(seq) - gap, stride):
+        est = pipe.register(scan(i + gap), scan(i))
+        if est.accepted and est.covariance is not None:
+            errs.append(pose_difference(est.transform, seq.pair_gt(i, i + gap)))
+            covs.append(est.covariance)
+    return np.array(errs).reshape(-1, 6), np.array(covs).reshape(-1, 6, 6)
+
+
+def odometry_nees(pipe, seq: KittiSequence):
+    """(errors, covariances) of the accumulated odometry pose at every verified scan."""
+    odo = Odometry(pipe, gap=1)
+    P0 = seq.poses_lidar[0]
+    errs, covs = [], []
+    for i in range(len(seq)):
+        step = odo.process(seq.scan(i), int(round(seq.times[i] * 1e9)) + 1, "lidar")
+        if i == 0 or not step.accepted:
+            continue
+        errs.append(pose_difference(step.pose_lidar, invert_transform(P0) @ seq.poses_lidar[i]))
+        covs.append(step.pose_cov)
+    return np.array(errs).reshape(-1, 6), np.array(covs).reshape(-1, 6, 6)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__.split("\n\n", 1)[1])
+    p.add_argument("--seq", action="append", required=True,
+                   help="KITTI-layout sequence with poses, ROOT:SEQ; repeatable")
+    p.add_argument("--gaps", type=int, nargs="+", default=[1, 10])
+    p.add_argument("--stride", type=int, default=2)
+    p.add_argument("--no-odometry", action="store_true", help="pairs only")
+    p.add_argument("--weights", default="default")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--json", default=None)
+    add_pipeline_arguments(p)
+    args = p.parse_args(argv)
+    pipe = load_pipeline(args)
+    scale = pipe.refine_config.covariance_scale
+    out = {"covariance_scale": scale, "rows": []}
+    print(f"covariance_scale {scale:g}; NEES per axis ({' '.join(AXES)}); 1 = consistent")
+    for spec in args.seq:
+        root, _, s = spec.rpartition(":")
+        seq = KittiSequence(root, s)
+        name = f"{Path(root).name}:{s}"
+        jobs = [(f"pairs gap {g}", lambda g=g: pair_nees(pipe, seq, g, args.stride))
+                for g in args.gaps]
+        if not args.no_odometry:
+            jobs.append(("odometry", lambda: odometry_nees(pipe, seq)))
+        for what, job in jobs:
+            e, c = job()
+            if not len(e):
+                print(f"{name:>16} {what:>12}: no verified pair")
+                continue
+            v = nees(e, c)
+            row = {"seq": name, "what": what, "n": len(e), "nees": v.tolist(),
+                   "rms_error": np.sqrt(np.mean(e ** 2, axis=0)).tolist(),
+                   "factor_for_nees_1": (scale * v).tolist()}
+            out["rows"].append(row)
+            print(f"{name:>16} {what:>12} n={len(e):>4}  NEES " +
+                  " ".join(f"{x:6.2f}" for x in v) +
+                  f"   max {v.max():6.2f}  (factor for max-axis NEES 1: {scale * v.max():7.1f})")
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1))
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
