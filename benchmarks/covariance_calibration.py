@@ -10,7 +10,8 @@ consistent is ``covariance_scale * NEES``; the script prints it per axis and the
 
 The odometry (``regformer run``'s loop, local map) is checked the same way: at every scan
 the accumulated pose's error against the reference pose, over the published pose
-covariance.
+covariance. The pair covariances are the published ones: the Hessian covariance with the
+odometry's relative floor (``DEFAULT_RELATIVE_FLOOR``).
 
 Reference quality matters: on real drives the references are registration chains (1.7-17 cm
 agreement, ``../shared/data/README.md``), so there the NEES also holds the reference's own
@@ -32,15 +33,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from regformer_ros.cli.main import add_pipeline_arguments, load_pipeline  # noqa: E402
 from regformer_ros.data.kitti import KittiSequence  # noqa: E402
-from regformer_ros.geometry import invert_transform, pose_difference  # noqa: E402
-from regformer_ros.odometry.odometry import Odometry  # noqa: E402
+from regformer_ros.geometry import (floor_covariance, invert_transform,  # noqa: E402
+                                    pose_difference)
+from regformer_ros.odometry.odometry import DEFAULT_RELATIVE_FLOOR, Odometry  # noqa: E402
 
 AXES = ("x", "y", "z", "rotX", "rotY", "rotZ")
 
 
-def nees(errors: np.ndarray, covs: np.ndarray) -> np.ndarray:
-    """(N, 6) errors, (N, 6, 6) covariances -> (6,) mean e_k^2 / C_kk per axis."""
-    var = np.einsum("nkk->nk", covs)
+def nees(errors: np.ndarray, covs: np.ndarray, ref_var=None) -> np.ndarray:
+    """(N, 6) errors, (N, 6, 6) covariances -> (6,) mean e_k^2 / C_kk per axis; ``ref_var``
+    (6,) is the reference's own variance, added to each C_kk."""
+    var = np.einsum("nkk->nk", covs) + (0.0 if ref_var is None else np.asarray(ref_var))
     return np.mean(errors ** 2 / var, axis=0)
 
 
@@ -60,7 +63,8 @@ def pair_nees(pipe, seq: KittiSequence, gap: int, stride: int):
         est = pipe.register(scan(i + gap), scan(i))
         if est.accepted and est.covariance is not None:
             errs.append(pose_difference(est.transform, seq.pair_gt(i, i + gap)))
-            covs.append(est.covariance)
+            # what the node publishes: the Hessian covariance with the relative floor
+            covs.append(floor_covariance(est.covariance, DEFAULT_RELATIVE_FLOOR))
     return np.array(errs).reshape(-1, 6), np.array(covs).reshape(-1, 6, 6)
 
 
@@ -87,6 +91,11 @@ def main(argv=None) -> int:
     p.add_argument("--gaps", type=int, nargs="+", default=[1, 10])
     p.add_argument("--stride", type=int, default=2)
     p.add_argument("--no-odometry", action="store_true", help="pairs only")
+    p.add_argument("--ref-sigma", nargs=2, type=float, action="append", default=None,
+                   metavar=("M", "DEG"),
+                   help="the reference's own per-pair sigma (translation m, rotation deg), "
+                        "added to every pair variance (not the odometry's); one per --seq, in "
+                        "order (default 0: exact truth, as in simulated towns)")
     p.add_argument("--weights", default="default")
     p.add_argument("--device", default="cpu")
     p.add_argument("--json", default=None)
@@ -96,7 +105,13 @@ def main(argv=None) -> int:
     scale = pipe.refine_config.covariance_scale
     out = {"covariance_scale": scale, "rows": []}
     print(f"covariance_scale {scale:g}; NEES per axis ({' '.join(AXES)}); 1 = consistent")
-    for spec in args.seq:
+    if args.ref_sigma is not None and len(args.ref_sigma) != len(args.seq):
+        p.error("give --ref-sigma once per --seq")
+    for k, spec in enumerate(args.seq):
+        ref_var = None
+        if args.ref_sigma is not None:
+            m, deg = args.ref_sigma[k]
+            ref_var = [m * m] * 3 + [np.radians(deg) ** 2] * 3
         root, _, s = spec.rpartition(":")
         seq = KittiSequence(root, s)
         name = f"{Path(root).name}:{s}"
@@ -109,8 +124,9 @@ def main(argv=None) -> int:
             if not len(e):
                 print(f"{name:>16} {what:>12}: no verified pair")
                 continue
-            v = nees(e, c)
+            v = nees(e, c, ref_var if what != "odometry" else None)
             row = {"seq": name, "what": what, "n": len(e), "nees": v.tolist(),
+                   "ref_var": ref_var,
                    "rms_error": np.sqrt(np.mean(e ** 2, axis=0)).tolist(),
                    "factor_for_nees_1": (scale * v).tolist()}
             out["rows"].append(row)

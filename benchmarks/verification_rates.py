@@ -140,7 +140,9 @@ def main(argv=None) -> int:
                "seed": best.seed_name if best else "",
                "score": best.structure_inliers if best else 0.0,
                "free_space": best.free_space if best else float("nan"),
-               "constraint": best.constraint if best else 0.0}
+               "constraint": best.constraint if best else 0.0,
+               "constraint_share": best.constraint_share if best else 0.0,
+               "slide_gain": best.slide_gain if best else float("nan")}
         if gt is not None:
             row.update(rte=float(rte(T, gt)), rre=float(rre_deg(T, gt)),
                        wrong=is_wrong(T, gt))

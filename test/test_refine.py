@@ -395,3 +395,32 @@ def test_the_map_survives_a_stamp_gap_and_refused_corrections_stay_out_of_it(tow
     assert odo.n_map_refined == 0 and odo.n_map_refused == 7
     assert sizes[:MAP_RESTART_REFUSALS] == [1] * MAP_RESTART_REFUSALS
     assert sizes[MAP_RESTART_REFUSALS] == 1 and strict.local_map.scans == 1
+
+
+def test_a_slide_along_a_street_canyon_is_rejected_as_ambiguous():
+    """A 32-beam sensor in a simulated street canyon (dev town 7703, as ``regformer simulate
+    --seed 7703 --scene canyon --sensor nuscenes --randomize --frames 80``), scans 40 and 45:
+    GICP converges 1.76 m along the canyon from every start, the truth included, and that
+    optimum passes the inlier, free-space and degeneracy checks. The slide check finds the
+    better-supported pose along the weakest direction and rejects the pair; with the check
+    off the wrong pose is accepted."""
+    from regformer_ros.metrics import rte
+    from regformer_ros.protocol import WRONG_POSE_M, sensor_preset
+
+    sim = Simulator(SimConfig(seed=7703, frames=80, sensor=sensor_preset("nuscenes"),
+                              scene="canyon", randomize=True))
+    a, b = clean_points(sim.scan(40)), clean_points(sim.scan(45))
+    gt = sim.pair_gt(40, 45)
+    for cfg, accepted in ((RefineConfig(max_slide_gain=1.0), True), (RefineConfig(), False)):
+        refiner = GeometricRefiner(cfg)
+        res = refiner.refine(refiner.preprocess(b), refiner.preprocess(a),
+                             [("truth", gt), ("identity", np.eye(4))])
+        assert rte(res.transform, gt) > WRONG_POSE_M          # the objective's own optimum
+        assert res.accepted is accepted, res.reason
+    assert "ambiguous" in res.reason and res.best.slide_gain > 0.05
+    # a right pair of the same canyon (gap 10) passes the check
+    c, d = clean_points(sim.scan(10)), clean_points(sim.scan(20))
+    gt = sim.pair_gt(10, 20)
+    res = refiner.refine(refiner.preprocess(d), refiner.preprocess(c), [("truth", gt)])
+    assert res.accepted, res.reason
+    assert rte(res.transform, gt) < 0.05

@@ -445,7 +445,10 @@ class _Road:
         y = np.concatenate([[0.0], np.cumsum(0.5 * (sn[1:] + sn[:-1]) * _ROAD_DS)])
         self.x = x - np.interp(0.0, self.s, x)
         self.y = y - np.interp(0.0, self.s, y)
-        self.tree = cKDTree(np.stack([self.x, self.y], 1))
+        # balanced_tree=False: scipy's median build crashed (segfault) on this road in a
+        # process whose thread flushes denormals (registrar.flush_denormals, the network's
+        # set-up); the sliding-midpoint build answers the same exact queries
+        self.tree = cKDTree(np.stack([self.x, self.y], 1), balanced_tree=False)
 
     @property
     def s_min(self) -> float:
@@ -566,7 +569,7 @@ class _Index:
     """Horizontal KD-tree over object centres: the objects that can be within range of a point."""
 
     def __init__(self, xy: np.ndarray, radius: np.ndarray):
-        self.tree = cKDTree(xy) if len(xy) else None
+        self.tree = cKDTree(xy, balanced_tree=False) if len(xy) else None   # see Road
         self.reach = float(radius.max()) if len(radius) else 0.0
 
     def near(self, p: np.ndarray, max_range: float) -> np.ndarray:

@@ -92,6 +92,14 @@ class RefineConfig:
         min_structure_points: accept only when at least this many structure points overlap.
         min_constraint: reject when less inlier surface (m^2, see ``Score.constraint``)
             constrains the weakest translation direction (a degenerate scene).
+        min_constraint_share: reject when a smaller share of the inlier surface faces the
+            weakest direction (``Score.constraint_share``; a corridor: 0.0007).
+        area_waiver_share: ``min_constraint`` is waived when at least this share faces the
+            weakest direction. The share does not depend on how densely the sensor samples
+            the surfaces, the area does: a VLP-16's right pairs in an open town have 14-19
+            m^2 with shares of 0.09 and more, and a fixed 20 m^2 rejected 81 % of them; the
+            wrong hypotheses under 20 m^2 on the development towns (7700-7703) had shares of
+            0.045 and less.
         max_sigma_m, max_sigma_deg: reject when a covariance direction is less certain.
         map_voxel, map_max_corr: voxel size of the local map (VGICP Gaussian voxels) and the
             correspondence distance of the scan-to-map alignment (odometry mode local_map).
@@ -121,6 +129,13 @@ class RefineConfig:
             A hypothesis that slides scans along a street keeps facades on facades (the
             inlier fraction stays high) but moves poles, trunks and cars into the road the
             other scan saw through.
+        max_slide_gain, slide_check_share: where the inlier surface constrains its weakest
+            direction weakly (``Score.constraint_share`` below slide_check_share), the
+            selected hypothesis is slid along that direction by 0.75-5 m both ways and
+            scored again; when a slid pose scores more than max_slide_gain above it, GICP's
+            optimum is not the best-supported pose along that direction (periodic facades in a
+            street canyon pull GICP 1.8 m off the truth, from the truth itself, while the
+            truth scores 0.07 higher) and the pair is rejected as ambiguous. 1 = off.
     """
 
     min_range: float = 2.0
@@ -144,6 +159,8 @@ class RefineConfig:
     min_structure_inliers: float = 0.35
     min_structure_points: int = 200
     min_constraint: float = 20.0
+    min_constraint_share: float = 0.03
+    area_waiver_share: float = 0.08
     max_sigma_m: float = 0.5
     max_sigma_deg: float = 2.0
     covariance_scale: float = 50.0
@@ -157,6 +174,8 @@ class RefineConfig:
     free_space_margin_m: float = 0.5
     free_space_margin_frac: float = 0.05
     max_free_space: float = 0.1
+    max_slide_gain: float = 0.035
+    slide_check_share: float = 0.15
 
     def __post_init__(self) -> None:
         positive = ("coarse_voxel", "coarse_max_corr", "fine_voxel", "fine_max_corr",
@@ -193,12 +212,19 @@ class RefineConfig:
                 and self.free_space_margin_frac >= 0):
             raise ValueError("refine free_space_margin_m and free_space_margin_frac must be "
                              ">= 0")
+        if not (math.isfinite(self.max_slide_gain) and self.max_slide_gain >= 0):
+            raise ValueError("refine max_slide_gain must be >= 0 (1 = off)")
+        if not 0 <= self.slide_check_share <= 1:
+            raise ValueError("refine slide_check_share must be in [0, 1]")
         if not 0 <= self.max_free_space <= 1:
             raise ValueError("refine max_free_space must be in [0, 1] (1 = off)")
         if not 0 <= self.min_seed_overlap <= 1:
             raise ValueError("refine min_seed_overlap must be in [0, 1]")
         if not (math.isfinite(self.min_constraint) and self.min_constraint >= 0):
             raise ValueError("refine min_constraint must be >= 0")
+        for name in ("min_constraint_share", "area_waiver_share"):
+            if not 0 <= getattr(self, name) <= 1.0 / 3.0:
+                raise ValueError(f"refine {name} must be in [0, 1/3]")
         if self.min_structure_points < 0:
             raise ValueError("refine min_structure_points must be >= 0")
         if self.fine_voxel > self.coarse_voxel:
@@ -260,6 +286,9 @@ class Score:
         constraint: smallest eigenvalue of sum n n^T over the inliers' normals, times
             fine_voxel^2: the inlier surface (m^2) that constrains the weakest translation
             direction (a corridor: about 2 m^2; streets: 100-800 m^2).
+        constraint_share: the same smallest eigenvalue over the trace (the inlier count): the
+            share of the inlier surface facing the weakest direction, independent of how
+            densely the sensor samples it (at most 1/3).
         free_space: of the overlapping source structure points whose direction the target
             saw, the fraction lying in the target's free space (NaN when none could be
             checked).
@@ -270,6 +299,7 @@ class Score:
     n_structure: int
     constraint: float
     free_space: float = float("nan")
+    constraint_share: float = 0.0
 
 
 @dataclass
@@ -283,7 +313,8 @@ class Candidate:
         structure_inliers: structure inlier fraction (the verification score), in [0, 1].
         inliers: inlier fraction over all overlapping source points.
         n_structure: structure points of the source that overlap the target disc.
-        constraint, free_space: see :class:`Score`.
+        constraint, free_space, constraint_share: see :class:`Score`.
+        slide_gain: see ``RefineConfig.max_slide_gain`` (NaN where not checked).
         covariance: (6, 6) ROS-order covariance of transform (target frame); None if singular.
         support: seeds that converged to this hypothesis (itself included).
     """
@@ -298,6 +329,8 @@ class Candidate:
     covariance: Optional[np.ndarray]
     support: List[str] = field(default_factory=list)
     free_space: float = float("nan")
+    constraint_share: float = 0.0
+    slide_gain: float = float("nan")
 
 
 @dataclass
@@ -505,14 +538,16 @@ class GeometricRefiner:
         n = source.normals[inside][ok]
         info = n.T @ n
         # in m^2 of surface: each fine point stands for about fine_voxel^2 of it
-        constraint = float(np.linalg.eigvalsh(info)[0]) * c.fine_voxel ** 2 if len(n) else 0.0
+        lam = float(np.linalg.eigvalsh(info)[0]) if len(n) else 0.0
+        constraint = lam * c.fine_voxel ** 2
+        share = lam / len(n) if len(n) else 0.0
         free = float("nan")
         if c.max_free_space < 1.0 and n_st:
             if target.free is None:
                 target.free = free_space_image(target.fine_xyz, c.free_space_cell_deg)
             free = free_space_fraction(target.free, p[inside][st], c.free_space_cell_deg,
                                        c.free_space_margin_m, c.free_space_margin_frac)
-        return Score(frac_st, float(ok.mean()), n_st, constraint, free)
+        return Score(frac_st, float(ok.mean()), n_st, constraint, free, share)
 
     # ------------------------------------------------------------------ refinement
     def _align(self, target_cloud, target_tree, source_cloud, T0, max_corr):
@@ -625,7 +660,8 @@ class GeometricRefiner:
                 merged.support.extend(names)
                 continue
             cands.append(Candidate(name, T, Tf, sc.structure_inliers, sc.inliers, sc.n_structure,
-                                   sc.constraint, cov, list(names), sc.free_space))
+                                   sc.constraint, cov, list(names), sc.free_space,
+                                   sc.constraint_share))
         ms = (time.perf_counter() - t0) * 1e3
         if not cands:
             return RefineResult(np.eye(4), False, "GICP diverged from every seed", None, None,
@@ -634,8 +670,50 @@ class GeometricRefiner:
         cands.sort(key=lambda x: -x.structure_inliers)
         best = cands[0]
         reason = self.reject_reason(best)
+        if not reason and c.max_slide_gain < 1.0 and best.constraint_share < c.slide_check_share:
+            best.slide_gain, off = self.slide_gain(source, target, best.transform)
+            if best.slide_gain > c.max_slide_gain:
+                reason = (f"ambiguous along its weakest direction (slid {off:+.2f} m it scores "
+                          f"{best.slide_gain:+.2f} higher)")
         return RefineResult(best.transform, not reason, reason,
                             None if reason else best.covariance, best, cands, ms)
+
+    #: Offsets (metres) of the slide check, both ways along the weakest direction.
+    SLIDE_OFFSETS = (0.75, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0)
+
+    def slide_gain(self, source: GeoCloud, target: GeoCloud, T: np.ndarray
+                   ) -> Tuple[float, float]:
+        """-> (gain, offset): the largest structure inlier fraction of T slid along the
+        inliers' weakest constrained direction (target frame) by +-SLIDE_OFFSETS, minus that
+        of T itself (same points), and the offset (m) where it is reached."""
+        c = self.cfg
+        p = source.fine_xyz @ T[:3, :3].T + T[:3, 3]
+        inside = np.hypot(p[:, 0], p[:, 1]) < target.max_range - c.fine_max_corr
+        st = inside & source.structure
+        if not st.any():
+            return 0.0, 0.0
+        idx = np.flatnonzero(st)
+        q = p[idx[:: max(1, len(idx) // 4000)]]
+
+        def frac(x: np.ndarray) -> float:
+            _, d2 = target.fine_tree.batch_nearest_neighbor_search(x, num_threads=c.threads)
+            return float((np.asarray(d2) < c.inlier_distance ** 2).mean())
+
+        # the weakest direction of the inlier normals, rotated into the target frame
+        _, d2 = target.fine_tree.batch_nearest_neighbor_search(p[inside],
+                                                               num_threads=c.threads)
+        n = source.normals[inside][np.asarray(d2).reshape(-1) < c.inlier_distance ** 2]
+        if len(n) < 3:
+            return 0.0, 0.0
+        v = T[:3, :3] @ np.linalg.eigh(n.T @ n)[1][:, 0]
+        base = frac(q)
+        best, at = -1.0, 0.0
+        for d in self.SLIDE_OFFSETS:
+            for sgn in (1.0, -1.0):
+                f = frac(q + sgn * d * v)
+                if f > best:
+                    best, at = f, sgn * d
+        return best - base, at
 
     def verify_transform(self, source: GeoCloud, target: GeoCloud, T: np.ndarray) -> str:
         """Why T_ts (4, 4) fails the checks on the scans themselves ("" when it passes): the
@@ -645,7 +723,7 @@ class GeometricRefiner:
         T = np.asarray(T, dtype=np.float64)
         sc = self.score(source, target, T)
         cand = Candidate("check", T, T, sc.structure_inliers, sc.inliers, sc.n_structure,
-                         sc.constraint, None, [], sc.free_space)
+                         sc.constraint, None, [], sc.free_space, sc.constraint_share)
         return self.reject_reason(cand, covariance=False)
 
     def reject_reason(self, cand: Candidate, covariance: bool = True) -> str:
@@ -661,9 +739,13 @@ class GeometricRefiner:
         if cand.free_space > c.max_free_space:
             return (f"inconsistent with free space ({cand.free_space:.0%} of the structure "
                     f"lies where the other scan saw through > {c.max_free_space:.0%})")
-        if cand.constraint < c.min_constraint:
+        if cand.constraint < c.min_constraint and cand.constraint_share < c.area_waiver_share:
             return (f"degenerate alignment (only {cand.constraint:.1f} m^2 of surface constrain "
-                    f"the weakest direction < {c.min_constraint:g})")
+                    f"the weakest direction < {c.min_constraint:g}, "
+                    f"{cand.constraint_share:.1%} of it < {c.area_waiver_share:.0%})")
+        if cand.constraint_share < c.min_constraint_share:
+            return (f"degenerate alignment (only {cand.constraint_share:.1%} of the inlier "
+                    f"surface faces the weakest direction < {c.min_constraint_share:.0%})")
         if not covariance:
             return ""
         if cand.covariance is None:
