@@ -41,7 +41,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from regformer_ros.cli.main import add_pipeline_arguments, load_pipeline  # noqa: E402
-from regformer_ros.data.kitti import KittiSequence  # noqa: E402
+from regformer_ros.data.kitti import KittiSequence, read_reference_increments  # noqa: E402
 from regformer_ros.geometry import invert_transform  # noqa: E402
 from regformer_ros.metrics import rre_deg, rte  # noqa: E402
 from regformer_ros.protocol import WRONG_POSE_DEG, WRONG_POSE_M  # noqa: E402
@@ -117,9 +117,24 @@ def main(argv=None) -> int:
                                         seeds=SEED_SETS[name])
              for name in args.seed_sets}
     seqs = OrderedDict((f"{Path(r).name}:{s}", KittiSequence(r, s)) for r, s in args.seq)
-    for name, seq in seqs.items():
-        if not seq.has_ground_truth:
+    refs = {}
+    for (r, s), (name, seq) in zip(args.seq, seqs.items()):
+        inc = Path(r) / "reference_increments.txt"
+        if inc.is_file():
+            refs[name] = read_reference_increments(inc)
+        elif not seq.has_ground_truth:
             p.error(f"{name} has no poses: the benchmark needs a reference")
+
+    def reference(s, i, j):
+        """T_ij: the chained per-pair reference where the root has one (the shared KITTI
+        frames' official poses are 0.12-0.18 m off per frame, ../shared/data/README.md), else
+        the sequence's poses."""
+        if s not in refs:
+            return seqs[s].pair_gt(i, j)
+        T = np.eye(4)
+        for k in range(i, j):
+            T = T @ refs[s][(k, k + 1)]
+        return T
 
     cache: "OrderedDict[tuple, object]" = OrderedDict()
 
@@ -184,10 +199,10 @@ def main(argv=None) -> int:
         what, s = job[0], job[1]
         if what == "true":
             _, _, i, j, gap = job
-            pair(f"true_gap{gap}", s, i, s, j, seqs[s].pair_gt(i, j))
+            pair(f"true_gap{gap}", s, i, s, j, reference(s, i, j))
         elif what == "adv":
             _, _, i, j, gap = job
-            adversarial(s, i, j, seqs[s].pair_gt(i, j))
+            adversarial(s, i, j, reference(s, i, j))
         elif what == "far":
             _, _, i, j, _ = job
             pair("unrelated_far", s, i, s, j)

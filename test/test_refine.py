@@ -354,11 +354,12 @@ def test_wrong_starts_on_real_pairs_are_rejected_or_brought_back_to_the_referenc
     vr = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(vr)
     seq = KittiSequence(root, "00")
+    ref = read_reference_increments(root / "reference_increments.txt")
     refiner = GeometricRefiner(RefineConfig())
     geo = [refiner.preprocess(clean_points(seq.scan(i))) for i in range(len(seq))]
     wrong = accepted_right = 0
     for i in range(len(seq) - 1):
-        gt = seq.pair_gt(i, i + 1)
+        gt = ref[(i, i + 1)]
         for what, T0 in vr.adversarial_starts(gt):
             res = refiner.refine(geo[i + 1], geo[i], [(what, T0)])
             if vr.is_wrong(res.transform, gt):
