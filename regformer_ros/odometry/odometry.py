@@ -591,6 +591,7 @@ class Odometry:
                 if hasattr(self.pipeline, "map_reset"):
                     self.pipeline.map_reset()
                     self.pipeline.map_insert(anchor.scan, anchor.pose_lidar)
+                    self._map_refusals = 0
                 target, est, reanchored = anchor, est2, True
                 self.n_reanchored += 1
         if not est.accepted:
