@@ -112,33 +112,39 @@ def test_a_degenerate_corridor_is_rejected_as_unverifiable():
 # ------------------------------------------------------------------------------- covariance
 
 def test_covariance_matches_the_spread_under_perturbed_inputs(towns):
-    """Re-noised, thinned and grid-shifted inputs: the estimates' spread lies within the
-    reported covariance's range (per axis, predicted sigma 0.5x - 10x the empirical one)."""
+    """The calibration behind ``covariance_scale``: re-noised, thinned and grid-shifted
+    inputs of three pairs (10 each). The factor is chosen so that the worst axis is covered:
+    the largest per-axis NEES of the estimates' errors about the truth lies within 0.7-3
+    (measured 1.71, along z). The covariance is linear in the factor, so a factor 3x off
+    (NEES 5.1 or 0.57) leaves that band: this test fails then."""
     sim = towns[1]
     refiner = GeometricRefiner(RefineConfig())
-    rng = np.random.default_rng(7)
-    i = 50
-    a, b = clean_points(sim.scan(i)), clean_points(sim.scan(i + 1))
-    gt = sim.pair_gt(i, i + 1)
-    deltas, sigmas = [], []
-    for _ in range(10):
-        off = rng.uniform(-1, 1, 3)                    # shifts the voxel grid
-        S = make_transform(None, off)
+    errs, variances = [], []
+    for i in (50, 100, 150):
+        rng = np.random.default_rng(7)
+        a, b = clean_points(sim.scan(i)), clean_points(sim.scan(i + 1))
+        gt = sim.pair_gt(i, i + 1)
+        for _ in range(10):
+            off = rng.uniform(-1, 1, 3)                    # shifts the voxel grid
+            S = make_transform(None, off)
 
-        def perturb(p):
-            keep = rng.random(len(p)) > 0.1
-            return p[keep] + rng.normal(0, 0.02, (int(keep.sum()), 3)) + off
+            def perturb(p):
+                keep = rng.random(len(p)) > 0.1
+                return p[keep] + rng.normal(0, 0.02, (int(keep.sum()), 3)) + off
 
-        res = refiner.refine(refiner.preprocess(perturb(b)), refiner.preprocess(perturb(a)),
-                             [("seed", S @ gt @ np.linalg.inv(S))])
-        assert res.accepted, res.reason
-        T = np.linalg.inv(S) @ res.transform @ S
-        deltas.append(pose_difference(T, gt))
-        sigmas.append(np.sqrt(np.diag(res.covariance)))
-    emp = np.sqrt(np.mean(np.square(deltas), axis=0))   # RMS error about the truth
-    pred = np.mean(sigmas, axis=0)
-    ratio = pred / np.maximum(emp, 1e-9)
-    assert (ratio > 0.5).all() and (ratio < 10).all(), (pred, emp)
+            res = refiner.refine(refiner.preprocess(perturb(b)),
+                                 refiner.preprocess(perturb(a)),
+                                 [("seed", S @ gt @ np.linalg.inv(S))])
+            assert res.accepted, res.reason
+            T = np.linalg.inv(S) @ res.transform @ S
+            errs.append(pose_difference(T, gt))
+            variances.append(np.diag(res.covariance))
+    nees = np.mean(np.square(errs) / np.array(variances), axis=0)
+    worst = float(nees.max())
+    assert 0.7 <= worst <= 3.0, nees
+    # the same errors against a covariance 3x too small or too large leave the band
+    for k in (1 / 3, 3.0):
+        assert not 0.7 <= worst / k <= 3.0, (k, worst / k)
 
 
 # ------------------------------------------------------------------------------- bad inputs
