@@ -67,6 +67,16 @@
     # verification: reject a pair when more than this fraction of the source's structure lies
     # where the target scan saw through (free space; 1 = off)
     max_free_space: 0.1
+    # verification: where the weakest direction is weakly constrained, reject a pair whose
+    # pose, slid 0.75-5 m along it, scores more than this higher (ambiguous, as in a street
+    # canyon; 1 = off)
+    max_slide_gain: 0.035
+    # verification: reject a degenerate pair when a smaller share of the inlier surface faces
+    # the weakest direction (a corridor: 0.0007)
+    min_constraint_share: 0.03
+    # verification: the 20 m^2 degeneracy area bound is waived where at least this share of
+    # the inlier surface faces the weakest direction (sparse sensors sample less area)
+    area_waiver_share: 0.08
     # odometry of a scan whose pair fails verification: inflate = publish the constant-
     # velocity prediction with a covariance >= 100x the last one, growing with the time since
     # the last verified scan; skip = publish nothing

@@ -81,6 +81,18 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
                        "verification: reject a pair when more than this fraction of the "
                        "source's structure lies where the target scan saw through (free "
                        "space; 1 = off)"),
+    "max_slide_gain": (RefineConfig.max_slide_gain,
+                       "verification: where the weakest direction is weakly constrained, reject "
+                       "a pair whose pose, slid 0.75-5 m along it, scores more than this higher "
+                       "(ambiguous, as in a street canyon; 1 = off)"),
+    "min_constraint_share": (RefineConfig.min_constraint_share,
+                             "verification: reject a degenerate pair when a smaller share of "
+                             "the inlier surface faces the weakest direction (a corridor: "
+                             "0.0007)"),
+    "area_waiver_share": (RefineConfig.area_waiver_share,
+                          "verification: the 20 m^2 degeneracy area bound is waived where at "
+                          "least this share of the inlier surface faces the weakest direction "
+                          "(sparse sensors sample less area)"),
     "pose_covariance_diagonal": ([1e-6, 1e-6, 1e-6, 1e-8, 1e-8, 1e-8],
                                  "floor of the odometry pose covariance diagonal (x y z rotX "
                                  "rotY rotZ); the covariance itself accumulates the pairs'"),
@@ -183,7 +195,7 @@ class NodeConfig:
     network_every: int
     on_reject: str
     max_outage: float
-    refine_config: RefineConfig    # fine_voxel, refine_max_range, refine_threads, min_structure_inliers, inlier_distance, max_sigma_m, max_sigma_deg, max_free_space
+    refine_config: RefineConfig    # fine_voxel, refine_max_range, refine_threads, min_structure_inliers, inlier_distance, max_sigma_m, max_sigma_deg, max_free_space, max_slide_gain, min_constraint_share, area_waiver_share
     publish_tf: bool
     qos_reliability: str
     qos_depth: int
@@ -291,7 +303,10 @@ class NodeConfig:
                 inlier_distance=as_float("inlier_distance", 0.0),
                 max_sigma_m=as_float("max_sigma_m", 0.0),
                 max_sigma_deg=as_float("max_sigma_deg", 0.0),
-                max_free_space=as_float("max_free_space", 0.0))
+                max_free_space=as_float("max_free_space", 0.0),
+                max_slide_gain=as_float("max_slide_gain", 0.0),
+                min_constraint_share=as_float("min_constraint_share", 0.0),
+                area_waiver_share=as_float("area_waiver_share", 0.0))
         except ValueError as exc:
             raise ConfigError(f"parameter {exc}") from None
         p["publish_tf"] = as_bool("publish_tf")
