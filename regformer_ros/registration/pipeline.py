@@ -224,7 +224,8 @@ class RegistrationPipeline:
         return (f"proposals {'+'.join(self.seeds)} -> GICP {c.coarse_voxel:g} m voxels / "
                 f"{c.coarse_max_corr:g} m, then {c.fine_voxel:g} m / {c.fine_max_corr:g} m"
                 f"{polish} -> verify (structure inliers >= {c.min_structure_inliers:g} at "
-                f"{c.inlier_distance:g} m){mapping}")
+                f"{c.inlier_distance:g} m, free space <= {c.max_free_space:g}, slide gain <= "
+                f"{c.max_slide_gain:g}){mapping}")
 
     # ----------------------------------------------------------------------------- stages
     def admit(self, points: Any, stamp_ns: int = 0, frame_id: str = "",
