@@ -1,7 +1,9 @@
 #!/usr/bin/env python3
 """What the free-space check costs: GICP refinement + verification of real pairs with it
 (``max_free_space`` default) and without (1 = off), interleaved pair by pair on the same
-preprocessed scans, so machine drift hits both alike.
+scans, so machine drift hits both alike. Each refiner preprocesses the scans itself, so the
+target's free-space image (built once per scan, at its first verification) is inside the
+timed call, as it is in odometry.
 
     .venv/bin/python benchmarks/free_space_cost.py --seq .cache/real/kitti_raw:00 --pairs 40
 """

@@ -595,7 +595,7 @@ class Odometry:
                 target, est, reanchored = anchor, est2, True
                 self.n_reanchored += 1
         if not est.accepted:
-            return self._reject(scan, target, predicted, est, ms)
+            return self._reject(scan, target, est, ms)
         return self._accept(scan, target, est, ms, reanchored)
 
     def _accept(self, scan: Scan, target: Optional[Frame], est: Any, ms: float,
@@ -678,8 +678,7 @@ class Odometry:
             return 0.0
         return max(0.0, (int(stamp_ns) - self.last_verified_ns) * 1e-9)
 
-    def _reject(self, scan: Scan, target: Frame, predicted: Optional[np.ndarray], est: Any,
-                ms: float) -> OdometryStep:
+    def _reject(self, scan: Scan, target: Frame, est: Any, ms: float) -> OdometryStep:
         E, E_inv = self.extrinsic, self._extrinsic_inv
         last = self._history[-1] if self._history else self.buffer.newest()
         t = max(0.0, (scan.stamp_ns - last.stamp_ns) * 1e-9)

@@ -289,6 +289,8 @@ class Score:
         constraint_share: the same smallest eigenvalue over the trace (the inlier count): the
             share of the inlier surface facing the weakest direction, independent of how
             densely the sensor samples it (at most 1/3).
+        weakest: (3,) unit vector, that weakest direction in the source frame (None when no
+            point is an inlier).
         free_space: of the overlapping source structure points whose direction the target
             saw, the fraction lying in the target's free space (NaN when none could be
             checked).
@@ -300,6 +302,7 @@ class Score:
     constraint: float
     free_space: float = float("nan")
     constraint_share: float = 0.0
+    weakest: Optional[np.ndarray] = None
 
 
 @dataclass
@@ -313,7 +316,7 @@ class Candidate:
         structure_inliers: structure inlier fraction (the verification score), in [0, 1].
         inliers: inlier fraction over all overlapping source points.
         n_structure: structure points of the source that overlap the target disc.
-        constraint, free_space, constraint_share: see :class:`Score`.
+        constraint, free_space, constraint_share, weakest: see :class:`Score`.
         slide_gain: see ``RefineConfig.max_slide_gain`` (NaN where not checked).
         covariance: (6, 6) ROS-order covariance of transform (target frame); None if singular.
         support: seeds that converged to this hypothesis (itself included).
@@ -331,6 +334,7 @@ class Candidate:
     free_space: float = float("nan")
     constraint_share: float = 0.0
     slide_gain: float = float("nan")
+    weakest: Optional[np.ndarray] = None
 
 
 @dataclass
@@ -538,7 +542,10 @@ class GeometricRefiner:
         n = source.normals[inside][ok]
         info = n.T @ n
         # in m^2 of surface: each fine point stands for about fine_voxel^2 of it
-        lam = float(np.linalg.eigvalsh(info)[0]) if len(n) else 0.0
+        lam, weakest = 0.0, None
+        if len(n):
+            w, V = np.linalg.eigh(info)
+            lam, weakest = float(w[0]), V[:, 0]
         constraint = lam * c.fine_voxel ** 2
         share = lam / len(n) if len(n) else 0.0
         free = float("nan")
@@ -547,7 +554,7 @@ class GeometricRefiner:
                 target.free = free_space_image(target.fine_xyz, c.free_space_cell_deg)
             free = free_space_fraction(target.free, p[inside][st], c.free_space_cell_deg,
                                        c.free_space_margin_m, c.free_space_margin_frac)
-        return Score(frac_st, float(ok.mean()), n_st, constraint, free, share)
+        return Score(frac_st, float(ok.mean()), n_st, constraint, free, share, weakest)
 
     # ------------------------------------------------------------------ refinement
     def _align(self, target_cloud, target_tree, source_cloud, T0, max_corr):
@@ -661,7 +668,7 @@ class GeometricRefiner:
                 continue
             cands.append(Candidate(name, T, Tf, sc.structure_inliers, sc.inliers, sc.n_structure,
                                    sc.constraint, cov, list(names), sc.free_space,
-                                   sc.constraint_share))
+                                   sc.constraint_share, weakest=sc.weakest))
         ms = (time.perf_counter() - t0) * 1e3
         if not cands:
             return RefineResult(np.eye(4), False, "GICP diverged from every seed", None, None,
@@ -671,7 +678,8 @@ class GeometricRefiner:
         best = cands[0]
         reason = self.reject_reason(best)
         if not reason and c.max_slide_gain < 1.0 and best.constraint_share < c.slide_check_share:
-            best.slide_gain, off = self.slide_gain(source, target, best.transform)
+            best.slide_gain, off = self.slide_gain(source, target, best.transform,
+                                                   best.weakest)
             if best.slide_gain > c.max_slide_gain:
                 reason = (f"ambiguous along its weakest direction (slid {off:+.2f} m it scores "
                           f"{best.slide_gain:+.2f} higher)")
@@ -681,31 +689,27 @@ class GeometricRefiner:
     #: Offsets (metres) of the slide check, both ways along the weakest direction.
     SLIDE_OFFSETS = (0.75, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0)
 
-    def slide_gain(self, source: GeoCloud, target: GeoCloud, T: np.ndarray
-                   ) -> Tuple[float, float]:
-        """-> (gain, offset): the largest structure inlier fraction of T slid along the
-        inliers' weakest constrained direction (target frame) by +-SLIDE_OFFSETS, minus that
-        of T itself (same points), and the offset (m) where it is reached."""
+    def slide_gain(self, source: GeoCloud, target: GeoCloud, T: np.ndarray,
+                   weakest: Optional[np.ndarray]) -> Tuple[float, float]:
+        """-> (gain, offset): the largest structure inlier fraction of T slid along
+        ``weakest`` ((3,) source frame: ``Score.weakest``, the inliers' least constrained
+        direction, rotated into the target frame) by +-SLIDE_OFFSETS, minus that of T itself
+        (same points), and the offset (m) where it is reached."""
         c = self.cfg
+        if weakest is None:
+            return 0.0, 0.0
         p = source.fine_xyz @ T[:3, :3].T + T[:3, 3]
         inside = np.hypot(p[:, 0], p[:, 1]) < target.max_range - c.fine_max_corr
-        st = inside & source.structure
-        if not st.any():
+        idx = np.flatnonzero(inside & source.structure)
+        if not len(idx):
             return 0.0, 0.0
-        idx = np.flatnonzero(st)
         q = p[idx[:: max(1, len(idx) // 4000)]]
 
         def frac(x: np.ndarray) -> float:
             _, d2 = target.fine_tree.batch_nearest_neighbor_search(x, num_threads=c.threads)
             return float((np.asarray(d2) < c.inlier_distance ** 2).mean())
 
-        # the weakest direction of the inlier normals, rotated into the target frame
-        _, d2 = target.fine_tree.batch_nearest_neighbor_search(p[inside],
-                                                               num_threads=c.threads)
-        n = source.normals[inside][np.asarray(d2).reshape(-1) < c.inlier_distance ** 2]
-        if len(n) < 3:
-            return 0.0, 0.0
-        v = T[:3, :3] @ np.linalg.eigh(n.T @ n)[1][:, 0]
+        v = T[:3, :3] @ weakest
         base = frac(q)
         best, at = -1.0, 0.0
         for d in self.SLIDE_OFFSETS:
