@@ -43,13 +43,75 @@ class SensorConfig:
             raise ValueError("max_range must be positive")
 
 
-#: Sensor presets by name. KITTI HDL-64E and nuScenes 32-beam are from the paper.
+@dataclass(frozen=True)
+class LidarModel:
+    """A spinning LiDAR as its datasheet gives it (what detection matches against).
+
+    Attributes:
+        label: the maker's name for it.
+        rows: channels (lasers).
+        fov_up_deg, fov_down_deg: elevation of the top and bottom channel, degrees.
+        columns: firings per revolution at 10 Hz.
+    """
+
+    label: str
+    rows: int
+    fov_up_deg: float
+    fov_down_deg: float
+    columns: int
+
+    def geometry(self, **overrides) -> SensorConfig:
+        """The sensor's own projection geometry: one row per channel, its FOV, its columns
+        (rounded down to a multiple of 64, the network's coarsest stride)."""
+        kw = dict(height=self.rows, width=max(64, self.columns // 64 * 64),
+                  fov_up_deg=self.fov_up_deg, fov_down_deg=self.fov_down_deg)
+        kw.update({k: v for k, v in overrides.items() if v is not None})
+        return SensorConfig(**kw)
+
+
+#: The common spinning LiDARs, from their datasheets (vertical FOV as the top and bottom
+#: channel's elevation; columns at 10 Hz). Ouster: the 1024 x 10 mode (512 and 2048 exist).
+LIDAR_MODELS: Dict[str, LidarModel] = {
+    "vlp16": LidarModel("Velodyne VLP-16 (Puck)", 16, 15.0, -15.0, 1800),
+    "vlp32c": LidarModel("Velodyne VLP-32C (Ultra Puck)", 32, 15.0, -25.0, 1800),
+    "hdl32e": LidarModel("Velodyne HDL-32E", 32, 10.67, -30.67, 2170),
+    "hdl64e": LidarModel("Velodyne HDL-64E S2 (KITTI)", 64, 2.0, -24.8, 1792),
+    "os0-64": LidarModel("Ouster OS0-64", 64, 45.0, -45.0, 1024),
+    "os0-128": LidarModel("Ouster OS0-128", 128, 45.0, -45.0, 1024),
+    "os1-64": LidarModel("Ouster OS1-64", 64, 22.5, -22.5, 1024),
+    "os1-128": LidarModel("Ouster OS1-128", 128, 22.5, -22.5, 1024),
+    "os2-64": LidarModel("Ouster OS2-64", 64, 11.25, -11.25, 1024),
+    "os2-128": LidarModel("Ouster OS2-128", 128, 11.25, -11.25, 1024),
+    "pandar64": LidarModel("Hesai Pandar64", 64, 15.0, -25.0, 1800),
+    "pandar128": LidarModel("Hesai Pandar128E3X", 128, 15.0, -25.0, 1800),
+    "pandarxt32": LidarModel("Hesai PandarXT-32", 32, 15.0, -16.0, 2000),
+}
+
+#: Sensor presets by name: every LIDAR_MODELS entry's own geometry, plus the names the paper
+#: and the first releases used (kitti = HDL-64E in KITTI, nuscenes = nuScenes' 32 beams,
+#: ouster64 = an OS1-64-like 33.2 deg sensor).
 SENSOR_PRESETS: Dict[str, SensorConfig] = {
     "kitti": SensorConfig(height=64, width=1792, fov_up_deg=2.0, fov_down_deg=-24.8),
     "nuscenes": SensorConfig(height=32, width=1792, fov_up_deg=10.0, fov_down_deg=-30.0),
     "vlp16": SensorConfig(height=16, width=1792, fov_up_deg=15.0, fov_down_deg=-15.0),
     "ouster64": SensorConfig(height=64, width=1024, fov_up_deg=16.6, fov_down_deg=-16.6),
 }
+SENSOR_PRESETS.update({name: m.geometry() for name, m in LIDAR_MODELS.items()
+                       if name not in SENSOR_PRESETS})
+
+
+def network_geometry(lidar: SensorConfig, trained: SensorConfig) -> SensorConfig:
+    """The image the network sees for a LiDAR: the size its weights were trained at (rows,
+    columns: the attention windows and their position tables depend on it), spanning the
+    LiDAR's own vertical FOV, so that no channel is cut off. Range limits stay the trained
+    ones. A 16- or 32-channel sensor fills every 4th or 2nd row; a 128-channel one keeps the
+    nearest return of each pair of channels.
+
+    Chosen by measurement (README, "Sensors"): on the real HDL-32E drive the network alone
+    registered 23.9 % of gap-5 pairs this way, 21.7 % in the trained 64 x 1792 FOV (which cuts
+    its channels above +2 and below -24.8 deg), and the sensor's own 32 rows do not fit the
+    trained windows at all."""
+    return replace(trained, fov_up_deg=lidar.fov_up_deg, fov_down_deg=lidar.fov_down_deg)
 
 
 #: Nominal laser elevations of the Velodyne HDL-64E S2 (KITTI's sensor), degrees, top first:

@@ -70,6 +70,59 @@ def add_pipeline_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--refine-set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a refinement setting (regformer_ros.registration.refine"
                         ".RefineConfig), e.g. --refine-set fine_voxel=0.4; repeatable")
+    add_sensor_arguments(p)
+
+
+def add_sensor_arguments(p: argparse.ArgumentParser, default: str = "auto") -> None:
+    """--sensor, --sensor-rows, --sensor-fov, --sensor-columns: the LiDAR's geometry."""
+    from ..sensors import preset_names
+
+    g = p.add_argument_group("sensor")
+    g.add_argument("--sensor", default=default, choices=preset_names(), metavar="NAME",
+                   help=f"the LiDAR: auto (detect it from the first scan, the default here: "
+                        f"{default}), weights (the geometry stored with the weights) or a "
+                        f"preset: {', '.join(n for n in preset_names()[2:])}")
+    g.add_argument("--sensor-rows", type=int, default=0, metavar="N",
+                   help="channels (overrides the preset or detection)")
+    g.add_argument("--sensor-fov", type=float, nargs=2, default=None, metavar=("UP", "DOWN"),
+                   help="elevation of the top and bottom channel, degrees (overrides)")
+    g.add_argument("--sensor-columns", type=int, default=0, metavar="N",
+                   help="firings per revolution (overrides)")
+
+
+def sensor_from_args(args, sample=None):
+    """The LiDAR geometry the CLI options ask for -> SensorConfig or None (the weights' own).
+
+    With ``--sensor auto`` it is detected from ``sample()`` (the first scan, (N, 3+)), and
+    one line says what was found (stderr). Raises CliError on bad options."""
+    from ..sensors import AUTO, apply_overrides, detect_sensor, sensor_from_options
+
+    name = getattr(args, "sensor", None) or "weights"
+    rows = getattr(args, "sensor_rows", 0) or 0
+    fov = tuple(getattr(args, "sensor_fov", None) or ())
+    cols = getattr(args, "sensor_columns", 0) or 0
+    try:
+        sensor = sensor_from_options(name, rows, fov, cols)
+    except ValueError as exc:
+        raise CliError(f"--sensor: {exc}") from None
+    if sensor is not None or name != AUTO:
+        if sensor is not None:
+            print(f"sensor: {name} {sensor.height} x {sensor.width}, {sensor.fov_up_deg:+.2f} "
+                  f"to {sensor.fov_down_deg:+.2f} deg (given)", file=sys.stderr)
+        return sensor
+    if sample is None:
+        return None
+    try:
+        found = detect_sensor(sample())
+    except (ValueError, OSError) as exc:
+        print(f"sensor: not detected from the first scan ({exc}); using the weights' own "
+              "geometry (give --sensor)", file=sys.stderr)
+        return None
+    print(f"sensor detected from the first scan: {found.describe()}", file=sys.stderr)
+    try:
+        return apply_overrides(found.geometry, rows, fov, cols)
+    except ValueError as exc:
+        raise CliError(f"--sensor-*: {exc}") from None
 
 
 def refine_config_from_args(args):
@@ -96,13 +149,17 @@ def refine_config_from_args(args):
         raise CliError(str(exc)) from None
 
 
-def load_pipeline(args, **kwargs):
+def load_pipeline(args, sample=None, **kwargs):
     """Registrar + RegistrationPipeline from the CLI arguments (--weights, --device, --refine,
-    --seeds, --refine-set)."""
+    --seeds, --refine-set, --sensor*; ``sample()`` gives the first scan for detection)."""
     from ..registration.pipeline import RegistrationPipeline
 
     kwargs.setdefault("backend", getattr(args, "backend", "auto"))
+    if "sensor" not in kwargs:
+        kwargs["sensor"] = sensor_from_args(args, sample)
     reg = load_registrar(args.weights, args.device, **kwargs)
+    if reg.lidar is not None:
+        print(reg.adapt_to(reg.lidar), file=sys.stderr)
     seeds = tuple(s.strip() for s in str(args.seeds).split(",") if s.strip())
     try:
         return RegistrationPipeline(reg, refine=args.refine,

@@ -184,8 +184,14 @@ def run(args) -> int:
         raise CliError("--gap must be >= 1 and --start >= 0")
     if args.threads:
         torch.set_num_threads(args.threads)
-    pipe = load_pipeline(args)
     frames, total, gt_of, Tr, fmt = _open_input(args)
+
+    def first_scan():     # a fresh reader: ``frames`` is consumed by the run itself
+        for _, _, _, pts in _open_input(args)[0]:
+            return pts
+        raise ValueError("the input holds no scan")
+
+    pipe = load_pipeline(args, sample=first_scan)
     try:
         odo = Odometry(pipe, gap=args.gap, network=args.network,
                        network_every=args.network_every)

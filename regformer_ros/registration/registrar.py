@@ -24,7 +24,7 @@ import torch
 from ..model.projection import pad_batch, project
 from ..model.regformer import RegFormer, RegFormerConfig
 from .pipeline import InsufficientPointsError, clean_points  # noqa: F401 (re-exported)
-from ..protocol import SensorConfig
+from ..protocol import network_geometry, SensorConfig
 
 log = logging.getLogger(__name__)
 
@@ -105,16 +105,21 @@ def read_weights(path: PathLike) -> Dict[str, Any]:
 
 def build_model(blob: Dict[str, Any], sensor: Optional[SensorConfig] = None,
                 source: str = "weights") -> RegFormer:
-    """Instantiate the network from a loaded weight dict, optionally with another sensor."""
+    """Instantiate the network from a loaded weight dict, optionally for another LiDAR.
+
+    ``sensor`` is the LiDAR's own geometry: the network then sees it through
+    ``protocol.network_geometry`` (the trained image size over the LiDAR's FOV)."""
     try:
         cfg = RegFormerConfig.from_dict(dict(blob["config"]))
     except (TypeError, ValueError) as exc:
         raise WeightsError(f"{source}: bad model config: {exc}") from None
-    if sensor is not None and sensor != cfg.sensor:
-        try:
-            cfg = replace(cfg, sensor=sensor)
-        except ValueError as exc:
-            raise WeightsError(f"{source}: sensor does not fit the network: {exc}") from None
+    if sensor is not None:
+        geometry = network_geometry(sensor, cfg.sensor)
+        if geometry != cfg.sensor:
+            try:
+                cfg = replace(cfg, sensor=geometry)
+            except ValueError as exc:
+                raise WeightsError(f"{source}: sensor does not fit the network: {exc}") from None
     model = RegFormer(cfg)
     own = model.state_dict()
     theirs = blob["model"]
@@ -154,7 +159,7 @@ class Registrar:
 
     def __init__(self, model: RegFormer, device: str = "cpu", min_points: int = 100,
                  trained: bool = True, weights_path: Optional[Path] = None,
-                 cache_size: int = 16):
+                 cache_size: int = 16, trained_sensor: Optional[SensorConfig] = None):
         self.device = resolve_device(device)
         if self.device.type == "cpu":
             flush_denormals()
@@ -168,6 +173,11 @@ class Registrar:
         self.min_points = int(min_points)
         self.trained = trained
         self.weights_path = weights_path
+        #: the geometry the weights were trained for (stored with them)
+        self.trained_sensor: SensorConfig = trained_sensor or model.cfg.sensor
+        #: the LiDAR's own geometry where it is known (a preset, detection), else None
+        self.lidar: Optional[SensorConfig] = None
+        self._backend_args: Tuple[str, Optional[PathLike]] = ("auto", None)
         # Encoder outputs of the last scans, keyed by the identity of the array passed in. In
         # odometry each scan is first a source, then a target: its encoding is reused. Arrays
         # are treated as immutable once registered (clear_cache() after changing one in place).
@@ -195,6 +205,7 @@ class Registrar:
         """
         from . import compiled as aot
 
+        self._backend_args = (backend, cache_dir)
         if backend not in aot.BACKENDS:
             raise ValueError(f"backend must be one of {', '.join(aot.BACKENDS)}, got {backend!r}")
         self.compiled = None
@@ -220,6 +231,33 @@ class Registrar:
         return (f"network backend: AOTInductor, {net.directory} (loaded in {net.load_s:.1f} s, "
                 f"matches eager to {net.verify_diff:.1e}; {gil})")
 
+    def adapt_to(self, lidar: SensorConfig) -> str:
+        """Project this LiDAR (its own geometry) the way the network needs it -> a log line.
+
+        The network keeps its weights and its image size; its image spans the LiDAR's FOV
+        (``protocol.network_geometry``). The backend is chosen again (a compiled artifact is
+        built per geometry: ``regformer compile --sensor``); cached encodings are dropped.
+        """
+        geometry = network_geometry(lidar, self.trained_sensor)
+        self.lidar = lidar
+        same = geometry == self.sensor
+        if not same:
+            model = RegFormer(replace(self.model.cfg, sensor=geometry))
+            model.load_state_dict(self.model.state_dict())
+            self.model = model.to(self.device).eval()
+            self.clear_cache()
+            self.backend_note = self.use_backend(*self._backend_args)
+        t = self.trained_sensor
+        fits = (lidar.height == t.height and abs(lidar.fov_up_deg - t.fov_up_deg) < 0.5
+                and abs(lidar.fov_down_deg - t.fov_down_deg) < 0.5)
+        return (f"network image {geometry.height} x {geometry.width} over "
+                f"{geometry.fov_up_deg:+.2f} to {geometry.fov_down_deg:+.2f} deg"
+                + ("" if same else f" ({self.backend_note})")
+                + ("" if fits else
+                   f"; the weights were trained for a {t.height}-channel {t.fov_up_deg:+.1f} to "
+                   f"{t.fov_down_deg:+.1f} deg sensor, not this one: the network alone is less "
+                   "accurate here (README, 'Sensors'); GICP refines and verifies every pair"))
+
     @classmethod
     def load(cls, weights: Optional[PathLike] = "default", device: str = "cpu",
              sensor: Optional[SensorConfig] = None, min_points: int = 100,
@@ -231,7 +269,9 @@ class Registrar:
             weights: a weight file, "default" for the shipped weights, or None / "untrained"
                 for an untrained network (seeded; for tests and benchmarks).
             device: "cpu", "cuda", "cuda:N" or "auto".
-            sensor: optional projection geometry replacing the one stored with the weights.
+            sensor: optional geometry of the LiDAR (a preset, detection). With weights, the
+                network sees it through ``protocol.network_geometry`` (the trained image size
+                over its FOV); an untrained network is built for it as it is.
             allow_untrained: with weights="default" and no shipped file, fall back to an
                 untrained network with a warning (otherwise WeightsError).
             cache_size: scans whose encodings are kept for reuse (0 disables the cache).
@@ -242,6 +282,7 @@ class Registrar:
         if not str(device).startswith("cuda"):
             flush_denormals()   # before the first torch op creates this thread's OpenMP pool
         reg = cls._load(weights, device, sensor, min_points, allow_untrained, seed, cache_size)
+        reg.lidar = sensor
         reg.backend_note = reg.use_backend(backend, compiled_dir)
         log.info(reg.backend_note)
         return reg
@@ -268,7 +309,12 @@ class Registrar:
         blob = read_weights(path)
         model = build_model(blob, sensor, source=str(path))
         trained = bool((blob.get("meta") or {}).get("trained", True))
-        return cls(model, device, min_points, trained=trained, weights_path=path, cache_size=cache_size)
+        try:
+            trained_sensor = RegFormerConfig.from_dict(dict(blob["config"])).sensor
+        except (TypeError, ValueError):
+            trained_sensor = None
+        return cls(model, device, min_points, trained=trained, weights_path=path,
+                   cache_size=cache_size, trained_sensor=trained_sensor)
 
     def clean(self, points: np.ndarray, name: str = "scan") -> np.ndarray:
         """(N, 3+) array-like -> (N', 3) float32 of usable points (``pipeline.clean_points``)."""

@@ -1,0 +1,293 @@
+"""Which LiDAR is this? Sensor geometry from the user (a preset, rows / FOV / columns) or from
+the data (the clouds themselves), and the one line that says what was chosen and why.
+
+Detection (:func:`detect_sensor`) reads, in this order of trust:
+
+1. a ``ring`` field (Velodyne, Ouster, Hesai and Robosense drivers): the channels are the
+   distinct ring numbers, each channel's elevation the median over its points;
+2. an organised cloud (``height`` > 1, Ouster's and Hesai's organised output): one row per
+   channel;
+3. scan-line order (KITTI ``.bin`` files and drivers that write channel after channel): the
+   azimuth wraps around once per channel, and the runs between wraps are the channels;
+4. the elevation histogram: one peak per channel (the least sure: near returns blur the
+   peaks of dense sensors, so the count is a guess and the preset is matched on the FOV).
+
+The vertical FOV is the elevation of the top and bottom channel, measured on returns beyond
+``FAR_M`` (near returns carry each laser's mounting offset as an elevation error). The result
+is matched to :data:`protocol.LIDAR_MODELS` within ``FOV_TOLERANCE_DEG``; with no match it is
+a custom geometry of the measured rows and FOV.
+
+ROS-free: the node, ``run``, ``eval`` and ``train`` call it on their first scans.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Optional, Sequence, Tuple
+
+import numpy as np
+
+from .protocol import LIDAR_MODELS, SENSOR_PRESETS, SensorConfig
+
+#: Returns nearer than this (metres) do not measure a channel's elevation (laser offsets).
+FAR_M = 5.0
+#: A preset matches when its top and bottom channel are both within this of the measured ones.
+FOV_TOLERANCE_DEG = 1.5
+#: Channel elevations closer than this (degrees) are one channel (scan-line runs).
+SAME_CHANNEL_DEG = 0.12
+#: A counted channel number matches a preset of up to 1 / this many channels (the channels that
+#: saw only sky, or whose laser is dead, leave no points to count).
+MIN_SEEN_CHANNELS = 0.75
+#: Fewest points a channel must have to count (rings, runs).
+MIN_CHANNEL_POINTS = 20
+#: The special values of the ``sensor`` option: detect from the data, or keep the weights'.
+AUTO, WEIGHTS = "auto", "weights"
+
+
+@dataclass(frozen=True)
+class SensorDetection:
+    """What :func:`detect_sensor` found.
+
+    Attributes:
+        geometry: the LiDAR's own geometry (channels as rows, its FOV, its columns).
+        preset: the matched ``LIDAR_MODELS`` name, or "" (a custom geometry).
+        rows: channels counted (0 where they could not be counted).
+        measured: the top and bottom channel's elevation as measured, degrees.
+        how: where the channel count came from ("ring field", "organised cloud",
+            "scan-line order", "elevation histogram").
+    """
+
+    geometry: SensorConfig
+    preset: str
+    rows: int
+    how: str
+    measured: Tuple[float, float] = (math.nan, math.nan)
+
+    def describe(self) -> str:
+        g = self.geometry
+        what = (f"{LIDAR_MODELS[self.preset].label} (preset {self.preset})" if self.preset
+                else f"a custom {g.height}-channel sensor (no preset within "
+                     f"{FOV_TOLERANCE_DEG:g} deg)")
+        counted = (f"{self.rows} channels from the {self.how}" if self.rows
+                   else f"channels not countable, FOV from the {self.how}")
+        up, down = self.measured
+        return (f"{what}: {counted}, top and bottom channel measured at {up:+.2f} / "
+                f"{down:+.2f} deg; geometry {g.height} x {g.width}, {g.fov_up_deg:+.2f} to "
+                f"{g.fov_down_deg:+.2f} deg")
+
+
+def _elevations_deg(xyz: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """(N, 3) -> (elevation (N,) degrees, 3D range (N,)); non-finite / zero rows -> NaN."""
+    xyz = np.asarray(xyz, dtype=np.float64)[:, :3]
+    h = np.hypot(xyz[:, 0], xyz[:, 1])
+    r = np.sqrt(h * h + xyz[:, 2] ** 2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        el = np.degrees(np.arctan2(xyz[:, 2], h))
+    bad = ~np.isfinite(r) | (r <= 0)
+    el[bad] = np.nan
+    r[bad] = np.nan
+    return el, r
+
+
+def _channel_elevation(el: np.ndarray, r: np.ndarray) -> float:
+    """Median elevation of one channel's points, from its far returns where it has enough."""
+    far = el[r > FAR_M]
+    use = far if len(far) >= MIN_CHANNEL_POINTS else el
+    return float(np.median(use)) if len(use) else math.nan
+
+
+def _merge_channels(elevations: Sequence[float]) -> np.ndarray:
+    """Channel elevations, sorted top first, with near-equal ones (partial runs of one
+    channel) merged."""
+    e = np.sort(np.asarray([v for v in elevations if math.isfinite(v)]))[::-1]
+    if len(e) == 0:
+        return e
+    out = [e[0]]
+    for v in e[1:]:
+        if out[-1] - v > SAME_CHANNEL_DEG:
+            out.append(v)
+    return np.asarray(out)
+
+
+def _scanline_channels(el: np.ndarray, r: np.ndarray, xyz: np.ndarray) -> Optional[np.ndarray]:
+    """Channel elevations from scan-line order, or None when the points are not in it."""
+    az = np.arctan2(xyz[:, 1], xyz[:, 0])
+    ok = np.isfinite(az) & np.isfinite(el)
+    az, el, r = az[ok], el[ok], r[ok]
+    if len(az) < 16 * MIN_CHANNEL_POINTS:
+        return None
+    cuts = np.flatnonzero(np.abs(np.diff(az)) > math.pi) + 1
+    if len(cuts) < 7:          # fewer than 8 runs: not written channel after channel
+        return None
+    runs = np.split(np.arange(len(az)), cuts)
+    long_runs = [ix for ix in runs if len(ix) >= MIN_CHANNEL_POINTS]
+    if len(long_runs) < 8 or sum(len(ix) for ix in long_runs) < 0.9 * len(az):
+        return None
+    # every run should be one channel: its elevation spread small against the FOV
+    spread = np.median([np.subtract(*np.percentile(el[ix], [90, 10])) for ix in long_runs])
+    if spread > 1.0:
+        return None
+    return _merge_channels([_channel_elevation(el[ix], r[ix]) for ix in long_runs])
+
+
+def _histogram_channels(el: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Channel elevations as the peaks of the elevation histogram (0.05 deg bins)."""
+    e = el[np.isfinite(el)]
+    if len(e) == 0:
+        return e
+    lo, hi = math.floor(e.min()) - 1, math.ceil(e.max()) + 1
+    hist, edges = np.histogram(e, bins=np.arange(lo, hi + 0.05, 0.05))
+    k = np.convolve(hist, np.ones(3) / 3, mode="same")
+    floor = max(5.0, 0.02 * np.median(k[k > 0]))
+    peaks = [i for i in range(1, len(k) - 1) if k[i] >= k[i - 1] and k[i] > k[i + 1]
+             and k[i] > floor]
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    return _merge_channels([centres[i] for i in peaks])
+
+
+def match_preset(fov_up: float, fov_down: float, rows: int = 0, rows_sure: bool = True) -> str:
+    """The ``LIDAR_MODELS`` name whose FOV matches (both ends within FOV_TOLERANCE_DEG) and,
+    where ``rows`` is known, that has between ``rows`` and ``rows / MIN_SEEN_CHANNELS``
+    channels; "" when none does. With ``rows_sure`` False the count only orders the FOV
+    matches (nearest channel count on a log scale first)."""
+    best, best_key = "", None
+    for name, m in LIDAR_MODELS.items():
+        d_up, d_down = abs(m.fov_up_deg - fov_up), abs(m.fov_down_deg - fov_down)
+        if d_up > FOV_TOLERANCE_DEG or d_down > FOV_TOLERANCE_DEG:
+            continue
+        # a counted channel number may fall short (channels that saw only sky, dead lasers),
+        # never over
+        if rows and rows_sure and not (MIN_SEEN_CHANNELS * m.rows <= rows <= m.rows):
+            continue
+        key = (abs(math.log(m.rows / rows)) if rows else 0.0, d_up + d_down)
+        if best_key is None or key < best_key:
+            best, best_key = name, key
+    return best
+
+
+def detect_sensor(xyz: np.ndarray, rings: Optional[np.ndarray] = None, organised_rows: int = 0,
+                  columns: int = 0, guess_rows: bool = True) -> SensorDetection:
+    """Detect a spinning LiDAR's geometry from one cloud in its own frame.
+
+    Args:
+        xyz: (N, 3+) points in the LiDAR frame (NaN / zero rows are ignored).
+        rings: optional (N,) channel number of each point (a ``ring`` field).
+        organised_rows: the cloud's ``height`` when it is organised (> 1), else 0.
+        columns: the cloud's ``width`` when organised (its firings per revolution), else 0.
+        guess_rows: with neither rings, organisation nor scan-line order, use the elevation
+            histogram's peak count to choose between presets of one FOV.
+    Returns:
+        SensorDetection.
+    Raises:
+        ValueError: too few usable points to tell anything.
+    """
+    xyz = np.asarray(xyz)
+    if xyz.ndim != 2 or xyz.shape[1] < 3:
+        raise ValueError(f"points must be (N, 3+), got {xyz.shape}")
+    el, r = _elevations_deg(xyz)
+    n_ok = int(np.isfinite(el).sum())
+    if n_ok < 16 * MIN_CHANNEL_POINTS:
+        raise ValueError(f"{n_ok} usable points: too few to detect the sensor")
+    channels, how, rows = None, "", 0
+    if rings is not None:
+        rings = np.asarray(rings).reshape(-1)
+        if len(rings) != len(el):
+            raise ValueError(f"{len(rings)} ring values for {len(el)} points")
+        ok = np.isfinite(el) & np.isfinite(rings.astype(np.float64))
+        ids, counts = np.unique(rings[ok].astype(np.int64), return_counts=True)
+        keep = ids[counts >= MIN_CHANNEL_POINTS]
+        if len(keep) >= 2:
+            elev = [_channel_elevation(el[ok][rings[ok] == i], r[ok][rings[ok] == i])
+                    for i in keep]
+            channels = np.sort(np.asarray(elev))[::-1]
+            # a channel that never returned (sky) still exists: the ring numbers count it
+            rows = max(len(keep), int(ids.max()) + 1 if ids.min() >= 0 else len(keep))
+            how = "ring field"
+    if channels is None and organised_rows > 1:
+        rows_idx = np.repeat(np.arange(organised_rows), len(el) // organised_rows)
+        if len(rows_idx) == len(el):
+            elev = [_channel_elevation(el[rows_idx == i], r[rows_idx == i])
+                    for i in range(organised_rows)]
+            channels = np.sort(np.asarray([v for v in elev if math.isfinite(v)]))[::-1]
+            rows, how = organised_rows, "organised cloud"
+    if channels is None:
+        channels = _scanline_channels(el, r, xyz)
+        if channels is not None:
+            rows, how = len(channels), "scan-line order"
+    if channels is None:
+        channels = _histogram_channels(el, r)
+        how = "elevation histogram"
+        rows = len(channels) if guess_rows else 0
+        guessed = True
+    else:
+        guessed = False
+    if len(channels) < 2:
+        raise ValueError("the points do not show two distinct channels: not a spinning LiDAR "
+                         "scan (give the sensor explicitly)")
+    up, down = float(channels[0]), float(channels[-1])
+    preset = match_preset(up, down, rows, rows_sure=not guessed)
+    if guessed and preset:
+        rows = 0      # the histogram's count chose among presets; it is not a measurement
+    if preset:
+        geometry = LIDAR_MODELS[preset].geometry()
+        if columns:
+            geometry = replace(geometry, width=max(64, columns // 64 * 64))
+    else:
+        n = rows or len(channels)
+        geometry = SensorConfig(height=max(2, n), width=max(64, (columns or 1792) // 64 * 64),
+                                fov_up_deg=round(up, 2), fov_down_deg=round(down, 2))
+    return SensorDetection(geometry, preset, rows, how, (up, down))
+
+
+def sensor_from_options(name: str = AUTO, rows: int = 0, fov: Sequence[float] = (),
+                        columns: int = 0) -> Optional[SensorConfig]:
+    """The sensor the user asked for -> its geometry, or None for "detect" / "weights".
+
+    Args:
+        name: a ``SENSOR_PRESETS`` name, "auto" (detect from the data; rows / fov / columns
+            then override what is detected) or "weights" (the geometry stored with the
+            weights).
+        rows, fov (up, down degrees), columns: explicit values; with name "auto" all three of
+            rows and fov make a complete geometry (no detection).
+    Raises:
+        ValueError: an unknown name or an impossible geometry.
+    """
+    name = (name or AUTO).strip().lower()
+    fov = tuple(float(v) for v in fov)
+    if fov and len(fov) != 2:
+        raise ValueError(f"a FOV is two values (up, down degrees), got {len(fov)}")
+    if name in (AUTO, WEIGHTS):
+        if name == AUTO and rows and fov:
+            return SensorConfig(height=int(rows), width=int(columns or 1792) // 64 * 64,
+                                fov_up_deg=fov[0], fov_down_deg=fov[1])
+        return None
+    if name not in SENSOR_PRESETS:
+        raise ValueError(f"unknown sensor {name!r}; known: {', '.join(sorted(SENSOR_PRESETS))}, "
+                         f"{AUTO}, {WEIGHTS}")
+    base = SENSOR_PRESETS[name]
+    over = {}
+    if rows:
+        over["height"] = int(rows)
+    if fov:
+        over["fov_up_deg"], over["fov_down_deg"] = fov
+    if columns:
+        over["width"] = max(64, int(columns) // 64 * 64)
+    return replace(base, **over) if over else base
+
+
+def apply_overrides(geometry: SensorConfig, rows: int = 0, fov: Sequence[float] = (),
+                    columns: int = 0) -> SensorConfig:
+    """A detected geometry with the user's explicit rows / fov / columns put over it."""
+    over = {}
+    if rows:
+        over["height"] = int(rows)
+    if fov:
+        over["fov_up_deg"], over["fov_down_deg"] = (float(v) for v in fov)
+    if columns:
+        over["width"] = max(64, int(columns) // 64 * 64)
+    return replace(geometry, **over) if over else geometry
+
+
+def preset_names() -> Tuple[str, ...]:
+    """Every name the sensor option takes."""
+    return (AUTO, WEIGHTS) + tuple(sorted(SENSOR_PRESETS))
