@@ -9,9 +9,17 @@
     weights: "default"
     # torch device: cpu, cuda, cuda:N or auto
     device: "cpu"
-    # projection preset (kitti, nuscenes, vlp16, ouster64) replacing the one stored with the
-    # weights; '' keeps the weights' own
-    sensor: ""
+    # the LiDAR: auto = detect it from the first clouds (ring field, organised rows, scan-line
+    # order or elevation histogram; logged), weights = the geometry stored with the weights,
+    # or a preset: vlp16, vlp32c, hdl32e, hdl64e (kitti), os0-64, os0-128, os1-64, os1-128,
+    # os2-64, os2-128, pandar64, pandar128, pandarxt32, nuscenes, ouster64
+    sensor: "auto"
+    # channels; 0 = from the preset or detection
+    sensor_rows: 0
+    # elevation of the top and bottom channel, degrees; [0, 0] = from the preset or detection
+    sensor_fov: [0.0, 0.0]
+    # firings per revolution; 0 = from the preset or detection
+    sensor_columns: 0
     # scans with fewer finite, non-zero points are skipped
     min_points: 100
     # pair each scan with the scan this many accepted scans before it (10 = the paper's
@@ -64,6 +72,13 @@
     max_sigma_m: 0.5
     # verification: reject a degenerate pair whose rotation sigma exceeds this, degrees
     max_sigma_deg: 2.0
+    # odometry of a scan whose pair fails verification: inflate = publish the constant-
+    # velocity prediction with a covariance >= 100x the last one, growing with the time since
+    # the last verified scan; skip = publish nothing
+    on_reject: "inflate"
+    # seconds: once no pair has verified for longer, odometry is not published at all
+    # (whatever on_reject says) and the diagnostics report ERROR, until a pair verifies again
+    max_outage: 1.0
     # verification: reject a pair when more than this fraction of the source's structure lies
     # where the target scan saw through (free space; 1 = off)
     max_free_space: 0.1
@@ -77,13 +92,6 @@
     # verification: the 20 m^2 degeneracy area bound is waived where at least this share of
     # the inlier surface faces the weakest direction (sparse sensors sample less area)
     area_waiver_share: 0.08
-    # odometry of a scan whose pair fails verification: inflate = publish the constant-
-    # velocity prediction with a covariance >= 100x the last one, growing with the time since
-    # the last verified scan; skip = publish nothing
-    on_reject: "inflate"
-    # seconds: once no pair has verified for longer, odometry is not published at all
-    # (whatever on_reject says) and the diagnostics report ERROR, until a pair verifies again
-    max_outage: 1.0
     # floor of the odometry pose covariance diagonal (x y z rotX rotY rotZ); the covariance
     # itself accumulates the pairs'
     pose_covariance_diagonal: [1.0e-06, 1.0e-06, 1.0e-06, 1.0e-08, 1.0e-08, 1.0e-08]

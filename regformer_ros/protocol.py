@@ -100,7 +100,26 @@ SENSOR_PRESETS.update({name: m.geometry() for name, m in LIDAR_MODELS.items()
                        if name not in SENSOR_PRESETS})
 
 
-def network_geometry(lidar: SensorConfig, trained: SensorConfig) -> SensorConfig:
+def mounted_fov(lidar: SensorConfig, rotation=None) -> Tuple[float, float]:
+    """(top, bottom) elevation, degrees, that the LiDAR's top and bottom channel reach in the
+    level frame when it is mounted with ``rotation`` (3, 3, LiDAR -> level; None = level).
+    A 10 deg pitch widens a +-15 deg FOV to about +-25; an inverted mount swaps its ends."""
+    import math
+
+    if rotation is None:
+        return lidar.fov_up_deg, lidar.fov_down_deg
+    az = [2 * math.pi * k / 360 for k in range(360)]
+    els = []
+    for e in (math.radians(lidar.fov_up_deg), math.radians(lidar.fov_down_deg)):
+        for a in az:
+            d = (math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e))
+            z = sum(rotation[2][k] * d[k] for k in range(3))
+            els.append(math.degrees(math.asin(max(-1.0, min(1.0, z)))))
+    return max(els), min(els)
+
+
+def network_geometry(lidar: SensorConfig, trained: SensorConfig, rotation=None
+                     ) -> SensorConfig:
     """The image the network sees for a LiDAR: the size its weights were trained at (rows,
     columns: the attention windows and their position tables depend on it), spanning the
     LiDAR's own vertical FOV, so that no channel is cut off. Range limits stay the trained
@@ -110,8 +129,12 @@ def network_geometry(lidar: SensorConfig, trained: SensorConfig) -> SensorConfig
     Chosen by measurement (README, "Sensors"): on the real HDL-32E drive the network alone
     registered 23.9 % of gap-5 pairs this way, 21.7 % in the trained 64 x 1792 FOV (which cuts
     its channels above +2 and below -24.8 deg), and the sensor's own 32 rows do not fit the
-    trained windows at all."""
-    return replace(trained, fov_up_deg=lidar.fov_up_deg, fov_down_deg=lidar.fov_down_deg)
+    trained windows at all.
+
+    ``rotation`` (3, 3): the LiDAR's mount (LiDAR -> level frame); scans are registered level,
+    so the image spans the elevations its channels reach there (:func:`mounted_fov`)."""
+    up, down = mounted_fov(lidar, rotation)
+    return replace(trained, fov_up_deg=round(up, 3), fov_down_deg=round(down, 3))
 
 
 #: Nominal laser elevations of the Velodyne HDL-64E S2 (KITTI's sensor), degrees, top first:

@@ -107,11 +107,13 @@ class Peer:
         qos = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE)
         self.ns = ns
         self.pub = self.node.create_publisher(PointCloud2, f"{ns}/points", qos)
-        self.odom, self.rel, self.paths, self.diags = [], [], [], []
+        self.odom, self.rel, self.paths, self.diags, self.pairs = [], [], [], [], []
         n = self.node
         n.create_subscription(Odometry, f"{ns}/regformer/odometry", self.odom.append, qos)
         n.create_subscription(PoseWithCovarianceStamped, f"{ns}/regformer/relative_pose",
                               self.rel.append, qos)
+        n.create_subscription(PathMsg, f"{ns}/regformer/relative_pose_scans", self.pairs.append,
+                              qos)
         n.create_subscription(PathMsg, f"{ns}/regformer/path", self.paths.append, qos)
         n.create_subscription(DiagnosticArray, f"{ns}/regformer/diagnostics", self.diags.append,
                               qos)
@@ -152,7 +154,7 @@ class Peer:
         return fut.result()
 
     def clear(self):
-        for lst in (self.odom, self.rel, self.paths, self.diags):
+        for lst in (self.odom, self.rel, self.paths, self.diags, self.pairs):
             lst.clear()
 
     def odom_stamps(self):
@@ -195,6 +197,39 @@ def assert_composes(odom_msgs, rel_msgs, targets):
     return poses, rel_by_stamp
 
 
+def levelled_network(registrar, source, target):
+    """What the main node publishes with refine none for (source, target): the network's T on
+    both scans levelled by the mount rotation M, in base_link: E_t T E_t^-1 (E = E_t M; the
+    same motion as E T_lidar E^-1 with T_lidar = M^-1 T M) -> (that, (T, E_t))."""
+    E = extrinsic_matrix(EXT_T, EXT_R)
+    M = E[:3, :3].astype(np.float32)
+    T = registrar.register(source @ M.T, target @ M.T).transform
+    E_t = make_transform(np.eye(3), E[:3, 3])
+    return E_t @ T @ invert_transform(E_t), (T, E_t)
+
+
+def assert_pairs_name_their_scans(peer):
+    """Every relative pose has a relative_pose_scans message that names both of its scans:
+    same header, [0] the older scan (identity), [1] the newer one (the relative pose), and the
+    odometry at those two stamps composes with it -> {newer stamp: older stamp}."""
+    rel = {stamp_to_ns(m.header.stamp): m for m in peer.rel}
+    odom = {stamp_to_ns(m.header.stamp): pose_msg_to_matrix(m.pose.pose) for m in peer.odom}
+    assert len(peer.pairs) == len(peer.rel)
+    older_of = {}
+    for m in peer.pairs:
+        newer = stamp_to_ns(m.header.stamp)
+        assert newer in rel and m.header.frame_id == rel[newer].header.frame_id
+        assert len(m.poses) == 2
+        old_s, new_s = (stamp_to_ns(p.header.stamp) for p in m.poses)
+        assert new_s == newer and old_s < newer
+        np.testing.assert_allclose(pose_msg_to_matrix(m.poses[0].pose), np.eye(4), atol=1e-12)
+        T = pose_msg_to_matrix(m.poses[1].pose)
+        np.testing.assert_allclose(T, pose_msg_to_matrix(rel[newer].pose.pose), atol=1e-12)
+        np.testing.assert_allclose(odom[newer], odom[old_s] @ T, atol=1e-6)
+        older_of[newer] = old_s
+    return older_of
+
+
 # ----------------------------------------------------------------------------------- fixtures
 
 @pytest.fixture(scope="module")
@@ -225,7 +260,7 @@ def main_node(ros_domain_id, weights, tmp_path_factory):
     """gap 1, a rotated + offset LiDAR, reliable input, fast stats, in namespace /t_main."""
     log = tmp_path_factory.mktemp("node") / "main_node.log"
     ns = "/t_main"
-    proc = start_node(log, ns, weights=str(weights), gap=1, refine="none",
+    proc = start_node(log, ns, weights=str(weights), gap=1, refine="none", sensor="weights",
                       qos_reliability="reliable",
                       qos_depth=100, extrinsic_translation=EXT_T, extrinsic_rotation=EXT_R,
                       stats_interval=0.3, path_interval=0.0, torch_threads=1,
@@ -253,6 +288,8 @@ def test_every_pair_composes_with_frames_stamps_twist_and_network(main_node, reg
     assert peer.odom_stamps() == stamps
     assert [stamp_to_ns(m.header.stamp) for m in peer.rel] == stamps[1:]
     poses, rel = assert_composes(peer.odom, peer.rel, [None] + list(range(n - 1)))
+    peer.spin_until(lambda: len(peer.pairs) == n - 1, 5, proc, "relative pose scans")
+    assert assert_pairs_name_their_scans(peer) == dict(zip(stamps[1:], stamps[:-1]))
 
     E = extrinsic_matrix(EXT_T, EXT_R)
     rel_cov_by_stamp = {stamp_to_ns(m.header.stamp): np.array(m.pose.covariance).reshape(6, 6)
@@ -269,12 +306,12 @@ def test_every_pair_composes_with_frames_stamps_twist_and_network(main_node, reg
             # trajectory (in the odom frame); the twist's is the pair's / dt^2
             assert (pose_var[k] >= pose_var[k - 1] - 1e-12).all()
             assert pose_var[k][:3].sum() >= 3 * 0.0025 * 0.99
-            # The node ran the network on (source = newer scan, target = older scan), and
-            # reported the motion in base_link: E T E^-1.
-            T = registrar.register(scan(k), scan(k - 1)).transform
+            # The node ran the network on (source = newer scan, target = older scan), both
+            # levelled by the mount rotation first, and reported the motion in base_link
+            expect, (T, E_t) = levelled_network(registrar, scan(k), scan(k - 1))
             R = rel[stamps[k]]
-            np.testing.assert_allclose(R, E @ T @ invert_transform(E), atol=2e-5)
-            rel_cov = conjugate_covariance(T, np.diag(DEFAULT_RELATIVE_FALLBACK), E)
+            np.testing.assert_allclose(R, expect, atol=2e-5)
+            rel_cov = conjugate_covariance(T, np.diag(DEFAULT_RELATIVE_FALLBACK), E_t)
             np.testing.assert_allclose(rel_cov_by_stamp[stamps[k]], rel_cov, rtol=1e-3,
                                        atol=1e-9)
             np.testing.assert_allclose(np.array(m.twist.covariance).reshape(6, 6),
@@ -343,10 +380,8 @@ def test_bad_clouds_are_skipped_and_good_ones_after_them_processed(main_node, re
           "dropped")}
     assert d == {"received": 2 + len(bad) + 3, "processed": 2, "rejected_points": len(bad),
                  "rejected_stamp": 2, "rejected_frame": 1, "dropped": 0}
-    T = registrar.register(good[np.isfinite(good).all(1)], scan(0)).transform
-    E = extrinsic_matrix(EXT_T, EXT_R)
-    np.testing.assert_allclose(pose_msg_to_matrix(peer.rel[0].pose.pose),
-                               E @ T @ invert_transform(E), atol=2e-5)
+    R, _ = levelled_network(registrar, good[np.isfinite(good).all(1)], scan(0))
+    np.testing.assert_allclose(pose_msg_to_matrix(peer.rel[0].pose.pose), R, atol=2e-5)
     assert proc.poll() is None
     text = log.read_text()
     for words in ("cannot be decoded", "fewer than min_points", "duplicate stamp",
@@ -368,10 +403,8 @@ def test_reset_restarts_at_identity(main_node, registrar):
     assert peer.odom_stamps() == [T0 + 10 * DT, T0 + 11 * DT]
     np.testing.assert_allclose(pose_msg_to_matrix(peer.odom[0].pose.pose), np.eye(4),
                                atol=1e-12)
-    E = extrinsic_matrix(EXT_T, EXT_R)
-    T = registrar.register(scan(6), scan(5)).transform
     np.testing.assert_allclose(pose_msg_to_matrix(peer.odom[1].pose.pose),
-                               E @ T @ invert_transform(E), atol=2e-5)
+                               levelled_network(registrar, scan(6), scan(5))[0], atol=2e-5)
     peer.spin_until(lambda: peer.paths and len(peer.paths[-1].poses) == 2, 5, proc, "path")
 
 
@@ -413,7 +446,7 @@ def test_gap2_lidar_frame_odometry_with_sim_time(ros_domain_id, weights, tmp_pat
     best-effort input (the default), TF switched off."""
     log = tmp_path / "gap2.log"
     ns = "/t_gap2"
-    proc = start_node(log, ns, weights=str(weights), gap=2, refine="none", base_frame="",
+    proc = start_node(log, ns, weights=str(weights), gap=2, refine="none", base_frame="", sensor="weights",
                       use_sim_time=True,
                       publish_tf=False, stats_interval=0.3, path_interval=0.0, torch_threads=1)
     peer = Peer(ros_domain_id, ns)
@@ -425,6 +458,9 @@ def test_gap2_lidar_frame_odometry_with_sim_time(ros_domain_id, weights, tmp_pat
         peer.spin_until(lambda: len(peer.rel) == n - 1, 5, proc, "relative poses")
         targets = [None, 0, 0, 1, 2, 3]  # scan i pairs with i - 2; the first ones with scan 0
         poses, rel = assert_composes(peer.odom, peer.rel, targets)
+        peer.spin_until(lambda: len(peer.pairs) == n - 1, 5, proc, "relative pose scans")
+        assert assert_pairs_name_their_scans(peer) == {stamps[k]: stamps[targets[k]]
+                                                       for k in range(1, n)}
         for k in (1, 2, 4):
             T = registrar.register(scan(k), scan(targets[k])).transform
             np.testing.assert_allclose(rel[stamps[k]], T, atol=2e-5)
@@ -454,7 +490,8 @@ def test_gap2_lidar_frame_odometry_with_sim_time(ros_domain_id, weights, tmp_pat
     (dict(twist_covariance_diagonal=[-1.0] * 6), "non-negative"),
     (dict(base_frame="", extrinsic_translation=[0.0, 0.0, 1.0]), "extrinsic is set"),
     (dict(base_frame="odom"), "both 'odom'"),
-    (dict(sensor="hdl32"), "unknown sensor preset"),
+    (dict(sensor="hdl32"), "unknown sensor 'hdl32'"),
+    (dict(sensor_fov=[10.0]), "sensor_fov needs 2 values"),
     (dict(publish_tf="yes"), "publish_tf must be true or false"),
     (dict(deskew_passes=3), "deskew_passes must be 1 or 2"),
     (dict(deskew_passes=0), "deskew_passes must be an integer >= 1"),
@@ -539,7 +576,8 @@ def test_gicp_node_rejects_a_jump_to_another_town_and_reanchors(ros_domain_id, w
         for (town, i), s in zip(clouds, stamps):
             peer.send(town.scan(i), s)
             peer.wait_odom(s, proc, timeout=60)
-        peer.spin_until(lambda: len(peer.rel) == 10, 10, proc, "relative poses")
+        peer.spin_until(lambda: len(peer.rel) == 10 and len(peer.pairs) == 10, 10, proc,
+                        "relative poses")
         v = peer.wait_diag(lambda v: int(v["processed"]) == 11, proc)
     finally:
         peer.close()
@@ -569,6 +607,14 @@ def test_gicp_node_rejects_a_jump_to_another_town_and_reanchors(ros_domain_id, w
     assert stages["encoder_ms"] > 0 and stages["bat_heads_ms"] > 0 and stages["refine_ms"] > 0
     assert stages["scan_ms"] >= stages["process_ms"] >= stages["bat_heads_ms"] + stages["refine_ms"]
     assert "rejected by verification" in text and "re-anchored" in text
+    # re-anchored: the pair after the jump connects the rejected scan (the anchor) to the
+    # next, not the last scan before the jump; the consumer reads that from the pair itself
+    older = assert_pairs_name_their_scans(peer)
+    assert older[stamps[7]] == stamps[6]
+    assert all(older[stamps[k]] == stamps[k - 1] for k in list(range(1, 6)) + list(range(8, 12)))
+    # sensor auto: the simulated HDL-64E was recognised from its scan-line order
+    assert "sensor detected: Velodyne HDL-64E S2 (KITTI) (preset hdl64e)" in text
+    assert v["sensor"].startswith("Velodyne HDL-64E")
 
 
 # --------------------------------------------------------------------- time and sequence faults
@@ -707,3 +753,79 @@ def test_an_outage_over_dds_never_jumps_back_grows_goes_silent_and_resumes(ros_d
     assert any(lvl == DiagnosticStatus.WARN and "no verified pair" in m for lvl, m in levels)
     assert "no verified pair" not in levels[-1][1] and msgs
     assert "no odometry published" in text
+
+
+# ------------------------------------------------------------------- parameters while running
+
+def _ring_cloud(sim, i):
+    """A simulated scan as a Velodyne driver sends it: x y z intensity ring (the beam)."""
+    pts = sim.scan(i)
+    el = np.arctan2(pts[:, 2], np.hypot(pts[:, 0], pts[:, 1]))
+    ring = np.abs(el[:, None] - sim.elevations[None, :]).argmin(1)
+    return np.c_[pts[:, :4], ring.astype(np.float32)]
+
+
+def test_parameters_are_read_only_or_live_over_dds_and_the_ring_field_names_the_sensor(
+        ros_domain_id, weights, tmp_path):
+    """ros2 param set over DDS: a read-only parameter is refused with a reason, a bad live
+    value is refused with the reason, a good live value changes the verification from the
+    next scan (and back). sensor auto reads the clouds' ring field."""
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter
+    from regformer_ros.data.simulate import SimConfig, Simulator
+    from regformer_ros.protocol import sensor_preset
+
+    sim = Simulator(SimConfig(seed=8021, frames=9, sensor=sensor_preset("vlp16")))
+    log = tmp_path / "params.log"
+    ns = "/t_params"
+    proc = start_node(log, ns, weights=str(weights), gap=1, qos_reliability="reliable",
+                      qos_depth=50, stats_interval=0.3, torch_threads=1, warn_throttle=0.0)
+    peer = Peer(ros_domain_id, ns)
+    client = peer.node.create_client(SetParameters, f"{ns}/registration_node/set_parameters")
+
+    def set_param(name, value):
+        req = SetParameters.Request()
+        req.parameters = [Parameter(name, value=value).to_parameter_msg()]
+        fut = client.call_async(req)
+        peer.spin_until(fut.done, 10, proc, f"set {name}")
+        return fut.result().results[0]
+
+    fields = ("x", "y", "z", "intensity", "ring")
+    try:
+        peer.wait_ready(proc)
+        peer.spin_until(client.service_is_ready, 10, proc, "the parameter service")
+        stamps = [T0 + k * DT for k in range(9)]
+
+        def send(k):
+            peer.send_msg(encode(_ring_cloud(sim, k), FRAME, stamps[k], fields=fields))
+            peer.wait_odom(stamps[k], proc, timeout=60)
+
+        for k in range(3):
+            send(k)
+        r = set_param("gap", 3)
+        assert not r.successful and "read-only" in r.reason
+        r = set_param("max_outage", -1.0)
+        assert not r.successful and "max_outage must be a number >= 0" in r.reason
+        r = set_param("inlier_distance", 0.001)   # 1 mm: nothing verifies any more
+        assert r.successful, r.reason
+        for k in range(3, 6):
+            send(k)
+        r = set_param("inlier_distance", 0.3)
+        assert r.successful, r.reason
+        for k in range(6, 9):
+            send(k)
+        # (topics are not ordered against each other: the last pair may follow its odometry)
+        peer.spin_until(lambda: stamps[8] in {stamp_to_ns(m.header.stamp) for m in peer.rel},
+                        10, proc, "the last relative pose")
+        v = peer.wait_diag(lambda v: int(v["processed"]) >= 6, proc)
+    finally:
+        peer.close()
+        rc, text = stop_node(proc, log)
+    assert rc == 0, text
+    rel = {stamp_to_ns(m.header.stamp) for m in peer.rel}
+    assert rel.isdisjoint(stamps[3:6]), "pairs verified at a 1 mm inlier distance"
+    assert {stamps[1], stamps[2]} <= rel and stamps[8] in rel
+    assert int(v["rejected_verification"]) >= 3
+    assert "parameters changed: inlier_distance=0.001" in text
+    assert "sensor detected: Velodyne VLP-16 (Puck) (preset vlp16): 16 channels from the ring " \
+           "field" in text

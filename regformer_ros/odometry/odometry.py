@@ -264,7 +264,13 @@ class Odometry:
             from it rejects the scan (kind "registration"; an ``InsufficientPointsError`` is a
             ValueError).
         gap: pair distance in accepted scans (>= 1; see the module docstring).
-        extrinsic: (4, 4) LiDAR -> base transform E (identity by default).
+        extrinsic: (4, 4) LiDAR -> base transform E (identity by default). With a
+            ``RegistrationPipeline`` its rotation R is applied to the scans first
+            (``set_mount``: a tilted or inverted LiDAR registers as a level one); poses and
+            ``pose_lidar`` are then those of the level frame R (LiDAR), and ``extrinsic`` is the
+            translation alone. A plain register function works in the LiDAR frame as given.
+        level: False registers in the LiDAR frame as given also with a pipeline (the
+            behaviour before mounts were levelled; benchmarks/tilted_mount.py compares).
         prepare: with a plain function only: ``prepare(points) -> points`` run on every scan
             first (ValueError rejects the scan with kind "points").
         relative_fallback: (6,) covariance diagonal of a pair whose estimate has none.
@@ -330,7 +336,8 @@ class Odometry:
                  reject_covariance: Sequence[float] = (1.0, 1.0, 1.0, 0.1, 0.1, 0.1),
                  max_prior_gap_s: float = 1.0, outage_accel: Sequence[float] = (3.0, 1.0),
                  deskew: bool = True,
-                 deskew_passes: int = 2, network: str = "always", network_every: int = 10):
+                 deskew_passes: int = 2, network: str = "always", network_every: int = 10,
+                 level: bool = True):
         if hasattr(pipeline, "admit") and hasattr(pipeline, "register"):
             if prepare is not None:
                 raise ValueError("prepare is for plain register functions; a pipeline admits "
@@ -346,6 +353,18 @@ class Odometry:
         problem = check_transform(E, tol=1e-6)
         if problem:
             raise ValueError("extrinsic: " + problem.replace("registration returned ", ""))
+        #: the LiDAR -> base extrinsic as given
+        self.mount = E
+        if hasattr(self.pipeline, "set_mount") and not level:
+            self.pipeline.set_mount(None)
+        elif hasattr(self.pipeline, "set_mount"):
+            # register level: the pipeline rotates each scan by the mount rotation on admit,
+            # and poses are those of the level frame, conjugated by the translation alone
+            # (E P_lidar E^-1 = E_t (R P_lidar R^-1) E_t^-1, E = E_t R)
+            self.pipeline.set_mount(E[:3, :3])
+            if self.pipeline.mount_rotation is not None:
+                E = np.eye(4)
+                E[:3, 3] = self.mount[:3, 3]
         self.extrinsic = E
         self._extrinsic_inv = invert_transform(E)
         self.relative_fallback = np.diag(self._diag6("relative_fallback", relative_fallback))
@@ -375,6 +394,12 @@ class Odometry:
         self.network = network
         self.network_every = int(network_every)
         self.reset()
+
+    def set_relative_covariances(self, fallback: Sequence[float], floor: Sequence[float]
+                                 ) -> None:
+        """Replace ``relative_fallback`` and ``relative_floor`` (6,) from the next pair on."""
+        self.relative_fallback = np.diag(self._diag6("relative_fallback", fallback))
+        self.relative_floor = self._diag6("relative_floor", floor)
 
     @staticmethod
     def _diag6(name: str, v: Sequence[float]) -> np.ndarray:

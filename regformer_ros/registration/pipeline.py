@@ -207,6 +207,33 @@ class RegistrationPipeline:
         if min_points is None:
             min_points = getattr(registrar, "min_points", 100)
         self.min_points = int(min_points)
+        #: (3, 3) LiDAR -> level frame rotation applied by :meth:`admit` (None: none)
+        self.mount_rotation: Optional[np.ndarray] = None
+
+    def set_mount(self, rotation: Optional[np.ndarray]) -> None:
+        """Register in the level frame: ``admit`` rotates every scan by ``rotation`` (3, 3),
+        the LiDAR's orientation on a z-up base (the extrinsic's rotation), before anything
+        else sees it, so that the structure test (walls: |n_z| < 0.7), the horizontal crop,
+        the free-space image and the network's image all see a level, upright scan; poses
+        are then those of the level frame (``odometry.Odometry`` conjugates them with the
+        extrinsic's translation only). None or the identity: the LiDAR frame as it is."""
+        if rotation is None or np.allclose(rotation, np.eye(3), atol=1e-9):
+            self.mount_rotation = None
+            return
+        R = np.asarray(rotation, dtype=np.float64)
+        if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6) \
+                or np.linalg.det(R) < 0:
+            raise ValueError("mount rotation must be a (3, 3) rotation matrix")
+        self.mount_rotation = R
+
+    def set_refine_config(self, config: RefineConfig) -> None:
+        """Replace the geometric stage's settings (the node's live parameters). Scans keep
+        their preprocessing, so settings of the preprocessing itself (voxels, ranges) must
+        not change here: only what verification and refinement read per pair."""
+        if self.refiner is not None:
+            self.refiner.cfg = config
+        if self.local_map is not None:
+            self.local_map.cfg = config
 
     @property
     def refine_config(self) -> Optional[RefineConfig]:
@@ -230,11 +257,14 @@ class RegistrationPipeline:
     # ----------------------------------------------------------------------------- stages
     def admit(self, points: Any, stamp_ns: int = 0, frame_id: str = "",
               times: Optional[np.ndarray] = None) -> Scan:
-        """Clean a scan once -> Scan. Raises ValueError (InsufficientPointsError) if unusable.
+        """Clean a scan once (and level it: :meth:`set_mount`) -> Scan. Raises ValueError
+        (InsufficientPointsError) if unusable.
 
         ``times`` (N,) are per-point seconds from the stamp, aligned with ``points``.
         """
         xyz, ok = clean_points(points, self.min_points, return_mask=True)
+        if self.mount_rotation is not None:
+            xyz = (xyz @ self.mount_rotation.T.astype(np.float32)).astype(np.float32, copy=False)
         if times is not None:
             times = np.asarray(times, dtype=np.float64).reshape(-1)
             if len(times) != len(ok):

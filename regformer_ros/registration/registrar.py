@@ -231,14 +231,16 @@ class Registrar:
         return (f"network backend: AOTInductor, {net.directory} (loaded in {net.load_s:.1f} s, "
                 f"matches eager to {net.verify_diff:.1e}; {gil})")
 
-    def adapt_to(self, lidar: SensorConfig) -> str:
+    def adapt_to(self, lidar: SensorConfig, mount: Optional[np.ndarray] = None) -> str:
         """Project this LiDAR (its own geometry) the way the network needs it -> a log line.
 
         The network keeps its weights and its image size; its image spans the LiDAR's FOV
         (``protocol.network_geometry``). The backend is chosen again (a compiled artifact is
         built per geometry: ``regformer compile --sensor``); cached encodings are dropped.
+        ``mount`` (3, 3): the LiDAR's mount rotation when scans are registered level.
         """
-        geometry = network_geometry(lidar, self.trained_sensor)
+        rot = None if mount is None or np.allclose(mount, np.eye(3), atol=1e-9) else mount
+        geometry = network_geometry(lidar, self.trained_sensor, rot)
         self.lidar = lidar
         same = geometry == self.sensor
         if not same:
@@ -248,7 +250,8 @@ class Registrar:
             self.clear_cache()
             self.backend_note = self.use_backend(*self._backend_args)
         t = self.trained_sensor
-        fits = (lidar.height == t.height and abs(lidar.fov_up_deg - t.fov_up_deg) < 0.5
+        fits = (lidar.height == t.height and rot is None
+                and abs(lidar.fov_up_deg - t.fov_up_deg) < 0.5
                 and abs(lidar.fov_down_deg - t.fov_down_deg) < 0.5)
         return (f"network image {geometry.height} x {geometry.width} over "
                 f"{geometry.fov_up_deg:+.2f} to {geometry.fov_down_deg:+.2f} deg"

@@ -6,6 +6,7 @@
 Topics and services (relative names, so namespaces and remapping work):
     sub  points                     sensor_msgs/PointCloud2 (QoS: qos_reliability, qos_depth)
     pub  regformer/relative_pose    geometry_msgs/PoseWithCovarianceStamped, one per pair
+    pub  regformer/relative_pose_scans  nav_msgs/Path of two poses: which scans a pair connects
     pub  regformer/odometry         nav_msgs/Odometry (REP-105), one per accepted scan
     pub  regformer/path             nav_msgs/Path, the accumulated trajectory
     pub  regformer/diagnostics      diagnostic_msgs/DiagnosticArray, every stats_interval s
@@ -17,7 +18,11 @@ Registration (``refine``): the network proposes, GICP refines from each proposal
 
 Relative pose: ``geometry_msgs/PoseWithCovarianceStamped`` with header.stamp = the newer scan's
 stamp and header.frame_id = the child (base) frame: the pose of the base frame at the newer
-scan expressed in the base frame at the older scan (``pose_new = pose_old @ relative``). It is
+scan expressed in the base frame at the older scan (``pose_new = pose_old @ relative``).
+Which older scan: with gap > 1, dropped scans and re-anchoring it is not simply the previous
+one, so each relative pose is preceded by ``regformer/relative_pose_scans``, a nav_msgs/Path
+with the same header and two poses: [0] stamped with the older scan (the identity: the
+frame the motion is expressed in), [1] stamped with the newer scan (the relative pose). It is
 chosen over TransformStamped because it carries a covariance and because both ends of the
 motion are the same frame id at two times, which a TransformStamped (two different frame ids,
 meant for /tf) cannot express.
@@ -69,7 +74,7 @@ import rclpy
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, DurabilityPolicy
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped, TransformStamped
@@ -79,8 +84,9 @@ from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 
 from ..geometry import floor_covariance
-from .msgconv import covariance_field, set_pose, stamp_to_ns, tf_of_odometry
-from .node_config import PARAMETERS, ConfigError, NodeConfig
+from .msgconv import (covariance_field, ns_to_sec_nanosec, set_pose, stamp_to_ns,
+                      tf_of_odometry)
+from .node_config import LIVE_PARAMETERS, PARAMETERS, ConfigError, NodeConfig
 from ..odometry.odometry import Odometry, OdometryStep, ScanRejected, frame_problem, stamp_problem
 from ..odometry.slot import LatestSlot
 from ..odometry.stats import Stats
@@ -90,10 +96,13 @@ from .pointcloud2 import PointCloud2Error, decode_scan
 NODE_NAME = "registration_node"
 TOPIC_POINTS = "points"
 TOPIC_RELATIVE = "regformer/relative_pose"
+TOPIC_RELATIVE_SCANS = "regformer/relative_pose_scans"
 TOPIC_ODOMETRY = "regformer/odometry"
 TOPIC_PATH = "regformer/path"
 TOPIC_DIAGNOSTICS = "regformer/diagnostics"
 SERVICE_RESET = "regformer/reset"
+#: sensor auto: clouds tried for detection before the weights' geometry is kept
+DETECT_TRIES = 5
 
 @dataclass
 class _Scan:
@@ -137,6 +146,7 @@ class RegistrationNode(Node):
                              durability=DurabilityPolicy.VOLATILE)
         self.pub_relative = self.create_publisher(PoseWithCovarianceStamped, TOPIC_RELATIVE,
                                                   out_qos)
+        self.pub_relative_scans = self.create_publisher(Path, TOPIC_RELATIVE_SCANS, out_qos)
         self.pub_odometry = self.create_publisher(OdometryMsg, TOPIC_ODOMETRY, out_qos)
         self.pub_path = self.create_publisher(Path, TOPIC_PATH, out_qos)
         self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, out_qos)
@@ -154,6 +164,14 @@ class RegistrationNode(Node):
             self._stats_timer = self.create_timer(p.stats_interval, self._report_stats,
                                                   clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._last_estimate = None
+        # sensor auto: the executor thread detects it on the first good clouds, the worker
+        # adapts the network to it before registering the first one
+        self._detect = p.sensor == "auto" and p.sensor_geometry is None
+        self._detect_tries = 0
+        self._detection: Optional[Tuple[Any, str]] = None
+        self._sensor_applied = False
+        self._sensor_label = (p.sensor if p.sensor_geometry is not None else
+                              "auto (not yet detected)" if self._detect else "weights")
         self._outage: Optional[Tuple[float, str]] = None   # (seconds, reason) while rejected
         self._stages: Dict[str, float] = {}
         self.n_resets = 0
@@ -164,7 +182,7 @@ class RegistrationNode(Node):
         s = self.registrar.sensor
         self._log.info(
             f"ready: weights {self._weights_label} ({'trained' if self.registrar.trained else 'UNTRAINED'}), "
-            f"sensor {s.height}x{s.width}, device {self.registrar.device}, gap {p.gap}; "
+            f"sensor {self._sensor_label} (network image {s.height}x{s.width}), device {self.registrar.device}, gap {p.gap}; "
             f"subscribed to {self.sub_points.topic_name} ({p.qos_reliability}, depth "
             f"{p.qos_depth}); odometry {p.odom_frame} -> "
             f"{p.base_frame or '<lidar frame>'}; TF {'on' if self.tf_broadcaster else 'off'}; "
@@ -174,23 +192,48 @@ class RegistrationNode(Node):
     # ------------------------------------------------------------------------------ parameters
     def _declare_parameters(self) -> None:
         for name, (default, meaning) in PARAMETERS.items():
+            live = name in LIVE_PARAMETERS
             self.declare_parameter(name, default, ParameterDescriptor(
-                description=meaning, dynamic_typing=True))
+                description=meaning + (" (live: ros2 param set applies it from the next scan)"
+                                       if live else " (read-only: set at start)"),
+                read_only=not live, dynamic_typing=True))
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        """``ros2 param set`` on a live parameter: validated like at start (a bad value is
+        refused with the reason) and applied between two scans. Read-only ones never get
+        here: rclpy refuses them ("Trying to set a read-only parameter")."""
+        started = getattr(self, "_initialised", None)
+        if started is None or not started.is_set():
+            return SetParametersResult(successful=False, reason="the node is still starting")
+        values = {name: self.get_parameter(name).value for name in PARAMETERS}
+        for prm in params:
+            if prm.name not in PARAMETERS:
+                continue
+            if prm.name not in LIVE_PARAMETERS:
+                return SetParametersResult(successful=False, reason=f"{prm.name} is read-only "
+                                           "(set at start)")
+            values[prm.name] = prm.value
+        try:
+            new = NodeConfig.from_parameters(values)
+        except ConfigError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        with self._lock:        # between two scans
+            self.cfg = new
+            self.pipeline.set_refine_config(new.refine_config)
+            self.odometry.set_relative_covariances(new.relative_cov, new.relative_floor)
+        changed = ", ".join(f"{p_.name}={p_.value!r}" for p_ in params)
+        self._log.info(f"parameters changed: {changed} (from the next scan)")
+        return SetParametersResult(successful=True)
 
     def _read_parameters(self) -> NodeConfig:
         return NodeConfig.from_parameters(
             {name: self.get_parameter(name).value for name in PARAMETERS})
 
     def _load_registrar(self, p: NodeConfig):
-        from ..protocol import sensor_preset
         from ..registration.registrar import Registrar, WeightsError
 
-        sensor = None
-        if p.sensor:
-            try:
-                sensor = sensor_preset(p.sensor)
-            except ValueError as exc:
-                raise ConfigError(f"parameter sensor: {exc}") from None
+        sensor = p.sensor_geometry
         weights = p.weights
         try:
             if weights == "untrained":
@@ -204,6 +247,9 @@ class RegistrationNode(Node):
         except (WeightsError, RuntimeError, ValueError) as exc:
             raise ConfigError(f"cannot load the network: {exc}") from None
         self.get_logger().info(reg.backend_note)
+        if sensor is not None:
+            self.get_logger().info(f"sensor {p.sensor} (given): "
+                                   f"{reg.adapt_to(sensor, p.extrinsic[:3, :3])}")
         if not reg.trained:
             self.get_logger().warning(
                 "the network weights are UNTRAINED (shipped weights missing or "
@@ -309,6 +355,8 @@ class RegistrationNode(Node):
                                   throttle_duration_sec=self.cfg.warn_throttle)
             self._last_enqueued_stamp = stamp_ns
             self._enqueued_frame = frame_id
+            if self._detect:
+                self._detect_sensor(msg)
             t_done = time.perf_counter()
             dropped = self._slot.put(_Scan(admitted, stamp_ns, frame_id, msg.header.stamp,
                                            received, self._generation,
@@ -322,6 +370,53 @@ class RegistrationNode(Node):
             self.stats.add_dropped()
             self._warn_drop("inference is slower than the input: dropping stale scans "
                             "(latest wins; counts in regformer/diagnostics)")
+
+    def _detect_sensor(self, msg: PointCloud2) -> None:
+        """Executor thread: detect the LiDAR from one cloud (sensor auto); after
+        DETECT_TRIES failures, keep the weights' geometry."""
+        from ..sensors import apply_overrides, detect_sensor
+        from .pointcloud2 import decode, field_names
+
+        p = self.cfg
+        try:
+            rings = None
+            organised = int(msg.height) > 1
+            if "ring" in field_names(msg):
+                arr = decode(msg, ("x", "y", "z", "ring"))
+                xyz, rings = arr[:, :3], arr[:, 3]
+            else:     # an organised cloud keeps its NaN padding: row = channel
+                xyz = decode(msg, ("x", "y", "z"), skip_nans=not organised)
+            found = detect_sensor(xyz, rings,
+                                  organised_rows=int(msg.height) if organised and rings is None
+                                  else 0, columns=int(msg.width) if organised else 0)
+            geometry = apply_overrides(found.geometry, p.sensor_rows, p.sensor_fov,
+                                       p.sensor_columns)
+        except (ValueError, PointCloud2Error) as exc:
+            self._detect_tries += 1
+            if self._detect_tries >= DETECT_TRIES:
+                self._detect = False
+                self._sensor_label = "weights (detection failed)"
+                self._log.warning(f"sensor not detected from {DETECT_TRIES} clouds ({exc}): "
+                                  "the network keeps the weights' geometry; set the sensor "
+                                  "parameter (or sensor_rows and sensor_fov)")
+            else:
+                self._log.info(f"sensor detection: not from this cloud ({exc}); trying the "
+                               "next")
+            return
+        self._detect = False
+        self._detection = (geometry, found.describe())
+
+    def _apply_detection(self) -> None:
+        """Worker thread: adapt the network to the detected sensor, once."""
+        det = self._detection
+        if det is None or self._sensor_applied:
+            return
+        self._sensor_applied = True
+        geometry, how = det
+        line = self.registrar.adapt_to(geometry, self.cfg.extrinsic[:3, :3])
+        self._sensor_label = how.split(":")[0]
+        self._log.info(f"sensor detected: {how}; {line} (sensor:=NAME or sensor_rows / "
+                       "sensor_fov set it instead)")
 
     # --------------------------------------------------------------------------- worker thread
     def _start_worker(self, p: NodeConfig) -> None:
@@ -381,6 +476,7 @@ class RegistrationNode(Node):
                 with self._lock:
                     if scan.generation != self._generation:
                         continue  # taken before a reset: belongs to the forgotten odometry
+                    self._apply_detection()
                     t0 = time.perf_counter()
                     try:
                         step = self.odometry.process(scan.scan, scan.stamp_ns, scan.frame_id)
@@ -444,6 +540,18 @@ class RegistrationNode(Node):
             rel.header.frame_id = child
             set_pose(rel.pose.pose, step.relative)
             rel.pose.covariance = covariance_field(step.relative_cov)
+            # which two scans: the older one (the target, identity) and the newer one
+            pair = Path()
+            pair.header = rel.header
+            older, newer = PoseStamped(), PoseStamped()
+            older.header.frame_id = newer.header.frame_id = child
+            older.header.stamp.sec, older.header.stamp.nanosec = ns_to_sec_nanosec(
+                step.target_stamp_ns)
+            older.pose.orientation.w = 1.0
+            newer.header.stamp = scan.stamp
+            newer.pose = rel.pose.pose
+            pair.poses = [older, newer]
+            self.pub_relative_scans.publish(pair)
             self.pub_relative.publish(rel)
 
         odo = OdometryMsg()
@@ -567,6 +675,7 @@ class RegistrationNode(Node):
             "outage_s": f"{outage[0]:.2f}" if outage is not None else "0",
             "network": self.cfg.network, "network_runs": self.odometry.n_network,
             "weights": self._weights_label, "trained": str(self.registrar.trained).lower(),
+            "sensor": self._sensor_label,
         }
         for kind, n in snap.rejected_by_kind.items():
             values[f"rejected_{kind}"] = n
@@ -598,7 +707,8 @@ def usage() -> str:
     lines = ["usage: registration_node [--ros-args -p NAME:=VALUE ... | --params-file FILE "
              "| -r points:=TOPIC | -r __ns:=/NS]", "",
              "RegFormer LiDAR odometry node. Subscribes to 'points' (sensor_msgs/PointCloud2);",
-             f"publishes {TOPIC_RELATIVE}, {TOPIC_ODOMETRY}, {TOPIC_PATH}, {TOPIC_DIAGNOSTICS};",
+             f"publishes {TOPIC_RELATIVE}, {TOPIC_RELATIVE_SCANS}, {TOPIC_ODOMETRY},",
+             f"{TOPIC_PATH}, {TOPIC_DIAGNOSTICS};",
              f"serves {SERVICE_RESET} (std_srvs/Trigger).", "", "parameters (default):"]
     for name, (default, meaning) in PARAMETERS.items():
         lines.append(f"  {name} ({default!r})")

@@ -25,8 +25,15 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
                            "network with a warning if that file is missing); 'untrained' = a "
                            "seeded untrained network (tests, benchmarks)"),
     "device": ("cpu", "torch device: cpu, cuda, cuda:N or auto"),
-    "sensor": ("", "projection preset (kitti, nuscenes, vlp16, ouster64) replacing the one "
-                   "stored with the weights; '' keeps the weights' own"),
+    "sensor": ("auto", "the LiDAR: auto = detect it from the first clouds (ring field, "
+                       "organised rows, scan-line order or elevation histogram; logged), "
+                       "weights = the geometry stored with the weights, or a preset: vlp16, "
+                       "vlp32c, hdl32e, hdl64e (kitti), os0-64, os0-128, os1-64, os1-128, "
+                       "os2-64, os2-128, pandar64, pandar128, pandarxt32, nuscenes, ouster64"),
+    "sensor_rows": (0, "channels; 0 = from the preset or detection"),
+    "sensor_fov": ([0.0, 0.0], "elevation of the top and bottom channel, degrees; [0, 0] = "
+                               "from the preset or detection"),
+    "sensor_columns": (0, "firings per revolution; 0 = from the preset or detection"),
     "min_points": (100, "scans with fewer finite, non-zero points are skipped"),
     "gap": (1, "pair each scan with the scan this many accepted scans before it (10 = the "
                "paper's protocol); the first scans pair with the first scan"),
@@ -140,6 +147,19 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
 }
 
 
+#: The parameters ``ros2 param set`` changes while the node runs (applied from the next scan:
+#: verification thresholds, covariances, what to do on rejections, stamps and frames, path
+#: and log pacing). Every other parameter is read-only: set at start, refused afterwards.
+LIVE_PARAMETERS: Tuple[str, ...] = (
+    "min_structure_inliers", "inlier_distance", "max_sigma_m", "max_sigma_deg",
+    "max_free_space", "max_slide_gain", "min_constraint_share", "area_waiver_share",
+    "on_reject", "max_outage", "pose_covariance_diagonal", "twist_covariance_diagonal",
+    "relative_covariance_diagonal", "relative_covariance_floor", "on_time_jump",
+    "time_jump_threshold", "on_frame_change", "path_max_poses", "path_interval",
+    "warn_throttle",
+)
+
+
 class ConfigError(ValueError):
     """A parameter value is unusable: the node logs one line and exits non-zero."""
 
@@ -171,6 +191,10 @@ class NodeConfig:
     weights: str
     device: str
     sensor: str
+    sensor_rows: int
+    sensor_fov: Tuple[float, ...]    # () or (up, down) degrees
+    sensor_columns: int
+    sensor_geometry: Any    # SensorConfig of a preset / explicit geometry, None = auto / weights
     min_points: int
     gap: int
     odom_frame: str
@@ -254,7 +278,17 @@ class NodeConfig:
 
         p["weights"] = as_str("weights") or "default"
         p["device"] = as_str("device") or "cpu"
-        p["sensor"] = as_str("sensor")
+        from ..sensors import sensor_from_options
+        p["sensor"] = as_str("sensor").lower() or "auto"
+        p["sensor_rows"] = as_int("sensor_rows", 0)
+        fov = _as_float_list("sensor_fov", g["sensor_fov"], (2,))
+        p["sensor_fov"] = () if fov == [0.0, 0.0] else tuple(fov)
+        p["sensor_columns"] = as_int("sensor_columns", 0)
+        try:
+            p["sensor_geometry"] = sensor_from_options(p["sensor"], p["sensor_rows"],
+                                                       p["sensor_fov"], p["sensor_columns"])
+        except ValueError as exc:
+            raise ConfigError(f"parameter sensor: {exc}") from None
         p["min_points"] = as_int("min_points", 1)
         p["gap"] = as_int("gap", 1)
         p["odom_frame"] = as_str("odom_frame")
