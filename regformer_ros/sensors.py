@@ -31,7 +31,7 @@ from .protocol import LIDAR_MODELS, SENSOR_PRESETS, SensorConfig
 
 #: Returns nearer than this (metres) do not measure a channel's elevation (laser offsets).
 FAR_M = 5.0
-#: A preset matches when its top and bottom channel are both within this of the measured ones.
+#: A measured FOV end may lie this much beyond a preset's (calibration, noise), degrees.
 FOV_TOLERANCE_DEG = 1.5
 #: Channel elevations closer than this (degrees) are one channel (scan-line runs).
 SAME_CHANNEL_DEG = 0.12
@@ -146,23 +146,47 @@ def _histogram_channels(el: np.ndarray, r: np.ndarray) -> np.ndarray:
 
 
 def match_preset(fov_up: float, fov_down: float, rows: int = 0, rows_sure: bool = True) -> str:
-    """The ``LIDAR_MODELS`` name whose FOV matches (both ends within FOV_TOLERANCE_DEG) and,
-    where ``rows`` is known, that has between ``rows`` and ``rows / MIN_SEEN_CHANNELS``
-    channels; "" when none does. With ``rows_sure`` False the count only orders the FOV
-    matches (nearest channel count on a log scale first)."""
+    """The ``LIDAR_MODELS`` name that fits what was measured; "" when none does.
+
+    Channels that saw only sky (or only the vehicle) leave no points: a measured FOV may be
+    narrower than the sensor's, never wider (by more than ``FOV_TOLERANCE_DEG``). With a
+    sure channel count (``rows``, ``rows_sure``) a model fits when the channels it would
+    have lost at the two ends, at its mean spacing, make up the difference to its channel
+    count (within 5 % and 2 channels) and the measured span is at least 60 % of its FOV;
+    without one, both ends must be within
+    ``FOV_TOLERANCE_DEG`` and the count (if any) only orders the candidates (log scale).
+    Among fits the smallest FOV difference wins."""
     best, best_key = "", None
     for name, m in LIDAR_MODELS.items():
-        d_up, d_down = abs(m.fov_up_deg - fov_up), abs(m.fov_down_deg - fov_down)
-        if d_up > FOV_TOLERANCE_DEG or d_down > FOV_TOLERANCE_DEG:
+        short_up, short_down = m.fov_up_deg - fov_up, fov_down - m.fov_down_deg
+        if short_up < -FOV_TOLERANCE_DEG or short_down < -FOV_TOLERANCE_DEG:
+            continue          # wider than the sensor
+        if rows and rows_sure:
+            spacing = (m.fov_up_deg - m.fov_down_deg) / (m.rows - 1)
+            lost = max(0.0, short_up) / spacing + max(0.0, short_down) / spacing
+            span = fov_up - fov_down
+            if (abs(rows + lost - m.rows) > 0.05 * m.rows + 2 or rows > m.rows
+                    or span < 0.6 * (m.fov_up_deg - m.fov_down_deg)):
+                continue
+        elif short_up > FOV_TOLERANCE_DEG or short_down > FOV_TOLERANCE_DEG:
             continue
-        # a counted channel number may fall short (channels that saw only sky, dead lasers),
-        # never over
-        if rows and rows_sure and not (MIN_SEEN_CHANNELS * m.rows <= rows <= m.rows):
-            continue
-        key = (abs(math.log(m.rows / rows)) if rows else 0.0, d_up + d_down)
+        key = (0.0 if (rows_sure or not rows) else abs(math.log(m.rows / rows)),
+               abs(short_up) + abs(short_down))
         if best_key is None or key < best_key:
             best, best_key = name, key
     return best
+
+
+def _ring_fov(ids: np.ndarray, elev: np.ndarray, rows: int) -> Tuple[float, float]:
+    """Top and bottom channel elevation from per-ring elevations: measured where the extreme
+    rings returned points, else extrapolated along the rings (a straight-line fit of
+    elevation on ring number: the channels that saw only sky still have their numbers)."""
+    up, down = float(elev.max()), float(elev.min())
+    if len(ids) >= 4 and rows > len(ids):
+        slope, icpt = np.polyfit(ids.astype(np.float64), elev, 1)
+        ends = sorted((icpt, icpt + slope * (rows - 1)))
+        up, down = max(up, ends[1]), min(down, ends[0])
+    return up, down
 
 
 def detect_sensor(xyz: np.ndarray, rings: Optional[np.ndarray] = None, organised_rows: int = 0,
@@ -188,7 +212,7 @@ def detect_sensor(xyz: np.ndarray, rings: Optional[np.ndarray] = None, organised
     n_ok = int(np.isfinite(el).sum())
     if n_ok < 16 * MIN_CHANNEL_POINTS:
         raise ValueError(f"{n_ok} usable points: too few to detect the sensor")
-    channels, how, rows = None, "", 0
+    channels, how, rows, ring_fov = None, "", 0, None
     if rings is not None:
         rings = np.asarray(rings).reshape(-1)
         if len(rings) != len(el):
@@ -197,19 +221,23 @@ def detect_sensor(xyz: np.ndarray, rings: Optional[np.ndarray] = None, organised
         ids, counts = np.unique(rings[ok].astype(np.int64), return_counts=True)
         keep = ids[counts >= MIN_CHANNEL_POINTS]
         if len(keep) >= 2:
-            elev = [_channel_elevation(el[ok][rings[ok] == i], r[ok][rings[ok] == i])
-                    for i in keep]
-            channels = np.sort(np.asarray(elev))[::-1]
+            elev = np.asarray([_channel_elevation(el[ok][rings[ok] == i],
+                                                  r[ok][rings[ok] == i]) for i in keep])
+            channels = np.sort(elev)[::-1]
             # a channel that never returned (sky) still exists: the ring numbers count it
             rows = max(len(keep), int(ids.max()) + 1 if ids.min() >= 0 else len(keep))
             how = "ring field"
-    if channels is None and organised_rows > 1:
+            ring_fov = _ring_fov(keep, elev, rows)
+    if channels is None and organised_rows > 1 and len(el) % organised_rows == 0:
         rows_idx = np.repeat(np.arange(organised_rows), len(el) // organised_rows)
-        if len(rows_idx) == len(el):
-            elev = [_channel_elevation(el[rows_idx == i], r[rows_idx == i])
-                    for i in range(organised_rows)]
-            channels = np.sort(np.asarray([v for v in elev if math.isfinite(v)]))[::-1]
+        elev = np.asarray([_channel_elevation(el[rows_idx == i], r[rows_idx == i])
+                           if np.isfinite(el[rows_idx == i]).sum() >= MIN_CHANNEL_POINTS
+                           else math.nan for i in range(organised_rows)])
+        seen = np.isfinite(elev)
+        if seen.sum() >= 2:
+            channels = np.sort(elev[seen])[::-1]
             rows, how = organised_rows, "organised cloud"
+            ring_fov = _ring_fov(np.flatnonzero(seen), elev[seen], rows)
     if channels is None:
         channels = _scanline_channels(el, r, xyz)
         if channels is not None:
@@ -224,7 +252,7 @@ def detect_sensor(xyz: np.ndarray, rings: Optional[np.ndarray] = None, organised
     if len(channels) < 2:
         raise ValueError("the points do not show two distinct channels: not a spinning LiDAR "
                          "scan (give the sensor explicitly)")
-    up, down = float(channels[0]), float(channels[-1])
+    up, down = ring_fov or (float(channels[0]), float(channels[-1]))
     preset = match_preset(up, down, rows, rows_sure=not guessed)
     if guessed and preset:
         rows = 0      # the histogram's count chose among presets; it is not a measurement

@@ -1,0 +1,138 @@
+"""Sensor geometry: presets, detection from the data (real HDL-32E and HDL-64E scans in
+../shared/data, fresh simulated VLP-16 / OS1-128 / Pandar128-like sensors), the network's
+image for any sensor, and tilted mounts registered level."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from regformer_ros.data.kitti import KittiSequence
+from regformer_ros.data.simulate import SimConfig, Simulator
+from regformer_ros.geometry import euler_to_matrix, invert_transform, make_transform
+from regformer_ros.protocol import (LIDAR_MODELS, SENSOR_PRESETS, mounted_fov, network_geometry,
+                                    sensor_preset)
+from regformer_ros.sensors import detect_sensor, match_preset, sensor_from_options
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared" / "data"
+
+
+def test_every_preset_is_a_valid_geometry_from_its_datasheet():
+    for name, m in LIDAR_MODELS.items():
+        g = SENSOR_PRESETS[name]
+        assert (g.height, g.fov_up_deg, g.fov_down_deg) == (m.rows, m.fov_up_deg,
+                                                            m.fov_down_deg), name
+        assert g.width % 64 == 0 and abs(g.width - m.columns) < 64
+    assert SENSOR_PRESETS["hdl64e"] == SENSOR_PRESETS["kitti"]
+    assert match_preset(22.5, -22.5, 128) == "os1-128"
+    assert match_preset(22.5, -22.5, 64) == "os1-64"
+    assert match_preset(22.5, -22.5, 120) == "os1-128"      # 8 channels saw only sky
+    assert match_preset(15.0, -25.0, 128) == "pandar128"
+    assert match_preset(15.0, -25.0, 32) == "vlp32c"
+    assert match_preset(30.0, -30.0, 64) == ""
+
+
+@pytest.mark.parametrize("name, preset", [("hdl32e_frames0-7", "hdl32e"),
+                                          ("kitti00_frames0-5", "hdl64e")])
+def test_real_scans_are_recognised_with_no_parameters(name, preset):
+    root = SHARED / name
+    if not root.is_dir():
+        pytest.skip(f"{root} not present")
+    seq = KittiSequence(root, "00")
+    for i in (0, len(seq) - 1):
+        pts = seq.scan(i)
+        for cloud in (pts, pts[np.random.default_rng(i).permutation(len(pts))]):  # any order
+            d = detect_sensor(cloud)
+            assert d.preset == preset, d.describe()
+
+
+def _scan_with_rings(sim, i):
+    pts = sim.scan(i)
+    el = np.arctan2(pts[:, 2], np.hypot(pts[:, 0], pts[:, 1]))
+    return pts, np.abs(el[:, None] - sim.elevations[None, :]).argmin(1)
+
+
+@pytest.mark.parametrize("preset, seed, columns", [("vlp16", 8031, None),
+                                                    ("os1-128", 8032, 512),
+                                                    ("pandar128", 8033, 600)])
+def test_simulated_sensors_are_detected_from_rings_organisation_scan_lines(preset, seed,
+                                                                           columns):
+    sensor = sensor_preset(preset, width=columns)
+    sim = Simulator(SimConfig(seed=seed, frames=2, sensor=sensor, scene="suburb"))
+    pts, rings = _scan_with_rings(sim, 1)
+    assert detect_sensor(pts, rings).preset == preset             # a ring field
+    d = detect_sensor(pts)                                        # scan-line order
+    assert d.preset == preset and d.how == "scan-line order", d.describe()
+    # an organised cloud (height = channels), empty returns as NaN
+    img = np.full((sensor.height, sensor.width, 3), np.nan, np.float32)
+    cols = ((np.arctan2(pts[:, 1], pts[:, 0]) + np.pi) / (2 * np.pi) * sensor.width).astype(int)
+    img[rings, np.clip(cols, 0, sensor.width - 1)] = pts[:, :3]
+    d = detect_sensor(img.reshape(-1, 3), organised_rows=sensor.height, columns=sensor.width)
+    assert d.preset == preset and d.rows == sensor.height and d.how == "organised cloud"
+
+
+def test_detection_refuses_what_is_not_a_lidar_scan():
+    with pytest.raises(ValueError, match="too few"):
+        detect_sensor(np.full((1000, 3), np.nan))
+    with pytest.raises(ValueError, match="two distinct channels"):
+        detect_sensor(np.c_[np.random.default_rng(0).normal(size=(2000, 2)) * 10,
+                            np.zeros(2000)])
+
+
+def test_sensor_options_and_the_network_image():
+    assert sensor_from_options("auto") is None and sensor_from_options("weights") is None
+    g = sensor_from_options("auto", rows=40, fov=(12.0, -18.0))
+    assert (g.height, g.fov_up_deg, g.fov_down_deg) == (40, 12.0, -18.0)
+    assert sensor_from_options("vlp16", fov=(14.0, -14.0)).fov_up_deg == 14.0
+    with pytest.raises(ValueError, match="unknown sensor 'velo'"):
+        sensor_from_options("velo")
+    trained = SENSOR_PRESETS["kitti"]
+    net = network_geometry(SENSOR_PRESETS["hdl32e"], trained)
+    assert (net.height, net.width) == (64, 1792)          # the trained image size ...
+    assert (net.fov_up_deg, net.fov_down_deg) == (10.67, -30.67)   # ... over the LiDAR's FOV
+    # a 10 deg pitch widens a +-15 deg FOV by 10 deg at each end; inverted swaps the ends
+    pitch = euler_to_matrix(0.0, np.radians(10), 0.0)
+    up, down = mounted_fov(SENSOR_PRESETS["vlp32c"], pitch)
+    assert up == pytest.approx(25.0, abs=1e-6) and down == pytest.approx(-35.0, abs=1e-6)
+    up, down = mounted_fov(SENSOR_PRESETS["vlp32c"], euler_to_matrix(np.pi, 0.0, 0.0))
+    assert up == pytest.approx(25.0, abs=1e-6) and down == pytest.approx(-15.0, abs=1e-6)
+
+
+def test_a_sideways_tilted_mount_registers_exactly_as_the_level_scans():
+    """A LiDAR mounted rolled 90 deg and pitched 10 deg (its scans are the level ones seen in
+    that frame) with the mount as the extrinsic: the scans are levelled first, so the base
+    motion is what the level scans give (geometry-only pipeline), and both match the truth."""
+    from regformer_ros.odometry.odometry import Odometry
+    from regformer_ros.registration.pipeline import RegistrationPipeline
+    from regformer_ros.registration.refine import RefineConfig
+
+    sim = Simulator(SimConfig(seed=8041, frames=5, sensor=sensor_preset("nuscenes", width=720)))
+    M = euler_to_matrix(np.pi / 2, np.radians(10), 0.0)       # LiDAR -> base rotation
+    E = make_transform(M, [0.4, 0.0, 1.5])
+    E_t = make_transform(np.eye(3), E[:3, 3])
+    cfg = RefineConfig(threads=1)
+
+    def run(extrinsic, rotate, level=True):
+        pipe = RegistrationPipeline(None, seeds=("prior", "identity"), refine_config=cfg,
+                                    odometry="pairs")
+        odo = Odometry(pipe, extrinsic=extrinsic, level=level)
+        out = []
+        for i in range(len(sim)):
+            pts = sim.scan(i)[:, :3]
+            step = odo.process(pts @ M if rotate else pts, i * 100_000_000, "lidar")
+            out.append(step)
+        return out
+
+    level = run(E_t, rotate=False)          # the level LiDAR at the same place
+    tilted = run(E, rotate=True)            # the tilted one, levelled by its extrinsic
+    gt = E_t @ sim.poses_lidar @ invert_transform(E_t)
+    for a, b in zip(level[1:], tilted[1:]):
+        assert a.accepted and b.accepted
+        np.testing.assert_allclose(b.relative, a.relative, atol=2e-3)
+    for k, b in enumerate(tilted[1:], 1):
+        truth = invert_transform(gt[k - 1]) @ gt[k]
+        assert np.linalg.norm(b.relative[:3, 3] - truth[:3, 3]) < 0.03
+    # (GICP itself is frame-independent: this sideways mount also registers as given. What
+    # levelling changes is the network's view and the z-up checks: benchmarks/tilted_mount.py)
