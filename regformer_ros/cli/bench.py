@@ -34,7 +34,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--runs", type=int, default=10, help="timed runs (median reported; default 10)")
     p.add_argument("--warmup", type=int, default=3, help="untimed warm-up runs (default 3)")
     p.add_argument("--batch", type=int, default=1, help="pairs per forward pass (default 1)")
-    p.add_argument("--sensor", default="kitti", help="sensor preset (default kitti)")
+    from ..protocol import SENSOR_PRESETS
+    p.add_argument("--sensor", default="kitti", choices=sorted(SENSOR_PRESETS), metavar="NAME",
+                   help="the LiDAR whose scans are synthesised and registered (a preset: "
+                        f"{', '.join(sorted(SENSOR_PRESETS))}; default kitti); the network sees "
+                        "it in its trained image size over the sensor's FOV, as in the node")
     p.add_argument("--weights", default="default",
                    help="weight file (default: the shipped weights; 'untrained' for a seeded "
                         "untrained network)")

@@ -22,8 +22,11 @@ from .main import CliError
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights", default="default", help="weight file (default: shipped weights)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (default cpu)")
-    p.add_argument("--sensor", default=None,
-                   help="sensor preset the node will project with (default: the weights' own)")
+    from ..protocol import SENSOR_PRESETS
+    p.add_argument("--sensor", default=None, choices=sorted(SENSOR_PRESETS), metavar="NAME",
+                   help="the LiDAR the node will see (a preset; the node logs the one it "
+                        "detected): the network is compiled for its image, the trained size "
+                        "over that sensor's FOV (default: the weights' own)")
     p.add_argument("--cache-dir", default=None,
                    help="artifact cache (default $REGFORMER_CACHE or ~/.cache/regformer_ros)")
     p.add_argument("--force", action="store_true", help="rebuild even if an artifact exists")

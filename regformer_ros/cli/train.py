@@ -27,7 +27,8 @@ from .main import CliError
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from ..protocol import (KITTI_TRAIN_SEQS, KITTI_VAL_SEQS, PAPER_AUGMENTATION, PAPER_GAP,
-                            SENSOR_PRESETS, OptimConfig)
+                            OptimConfig)
+    from ..sensors import preset_names
 
     o = OptimConfig()
     d = p.add_argument_group("data")
@@ -62,10 +63,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "shipped weights)")
 
     m = p.add_argument_group("model (fresh or --init; a resumed run keeps its checkpoint's)")
-    m.add_argument("--sensor", default=None, choices=sorted(SENSOR_PRESETS),
-                   help="projection sensor preset (default: kitti, or the --init file's)")
-    m.add_argument("--beams", type=int, default=None, help="override the preset's rows")
-    m.add_argument("--columns", type=int, default=None, help="override the preset's columns")
+    m.add_argument("--sensor", default=None, choices=preset_names(), metavar="NAME",
+                   help="the LiDAR of the training data: a preset (see `regformer run "
+                        "--help`), auto (detect it from the first training scan) or weights; "
+                        "the network sees it in its image size (--init's, else 64 x 1792) over "
+                        "the sensor's FOV, as the node does (default: the image of --init, "
+                        "else KITTI's)")
+    m.add_argument("--beams", type=int, default=None,
+                   help="network image rows (then --sensor's geometry is the image itself)")
+    m.add_argument("--columns", type=int, default=None, help="network image columns (as --beams)")
     m.add_argument("--fov-up", type=float, default=None, help="override the top of the FOV, deg")
     m.add_argument("--fov-down", type=float, default=None, help="override the bottom of the FOV, deg")
     m.add_argument("--dropout", type=float, default=None,
@@ -142,16 +148,40 @@ def parse_duration(text: str) -> float:
 
 
 def _sensor(args):
+    """-> (geometry or None, exact): the LiDAR (exact False) or the image (--beams/--columns)."""
     from ..protocol import sensor_preset
+    from ..sensors import AUTO, WEIGHTS
 
-    given = any(v is not None for v in (args.beams, args.columns, args.fov_up, args.fov_down))
-    if args.sensor is None and not given:
-        return None
+    exact = args.beams is not None or args.columns is not None
+    given = exact or args.fov_up is not None or args.fov_down is not None
+    if args.sensor in (None, WEIGHTS) and not given:
+        return None, False
+    if args.sensor == AUTO:
+        from .main import sensor_from_args
+        from ..data.kitti import KittiSequence
+
+        seq = KittiSequence(args.root, (args.train_seqs or ["00"])[0])
+        args.sensor_rows, args.sensor_fov, args.sensor_columns = 0, None, 0
+        base = sensor_from_args(args, sample=lambda: seq.scan(0))
+        if base is None:
+            return None, False
+        name = None
+    else:
+        base, name = None, args.sensor if args.sensor not in (None, WEIGHTS) else "kitti"
     try:
-        return sensor_preset(args.sensor or "kitti", height=args.beams, width=args.columns,
-                             fov_up_deg=args.fov_up, fov_down_deg=args.fov_down)
+        if base is None:
+            base = sensor_preset(name)
+        over = dict(height=args.beams, width=args.columns, fov_up_deg=args.fov_up,
+                    fov_down_deg=args.fov_down)
+        return sensor_preset_like(base, **over), exact
     except ValueError as exc:
         raise CliError(str(exc)) from None
+
+
+def sensor_preset_like(base, **overrides):
+    from dataclasses import replace
+    over = {k: v for k, v in overrides.items() if v is not None}
+    return replace(base, **over) if over else base
 
 
 def run(args: argparse.Namespace) -> int:
@@ -180,6 +210,7 @@ def run(args: argparse.Namespace) -> int:
     if not os.path.isdir(args.root):
         raise CliError(f"dataset root not found: {args.root}")
     time_limit = parse_duration(args.time_limit) if args.time_limit is not None else None
+    sensor, exact = _sensor(args)
     aug = PAPER_AUGMENTATION
     for name, v in (("--aug-yaw", args.aug_yaw), ("--aug-tilt", args.aug_tilt)):
         if v is not None and not 0 <= v <= 180:
@@ -198,7 +229,7 @@ def run(args: argparse.Namespace) -> int:
         val_pairs=args.val_pairs or None, save_every=args.save_every, log_every=args.log_every,
         workers=args.workers, project_in_workers=not args.project_on_device, device=args.device,
         amp=args.amp, amp_dtype=args.amp_dtype, threads=args.threads, seed=args.seed,
-        resume=args.resume, init=args.init, sensor=_sensor(args), dropout=args.dropout,
+        resume=args.resume, init=args.init, sensor=sensor, sensor_exact=exact, dropout=args.dropout,
         pose_solver=args.pose_solver, corr_loss_weight=args.corr_loss,
         time_limit_s=time_limit, progress=not args.quiet, pseudo_labels=args.pseudo_labels,
         teacher=args.teacher)

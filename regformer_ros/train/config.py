@@ -47,6 +47,11 @@ class TrainConfig:
                                                  # weights; default: init, else the shipped)
     # ---- model ("model": a fresh network or --init; a resumed run keeps its checkpoint's)
     sensor: Optional[SensorConfig] = None        # --sensor / --beams / --columns / --fov-*
+    #: True (default): ``sensor`` is the network image itself (``--beams`` / ``--columns``);
+    #: False: it is the LiDAR of the data, seen in the network's image size over its FOV
+    #: (protocol.network_geometry; the size of --init's weights, else the default) as the
+    #: node sees it (``regformer train --sensor NAME``)
+    sensor_exact: bool = True
     dropout: Optional[float] = None
     pose_solver: Optional[str] = None            # override RegFormerConfig.pose_solver
     corr_loss_weight: Optional[float] = None     # --corr-loss: RegFormerConfig.corr_loss_weight

@@ -12,6 +12,7 @@ import torch.nn as nn
 
 from ..model.loss import RegFormerLoss
 from ..model.regformer import RegFormer, RegFormerConfig, RegFormerOutput
+from ..protocol import SensorConfig, network_geometry
 from ..registration.registrar import WeightsError, build_model, read_weights
 from .config import TrainConfig, TrainError
 
@@ -48,10 +49,17 @@ def run_model(model: RegFormer, batch: Dict[str, torch.Tensor]) -> RegFormerOutp
     return model(batch["source"], batch["target"], batch["source_valid"], batch["target_valid"])
 
 
+def network_sensor(cfg: TrainConfig, image: SensorConfig) -> Optional[SensorConfig]:
+    """The network image a run asks for, given the image size it starts from (None: keep)."""
+    if cfg.sensor is None:
+        return None
+    return cfg.sensor if cfg.sensor_exact else network_geometry(cfg.sensor, image)
+
+
 def with_overrides(mc: RegFormerConfig, cfg: TrainConfig) -> RegFormerConfig:
     kw = {}
     if cfg.sensor is not None:
-        kw["sensor"] = cfg.sensor
+        kw["sensor"] = network_sensor(cfg, mc.sensor)
     if cfg.dropout is not None:
         kw["dropout"] = cfg.dropout
     if cfg.pose_solver is not None:
@@ -72,7 +80,8 @@ def make_loss(mc: RegFormerConfig) -> RegFormerLoss:
 def build(cfg: TrainConfig, ckpt: Optional[Dict[str, Any]]) -> Tuple[RegFormer, RegFormerLoss]:
     if ckpt is not None:
         model = build_model(ckpt, source="checkpoint")
-        for name, want in (("sensor", cfg.sensor), ("dropout", cfg.dropout),
+        for name, want in (("sensor", network_sensor(cfg, model.cfg.sensor)),
+                           ("dropout", cfg.dropout),
                            ("pose_solver", cfg.pose_solver), ("corr_loss_weight", cfg.corr_loss_weight)):
             have = getattr(model.cfg, name)
             if want is not None and want != have:
