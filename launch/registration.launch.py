@@ -10,6 +10,10 @@ Arguments:
     points        the PointCloud2 topic to register (remaps the node's 'points')
     use_sim_time  true when replaying a bag with /clock (regformer replay BAG --clock)
     rviz          true to start RViz2 with config/regformer.rviz
+    sensor        the LiDAR (auto = detect it, or a preset: vlp16, os1-128, pandar128, ...;
+                  '' = what params_file says)
+    namespaced_tf true: the node's /tf and /tf_static become <namespace>/tf, <namespace>/tf_static
+                  (multi-robot setups that keep one TF tree per robot)
     dds_profile   Fast DDS profile of the node (default: share/regformer_ros/config/
                   fastdds_large_data.xml: shared memory, clouds travel whole instead of in
                   64 KB fragments; '' = Fast DDS's defaults, which a node on another machine
@@ -22,11 +26,35 @@ import os
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument
+from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.conditions import IfCondition
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
+
+
+def _node(context, share):
+    """The registration node, with the launch arguments resolved."""
+    use_sim_time = LaunchConfiguration("use_sim_time").perform(context).lower() == "true"
+    overrides = {"use_sim_time": use_sim_time}
+    sensor = LaunchConfiguration("sensor").perform(context)
+    if sensor:
+        overrides["sensor"] = sensor
+    remaps = [("points", LaunchConfiguration("points"))]
+    if LaunchConfiguration("namespaced_tf").perform(context).lower() == "true":
+        remaps += [("/tf", "tf"), ("/tf_static", "tf_static")]
+    return [Node(
+        package="regformer_ros",
+        executable="registration_node",
+        name="registration_node",
+        namespace=LaunchConfiguration("namespace"),
+        parameters=[LaunchConfiguration("params_file"), overrides],
+        remappings=remaps,
+        additional_env={"FASTRTPS_DEFAULT_PROFILES_FILE": LaunchConfiguration("dds_profile"),
+                        "OMP_WAIT_POLICY": "PASSIVE"},
+        output="screen",
+        emulate_tty=True,
+    )]
 
 
 def generate_launch_description():
@@ -45,18 +73,11 @@ def generate_launch_description():
         DeclareLaunchArgument(
             "dds_profile", default_value=os.path.join(share, "config", "fastdds_large_data.xml"),
             description="Fast DDS profile of the node ('' = Fast DDS defaults)"),
-        Node(
-            package="regformer_ros",
-            executable="registration_node",
-            name="registration_node",
-            namespace=LaunchConfiguration("namespace"),
-            parameters=[LaunchConfiguration("params_file"), {"use_sim_time": use_sim_time}],
-            remappings=[("points", LaunchConfiguration("points"))],
-            additional_env={"FASTRTPS_DEFAULT_PROFILES_FILE": LaunchConfiguration("dds_profile"),
-                            "OMP_WAIT_POLICY": "PASSIVE"},
-            output="screen",
-            emulate_tty=True,
-        ),
+        DeclareLaunchArgument("sensor", default_value="",
+                              description="the LiDAR: auto or a preset ('' = params_file's)"),
+        DeclareLaunchArgument("namespaced_tf", default_value="false",
+                              description="remap /tf and /tf_static into the namespace"),
+        OpaqueFunction(function=_node, args=[share]),
         Node(
             package="rviz2",
             executable="rviz2",

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Regenerate config/registration_node.yaml from regformer_ros.ros.node_config.PARAMETERS (the
-one list of the node's parameters). Run after adding or changing a parameter; a test checks
-they agree.
+one list of the node's parameters), and the README's parameter table between its two
+``<!-- parameters -->`` markers. Run after adding or changing a parameter; tests check both.
 
     .venv/bin/python scripts/write_node_config.py
 """
@@ -9,7 +9,9 @@ import json
 import textwrap
 from pathlib import Path
 
-from regformer_ros.ros.node_config import PARAMETERS
+from regformer_ros.ros.node_config import LIVE_PARAMETERS, PARAMETERS
+
+MARK = "<!-- parameters -->"
 
 HEADER = """# registration_node parameters: every parameter with its default.
 # Use: ros2 run regformer_ros registration_node --ros-args --params-file <this file>
@@ -46,7 +48,39 @@ def render() -> str:
     return "\n".join(line.rstrip("\n") for line in out) + "\n"
 
 
+def _readme_default(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return v or '""'
+    if isinstance(v, list):
+        return "[" + ", ".join(f"{x:g}" for x in v) + "]"
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def readme_table() -> str:
+    """The README's parameter table (live = ``ros2 param set`` applies it while running)."""
+    rows = ["| name | default | live | meaning |", "|---|---|---|---|"]
+    for name, (default, meaning) in PARAMETERS.items():
+        live = "live" if name in LIVE_PARAMETERS else "read-only"
+        rows.append(f"| `{name}` | `{_readme_default(default)}` | {live} | {meaning} |")
+    rows.append("| `use_sim_time` | `false` | read-only | standard ROS parameter |")
+    return "\n".join(rows)
+
+
+def update_readme(text: str) -> str:
+    head, mark, rest = text.partition(MARK)
+    _, mark2, tail = rest.partition(MARK)
+    if not mark or not mark2:
+        raise SystemExit(f"README.md needs two {MARK} markers around the parameter table")
+    return f"{head}{MARK}\n{readme_table()}\n{MARK}{tail}"
+
+
 if __name__ == "__main__":
-    path = Path(__file__).resolve().parents[1] / "config" / "registration_node.yaml"
+    root = Path(__file__).resolve().parents[1]
+    path = root / "config" / "registration_node.yaml"
     path.write_text(render())
     print(f"wrote {path}")
+    readme = root / "README.md"
+    readme.write_text(update_readme(readme.read_text()))
+    print(f"wrote the parameter table of {readme}")

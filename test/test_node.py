@@ -332,6 +332,7 @@ def test_every_pair_composes_with_frames_stamps_twist_and_network(main_node, reg
         np.testing.assert_allclose(pose_msg_to_matrix(p.pose), P, atol=1e-12)
     text = log.read_text()
     assert "TF broadcast is off" in text and "ready:" in text
+    assert "is the identity" not in text          # a mount is set
 
 
 def _bad_clouds(stamp_ns):
@@ -614,6 +615,8 @@ def test_gicp_node_rejects_a_jump_to_another_town_and_reanchors(ros_domain_id, w
     assert all(older[stamps[k]] == stamps[k - 1] for k in list(range(1, 6)) + list(range(8, 12)))
     # sensor auto: the simulated HDL-64E was recognised from its scan-line order
     assert "sensor detected: Velodyne HDL-64E S2 (KITTI) (preset hdl64e)" in text
+    # identity mount (the default) under base_link: said once
+    assert text.count("is the identity: the odometry of 'base_link' is the LiDAR's own") == 1
     assert v["sensor"].startswith("Velodyne HDL-64E")
 
 

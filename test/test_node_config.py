@@ -55,3 +55,30 @@ def test_missing_parameters_are_named():
     del v["gap"]
     with pytest.raises(ConfigError, match="missing: gap"):
         NodeConfig.from_parameters(v)
+
+
+def test_the_readme_parameter_table_is_the_parameter_list_with_live_marks():
+    import importlib.util
+    from pathlib import Path
+
+    from regformer_ros.ros.node_config import LIVE_PARAMETERS
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("write_node_config",
+                                                  root / "scripts" / "write_node_config.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    readme = (root / "README.md").read_text()
+    assert mod.update_readme(readme) == readme, "run scripts/write_node_config.py"
+    assert set(LIVE_PARAMETERS) <= set(PARAMETERS)
+    live_rows = [line for line in readme.splitlines() if line.startswith("| `")
+                 and "| live |" in line]
+    assert len(live_rows) == len(LIVE_PARAMETERS)
+
+
+def test_sensor_options_are_checked_at_start():
+    c = NodeConfig.from_parameters(_values(sensor="os1-128", sensor_fov=[20.0, -20.0]))
+    assert c.sensor_geometry.height == 128 and c.sensor_geometry.fov_up_deg == 20.0
+    assert NodeConfig.from_parameters(_values()).sensor_geometry is None      # auto
+    with pytest.raises(ConfigError, match="unknown sensor 'os3'"):
+        NodeConfig.from_parameters(_values(sensor="os3"))

@@ -700,3 +700,24 @@ def test_network_on_demand_asks_for_the_network_at_start_after_drops_and_every_n
 def test_network_options_are_validated(kw, words):
     with pytest.raises(ValueError, match=words):
         Odometry(lambda s, t: np.eye(4), **kw)
+
+
+def test_the_extrinsic_is_set_before_the_first_scan_only():
+    """The node sets the mount it found in TF before the first scan; afterwards the poses
+    already published are in the old frame, so a change is refused."""
+    from regformer_ros.registration.pipeline import RegistrationPipeline
+
+    pipe = RegistrationPipeline(None, seeds=("identity",))
+    odo = Odometry(pipe)
+    E = make_transform(euler_to_matrix(0.0, 0.2, 0.0), [0.5, 0.0, 1.8])
+    odo.set_extrinsic(E)
+    np.testing.assert_allclose(odo.mount, E)
+    np.testing.assert_allclose(pipe.mount_rotation, E[:3, :3])     # scans are levelled
+    np.testing.assert_allclose(odo.extrinsic[:3, 3], E[:3, 3])
+    np.testing.assert_allclose(odo.extrinsic[:3, :3], np.eye(3))
+    with pytest.raises(ValueError, match="extrinsic"):
+        odo.set_extrinsic(np.full((4, 4), np.nan))
+    rng = np.random.default_rng(0)
+    odo.process(rng.normal(size=(3000, 3)).astype(np.float32) * 10, 1, "lidar")
+    with pytest.raises(ValueError, match="before the first scan"):
+        odo.set_extrinsic(np.eye(4))

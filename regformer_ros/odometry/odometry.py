@@ -59,7 +59,8 @@ __all__ = [
 ]
 
 #: Kinds of rejection reported by ScanRejected.kind (and counted by Stats).
-REJECT_KINDS = ("stamp", "frame", "points", "registration", "verification")
+REJECT_KINDS = ("stamp", "frame", "points", "registration", "verification",
+                "tf")      # tf: the node waits for the LiDAR mount in TF (extrinsic_from_tf)
 
 
 class ScanRejected(ValueError):
@@ -349,24 +350,8 @@ class Odometry:
             raise TypeError(f"expected a pipeline or a register function, got "
                             f"{type(pipeline).__name__}")
         self.buffer = PairBuffer(gap)
-        E = np.eye(4) if extrinsic is None else np.asarray(extrinsic, dtype=np.float64)
-        problem = check_transform(E, tol=1e-6)
-        if problem:
-            raise ValueError("extrinsic: " + problem.replace("registration returned ", ""))
-        #: the LiDAR -> base extrinsic as given
-        self.mount = E
-        if hasattr(self.pipeline, "set_mount") and not level:
-            self.pipeline.set_mount(None)
-        elif hasattr(self.pipeline, "set_mount"):
-            # register level: the pipeline rotates each scan by the mount rotation on admit,
-            # and poses are those of the level frame, conjugated by the translation alone
-            # (E P_lidar E^-1 = E_t (R P_lidar R^-1) E_t^-1, E = E_t R)
-            self.pipeline.set_mount(E[:3, :3])
-            if self.pipeline.mount_rotation is not None:
-                E = np.eye(4)
-                E[:3, 3] = self.mount[:3, 3]
-        self.extrinsic = E
-        self._extrinsic_inv = invert_transform(E)
+        self._level = bool(level)
+        self.set_extrinsic(np.eye(4) if extrinsic is None else extrinsic)
         self.relative_fallback = np.diag(self._diag6("relative_fallback", relative_fallback))
         self.relative_floor = self._diag6("relative_floor", relative_floor)
         if not reject_inflation >= 100:
@@ -394,6 +379,31 @@ class Odometry:
         self.network = network
         self.network_every = int(network_every)
         self.reset()
+
+    def set_extrinsic(self, extrinsic: np.ndarray) -> None:
+        """Set the LiDAR -> base extrinsic (4, 4): at construction, or before the first scan
+        (the node, once TF has the mount). Raises ValueError for a bad transform or once
+        scans have been taken (their poses are in the old frame)."""
+        if getattr(self, "n_frames", 0):
+            raise ValueError("the extrinsic can only change before the first scan")
+        E = np.asarray(extrinsic, dtype=np.float64)
+        problem = check_transform(E, tol=1e-6)
+        if problem:
+            raise ValueError("extrinsic: " + problem.replace("registration returned ", ""))
+        #: the LiDAR -> base extrinsic as given
+        self.mount = E
+        if hasattr(self.pipeline, "set_mount") and not self._level:
+            self.pipeline.set_mount(None)
+        elif hasattr(self.pipeline, "set_mount"):
+            # register level: the pipeline rotates each scan by the mount rotation on admit,
+            # and poses are those of the level frame, conjugated by the translation alone
+            # (E P_lidar E^-1 = E_t (R P_lidar R^-1) E_t^-1, E = E_t R)
+            self.pipeline.set_mount(E[:3, :3])
+            if self.pipeline.mount_rotation is not None:
+                E = np.eye(4)
+                E[:3, 3] = self.mount[:3, 3]
+        self.extrinsic = E
+        self._extrinsic_inv = invert_transform(E)
 
     def set_relative_covariances(self, fallback: Sequence[float], floor: Sequence[float]
                                  ) -> None:

@@ -170,6 +170,11 @@ class RegistrationNode(Node):
         self._detect_tries = 0
         self._detection: Optional[Tuple[Any, str]] = None
         self._sensor_applied = False
+        self._adapted_mount = p.extrinsic[:3, :3].copy()   # the mount the network is adapted to
+        self._mount = p.extrinsic                          # LiDAR -> base in use
+        self._tf_buffer, self._tf_listener = self._make_tf_listener(p)
+        self._tf_first_cloud: Optional[float] = None
+        self._identity_warned = False
         self._sensor_label = (p.sensor if p.sensor_geometry is not None else
                               "auto (not yet detected)" if self._detect else "weights")
         self._outage: Optional[Tuple[float, str]] = None   # (seconds, reason) while rejected
@@ -263,6 +268,70 @@ class RegistrationNode(Node):
             self.get_logger().warning(f"warm-up registration failed: {exc}")
         return reg
 
+    def _make_tf_listener(self, p: NodeConfig):
+        """A TF buffer + listener for the LiDAR mount, where tf2_ros exists and is wanted."""
+        if not p.extrinsic_from_tf or not p.base_frame:
+            return None, None
+        try:
+            from tf2_ros import Buffer, TransformListener  # type: ignore[import-not-found]
+        except ImportError:
+            self.get_logger().info("tf2_ros is not importable here: the LiDAR mount comes from "
+                                   "extrinsic_translation / extrinsic_rotation")
+            return None, None
+        buf = Buffer()
+        return buf, TransformListener(buf, self)
+
+    def _resolve_mount(self, lidar_frame: str) -> bool:
+        """Executor thread, before the first scan is admitted: the LiDAR mount from TF.
+        -> False while waiting for it (the cloud is skipped), True once settled (found in
+        TF, or tf_timeout passed: the parameters stay)."""
+        from rclpy.time import Time
+
+        from .msgconv import transform_msg_to_matrix
+
+        p = self.cfg
+        now = time.monotonic()
+        if self._tf_first_cloud is None:
+            self._tf_first_cloud = now
+        try:
+            if self._tf_buffer.can_transform(p.base_frame, lidar_frame, Time()):
+                tf = self._tf_buffer.lookup_transform(p.base_frame, lidar_frame, Time())
+                E = transform_msg_to_matrix(tf.transform)
+                with self._lock:
+                    self.odometry.set_extrinsic(E)
+                    self._mount = E
+                note = ("" if np.allclose(E, p.extrinsic, atol=1e-6) else
+                        " (it replaces the extrinsic_* parameters)")
+                self._log.info(f"LiDAR mount from TF: {p.base_frame} <- {lidar_frame}, "
+                               f"translation {np.round(E[:3, 3], 4).tolist()}{note}")
+                self._tf_buffer = None
+                return True
+        except Exception as exc:  # noqa: BLE001 - a TF failure keeps the parameters
+            self._log.warning(f"TF lookup of the LiDAR mount failed ({exc}); using "
+                              "extrinsic_translation / extrinsic_rotation")
+            self._tf_buffer = None
+            return True
+        if now - self._tf_first_cloud > p.tf_timeout:
+            self._log.warning(f"no transform {p.base_frame} <- {lidar_frame} in TF within "
+                              f"{p.tf_timeout:g} s: using extrinsic_translation / "
+                              "extrinsic_rotation")
+            self._tf_buffer = None
+            return True
+        self._log.info(f"waiting for the LiDAR mount in TF ({p.base_frame} <- {lidar_frame}): "
+                       "skipping this cloud", throttle_duration_sec=1.0)
+        return False
+
+    def _warn_identity_mount(self, lidar_frame: str) -> None:
+        """Once: LiDAR motion published as base motion because the mount is the identity."""
+        self._identity_warned = True
+        base = self.cfg.base_frame
+        if base and lidar_frame != base and np.allclose(self._mount, np.eye(4)):
+            self._log.warning(
+                f"the LiDAR mount ({base} <- {lidar_frame}) is the identity: the odometry of "
+                f"'{base}' is the LiDAR's own motion. Set extrinsic_translation / "
+                "extrinsic_rotation (or publish the mount on /tf_static where tf2_ros is "
+                "installed), or base_frame:='' to name the LiDAR frame itself")
+
     def _make_tf_broadcaster(self, enabled: bool):
         # The broadcast itself is not under test in this repository: tf2_ros and tf2_msgs
         # exist as no wheel. The transform it sends is (msgconv.tf_of_odometry, in
@@ -317,6 +386,11 @@ class RegistrationNode(Node):
             if decoded.note:
                 self._log.warning(f"cloud at {stamp_ns * 1e-9:.3f} s: {decoded.note}",
                                   throttle_duration_sec=self.cfg.warn_throttle)
+            if self._tf_buffer is not None and not self._resolve_mount(frame_id):
+                self._skip("tf")
+                return
+            if not self._identity_warned:
+                self._warn_identity_mount(frame_id)
             t_clean = time.perf_counter()
             try:
                 admitted = self.pipeline.admit(decoded.xyz, stamp_ns, frame_id,
@@ -407,13 +481,21 @@ class RegistrationNode(Node):
         self._detection = (geometry, found.describe())
 
     def _apply_detection(self) -> None:
-        """Worker thread: adapt the network to the detected sensor, once."""
+        """Worker thread: adapt the network to the detected sensor (once) and to a mount
+        found in TF."""
+        mount = self._mount[:3, :3]
+        if not np.array_equal(mount, self._adapted_mount) and self.registrar.lidar is not None \
+                and (self._sensor_applied or self._detection is None):
+            self._adapted_mount = mount.copy()
+            self._log.info(f"network adapted to the mount from TF: "
+                           f"{self.registrar.adapt_to(self.registrar.lidar, mount)}")
         det = self._detection
         if det is None or self._sensor_applied:
             return
         self._sensor_applied = True
+        self._adapted_mount = mount.copy()
         geometry, how = det
-        line = self.registrar.adapt_to(geometry, self.cfg.extrinsic[:3, :3])
+        line = self.registrar.adapt_to(geometry, mount)
         self._sensor_label = how.split(":")[0]
         self._log.info(f"sensor detected: {how}; {line} (sensor:=NAME or sensor_rows / "
                        "sensor_fov set it instead)")

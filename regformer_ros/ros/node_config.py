@@ -46,6 +46,12 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
     "extrinsic_rotation": ([0.0, 0.0, 0.0], "LiDAR orientation in the base frame: 3 values "
                                             "roll pitch yaw (rad) or 4 values quaternion "
                                             "x y z w"),
+    "extrinsic_from_tf": (True, "where tf2_ros is installed, look the LiDAR mount up in TF "
+                                "(base_frame <- the clouds' frame, e.g. from a "
+                                "robot_state_publisher's /tf_static) before the first scan, and "
+                                "use it instead of extrinsic_*; without tf2_ros, or when TF has "
+                                "none within tf_timeout, the parameters stay (logged)"),
+    "tf_timeout": (2.0, "seconds to wait for the LiDAR mount in TF at the first scan"),
     "backend": ("auto", "how the network runs: auto = the compiled network (AOTInductor) if "
                         "`regformer compile` built one for these weights, sensor and device, "
                         "else eager PyTorch; aoti = build it at start if missing (about 1.5 "
@@ -201,6 +207,8 @@ class NodeConfig:
     base_frame: str
     lidar_frame: str
     extrinsic: np.ndarray    # (4, 4) LiDAR -> base, from extrinsic_translation / _rotation
+    extrinsic_from_tf: bool
+    tf_timeout: float
     pose_cov: List[float]    # pose_covariance_diagonal
     twist_cov: List[float]    # twist_covariance_diagonal
     relative_cov: List[float]    # relative_covariance_diagonal
@@ -302,6 +310,8 @@ class NodeConfig:
             p["extrinsic"] = extrinsic_matrix(t, r)
         except ValueError as exc:
             raise ConfigError(f"extrinsic: {exc}") from None
+        p["extrinsic_from_tf"] = as_bool("extrinsic_from_tf")
+        p["tf_timeout"] = as_float("tf_timeout", 0.0)
         if not p["base_frame"] and not np.allclose(p["extrinsic"], np.eye(4)):
             raise ConfigError("base_frame is empty (odometry of the LiDAR frame itself) but an "
                               "extrinsic is set: set base_frame or leave the extrinsic identity")
