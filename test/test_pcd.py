@@ -137,3 +137,40 @@ def test_pcd2kitti_reports_an_unreadable_file_by_name(tmp_path, capsys):
     (src / "0.pcd").write_bytes(b"VERSION 0.7\nFIELDS x y z\n")
     assert regformer(["pcd2kitti", str(src), str(tmp_path / "out"), "--no-progress"]) == 2
     assert "0.pcd" in capsys.readouterr().err
+
+
+def test_a_pcd_folder_is_a_first_class_input_of_eval_and_run(tmp_path, capsys, monkeypatch):
+    """The real HDL-32E frames of ../shared/data written as PCD files with their reference
+    poses: `regformer eval` and `regformer run` take the folder itself (converted once into
+    the cache, reused), detect the sensor with no parameter and register every pair."""
+    import json
+
+    shared = Path(__file__).resolve().parents[2] / "shared" / "data" / "hdl32e_frames0-7"
+    if not shared.is_dir():
+        pytest.skip(f"{shared} not present")
+    monkeypatch.setenv("REGFORMER_CACHE", str(tmp_path / "cache"))
+    seq = KittiSequence(shared, "00")
+    src = tmp_path / "pcd"
+    src.mkdir()
+    for i in range(len(seq)):
+        pts = seq.scan(i).astype("<f4")
+        (src / f"scan_{i}.pcd").write_bytes(
+            _header(list("xyz") + ["intensity"], [4] * 4, ["F"] * 4, [1] * 4, len(pts),
+                    "binary") + pts.tobytes())
+    write_poses(tmp_path / "ref.txt", seq.poses_lidar)
+    out = tmp_path / "eval"
+    assert regformer(["eval", "--kitti", str(src), "--poses", str(tmp_path / "ref.txt"),
+                      "--gap", "1", "--out", str(out), "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert "converted to" in err and "sensor detected from the first scan: Velodyne HDL-32E" in err
+    res = json.loads((out / "eval.json").read_text())
+    final = res["overall"]["levels"]["final"]
+    assert final["pairs"] == len(seq) - 1 and final["rr"] == 1.0
+    assert final["rte_mean"] < 0.03            # within 3 cm of the reference
+    # run over the same folder: the cached conversion is reused
+    assert regformer(["run", "--pcd", str(src), "--poses", str(tmp_path / "ref.txt"),
+                      "--out", str(tmp_path / "traj.txt"), "--no-progress"]) == 0
+    got = capsys.readouterr()
+    assert "Velodyne HDL-32E" in got.err and "pipeline pairs: RR 100.00 %" in got.out
+    assert len((tmp_path / "traj.txt").read_text().splitlines()) == len(seq)
+    assert len(list((tmp_path / "cache" / "inputs").iterdir())) == 1

@@ -11,6 +11,7 @@ so the numbers can be recomputed independently.
 from __future__ import annotations
 
 import argparse
+import sys
 import dataclasses
 import json
 import math
@@ -26,7 +27,16 @@ FINAL = "final"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--kitti", required=True, metavar="ROOT", help="KITTI-layout dataset root")
+    p.add_argument("--kitti", required=True, metavar="ROOT|BAG|PCD_DIR",
+                   help="KITTI-layout dataset root, or a rosbag2 bag (scans of --topic, ground "
+                        "truth from --gt-topic) or a folder of .pcd scans (reference poses from "
+                        "--poses): those are converted once into the cache and evaluated as "
+                        "sequence 00")
+    p.add_argument("--topic", default="/points", help="bag PointCloud2 topic (default /points)")
+    p.add_argument("--gt-topic", default="/ground_truth",
+                   help="bag ground-truth nav_msgs/Odometry topic (default /ground_truth)")
+    p.add_argument("--poses", metavar="FILE",
+                   help="PCD folder: reference poses, KITTI rows in the LiDAR frame")
     p.add_argument("--seqs", nargs="+", default=list(protocol.KITTI_TEST_SEQS),
                    help=f"sequences to evaluate (default: {' '.join(protocol.KITTI_TEST_SEQS)})")
     p.add_argument("--gap", type=int, default=protocol.PAPER_GAP,
@@ -161,6 +171,15 @@ def run(args) -> int:
         raise CliError("--gap, --stride and --batch must be >= 1")
     if args.threads:
         torch.set_num_threads(args.threads)
+    from ..data.inputs import as_kitti
+    try:
+        root, seq0 = as_kitti(args.kitti, None, args.topic, args.gt_topic, args.poses,
+                              progress=not args.no_progress)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    if seq0 is not None:
+        print(f"{args.kitti}: converted to {root} (sequence {seq0})", file=sys.stderr)
+        args.kitti, args.seqs = root, [seq0]
     seqs = []
     for s in args.seqs:
         try:

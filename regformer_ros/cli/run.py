@@ -24,6 +24,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src.add_argument("--kitti", metavar="ROOT", help="KITTI-layout dataset root (with --seq)")
     src.add_argument("--seq", help="KITTI sequence id")
     src.add_argument("--bag", help="rosbag2 bag folder")
+    src.add_argument("--pcd", metavar="DIR", help="a folder of .pcd scans (natural file order; "
+                     "converted once into the cache; reference poses from --poses)")
+    src.add_argument("--poses", metavar="FILE",
+                     help="with --pcd: reference poses, KITTI rows in the LiDAR frame")
     src.add_argument("--topic", default="/points", help="bag PointCloud2 topic (default /points)")
     src.add_argument("--gt-topic", default="/ground_truth",
                      help="bag ground-truth Odometry topic, used when present (default /ground_truth)")
@@ -178,8 +182,15 @@ def run(args) -> int:
     from ..odometry.odometry import Odometry
     from ..odometry.runner import run_odometry
 
-    if bool(args.kitti) == bool(args.bag):
-        raise CliError("give exactly one input: --kitti ROOT --seq XX, or --bag BAG")
+    if sum(bool(x) for x in (args.kitti, args.bag, args.pcd)) != 1:
+        raise CliError("give exactly one input: --kitti ROOT --seq XX, --bag BAG or --pcd DIR")
+    if args.pcd:
+        from ..data.inputs import as_kitti
+        try:
+            args.kitti, args.seq = as_kitti(args.pcd, None, poses=args.poses,
+                                            progress=not args.no_progress)
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
     if args.gap < 1 or args.start < 0:
         raise CliError("--gap must be >= 1 and --start >= 0")
     if args.threads:

@@ -32,7 +32,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     o = OptimConfig()
     d = p.add_argument_group("data")
-    d.add_argument("--root", help="KITTI-layout dataset root (ROOT/sequences/XX, ROOT/poses/XX.txt)")
+    d.add_argument("--root", metavar="ROOT|BAG|PCD_DIR",
+                   help="KITTI-layout dataset root (ROOT/sequences/XX, ROOT/poses/XX.txt), or "
+                        "one recording: a rosbag2 bag (/points, ground truth from "
+                        "/ground_truth if any) or a folder of .pcd scans, converted once into "
+                        "the cache as sequence 00 (then trained on 00, validated on "
+                        "--val-seqs if given, else without validation)")
     d.add_argument("--train-seqs", nargs="+", default=list(KITTI_TRAIN_SEQS), metavar="SEQ",
                    help="training sequences (default: %(default)s)")
     d.add_argument("--val-seqs", nargs="*", default=list(KITTI_VAL_SEQS), metavar="SEQ",
@@ -207,8 +212,17 @@ def run(args: argparse.Namespace) -> int:
         raise CliError("--root is required (or --export CKPT OUT)")
     if not args.out:
         raise CliError("--out RUN_DIR is required")
-    if not os.path.isdir(args.root):
+    if not os.path.exists(args.root):
         raise CliError(f"dataset root not found: {args.root}")
+    from ..data.inputs import as_kitti
+    try:
+        root, seq0 = as_kitti(args.root, None)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    if seq0 is not None:
+        print(f"{args.root}: converted to {root} (sequence {seq0}); training on it without "
+              "validation (one recording: a KITTI root with separate sequences validates)")
+        args.root, args.train_seqs, args.val_seqs = root, [seq0], []
     time_limit = parse_duration(args.time_limit) if args.time_limit is not None else None
     sensor, exact = _sensor(args)
     aug = PAPER_AUGMENTATION
