@@ -38,6 +38,13 @@
     # LiDAR orientation in the base frame: 3 values roll pitch yaw (rad) or 4 values
     # quaternion x y z w
     extrinsic_rotation: [0.0, 0.0, 0.0]
+    # where tf2_ros is installed, look the LiDAR mount up in TF (base_frame <- the clouds'
+    # frame, e.g. from a robot_state_publisher's /tf_static) before the first scan, and use it
+    # instead of extrinsic_*; without tf2_ros, or when TF has none within tf_timeout, the
+    # parameters stay (logged)
+    extrinsic_from_tf: true
+    # seconds to wait for the LiDAR mount in TF at the first scan
+    tf_timeout: 2.0
     # how the network runs: auto = the compiled network (AOTInductor) if `regformer compile`
     # built one for these weights, sensor and device, else eager PyTorch; aoti = build it at
     # start if missing (about 1.5 minutes on 2 cores, once); eager = plain PyTorch

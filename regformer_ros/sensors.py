@@ -292,15 +292,7 @@ def sensor_from_options(name: str = AUTO, rows: int = 0, fov: Sequence[float] = 
     if name not in SENSOR_PRESETS:
         raise ValueError(f"unknown sensor {name!r}; known: {', '.join(sorted(SENSOR_PRESETS))}, "
                          f"{AUTO}, {WEIGHTS}")
-    base = SENSOR_PRESETS[name]
-    over = {}
-    if rows:
-        over["height"] = int(rows)
-    if fov:
-        over["fov_up_deg"], over["fov_down_deg"] = fov
-    if columns:
-        over["width"] = max(64, int(columns) // 64 * 64)
-    return replace(base, **over) if over else base
+    return apply_overrides(SENSOR_PRESETS[name], rows, fov, columns)
 
 
 def apply_overrides(geometry: SensorConfig, rows: int = 0, fov: Sequence[float] = (),
