@@ -832,3 +832,35 @@ def test_parameters_are_read_only_or_live_over_dds_and_the_ring_field_names_the_
     assert "parameters changed: inlier_distance=0.001" in text
     assert "sensor detected: Velodyne VLP-16 (Puck) (preset vlp16): 16 channels from the ring " \
            "field" in text
+
+
+def test_real_hdl32e_scans_with_no_parameters_give_verified_poses(ros_domain_id, tmp_path):
+    """A user with an HDL-32E starts the node with no parameter at all (shipped weights,
+    sensor auto, refine gicp) and feeds it the real frames of ../shared/data over DDS: the
+    sensor is recognised and every pair is verified within 3 cm of the reference."""
+    from regformer_ros.data.kitti import KittiSequence
+
+    root = REPO.parent / "shared" / "data" / "hdl32e_frames0-7"
+    if not root.is_dir():
+        pytest.skip(f"{root} not present")
+    seq = KittiSequence(root, "00")
+    log = tmp_path / "hdl32e.log"
+    ns = "/t_hdl32e"
+    proc = start_node(log, ns, qos_reliability="reliable", stats_interval=0.5)
+    peer = Peer(ros_domain_id, ns)
+    stamps = [T0 + k * DT for k in range(len(seq))]
+    try:
+        peer.wait_ready(proc, timeout=120)
+        for k, s in enumerate(stamps):
+            peer.send(seq.scan(k)[:, :3], s)
+            peer.wait_odom(s, proc, timeout=60)
+        peer.spin_until(lambda: len(peer.rel) == len(seq) - 1, 10, proc, "relative poses")
+    finally:
+        peer.close()
+        rc, text = stop_node(proc, log)
+    assert rc == 0, text
+    assert "sensor detected: Velodyne HDL-32E (preset hdl32e)" in text
+    rel = {stamp_to_ns(m.header.stamp): pose_msg_to_matrix(m.pose.pose) for m in peer.rel}
+    for k in range(1, len(seq)):
+        err = invert_transform(seq.pair_gt(k - 1, k)) @ rel[stamps[k]]
+        assert np.linalg.norm(err[:3, 3]) < 0.03, (k, err[:3, 3])
