@@ -348,3 +348,49 @@ def test_bag2kitti_round_trip_with_and_without_poses(seq, written, tmp_path, cap
     assert rc == 2 and "--overwrite" in capsys.readouterr().err
     rc = main(["bag2kitti", str(bag_dir), str(out), "--topic", "/nope", "--no-progress"])
     assert rc == 2 and "topic" in capsys.readouterr().err
+
+
+def test_a_bag_is_an_input_of_eval_and_train_as_it_is(tmp_path, monkeypatch, capsys):
+    """`regformer eval --kitti BAG` and `regformer train --root BAG`: the bag is converted once
+    into the cache (scans, stamps and its ground-truth topic as poses) and used as sequence
+    00; the conversion is reused while the bag is unchanged."""
+    import json
+
+    from regformer_ros.cli.main import main as regformer
+    from regformer_ros.data.inputs import as_kitti, kind_of
+    from regformer_ros.data.simulate import SimConfig, simulate_sequence
+    from regformer_ros.protocol import sensor_preset
+
+    monkeypatch.setenv("REGFORMER_CACHE", str(tmp_path / "cache"))
+    sim = tmp_path / "sim"
+    simulate_sequence(sim, "00", SimConfig(seed=8051, frames=4,
+                                           sensor=sensor_preset("vlp16", width=512)))
+    out = tmp_path / "bag"
+    bag.write_kitti_bag(KittiSequence(sim, "00"), out, progress=False)
+    assert kind_of(out) == "bag" and kind_of(sim) == "kitti" and kind_of(tmp_path) == ""
+    root, seq = as_kitti(out, progress=False)
+    converted = KittiSequence(root, seq)
+    original = KittiSequence(sim, "00")
+    assert len(converted) == 4
+    np.testing.assert_allclose(converted.poses_lidar, original.poses_lidar, atol=1e-5)
+    np.testing.assert_allclose(converted.scan(2)[:, :3], original.scan(2)[:, :3], atol=1e-6)
+    assert as_kitti(out, progress=False) == (root, seq)               # reused
+    assert regformer(["eval", "--kitti", str(out), "--gap", "1", "--refine", "none",
+                      "--out", str(tmp_path / "eval"), "--no-progress"]) == 0
+    res = json.loads((tmp_path / "eval" / "eval.json").read_text())
+    assert res["overall"]["levels"]["0"]["pairs"] == 3
+    assert "Velodyne VLP-16" in capsys.readouterr().err
+    # train on it: the same conversion, sequence 00, no validation (one recording); the
+    # sensor detected and the network image the trained size over its FOV
+    assert regformer(["train", "--root", str(out), "--out", str(tmp_path / "run"),
+                      "--sensor", "auto", "--gaps", "1", "--max-steps", "1", "--batch-size",
+                      "1", "--workers", "0", "--quiet"]) == 0
+    got = capsys.readouterr()
+    assert "training on it without validation" in got.out
+    assert "sensor detected from the first scan: Velodyne VLP-16" in got.err
+    from regformer_ros.registration.registrar import build_model, read_weights
+    net = build_model(read_weights(tmp_path / "run" / "last.pt")).cfg.sensor
+    assert (net.height, net.width, net.fov_up_deg, net.fov_down_deg) == (64, 1792, 15.0, -15.0)
+    assert len(list((tmp_path / "cache" / "inputs").iterdir())) == 1
+    with pytest.raises(ValueError, match="not a KITTI-layout root"):
+        as_kitti(tmp_path / "nothing_here")

@@ -136,3 +136,32 @@ def test_a_sideways_tilted_mount_registers_exactly_as_the_level_scans():
         assert np.linalg.norm(b.relative[:3, 3] - truth[:3, 3]) < 0.03
     # (GICP itself is frame-independent: this sideways mount also registers as given. What
     # levelling changes is the network's view and the z-up checks: benchmarks/tilted_mount.py)
+
+
+def test_a_simulated_10_deg_pitched_sensor_registers_as_well_as_a_level_one():
+    """The simulator's own tilted mount (its beams tilted on the vehicle), the mount as the
+    extrinsic: every gap-1 base motion within 3 cm of the truth, as for the level sensor
+    driving the same street (geometry-only pipeline; the network's side is in
+    benchmarks/tilted_mount.py)."""
+    from regformer_ros.odometry.odometry import Odometry
+    from regformer_ros.registration.pipeline import RegistrationPipeline
+    from regformer_ros.registration.refine import RefineConfig
+
+    errors = {}
+    for pitch in (0.0, 10.0):
+        sim = Simulator(SimConfig(seed=8042, frames=5, sensor=sensor_preset("nuscenes", width=720),
+                                  mount_pitch_deg=pitch))
+        E = make_transform(euler_to_matrix(0.0, np.radians(pitch), 0.0), [0.0, 0.0, 1.7])
+        pipe = RegistrationPipeline(None, seeds=("prior", "identity"),
+                                    refine_config=RefineConfig(threads=1), odometry="pairs")
+        odo = Odometry(pipe, extrinsic=E)
+        gt = E @ sim.poses_lidar @ invert_transform(E)
+        errs = []
+        for i in range(len(sim)):
+            step = odo.process(sim.scan(i)[:, :3], i * 100_000_000, "lidar")
+            if i:
+                assert step.accepted, (pitch, i, step.reason)
+                truth = invert_transform(gt[i - 1]) @ gt[i]
+                errs.append(np.linalg.norm(step.relative[:3, 3] - truth[:3, 3]))
+        errors[pitch] = max(errs)
+    assert errors[10.0] < 0.03 and errors[0.0] < 0.03, errors

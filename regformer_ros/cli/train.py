@@ -90,7 +90,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "level's soft matches against ground truth; needs --pose-solver "
                         "procrustes; default 0)")
     m.add_argument("--init", default=None, metavar="WEIGHTS",
-                   help="start from this weight file or checkpoint (fresh optimiser and step 0)")
+                   help="start from this weight file or checkpoint (fresh optimiser and step 0); "
+                        "'default' = the shipped weights")
 
     t = p.add_argument_group("optimisation (defaults: the authors', protocol.OptimConfig)")
     t.add_argument("--epochs", type=int, default=o.epochs, help="epochs (default %(default)s)")

@@ -13,7 +13,7 @@ import torch.nn as nn
 from ..model.loss import RegFormerLoss
 from ..model.regformer import RegFormer, RegFormerConfig, RegFormerOutput
 from ..protocol import SensorConfig, network_geometry
-from ..registration.registrar import WeightsError, build_model, read_weights
+from ..registration.registrar import DEFAULT_WEIGHTS, WeightsError, build_model, read_weights
 from .config import TrainConfig, TrainError
 
 log = logging.getLogger("regformer_ros.train")
@@ -92,7 +92,7 @@ def build(cfg: TrainConfig, ckpt: Optional[Dict[str, Any]]) -> Tuple[RegFormer, 
     torch.manual_seed(cfg.seed)
     if cfg.init is not None:
         try:
-            blob = read_weights(cfg.init)
+            blob = read_weights(DEFAULT_WEIGHTS if str(cfg.init) == "default" else cfg.init)
             base = build_model(blob, source=str(cfg.init))
             mc = with_overrides(base.cfg, cfg)
             model = build_model({"config": mc.to_dict(), "model": blob["model"]},
