@@ -189,12 +189,22 @@ def main(argv=None) -> int:
     # each published step against the ground truth of the two scans it connects
     from regformer_ros.geometry import invert_transform
     from regformer_ros.metrics import rre_deg, rte
+    # A rejected pair's odometry is a prediction whose covariance is >= 100x the last
+    # verified scan's (and grows through an outage): classify each message against the last
+    # one classified verified, not against its neighbour (two predictions in a row differ
+    # by less than 100x and are still no estimate).
+    verified, last_ok = [], None
+    for tr in traces:
+        ok = last_ok is None or tr < 99.0 * last_ok
+        verified.append(ok)
+        if ok:
+            last_ok = tr
     step_err, inflated = [], 0
     for k2 in range(1, len(arrivals)):
         a, b = frame_of.get(arrivals[k2 - 1][0]), frame_of.get(arrivals[k2][0])
         if a is None or b is None:
             continue
-        if traces[k2] >= 99.0 * traces[k2 - 1] or traces[k2 - 1] >= 99.0 * traces[k2]:
+        if not (verified[k2] and verified[k2 - 1]):
             inflated += 1   # a verification reject's prediction (or the step out of one)
             continue
         T_est = invert_transform(P[k2 - 1]) @ P[k2]

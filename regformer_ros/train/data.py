@@ -73,6 +73,8 @@ def pseudo_labels(cfg: TrainConfig, out: Path, d: Dist) -> Dict[str, Any]:
                     reg = Registrar.load(teacher, device="cpu")
                 except (WeightsError, RuntimeError, ValueError) as exc:
                     raise TrainError(f"teacher weights {teacher}: {exc}") from None
+                if cfg.sensor is not None and not cfg.sensor_exact:
+                    log.info("pseudo labels: %s", reg.adapt_to(cfg.sensor))   # as the node
                 pipe = RegistrationPipeline(reg, refine="gicp")
                 log.info("pseudo labels: teacher %s (%s)", teacher, pipe.describe())
             lab = pseudo_label_sequence(seq, pipe, progress=cfg.progress)

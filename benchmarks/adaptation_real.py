@@ -1,0 +1,152 @@
+#!/usr/bin/env python3
+"""Adaptation on a real unlabelled drive, measured on the half it never saw.
+
+The drive ROOT:SEQ (KITTI layout, reference poses used only to score) is split in two:
+  unlabelled/ sequence 00  the first half, WITHOUT poses (the pipeline's verified poses, the
+                           pseudo labels, are the training targets);
+              sequence 10  a fresh simulated town WITH its poses (--rehearse-seed): rehearsal,
+                           labelled simulated pairs next to the real ones in every epoch;
+  heldout/    sequence 00  the second half with its reference poses (never trained on).
+Then: the network alone (``--refine none``) on the held-out half before; ``regformer train
+--pseudo-labels --init WEIGHTS --sensor S`` for ``--time-limit`` (resumable: ``--resume
+auto``); the same evaluation after; the teacher's labels against the withheld reference.
+
+    .venv/bin/python benchmarks/adaptation_real.py --seq .cache/real/hdl32e:00 --sensor hdl32e \\
+        --work .cache/adapt_hdl32e --time-limit 30m --eval-gap 5 --json docs/adaptation/real_hdl32e.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from regformer_ros.data.kitti import KittiSequence, write_calib, write_poses  # noqa: E402
+from regformer_ros.data.simulate import SimConfig, simulate_sequence  # noqa: E402
+from regformer_ros.geometry import invert_transform, rotation_angle_deg  # noqa: E402
+
+R = [str(REPO / ".venv" / "bin" / "regformer")]
+DEFAULT_WEIGHTS = str(REPO / "regformer_ros/weights/regformer_synthetic.pt")
+
+
+def write_part(seq: KittiSequence, out: Path, frames, poses: bool) -> None:
+    """Frames of ``seq`` as sequence 00 under ``out`` (scans linked, stamps and calib copied,
+    poses only if asked)."""
+    d = out / "sequences" / "00"
+    vel = d / "velodyne"
+    if vel.is_dir():
+        shutil.rmtree(out)
+    vel.mkdir(parents=True)
+    for k, i in enumerate(frames):
+        os.symlink(seq.scan_paths[i].resolve(), vel / f"{k:06d}.bin")
+    np.savetxt(d / "times.txt", seq.times[list(frames)] - seq.times[frames[0]], fmt="%.6f")
+    write_calib(d / "calib.txt", seq.Tr)
+    if poses:
+        P = seq.poses_cam[list(frames)]
+        write_poses(out / "poses" / "00.txt", P)
+
+
+def evaluate(root: Path, weights: str, gap: int, sensor: str, out: Path) -> dict:
+    subprocess.run(R + ["eval", "--kitti", str(root), "--seqs", "00", "--gap", str(gap),
+                        "--refine", "none", "--weights", weights, "--sensor", sensor,
+                        "--backend", "eager", "--out", str(out), "--no-progress"], check=True,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    d = json.loads((out / "eval.json").read_text())["overall"]["levels"]["0"]
+    return {k: d[k] for k in ("rr", "rte_mean", "rre_mean", "pairs")}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--seq", required=True, metavar="ROOT:SEQ", help="the real drive")
+    p.add_argument("--sensor", required=True, help="its sensor preset (or auto)")
+    p.add_argument("--work", required=True, help="work folder")
+    p.add_argument("--weights", default=DEFAULT_WEIGHTS, help="before / teacher / --init")
+    p.add_argument("--rehearse-seed", type=int, default=8301,
+                   help="seed of the labelled simulated town trained next to the real pairs "
+                        "(0 = no rehearsal)")
+    p.add_argument("--rehearse-frames", type=int, default=60)
+    p.add_argument("--time-limit", default="30m")
+    p.add_argument("--lr", type=float, default=5e-5)
+    p.add_argument("--gaps", type=int, nargs="+", default=list(range(1, 11)))
+    p.add_argument("--eval-gap", type=int, nargs="+", default=[5])
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+
+    root, _, sid = args.seq.rpartition(":")
+    seq = KittiSequence(root, sid)
+    half = len(seq) // 2
+    work = Path(args.work)
+    if not (work / "heldout" / "poses" / "00.txt").is_file():
+        write_part(seq, work / "unlabelled", range(0, half), poses=False)
+        write_part(seq, work / "firsthalf", range(0, half), poses=True)
+        write_part(seq, work / "heldout", range(half, len(seq)), poses=True)
+        if args.rehearse_seed:
+            simulate_sequence(work / "unlabelled", "10",
+                              SimConfig(seed=args.rehearse_seed, frames=args.rehearse_frames,
+                                        scene="random", randomize=True),
+                              progress=False, overwrite=True)
+    train_seqs = ["00"] + (["10"] if args.rehearse_seed else [])
+    res = {"drive": args.seq, "scans": len(seq), "half": half, "sensor": args.sensor,
+           "weights": args.weights, "rehearse_seed": args.rehearse_seed, "lr": args.lr,
+           "gaps": args.gaps, "time_limit": args.time_limit, "before": {}, "after": {}}
+    for g in args.eval_gap:
+        res["before"][g] = evaluate(work / "heldout", args.weights, g, args.sensor,
+                                    work / f"eval_before_{g}")
+        print(f"before, held-out half, gap {g}: {res['before'][g]}", flush=True)
+    run = work / "run"
+    t0 = time.perf_counter()
+    subprocess.run(R + ["train", "--root", str(work / "unlabelled"), "--train-seqs",
+                        *train_seqs, "--val-seqs", "--pseudo-labels", "--init", args.weights,
+                        "--sensor", args.sensor, "--gaps", *map(str, args.gaps),
+                        "--batch-size", "4", "--lr", str(args.lr), "--lr-decay", "1",
+                        "--dropout", "0", "--aug-yaw", "5", "--workers", "1",
+                        "--threads", str(args.threads), "--save-every", "50",
+                        "--time-limit", args.time_limit, "--out", str(run), "--resume", "auto",
+                        "--quiet"], check=True)
+    res["train_s"] = round(time.perf_counter() - t0, 1)
+    adapted = work / "adapted.pt"
+    subprocess.run(R + ["train", "--export", str(run / "last.pt"), str(adapted)], check=True,
+                   stdout=subprocess.DEVNULL)
+    import csv
+    with open(run / "metrics.csv") as f:
+        rows = [r for r in csv.DictReader(f)]
+    res["steps"] = int(float(rows[-1]["step"])) if rows else None
+
+    from regformer_ros.data.pseudo import PseudoLabels
+    lab = PseudoLabels.load(run / "pseudo_labels" / "00.npz")
+    truth = KittiSequence(work / "firsthalf", "00").poses_lidar
+    g = max(args.gaps)
+    errs = np.asarray([
+        (np.linalg.norm((invert_transform(invert_transform(truth[i]) @ truth[i + g])
+                         @ lab.pair_gt(i, i + g))[:3, 3]),
+         rotation_angle_deg((invert_transform(truth[i]) @ truth[i + g])[:3, :3].T
+                            @ lab.pair_gt(i, i + g)[:3, :3]))
+        for i in range(half - g) if lab.pair_ok(i, i + g)])
+    res["teacher"] = {"steps_accepted": lab.accepted, "steps": len(lab) - 1,
+                      f"gap{g}_pairs": len(errs),
+                      f"gap{g}_rte_mean_m": float(errs[:, 0].mean()) if len(errs) else None,
+                      f"gap{g}_rre_mean_deg": float(errs[:, 1].mean()) if len(errs) else None}
+    print(f"teacher (pseudo labels vs the withheld reference): {res['teacher']}")
+    for g in args.eval_gap:
+        res["after"][g] = evaluate(work / "heldout", str(adapted), g, args.sensor,
+                                   work / f"eval_after_{g}")
+        print(f"after, held-out half, gap {g}: {res['after'][g]}", flush=True)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
