@@ -250,15 +250,16 @@ class Registrar:
             self.clear_cache()
             self.backend_note = self.use_backend(*self._backend_args)
         t = self.trained_sensor
-        fits = (lidar.height == t.height and rot is None
-                and abs(lidar.fov_up_deg - t.fov_up_deg) < 0.5
-                and abs(lidar.fov_down_deg - t.fov_down_deg) < 0.5)
+        # trained for this image: the same size over the same elevations (a sensor of other
+        # channels filling it is not told apart: the weights do not record the data's sensor)
+        fits = (abs(geometry.fov_up_deg - t.fov_up_deg) < 0.5
+                and abs(geometry.fov_down_deg - t.fov_down_deg) < 0.5)
         return (f"network image {geometry.height} x {geometry.width} over "
                 f"{geometry.fov_up_deg:+.2f} to {geometry.fov_down_deg:+.2f} deg"
                 + ("" if same else f" ({self.backend_note})")
                 + ("" if fits else
-                   f"; the weights were trained for a {t.height}-channel {t.fov_up_deg:+.1f} to "
-                   f"{t.fov_down_deg:+.1f} deg sensor, not this one: the network alone is less "
+                   f"; the weights were trained on images over {t.fov_up_deg:+.1f} to "
+                   f"{t.fov_down_deg:+.1f} deg, not this sensor's: the network alone is less "
                    "accurate here (README, 'Sensors'); GICP refines and verifies every pair"))
 
     @classmethod
