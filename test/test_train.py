@@ -240,6 +240,16 @@ def test_time_limit_stops_and_saves_and_init_loads_weights(root, tmp_path):
     assert all(torch.allclose(w0[k], w1[k], atol=1e-8) for k in w0)
     with pytest.raises(TrainError, match="not found"):
         train(tiny_cfg(root, tmp_path / "c", init=str(tmp_path / "none.pt")))
+    # an exported weight file carries the loss weighting (k_t, k_r) into --init too: the
+    # fine-tuning starts from the trained balance, not from k_t = 0, k_r = -2.5
+    from regformer_ros.train import export_weights
+    from regformer_ros.train.model import build
+    exported = export_weights(res.last, tmp_path / "w.pt")
+    want = read_weights(res.last)["loss"]
+    assert read_weights(exported)["meta"]["k_t"] == pytest.approx(float(want["k_t"]))
+    moved = export_weights(res.last, tmp_path / "w2.pt", extra_meta={"k_t": 0.7, "k_r": -3.3})
+    _, loss = build(tiny_cfg(root, tmp_path / "d", init=str(moved)), None)
+    assert float(loss.k_t) == pytest.approx(0.7) and float(loss.k_r) == pytest.approx(-3.3)
 
 
 def test_mixed_precision_step_on_cpu_autocast(root):

@@ -100,8 +100,13 @@ def build(cfg: TrainConfig, ckpt: Optional[Dict[str, Any]]) -> Tuple[RegFormer, 
         except WeightsError as exc:
             raise TrainError(str(exc)) from None
         loss = make_loss(mc)
-        if isinstance(blob.get("loss"), dict):
+        meta = blob.get("meta") or {}
+        if isinstance(blob.get("loss"), dict):          # a checkpoint
             loss.load_state_dict(blob["loss"])
+        elif "k_t" in meta and "k_r" in meta:            # an exported weight file
+            with torch.no_grad():
+                loss.k_t.fill_(float(meta["k_t"]))
+                loss.k_r.fill_(float(meta["k_r"]))
         return model, loss
     mc = with_overrides(cfg.model_config or RegFormerConfig(), cfg)
     model = RegFormer(mc)
