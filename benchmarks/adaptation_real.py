@@ -4,6 +4,8 @@
 The drive ROOT:SEQ (KITTI layout, reference poses used only to score) is split in two:
   unlabelled/ sequence 00  the first half, WITHOUT poses (the pipeline's verified poses, the
                            pseudo labels, are the training targets);
+              sequence 01.. the same half at every 2nd (3rd, ...) scan (--strides): the same
+                           gaps then span the larger motions a faster drive has;
               sequence 10  a fresh simulated town WITH its poses (--rehearse-seed): rehearsal,
                            labelled simulated pairs next to the real ones in every epoch;
   heldout/    sequence 00  the second half with its reference poses (never trained on).
@@ -33,18 +35,21 @@ sys.path.insert(0, str(REPO))
 from regformer_ros.data.kitti import KittiSequence, write_calib, write_poses  # noqa: E402
 from regformer_ros.data.simulate import SimConfig, simulate_sequence  # noqa: E402
 from regformer_ros.geometry import invert_transform, rotation_angle_deg  # noqa: E402
+from regformer_ros.protocol import SENSOR_PRESETS  # noqa: E402
 
 R = [str(REPO / ".venv" / "bin" / "regformer")]
 DEFAULT_WEIGHTS = str(REPO / "regformer_ros/weights/regformer_synthetic.pt")
 
 
-def write_part(seq: KittiSequence, out: Path, frames, poses: bool) -> None:
-    """Frames of ``seq`` as sequence 00 under ``out`` (scans linked, stamps and calib copied,
-    poses only if asked)."""
-    d = out / "sequences" / "00"
+def write_part(seq: KittiSequence, out: Path, frames, poses: bool, sid: str = "00") -> None:
+    """Frames of ``seq`` as sequence ``sid`` under ``out`` (scans linked, stamps and calib
+    copied, poses only if asked)."""
+    frames = list(frames)
+    d = out / "sequences" / sid
     vel = d / "velodyne"
-    if vel.is_dir():
-        shutil.rmtree(out)
+    if d.is_dir():
+        shutil.rmtree(d)
+    (out / "poses" / f"{sid}.txt").unlink(missing_ok=True)
     vel.mkdir(parents=True)
     for k, i in enumerate(frames):
         os.symlink(seq.scan_paths[i].resolve(), vel / f"{k:06d}.bin")
@@ -52,7 +57,7 @@ def write_part(seq: KittiSequence, out: Path, frames, poses: bool) -> None:
     write_calib(d / "calib.txt", seq.Tr)
     if poses:
         P = seq.poses_cam[list(frames)]
-        write_poses(out / "poses" / "00.txt", P)
+        write_poses(out / "poses" / f"{sid}.txt", P)
 
 
 def evaluate(root: Path, weights: str, gap: int, sensor: str, out: Path) -> dict:
@@ -74,9 +79,15 @@ def main(argv=None) -> int:
                    help="seed of the labelled simulated town trained next to the real pairs "
                         "(0 = no rehearsal)")
     p.add_argument("--rehearse-frames", type=int, default=60)
+    p.add_argument("--rehearse-sensor", default=None,
+                   help="sensor preset of the rehearsal town (default: --sensor, so the "
+                        "simulated pairs fill the same image as the real ones; kitti if auto)")
     p.add_argument("--time-limit", default="30m")
     p.add_argument("--lr", type=float, default=5e-5)
     p.add_argument("--gaps", type=int, nargs="+", default=list(range(1, 11)))
+    p.add_argument("--strides", type=int, nargs="+", default=[1],
+                   help="copies of the unlabelled half at these scan strides (1 2: the gaps "
+                        "also cover twice the motion)")
     p.add_argument("--eval-gap", type=int, nargs="+", default=[5])
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--json", default=None)
@@ -87,18 +98,25 @@ def main(argv=None) -> int:
     half = len(seq) // 2
     work = Path(args.work)
     if not (work / "heldout" / "poses" / "00.txt").is_file():
-        write_part(seq, work / "unlabelled", range(0, half), poses=False)
+        for k, stride in enumerate(args.strides):
+            write_part(seq, work / "unlabelled", range(0, half, stride), poses=False,
+                       sid=f"{k:02d}")
         write_part(seq, work / "firsthalf", range(0, half), poses=True)
         write_part(seq, work / "heldout", range(half, len(seq)), poses=True)
         if args.rehearse_seed:
+            name = args.rehearse_sensor or (args.sensor if args.sensor in SENSOR_PRESETS
+                                            else "kitti")
             simulate_sequence(work / "unlabelled", "10",
                               SimConfig(seed=args.rehearse_seed, frames=args.rehearse_frames,
-                                        scene="random", randomize=True),
+                                        scene="random", randomize=True,
+                                        sensor=SENSOR_PRESETS[name]),
                               progress=False, overwrite=True)
-    train_seqs = ["00"] + (["10"] if args.rehearse_seed else [])
+    train_seqs = [f"{k:02d}" for k in range(len(args.strides))] + (
+        ["10"] if args.rehearse_seed else [])
     res = {"drive": args.seq, "scans": len(seq), "half": half, "sensor": args.sensor,
-           "weights": args.weights, "rehearse_seed": args.rehearse_seed, "lr": args.lr,
-           "gaps": args.gaps, "time_limit": args.time_limit, "before": {}, "after": {}}
+           "weights": args.weights, "rehearse_seed": args.rehearse_seed,
+           "rehearse_sensor": args.rehearse_sensor or args.sensor, "lr": args.lr,
+           "gaps": args.gaps, "strides": args.strides, "time_limit": args.time_limit, "before": {}, "after": {}}
     for g in args.eval_gap:
         res["before"][g] = evaluate(work / "heldout", args.weights, g, args.sensor,
                                     work / f"eval_before_{g}")
