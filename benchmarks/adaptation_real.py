@@ -1,20 +1,27 @@
 #!/usr/bin/env python3
-"""Adaptation on a real unlabelled drive, measured on the half it never saw.
+"""Adaptation on real unlabelled drives, measured on the halves it never saw.
 
-The drive ROOT:SEQ (KITTI layout, reference poses used only to score) is split in two:
-  unlabelled/ sequence 00  the first half, WITHOUT poses (the pipeline's verified poses, the
-                           pseudo labels, are the training targets);
-              sequence 01.. the same half at every 2nd (3rd, ...) scan (--strides): the same
-                           gaps then span the larger motions a faster drive has;
-              sequence 10  a fresh simulated town WITH its poses (--rehearse-seed): rehearsal,
-                           labelled simulated pairs next to the real ones in every epoch;
-  heldout/    sequence 00  the second half with its reference poses (never trained on).
-Then: the network alone (``--refine none``) on the held-out half before; ``regformer train
---pseudo-labels --init WEIGHTS --sensor S`` for ``--time-limit`` (resumable: ``--resume
-auto``); the same evaluation after; the teacher's labels against the withheld reference.
+Each drive K given as ROOT:SEQ (KITTI layout, reference poses used only to score) is split in
+two (with one drive, K = 0 and S = the number of --strides):
+  unlabelled/ sequence K*S     the first half, WITHOUT poses (the pipeline's verified poses,
+                               the pseudo labels, are the training targets);
+              K*S+1 ..         the same half at every 2nd (3rd, ...) scan (--strides): the
+                               same gaps then span the larger motions a faster drive has;
+              sequence 10+K    a fresh simulated town of the drive's sensor WITH its poses
+                               (--rehearse-seed + K): rehearsal, labelled simulated pairs next
+                               to the real ones in every epoch;
+  heldout/    sequence K       the second half with its reference poses (never trained on);
+  firsthalf/  sequence K       the first half with its reference poses (scores the teacher).
+Then: the network alone (``--refine none``) on each held-out half before; ``regformer train
+--pseudo-labels --init WEIGHTS --sensor S`` (``auto`` when the drives' sensors differ: one per
+sequence) for ``--time-limit`` (resumable: ``--resume auto``); the same evaluation after; the
+teacher's labels against the withheld reference.
 
     .venv/bin/python benchmarks/adaptation_real.py --seq .cache/real/hdl32e:00 --sensor hdl32e \\
-        --work .cache/adapt_hdl32e --time-limit 30m --eval-gap 5 --json docs/adaptation/real_hdl32e.json
+        --work .cache/adapt_hdl32e --time-limit 25m --strides 1 2 --eval-gap 5 10 \\
+        --json docs/adaptation/real_hdl32e.json
+    .venv/bin/python benchmarks/adaptation_real.py --seq .cache/real/hdl32e:00 \\
+        .cache/real/kitti_raw:00 --sensor hdl32e hdl64e --work .cache/adapt_joint ...
 """
 from __future__ import annotations
 
@@ -60,8 +67,9 @@ def write_part(seq: KittiSequence, out: Path, frames, poses: bool, sid: str = "0
         write_poses(out / "poses" / f"{sid}.txt", P)
 
 
-def evaluate(root: Path, weights: str, gap: int, sensor: str, out: Path) -> dict:
-    subprocess.run(R + ["eval", "--kitti", str(root), "--seqs", "00", "--gap", str(gap),
+def evaluate(root: Path, sid: str, weights: str, gap: int, sensor: str, out: Path) -> dict:
+    """The network alone (``--refine none``) on sequence ``sid`` of ``root`` -> RR etc."""
+    subprocess.run(R + ["eval", "--kitti", str(root), "--seqs", sid, "--gap", str(gap),
                         "--refine", "none", "--weights", weights, "--sensor", sensor,
                         "--backend", "eager", "--out", str(out), "--no-progress"], check=True,
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -69,19 +77,37 @@ def evaluate(root: Path, weights: str, gap: int, sensor: str, out: Path) -> dict
     return {k: d[k] for k in ("rr", "rte_mean", "rre_mean", "pairs")}
 
 
+def teacher_errors(lab, truth: np.ndarray, g: int) -> dict:
+    """Pseudo labels ``lab`` against the withheld reference poses ``truth`` (N, 4, 4), gap g."""
+    n = len(truth)
+    errs = np.asarray([
+        (np.linalg.norm((invert_transform(invert_transform(truth[i]) @ truth[i + g])
+                         @ lab.pair_gt(i, i + g))[:3, 3]),
+         rotation_angle_deg((invert_transform(truth[i]) @ truth[i + g])[:3, :3].T
+                            @ lab.pair_gt(i, i + g)[:3, :3]))
+        for i in range(n - g) if lab.pair_ok(i, i + g)]).reshape(-1, 2)
+    return {"steps_accepted": lab.accepted, "steps": len(lab) - 1, f"gap{g}_pairs": len(errs),
+            f"gap{g}_rte_mean_m": float(errs[:, 0].mean()) if len(errs) else None,
+            f"gap{g}_rre_mean_deg": float(errs[:, 1].mean()) if len(errs) else None}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--seq", required=True, metavar="ROOT:SEQ", help="the real drive")
-    p.add_argument("--sensor", required=True, help="its sensor preset (or auto)")
+    p.add_argument("--seq", required=True, nargs="+", metavar="ROOT:SEQ",
+                   help="the real drive(s); several train one set of weights on all of them "
+                        "(each held-out half is sequence K of WORK/heldout)")
+    p.add_argument("--sensor", required=True, nargs="+",
+                   help="the sensor preset of each drive (or auto)")
     p.add_argument("--work", required=True, help="work folder")
     p.add_argument("--weights", default=DEFAULT_WEIGHTS, help="before / teacher / --init")
     p.add_argument("--rehearse-seed", type=int, default=8301,
-                   help="seed of the labelled simulated town trained next to the real pairs "
-                        "(0 = no rehearsal)")
+                   help="seed of the labelled simulated town trained next to the real pairs, "
+                        "one per drive (seed + K; 0 = no rehearsal)")
     p.add_argument("--rehearse-frames", type=int, default=60)
     p.add_argument("--rehearse-sensor", default=None,
-                   help="sensor preset of the rehearsal town (default: --sensor, so the "
-                        "simulated pairs fill the same image as the real ones; kitti if auto)")
+                   help="sensor preset of the rehearsal towns (default: each drive's own, so "
+                        "the simulated pairs fill the same image as the real ones; kitti if "
+                        "auto)")
     p.add_argument("--time-limit", default="30m")
     p.add_argument("--lr", type=float, default=5e-5)
     p.add_argument("--gaps", type=int, nargs="+", default=list(range(1, 11)))
@@ -92,40 +118,51 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
+    if len(args.sensor) not in (1, len(args.seq)):
+        p.error("give one --sensor, or one per --seq")
+    sensors = args.sensor * len(args.seq) if len(args.sensor) == 1 else args.sensor
 
-    root, _, sid = args.seq.rpartition(":")
-    seq = KittiSequence(root, sid)
-    half = len(seq) // 2
     work = Path(args.work)
-    if not (work / "heldout" / "poses" / "00.txt").is_file():
-        for k, stride in enumerate(args.strides):
-            write_part(seq, work / "unlabelled", range(0, half, stride), poses=False,
-                       sid=f"{k:02d}")
-        write_part(seq, work / "firsthalf", range(0, half), poses=True)
-        write_part(seq, work / "heldout", range(half, len(seq)), poses=True)
+    drives, train_seqs = [], []
+    ns = len(args.strides)
+    for k, (spec, sensor) in enumerate(zip(args.seq, sensors)):
+        root, _, sid = spec.rpartition(":")
+        seq = KittiSequence(root, sid)
+        half = len(seq) // 2
+        drives.append({"drive": spec, "scans": len(seq), "half": half, "sensor": sensor,
+                       "heldout": f"{k:02d}", "unlabelled": [f"{k * ns + i:02d}" for i in range(ns)],
+                       "before": {}, "after": {}})
+        train_seqs += drives[-1]["unlabelled"]
+        if not (work / "heldout" / "poses" / f"{k:02d}.txt").is_file():
+            for i, stride in enumerate(args.strides):
+                write_part(seq, work / "unlabelled", range(0, half, stride), poses=False,
+                           sid=f"{k * ns + i:02d}")
+            write_part(seq, work / "firsthalf", range(0, half), poses=True, sid=f"{k:02d}")
+            write_part(seq, work / "heldout", range(half, len(seq)), poses=True, sid=f"{k:02d}")
         if args.rehearse_seed:
-            name = args.rehearse_sensor or (args.sensor if args.sensor in SENSOR_PRESETS
-                                            else "kitti")
-            simulate_sequence(work / "unlabelled", "10",
-                              SimConfig(seed=args.rehearse_seed, frames=args.rehearse_frames,
-                                        scene="random", randomize=True,
-                                        sensor=SENSOR_PRESETS[name]),
-                              progress=False, overwrite=True)
-    train_seqs = [f"{k:02d}" for k in range(len(args.strides))] + (
-        ["10"] if args.rehearse_seed else [])
-    res = {"drive": args.seq, "scans": len(seq), "half": half, "sensor": args.sensor,
-           "weights": args.weights, "rehearse_seed": args.rehearse_seed,
-           "rehearse_sensor": args.rehearse_sensor or args.sensor, "lr": args.lr,
-           "gaps": args.gaps, "strides": args.strides, "time_limit": args.time_limit, "before": {}, "after": {}}
-    for g in args.eval_gap:
-        res["before"][g] = evaluate(work / "heldout", args.weights, g, args.sensor,
-                                    work / f"eval_before_{g}")
-        print(f"before, held-out half, gap {g}: {res['before'][g]}", flush=True)
+            rid = f"{10 + k:02d}"
+            train_seqs.append(rid)
+            if not (work / "unlabelled" / "poses" / f"{rid}.txt").is_file():
+                name = args.rehearse_sensor or (sensor if sensor in SENSOR_PRESETS else "kitti")
+                simulate_sequence(work / "unlabelled", rid,
+                                  SimConfig(seed=args.rehearse_seed + k,
+                                            frames=args.rehearse_frames, scene="random",
+                                            randomize=True, sensor=SENSOR_PRESETS[name]),
+                                  progress=False, overwrite=True)
+    res = {"drives": drives, "weights": args.weights, "rehearse_seed": args.rehearse_seed,
+           "rehearse_sensor": args.rehearse_sensor or "each drive's", "lr": args.lr,
+           "gaps": args.gaps, "strides": args.strides, "time_limit": args.time_limit}
+    for d in drives:
+        for g in args.eval_gap:
+            d["before"][g] = evaluate(work / "heldout", d["heldout"], args.weights, g,
+                                      d["sensor"], work / f"eval_before_{d['heldout']}_{g}")
+            print(f"{d['drive']} before, held-out half, gap {g}: {d['before'][g]}", flush=True)
     run = work / "run"
     t0 = time.perf_counter()
+    train_sensor = sensors[0] if len(set(sensors)) == 1 else "auto"   # auto: one per sequence
     subprocess.run(R + ["train", "--root", str(work / "unlabelled"), "--train-seqs",
                         *train_seqs, "--val-seqs", "--pseudo-labels", "--init", args.weights,
-                        "--sensor", args.sensor, "--gaps", *map(str, args.gaps),
+                        "--sensor", train_sensor, "--gaps", *map(str, args.gaps),
                         "--batch-size", "4", "--lr", str(args.lr), "--lr-decay", "1",
                         "--dropout", "0", "--aug-yaw", "5", "--workers", "1",
                         "--threads", str(args.threads), "--save-every", "50",
@@ -141,24 +178,15 @@ def main(argv=None) -> int:
     res["steps"] = int(float(rows[-1]["step"])) if rows else None
 
     from regformer_ros.data.pseudo import PseudoLabels
-    lab = PseudoLabels.load(run / "pseudo_labels" / "00.npz")
-    truth = KittiSequence(work / "firsthalf", "00").poses_lidar
-    g = max(args.gaps)
-    errs = np.asarray([
-        (np.linalg.norm((invert_transform(invert_transform(truth[i]) @ truth[i + g])
-                         @ lab.pair_gt(i, i + g))[:3, 3]),
-         rotation_angle_deg((invert_transform(truth[i]) @ truth[i + g])[:3, :3].T
-                            @ lab.pair_gt(i, i + g)[:3, :3]))
-        for i in range(half - g) if lab.pair_ok(i, i + g)])
-    res["teacher"] = {"steps_accepted": lab.accepted, "steps": len(lab) - 1,
-                      f"gap{g}_pairs": len(errs),
-                      f"gap{g}_rte_mean_m": float(errs[:, 0].mean()) if len(errs) else None,
-                      f"gap{g}_rre_mean_deg": float(errs[:, 1].mean()) if len(errs) else None}
-    print(f"teacher (pseudo labels vs the withheld reference): {res['teacher']}")
-    for g in args.eval_gap:
-        res["after"][g] = evaluate(work / "heldout", str(adapted), g, args.sensor,
-                                   work / f"eval_after_{g}")
-        print(f"after, held-out half, gap {g}: {res['after'][g]}", flush=True)
+    for d in drives:
+        lab = PseudoLabels.load(run / "pseudo_labels" / f"{d['unlabelled'][0]}.npz")
+        truth = KittiSequence(work / "firsthalf", d["heldout"]).poses_lidar
+        d["teacher"] = teacher_errors(lab, truth, max(args.gaps))
+        print(f"{d['drive']} teacher (pseudo labels vs the withheld reference): {d['teacher']}")
+        for g in args.eval_gap:
+            d["after"][g] = evaluate(work / "heldout", d["heldout"], str(adapted), g,
+                                     d["sensor"], work / f"eval_after_{d['heldout']}_{g}")
+            print(f"{d['drive']} after, held-out half, gap {g}: {d['after'][g]}", flush=True)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(res, indent=1) + "\n")

@@ -397,3 +397,47 @@ def test_cli_trains_on_pseudo_labels(unlabelled, tmp_path):
                  "--pseudo-labels", "--max-steps", "2", "--batch-size", "2", "--workers", "0",
                  "--threads", "1", "--out", str(out), "--quiet", *TINY_CLI]) == 0
     assert (out / "pseudo_labels" / "00.npz").is_file() and (out / "last.pt").is_file()
+
+
+# ------------------------------------------------------------------ several sensors in one root
+
+
+def test_each_sequence_projected_over_its_own_sensor(root):
+    wide = SensorConfig(height=16, width=256, fov_up_deg=15.0, fov_down_deg=-15.0)
+    ds = PairDataset(root, ["00", "01"], gaps=[1], augmentation=None,
+                     sensor={"0": TINY, "01": wide})
+    for k, (seq, i, j) in enumerate(ds.pairs):
+        if seq in ("00", "01") and (k == 0 or ds.pairs[k - 1][0] != seq):
+            item, a = ds[k], ds.sample(k)
+            own = TINY if seq == "00" else wide
+            other = wide if seq == "00" else TINY
+            img, _ = project(torch.from_numpy(a["source"])[None], own)
+            torch.testing.assert_close(item["img_s"], img[0])
+            assert not torch.equal(item["img_s"], project(torch.from_numpy(a["source"])[None],
+                                                          other)[0][0])
+    with pytest.raises(DatasetError, match="no sensor geometry for sequence"):
+        PairDataset(root, ["00", "01"], gaps=[1], sensor={"00": TINY})
+    with pytest.raises(DatasetError, match="share one image size"):
+        PairDataset(root, ["00", "01"], gaps=[1],
+                    sensor={"00": TINY, "01": SensorConfig(height=32, width=256)})
+
+
+def test_cli_detects_a_sensor_per_sequence(tmp_path, capsys):
+    """A root that mixes a VLP-16 and a KITTI HDL-64E drive: --sensor auto finds both, and
+    each sequence is projected over its own FOV into the one network image."""
+    from regformer_ros.protocol import sensor_preset
+
+    r = tmp_path / "mixed"
+    simulate_sequence(r, "00", SimConfig(seed=3, frames=3, sensor=sensor_preset("vlp16", width=512)),
+                      progress=False)
+    simulate_sequence(r, "01", SimConfig(seed=4, frames=3, sensor=sensor_preset("kitti", width=512)),
+                      progress=False)
+    assert main(["train", "--root", str(r), "--train-seqs", "00", "01", "--val-seqs",
+                 "--out", str(tmp_path / "run"), "--sensor", "auto", "--gaps", "1",
+                 "--max-steps", "1", "--batch-size", "1", "--workers", "0", "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "Velodyne VLP-16" in err and "HDL-64E" in err and "sensors differ" in err, err
+    ck = read_weights(tmp_path / "run" / "last.pt")
+    per = ck["train_config"]["seq_sensors"]
+    assert (per["00"]["fov_up_deg"], per["00"]["fov_down_deg"]) == (15.0, -15.0)
+    assert per["01"]["fov_up_deg"] < 5 and per["01"]["fov_down_deg"] < -20

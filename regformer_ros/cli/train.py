@@ -21,6 +21,7 @@ import argparse
 import dataclasses
 import os
 import re
+import sys
 
 from .main import CliError
 
@@ -154,23 +155,44 @@ def parse_duration(text: str) -> float:
 
 
 def _sensor(args):
-    """-> (geometry or None, exact): the LiDAR (exact False) or the image (--beams/--columns)."""
+    """-> (geometry or None, exact, per-sequence LiDARs or None): the LiDAR (exact False) or
+    the image (--beams/--columns). ``--sensor auto`` detects the LiDAR of every training and
+    validation sequence (first scan of each); where they differ, each sequence keeps its own
+    (``TrainConfig.seq_sensors``) and the first is the one stored with the weights."""
     from ..protocol import sensor_preset
     from ..sensors import AUTO, WEIGHTS
 
     exact = args.beams is not None or args.columns is not None
     given = exact or args.fov_up is not None or args.fov_down is not None
     if args.sensor in (None, WEIGHTS) and not given:
-        return None, False
+        return None, False, None
+    per_seq = None
     if args.sensor == AUTO:
         from .main import sensor_from_args
-        from ..data.kitti import KittiSequence
+        from ..data.kitti import KittiFormatError, KittiSequence
 
-        seq = KittiSequence(args.root, (args.train_seqs or ["00"])[0])
         args.sensor_rows, args.sensor_fov, args.sensor_columns = 0, None, 0
-        base = sensor_from_args(args, sample=lambda: seq.scan(0))
+        found = {}
+        for sid in dict.fromkeys(list(args.train_seqs or ["00"]) + list(args.val_seqs or [])):
+            try:
+                seq = KittiSequence(args.root, sid)
+            except KittiFormatError:
+                continue                          # the data set reports it
+            if len(seq):
+                if found:
+                    print(f"sequence {seq.seq}: ", end="", file=sys.stderr)
+                found[seq.seq] = sensor_from_args(args, sample=lambda: seq.scan(0))
+        base = next(iter(found.values()), None)
+        if base is None or given:
+            found = {}
+        if len({v for v in found.values() if v is not None}) > 1:
+            per_seq = {k: (v if v is not None else base) for k, v in found.items()}
+            print("sensors differ between the sequences: each is projected over its own FOV "
+                  "into the network's image (" + ", ".join(
+                      f"{k}: {v.height} ch, {v.fov_up_deg:+.1f} to {v.fov_down_deg:+.1f} deg"
+                      for k, v in per_seq.items()) + ")", file=sys.stderr)
         if base is None:
-            return None, False
+            return None, False, None
         name = None
     else:
         base, name = None, args.sensor if args.sensor not in (None, WEIGHTS) else "kitti"
@@ -179,7 +201,7 @@ def _sensor(args):
             base = sensor_preset(name)
         over = dict(height=args.beams, width=args.columns, fov_up_deg=args.fov_up,
                     fov_down_deg=args.fov_down)
-        return sensor_preset_like(base, **over), exact
+        return sensor_preset_like(base, **over), exact, per_seq
     except ValueError as exc:
         raise CliError(str(exc)) from None
 
@@ -225,7 +247,7 @@ def run(args: argparse.Namespace) -> int:
               "validation (one recording: a KITTI root with separate sequences validates)")
         args.root, args.train_seqs, args.val_seqs = root, [seq0], []
     time_limit = parse_duration(args.time_limit) if args.time_limit is not None else None
-    sensor, exact = _sensor(args)
+    sensor, exact, seq_sensors = _sensor(args)
     aug = PAPER_AUGMENTATION
     for name, v in (("--aug-yaw", args.aug_yaw), ("--aug-tilt", args.aug_tilt)):
         if v is not None and not 0 <= v <= 180:
@@ -244,7 +266,8 @@ def run(args: argparse.Namespace) -> int:
         val_pairs=args.val_pairs or None, save_every=args.save_every, log_every=args.log_every,
         workers=args.workers, project_in_workers=not args.project_on_device, device=args.device,
         amp=args.amp, amp_dtype=args.amp_dtype, threads=args.threads, seed=args.seed,
-        resume=args.resume, init=args.init, sensor=sensor, sensor_exact=exact, dropout=args.dropout,
+        resume=args.resume, init=args.init, sensor=sensor, sensor_exact=exact, seq_sensors=seq_sensors,
+        dropout=args.dropout,
         pose_solver=args.pose_solver, corr_loss_weight=args.corr_loss,
         time_limit_s=time_limit, progress=not args.quiet, pseudo_labels=args.pseudo_labels,
         teacher=args.teacher)

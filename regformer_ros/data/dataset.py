@@ -20,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -60,7 +60,9 @@ class PairDataset(Dataset):
         gaps: one or more frame gaps; the pairs of every gap are concatenated.
         augmentation: source rotation ranges, or None for no augmentation (validation).
         sensor: if given, items carry range images projected with this geometry instead of
-            raw points (projection then runs in the DataLoader workers).
+            raw points (projection then runs in the DataLoader workers); a dict gives each
+            sequence id its own geometry (a root that mixes sensors: every image the same
+            size, each over its sensor's FOV).
         seed: augmentation seed.
         max_pairs: keep at most this many pairs, evenly spaced over the list (validation).
         labels: pseudo ground truth (``data.pseudo.PseudoLabels``) by sequence id, for
@@ -73,7 +75,8 @@ class PairDataset(Dataset):
 
     def __init__(self, root, seqs: Sequence, gaps: Sequence[int] = (PAPER_GAP,),
                  augmentation: Optional[Augmentation] = PAPER_AUGMENTATION,
-                 sensor: Optional[SensorConfig] = None, seed: int = 0,
+                 sensor: Union[SensorConfig, Mapping[str, SensorConfig], None] = None,
+                 seed: int = 0,
                  max_pairs: Optional[int] = None, labels: Optional[Dict[str, object]] = None):
         self.root = Path(root)
         if not self.root.is_dir():
@@ -86,6 +89,15 @@ class PairDataset(Dataset):
             raise DatasetError(f"gaps must be >= 1, got {gaps}")
         self.gaps = gaps
         self.augmentation = augmentation
+        if isinstance(sensor, Mapping):
+            sensor = {_norm_seq(k): v for k, v in sensor.items()}
+            missing = [q for q in seqs if q not in sensor]
+            if missing:
+                raise DatasetError(f"no sensor geometry for sequence(s) {missing}")
+            if len({(v.height, v.width) for v in sensor.values()}) > 1:
+                raise DatasetError("per-sequence sensors must share one image size, got "
+                                   + ", ".join(f"{k}: {v.height} x {v.width}"
+                                               for k, v in sensor.items()))
         self.sensor = sensor
         self.seed = int(seed)
         self.epoch = 0
@@ -199,8 +211,10 @@ class PairDataset(Dataset):
         else:
             from ..model.projection import project
 
-            img_s, m_s = project(src[None], self.sensor)
-            img_t, m_t = project(tgt[None], self.sensor)
+            sensor = (self.sensor[a["pair"][0]] if isinstance(self.sensor, dict)
+                      else self.sensor)
+            img_s, m_s = project(src[None], sensor)
+            img_t, m_t = project(tgt[None], sensor)
             item.update(img_s=img_s[0], m_s=m_s[0], img_t=img_t[0], m_t=m_t[0])
         return item
 

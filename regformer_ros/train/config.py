@@ -52,6 +52,11 @@ class TrainConfig:
     #: (protocol.network_geometry; the size of --init's weights, else the default) as the
     #: node sees it (``regformer train --sensor NAME``)
     sensor_exact: bool = True
+    #: the LiDAR of each sequence, where a root mixes sensors (``--sensor auto`` detects one
+    #: per sequence): each is seen in the network's image size over its own FOV, as the node
+    #: sees it; sequences not named here use ``sensor``. Needs ``sensor_exact`` False and
+    #: the projection in the workers
+    seq_sensors: Optional[Dict[str, SensorConfig]] = None
     dropout: Optional[float] = None
     pose_solver: Optional[str] = None            # override RegFormerConfig.pose_solver
     corr_loss_weight: Optional[float] = None     # --corr-loss: RegFormerConfig.corr_loss_weight

@@ -52,7 +52,7 @@ def pseudo_labels(cfg: TrainConfig, out: Path, d: Dist) -> Dict[str, Any]:
     from ..data.pseudo import PseudoLabels, pseudo_label_sequence
 
     labels: Dict[str, Any] = {}
-    pipe = None
+    pipe = pipe_lidar = None
     for seq_id in cfg.train_seqs:
         try:
             seq = KittiSequence(cfg.root, seq_id)
@@ -64,7 +64,8 @@ def pseudo_labels(cfg: TrainConfig, out: Path, d: Dist) -> Dict[str, Any]:
         if d.enabled and d.rank != 0:
             dist.barrier()                        # rank 0 writes them first
         if not path.is_file():
-            if pipe is None:
+            lidar = (cfg.seq_sensors or {}).get(seq.seq, cfg.sensor)
+            if pipe is None or lidar != pipe_lidar:
                 from ..registration.pipeline import RegistrationPipeline
                 from ..registration.registrar import Registrar, WeightsError
 
@@ -73,9 +74,9 @@ def pseudo_labels(cfg: TrainConfig, out: Path, d: Dist) -> Dict[str, Any]:
                     reg = Registrar.load(teacher, device="cpu")
                 except (WeightsError, RuntimeError, ValueError) as exc:
                     raise TrainError(f"teacher weights {teacher}: {exc}") from None
-                if cfg.sensor is not None and not cfg.sensor_exact:
-                    log.info("pseudo labels: %s", reg.adapt_to(cfg.sensor))   # as the node
-                pipe = RegistrationPipeline(reg, refine="gicp")
+                if lidar is not None and not cfg.sensor_exact:
+                    log.info("pseudo labels %s: %s", seq.seq, reg.adapt_to(lidar))  # as the node
+                pipe, pipe_lidar = RegistrationPipeline(reg, refine="gicp"), lidar
                 log.info("pseudo labels: teacher %s (%s)", teacher, pipe.describe())
             lab = pseudo_label_sequence(seq, pipe, progress=cfg.progress)
             lab.save(path)

@@ -19,7 +19,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Subset
 
-from ..data.dataset import DatasetError, PairDataset, collate_pairs, worker_init
+from ..data.dataset import DatasetError, PairDataset, _norm_seq, collate_pairs, worker_init
 from ..metrics import format_summary
 from .checkpoint import (atomic_save, checkpoint_blob, load_checkpoint,
                          rng_state, set_rng_state)
@@ -111,6 +111,20 @@ def _checkpoint_to_resume(cfg: TrainConfig, out: Path) -> Optional[Path]:
     return None
 
 
+def per_sequence_images(cfg: TrainConfig, image) -> Dict[str, Any]:
+    """Sequence id -> the network image its scans are projected into: the size of ``image``
+    (the network's) over the sequence's own LiDAR FOV (``cfg.seq_sensors``), else ``image``."""
+    from ..protocol import network_geometry
+
+    if cfg.sensor_exact or not cfg.project_in_workers:
+        raise TrainError("per-sequence sensors need the LiDAR geometry (not --beams / "
+                         "--columns) and the projection in the workers (not "
+                         "--project-on-device)")
+    named = {_norm_seq(k): v for k, v in cfg.seq_sensors.items()}
+    seqs = [_norm_seq(q) for q in list(cfg.train_seqs) + list(cfg.val_seqs)]
+    return {q: network_geometry(named[q], image) if q in named else image for q in seqs}
+
+
 def _datasets(cfg: TrainConfig, out: Path, d: Dist, proj_sensor):
     """Training pairs (augmented; pseudo-labelled where poses are missing and asked for) and
     the validation subset (None without validation sequences)."""
@@ -191,6 +205,8 @@ class Trainer:
         # ---- model, loss, data
         self.model, self.loss_fn = model, loss_fn = build(cfg, ckpt)
         proj_sensor = model.cfg.sensor if cfg.project_in_workers else None
+        if cfg.seq_sensors:
+            proj_sensor = per_sequence_images(cfg, model.cfg.sensor)
         self.train_ds, self.val_ds = train_ds, val_ds = _datasets(cfg, out, d, proj_sensor)
         model.to(device).train()
         loss_fn.to(device).train()
