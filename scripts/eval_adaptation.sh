@@ -5,12 +5,13 @@
 #   .cache/adapt_hdl32e/heldout and .cache/adapt_kitti_raw/heldout), gaps 5 and 10;
 #   the six real KITTI scans against their reference increments (gap 1);
 #   fresh simulated towns, seeds 8401-8404 (random layouts, randomised sensors and drives,
-#   100 frames; never used for training or any choice), gap 10.
+#   100 frames; never trained on. They showed the forgetting that set the joint run's
+#   rehearsal size, so 8411-8414 (docs/adaptation/README.md) are the clean check), gap 10.
 # Prints one line per set and writes OUT/*.txt / *.json.
 # Usage: bash scripts/eval_adaptation.sh WEIGHTS OUT
 set -euo pipefail
 cd "$(dirname "$0")/.."
-if [ $# -ne 2 ]; then sed -n 2,10p "$0" | sed 's/^# \{0,1\}//'; exit 2; fi
+if [ $# -ne 2 ]; then sed -n 2,11p "$0" | sed 's/^# \{0,1\}//'; exit 2; fi
 W=$1; OUT=$2
 R=.venv/bin/regformer
 FRESH=.cache/sim_fresh_8401
