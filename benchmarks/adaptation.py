@@ -24,24 +24,18 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from regformer_ros.data.simulate import SimConfig, Simulator, simulate_sequence  # noqa: E402
-from regformer_ros.geometry import invert_transform, rotation_angle_deg  # noqa: E402
 
-R = [str(REPO / ".venv" / "bin" / "regformer")]
+import _adaptation  # noqa: E402
+from _adaptation import R, teacher_errors  # noqa: E402
 
 
 def evaluate(root: Path, weights: str, gap: int, out: Path) -> dict:
-    subprocess.run(R + ["eval", "--kitti", str(root), "--seqs", "00", "--gap", str(gap),
-                        "--refine", "none", "--batch", "4", "--weights", weights,
-                        "--out", str(out), "--no-progress"], check=True,
-                   stdout=subprocess.DEVNULL)
-    d = json.loads((out / "eval.json").read_text())["overall"]["levels"]["0"]  # final level
-    return {k: d[k] for k in ("rr", "rte_mean", "rre_mean", "pairs")}
+    return _adaptation.evaluate(root, weights, gap, out, extra=["--batch", "4"])
 
 
 def main(argv=None) -> int:
@@ -105,18 +99,7 @@ def main(argv=None) -> int:
 
     lab = PseudoLabels.load(run / "pseudo_labels" / "00.npz")
     truth = KittiSequence(work / "firsthalf", "00").poses_lidar
-    errs = []
-    for i in range(0, half - 10):
-        if lab.pair_ok(i, i + 10):
-            T = lab.pair_gt(i, i + 10)
-            G = invert_transform(truth[i]) @ truth[i + 10]
-            errs.append((np.linalg.norm(T[:3, 3] - G[:3, 3]),
-                         rotation_angle_deg(T[:3, :3] @ G[:3, :3].T)))
-    errs = np.asarray(errs)
-    res["teacher"] = {"steps_accepted": lab.accepted, "steps": len(lab) - 1,
-                      "gap10_pairs": len(errs), "gap10_rte_mean_m": float(errs[:, 0].mean()),
-                      "gap10_rte_max_m": float(errs[:, 0].max()),
-                      "gap10_rre_mean_deg": float(errs[:, 1].mean())}
+    res["teacher"] = teacher_errors(lab, truth, 10)
     print(f"teacher: {res['teacher']}")
     for g in args.eval_gaps:
         res["after"][g] = evaluate(work / "heldout", str(adapted), g, work / f"eval_after_{g}")

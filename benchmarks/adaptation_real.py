@@ -41,10 +41,10 @@ sys.path.insert(0, str(REPO))
 
 from regformer_ros.data.kitti import KittiSequence, write_calib, write_poses  # noqa: E402
 from regformer_ros.data.simulate import SimConfig, simulate_sequence  # noqa: E402
-from regformer_ros.geometry import invert_transform, rotation_angle_deg  # noqa: E402
 from regformer_ros.protocol import SENSOR_PRESETS  # noqa: E402
 
-R = [str(REPO / ".venv" / "bin" / "regformer")]
+import _adaptation  # noqa: E402
+from _adaptation import R, teacher_errors  # noqa: E402
 DEFAULT_WEIGHTS = str(REPO / "regformer_ros/weights/regformer_synthetic.pt")
 
 
@@ -60,35 +60,17 @@ def write_part(seq: KittiSequence, out: Path, frames, poses: bool, sid: str = "0
     vel.mkdir(parents=True)
     for k, i in enumerate(frames):
         os.symlink(seq.scan_paths[i].resolve(), vel / f"{k:06d}.bin")
-    np.savetxt(d / "times.txt", seq.times[list(frames)] - seq.times[frames[0]], fmt="%.6f")
+    np.savetxt(d / "times.txt", seq.times[frames] - seq.times[frames[0]], fmt="%.6f")
     write_calib(d / "calib.txt", seq.Tr)
     if poses:
-        P = seq.poses_cam[list(frames)]
+        P = seq.poses_cam[frames]
         write_poses(out / "poses" / f"{sid}.txt", P)
 
 
 def evaluate(root: Path, sid: str, weights: str, gap: int, sensor: str, out: Path) -> dict:
-    """The network alone (``--refine none``) on sequence ``sid`` of ``root`` -> RR etc."""
-    subprocess.run(R + ["eval", "--kitti", str(root), "--seqs", sid, "--gap", str(gap),
-                        "--refine", "none", "--weights", weights, "--sensor", sensor,
-                        "--backend", "eager", "--out", str(out), "--no-progress"], check=True,
-                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    d = json.loads((out / "eval.json").read_text())["overall"]["levels"]["0"]
-    return {k: d[k] for k in ("rr", "rte_mean", "rre_mean", "pairs")}
-
-
-def teacher_errors(lab, truth: np.ndarray, g: int) -> dict:
-    """Pseudo labels ``lab`` against the withheld reference poses ``truth`` (N, 4, 4), gap g."""
-    n = len(truth)
-    errs = np.asarray([
-        (np.linalg.norm((invert_transform(invert_transform(truth[i]) @ truth[i + g])
-                         @ lab.pair_gt(i, i + g))[:3, 3]),
-         rotation_angle_deg((invert_transform(truth[i]) @ truth[i + g])[:3, :3].T
-                            @ lab.pair_gt(i, i + g)[:3, :3]))
-        for i in range(n - g) if lab.pair_ok(i, i + g)]).reshape(-1, 2)
-    return {"steps_accepted": lab.accepted, "steps": len(lab) - 1, f"gap{g}_pairs": len(errs),
-            f"gap{g}_rte_mean_m": float(errs[:, 0].mean()) if len(errs) else None,
-            f"gap{g}_rre_mean_deg": float(errs[:, 1].mean()) if len(errs) else None}
+    """The network alone on sequence ``sid`` of ``root``, seen as ``sensor`` -> RR etc."""
+    return _adaptation.evaluate(root, weights, gap, out, sid=sid, quiet_stderr=True,
+                                extra=["--sensor", sensor, "--backend", "eager"])
 
 
 def main(argv=None) -> int:
