@@ -42,3 +42,19 @@ def teacher_errors(lab, truth: np.ndarray, g: int) -> dict:
             f"gap{g}_rte_mean_m": float(errs[:, 0].mean()) if some else None,
             f"gap{g}_rte_max_m": float(errs[:, 0].max()) if some else None,
             f"gap{g}_rre_mean_deg": float(errs[:, 1].mean()) if some else None}
+
+
+def fine_tune(root: Path, seqs: Sequence[str], weights: str, gaps: Sequence[int], lr: float,
+              threads: int, run: Path, adapted: Path, extra: Sequence[str] = ()) -> None:
+    """``regformer train --pseudo-labels --init WEIGHTS`` on ``seqs`` of ``root`` with the
+    adaptation recipe (batch 4, constant ``lr``, dropout 0, yaw +-5 deg; resumable:
+    ``--resume auto``; ``extra``: the budget, ``--sensor`` ...), then the last checkpoint
+    exported to ``adapted``."""
+    subprocess.run(R + ["train", "--root", str(root), "--train-seqs", *seqs, "--val-seqs",
+                        "--pseudo-labels", "--init", weights, "--gaps", *map(str, gaps),
+                        "--batch-size", "4", "--lr", str(lr), "--lr-decay", "1",
+                        "--dropout", "0", "--aug-yaw", "5", "--workers", "1",
+                        "--threads", str(threads), *extra, "--out", str(run),
+                        "--resume", "auto", "--quiet"], check=True)
+    subprocess.run(R + ["train", "--export", str(run / "last.pt"), str(adapted)], check=True,
+                   stdout=subprocess.DEVNULL)

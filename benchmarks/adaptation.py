@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -31,7 +30,7 @@ sys.path.insert(0, str(REPO))
 from regformer_ros.data.simulate import SimConfig, Simulator, simulate_sequence  # noqa: E402
 
 import _adaptation  # noqa: E402
-from _adaptation import R, teacher_errors  # noqa: E402
+from _adaptation import teacher_errors  # noqa: E402
 
 
 def evaluate(root: Path, weights: str, gap: int, out: Path) -> dict:
@@ -81,17 +80,11 @@ def main(argv=None) -> int:
 
     run = work / "run"
     t0 = time.perf_counter()
-    subprocess.run(R + ["train", "--root", str(work / "unlabelled"), "--train-seqs", "00",
-                        "--val-seqs", "--pseudo-labels", "--init", args.weights,
-                        "--gaps", *map(str, args.gaps), "--max-steps", str(args.steps),
-                        "--batch-size", "4", "--lr", str(args.lr), "--lr-decay", "1",
-                        "--dropout", "0", "--aug-yaw", "5", "--workers", "1",
-                        "--threads", str(args.threads), "--save-every", "100", "--out",
-                        str(run), "--resume", "auto", "--quiet"], check=True)
-    res["train_s"] = round(time.perf_counter() - t0, 1)
     adapted = work / "adapted.pt"
-    subprocess.run(R + ["train", "--export", str(run / "last.pt"), str(adapted)], check=True,
-                   stdout=subprocess.DEVNULL)
+    _adaptation.fine_tune(work / "unlabelled", ["00"], args.weights, args.gaps, args.lr,
+                          args.threads, run, adapted,
+                          extra=["--max-steps", str(args.steps), "--save-every", "100"])
+    res["train_s"] = round(time.perf_counter() - t0, 1)
 
     # the teacher's labels against the withheld truth
     from regformer_ros.data.kitti import KittiSequence

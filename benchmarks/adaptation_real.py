@@ -29,7 +29,6 @@ import argparse
 import json
 import os
 import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -42,9 +41,10 @@ sys.path.insert(0, str(REPO))
 from regformer_ros.data.kitti import KittiSequence, write_calib, write_poses  # noqa: E402
 from regformer_ros.data.simulate import SimConfig, simulate_sequence  # noqa: E402
 from regformer_ros.protocol import SENSOR_PRESETS  # noqa: E402
+from regformer_ros.train import read_metrics  # noqa: E402
 
 import _adaptation  # noqa: E402
-from _adaptation import R, teacher_errors  # noqa: E402
+from _adaptation import teacher_errors  # noqa: E402
 DEFAULT_WEIGHTS = str(REPO / "regformer_ros/weights/regformer_synthetic.pt")
 
 
@@ -142,22 +142,14 @@ def main(argv=None) -> int:
     run = work / "run"
     t0 = time.perf_counter()
     train_sensor = sensors[0] if len(set(sensors)) == 1 else "auto"   # auto: one per sequence
-    subprocess.run(R + ["train", "--root", str(work / "unlabelled"), "--train-seqs",
-                        *train_seqs, "--val-seqs", "--pseudo-labels", "--init", args.weights,
-                        "--sensor", train_sensor, "--gaps", *map(str, args.gaps),
-                        "--batch-size", "4", "--lr", str(args.lr), "--lr-decay", "1",
-                        "--dropout", "0", "--aug-yaw", "5", "--workers", "1",
-                        "--threads", str(args.threads), "--save-every", "50",
-                        "--time-limit", args.time_limit, "--out", str(run), "--resume", "auto",
-                        "--quiet"], check=True)
-    res["train_s"] = round(time.perf_counter() - t0, 1)
     adapted = work / "adapted.pt"
-    subprocess.run(R + ["train", "--export", str(run / "last.pt"), str(adapted)], check=True,
-                   stdout=subprocess.DEVNULL)
-    import csv
-    with open(run / "metrics.csv") as f:
-        rows = [r for r in csv.DictReader(f)]
-    res["steps"] = int(float(rows[-1]["step"])) if rows else None
+    _adaptation.fine_tune(work / "unlabelled", train_seqs, args.weights, args.gaps, args.lr,
+                          args.threads, run, adapted,
+                          extra=["--sensor", train_sensor, "--save-every", "50",
+                                 "--time-limit", args.time_limit])
+    res["train_s"] = round(time.perf_counter() - t0, 1)
+    steps = read_metrics(run / "metrics.csv")["train"]["step"]
+    res["steps"] = int(steps[-1]) if len(steps) else None
 
     from regformer_ros.data.pseudo import PseudoLabels
     for d in drives:
