@@ -14,11 +14,12 @@ import os
 from pathlib import Path
 from typing import Optional, Tuple
 
-#: where converted recordings go ($REGFORMER_CACHE/inputs, else ~/.cache/regformer_ros/inputs)
 def cache_dir() -> Path:
-    base = os.environ.get("REGFORMER_CACHE") or os.path.join(
-        os.path.expanduser("~"), ".cache", "regformer_ros")
-    return Path(base) / "inputs"
+    """Where converted recordings go: ``inputs/`` in the project's one cache folder
+    (``registration.compiled.default_cache_dir``: $REGFORMER_CACHE, else the XDG cache)."""
+    from ..registration.compiled import default_cache_dir
+
+    return default_cache_dir() / "inputs"
 
 
 def kind_of(path: str | os.PathLike) -> str:
