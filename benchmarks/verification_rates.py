@@ -11,8 +11,12 @@ What is registered (every set for every seed set given with ``--seed-sets``):
   mirrored (yawed by 180 deg) and reversed (the inverse motion). A start that GICP brings
   back to the truth is not a wrong hypothesis (counted as "converged"); every other one is,
   and accepting it is a false accept.
-- ``unrelated_far`` / ``unrelated_cross``: scans ``--far`` frames apart in one sequence, and
-  scans of two different sequences: nothing to register; accepting is a false accept.
+- ``unrelated_far``: scans ``--far`` frames apart in one sequence, judged against the
+  reference like a true pair (a slow drive may still overlap them: 60 frames of a simulated
+  suburb were 11.6 m); usually nothing to register, and accepting a wrong pose is a false
+  accept.
+- ``unrelated_cross``: scans of two different sequences: nothing to register; accepting is a
+  false accept.
 
 A registered pair is *wrong* when it is farther from the reference than
 ``protocol.WRONG_POSE_M`` / ``WRONG_POSE_DEG``; an accepted wrong pair is a false accept, a
@@ -205,7 +209,7 @@ def main(argv=None) -> int:
             adversarial(s, i, j, reference(s, i, j))
         elif what == "far":
             _, _, i, j, _ = job
-            pair("unrelated_far", s, i, s, j)
+            pair("unrelated_far", s, i, s, j, reference(s, i, j))
         else:
             _, sa, i, sb, j = job
             pair("unrelated_cross", sa, i, sb, j)

@@ -75,6 +75,10 @@
     min_structure_inliers: 0.35
     # verification inlier distance, metres
     inlier_distance: 0.3
+    # verification: on sparse sensors the inlier distance of a point grows to this share of
+    # the target scan's channel gap at its range (range x the measured elevation step between
+    # channels; a VLP-16 at 35 m: 0.6 m); 0 = inlier_distance everywhere
+    inlier_ring_share: 0.5
     # verification: reject a degenerate pair whose translation sigma exceeds this, metres
     max_sigma_m: 0.5
     # verification: reject a degenerate pair whose rotation sigma exceeds this, degrees

@@ -139,10 +139,40 @@ def _histogram_channels(el: np.ndarray, r: np.ndarray) -> np.ndarray:
     hist, edges = np.histogram(e, bins=np.arange(lo, hi + 0.05, 0.05))
     k = np.convolve(hist, np.ones(3) / 3, mode="same")
     floor = max(5.0, 0.02 * np.median(k[k > 0]))
-    peaks = [i for i in range(1, len(k) - 1) if k[i] >= k[i - 1] and k[i] > k[i + 1]
-             and k[i] > floor]
+    mid = k[1:-1]
+    peaks = 1 + np.flatnonzero((mid >= k[:-2]) & (mid > k[2:]) & (mid > floor))
     centres = 0.5 * (edges[:-1] + edges[1:])
-    return _merge_channels([centres[i] for i in peaks])
+    return _merge_channels(centres[peaks])
+
+
+#: Points :func:`channel_spacing_deg` samples from a scan (evenly); enough for 128 channels.
+SPACING_SAMPLE_POINTS = 20000
+
+
+def channel_spacing_deg(xyz: np.ndarray) -> float:
+    """The typical elevation step between neighbouring channels of one scan, degrees: the
+    median gap between the peaks of the elevation histogram of its returns beyond ``FAR_M``
+    (a VLP-16: 2.0, an HDL-32E: 1.33, KITTI's HDL-64E: 0.3-0.35). NaN when fewer than three
+    channels show or too few points lie beyond ``FAR_M``. Points without channels (not a
+    spinning LiDAR's scan) show noise peaks close together: a small spacing, never a sparse
+    sensor's.
+
+    A channel that saw only sky is missing from the peaks, so its two neighbours' gap counts
+    double; the median over all gaps is not moved by a few of those. About 1-3 ms.
+
+    Args:
+        xyz: (N, 3+) points in the LiDAR's own frame (not levelled by a mount rotation).
+    """
+    xyz = np.asarray(xyz)[:, :3]
+    step = max(1, len(xyz) // SPACING_SAMPLE_POINTS)
+    el, r = _elevations_deg(xyz[::step])
+    far = r > FAR_M
+    if far.sum() < 16 * MIN_CHANNEL_POINTS:
+        return math.nan
+    channels = _histogram_channels(el[far], r[far])
+    if len(channels) < 3:
+        return math.nan
+    return float(np.median(-np.diff(channels)))
 
 
 def match_preset(fov_up: float, fov_down: float, rows: int = 0, rows_sure: bool = True) -> str:

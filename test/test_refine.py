@@ -431,3 +431,57 @@ def test_a_slide_along_a_street_canyon_is_rejected_as_ambiguous():
     res = refiner.refine(refiner.preprocess(d), refiner.preprocess(c), [("truth", gt)])
     assert res.accepted, res.reason
     assert rte(res.transform, gt) < 0.05
+
+
+def test_a_sparse_sensor_s_right_gap_10_pairs_verify_at_the_truth_and_wrong_ones_do_not():
+    """A VLP-16 in an open town (seed 8531, 15 m per 10 scans): the other scan's rings cross
+    the walls at other heights, up to half a channel gap (2 deg) from any of its own. With a
+    fixed 0.3 m inlier distance most true poses fail the inlier bound; with the distance
+    widened to half the measured channel gap at each point's range all pass, while the truth
+    yawed by 5 deg or shifted 2 m along the travel is still rejected."""
+    import math
+
+    from regformer_ros.protocol import sensor_preset
+
+    sim = Simulator(SimConfig(seed=8531, frames=60, sensor=sensor_preset("vlp16"),
+                              scene="open", randomize=True))
+    widened, fixed = GeometricRefiner(RefineConfig()), GeometricRefiner(
+        RefineConfig(inlier_ring_share=0.0))
+    fixed_fails = 0
+    for i in range(0, 50, 5):
+        a = widened.preprocess(clean_points(sim.scan(i)))
+        b = widened.preprocess(clean_points(sim.scan(i + 10)))
+        assert math.degrees(a.channel_spacing) == pytest.approx(2.0, abs=0.1)
+        gt = sim.pair_gt(i, i + 10)
+        assert widened.verify_transform(b, a, gt) == "", i
+        fixed_fails += "structure inlier fraction" in fixed.verify_transform(b, a, gt)
+        travel = gt[:3, 3] / np.linalg.norm(gt[:3, 3])
+        for wrong in (gt @ _yaw(5.0),
+                      gt @ _yaw(-5.0), make_transform(np.eye(3), 2.0 * travel) @ gt,
+                      make_transform(np.eye(3), -2.0 * travel) @ gt):
+            assert widened.verify_transform(b, a, wrong) != "", i
+    assert fixed_fails >= 5
+
+
+def _yaw(deg):
+    import math
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return make_transform(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), np.zeros(3))
+
+
+@needs_real
+def test_dense_sensors_keep_the_fixed_inlier_distance():
+    """Real HDL-64E scans (0.35 deg between channels): half a channel gap stays under 0.3 m
+    out to the 80 m crop, so the score is exactly that of a fixed inlier distance."""
+    import math
+
+    seq = KittiSequence(REAL, "00")
+    ref = read_reference_increments(REAL / "reference_increments.txt")
+    widened, fixed = GeometricRefiner(RefineConfig()), GeometricRefiner(
+        RefineConfig(inlier_ring_share=0.0))
+    a, b = widened.preprocess(seq.scan(0)), widened.preprocess(seq.scan(1))
+    assert 0.25 < math.degrees(a.channel_spacing) < 0.45
+    w, f = widened.score(b, a, ref[(0, 1)]), fixed.score(b, a, ref[(0, 1)])
+    assert (w.structure_inliers, w.inliers, w.n_structure, w.constraint) == \
+        (f.structure_inliers, f.inliers, f.n_structure, f.constraint)
+    assert w.structure_inliers > 0.8

@@ -165,3 +165,35 @@ def test_a_simulated_10_deg_pitched_sensor_registers_as_well_as_a_level_one():
                 errs.append(np.linalg.norm(step.relative[:3, 3] - truth[:3, 3]))
         errors[pitch] = max(errs)
     assert errors[10.0] < 0.03 and errors[0.0] < 0.03, errors
+
+
+def test_the_channel_spacing_is_measured_from_one_scan():
+    """The elevation step between channels, from the elevation histogram of one scan: a
+    simulated VLP-16 (2 deg) and HDL-32E (1.33 deg), the real HDL-64E (about 0.35 deg); a
+    tilted mount measured in the LiDAR's
+    frame (refine.preprocess takes the rotation that levelled the scan); points without
+    channels never read as a sparse sensor."""
+    import math
+
+    from regformer_ros.registration.refine import GeometricRefiner
+    from regformer_ros.sensors import channel_spacing_deg
+
+    for preset, want in (("vlp16", 2.0), ("hdl32e", 41.34 / 31)):
+        sim = Simulator(SimConfig(seed=8532, frames=3, sensor=sensor_preset(preset)))
+        assert channel_spacing_deg(sim.scan(1)) == pytest.approx(want, abs=0.06), preset
+    real = SHARED / "kitti00_frames0-5"
+    if real.is_dir():
+        assert 0.25 < channel_spacing_deg(KittiSequence(real, "00").scan(0)) < 0.45
+    rng = np.random.default_rng(0)
+    # no channels: noise peaks lie close together, so nothing is widened (or NaN)
+    assert not channel_spacing_deg(rng.uniform(-50, 50, (30000, 3))) > 0.5
+    assert math.isnan(channel_spacing_deg(np.zeros((0, 3))))
+    # a VLP-16 pitched 10 deg on its mount, levelled before registration
+    sim = Simulator(SimConfig(seed=8532, frames=3, sensor=sensor_preset("vlp16")))
+    R = euler_to_matrix(0.0, math.radians(10.0), 0.0)
+    level = (sim.scan(1)[:, :3] @ R.T).astype(np.float32)
+    refiner = GeometricRefiner()
+    told = math.degrees(refiner.preprocess(level, R).channel_spacing)
+    assert told == pytest.approx(2.0, abs=0.06)
+    # levelled points alone smear every channel over +-10 deg of elevation
+    assert math.degrees(refiner.preprocess(level).channel_spacing) < 1.0

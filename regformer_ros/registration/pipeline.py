@@ -248,11 +248,13 @@ class RegistrationPipeline:
         mapping = (f"; odometry against a local map ({c.map_voxel:g} m voxels, last "
                    f"{c.map_horizon} scans)" if self.local_map is not None else
                    "; odometry chains the pairs")
+        ring = (f" or {c.inlier_ring_share:g} of the channel gap" if c.inlier_ring_share > 0
+                else "")
         return (f"proposals {'+'.join(self.seeds)} -> GICP {c.coarse_voxel:g} m voxels / "
                 f"{c.coarse_max_corr:g} m, then {c.fine_voxel:g} m / {c.fine_max_corr:g} m"
                 f"{polish} -> verify (structure inliers >= {c.min_structure_inliers:g} at "
-                f"{c.inlier_distance:g} m, free space <= {c.max_free_space:g}, slide gain <= "
-                f"{c.max_slide_gain:g}){mapping}")
+                f"{c.inlier_distance:g} m{ring}, free space <= {c.max_free_space:g}, "
+                f"slide gain <= {c.max_slide_gain:g}){mapping}")
 
     # ----------------------------------------------------------------------------- stages
     def admit(self, points: Any, stamp_ns: int = 0, frame_id: str = "",
@@ -308,7 +310,7 @@ class RegistrationPipeline:
         ms = 0.0
         for s in scans:
             if s.geometry is None:
-                s.geometry = self.refiner.preprocess(s.points)
+                s.geometry = self.refiner.preprocess(s.points, self.mount_rotation)
                 ms += s.geometry.ms
         return ms
 

@@ -35,6 +35,8 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from ..sensors import SPACING_SAMPLE_POINTS, channel_spacing_deg
+
 try:  # small_gicp is a hard dependency of refinement, imported lazily for a clear error
     import small_gicp as _sg
 except ImportError:  # pragma: no cover - exercised only where the wheel is missing
@@ -86,7 +88,18 @@ class RefineConfig:
             garbage: random points took 12-19 s of GICP without it.
         max_coarse_points, max_fine_points: larger downsampled clouds are thinned (evenly)
             to this many points (real 64-beam scans: about 3,000 / 12,000).
-        inlier_distance: a source point is an inlier when its nearest target point is nearer.
+        inlier_distance: a source point is an inlier when its nearest target point is nearer
+            (or nearer than the ring allowance below, where that is larger).
+        inlier_ring_share: the inlier distance of a point at range r from the target's
+            sensor grows to this share of the target's channel gap there, r * spacing
+            (``GeoCloud.channel_spacing``), where that exceeds ``inlier_distance``. A sparse
+            sensor samples a wall only on its rings: seen from 7 m away, the other scan's
+            rings cross the wall at other heights, up to half a gap from any of its own
+            (a VLP-16's 2 deg: 0.6 m at 35 m), so right gap-10 pairs of an open VLP-16 town
+            scored 0.23-0.28 at a fixed 0.3 m, under the 0.35 bound. Dense sensors keep 0.3 m
+            (an HDL-64E's 0.3-0.43 deg stay under it to 80 m). 0 = a fixed distance.
+        max_channel_spacing_deg: a measured channel spacing above this (degrees) is taken as
+            this (the sparsest common spinning LiDAR, an OS0-32, has 2.9 deg).
         structure_max_normal_z: |normal z| below this marks a point as structure (not ground).
         min_structure_inliers: accept only when the structure inlier fraction reaches this.
         min_structure_points: accept only when at least this many structure points overlap.
@@ -155,6 +168,8 @@ class RefineConfig:
     max_coarse_points: int = 15000
     max_fine_points: int = 40000
     inlier_distance: float = 0.3
+    inlier_ring_share: float = 0.5
+    max_channel_spacing_deg: float = 3.0
     structure_max_normal_z: float = 0.7
     min_structure_inliers: float = 0.35
     min_structure_points: int = 200
@@ -216,6 +231,11 @@ class RefineConfig:
             raise ValueError("refine max_slide_gain must be >= 0 (1 = off)")
         if not 0 <= self.slide_check_share <= 1:
             raise ValueError("refine slide_check_share must be in [0, 1]")
+        if not 0 <= self.inlier_ring_share <= 1:
+            raise ValueError("refine inlier_ring_share must be in [0, 1] (0 = a fixed inlier "
+                             "distance)")
+        if not (math.isfinite(self.max_channel_spacing_deg) and self.max_channel_spacing_deg >= 0):
+            raise ValueError("refine max_channel_spacing_deg must be >= 0")
         if not 0 <= self.max_free_space <= 1:
             raise ValueError("refine max_free_space must be in [0, 1] (1 = off)")
         if not 0 <= self.min_seed_overlap <= 1:
@@ -257,6 +277,9 @@ class GeoCloud:
         ms: preprocessing time, milliseconds.
         free: (rows, cols) float32 free-space image (see ``RefineConfig.free_space_cell_deg``),
             built the first time the scan is a target of a verification (None until then).
+        channel_spacing: the scan's elevation step between neighbouring channels, radians
+            (``sensors.channel_spacing_deg``, capped at ``max_channel_spacing_deg``); 0 when
+            it could not be measured (then the inlier distance is fixed).
     """
 
     fine: Any
@@ -269,6 +292,7 @@ class GeoCloud:
     max_range: float
     ms: float
     free: Optional[np.ndarray] = None
+    channel_spacing: float = 0.0
 
     def __len__(self) -> int:
         return int(self.fine_xyz.shape[0])
@@ -280,7 +304,8 @@ class Score:
 
     Attributes:
         structure_inliers: of the source's structure points that overlap the target disc, the
-            fraction whose nearest target point is within ``inlier_distance``.
+            fraction whose nearest target point is within the inlier distance
+            (``RefineConfig.inlier_distance``, widened on sparse sensors: ``inlier_ring_share``).
         inliers: the same over all overlapping source points (ground included).
         n_structure: overlapping structure points.
         constraint: smallest eigenvalue of sum n n^T over the inliers' normals, times
@@ -481,9 +506,15 @@ class GeometricRefiner:
         self.cfg = config
 
     # ------------------------------------------------------------------ preprocessing
-    def preprocess(self, points: np.ndarray) -> GeoCloud:
+    def preprocess(self, points: np.ndarray, level_rotation: Optional[np.ndarray] = None
+                   ) -> GeoCloud:
         """(N, 3+) finite points in the LiDAR frame -> GeoCloud (cropped, downsampled, covs).
 
+        Args:
+            points: (N, 3+) the scan (levelled, when the LiDAR is mounted tilted).
+            level_rotation: (3, 3) the rotation that levelled ``points`` (LiDAR -> level
+                frame), None when they are in the LiDAR's own frame: the channel spacing is
+                measured in the LiDAR's frame, where each channel has one elevation.
         Raises:
             RefineError: fewer than 2 * num_neighbors points survive the crop.
         """
@@ -519,8 +550,26 @@ class GeometricRefiner:
         # a voxel's normal is the smallest eigenvector of its neighbourhood's covariance
         normals = np.asarray(fine.normals())[:, :3].copy()
         structure = np.abs(normals[:, 2]) < c.structure_max_normal_z
+        # measured whatever inlier_ring_share is now: that setting is live, a scan's
+        # preprocessing is not redone
+        own = p if level_rotation is None else (
+            p[:: max(1, len(p) // SPACING_SAMPLE_POINTS)].astype(np.float64)
+            @ np.asarray(level_rotation, dtype=np.float64))
+        deg = channel_spacing_deg(own)
+        spacing = math.radians(min(deg, c.max_channel_spacing_deg)) if math.isfinite(deg) else 0.0
         return GeoCloud(fine, fine_tree, coarse, coarse_tree, fine_xyz, normals, structure,
-                        c.max_range, (time.perf_counter() - t0) * 1e3)
+                        c.max_range, (time.perf_counter() - t0) * 1e3,
+                        channel_spacing=spacing)
+
+    def _inlier_radius2(self, target: GeoCloud, p: np.ndarray):
+        """Squared inlier distance for points ``p`` (M, 3) in the target's frame: (M,), or a
+        float where the target's channel spacing does not widen it (dense or unknown)."""
+        c = self.cfg
+        k = c.inlier_ring_share * target.channel_spacing
+        if k * target.max_range <= c.inlier_distance:
+            return c.inlier_distance ** 2
+        r = np.sqrt(np.einsum("ij,ij->i", p, p))
+        return np.maximum(c.inlier_distance, k * r) ** 2
 
     # ------------------------------------------------------------------ verification
     def score(self, source: GeoCloud, target: GeoCloud, T: np.ndarray) -> "Score":
@@ -532,7 +581,7 @@ class GeometricRefiner:
             return Score(0.0, 0.0, 0, 0.0)
         _, d2 = target.fine_tree.batch_nearest_neighbor_search(p[inside], num_threads=c.threads)
         d2 = np.asarray(d2, dtype=np.float64).reshape(-1)
-        ok = d2 < c.inlier_distance ** 2
+        ok = d2 < self._inlier_radius2(target, p[inside])
         st = source.structure[inside]
         n_st = int(st.sum())
         frac_st = float(ok[st].mean()) if n_st else 0.0
@@ -707,7 +756,7 @@ class GeometricRefiner:
 
         def frac(x: np.ndarray) -> float:
             _, d2 = target.fine_tree.batch_nearest_neighbor_search(x, num_threads=c.threads)
-            return float((np.asarray(d2) < c.inlier_distance ** 2).mean())
+            return float((np.asarray(d2).reshape(-1) < self._inlier_radius2(target, x)).mean())
 
         v = T[:3, :3] @ weakest
         base = frac(q)
