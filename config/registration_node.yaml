@@ -79,6 +79,9 @@
     # the target scan's channel gap at its range (range x the measured elevation step between
     # channels; a VLP-16 at 35 m: 0.6 m); 0 = inlier_distance everywhere
     inlier_ring_share: 0.5
+    # covariance: the roll and pitch sigma of a pair is at least this share of the scans'
+    # measured channel spacing (sparse sensors: a VLP-16 0.1 deg); 0 = the Hessian's own
+    tilt_floor_share: 0.05
     # verification: reject a degenerate pair whose translation sigma exceeds this, metres
     max_sigma_m: 0.5
     # verification: reject a degenerate pair whose rotation sigma exceeds this, degrees

@@ -485,3 +485,27 @@ def test_dense_sensors_keep_the_fixed_inlier_distance():
     assert (w.structure_inliers, w.inliers, w.n_structure, w.constraint) == \
         (f.structure_inliers, f.inliers, f.n_structure, f.constraint)
     assert w.structure_inliers > 0.8
+
+
+def test_a_sparse_sensor_s_roll_and_pitch_sigma_is_floored_by_its_channel_spacing():
+    """The VLP-16 town of seed 8531: the Hessian alone gives roll / pitch sigmas far under
+    the 0.1-0.2 deg that its gap-1 pitch errors reach on development towns; the published
+    pair covariance floors them at tilt_floor_share x the channel spacing (0.05 x 2 deg)."""
+    from regformer_ros.protocol import sensor_preset
+
+    sim = Simulator(SimConfig(seed=8531, frames=12, sensor=sensor_preset("vlp16"),
+                              scene="open", randomize=True))
+    gt = sim.pair_gt(5, 6)
+    for cfg, floored in ((RefineConfig(), True), (RefineConfig(tilt_floor_share=0.0), False)):
+        refiner = GeometricRefiner(cfg)
+        res = refiner.refine(refiner.preprocess(clean_points(sim.scan(6))),
+                             refiner.preprocess(clean_points(sim.scan(5))), [("truth", gt)])
+        assert res.accepted, res.reason
+        sig = np.degrees(np.sqrt(np.diag(res.covariance)[3:]))
+        if floored:
+            assert sig[0] >= 0.0999 and sig[1] >= 0.0999, sig
+            assert sig[2] < 0.0999      # yaw keeps the Hessian's own figure
+        else:
+            assert sig[0] < 0.0999 and sig[1] < 0.0999, sig
+    with pytest.raises(ValueError, match="tilt_floor_share"):
+        RefineConfig(tilt_floor_share=-1.0)

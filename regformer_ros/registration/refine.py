@@ -35,6 +35,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from ..geometry import floor_covariance
 from ..sensors import SPACING_SAMPLE_POINTS, channel_spacing_deg
 
 try:  # small_gicp is a hard dependency of refinement, imported lazily for a clear error
@@ -129,6 +130,13 @@ class RefineConfig:
             Hessian treats neighbouring voxels as independent and under-states the spread of
             the estimates under re-noised, thinned, grid-shifted inputs by 1.6-11x in sigma
             (development towns, worst along z); 50 (sigma x 7) covers the worst axis.
+        tilt_floor_share: the covariance's roll and pitch sigma (rotX, rotY in the target
+            frame) is at least this share of the scans' channel spacing (the larger of the
+            two ``GeoCloud.channel_spacing``). Roll and pitch rest on the ground, which a
+            sparse sensor samples on a few rings that move with it; the Hessian treats those
+            residuals as independent and under-stated the pitch spread of a VLP-16 by 2-3x in
+            sigma (NEES 1.8-8.7 on the development towns 8501-8505). 0.05: a VLP-16 0.1 deg,
+            an HDL-32E 0.067 deg; dense sensors stay under the odometry's 0.057 deg floor.
         free_space_cell_deg: cell of the free-space image (azimuth x elevation, degrees).
             The target's fine points are binned by direction from its sensor; each cell keeps
             the nearest return, eroded over the 3 x 3 neighbourhood, so a cell is "seen
@@ -179,6 +187,7 @@ class RefineConfig:
     max_sigma_m: float = 0.5
     max_sigma_deg: float = 2.0
     covariance_scale: float = 50.0
+    tilt_floor_share: float = 0.05
     map_voxel: float = 0.5
     map_max_corr: float = 1.0
     map_horizon: int = 30
@@ -236,6 +245,8 @@ class RefineConfig:
                              "distance)")
         if not (math.isfinite(self.max_channel_spacing_deg) and self.max_channel_spacing_deg >= 0):
             raise ValueError("refine max_channel_spacing_deg must be >= 0")
+        if not (math.isfinite(self.tilt_floor_share) and self.tilt_floor_share >= 0):
+            raise ValueError("refine tilt_floor_share must be >= 0 (0 = off)")
         if not 0 <= self.max_free_space <= 1:
             raise ValueError("refine max_free_space must be in [0, 1] (1 = off)")
         if not 0 <= self.min_seed_overlap <= 1:
@@ -702,9 +713,10 @@ class GeometricRefiner:
                                     r.T_target_source, c.polish_max_corr)
                 Tf = np.asarray(r.T_target_source)
                 if np.isfinite(Tf).all():
+                    cov = hessian_covariance(r.H, Tf, r.error, r.num_inliers,
+                                             c.covariance_scale)
                     memo[("fine", k)] = (Tf, self.score(source, target, Tf),
-                                         hessian_covariance(r.H, Tf, r.error, r.num_inliers,
-                                                            c.covariance_scale))
+                                         self._tilt_floor(cov, source, target))
                 else:
                     memo[("fine", k)] = None
             if memo[("fine", k)] is None:
@@ -734,6 +746,16 @@ class GeometricRefiner:
                           f"{best.slide_gain:+.2f} higher)")
         return RefineResult(best.transform, not reason, reason,
                             None if reason else best.covariance, best, cands, ms)
+
+    def _tilt_floor(self, cov: Optional[np.ndarray], source: GeoCloud, target: GeoCloud
+                    ) -> Optional[np.ndarray]:
+        """(6, 6) covariance with its roll and pitch variances raised to
+        (``tilt_floor_share`` x channel spacing)^2 (see :class:`RefineConfig`); None stays
+        None."""
+        sigma = self.cfg.tilt_floor_share * max(source.channel_spacing, target.channel_spacing)
+        if cov is None or sigma <= 0:
+            return cov
+        return floor_covariance(cov, (0.0, 0.0, 0.0, sigma * sigma, sigma * sigma, 0.0))
 
     #: Offsets (metres) of the slide check, both ways along the weakest direction.
     SLIDE_OFFSETS = (0.75, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0)

@@ -84,6 +84,10 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
                           "to this share of the target scan's channel gap at its range (range x "
                           "the measured elevation step between channels; a VLP-16 at 35 m: "
                           "0.6 m); 0 = inlier_distance everywhere"),
+    "tilt_floor_share": (RefineConfig.tilt_floor_share,
+                         "covariance: the roll and pitch sigma of a pair is at least this share "
+                         "of the scans' measured channel spacing (sparse sensors: a VLP-16 "
+                         "0.1 deg); 0 = the Hessian's own"),
     "max_sigma_m": (RefineConfig.max_sigma_m, "verification: reject a degenerate pair whose "
                                               "translation sigma exceeds this, metres"),
     "max_sigma_deg": (RefineConfig.max_sigma_deg, "verification: reject a degenerate pair "
@@ -162,7 +166,8 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
 #: verification thresholds, covariances, what to do on rejections, stamps and frames, path
 #: and log pacing). Every other parameter is read-only: set at start, refused afterwards.
 LIVE_PARAMETERS: Tuple[str, ...] = (
-    "min_structure_inliers", "inlier_distance", "inlier_ring_share", "max_sigma_m", "max_sigma_deg",
+    "min_structure_inliers", "inlier_distance", "inlier_ring_share", "tilt_floor_share",
+    "max_sigma_m", "max_sigma_deg",
     "max_free_space", "max_slide_gain", "min_constraint_share", "area_waiver_share",
     "on_reject", "max_outage", "pose_covariance_diagonal", "twist_covariance_diagonal",
     "relative_covariance_diagonal", "relative_covariance_floor", "on_time_jump",
@@ -232,7 +237,7 @@ class NodeConfig:
     network_every: int
     on_reject: str
     max_outage: float
-    refine_config: RefineConfig    # fine_voxel, refine_max_range, refine_threads, min_structure_inliers, inlier_distance, inlier_ring_share, max_sigma_m, max_sigma_deg, max_free_space, max_slide_gain, min_constraint_share, area_waiver_share
+    refine_config: RefineConfig    # fine_voxel, refine_max_range, refine_threads, min_structure_inliers, inlier_distance, inlier_ring_share, tilt_floor_share, max_sigma_m, max_sigma_deg, max_free_space, max_slide_gain, min_constraint_share, area_waiver_share
     publish_tf: bool
     qos_reliability: str
     qos_depth: int
@@ -351,6 +356,7 @@ class NodeConfig:
                 min_structure_inliers=as_float("min_structure_inliers", 0.0),
                 inlier_distance=as_float("inlier_distance", 0.0),
                 inlier_ring_share=as_float("inlier_ring_share", 0.0),
+                tilt_floor_share=as_float("tilt_floor_share", 0.0),
                 max_sigma_m=as_float("max_sigma_m", 0.0),
                 max_sigma_deg=as_float("max_sigma_deg", 0.0),
                 max_free_space=as_float("max_free_space", 0.0),
