@@ -95,7 +95,11 @@
     max_outage: 1.0
     # verification: reject a pair when more than this fraction of the source's structure lies
     # where the target scan saw through (free space; 1 = off)
-    max_free_space: 0.1
+    max_free_space: 0.075
+    # verification: the free-space fraction leaves out this many of its 36 azimuth sectors (10
+    # deg), those with the most points in free space (traffic that moved between the scans); 0
+    # = all
+    free_space_trim_sectors: 3
     # verification: where the weakest direction is weakly constrained, reject a pair whose
     # pose, slid 0.75-5 m along it, scores more than this higher (ambiguous, as in a street
     # canyon; 1 = off)

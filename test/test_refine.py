@@ -509,3 +509,34 @@ def test_a_sparse_sensor_s_roll_and_pitch_sigma_is_floored_by_its_channel_spacin
             assert sig[0] < 0.0999 and sig[1] < 0.0999, sig
     with pytest.raises(ValueError, match="tilt_floor_share"):
         RefineConfig(tilt_floor_share=-1.0)
+
+
+def test_free_space_leaves_out_the_few_sectors_a_moving_car_fills():
+    """The street of facades and poles, with a van (a 6 x 2 x 2.5 m box) that drove into
+    the road between the two scans: under the true motion its returns lie where the other
+    scan saw through, all within two azimuth sectors. The untrimmed fraction counts them;
+    the default, trimming the 3 worst of 36 sectors, does not. A slide of the whole scene
+    along the street stays in free space across many sectors, trimmed or not."""
+    from regformer_ros.registration.refine import free_space_fraction, free_space_image
+
+    rng = np.random.default_rng(3)
+    world = _street(rng)
+    car = np.c_[rng.uniform(10.0, 16.0, 8000), rng.uniform(-3.7, -1.7, 8000),
+                rng.uniform(-1.7, 0.8, 8000)]
+    tgt, src = _seen_from(world, 0.0), _seen_from(np.r_[world, car], 6.0)
+    cfg = RefineConfig()
+    img = free_space_image(tgt.astype(np.float64), cfg.free_space_cell_deg)
+
+    def free(dx, trim):
+        T = make_transform(None, [6.0 + dx, 0.0, 0.0])
+        p = src @ T[:3, :3].T + T[:3, 3]
+        return free_space_fraction(img, p, cfg.free_space_cell_deg, cfg.free_space_margin_m,
+                                   cfg.free_space_margin_frac, trim)
+
+    assert cfg.free_space_trim_sectors == 3
+    assert free(0.0, 0) > cfg.max_free_space          # the van alone would reject the pair
+    assert free(0.0, 3) < 0.02
+    for dx in (-4.0, 4.0):
+        assert free(dx, 3) > cfg.max_free_space, dx
+    with pytest.raises(ValueError, match="free_space_trim_sectors"):
+        RefineConfig(free_space_trim_sectors=36)

@@ -59,6 +59,9 @@ REFINE_MODES = ("gicp", "none")
 #: Fine results closer than this are one hypothesis (its ``support`` lists every seed).
 _SAME_SOLUTION_M = 0.05
 _SAME_SOLUTION_DEG = 0.2
+#: Azimuth sectors of the free-space measure (10 deg each), of which the worst are trimmed
+#: (``RefineConfig.free_space_trim_sectors``).
+FREE_SPACE_SECTORS = 36
 
 
 class RefineError(RuntimeError):
@@ -150,6 +153,16 @@ class RefineConfig:
             A hypothesis that slides scans along a street keeps facades on facades (the
             inlier fraction stays high) but moves poles, trunks and cars into the road the
             other scan saw through.
+        free_space_trim_sectors: the free-space fraction leaves out this many of its 36
+            azimuth sectors (10 deg each): those where most points lie in free space. Traffic moves
+            between the scans of a right pair and puts its returns where the other scan saw
+            through, in a few sectors: on the development towns 8501-8505 (gap 10) 73-96 % of a
+            right pair's free-space points sat in its 3 worst sectors, against 44-64 % for
+            wrong poses, which spread them all around. 0 = every sector counts. Trimmed, right
+            pairs reached at most 0.062 there (VLP-16 gap 10; untrimmed 0.106), 0.016 on dev
+            canyons and streets (7703, 8541-8544) and 0.015 on the real drives, while the one
+            wrong pose that passed every other check (real HDL-32E, slid 6.5 m) had 0.094
+            (untrimmed 0.119): hence ``max_free_space`` 0.075.
         max_slide_gain, slide_check_share: where the inlier surface constrains its weakest
             direction weakly (``Score.constraint_share`` below slide_check_share), the
             selected hypothesis is slid along that direction by 0.75-5 m both ways and
@@ -197,7 +210,8 @@ class RefineConfig:
     free_space_cell_deg: float = 1.0
     free_space_margin_m: float = 0.5
     free_space_margin_frac: float = 0.05
-    max_free_space: float = 0.1
+    max_free_space: float = 0.075
+    free_space_trim_sectors: int = 3
     max_slide_gain: float = 0.035
     slide_check_share: float = 0.15
 
@@ -247,6 +261,11 @@ class RefineConfig:
             raise ValueError("refine max_channel_spacing_deg must be >= 0")
         if not (math.isfinite(self.tilt_floor_share) and self.tilt_floor_share >= 0):
             raise ValueError("refine tilt_floor_share must be >= 0 (0 = off)")
+        if isinstance(self.free_space_trim_sectors, bool) or not isinstance(
+                self.free_space_trim_sectors, int) or not \
+                0 <= self.free_space_trim_sectors < FREE_SPACE_SECTORS:
+            raise ValueError(f"refine free_space_trim_sectors must be an integer in 0-"
+                             f"{FREE_SPACE_SECTORS - 1}")
         if not 0 <= self.max_free_space <= 1:
             raise ValueError("refine max_free_space must be in [0, 1] (1 = off)")
         if not 0 <= self.min_seed_overlap <= 1:
@@ -328,7 +347,8 @@ class Score:
         weakest: (3,) unit vector, that weakest direction in the source frame (None when no
             point is an inlier).
         free_space: of the overlapping source structure points whose direction the target
-            saw, the fraction lying in the target's free space (NaN when none could be
+            saw, the fraction lying in the target's free space, outside the
+            ``free_space_trim_sectors`` worst azimuth sectors (NaN when none could be
             checked).
     """
 
@@ -493,10 +513,16 @@ def free_space_image(xyz: np.ndarray, cell_deg: float) -> np.ndarray:
 
 
 def free_space_fraction(image: np.ndarray, p: np.ndarray, cell_deg: float, margin_m: float,
-                        margin_frac: float) -> float:
+                        margin_frac: float, trim_sectors: int = 0) -> float:
     """Fraction of the points ``p`` (M, 3), in the image's sensor frame, that lie in its free
     space (nearer than the cell's range minus the margin), among those whose cell holds a
-    return; NaN when none does."""
+    return; NaN when none does.
+
+    ``trim_sectors``: the points of this many 10 deg azimuth sectors (of
+    ``FREE_SPACE_SECTORS``), those with the most points in free space, are left out of both
+    counts.
+    A moving car, or a pedestrian, puts the other scan's returns where this one saw through
+    in one or two sectors; a wrong pose puts them all around."""
     if len(p) == 0:
         return float("nan")
     idx, r, _ = _cells(p, cell_deg)
@@ -505,8 +531,21 @@ def free_space_fraction(image: np.ndarray, p: np.ndarray, cell_deg: float, margi
     known = np.isfinite(seen)
     if not known.any():
         return float("nan")
+    q = np.asarray(p)[ok][known]
     seen, r = seen[known], r[ok][known]
-    return float((r < seen - (margin_m + margin_frac * seen)).mean())
+    free = r < seen - (margin_m + margin_frac * seen)
+    if trim_sectors <= 0:
+        return float(free.mean())
+    az = np.arctan2(q[:, 1], q[:, 0])
+    sector = np.floor((az + math.pi) * (FREE_SPACE_SECTORS / (2 * math.pi))).astype(np.int64)
+    sector %= FREE_SPACE_SECTORS
+    n_free = np.bincount(sector[free], minlength=FREE_SPACE_SECTORS)
+    n_known = np.bincount(sector, minlength=FREE_SPACE_SECTORS)
+    worst = np.argsort(-n_free, kind="stable")[:trim_sectors]
+    rest = int(n_known.sum() - n_known[worst].sum())
+    if rest == 0:
+        return float("nan")
+    return float((n_free.sum() - n_free[worst].sum()) / rest)
 
 
 class GeometricRefiner:
@@ -613,7 +652,8 @@ class GeometricRefiner:
             if target.free is None:
                 target.free = free_space_image(target.fine_xyz, c.free_space_cell_deg)
             free = free_space_fraction(target.free, p[inside][st], c.free_space_cell_deg,
-                                       c.free_space_margin_m, c.free_space_margin_frac)
+                                       c.free_space_margin_m, c.free_space_margin_frac,
+                                       c.free_space_trim_sectors)
         return Score(frac_st, float(ok.mean()), n_st, constraint, free, share, weakest)
 
     # ------------------------------------------------------------------ refinement

@@ -103,6 +103,10 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
                        "verification: reject a pair when more than this fraction of the "
                        "source's structure lies where the target scan saw through (free "
                        "space; 1 = off)"),
+    "free_space_trim_sectors": (RefineConfig.free_space_trim_sectors,
+                                "verification: the free-space fraction leaves out this many of "
+                                "its 36 azimuth sectors (10 deg), those with the most points in "
+                                "free space (traffic that moved between the scans); 0 = all"),
     "max_slide_gain": (RefineConfig.max_slide_gain,
                        "verification: where the weakest direction is weakly constrained, reject "
                        "a pair whose pose, slid 0.75-5 m along it, scores more than this higher "
@@ -167,8 +171,8 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
 #: and log pacing). Every other parameter is read-only: set at start, refused afterwards.
 LIVE_PARAMETERS: Tuple[str, ...] = (
     "min_structure_inliers", "inlier_distance", "inlier_ring_share", "tilt_floor_share",
-    "max_sigma_m", "max_sigma_deg",
-    "max_free_space", "max_slide_gain", "min_constraint_share", "area_waiver_share",
+    "max_sigma_m", "max_sigma_deg", "max_free_space", "free_space_trim_sectors",
+    "max_slide_gain", "min_constraint_share", "area_waiver_share",
     "on_reject", "max_outage", "pose_covariance_diagonal", "twist_covariance_diagonal",
     "relative_covariance_diagonal", "relative_covariance_floor", "on_time_jump",
     "time_jump_threshold", "on_frame_change", "path_max_poses", "path_interval",
@@ -237,7 +241,7 @@ class NodeConfig:
     network_every: int
     on_reject: str
     max_outage: float
-    refine_config: RefineConfig    # fine_voxel, refine_max_range, refine_threads, min_structure_inliers, inlier_distance, inlier_ring_share, tilt_floor_share, max_sigma_m, max_sigma_deg, max_free_space, max_slide_gain, min_constraint_share, area_waiver_share
+    refine_config: RefineConfig    # fine_voxel, refine_max_range, refine_threads, min_structure_inliers, inlier_distance, inlier_ring_share, tilt_floor_share, max_sigma_m, max_sigma_deg, max_free_space, free_space_trim_sectors, max_slide_gain, min_constraint_share, area_waiver_share
     publish_tf: bool
     qos_reliability: str
     qos_depth: int
@@ -360,6 +364,7 @@ class NodeConfig:
                 max_sigma_m=as_float("max_sigma_m", 0.0),
                 max_sigma_deg=as_float("max_sigma_deg", 0.0),
                 max_free_space=as_float("max_free_space", 0.0),
+                free_space_trim_sectors=as_int("free_space_trim_sectors", 0),
                 max_slide_gain=as_float("max_slide_gain", 0.0),
                 min_constraint_share=as_float("min_constraint_share", 0.0),
                 area_waiver_share=as_float("area_waiver_share", 0.0))
