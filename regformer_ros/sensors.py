@@ -136,13 +136,14 @@ def _histogram_channels(el: np.ndarray, r: np.ndarray) -> np.ndarray:
     if len(e) == 0:
         return e
     lo, hi = math.floor(e.min()) - 1, math.ceil(e.max()) + 1
-    hist, edges = np.histogram(e, bins=np.arange(lo, hi + 0.05, 0.05))
+    n_bins = int(round((hi - lo) / 0.05))
+    hist = np.bincount(np.minimum(((e - lo) / 0.05).astype(np.int64), n_bins - 1),
+                       minlength=n_bins)
     k = np.convolve(hist, np.ones(3) / 3, mode="same")
     floor = max(5.0, 0.02 * np.median(k[k > 0]))
     mid = k[1:-1]
     peaks = 1 + np.flatnonzero((mid >= k[:-2]) & (mid > k[2:]) & (mid > floor))
-    centres = 0.5 * (edges[:-1] + edges[1:])
-    return _merge_channels(centres[peaks])
+    return _merge_channels(lo + 0.05 * (peaks + 0.5))
 
 
 #: Points :func:`channel_spacing_deg` samples from a scan (evenly); enough for 128 channels.
@@ -163,13 +164,14 @@ def channel_spacing_deg(xyz: np.ndarray) -> float:
     Args:
         xyz: (N, 3+) points in the LiDAR's own frame (not levelled by a mount rotation).
     """
-    xyz = np.asarray(xyz)[:, :3]
-    step = max(1, len(xyz) // SPACING_SAMPLE_POINTS)
-    el, r = _elevations_deg(xyz[::step])
-    far = r > FAR_M
+    xyz = np.asarray(xyz)
+    q = np.asarray(xyz[:: max(1, len(xyz) // SPACING_SAMPLE_POINTS), :3], dtype=np.float32)
+    h2 = q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1]
+    far = np.isfinite(h2) & np.isfinite(q[:, 2]) & (h2 + q[:, 2] * q[:, 2] > FAR_M ** 2)
     if far.sum() < 16 * MIN_CHANNEL_POINTS:
         return math.nan
-    channels = _histogram_channels(el[far], r[far])
+    el = np.degrees(np.arctan2(q[far, 2], np.sqrt(h2[far]))).astype(np.float64)
+    channels = _histogram_channels(el, None)
     if len(channels) < 3:
         return math.nan
     return float(np.median(-np.diff(channels)))
