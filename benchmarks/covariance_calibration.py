@@ -68,8 +68,13 @@ def pair_nees(pipe, seq: KittiSequence, gap: int, stride: int):
     return np.array(errs).reshape(-1, 6), np.array(covs).reshape(-1, 6, 6)
 
 
-def odometry_nees(pipe, seq: KittiSequence):
-    """(errors, covariances) of the accumulated odometry pose at every verified scan."""
+def odometry_nees(pipe, seq: KittiSequence, ref_var=None):
+    """(errors, covariances) of the accumulated odometry pose at every verified scan.
+
+    ``ref_var`` (6,): the reference's own per-pair variance; a reference that is itself a
+    registration chain drifts like a random walk, so at scan k its pose carries k times it
+    (the two references of the HDL-32E drive disagree by 5.0 / 17.4 cm at gaps 1 / 10,
+    about sqrt(10) apart), added to the covariance here."""
     odo = Odometry(pipe, gap=1)
     P0 = seq.poses_lidar[0]
     errs, covs = [], []
@@ -78,7 +83,7 @@ def odometry_nees(pipe, seq: KittiSequence):
         if i == 0 or not step.accepted:
             continue
         errs.append(pose_difference(step.pose_lidar, invert_transform(P0) @ seq.poses_lidar[i]))
-        covs.append(step.pose_cov)
+        covs.append(step.pose_cov + (0.0 if ref_var is None else i * np.diag(ref_var)))
     return np.array(errs).reshape(-1, 6), np.array(covs).reshape(-1, 6, 6)
 
 
@@ -94,7 +99,8 @@ def main(argv=None) -> int:
     p.add_argument("--ref-sigma", nargs=2, type=float, action="append", default=None,
                    metavar=("M", "DEG"),
                    help="the reference's own per-pair sigma (translation m, rotation deg), "
-                        "added to every pair variance (not the odometry's); one per --seq, in "
+                        "added to every pair variance, and k times to the odometry's at scan k "
+                        "(a chained reference drifts as a random walk); one per --seq, in "
                         "order (default 0: exact truth, as in simulated towns)")
     p.add_argument("--weights", default="default")
     p.add_argument("--device", default="cpu")
@@ -118,13 +124,13 @@ def main(argv=None) -> int:
         jobs = [(f"pairs gap {g}", lambda g=g: pair_nees(pipe, seq, g, args.stride))
                 for g in args.gaps]
         if not args.no_odometry:
-            jobs.append(("odometry", lambda: odometry_nees(pipe, seq)))
+            jobs.append(("odometry", lambda: odometry_nees(pipe, seq, ref_var)))
         for what, job in jobs:
             e, c = job()
             if not len(e):
                 print(f"{name:>16} {what:>12}: no verified pair")
                 continue
-            v = nees(e, c, ref_var if what != "odometry" else None)
+            v = nees(e, c, ref_var if what != "odometry" else None)  # odometry: added above
             row = {"seq": name, "what": what, "n": len(e), "nees": v.tolist(),
                    "ref_var": ref_var,
                    "rms_error": np.sqrt(np.mean(e ** 2, axis=0)).tolist(),
