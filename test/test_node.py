@@ -809,12 +809,15 @@ def test_parameters_are_read_only_or_live_over_dds_and_the_ring_field_names_the_
         assert not r.successful and "read-only" in r.reason
         r = set_param("max_outage", -1.0)
         assert not r.successful and "max_outage must be a number >= 0" in r.reason
-        r = set_param("inlier_distance", 0.001)   # 1 mm: nothing verifies any more
-        assert r.successful, r.reason
+        # 1 mm and no ring allowance (this is a VLP-16): nothing verifies any more
+        for name, value in (("inlier_distance", 0.001), ("inlier_ring_share", 0.0)):
+            r = set_param(name, value)
+            assert r.successful, r.reason
         for k in range(3, 6):
             send(k)
-        r = set_param("inlier_distance", 0.3)
-        assert r.successful, r.reason
+        for name, value in (("inlier_distance", 0.3), ("inlier_ring_share", 0.5)):
+            r = set_param(name, value)
+            assert r.successful, r.reason
         for k in range(6, 9):
             send(k)
         # (topics are not ordered against each other: the last pair may follow its odometry)
