@@ -567,6 +567,31 @@ def test_an_outage_grows_the_covariance_with_time_and_never_moves_the_pose_back(
     assert np.diag(rejected[-1].twist_cov)[0] >= float(xi[:3] @ xi[:3])
 
 
+
+def test_rejects_before_any_velocity_is_known_cover_an_unknown_speed():
+    """The first scans do not verify (an open place at the start of a drive): no velocity
+    is known, so the pose stays at the first scan's while the vehicle moves on. Its
+    covariance must cover any speed up to unknown_speed: (u t)^2 per translation axis,
+    (w t)^2 per rotation axis, on top of the outage terms; the twist covariance u^2. The
+    held pose's real error (a drive at about 10 m/s) stays within that sigma."""
+    P = trajectory(12)           # about 1 m per 0.1 s scan along x
+    place = ["a"] + ["garbage"] * 3 + ["b"] * 8
+    reg = Verified(P, {i: (p if p != "garbage" else f"g{i}") for i, p in enumerate(place)})
+    odo = Odometry(reg, gap=1, outage_accel=(3.0, 1.0), unknown_speed=(20.0, 1.0))
+    steps = run(odo, range(12))
+    assert [s.accepted for s in steps[:4]] == [True, False, False, False]
+    for k in (1, 2, 3):
+        t = 0.1 * k
+        var_x = np.diag(steps[k].pose_cov)[0]
+        assert var_x >= (20.0 * t) ** 2, (k, var_x)
+        assert np.diag(steps[k].pose_cov)[5] >= (1.0 * t) ** 2
+        assert np.diag(steps[k].twist_cov)[0] >= 20.0 ** 2
+        err = np.linalg.norm(steps[k].pose[:3, 3] - (invert_transform(P[0]) @ P[k])[:3, 3])
+        assert err ** 2 / var_x < 1.0, (k, err, var_x)
+    with pytest.raises(ValueError, match="unknown_speed"):
+        Odometry(reg, gap=1, unknown_speed=(-1.0, 1.0))
+
+
 def test_motion_compensation_matches_the_exponential_and_undoes_a_rolling_shutter():
     from regformer_ros.data.simulate import SimConfig, Simulator
     from regformer_ros.odometry.deskew import motion_compensate

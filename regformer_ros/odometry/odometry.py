@@ -282,6 +282,10 @@ class Odometry:
         reject_covariance: (6,) diagonal floor of a rejected scan's pose covariance.
         max_prior_gap_s: no constant-velocity prior for a scan more than this many seconds
             after the last accepted one (the motion since is unknown).
+        unknown_speed: (m/s, rad/s) the motion a rejected scan's covariance allows for while
+            no velocity is known (before two scans have verified, and after re-anchoring):
+            see "Outages" below. 20 m/s covers a road vehicle at 72 km/h; a slower robot
+            can give its own top speed.
         outage_accel: (m/s^2, rad/s^2) the unknown acceleration an outage's covariance allows
             for (see "Outages" below).
         deskew: motion-compensate scans that carry per-point times (``Scan.times``) with
@@ -323,8 +327,12 @@ class Odometry:
     (a t^2 / 2)^2 + (|v| max(0, t - max_prior_gap_s))^2 (a = outage_accel[0], v the last
     velocity: the motion the held pose no longer follows), each rotation variance the same
     with the angular terms. The twist is the last velocity while extrapolating, zero once
-    the pose is held, with a covariance that covers the difference ((a t)^2 + v^2). A
-    rejected scan never enters the local map.
+    the pose is held, with a covariance that covers the difference ((a t)^2 + v^2). While no
+    velocity is known (the first scans, or just after re-anchoring) the pose stays where the
+    last verified scan was, and the variances gain (u t)^2 with u = ``unknown_speed`` (the
+    twist's u^2): on an open simulated town whose first pairs did not verify, the held pose
+    was 4.6 m behind at a published sigma of 1.0 m before this term. A rejected scan never
+    enters the local map.
 
     Not thread-safe: the node serialises :meth:`process` and :meth:`reset` with a lock.
     """
@@ -336,6 +344,7 @@ class Odometry:
                  reject_inflation: float = 100.0,
                  reject_covariance: Sequence[float] = (1.0, 1.0, 1.0, 0.1, 0.1, 0.1),
                  max_prior_gap_s: float = 1.0, outage_accel: Sequence[float] = (3.0, 1.0),
+                 unknown_speed: Sequence[float] = (20.0, 1.0),
                  deskew: bool = True,
                  deskew_passes: int = 2, network: str = "always", network_every: int = 10,
                  level: bool = True):
@@ -366,6 +375,11 @@ class Odometry:
             raise ValueError(f"outage_accel needs 2 finite non-negative values (m/s^2, "
                              f"rad/s^2), got {list(acc)}")
         self.outage_accel = acc
+        u = np.asarray(unknown_speed, dtype=np.float64).reshape(-1)
+        if u.shape != (2,) or not np.isfinite(u).all() or (u < 0).any():
+            raise ValueError(f"unknown_speed needs 2 finite non-negative values (m/s, rad/s), "
+                             f"got {list(u)}")
+        self.unknown_speed = u
         self.deskew = bool(deskew)
         if int(deskew_passes) not in (1, 2):
             raise ValueError(f"deskew_passes must be 1 or 2, got {deskew_passes}")
@@ -719,7 +733,8 @@ class Odometry:
         t = max(0.0, (scan.stamp_ns - last.stamp_ns) * 1e-9)
         horizon = self.max_prior_gap_ns * 1e-9
         xi = self.velocity(last.stamp_ns)     # the last velocity (None: unknown)
-        if xi is None:
+        unknown = xi is None
+        if unknown:
             xi = np.zeros(6)
         # extrapolated up to the horizon, then held: never back towards the last verified pose
         pose_lidar = orthonormalize(last.pose_lidar @ se3_exp(xi * min(t, horizon)))
@@ -731,6 +746,9 @@ class Odometry:
         held = max(0.0, t - horizon)
         var_p = (0.5 * acc * t * t) ** 2 + (np.linalg.norm(xi[:3]) * held) ** 2
         var_r = (0.5 * ang * t * t) ** 2 + (np.linalg.norm(xi[3:]) * held) ** 2
+        u_p, u_r = self.unknown_speed if unknown else (0.0, 0.0)
+        var_p += (u_p * t) ** 2
+        var_r += (u_r * t) ** 2
         growth = np.diag([var_p] * 3 + [var_r] * 3)
         lidar_cov = floor_covariance(self.reject_inflation * (self.pose_cov + self._typical_rel),
                                      self.reject_covariance)
@@ -744,7 +762,8 @@ class Odometry:
         twist = v.copy() if held == 0.0 else np.zeros(6)
         vv = float(v[:3] @ v[:3]) if held > 0.0 else 0.0
         ww = float(v[3:] @ v[3:]) if held > 0.0 else 0.0
-        twist_cov = np.diag([(acc * t) ** 2 + vv] * 3 + [(ang * t) ** 2 + ww] * 3)
+        twist_cov = np.diag([(acc * t) ** 2 + vv + u_p ** 2] * 3
+                            + [(ang * t) ** 2 + ww + u_r ** 2] * 3)
         step = OdometryStep(
             index=self.n_frames, stamp_ns=scan.stamp_ns, frame_id=scan.frame_id,
             pose_lidar=pub, pose=E @ pub @ E_inv, pose_cov=pose_cov, twist=twist,
