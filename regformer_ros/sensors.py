@@ -159,7 +159,7 @@ def channel_spacing_deg(xyz: np.ndarray) -> float:
     sensor's.
 
     A channel that saw only sky is missing from the peaks, so its two neighbours' gap counts
-    double; the median over all gaps is not moved by a few of those. About 1-3 ms.
+    double; the median over all gaps is not moved by a few of those. About 1 ms.
 
     Args:
         xyz: (N, 3+) points in the LiDAR's own frame (not levelled by a mount rotation).
