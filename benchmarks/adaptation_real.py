@@ -9,7 +9,8 @@ two (with one drive, K = 0 and S = the number of --strides):
                                same gaps then span the larger motions a faster drive has;
               sequence 10+K    a fresh simulated town of the drive's sensor WITH its poses
                                (--rehearse-seed + K): rehearsal, labelled simulated pairs next
-                               to the real ones in every epoch;
+                               to the real ones in every epoch; with --rehearse-towns N,
+                               sequences 10+K*N .. 10+K*N+N-1, seeds + 1000 j for town j;
   heldout/    sequence K       the second half with its reference poses (never trained on);
   firsthalf/  sequence K       the first half with its reference poses (scores the teacher).
 Then: the network alone (``--refine none``) on each held-out half before; ``regformer train
@@ -86,6 +87,8 @@ def main(argv=None) -> int:
                    help="seed of the labelled simulated town trained next to the real pairs, "
                         "one per drive (seed + K; 0 = no rehearsal)")
     p.add_argument("--rehearse-frames", type=int, default=60)
+    p.add_argument("--rehearse-towns", type=int, default=1,
+                   help="rehearsal towns per drive (town j: seed --rehearse-seed + K + 1000 j)")
     p.add_argument("--rehearse-sensor", default=None,
                    help="sensor preset of the rehearsal towns (default: each drive's own, so "
                         "the simulated pairs fill the same image as the real ones; kitti if "
@@ -121,17 +124,18 @@ def main(argv=None) -> int:
                            sid=f"{k * ns + i:02d}")
             write_part(seq, work / "firsthalf", range(0, half), poses=True, sid=f"{k:02d}")
             write_part(seq, work / "heldout", range(half, len(seq)), poses=True, sid=f"{k:02d}")
-        if args.rehearse_seed:
-            rid = f"{10 + k:02d}"
+        for j in range(args.rehearse_towns if args.rehearse_seed else 0):
+            rid = f"{10 + k * args.rehearse_towns + j:02d}"
             train_seqs.append(rid)
             if not (work / "unlabelled" / "poses" / f"{rid}.txt").is_file():
                 name = args.rehearse_sensor or (sensor if sensor in SENSOR_PRESETS else "kitti")
                 simulate_sequence(work / "unlabelled", rid,
-                                  SimConfig(seed=args.rehearse_seed + k,
+                                  SimConfig(seed=args.rehearse_seed + k + 1000 * j,
                                             frames=args.rehearse_frames, scene="random",
                                             randomize=True, sensor=SENSOR_PRESETS[name]),
                                   progress=False, overwrite=True)
     res = {"drives": drives, "weights": args.weights, "rehearse_seed": args.rehearse_seed,
+           "rehearse_towns": args.rehearse_towns, "rehearse_frames": args.rehearse_frames,
            "rehearse_sensor": args.rehearse_sensor or "each drive's", "lr": args.lr,
            "gaps": args.gaps, "strides": args.strides, "time_limit": args.time_limit}
     for d in drives:
