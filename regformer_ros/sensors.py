@@ -150,7 +150,7 @@ def _histogram_channels(el: np.ndarray, r: np.ndarray) -> np.ndarray:
 SPACING_SAMPLE_POINTS = 20000
 
 
-def channel_spacing_deg(xyz: np.ndarray) -> float:
+def channel_spacing_deg(xyz: np.ndarray, level_rotation: Optional[np.ndarray] = None) -> float:
     """The typical elevation step between neighbouring channels of one scan, degrees: the
     median gap between the peaks of the elevation histogram of its returns beyond ``FAR_M``
     (a VLP-16: 2.0, an HDL-32E: 1.33, KITTI's HDL-64E: 0.3-0.35). NaN when fewer than three
@@ -162,10 +162,16 @@ def channel_spacing_deg(xyz: np.ndarray) -> float:
     double; the median over all gaps is not moved by a few of those. About 1 ms.
 
     Args:
-        xyz: (N, 3+) points in the LiDAR's own frame (not levelled by a mount rotation).
+        xyz: (N, 3+) points in the LiDAR's own frame, or levelled by ``level_rotation``.
+        level_rotation: (3, 3) the rotation (LiDAR -> level frame) that levelled ``xyz``; the
+            sample is rotated back first, into the frame where each channel has one
+            elevation. None: ``xyz`` is in the LiDAR's own frame.
     """
     xyz = np.asarray(xyz)
-    q = np.asarray(xyz[:: max(1, len(xyz) // SPACING_SAMPLE_POINTS), :3], dtype=np.float32)
+    q = xyz[:: max(1, len(xyz) // SPACING_SAMPLE_POINTS), :3]
+    if level_rotation is not None:
+        q = q.astype(np.float64) @ np.asarray(level_rotation, dtype=np.float64)
+    q = np.asarray(q, dtype=np.float32)
     h2 = q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1]
     far = np.isfinite(h2) & np.isfinite(q[:, 2]) & (h2 + q[:, 2] * q[:, 2] > FAR_M ** 2)
     if far.sum() < 16 * MIN_CHANNEL_POINTS:

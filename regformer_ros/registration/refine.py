@@ -36,7 +36,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from ..geometry import floor_covariance
-from ..sensors import SPACING_SAMPLE_POINTS, channel_spacing_deg
+from ..sensors import channel_spacing_deg
 
 try:  # small_gicp is a hard dependency of refinement, imported lazily for a clear error
     import small_gicp as _sg
@@ -525,20 +525,18 @@ def free_space_fraction(image: np.ndarray, p: np.ndarray, cell_deg: float, margi
     in one or two sectors; a wrong pose puts them all around."""
     if len(p) == 0:
         return float("nan")
-    idx, r, _ = _cells(p, cell_deg)
+    idx, r, (_, cols) = _cells(p, cell_deg)
     ok = idx >= 0
     seen = image.reshape(-1)[idx[ok]]
     known = np.isfinite(seen)
     if not known.any():
         return float("nan")
-    q = np.asarray(p)[ok][known]
     seen, r = seen[known], r[ok][known]
     free = r < seen - (margin_m + margin_frac * seen)
     if trim_sectors <= 0:
         return float(free.mean())
-    az = np.arctan2(q[:, 1], q[:, 0])
-    sector = np.floor((az + math.pi) * (FREE_SPACE_SECTORS / (2 * math.pi))).astype(np.int64)
-    sector %= FREE_SPACE_SECTORS
+    # each point's sector from its image column (the azimuth _cells already binned)
+    sector = (idx[ok][known] % cols) * FREE_SPACE_SECTORS // cols
     n_free = np.bincount(sector[free], minlength=FREE_SPACE_SECTORS)
     n_known = np.bincount(sector, minlength=FREE_SPACE_SECTORS)
     worst = np.argsort(-n_free, kind="stable")[:trim_sectors]
@@ -602,10 +600,7 @@ class GeometricRefiner:
         structure = np.abs(normals[:, 2]) < c.structure_max_normal_z
         # measured whatever inlier_ring_share is now: that setting is live, a scan's
         # preprocessing is not redone
-        own = p if level_rotation is None else (
-            p[:: max(1, len(p) // SPACING_SAMPLE_POINTS)].astype(np.float64)
-            @ np.asarray(level_rotation, dtype=np.float64))
-        deg = channel_spacing_deg(own)
+        deg = channel_spacing_deg(p, level_rotation)
         spacing = math.radians(min(deg, c.max_channel_spacing_deg)) if math.isfinite(deg) else 0.0
         return GeoCloud(fine, fine_tree, coarse, coarse_tree, fine_xyz, normals, structure,
                         c.max_range, (time.perf_counter() - t0) * 1e3,
