@@ -94,6 +94,9 @@ def main(argv=None) -> int:
                         "the simulated pairs fill the same image as the real ones; kitti if "
                         "auto)")
     p.add_argument("--time-limit", default="30m")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="stop after this many optimiser steps (with --time-limit, whichever "
+                        "comes first: a step budget keeps runs comparable on a loaded machine)")
     p.add_argument("--lr", type=float, default=5e-5)
     p.add_argument("--gaps", type=int, nargs="+", default=list(range(1, 11)))
     p.add_argument("--strides", type=int, nargs="+", default=[1],
@@ -137,7 +140,8 @@ def main(argv=None) -> int:
     res = {"drives": drives, "weights": args.weights, "rehearse_seed": args.rehearse_seed,
            "rehearse_towns": args.rehearse_towns, "rehearse_frames": args.rehearse_frames,
            "rehearse_sensor": args.rehearse_sensor or "each drive's", "lr": args.lr,
-           "gaps": args.gaps, "strides": args.strides, "time_limit": args.time_limit}
+           "gaps": args.gaps, "strides": args.strides, "time_limit": args.time_limit,
+           "max_steps": args.max_steps}
     for d in drives:
         for g in args.eval_gap:
             d["before"][g] = evaluate(work / "heldout", d["heldout"], args.weights, g,
@@ -150,7 +154,8 @@ def main(argv=None) -> int:
     _adaptation.fine_tune(work / "unlabelled", train_seqs, args.weights, args.gaps, args.lr,
                           args.threads, run, adapted,
                           extra=["--sensor", train_sensor, "--save-every", "50",
-                                 "--time-limit", args.time_limit])
+                                 "--time-limit", args.time_limit,
+                                 *(["--max-steps", str(args.max_steps)] if args.max_steps else [])])
     res["train_s"] = round(time.perf_counter() - t0, 1)
     steps = read_metrics(run / "metrics.csv")["train"]["step"]
     res["steps"] = int(steps[-1]) if len(steps) else None

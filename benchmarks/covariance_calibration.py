@@ -8,14 +8,20 @@ NEES per axis is the mean of e_k^2 / C_kk over the pairs (1 = consistent; above 
 covariance is optimistic, below 1 conservative). The factor that would make an axis
 consistent is ``covariance_scale * NEES``; the script prints it per axis and the largest.
 
-The odometry (``regformer run``'s loop, local map) is checked the same way: at every scan
-the accumulated pose's error against the reference pose, over the published pose
-covariance. The pair covariances are the published ones: the Hessian covariance with the
-odometry's relative floor (``DEFAULT_RELATIVE_FLOOR``).
+The "pairs" rows are the pair pipeline's estimates with the Hessian covariance and the
+odometry's relative floor (``DEFAULT_RELATIVE_FLOOR``): what the node publishes with
+``odometry_mode:=pairs``. The odometry (``regformer run``'s loop, local map, the node's
+default) is checked the same way: "odometry", at every scan the accumulated pose's error
+against the reference pose over the published pose covariance; "published rel", the
+published relative pose of every scan (the map-refined motion) over its published
+covariance (``Odometry(map_disagreement=True)``: the pair's plus the map's move;
+``--no-map-disagreement``: the pair's alone, as before 2026-12-20).
 
 Reference quality matters: on real drives the references are registration chains (1.7-17 cm
 agreement, ``../shared/data/README.md``), so there the NEES also holds the reference's own
-error; simulated towns have exact truth.
+error; simulated towns have exact truth. ``benchmarks/anchored_reference.py`` writes a
+reference that hardly drifts (every scan registered to an anchor scan) for the odometry rows
+(``--ref-model anchored``).
 
     .venv/bin/python benchmarks/covariance_calibration.py \\
         --seq .cache/sim_test21:00 --seq .cache/real/kitti_raw:00 --gaps 1 10 --stride 2
@@ -68,23 +74,33 @@ def pair_nees(pipe, seq: KittiSequence, gap: int, stride: int):
     return np.array(errs).reshape(-1, 6), np.array(covs).reshape(-1, 6, 6)
 
 
-def odometry_nees(pipe, seq: KittiSequence, ref_var=None):
-    """(errors, covariances) of the accumulated odometry pose at every verified scan.
+def odometry_nees(pipe, seq: KittiSequence, ref_var=None, chained: bool = True,
+                  map_disagreement: bool = True):
+    """(errors, covariances) of the accumulated odometry pose at every verified scan, and
+    (errors, covariances) of the published relative pose of every verified scan (``regformer
+    run``'s loop: with the local map the map-refined motion, with its published covariance).
 
-    ``ref_var`` (6,): the reference's own per-pair variance; a reference that is itself a
-    registration chain drifts like a random walk, so at scan k its pose carries k times it
-    (the two references of the HDL-32E drive disagree by 5.0 / 17.4 cm at gaps 1 / 10,
-    about sqrt(10) apart), added to the covariance here."""
-    odo = Odometry(pipe, gap=1)
+    ``ref_var`` (6,): the reference's own variance, added to the covariance here. With
+    ``chained`` it is per pair: a reference that is itself a registration chain drifts like a
+    random walk, so at scan k its pose carries k times it (the two references of the HDL-32E
+    drive disagree by 5.0 / 17.4 cm at gaps 1 / 10, about sqrt(10) apart). Without, it is
+    per pose: an anchored reference (``benchmarks/anchored_reference.py``) does not drift."""
+    odo = Odometry(pipe, gap=1, map_disagreement=map_disagreement)
     P0 = seq.poses_lidar[0]
-    errs, covs = [], []
+    errs, covs, rel_errs, rel_covs = [], [], [], []
     for i in range(len(seq)):
         step = odo.process(seq.scan(i), int(round(seq.times[i] * 1e9)) + 1, "lidar")
         if i == 0 or not step.accepted:
             continue
         errs.append(pose_difference(step.pose_lidar, invert_transform(P0) @ seq.poses_lidar[i]))
-        covs.append(step.pose_cov + (0.0 if ref_var is None else i * np.diag(ref_var)))
-    return np.array(errs).reshape(-1, 6), np.array(covs).reshape(-1, 6, 6)
+        k = i if chained else 1
+        covs.append(step.pose_cov + (0.0 if ref_var is None else k * np.diag(ref_var)))
+        # the published relative pose (map-refined) and its covariance
+        rel_errs.append(pose_difference(step.relative_lidar,
+                                        seq.pair_gt(step.target_index, step.index)))
+        rel_covs.append(step.relative_cov)
+    shape = lambda a, *s: np.array(a).reshape(-1, *s)  # noqa: E731
+    return (shape(errs, 6), shape(covs, 6, 6)), (shape(rel_errs, 6), shape(rel_covs, 6, 6))
 
 
 def main(argv=None) -> int:
@@ -96,12 +112,20 @@ def main(argv=None) -> int:
     p.add_argument("--gaps", type=int, nargs="+", default=[1, 10])
     p.add_argument("--stride", type=int, default=2)
     p.add_argument("--no-odometry", action="store_true", help="pairs only")
+    p.add_argument("--no-map-disagreement", action="store_true",
+                   help="the odometry without Odometry(map_disagreement=...): the published "
+                        "relative covariance is the pair's alone (the behaviour before "
+                        "2026-12-20)")
     p.add_argument("--ref-sigma", nargs=2, type=float, action="append", default=None,
                    metavar=("M", "DEG"),
                    help="the reference's own per-pair sigma (translation m, rotation deg), "
                         "added to every pair variance, and k times to the odometry's at scan k "
                         "(a chained reference drifts as a random walk); one per --seq, in "
                         "order (default 0: exact truth, as in simulated towns)")
+    p.add_argument("--ref-model", choices=("chain", "anchored"), default="chain",
+                   help="chain (default): --ref-sigma is per pair, the odometry gets k times "
+                        "it at scan k; anchored: per pose (a reference written by "
+                        "anchored_reference.py), the odometry gets it once and a pair twice")
     p.add_argument("--weights", default="default")
     p.add_argument("--device", default="cpu")
     p.add_argument("--json", default=None)
@@ -118,21 +142,31 @@ def main(argv=None) -> int:
         if args.ref_sigma is not None:
             m, deg = args.ref_sigma[k]
             ref_var = [m * m] * 3 + [np.radians(deg) ** 2] * 3
+        pair_ref_var = ref_var
+        if ref_var is not None and args.ref_model == "anchored":
+            pair_ref_var = [2.0 * v for v in ref_var]     # two poses' errors
         root, _, s = spec.rpartition(":")
         seq = KittiSequence(root, s)
         name = f"{Path(root).name}:{s}"
         jobs = [(f"pairs gap {g}", lambda g=g: pair_nees(pipe, seq, g, args.stride))
                 for g in args.gaps]
+        results = {}
         if not args.no_odometry:
-            jobs.append(("odometry", lambda: odometry_nees(pipe, seq, ref_var)))
+            def odometry_jobs():
+                results["odo"], results["rel"] = odometry_nees(
+                    pipe, seq, ref_var, args.ref_model == "chain",
+                    not args.no_map_disagreement)
+                return results["odo"]
+            jobs.append(("odometry", odometry_jobs))
+            jobs.append(("published rel", lambda: results["rel"]))
         for what, job in jobs:
             e, c = job()
             if not len(e):
                 print(f"{name:>16} {what:>12}: no verified pair")
                 continue
-            v = nees(e, c, ref_var if what != "odometry" else None)  # odometry: added above
+            v = nees(e, c, pair_ref_var if what != "odometry" else None)  # odometry: above
             row = {"seq": name, "what": what, "n": len(e), "nees": v.tolist(),
-                   "ref_var": ref_var,
+                   "ref_var": ref_var, "ref_model": args.ref_model,
                    "rms_error": np.sqrt(np.mean(e ** 2, axis=0)).tolist(),
                    "factor_for_nees_1": (scale * v).tolist()}
             out["rows"].append(row)

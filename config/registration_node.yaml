@@ -120,6 +120,10 @@
     # floor of the relative pose covariance diagonal (GICP's Hessian covariance can be
     # optimistic)
     relative_covariance_floor: [0.0001, 0.0001, 0.0001, 1.0e-06, 1.0e-06, 1.0e-06]
+    # with odometry_mode local_map: add to the published relative covariance the square of how
+    # far the local map moved the pair's estimate, per axis (the published motion is the
+    # map's; the Hessian covariance is the pair's)
+    relative_covariance_map_shift: true
     # a cloud stamped more than time_jump_threshold s BEFORE the last one (a bag that loops or
     # restarts): reset = reset the odometry and start over from it; reject = skip it (and
     # every cloud until the stamps pass the last one again)

@@ -63,6 +63,37 @@ def test_real_kitti_pairs_match_the_reference(pipeline):
         assert s.estimate.levels is not None and s.estimate.seed
 
 
+@needs_real
+def test_the_published_relative_covariance_holds_the_local_maps_move(pipeline):
+    """With the local map the published motion is the map-refined one: its covariance is the
+    pair's (floored) plus the squared map-minus-pair difference per axis, and the pair's
+    alone with ``map_disagreement=False`` (real KITTI scans, where the map moves each pair by
+    millimetres)."""
+    from regformer_ros.geometry import floor_covariance
+    from regformer_ros.odometry.odometry import DEFAULT_RELATIVE_FLOOR
+    seq = KittiSequence(REAL, "00")
+    out = {}
+    for flag in (True, False):
+        odo = Odometry(pipeline, gap=1, map_disagreement=flag)
+        out[flag] = [odo.process(seq.scan(i), int(seq.times[i] * 1e9) + 1, "velodyne")
+                     for i in range(len(seq))]
+        assert odo.n_map_refined >= 3
+    moved = 0
+    for s_on, s_off in zip(out[True][1:], out[False][1:]):
+        assert s_on.accepted and s_off.accepted
+        pair = floor_covariance(s_on.estimate.covariance, DEFAULT_RELATIVE_FLOOR)
+        d = pose_difference(s_on.relative_lidar, s_on.estimate.transform)
+        np.testing.assert_allclose(s_on.relative_cov, pair + np.diag(d ** 2), rtol=1e-9,
+                                   atol=1e-12)
+        np.testing.assert_allclose(s_off.relative_cov,
+                                   floor_covariance(s_off.estimate.covariance,
+                                                    DEFAULT_RELATIVE_FLOOR), rtol=1e-9, atol=1e-12)
+        moved += int(np.abs(d).max() > 1e-6)
+    assert moved >= 3              # the map did move the pairs, so the test can fail
+    # the pose covariance accumulates the larger relative covariances
+    assert np.trace(out[True][-1].pose_cov) > np.trace(out[False][-1].pose_cov)
+
+
 # --------------------------------------------------------------------------- unrelated pairs
 
 def test_unrelated_pairs_are_never_accepted_true_pairs_are(pipeline, towns):

@@ -44,8 +44,8 @@ import numpy as np
 
 from .deskew import motion_compensate, sweep_mid
 from ..geometry import (check_transform, compose_covariance, conjugate_covariance,
-                       floor_covariance, invert_transform, orthonormalize, se3_exp, se3_log,
-                       twist_from_relative)
+                       floor_covariance, invert_transform, orthonormalize, pose_difference,
+                       se3_exp, se3_log, twist_from_relative)
 from ..registration.pipeline import NETWORK_MODES, FunctionPipeline, Scan
 
 __all__ = [
@@ -292,6 +292,14 @@ class Odometry:
             the constant-velocity twist of the last two accepted scans before they are
             registered (as KISS-ICP does), to mid-sweep (see ``_deskew``). Scans without
             times are untouched.
+        map_disagreement: True (default): with the local map, the published motion is the
+            map-refined one, not the pair's, so its covariance is the pair's plus the
+            squared difference of the two per axis (``diag(d d^T)``, d = the map-refined
+            motion minus the pair estimate). The pair's Hessian describes the pair estimate
+            only; how far the map moved it is the one measured sign of that estimate's error.
+            Without it the published relative poses of the real HDL-32E drive were
+            optimistic (NEES 2.0-6.9 per axis, ``benchmarks/covariance_calibration.py``).
+            False: the pair's covariance alone (the behaviour before 2026-12-20).
         deskew_passes: 2 (default) deskews each scan a second time from its raw points with
             the verified pair's own motion before the local-map refinement (``_redeskew``);
             1 keeps the first pass only.
@@ -347,7 +355,7 @@ class Odometry:
                  unknown_speed: Sequence[float] = (20.0, 1.0),
                  deskew: bool = True,
                  deskew_passes: int = 2, network: str = "always", network_every: int = 10,
-                 level: bool = True):
+                 level: bool = True, map_disagreement: bool = True):
         if hasattr(pipeline, "admit") and hasattr(pipeline, "register"):
             if prepare is not None:
                 raise ValueError("prepare is for plain register functions; a pipeline admits "
@@ -392,6 +400,7 @@ class Odometry:
             raise ValueError(f"network_every must be an integer >= 1, got {network_every!r}")
         self.network = network
         self.network_every = int(network_every)
+        self.map_disagreement = bool(map_disagreement)
         self.reset()
 
     def set_extrinsic(self, extrinsic: np.ndarray) -> None:
@@ -651,6 +660,7 @@ class Odometry:
                 reanchored: bool = False) -> OdometryStep:
         E, E_inv = self.extrinsic, self._extrinsic_inv
         map_ms = 0.0
+        map_shift = None                    # (6,) map-refined motion minus the pair's
         if target is None:
             pose_lidar, pose_cov = np.eye(4), np.zeros((6, 6))
             step = OdometryStep(index=self.n_frames, stamp_ns=scan.stamp_ns,
@@ -672,7 +682,9 @@ class Odometry:
                     if self.pipeline.verify(scan, target.scan, T_map):
                         outcome = "refused"
                 if outcome == "refined":
-                    T = invert_transform(target.pose_lidar) @ refined
+                    T_pair, T = T, invert_transform(target.pose_lidar) @ refined
+                    if self.map_disagreement:
+                        map_shift = pose_difference(T, T_pair)
                     self.n_map_refined += 1
                     self._map_refusals = 0
                 elif outcome == "refused":
@@ -682,6 +694,8 @@ class Odometry:
                 ms += map_ms
             cov_T = (self.relative_fallback if est.covariance is None
                      else floor_covariance(est.covariance, self.relative_floor))
+            if map_shift is not None:       # the published motion is the map's (see __init__)
+                cov_T = cov_T + np.diag(map_shift ** 2)
             self._typical_rel = cov_T
             pose_lidar = orthonormalize(target.pose_lidar @ T)
             pose_cov = compose_covariance(target.pose_lidar, target.pose_cov, T, cov_T)

@@ -227,6 +227,7 @@ class RegistrationNode(Node):
             self.cfg = new
             self.pipeline.set_refine_config(new.refine_config)
             self.odometry.set_relative_covariances(new.relative_cov, new.relative_floor)
+            self.odometry.map_disagreement = new.relative_map_shift
         changed = ", ".join(f"{p_.name}={p_.value!r}" for p_ in params)
         self._log.info(f"parameters changed: {changed} (from the next scan)")
         return SetParametersResult(successful=True)
@@ -536,7 +537,8 @@ class RegistrationNode(Node):
                                  relative_floor=p.relative_floor,
                                  max_prior_gap_s=p.max_prior_gap, deskew=p.deskew,
                                  deskew_passes=p.deskew_passes, network=p.network,
-                                 network_every=p.network_every)
+                                 network_every=p.network_every,
+                                 map_disagreement=p.relative_map_shift)
 
     def _work(self, p: NodeConfig, ready: threading.Event) -> None:
         try:

@@ -130,6 +130,12 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
     "relative_covariance_floor": (list(DEFAULT_RELATIVE_FLOOR),
                                   "floor of the relative pose covariance diagonal (GICP's "
                                   "Hessian covariance can be optimistic)"),
+    "relative_covariance_map_shift": (True, "with odometry_mode local_map: add to the "
+                                            "published relative covariance the square of "
+                                            "how far the local map moved the pair's "
+                                            "estimate, per axis (the published motion is "
+                                            "the map's; the Hessian covariance is the "
+                                            "pair's)"),
     "on_time_jump": ("reset", "a cloud stamped more than time_jump_threshold s BEFORE the last "
                               "one (a bag that loops or restarts): reset = reset the odometry "
                               "and start over from it; reject = skip it (and every cloud until "
@@ -174,7 +180,8 @@ LIVE_PARAMETERS: Tuple[str, ...] = (
     "max_sigma_m", "max_sigma_deg", "max_free_space", "free_space_trim_sectors",
     "max_slide_gain", "min_constraint_share", "area_waiver_share",
     "on_reject", "max_outage", "pose_covariance_diagonal", "twist_covariance_diagonal",
-    "relative_covariance_diagonal", "relative_covariance_floor", "on_time_jump",
+    "relative_covariance_diagonal", "relative_covariance_floor",
+    "relative_covariance_map_shift", "on_time_jump",
     "time_jump_threshold", "on_frame_change", "path_max_poses", "path_interval",
     "warn_throttle",
 )
@@ -227,6 +234,7 @@ class NodeConfig:
     twist_cov: List[float]    # twist_covariance_diagonal
     relative_cov: List[float]    # relative_covariance_diagonal
     relative_floor: List[float]    # relative_covariance_floor
+    relative_map_shift: bool    # relative_covariance_map_shift
     refine: str
     backend: str
     compiled_dir: str
@@ -343,6 +351,7 @@ class NodeConfig:
         p["on_frame_change"] = as_choice("on_frame_change", ("reset", "reject"))
         p["time_jump_threshold"] = as_float("time_jump_threshold", 0.0)
         p["deskew"] = as_bool("deskew")
+        p["relative_map_shift"] = as_bool("relative_covariance_map_shift")
         p["deskew_passes"] = as_int("deskew_passes", 1)
         if p["deskew_passes"] > 2:
             raise ConfigError(f"parameter deskew_passes must be 1 or 2, got "
