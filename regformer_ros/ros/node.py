@@ -29,7 +29,9 @@ meant for /tf) cannot express.
 
 Covariances (6 x 6, ROS order x y z rotX rotY rotZ): the relative pose carries the GICP
 Hessian's covariance (``relative_covariance_floor`` as a floor; ``relative_covariance_diagonal``
-when there is none, i.e. with ``refine:=none``), expressed in its header frame; the odometry
+when there is none, i.e. with ``refine:=none``; with the local map plus the square of how far
+the map moved the pair's estimate, ``relative_covariance_map_shift``), expressed in its header
+frame; the odometry
 pose covariance is that covariance propagated along the trajectory (in the odom frame;
 ``pose_covariance_diagonal`` as a floor), the twist covariance the relative one divided by dt^2
 (``twist_covariance_diagonal`` as a floor).
