@@ -49,8 +49,8 @@ from regformer_ros.geometry import invert_transform, pose_difference  # noqa: E4
 AXES = ("x", "y", "z", "rotX", "rotY", "rotZ")
 
 
-class Registrar:
-    """Direct GICP between scans of one sequence (preprocessed once each)."""
+class DirectGICP:
+    """Direct GICP between scans of one sequence (each preprocessed once while kept)."""
 
     def __init__(self, seq: KittiSequence, voxel: float, max_dist: float, fine_dist: float,
                  threads: int):
@@ -66,8 +66,13 @@ class Registrar:
                 pts, downsampling_resolution=self.voxel, num_threads=self.threads)
         return self._cache[i]
 
+    def keep_only(self, keep) -> None:
+        """Drop the preprocessed scans not in ``keep``."""
+        for i in [i for i in self._cache if i not in keep]:
+            del self._cache[i]
+
     def register(self, target: int, source: int, init: np.ndarray):
-        """(4, 4) T_target_source, inlier count, error per inlier."""
+        """(4, 4) T_target_source, inlier count."""
         tgt, tree = self.cloud(target)
         src, _ = self.cloud(source)
         for dist in self.dists:         # coarse, then fine from the coarse result
@@ -75,8 +80,7 @@ class Registrar:
                                  registration_type="GICP", max_correspondence_distance=dist,
                                  num_threads=self.threads, max_iterations=64)
             init = np.asarray(r.T_target_source)
-        return np.asarray(r.T_target_source), int(r.num_inliers), float(r.error) / max(
-            int(r.num_inliers), 1)
+        return init, int(r.num_inliers)
 
 
 def anchored_poses(seq: KittiSequence, every: int, voxel: float, max_dist: float,
@@ -87,7 +91,7 @@ def anchored_poses(seq: KittiSequence, every: int, voxel: float, max_dist: float
     trajectory every registration starts from (default: the sequence's reference)."""
     ref = seq.poses_lidar if start is None else start
     N = len(seq)
-    reg = Registrar(seq, voxel, max_dist, fine_dist, threads)
+    reg = DirectGICP(seq, voxel, max_dist, fine_dist, threads)
     anchors = list(range(0, N, every))
     if N - 1 - anchors[-1] > every // 2:
         anchors.append(N - 1)
@@ -95,7 +99,7 @@ def anchored_poses(seq: KittiSequence, every: int, voxel: float, max_dist: float
     A = {0: np.eye(4)}
     for a, b in zip(anchors, anchors[1:]):
         init = invert_transform(ref[a]) @ ref[b]
-        T, inl, _ = reg.register(a, b, init)
+        T, inl = reg.register(a, b, init)
         if inl < min_inliers:
             problems.append(f"anchor link {a} -> {b}: {inl} inliers")
         A[b] = A[a] @ T
@@ -108,15 +112,14 @@ def anchored_poses(seq: KittiSequence, every: int, voxel: float, max_dist: float
             if a == k:
                 est.append(A[a])
                 continue
-            T, inl, _ = reg.register(a, k, invert_transform(ref[a]) @ ref[k])
+            T, inl = reg.register(a, k, invert_transform(ref[a]) @ ref[k])
             if inl < min_inliers:
                 problems.append(f"scan {k} -> anchor {a}: {inl} inliers")
             est.append(A[a] @ T)
         poses[k] = est[0]
         if len(est) == 2 and order[0] != k:
             dis[k] = pose_difference(est[1], est[0])
-        for i in [i for i in reg._cache if i not in anchors and i != k]:
-            del reg._cache[i]
+        reg.keep_only(set(anchors) | {k})
     return poses, dis, problems
 
 

@@ -103,6 +103,19 @@ def odometry_nees(pipe, seq: KittiSequence, ref_var=None, chained: bool = True,
     return (shape(errs, 6), shape(covs, 6, 6)), (shape(rel_errs, 6), shape(rel_covs, 6, 6))
 
 
+def rows(pipe, seq: KittiSequence, args, ref_var):
+    """(what, errors (N, 6), covariances (N, 6, 6)) of each row of one sequence, in turn:
+    the pairs at each of ``args.gaps``, then (unless ``args.no_odometry``) the odometry pose
+    and the published relative pose, from one odometry run."""
+    for g in args.gaps:
+        yield (f"pairs gap {g}", *pair_nees(pipe, seq, g, args.stride))
+    if not args.no_odometry:
+        odo, rel = odometry_nees(pipe, seq, ref_var, args.ref_model == "chain",
+                                 not args.no_map_disagreement)
+        yield ("odometry", *odo)
+        yield ("published rel", *rel)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -148,19 +161,7 @@ def main(argv=None) -> int:
         root, _, s = spec.rpartition(":")
         seq = KittiSequence(root, s)
         name = f"{Path(root).name}:{s}"
-        jobs = [(f"pairs gap {g}", lambda g=g: pair_nees(pipe, seq, g, args.stride))
-                for g in args.gaps]
-        results = {}
-        if not args.no_odometry:
-            def odometry_jobs():
-                results["odo"], results["rel"] = odometry_nees(
-                    pipe, seq, ref_var, args.ref_model == "chain",
-                    not args.no_map_disagreement)
-                return results["odo"]
-            jobs.append(("odometry", odometry_jobs))
-            jobs.append(("published rel", lambda: results["rel"]))
-        for what, job in jobs:
-            e, c = job()
+        for what, e, c in rows(pipe, seq, args, ref_var):
             if not len(e):
                 print(f"{name:>16} {what:>12}: no verified pair")
                 continue

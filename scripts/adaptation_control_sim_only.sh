@@ -7,19 +7,32 @@ set -euo pipefail
 case "${1:-}" in -h|--help) sed -n 2,5p "$0" | sed "s/^# //"; exit 0;; esac
 cd "$(dirname "$0")/.."
 R=.venv/bin/regformer
-W=regformer_ros/weights/regformer_synthetic.pt
 OUT=.cache/adapt_control_sim_only
 mkdir -p $OUT
-$R train --root .cache/adapt_joint_rehearse6_kitti/unlabelled --train-seqs 10 11 12 13 14 15 16 17 18 19 20 21 --val-seqs \
-  --init $W --gaps 1 2 3 4 5 6 7 8 9 10 --batch-size 4 --lr 5e-5 --lr-decay 1 --dropout 0 --aug-yaw 5 --workers 1 --threads 2 \
-  --sensor auto --save-every 50 --time-limit 30m --max-steps 955 --out $OUT/run --resume auto --quiet > $OUT/train.log 2>&1
-$R train --export $OUT/run/last.pt $OUT/adapted.pt > /dev/null
+# the recipe's one home: benchmarks/_adaptation.fine_tune (as adaptation_real.py calls it)
+.venv/bin/python - <<'PY' > $OUT/train.log 2>&1
+import sys
+from pathlib import Path
+sys.path.insert(0, "benchmarks")
+import _adaptation
+from adaptation_real import DEFAULT_WEIGHTS
+out = Path(".cache/adapt_control_sim_only")
+_adaptation.fine_tune(Path(".cache/adapt_joint_rehearse6_kitti/unlabelled"),
+                      [str(s) for s in range(10, 22)], DEFAULT_WEIGHTS, range(1, 11), 5e-5, 2,
+                      out / "run", out / "adapted.pt",
+                      extra=["--sensor", "auto", "--save-every", "50", "--time-limit", "30m",
+                             "--max-steps", "955"])
+PY
+W=$OUT/adapted.pt
 E=docs/adaptation/eval
-for F in 8411 8421; do
-  $R eval --kitti .cache/sim_fresh_$F --seqs 01 02 03 04 --gap 10 --refine none --weights $OUT/adapted.pt --backend eager --batch 4 --no-progress --out $OUT/eval_$F --json $E/fresh${F}_control_sim_only.json > $E/fresh${F}_control_sim_only.txt 2>&1
-done
-.venv/bin/python benchmarks/real_kitti_check.py --weights $OUT/adapted.pt > $E/real_kitti_control_sim_only.txt 2>&1
-for d in hdl32e kitti_raw; do
-  $R eval --kitti .cache/adapt_joint_rehearse6_kitti/heldout --seqs $([ $d = hdl32e ] && echo 00 || echo 01) --gap $([ $d = hdl32e ] && echo 5 || echo 10) --refine none --weights $OUT/adapted.pt --backend eager --sensor $([ $d = hdl32e ] && echo hdl32e || echo hdl64e) --no-progress --out $OUT/eval_$d --json $E/${d}_heldout_control_sim_only.json > $E/${d}_heldout_control_sim_only.txt 2>&1
-done
-grep -H '^overall' $E/*control_sim_only.txt | awk '{print}' | tail -20
+ev() {  # name root seq gap [extra...]
+  local name=$1 root=$2 seqs=$3 gap=$4; shift 4
+  $R eval --kitti "$root" --seqs $seqs --gap "$gap" --refine none --weights $W --backend eager \
+    --no-progress --out $OUT/eval_$name --json $E/${name}_control_sim_only.json "$@" \
+    > $E/${name}_control_sim_only.txt 2>&1
+}
+for F in 8411 8421; do ev fresh$F .cache/sim_fresh_$F "01 02 03 04" 10 --batch 4; done
+ev hdl32e_heldout .cache/adapt_joint_rehearse6_kitti/heldout 00 5 --sensor hdl32e
+ev kitti_raw_heldout .cache/adapt_joint_rehearse6_kitti/heldout 01 10 --sensor hdl64e
+.venv/bin/python benchmarks/real_kitti_check.py --weights $W > $E/real_kitti_control_sim_only.txt 2>&1
+grep -H '^overall     0' $E/*control_sim_only.txt

@@ -567,7 +567,6 @@ def test_an_outage_grows_the_covariance_with_time_and_never_moves_the_pose_back(
     assert np.diag(rejected[-1].twist_cov)[0] >= float(xi[:3] @ xi[:3])
 
 
-
 def test_rejects_before_any_velocity_is_known_cover_an_unknown_speed():
     """The first scans do not verify (an open place at the start of a drive): no velocity
     is known, so the pose stays at the first scan's while the vehicle moves on. Its

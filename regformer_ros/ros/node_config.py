@@ -344,6 +344,7 @@ class NodeConfig:
         p["relative_cov"] = _diag6("relative_covariance_diagonal",
                                    g["relative_covariance_diagonal"])
         p["relative_floor"] = _diag6("relative_covariance_floor", g["relative_covariance_floor"])
+        p["relative_map_shift"] = as_bool("relative_covariance_map_shift")
         p["refine"] = as_choice("refine", REFINE_MODES, f"one of {', '.join(REFINE_MODES)}")
         p["backend"] = as_choice("backend", BACKENDS, f"one of {', '.join(BACKENDS)}")
         p["compiled_dir"] = as_str("compiled_dir")
@@ -351,7 +352,6 @@ class NodeConfig:
         p["on_frame_change"] = as_choice("on_frame_change", ("reset", "reject"))
         p["time_jump_threshold"] = as_float("time_jump_threshold", 0.0)
         p["deskew"] = as_bool("deskew")
-        p["relative_map_shift"] = as_bool("relative_covariance_map_shift")
         p["deskew_passes"] = as_int("deskew_passes", 1)
         if p["deskew_passes"] > 2:
             raise ConfigError(f"parameter deskew_passes must be 1 or 2, got "
