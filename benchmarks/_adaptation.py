@@ -45,16 +45,17 @@ def teacher_errors(lab, truth: np.ndarray, g: int) -> dict:
 
 
 def fine_tune(root: Path, seqs: Sequence[str], weights: str, gaps: Sequence[int], lr: float,
-              threads: int, run: Path, adapted: Path, extra: Sequence[str] = ()) -> None:
+              threads: int, run: Path, adapted: Path, extra: Sequence[str] = (),
+              checkpoint: str = "last.pt") -> None:
     """``regformer train --pseudo-labels --init WEIGHTS`` on ``seqs`` of ``root`` with the
     adaptation recipe (batch 4, constant ``lr``, dropout 0, yaw +-5 deg; resumable:
-    ``--resume auto``; ``extra``: the budget, ``--sensor`` ...), then the last checkpoint
-    exported to ``adapted``."""
+    ``--resume auto``; ``extra``: the budget, ``--sensor``, validation ...), then
+    ``checkpoint`` (the last one, or ``best.pt`` when it validates) exported to ``adapted``."""
     subprocess.run(R + ["train", "--root", str(root), "--train-seqs", *seqs, "--val-seqs",
                         "--pseudo-labels", "--init", weights, "--gaps", *map(str, gaps),
                         "--batch-size", "4", "--lr", str(lr), "--lr-decay", "1",
                         "--dropout", "0", "--aug-yaw", "5", "--workers", "1",
                         "--threads", str(threads), *extra, "--out", str(run),
                         "--resume", "auto", "--quiet"], check=True)
-    subprocess.run(R + ["train", "--export", str(run / "last.pt"), str(adapted)], check=True,
+    subprocess.run(R + ["train", "--export", str(run / checkpoint), str(adapted)], check=True,
                    stdout=subprocess.DEVNULL)

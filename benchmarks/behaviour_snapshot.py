@@ -7,7 +7,11 @@ simulated street (seed 5151) at gap 1 and gap 3, and 6 scans with per-point time
 on). Everything runs eagerly on one thread (GICP too) (``backend="eager"``, one thread) with the weights given
 (default: the file recorded with the snapshot), so the compiled artifact plays no part.
 Recorded per step: the network's levels, the published relative pose, its covariance, the
-accumulated pose and the accepted flag.
+accumulated pose and the accepted flag; with ``EXTENDED`` (issue 24) also the base pose, twist
+and its outage covariance, reason, re-anchoring, outage time, target and the odometry's
+counters, over stream scenarios too: an outage of noise scans with a 3 s stamp gap and a stamp
+going backwards (gap 1 and 3), a tilted offset mount, pairs mode at gap 2, the network on
+demand, and one deskew pass without the map's disagreement term.
 
     .venv/bin/python benchmarks/behaviour_snapshot.py record .cache/behaviour_before.npz
     .venv/bin/python benchmarks/behaviour_snapshot.py compare .cache/behaviour_before.npz
@@ -28,19 +32,45 @@ DEFAULT_WEIGHTS = REPO / "docs" / "training_runs" / "sim_v3" / "regformer_synthe
 
 
 def _steps(odo, clouds, tag):
+    """Run ``clouds`` [(points, stamp_ns)] through ``odo`` -> the recorded arrays of each step
+    (a scan the odometry refuses records its rejection kind and reason instead)."""
+    from regformer_ros.odometry.odometry import ScanRejected
+
     out = {}
     for k, (pts, stamp) in enumerate(clouds):
-        s = odo.process(pts, stamp, "velodyne")
+        try:
+            s = odo.process(pts, stamp, "velodyne")
+        except ScanRejected as e:
+            out[f"{tag}/{k}/refused"] = np.array(f"{e.kind}: {e.reason}")
+            continue
         out[f"{tag}/{k}/pose_lidar"] = s.pose_lidar
         out[f"{tag}/{k}/pose_cov"] = s.pose_cov
         out[f"{tag}/{k}/accepted"] = np.array(s.accepted)
+        if EXTENDED:
+            out[f"{tag}/{k}/pose"] = s.pose
+            out[f"{tag}/{k}/twist"] = s.twist
+            out[f"{tag}/{k}/reason"] = np.array(s.reason)
+            out[f"{tag}/{k}/reanchored"] = np.array(s.reanchored)
+            out[f"{tag}/{k}/outage_s"] = np.array(s.outage_s)
+            out[f"{tag}/{k}/target_index"] = np.array(-1 if s.target_index is None
+                                                      else s.target_index)
+            if s.twist_cov is not None:
+                out[f"{tag}/{k}/twist_cov"] = s.twist_cov
         if s.target_index is not None:
             if s.relative_lidar is not None:
                 out[f"{tag}/{k}/relative_lidar"] = s.relative_lidar
                 out[f"{tag}/{k}/relative_cov"] = s.relative_cov
             if s.estimate is not None and s.estimate.levels is not None:
                 out[f"{tag}/{k}/levels"] = np.stack(s.estimate.levels)
+    if EXTENDED:
+        out[f"{tag}/counters"] = np.array([odo.n_rejected, odo.n_reanchored, odo.n_map_refined,
+                                           odo.n_map_refused, odo.n_network, odo.n_frames])
     return out
+
+
+#: the stream scenarios of issue 24 (outages, stamps, mount, modes) and every step field;
+#: off = the arrays of the issue-13 snapshot only (docs/redesign/behaviour_before.npz)
+EXTENDED = True
 
 
 def snapshot(weights) -> dict:
@@ -77,6 +107,35 @@ def snapshot(weights) -> dict:
                       int(sim.times[i] * 1e9)))
     odo = Odometry(Pipe(), gap=1)
     out.update(_steps(odo, [(p, s) for p, s in timed], "sim_timed"))
+    if not EXTENDED:
+        return out
+    # an outage: scans 4-6 are noise that cannot verify (rejected, then re-anchored or
+    # resumed); a stamp gap of 3 s before scan 9; a stamp that goes backwards at scan 10
+    rng = np.random.default_rng(24)
+    noise = [np.concatenate([rng.uniform(-30, 30, (20000, 3)),
+                             rng.uniform(0, 1, (20000, 1))], 1).astype(np.float32)
+             for _ in range(3)]
+    stream = []
+    for k, (pts, st) in enumerate(clouds):
+        if 4 <= k <= 6:
+            pts = noise[k - 4]
+        st = st + (3_000_000_000 if k >= 9 else 0)
+        if k == 10:
+            st = stream[-1][1] - 1_000_000
+        stream.append((pts, st))
+    out.update(_steps(Odometry(Pipe(), gap=1), stream, "sim_outage"))
+    out.update(_steps(Odometry(Pipe(), gap=3), stream, "sim_outage_gap3"))
+    # a tilted, offset mount (levelled by the pipeline), and the odometry without the map
+    E = np.eye(4)
+    c, s_ = np.cos(0.2), np.sin(0.2)
+    E[:3, :3] = [[c, 0, s_], [0, 1, 0], [-s_, 0, c]]
+    E[:3, 3] = [1.2, -0.3, 1.8]
+    out.update(_steps(Odometry(Pipe(), gap=1, extrinsic=E), clouds, "sim_mount"))
+    out.update(_steps(Odometry(Pipe(odometry="pairs"), gap=2), clouds, "sim_pairs_gap2"))
+    out.update(_steps(Odometry(Pipe(), gap=1, network="on_demand", network_every=4), clouds,
+                      "sim_on_demand"))
+    out.update(_steps(Odometry(Pipe(), gap=1, deskew_passes=1, map_disagreement=False),
+                      [(p, s) for p, s in timed], "sim_timed_one_pass"))
     return out
 
 
