@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
-"""The README's sensor table: for each sensor, what is detected with no parameter, and how
-the pipeline and the network alone register it (the paper's pair protocol, ``regformer eval``
-with its defaults and ``--sensor auto``).
+"""The sensor table (README, "Accuracy"; docs/sensors/README.md): for each sensor, what is
+detected with no parameter, and how the pipeline and the network alone register it (the paper's
+pair protocol, ``regformer eval`` with its defaults and ``--sensor auto``).
 
 Per input ROOT:SEQ (a KITTI-layout sequence with reference poses): the detection line of
 ``regformer eval`` (the first scan, nothing given), then at gap 1 the pipeline's translation

@@ -15,7 +15,8 @@ curves.
         --dds-profile config/fastdds_large_data.xml --out docs/reliability/soak_30min_shm
 
 Without ``--dds-profile`` Fast DDS's default transports fragment every 2 MB cloud, and after
-a few minutes the clouds reach the node in bunches (README, "Reliability").
+a few minutes the clouds reach the node in bunches (docs/reliability/README.md, "Large clouds need
+a Fast DDS profile").
 
 Checks (printed): RSS growth after the first minute, p99 / p50 latency, crashes (node alive, no
 Traceback), garbage poses (non-finite, a jump larger than 10x the sequence's largest step, or

@@ -12,7 +12,7 @@
     export RMW_IMPLEMENTATION=rmw_fastrtps_cpp
 
   Shared memory only: nodes on other machines are not reached with it. Measured with
-  benchmarks/soak.py (README, "Reliability").
+  benchmarks/soak.py (docs/reliability/README.md, "Large clouds need a Fast DDS profile").
 -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>

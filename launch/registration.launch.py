@@ -20,7 +20,8 @@ Arguments:
                   needs). Give the LiDAR driver the same FASTRTPS_DEFAULT_PROFILES_FILE.
 
 The node runs with OMP_WAIT_POLICY=PASSIVE (OpenMP threads sleep instead of spinning when a
-parallel region ends; the node sets it itself too): README, "Speed".
+parallel region ends; the node sets it itself too): docs/speed/README.md, "On real scans, inside
+the node".
 """
 import os
 

@@ -5,7 +5,8 @@
 #   Network: the paper's, with pose_solver=procrustes (each level aligns its soft
 #   correspondences with a weighted Horn fit, then the paper's pose head adds its residual)
 #   and the auxiliary correspondence loss (weight 1). The paper's pooled-regression head alone
-#   collapsed to a constant predictor on this budget (README, "Shipped weights").
+#   collapsed to a constant predictor on this budget (docs/model_card.md, "The previous
+#   weights (v3)").
 #   No augmentation, dropout 0, batch 4, Adam 1e-3 (x0.7 every 0.2 epochs), 90 minutes, then
 #   resumed for 20 more (the recorded run: 90 min to step 4618, then --resume auto --time-limit 20m).
 # The paper-head runs that collapsed are kept in docs/training_runs/ (sim_v1, sim_v2).

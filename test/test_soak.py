@@ -1,6 +1,7 @@
 """The soak benchmark end to end for a few seconds, over the shipped Fast DDS profile for large
 clouds (shared memory only): the node in its own process gets the clouds and publishes
-odometry, and the summary reports what the README's soak figures are made of."""
+odometry, and the summary reports what the soak figures of docs/reliability/README.md are made
+of."""
 import json
 import subprocess
 import sys
