@@ -63,8 +63,8 @@ def _steps(odo, clouds, tag):
             if s.estimate is not None and s.estimate.levels is not None:
                 out[f"{tag}/{k}/levels"] = np.stack(s.estimate.levels)
     if EXTENDED:
-        out[f"{tag}/counters"] = np.array([odo.n_rejected, odo.n_reanchored, odo.n_map_refined,
-                                           odo.n_map_refused, odo.n_network, odo.n_frames])
+        out[f"{tag}/counters"] = np.array([odo.n_rejected, odo.n_reanchored, odo.map.n_refined,
+                                           odo.map.n_refused, odo.n_network, odo.n_frames])
     return out
 
 

@@ -104,7 +104,7 @@ def test_pair_buffer_is_bounded_by_gap():
     for i in range(10):
         buf.push(Frame(i, Scan(scan(i), i, "f"), np.eye(4), np.zeros((6, 6))))
         assert len(buf) == min(i + 1, 3)
-    assert buf.indices() == [7, 8, 9] and buf.target().index == 7
+    assert [f.index for f in buf.frames()] == [7, 8, 9] and buf.target().index == 7
     with pytest.raises(ValueError):
         PairBuffer(0)
     with pytest.raises(ValueError):

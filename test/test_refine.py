@@ -77,7 +77,7 @@ def test_the_published_relative_covariance_holds_the_local_maps_move(pipeline):
         odo = Odometry(pipeline, gap=1, map_disagreement=flag)
         out[flag] = [odo.process(seq.scan(i), int(seq.times[i] * 1e9) + 1, "velodyne")
                      for i in range(len(seq))]
-        assert odo.n_map_refined >= 3
+        assert odo.map.n_refined >= 3
     moved = 0
     for s_on, s_off in zip(out[True][1:], out[False][1:]):
         assert s_on.accepted and s_off.accepted
@@ -282,7 +282,6 @@ def test_network_on_demand_registers_the_real_scans_as_well_with_fewer_network_r
     still within 5 cm / 0.1 deg of the reference."""
     seq = KittiSequence(REAL, "00")
     ref = read_reference_increments(REAL / "reference_increments.txt")
-    pipeline.map_reset()
     odo = Odometry(pipeline, gap=1, network="on_demand", network_every=3)
     steps = [odo.process(seq.scan(i), int(seq.times[i] * 1e9) + 1, "velodyne")
              for i in range(len(seq))]
@@ -419,20 +418,20 @@ def test_the_map_survives_a_stamp_gap_and_refused_corrections_stay_out_of_it(tow
     odo = Odometry(pipe, gap=1, max_prior_gap_s=1.0)
     steps = [odo.process(p, s, "lidar") for p, s in zip(pts, stamps)]
     assert all(s.accepted for s in steps)
-    assert len(pipe.local_map) == 8 and odo.n_map_refined >= 6   # no restart at the gap
+    assert len(odo.map) == 8 and odo.map.n_refined >= 6   # no restart at the gap
     # every correction refused (a trusted correction of 1 um): no scan after the first
     # enters the map until MAP_RESTART_REFUSALS refusals in a row restart it
-    from regformer_ros.odometry.odometry import MAP_RESTART_REFUSALS
+    from regformer_ros.odometry.local_map import MAP_RESTART_REFUSALS
     strict = RegistrationPipeline(None, seeds=("identity",), refine_config=RefineConfig(
         map_max_correction_m=1e-6, map_max_correction_deg=1e-6))
     odo = Odometry(strict, gap=1)
     sizes = []
     for k, p in enumerate(pts):
         assert odo.process(p, k * 100_000_000, "lidar").accepted
-        sizes.append(len(strict.local_map))
-    assert odo.n_map_refined == 0 and odo.n_map_refused == 7
+        sizes.append(len(odo.map))
+    assert odo.map.n_refined == 0 and odo.map.n_refused == 7
     assert sizes[:MAP_RESTART_REFUSALS] == [1] * MAP_RESTART_REFUSALS
-    assert sizes[MAP_RESTART_REFUSALS] == 1 and strict.local_map.scans == 1
+    assert sizes[MAP_RESTART_REFUSALS] == 1 and len(odo.map) == 1
 
 
 def test_a_slide_along_a_street_canyon_is_rejected_as_ambiguous():

@@ -219,7 +219,7 @@ def run(args) -> int:
           f"(published with inflated covariance), re-anchored {rec.reanchored} times; the "
           f"network ran on {odo.n_network} of them (--network {args.network})")
     if getattr(pipe, "local_map", None) is not None:
-        print(f"local map: {odo.n_map_refined} pair estimates refined against it, "
-              f"{odo.n_map_refused} corrections refused (kept out of the map)")
+        print(f"local map: {odo.map.n_refined} pair estimates refined against it, "
+              f"{odo.map.n_refused} corrections refused (kept out of the map)")
     _report(args, pipe, rec, gt_of(rec) if gt_of is not None else None, Tr, out_poses, fmt)
     return 0 if math.isfinite(float(rec.poses.sum())) else 1

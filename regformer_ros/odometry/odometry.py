@@ -38,11 +38,12 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Any, Callable, Deque, Dict, List, Optional, Sequence
+from typing import Any, Callable, Deque, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
 from .deskew import motion_compensate, sweep_mid
+from .local_map import MAP_RESTART_REFUSALS, StreamMap
 from ..geometry import (check_transform, compose_covariance, conjugate_covariance,
                        floor_covariance, invert_transform, orthonormalize, pose_difference,
                        se3_exp, se3_log, twist_from_relative)
@@ -165,8 +166,9 @@ class PairBuffer:
     def __len__(self) -> int:
         return len(self._frames)
 
-    def indices(self) -> List[int]:
-        return [f.index for f in self._frames]
+    def frames(self) -> Tuple[Frame, ...]:
+        """The held frames, oldest first."""
+        return tuple(self._frames)
 
 
 @dataclass
@@ -245,9 +247,40 @@ class OdometryStep:
 
 RegisterFn = Callable[[np.ndarray, np.ndarray], Any]
 
-#: After this many verified pairs in a row whose map correction was refused, the local map
-#: restarts from the newest scan (the pairs agree with each other, not with the map).
-MAP_RESTART_REFUSALS = 3
+
+@dataclass
+class _Pair:
+    """One registration of the stream's new scan (``Odometry._register``).
+
+    Attributes:
+        target: the frame it was registered against.
+        estimate: the pipeline's estimate (``accepted``, ``transform``, ``covariance``, ...).
+        ms: wall time of the registration(s), in milliseconds.
+        reanchored: the target is the candidate anchor, and tracking restarted from it.
+    """
+
+    target: "Frame"
+    estimate: Any
+    ms: float
+    reanchored: bool = False
+
+
+@dataclass
+class _Motion:
+    """The motion a verified pair publishes (``Odometry._map_step``).
+
+    Attributes:
+        transform: (4, 4) T_ts, map-refined where the map's correction verified.
+        map_shift: (6,) the map-refined motion minus the pair estimate, per axis (None when
+            the map did not refine it, or ``map_disagreement`` is off).
+        map_ms, deskew_ms: time of the map refinement and of the second deskew pass.
+    """
+
+    transform: np.ndarray
+    map_shift: Optional[np.ndarray] = None
+    map_ms: float = 0.0
+    deskew_ms: float = 0.0
+
 #: Default relative-pose covariance diagonal when the registration gives none (refine none).
 DEFAULT_RELATIVE_FALLBACK = (0.0025, 0.0025, 0.0025, 2.5e-5, 2.5e-5, 2.5e-5)
 #: Default floor of every relative-pose covariance diagonal (GICP's can be optimistic).
@@ -311,13 +344,14 @@ class Odometry:
             every ``network_every``-th pair (see ``pipeline.NETWORK_MODES``).
         network_every: see ``network`` (>= 1; 1 = on every pair, as "always").
 
-    Local map: when the pipeline keeps one (``RegistrationPipeline(odometry="local_map")``),
-    each verified pair estimate is refined against a local map of recent accepted scans (the
-    published relative pose is then ``pose_target^-1 @ pose_new``, so poses still compose) and
-    the scan is inserted at its pose; re-anchoring and reset restart the map. The map's
-    correction is verified like a pair (``pipeline.map_refine``); a scan whose correction is
-    refused keeps its pair estimate and stays out of the map, and after
-    ``MAP_RESTART_REFUSALS`` refusals in a row the map restarts from the newest scan.
+    Local map (``map``, a ``local_map.StreamMap``): when the pipeline's odometry mode is
+    "local_map" (``RegistrationPipeline(odometry="local_map")``, the default), each verified
+    pair estimate is refined against a local map of recent accepted scans (the published
+    relative pose is then ``pose_target^-1 @ pose_new``, so poses still compose) and the scan
+    is inserted at its pose; re-anchoring and reset restart the map. The map's correction is
+    verified like a pair; a scan whose correction is refused keeps its pair estimate and
+    stays out of the map, and after ``MAP_RESTART_REFUSALS`` refusals in a row the map
+    restarts from the newest scan.
 
     Verification rejects and re-anchoring: a pair the pipeline does not accept yields a step
     with ``accepted=False`` (pose = constant-velocity prediction, inflated covariance, no
@@ -401,6 +435,8 @@ class Odometry:
         self.network = network
         self.network_every = int(network_every)
         self.map_disagreement = bool(map_disagreement)
+        #: the local map of this stream (the one place it changes; no-op without one)
+        self.map = StreamMap(self.pipeline)
         self.reset()
 
     def set_extrinsic(self, extrinsic: np.ndarray) -> None:
@@ -457,19 +493,14 @@ class Odometry:
         self._history: Deque[Frame] = deque(maxlen=2)   # last two accepted frames (velocity)
         self.last_verified_ns: Optional[int] = None     # stamp of the newest accepted scan
         self._last_twist = np.zeros(6)                  # its twist (base frame)
-        self._map_refusals = 0                          # map corrections refused in a row
-        self.n_map_refused = 0
         self._anchor: Optional[Frame] = None            # newest rejected scan
-        self._typical_rel = np.diag(self.relative_floor)
+        # the last verified pair's published covariance: a rejected scan inflates it
+        self._last_pair_cov = np.diag(self.relative_floor)
         self.n_rejected = 0
         self.n_reanchored = 0
-        self.n_map_refined = 0
         self.n_network = 0            # pairs on which the network ran
         self._pairs_since_network = 0
-        self._deskew_ms = 0.0
-        self._map_dirty = False
-        if hasattr(self.pipeline, "map_reset"):
-            self.pipeline.map_reset()
+        self.map.clear()
 
     @property
     def pose(self) -> np.ndarray:
@@ -503,44 +534,69 @@ class Odometry:
             return None
         return se3_log(invert_transform(a.pose_lidar) @ b.pose_lidar) / dt
 
-    def _deskew(self, scan: Scan) -> None:
+    # ------------------------------------------------------------------ the stream loop
+    def process(self, points: Any, stamp_ns: int, frame_id: str = "") -> OdometryStep:
+        """Take one scan (N, 3|4) or a ``pipeline.Scan``.
+
+        Returns the step (``accepted`` False when the pair failed verification), or raises
+        ScanRejected when the scan cannot be used at all (then nothing changes).
+
+        One named step each; the state changes in three places only: ``_track`` (the pair
+        buffer and the velocity history), ``self.map`` (the local map) and ``_record`` (the
+        published pose and stamp).
+        """
+        scan = self._admit(points, int(stamp_ns), str(frame_id))     # clean, or ScanRejected
+        deskew_ms = self._deskew(scan)                                # to mid-sweep
+        target = self.buffer.target()                                 # the scan `gap` before
+        if target is None:
+            return self._first(scan, deskew_ms)
+        pair = self._register_pair(scan, target)                      # verified, or not
+        if not pair.estimate.accepted:
+            return self._reject(scan, pair, deskew_ms)                # predicted, inflated
+        motion = self._map_step(scan, pair)                           # refined by the map
+        return self._accept(scan, pair, motion, deskew_ms)            # published
+
+    def _admit(self, points: Any, stamp_ns: int, frame_id: str) -> Scan:
+        self.check(stamp_ns, frame_id)
+        if isinstance(points, Scan):
+            points.stamp_ns, points.frame_id = stamp_ns, frame_id
+            return points
+        try:
+            return self.pipeline.admit(points, stamp_ns, frame_id)
+        except ValueError as exc:
+            raise ScanRejected("points", str(exc)) from None
+
+    def _deskew(self, scan: Scan) -> float:
         """Deskew a new scan to mid-sweep (and, the first time a velocity is known, the
-        buffer's scans, so that a pair never mixes a raw scan with a deskewed one).
+        held scans, so that a pair never mixes a raw scan with a deskewed one) -> ms spent.
 
         Mid-sweep, not the stamp: deskewing to the stamp shifts the whole scan rigidly by
         t_mid * (velocity error); the pair estimate absorbs that shift, the next velocity
         inherits half of it with the opposite sign, and the loop oscillates (a root at -1:
         measured unstable). At mid-sweep the correction has no rigid part; the pose at the
         stamp is recovered afterwards with ``Scan.to_stamp``, outside the loop."""
-        if not self.deskew or scan.times is None or scan.deskewed:
-            return
-        xi = self.velocity(scan.stamp_ns)
-        if xi is None:
-            return
-        frames, seen = [None], set()
-        for f in list(self.buffer._frames) + list(self._history):   # same Frame objects
-            if id(f) not in seen:
-                seen.add(id(f))
-                frames.append(f)
-        for f in frames:
-            s = scan if f is None else f.scan
-            if s.times is None or s.deskewed or not len(s.times):
-                continue
-            t_mid = sweep_mid(s.times)
-            s.raw_points = s.points
-            s.points = motion_compensate(s.points, s.times - t_mid, xi)
-            s.to_stamp = se3_exp(-t_mid * xi)
-            s.deskewed = True
-            if f is not None:
-                # computed from the raw points; its registration frame moves to mid-sweep
-                s.encoding = s.geometry = None
-                f.pose_lidar = f.pose_lidar @ invert_transform(s.to_stamp)
-                self._map_dirty = True
-        if self._map_dirty and hasattr(self.pipeline, "map_reset"):
-            self.pipeline.map_reset()
-            for f in self.buffer._frames:
-                self.pipeline.map_insert(f.scan, f.pose_lidar)
-        self._map_dirty = False
+        t0 = time.perf_counter()
+        xi = (self.velocity(scan.stamp_ns)
+              if self.deskew and scan.times is not None and not scan.deskewed else None)
+        if xi is not None:
+            _compensate(scan, xi)
+            moved = False
+            for f in self._held_frames():
+                if _compensate(f.scan, xi):
+                    # computed from the raw points; its registration frame moves to mid-sweep
+                    f.scan.encoding = f.scan.geometry = None
+                    f.pose_lidar = f.pose_lidar @ invert_transform(f.scan.to_stamp)
+                    moved = True
+            if moved:
+                self.map.rebuild([(f.scan, f.pose_lidar) for f in self.buffer.frames()])
+        return (time.perf_counter() - t0) * 1e3
+
+    def _held_frames(self) -> Tuple[Frame, ...]:
+        """The pair buffer's frames, then the velocity history's not among them (the same
+        ``Frame`` objects can be in both)."""
+        held = list(self.buffer.frames())
+        held += [f for f in self._history if not any(f is g for g in held)]
+        return tuple(held)
 
     def _redeskew(self, scan: Scan, T: np.ndarray, dt_s: float) -> bool:
         """Second deskew pass: the scan deskewed again from its raw points with the twist of
@@ -555,8 +611,7 @@ class Odometry:
         2."""
         if (self.deskew_passes < 2 or not scan.deskewed or scan.raw_points is None
                 or not 0 < dt_s * 1e9 <= self.max_prior_gap_ns   # a stale pair's average
-                or not hasattr(self.pipeline, "map_refine")
-                or getattr(self.pipeline, "local_map", None) is None):
+                or not self.map.enabled):
             return False
         xi = se3_log(T) / dt_s
         t_mid = sweep_mid(scan.times)
@@ -566,7 +621,7 @@ class Odometry:
         try:
             self.pipeline.preprocess(scan)
         except ValueError:
-            return False    # the map refinement is skipped (map_refine needs the geometry)
+            return False    # the map refinement is skipped (it needs the geometry)
         return True
 
     @staticmethod
@@ -586,7 +641,7 @@ class Odometry:
         a, b = self._history
         return scan.stamp_ns - b.stamp_ns > 1.5 * (b.stamp_ns - a.stamp_ns)   # a drop / gap
 
-    def _register(self, scan: Scan, target: Frame, predicted: Optional[np.ndarray]):
+    def _register(self, scan: Scan, target: Frame, predicted: Optional[np.ndarray]) -> _Pair:
         prior = None if predicted is None else invert_transform(target.pose_lidar) @ predicted
         kw = {} if self._network_needed(scan, predicted) else {"network": False}
         t0 = time.perf_counter()
@@ -604,136 +659,89 @@ class Odometry:
         problem = check_transform(est.transform)
         if problem:
             raise ScanRejected("registration", problem)
-        return est, ms
+        return _Pair(target, est, ms)
 
-    def process(self, points: Any, stamp_ns: int, frame_id: str = "") -> OdometryStep:
-        """Take one scan (N, 3|4) or a ``pipeline.Scan``.
+    def _register_pair(self, scan: Scan, target: Frame) -> _Pair:
+        """The scan against its target with the constant-velocity prior; when that fails
+        verification and a rejected scan is waiting as the candidate anchor, against the
+        anchor too: if that verifies, tracking re-anchors there (see the class docstring)."""
+        pair = self._register(scan, target, self.predict(scan.stamp_ns))
+        if pair.estimate.accepted or self._anchor is None:
+            return pair
+        anchor = self._anchor
+        try:
+            again = self._register(scan, anchor, None)
+        except ScanRejected:
+            again = None
+        ms = pair.ms + (again.ms if again is not None else 0.0)
+        if again is None or not again.estimate.accepted:
+            return _Pair(target, pair.estimate, ms)
+        # re-anchor: pairing restarts from the rejected scan at its predicted pose
+        self._track(anchor, restart=True)
+        self.map.restart([(anchor.scan, anchor.pose_lidar)])
+        self.n_reanchored += 1
+        return _Pair(anchor, again.estimate, ms, reanchored=True)
 
-        Returns the step (``accepted`` False when the pair failed verification), or raises
-        ScanRejected when the scan cannot be used at all (then nothing changes).
-        """
-        stamp_ns = int(stamp_ns)
-        frame_id = str(frame_id)
-        self.check(stamp_ns, frame_id)
-        if isinstance(points, Scan):
-            scan = points
-            scan.stamp_ns, scan.frame_id = stamp_ns, frame_id
-        else:
-            try:
-                scan = self.pipeline.admit(points, stamp_ns, frame_id)
-            except ValueError as exc:
-                raise ScanRejected("points", str(exc)) from None
-
+    def _map_step(self, scan: Scan, pair: _Pair) -> _Motion:
+        """The verified pair estimate refined against the local map (after the second deskew
+        pass), where there is one."""
+        T = np.array(pair.estimate.transform, dtype=np.float64)
+        if not self.map.enabled:
+            return _Motion(T)
         t0 = time.perf_counter()
-        self._deskew(scan)
-        self._deskew_ms = (time.perf_counter() - t0) * 1e3
-        target = self.buffer.target()
-        if target is None:
-            return self._accept(scan, None, None, 0.0)
-        predicted = self.predict(stamp_ns)
-        est, ms = self._register(scan, target, predicted)
-        reanchored = False
-        if not est.accepted and self._anchor is not None:
-            anchor = self._anchor
-            try:
-                est2, ms2 = self._register(scan, anchor, None)
-            except ScanRejected:
-                est2, ms2 = None, 0.0
-            ms += ms2
-            if est2 is not None and est2.accepted:
-                # re-anchor: restart pairing from the rejected scan at its predicted pose
-                self.buffer.clear()
-                self.buffer.push(anchor)
-                self._history.clear()
-                self._history.append(anchor)
-                if hasattr(self.pipeline, "map_reset"):
-                    self.pipeline.map_reset()
-                    self.pipeline.map_insert(anchor.scan, anchor.pose_lidar)
-                    self._map_refusals = 0
-                target, est, reanchored = anchor, est2, True
-                self.n_reanchored += 1
-        if not est.accepted:
-            return self._reject(scan, target, est, ms)
-        return self._accept(scan, target, est, ms, reanchored)
-
-    def _accept(self, scan: Scan, target: Optional[Frame], est: Any, ms: float,
-                reanchored: bool = False) -> OdometryStep:
-        E, E_inv = self.extrinsic, self._extrinsic_inv
-        map_ms = 0.0
-        map_shift = None                    # (6,) map-refined motion minus the pair's
-        if target is None:
-            pose_lidar, pose_cov = np.eye(4), np.zeros((6, 6))
-            step = OdometryStep(index=self.n_frames, stamp_ns=scan.stamp_ns,
-                                frame_id=scan.frame_id, pose_lidar=pose_lidar,
-                                pose=E @ pose_lidar @ E_inv, pose_cov=pose_cov,
-                                twist=np.zeros(6))
-        else:
-            T = np.array(est.transform, dtype=np.float64)
-            if hasattr(self.pipeline, "map_refine"):
-                # odometry mode local_map: refine the verified pair estimate against the map
-                t0 = time.perf_counter()
-                if self._redeskew(scan, T, (scan.stamp_ns - target.stamp_ns) * 1e-9):
-                    self._deskew_ms += (time.perf_counter() - t0) * 1e3
-                    t0 = time.perf_counter()
-                refined, outcome = self.pipeline.map_refine(scan, target.pose_lidar @ T)
-                if outcome == "refined" and hasattr(self.pipeline, "verify"):
-                    # the map's correction verified like a pair, against the pair's target
-                    T_map = invert_transform(target.pose_lidar) @ refined
-                    if self.pipeline.verify(scan, target.scan, T_map):
-                        outcome = "refused"
-                if outcome == "refined":
-                    T_pair, T = T, invert_transform(target.pose_lidar) @ refined
-                    if self.map_disagreement:
-                        map_shift = pose_difference(T, T_pair)
-                    self.n_map_refined += 1
-                    self._map_refusals = 0
-                elif outcome == "refused":
-                    self.n_map_refused += 1
-                    self._map_refusals += 1
-                map_ms = (time.perf_counter() - t0) * 1e3
-                ms += map_ms
-            cov_T = (self.relative_fallback if est.covariance is None
-                     else floor_covariance(est.covariance, self.relative_floor))
-            if map_shift is not None:       # the published motion is the map's (see __init__)
-                cov_T = cov_T + np.diag(map_shift ** 2)
-            self._typical_rel = cov_T
-            pose_lidar = orthonormalize(target.pose_lidar @ T)
-            pose_cov = compose_covariance(target.pose_lidar, target.pose_cov, T, cov_T)
-            # what is published: poses of the sensor at the stamps (deskewed scans are
-            # registered at mid-sweep)
-            pub = self._at_stamp(pose_lidar, scan)
-            T_pub = invert_transform(self._at_stamp(target.pose_lidar, target.scan)) @ pub
-            relative = E @ T_pub @ E_inv
-            dt = (scan.stamp_ns - target.stamp_ns) * 1e-9
-            step = OdometryStep(
-                index=self.n_frames, stamp_ns=scan.stamp_ns, frame_id=scan.frame_id,
-                pose_lidar=pub, pose=E @ pub @ E_inv,
-                pose_cov=conjugate_covariance(pub, pose_cov, E),
-                twist=twist_from_relative(relative, dt), accepted=True,
-                target_index=target.index, target_stamp_ns=target.stamp_ns,
-                relative_lidar=T_pub, relative=relative,
-                relative_cov=conjugate_covariance(T, cov_T, E), dt_s=dt,
-                registration_ms=float(ms), reanchored=reanchored, estimate=est,
-                info=est.extra if getattr(est, "extra", None) is not None else est)
-        frame = Frame(self.n_frames, scan, pose_lidar, pose_cov)
-        self.buffer.push(frame)
-        self._history.append(frame)
-        self._anchor = None
-        self.last_verified_ns = scan.stamp_ns
-        self._last_twist = step.twist
-        if hasattr(self.pipeline, "map_insert"):
+        deskew_ms = 0.0
+        if self._redeskew(scan, T, (scan.stamp_ns - pair.target.stamp_ns) * 1e-9):
+            deskew_ms = (time.perf_counter() - t0) * 1e3
             t0 = time.perf_counter()
-            if self._map_refusals == 0:
-                self.pipeline.map_insert(scan, pose_lidar)
-            elif self._map_refusals >= MAP_RESTART_REFUSALS:
-                # the map disagrees with every verified pair: it is the map that is wrong
-                self.pipeline.map_reset()
-                self.pipeline.map_insert(scan, pose_lidar)
-                self._map_refusals = 0
-            # else: a scan whose map correction was refused stays out of the map
-            map_ms += (time.perf_counter() - t0) * 1e3
-        step.map_ms = map_ms
-        return self._advance(step, scan, pose_lidar, pose_cov)
+        c = self.map.correct(scan, pair.target, T)
+        shift = (pose_difference(c.transform, c.pair)
+                 if c.refined and self.map_disagreement else None)
+        return _Motion(c.transform, shift, (time.perf_counter() - t0) * 1e3, deskew_ms)
+
+    # --------------------------------------------------------------- publish decisions
+    def _first(self, scan: Scan, deskew_ms: float) -> OdometryStep:
+        """Scan 0 (or the first after a reset): the odom frame's origin."""
+        E, E_inv = self.extrinsic, self._extrinsic_inv
+        pose_lidar, pose_cov = np.eye(4), np.zeros((6, 6))
+        step = OdometryStep(index=self.n_frames, stamp_ns=scan.stamp_ns,
+                            frame_id=scan.frame_id, pose_lidar=pose_lidar,
+                            pose=E @ pose_lidar @ E_inv, pose_cov=pose_cov,
+                            twist=np.zeros(6))
+        step.map_ms = self._commit(Frame(self.n_frames, scan, pose_lidar, pose_cov), step)
+        return self._record(step, pose_lidar, pose_cov, deskew_ms)
+
+    def _accept(self, scan: Scan, pair: _Pair, motion: _Motion,
+                deskew_ms: float) -> OdometryStep:
+        """A verified pair: the motion composed onto the target's pose, published at the
+        stamps."""
+        E, E_inv = self.extrinsic, self._extrinsic_inv
+        target, est, T = pair.target, pair.estimate, motion.transform
+        cov_T = (self.relative_fallback if est.covariance is None
+                 else floor_covariance(est.covariance, self.relative_floor))
+        if motion.map_shift is not None:   # the published motion is the map's (see __init__)
+            cov_T = cov_T + np.diag(motion.map_shift ** 2)
+        self._last_pair_cov = cov_T
+        pose_lidar = orthonormalize(target.pose_lidar @ T)
+        pose_cov = compose_covariance(target.pose_lidar, target.pose_cov, T, cov_T)
+        # what is published: poses of the sensor at the stamps (deskewed scans are
+        # registered at mid-sweep)
+        pub = self._at_stamp(pose_lidar, scan)
+        T_pub = invert_transform(self._at_stamp(target.pose_lidar, target.scan)) @ pub
+        relative = E @ T_pub @ E_inv
+        dt = (scan.stamp_ns - target.stamp_ns) * 1e-9
+        step = OdometryStep(
+            index=self.n_frames, stamp_ns=scan.stamp_ns, frame_id=scan.frame_id,
+            pose_lidar=pub, pose=E @ pub @ E_inv,
+            pose_cov=conjugate_covariance(pub, pose_cov, E),
+            twist=twist_from_relative(relative, dt), accepted=True,
+            target_index=target.index, target_stamp_ns=target.stamp_ns,
+            relative_lidar=T_pub, relative=relative,
+            relative_cov=conjugate_covariance(T, cov_T, E), dt_s=dt,
+            registration_ms=float(pair.ms + motion.map_ms), reanchored=pair.reanchored,
+            estimate=est, info=est.extra if getattr(est, "extra", None) is not None else est)
+        insert_ms = self._commit(Frame(self.n_frames, scan, pose_lidar, pose_cov), step)
+        step.map_ms = motion.map_ms + insert_ms
+        return self._record(step, pose_lidar, pose_cov, deskew_ms + motion.deskew_ms)
 
     def outage_s(self, stamp_ns: int) -> float:
         """Seconds from the last verified scan to ``stamp_ns`` (0 before any)."""
@@ -741,8 +749,12 @@ class Odometry:
             return 0.0
         return max(0.0, (int(stamp_ns) - self.last_verified_ns) * 1e-9)
 
-    def _reject(self, scan: Scan, target: Frame, est: Any, ms: float) -> OdometryStep:
+    def _reject(self, scan: Scan, pair: _Pair, deskew_ms: float) -> OdometryStep:
+        """A pair that failed verification: the pose predicted from the last verified scan,
+        its covariance inflated and growing with the outage (see the class docstring); the
+        scan becomes the candidate anchor."""
         E, E_inv = self.extrinsic, self._extrinsic_inv
+        target, est = pair.target, pair.estimate
         last = self._history[-1] if self._history else self.buffer.newest()
         t = max(0.0, (scan.stamp_ns - last.stamp_ns) * 1e-9)
         horizon = self.max_prior_gap_ns * 1e-9
@@ -764,7 +776,7 @@ class Odometry:
         var_p += (u_p * t) ** 2
         var_r += (u_r * t) ** 2
         growth = np.diag([var_p] * 3 + [var_r] * 3)
-        lidar_cov = floor_covariance(self.reject_inflation * (self.pose_cov + self._typical_rel),
+        lidar_cov = floor_covariance(self.reject_inflation * (self.pose_cov + self._last_pair_cov),
                                      self.reject_covariance)
         last_cov = conjugate_covariance(self.pose_lidar, self.pose_cov, E)
         pose_cov = floor_covariance(conjugate_covariance(pose_lidar, lidar_cov, E)
@@ -782,20 +794,56 @@ class Odometry:
             index=self.n_frames, stamp_ns=scan.stamp_ns, frame_id=scan.frame_id,
             pose_lidar=pub, pose=E @ pub @ E_inv, pose_cov=pose_cov, twist=twist,
             accepted=False, reason=est.reason or "rejected", target_index=target.index,
-            target_stamp_ns=target.stamp_ns, dt_s=dt, registration_ms=float(ms),
+            target_stamp_ns=target.stamp_ns, dt_s=dt, registration_ms=float(pair.ms),
             outage_s=self.outage_s(scan.stamp_ns), twist_cov=twist_cov,
             estimate=est, info=est.extra if getattr(est, "extra", None) is not None else est)
         self._anchor = Frame(self.n_frames, scan, pose_lidar, lidar_cov)
         self.n_rejected += 1
-        return self._advance(step, scan, self.pose_lidar, self.pose_cov)
+        return self._record(step, self.pose_lidar, self.pose_cov, deskew_ms)
 
-    def _advance(self, step: OdometryStep, scan: Scan, pose_lidar: np.ndarray,
-                 pose_cov: np.ndarray) -> OdometryStep:
-        step.deskew_ms = self._deskew_ms
+    # ------------------------------------------------------------------ state changes
+    def _track(self, frame: Frame, restart: bool = False) -> None:
+        """A verified frame joins the pair buffer and the velocity history (``restart``:
+        both start over from it, at re-anchoring); ``reset`` empties them."""
+        if restart:
+            self.buffer.clear()
+            self._history.clear()
+        self.buffer.push(frame)
+        self._history.append(frame)
+
+    def _commit(self, frame: Frame, step: OdometryStep) -> float:
+        """A verified scan: tracked, the outage over, into the local map -> ms of the map
+        insertion."""
+        self._track(frame)
+        self._anchor = None
+        self.last_verified_ns = frame.stamp_ns
+        self._last_twist = step.twist
+        t0 = time.perf_counter()
+        self.map.insert(frame.scan, frame.pose_lidar)
+        return (time.perf_counter() - t0) * 1e3 if self.map.enabled else 0.0
+
+    def _record(self, step: OdometryStep, pose_lidar: np.ndarray, pose_cov: np.ndarray,
+                deskew_ms: float) -> OdometryStep:
+        """The odometry's state after this scan: its stamp and frame id, the pose it holds
+        (registration frame) and the step published."""
+        step.deskew_ms = deskew_ms
         self.n_frames += 1
-        self.last_stamp_ns = scan.stamp_ns
-        self.frame_id = scan.frame_id
+        self.last_stamp_ns = step.stamp_ns
+        self.frame_id = step.frame_id
         self.pose_lidar = pose_lidar
         self.pose_cov = pose_cov
         self.last_step = step
         return step
+
+
+def _compensate(scan: Scan, xi: np.ndarray) -> bool:
+    """Deskew one scan's points to mid-sweep under the body twist ``xi`` (6,) -> whether it
+    did (a scan without per-point times, or already deskewed, is left as it is)."""
+    if scan.times is None or scan.deskewed or not len(scan.times):
+        return False
+    t_mid = sweep_mid(scan.times)
+    scan.raw_points = scan.points
+    scan.points = motion_compensate(scan.points, scan.times - t_mid, xi)
+    scan.to_stamp = se3_exp(-t_mid * xi)
+    scan.deskewed = True
+    return True

@@ -29,7 +29,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from ..protocol import MAX_POINT_RANGE_M
-from .refine import REFINE_MODES, GeometricRefiner, LocalMap, RefineConfig, RefineResult
+from .refine import REFINE_MODES, GeometricRefiner, RefineConfig, RefineResult
 
 __all__ = [
     "InsufficientPointsError",
@@ -202,8 +202,9 @@ class RegistrationPipeline:
             raise ValueError(f"odometry must be one of {', '.join(ODOMETRY_MODES)}, got "
                              f"{odometry!r}")
         self.refiner = GeometricRefiner(refine_config) if refine == "gicp" else None
+        #: "local_map": the odometry over this pipeline keeps a local map
+        #: (``odometry.local_map.StreamMap``, owned by the odometry); "pairs": none
         self.odometry_mode = odometry if refine == "gicp" else "pairs"
-        self.local_map = LocalMap(refine_config) if self.odometry_mode == "local_map" else None
         if min_points is None:
             min_points = getattr(registrar, "min_points", 100)
         self.min_points = int(min_points)
@@ -231,9 +232,7 @@ class RegistrationPipeline:
         their preprocessing, so settings of the preprocessing itself (voxels, ranges) must
         not change here: only what verification and refinement read per pair."""
         if self.refiner is not None:
-            self.refiner.cfg = config
-        if self.local_map is not None:
-            self.local_map.cfg = config
+            self.refiner.cfg = config       # an odometry's local map reads it at every use
 
     @property
     def refine_config(self) -> Optional[RefineConfig]:
@@ -246,7 +245,7 @@ class RegistrationPipeline:
         c = self.refiner.cfg
         polish = f" then {c.polish_max_corr:g} m" if c.polish_max_corr > 0 else ""
         mapping = (f"; odometry against a local map ({c.map_voxel:g} m voxels, last "
-                   f"{c.map_horizon} scans)" if self.local_map is not None else
+                   f"{c.map_horizon} scans)" if self.odometry_mode == "local_map" else
                    "; odometry chains the pairs")
         ring = (f" or {c.inlier_ring_share:g} of the channel gap" if c.inlier_ring_share > 0
                 else "")
@@ -300,17 +299,19 @@ class RegistrationPipeline:
         Raises:
             InsufficientPointsError: too few points for GICP.
         """
-        from .refine import RefineError
-        try:
-            return self._preprocess((scan,))
-        except RefineError as exc:
-            raise InsufficientPointsError(str(exc)) from None
+        return self._preprocess((scan,))
 
     def _preprocess(self, scans: Sequence[Scan]) -> float:
+        """GICP preprocessing of those of ``scans`` that have none -> ms (the one place a
+        ``RefineError`` for too few points becomes an ``InsufficientPointsError``)."""
+        from .refine import RefineError
         ms = 0.0
         for s in scans:
             if s.geometry is None:
-                s.geometry = self.refiner.preprocess(s.points, self.mount_rotation)
+                try:
+                    s.geometry = self.refiner.preprocess(s.points, self.mount_rotation)
+                except RefineError as exc:
+                    raise InsufficientPointsError(str(exc)) from None
                 ms += s.geometry.ms
         return ms
 
@@ -368,11 +369,7 @@ class RegistrationPipeline:
         if self.mode == "none":
             return PairEstimate(levels[-1].copy(), True, "", None, levels, "network",
                                 network_ms=net_ms, network_split=split)
-        from .refine import RefineError
-        try:
-            pre_ms = self._preprocess((target, source))
-        except RefineError as exc:
-            raise InsufficientPointsError(str(exc)) from None
+        pre_ms = self._preprocess((target, source))
         res = self.refiner.refine(source.geometry, target.geometry, seeds)
         best = res.best
         return PairEstimate(res.transform, res.accepted, res.reason, res.covariance, levels,
@@ -384,11 +381,7 @@ class RegistrationPipeline:
                         ) -> Tuple[Optional[PairEstimate], Tuple[float, float]]:
         """The prior alone refined and verified -> (the estimate when it verifies clearly,
         else None: the caller then asks the network; (preprocessing ms, refinement ms))."""
-        from .refine import RefineError
-        try:
-            pre_ms = self._preprocess((target, source))
-        except RefineError as exc:
-            raise InsufficientPointsError(str(exc)) from None
+        pre_ms = self._preprocess((target, source))
         res = self.refiner.refine(source.geometry, target.geometry,
                                   [("prior", np.asarray(prior, dtype=np.float64))])
         best = res.best
@@ -398,19 +391,6 @@ class RegistrationPipeline:
         return PairEstimate(res.transform, True, "", res.covariance, None, "prior",
                             best.structure_inliers, 0.0, pre_ms, res.ms, res), (0.0, 0.0)
 
-
-    # ----------------------------------------------------------------------- local map
-    def map_refine(self, scan: Scan, guess: np.ndarray) -> Tuple[np.ndarray, str]:
-        """Refine a scan's odom pose (4, 4) against the local map -> (pose, outcome).
-
-        outcome: "refined" (pose is the map's), "empty" (no map, or the scan has no
-        geometry: ``guess``) or "refused" (``guess``: the alignment diverged or moved farther
-        than the trusted correction; see ``LocalMap.align``).
-        """
-        if self.local_map is None or scan.geometry is None:
-            return guess, "empty"
-        return self.local_map.align(scan.geometry, guess)
-
     def verify(self, source: Scan, target: Scan, T: np.ndarray) -> str:
         """Why T_ts (4, 4) would be rejected as this pair's estimate ("" when it passes): the
         pair verification (``GeometricRefiner.verify_transform``) of a transform that did
@@ -419,21 +399,6 @@ class RegistrationPipeline:
             return ""
         self._preprocess((target, source))
         return self.refiner.verify_transform(source.geometry, target.geometry, T)
-
-    def map_insert(self, scan: Scan, pose: np.ndarray) -> None:
-        """Add an accepted scan to the local map at its odom pose (preprocessing it if it was
-        not yet: it is the next pair's target anyway)."""
-        if self.local_map is None:
-            return
-        try:
-            self.preprocess(scan)
-        except InsufficientPointsError:
-            return
-        self.local_map.insert(scan.geometry, pose)
-
-    def map_reset(self) -> None:
-        if self.local_map is not None:
-            self.local_map.reset()
 
 
 class FunctionPipeline:

@@ -11,7 +11,7 @@ Stages (``GeometricRefiner.refine``)::
     fine GICP from every distinct coarse result   (fine_voxel, fine_max_corr, then polish)
     verify each fine result -> score; select; accept or reject; covariance
 
-Verification score (what we found robust in repetitive streets, see the README):
+Verification score (what we found robust in repetitive streets, see docs/pipeline/README.md):
     ``structure_inlier_fraction``: of the source's *structure* points (fine voxels whose local
     surface is not horizontal: walls, poles, trunks, cars; the ground matches anywhere and says
     nothing about x, y or yaw) that land inside the target's cropped disc, the fraction whose
@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, fields, replace
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -361,36 +361,51 @@ class Score:
     weakest: Optional[np.ndarray] = None
 
 
-@dataclass
-class Candidate:
-    """One refined hypothesis.
+@dataclass(kw_only=True)
+class Candidate(Score):
+    """One refined hypothesis: its verification measures (the :class:`Score` fields:
+    ``structure_inliers``, the verification score in [0, 1], ``inliers``, ``n_structure``,
+    ``constraint``, ``free_space``, ``constraint_share``, ``weakest``) and what it came from.
 
     Attributes:
-        seed_name: the seed it started from ("net0".."net3", "prior", "identity").
+        seed_name: the seed it started from ("net0".."net3", "prior", "identity"; "check"
+            for a transform verified from outside, ``verify_transform``).
         seed: (4, 4) the seed transform.
         transform: (4, 4) T_ts after the fine stage.
-        structure_inliers: structure inlier fraction (the verification score), in [0, 1].
-        inliers: inlier fraction over all overlapping source points.
-        n_structure: structure points of the source that overlap the target disc.
-        constraint, free_space, constraint_share, weakest: see :class:`Score`.
-        slide_gain: see ``RefineConfig.max_slide_gain`` (NaN where not checked).
         covariance: (6, 6) ROS-order covariance of transform (target frame); None if singular.
-        support: seeds that converged to this hypothesis (itself included).
+        slide_gain: see ``RefineConfig.max_slide_gain`` (NaN where not checked).
     """
 
     seed_name: str
     seed: np.ndarray
     transform: np.ndarray
-    structure_inliers: float
-    inliers: float
-    n_structure: int
-    constraint: float
-    covariance: Optional[np.ndarray]
-    support: List[str] = field(default_factory=list)
-    free_space: float = float("nan")
-    constraint_share: float = 0.0
+    covariance: Optional[np.ndarray] = None
     slide_gain: float = float("nan")
-    weakest: Optional[np.ndarray] = None
+
+    @classmethod
+    def scored(cls, score: Score, **kw: Any) -> "Candidate":
+        """A candidate with ``score``'s measures and the given seed, transform, ..."""
+        return cls(**{f.name: getattr(score, f.name) for f in fields(Score)}, **kw)
+
+
+@dataclass
+class _Seed:
+    """A distinct seed of one refinement: its name and (4, 4) T_ts (by its index ``k`` in
+    ``refine``'s list, the memo's key)."""
+
+    k: int
+    name: str
+    T: np.ndarray
+
+
+@dataclass
+class _Coarse:
+    """A distinct coarse result: the seed it came from, (4, 4) T_ts after the coarse stage
+    and its inlier fraction (the fine stage's ranking)."""
+
+    seed: _Seed
+    T: np.ndarray
+    inlier_fraction: float
 
 
 @dataclass
@@ -402,7 +417,7 @@ class RefineResult:
         accepted: True when the selected candidate passed verification.
         reason: why it was rejected ("" when accepted).
         covariance: (6, 6) ROS-order covariance (target frame), None when rejected or singular.
-        best: the selected Candidate; candidates: every fine candidate, best first.
+        best: the selected Candidate (None when no seed survived).
         ms: refinement time (coarse + fine + verification), milliseconds, preprocessing excluded.
     """
 
@@ -411,7 +426,6 @@ class RefineResult:
     reason: str
     covariance: Optional[np.ndarray]
     best: Optional[Candidate]
-    candidates: List[Candidate]
     ms: float
 
 
@@ -672,17 +686,13 @@ class GeometricRefiner:
         """
         c = self.cfg
         t0 = time.perf_counter()
-        distinct: List[Tuple[str, np.ndarray, List[str]]] = []
+        distinct: List[_Seed] = []
         for name, T in seeds:
             T = np.asarray(T, dtype=np.float64)
             if T.shape != (4, 4) or not np.isfinite(T).all():
                 continue
-            for _, U, names in distinct:
-                if _close(U, T, c.seed_merge_m, c.seed_merge_deg):
-                    names.append(name)
-                    break
-            else:
-                distinct.append((name, T, [name]))
+            if not any(_close(d.T, T, c.seed_merge_m, c.seed_merge_deg) for d in distinct):
+                distinct.append(_Seed(len(distinct), name, T))
         memo: Dict[Tuple[str, int], Any] = {}    # (stage, seed index) -> result, both passes
         if c.clear_structure_inliers <= 1.0 and len(distinct) > 1:
             quick = self._refine_seeds(source, target, distinct[:1], memo, t0)
@@ -698,51 +708,78 @@ class GeometricRefiner:
         _, d2 = target.coarse_tree.batch_nearest_neighbor_search(q, num_threads=c.threads)
         return float((np.asarray(d2) < c.coarse_max_corr ** 2).mean())
 
-    def _refine_seeds(self, source: GeoCloud, target: GeoCloud,
-                      distinct: Sequence[Tuple[str, np.ndarray, List[str]]],
+    def _refine_seeds(self, source: GeoCloud, target: GeoCloud, distinct: Sequence[_Seed],
                       memo: Dict[Tuple[str, int], Any], t0: float) -> RefineResult:
         """Overlap check, coarse, fine and verification of these distinct seeds -> result.
 
         ``memo`` keeps each seed's overlap and coarse result and each coarse result's fine
-        one (by the seed's index in ``distinct``), so a second call over more seeds repeats
-        no alignment."""
+        one (by the seed's index), so a second call over more seeds repeats no alignment."""
         c = self.cfg
-        # stage 0: drop hopeless seeds (one nearest-neighbour query each)
-        kept = []
-        for k, (name, T, names) in enumerate(distinct):
-            if ("overlap", k) not in memo:
-                memo[("overlap", k)] = self._overlap(source, target, T)
-            if memo[("overlap", k)] >= c.min_seed_overlap:
-                kept.append((k, name, T, names))
+        ms = lambda: (time.perf_counter() - t0) * 1e3   # noqa: E731
+        kept = [d for d in distinct if self._seed_overlap(source, target, d, memo)
+                >= c.min_seed_overlap]
         if not kept:
-            ms = (time.perf_counter() - t0) * 1e3
             return RefineResult(np.eye(4), False, f"no overlap: under every seed fewer than "
                                 f"{c.min_seed_overlap:.0%} of the points have a neighbour "
-                                f"within {c.coarse_max_corr:g} m", None, None, [], ms)
-        # stage 1: coarse GICP from each kept seed; merge the results that coincide
-        coarse: List[Tuple[int, str, np.ndarray, np.ndarray, float, List[str]]] = []
-        for k, name, T, names in kept:
-            if ("coarse", k) not in memo:
-                r = self._align(target.coarse, target.coarse_tree, source.coarse, T,
+                                f"within {c.coarse_max_corr:g} m", None, None, ms())
+        coarse = self._coarse_stage(source, target, kept, memo)
+        cands = self._fine_stage(source, target, coarse, memo)
+        if not cands:
+            return RefineResult(np.eye(4), False, "GICP diverged from every seed", None, None,
+                                ms())
+        # highest structure inlier fraction wins; seed order (stable sort) breaks exact ties
+        cands.sort(key=lambda x: -x.structure_inliers)
+        best = cands[0]
+        reason = self.reject_reason(best)
+        if not reason and c.max_slide_gain < 1.0 and best.constraint_share < c.slide_check_share:
+            best.slide_gain, off = self.slide_gain(source, target, best.transform,
+                                                   best.weakest)
+            if best.slide_gain > c.max_slide_gain:
+                reason = (f"ambiguous along its weakest direction (slid {off:+.2f} m it scores "
+                          f"{best.slide_gain:+.2f} higher)")
+        return RefineResult(best.transform, not reason, reason,
+                            None if reason else best.covariance, best, ms())
+
+    def _seed_overlap(self, source: GeoCloud, target: GeoCloud, seed: _Seed,
+                      memo: Dict[Tuple[str, int], Any]) -> float:
+        """Stage 0: the seed's overlap (``_overlap``), to drop hopeless seeds cheaply."""
+        if ("overlap", seed.k) not in memo:
+            memo[("overlap", seed.k)] = self._overlap(source, target, seed.T)
+        return memo[("overlap", seed.k)]
+
+    def _coarse_stage(self, source: GeoCloud, target: GeoCloud, kept: Sequence[_Seed],
+                      memo: Dict[Tuple[str, int], Any]) -> List[_Coarse]:
+        """Stage 1: coarse GICP from each kept seed; results that coincide are merged (the
+        first seed's kept)."""
+        c = self.cfg
+        coarse: List[_Coarse] = []
+        for d in kept:
+            if ("coarse", d.k) not in memo:
+                r = self._align(target.coarse, target.coarse_tree, source.coarse, d.T,
                                 c.coarse_max_corr)
-                memo[("coarse", k)] = (np.asarray(r.T_target_source),
-                                       r.num_inliers / max(source.coarse.size(), 1))
-            Tc, frac = memo[("coarse", k)]
-            if not np.isfinite(Tc).all():
-                continue
-            for _, _, _, U, _, nm in coarse:
-                if _close(U, Tc, c.seed_merge_m, c.seed_merge_deg):
-                    nm.extend(names)
-                    break
-            else:
-                coarse.append((k, name, T, Tc, frac, list(names)))
-        # stage 2: fine GICP from the best distinct coarse results (seed order breaks ties)
-        order = sorted(range(len(coarse)), key=lambda j: -coarse[j][4])[: c.max_candidates]
+                memo[("coarse", d.k)] = (np.asarray(r.T_target_source),
+                                         r.num_inliers / max(source.coarse.size(), 1))
+            Tc, frac = memo[("coarse", d.k)]
+            if np.isfinite(Tc).all() and not any(
+                    _close(x.T, Tc, c.seed_merge_m, c.seed_merge_deg) for x in coarse):
+                coarse.append(_Coarse(d, Tc, frac))
+        return coarse
+
+    def _fine_stage(self, source: GeoCloud, target: GeoCloud, coarse: Sequence[_Coarse],
+                    memo: Dict[Tuple[str, int], Any]) -> List[Candidate]:
+        """Stage 2: fine GICP (and the polish) from the best ``max_candidates`` distinct
+        coarse results, in seed order; each scored and given its Hessian covariance; fine
+        results that coincide are one candidate (the first seed's)."""
+        c = self.cfg
+        order = sorted(range(len(coarse)),
+                       key=lambda j: -coarse[j].inlier_fraction)[: c.max_candidates]
         cands: List[Candidate] = []
         for j in sorted(order):
-            k, name, T, Tc, _, names = coarse[j]
+            x = coarse[j]
+            k = x.seed.k
             if ("fine", k) not in memo:
-                r = self._align(target.fine, target.fine_tree, source.fine, Tc, c.fine_max_corr)
+                r = self._align(target.fine, target.fine_tree, source.fine, x.T,
+                                c.fine_max_corr)
                 if c.polish_max_corr > 0 and np.isfinite(r.T_target_source).all():
                     r = self._align(target.fine, target.fine_tree, source.fine,
                                     r.T_target_source, c.polish_max_corr)
@@ -757,30 +794,11 @@ class GeometricRefiner:
             if memo[("fine", k)] is None:
                 continue
             Tf, sc, cov = memo[("fine", k)]
-            merged = next((x for x in cands if _close(x.transform, Tf, _SAME_SOLUTION_M,
-                                                      _SAME_SOLUTION_DEG)), None)
-            if merged is not None:
-                merged.support.extend(names)
+            if any(_close(y.transform, Tf, _SAME_SOLUTION_M, _SAME_SOLUTION_DEG) for y in cands):
                 continue
-            cands.append(Candidate(name, T, Tf, sc.structure_inliers, sc.inliers, sc.n_structure,
-                                   sc.constraint, cov, list(names), sc.free_space,
-                                   sc.constraint_share, weakest=sc.weakest))
-        ms = (time.perf_counter() - t0) * 1e3
-        if not cands:
-            return RefineResult(np.eye(4), False, "GICP diverged from every seed", None, None,
-                                [], ms)
-        # highest structure inlier fraction wins; seed order (stable sort) breaks exact ties
-        cands.sort(key=lambda x: -x.structure_inliers)
-        best = cands[0]
-        reason = self.reject_reason(best)
-        if not reason and c.max_slide_gain < 1.0 and best.constraint_share < c.slide_check_share:
-            best.slide_gain, off = self.slide_gain(source, target, best.transform,
-                                                   best.weakest)
-            if best.slide_gain > c.max_slide_gain:
-                reason = (f"ambiguous along its weakest direction (slid {off:+.2f} m it scores "
-                          f"{best.slide_gain:+.2f} higher)")
-        return RefineResult(best.transform, not reason, reason,
-                            None if reason else best.covariance, best, cands, ms)
+            cands.append(Candidate.scored(sc, seed_name=x.seed.name, seed=x.seed.T,
+                                          transform=Tf, covariance=cov))
+        return cands
 
     def _tilt_floor(self, cov: Optional[np.ndarray], source: GeoCloud, target: GeoCloud
                     ) -> Optional[np.ndarray]:
@@ -832,8 +850,7 @@ class GeometricRefiner:
         pair's GICP, so there is no Hessian."""
         T = np.asarray(T, dtype=np.float64)
         sc = self.score(source, target, T)
-        cand = Candidate("check", T, T, sc.structure_inliers, sc.inliers, sc.n_structure,
-                         sc.constraint, None, [], sc.free_space, sc.constraint_share)
+        cand = Candidate.scored(sc, seed_name="check", seed=T, transform=T)
         return self.reject_reason(cand, covariance=False)
 
     def reject_reason(self, cand: Candidate, covariance: bool = True) -> str:
@@ -889,7 +906,6 @@ class LocalMap:
         self._map = sg.GaussianVoxelMap(self.cfg.map_voxel)
         self._map.set_lru(horizon=self.cfg.map_horizon, clear_cycle=10)
         self.scans = 0
-        self.corrections_refused = 0
 
     def __len__(self) -> int:
         return self.scans
@@ -905,7 +921,8 @@ class LocalMap:
         Returns:
             (pose, outcome): the refined pose and "refined"; ``guess`` and "empty" when the
             map holds no scan; ``guess`` and "refused" when the alignment diverged or moved
-            farther than the trusted correction (counted in ``corrections_refused``).
+            farther than the trusted correction (``odometry.local_map.StreamMap`` counts
+            the refusals).
         """
         c = self.cfg
         if self.scans == 0:
@@ -917,6 +934,5 @@ class LocalMap:
         T = np.asarray(r.T_target_source)
         if not np.isfinite(T).all() or not _close(guess, T, c.map_max_correction_m,
                                                    c.map_max_correction_deg):
-            self.corrections_refused += 1
             return guess, "refused"
         return T, "refined"

@@ -61,7 +61,8 @@ import os
 # here, before either is imported (the user's own value wins). Spinning threads hold a core
 # that the DDS reader, the decoder or another process on the robot needs; with one core busy
 # elsewhere the network then ran 6-10x slower: 5 % of 10 Hz scans processed against 32 %
-# passive (benchmarks/node_rate.py --input sim=sim --busy 1; README, "Speed").
+# passive (benchmarks/node_rate.py --input sim=sim --busy 1; docs/speed/README.md, "On real scans,
+# inside the node").
 OMP_WAIT_POLICY = os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import sys  # noqa: E402  (after the OpenMP policy above)
@@ -756,8 +757,8 @@ class RegistrationNode(Node):
             "frames": self.odometry.n_frames, "gap": self.cfg.gap,
             "refine": self.cfg.refine, "reanchored": self.odometry.n_reanchored,
             "odometry_mode": self.pipeline.odometry_mode, "resets": self.n_resets,
-            "map_refined": self.odometry.n_map_refined,
-            "map_corrections_refused": self.odometry.n_map_refused,
+            "map_refined": self.odometry.map.n_refined,
+            "map_corrections_refused": self.odometry.map.n_refused,
             "outage_s": f"{outage[0]:.2f}" if outage is not None else "0",
             "network": self.cfg.network, "network_runs": self.odometry.n_network,
             "weights": self._weights_label, "trained": str(self.registrar.trained).lower(),
