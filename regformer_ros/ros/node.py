@@ -65,7 +65,8 @@ import os
 # inside the node").
 OMP_WAIT_POLICY = os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-import sys  # noqa: E402  (after the OpenMP policy above)
+import math  # noqa: E402  (after the OpenMP policy above)
+import sys  # noqa: E402
 import threading
 import time
 from dataclasses import dataclass
@@ -108,7 +109,9 @@ SERVICE_RESET = "regformer/reset"
 DETECT_TRIES = 5
 
 @dataclass
-class _Scan:
+class _Received:
+    """A cloud as the executor thread hands it to the worker (through the latest-wins slot)."""
+
     scan: Scan            # admitted once: cleaned points (+ caches filled by the pipeline)
     stamp_ns: int
     frame_id: str
@@ -135,7 +138,7 @@ class RegistrationNode(Node):
         self._stop = threading.Event()
         self._start_worker(p)
         self.stats = Stats()
-        self._slot: LatestSlot[_Scan] = LatestSlot(p.queue_size)
+        self._slot: LatestSlot[_Received] = LatestSlot(p.queue_size)
         self._lock = threading.Lock()
         self._generation = 0
         self._last_enqueued_stamp: Optional[int] = None
@@ -181,6 +184,7 @@ class RegistrationNode(Node):
         self._sensor_label = (p.sensor if p.sensor_geometry is not None else
                               "auto (not yet detected)" if self._detect else "weights")
         self._outage: Optional[Tuple[float, str]] = None   # (seconds, reason) while rejected
+        self._warned_at: Dict[str, float] = {}   # kind -> monotonic time of its last warning
         self._stages: Dict[str, float] = {}
         self.n_resets = 0
         self._initialised.set()     # the worker may take scans now
@@ -352,93 +356,35 @@ class RegistrationNode(Node):
         return TransformBroadcaster(self)
 
     # ------------------------------------------------------------------------ receiving scans
-    def _skip(self, kind: str) -> None:
+    def _skip(self, kind: str, text: Optional[str] = None, warn_as: Optional[str] = None
+              ) -> None:
+        """Count a cloud skipped for ``kind`` (REJECT_KINDS) and say why, if ``text``
+        (throttled per ``warn_as``, default ``kind``)."""
         self.stats.add_rejected(kind)
+        if text is not None:
+            self._warn(warn_as or kind, text)
 
-    def _warn_decode(self, text: str) -> None:
-        self._log.warning(text, throttle_duration_sec=self.cfg.warn_throttle)
-
-    def _warn_points(self, text: str) -> None:
-        self._log.warning(text, throttle_duration_sec=self.cfg.warn_throttle)
-
-    def _warn_stamp(self, text: str) -> None:
-        self._log.warning(text, throttle_duration_sec=self.cfg.warn_throttle)
-
-    def _warn_frame(self, text: str) -> None:
-        self._log.warning(text, throttle_duration_sec=self.cfg.warn_throttle)
-
-    def _warn_registration(self, text: str) -> None:
-        self._log.warning(text, throttle_duration_sec=self.cfg.warn_throttle)
-
-    def _warn_drop(self, text: str) -> None:
-        self._log.info(text, throttle_duration_sec=max(self.cfg.warn_throttle, 1.0))
+    def _warn(self, kind: str, text: str, info: bool = False) -> None:
+        """A warning (``info``: an info line, throttled to at least 1 s) throttled to one per
+        ``warn_throttle`` seconds per kind of trouble, so that one kind never silences
+        another's: rclpy throttles per call site, and every kind comes through this one."""
+        throttle = max(self.cfg.warn_throttle, 1.0) if info else self.cfg.warn_throttle
+        now = time.monotonic()
+        if now - self._warned_at.get(kind, -math.inf) < throttle:
+            return
+        self._warned_at[kind] = now
+        if info:           # two call sites: rclpy keeps one severity per call site
+            self._log.info(text)
+        else:
+            self._log.warning(text)
 
     def _on_cloud(self, msg: PointCloud2) -> None:
         """Executor thread: decode, check, hand the newest scan to the worker."""
         received = time.monotonic()
         self.stats.add_received()
         try:
-            stamp_ns = stamp_to_ns(msg.header.stamp)
-            frame_id = self.cfg.lidar_frame or str(msg.header.frame_id)
-            t_decode = time.perf_counter()
-            try:
-                decoded = decode_scan(msg)   # x, y, z and the driver's per-point times
-            except PointCloud2Error as exc:
-                self._skip("points")
-                self._warn_decode(f"skipping a cloud that cannot be decoded: {exc}")
-                return
-            if decoded.note:
-                self._log.warning(f"cloud at {stamp_ns * 1e-9:.3f} s: {decoded.note}",
-                                  throttle_duration_sec=self.cfg.warn_throttle)
-            if self._tf_buffer is not None and not self._resolve_mount(frame_id):
-                self._skip("tf")
-                return
-            if not self._identity_warned:
-                self._warn_identity_mount(frame_id)
-            t_clean = time.perf_counter()
-            try:
-                admitted = self.pipeline.admit(decoded.xyz, stamp_ns, frame_id,
-                                               times=decoded.times)
-            except ValueError as exc:
-                self._skip("points")
-                self._warn_points(f"skipping a cloud at {stamp_ns * 1e-9:.3f} s: {exc}")
-                return
-            # Stamp and frame are checked here against what was ENQUEUED, so that a bad cloud
-            # never displaces a good pending one in the latest-wins slot; Odometry checks them
-            # again against what it ACCEPTED, the state of record (and the only check for its
-            # other users: run, eval, the pseudo labels).
-            last = self._last_enqueued_stamp
-            problem = stamp_problem(last, stamp_ns)
-            if problem and self.cfg.on_time_jump == "reset" and \
-                    last - stamp_ns > self.cfg.time_jump_threshold * 1e9:
-                self._reset_state(f"stamps jumped back by {(last - stamp_ns) * 1e-9:.3f} s (a "
-                                  "bag that loops or restarts?)")
-                problem = None
-            if problem:
-                self._skip("stamp")
-                self._warn_stamp(f"skipping a cloud: {problem}")
-                return
-            problem = frame_problem(self._enqueued_frame, frame_id)
-            if problem and self.cfg.on_frame_change == "reset":
-                self._reset_state(f"frame id changed from {self._enqueued_frame!r} to "
-                                  f"{frame_id!r}")
-                problem = None
-            if problem:
-                self._skip("frame")
-                self._warn_frame(f"skipping a cloud: {problem}")
-                return
-            if last is not None and stamp_ns - last > self.cfg.max_prior_gap * 1e9:
-                self._log.warning(f"a gap of {(stamp_ns - last) * 1e-9:.3f} s in the stream: "
-                                  "the motion prior is not used for the next pair",
-                                  throttle_duration_sec=self.cfg.warn_throttle)
-            self._last_enqueued_stamp = stamp_ns
-            self._enqueued_frame = frame_id
-            if self._detect:
-                self._detect_sensor(msg)
-            t_done = time.perf_counter()
-            dropped = self._slot.put(_Scan(admitted, stamp_ns, frame_id, msg.header.stamp,
-                                           received, self._generation,
-                                           (t_clean - t_decode) * 1e3, (t_done - t_clean) * 1e3))
+            scan = self._receive(msg, received)
+            dropped = self._slot.put(scan) if scan is not None else None
         except Exception as exc:  # noqa: BLE001 - never let one message take the node down
             self._skip("points")
             self._log.error(f"skipping a cloud after an unexpected error: "
@@ -446,8 +392,76 @@ class RegistrationNode(Node):
             return
         if dropped is not None:
             self.stats.add_dropped()
-            self._warn_drop("inference is slower than the input: dropping stale scans "
-                            "(latest wins; counts in regformer/diagnostics)")
+            self._warn("drop", "inference is slower than the input: dropping stale scans "
+                       "(latest wins; counts in regformer/diagnostics)", info=True)
+
+    def _receive(self, msg: PointCloud2, received: float) -> Optional[_Received]:
+        """Decode -> the LiDAR mount (TF) -> admit (clean) -> the stream's checks -> the scan
+        for the worker (None: skipped, counted and said why)."""
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        frame_id = self.cfg.lidar_frame or str(msg.header.frame_id)
+        t_decode = time.perf_counter()
+        try:
+            decoded = decode_scan(msg)   # x, y, z and the driver's per-point times
+        except PointCloud2Error as exc:
+            self._skip("points", f"skipping a cloud that cannot be decoded: {exc}",
+                       warn_as="decode")
+            return None
+        if decoded.note:
+            self._log.warning(f"cloud at {stamp_ns * 1e-9:.3f} s: {decoded.note}",
+                              throttle_duration_sec=self.cfg.warn_throttle)
+        if self._tf_buffer is not None and not self._resolve_mount(frame_id):
+            self._skip("tf")            # _resolve_mount says why
+            return None
+        if not self._identity_warned:
+            self._warn_identity_mount(frame_id)
+        t_clean = time.perf_counter()
+        try:
+            admitted = self.pipeline.admit(decoded.xyz, stamp_ns, frame_id,
+                                           times=decoded.times)
+        except ValueError as exc:
+            self._skip("points", f"skipping a cloud at {stamp_ns * 1e-9:.3f} s: {exc}")
+            return None
+        if not self._continues_stream(stamp_ns, frame_id):
+            return None
+        if self._detect:
+            self._detect_sensor(msg)
+        t_done = time.perf_counter()
+        return _Received(admitted, stamp_ns, frame_id, msg.header.stamp, received,
+                         self._generation, (t_clean - t_decode) * 1e3, (t_done - t_clean) * 1e3)
+
+    def _continues_stream(self, stamp_ns: int, frame_id: str) -> bool:
+        """Whether a cloud can follow what was ENQUEUED (stamp strictly later, same frame id;
+        a large jump back or a new frame id resets instead, when so configured); if so it
+        becomes the newest enqueued. Checked here, so that a bad cloud never displaces a good
+        pending one in the latest-wins slot; Odometry checks them again against what it
+        ACCEPTED, the state of record (and the only check for its other users: run, eval,
+        the pseudo labels)."""
+        last = self._last_enqueued_stamp
+        problem = stamp_problem(last, stamp_ns)
+        if problem and self.cfg.on_time_jump == "reset" and \
+                last - stamp_ns > self.cfg.time_jump_threshold * 1e9:
+            self._reset_state(f"stamps jumped back by {(last - stamp_ns) * 1e-9:.3f} s (a "
+                              "bag that loops or restarts?)")
+            problem = None
+        if problem:
+            self._skip("stamp", f"skipping a cloud: {problem}")
+            return False
+        problem = frame_problem(self._enqueued_frame, frame_id)
+        if problem and self.cfg.on_frame_change == "reset":
+            self._reset_state(f"frame id changed from {self._enqueued_frame!r} to "
+                              f"{frame_id!r}")
+            problem = None
+        if problem:
+            self._skip("frame", f"skipping a cloud: {problem}")
+            return False
+        if last is not None and stamp_ns - last > self.cfg.max_prior_gap * 1e9:
+            self._log.warning(f"a gap of {(stamp_ns - last) * 1e-9:.3f} s in the stream: "
+                              "the motion prior is not used for the next pair",
+                              throttle_duration_sec=self.cfg.warn_throttle)
+        self._last_enqueued_stamp = stamp_ns
+        self._enqueued_frame = frame_id
+        return True
 
     def _detect_sensor(self, msg: PointCloud2) -> None:
         """Executor thread: detect the LiDAR from one cloud (sensor auto); after
@@ -568,17 +582,17 @@ class RegistrationNode(Node):
                     try:
                         step = self.odometry.process(scan.scan, scan.stamp_ns, scan.frame_id)
                     except ScanRejected as exc:
-                        self._skip(exc.kind)
-                        self._warn_registration(f"skipping the scan at "
-                                                f"{scan.stamp_ns * 1e-9:.3f} s: {exc}")
+                        self._skip(exc.kind, f"skipping the scan at "
+                                             f"{scan.stamp_ns * 1e-9:.3f} s: {exc}",
+                                   warn_as="registration")
                         continue
                     if not step.accepted:
                         self._skip("verification")
                         self._outage = (step.outage_s, step.reason)
                         silent = step.outage_s > self.cfg.max_outage
                         publish = self.cfg.on_reject == "inflate" and not silent
-                        self._warn_registration(
-                            f"pair at {scan.stamp_ns * 1e-9:.3f} s rejected by verification: "
+                        self._warn(
+                            "registration", f"pair at {scan.stamp_ns * 1e-9:.3f} s rejected by verification: "
                             f"{step.reason}; " + (
                                 "odometry published with inflated covariance" if publish else
                                 f"no verified pair for {step.outage_s:.1f} s > max_outage "
@@ -608,7 +622,7 @@ class RegistrationNode(Node):
                                 f"{type(exc).__name__}: {exc}", throttle_duration_sec=1.0)
 
     @staticmethod
-    def _stage_split(scan: _Scan, step: OdometryStep, process_ms: float) -> Dict[str, float]:
+    def _stage_split(scan: _Received, step: OdometryStep, process_ms: float) -> Dict[str, float]:
         """Milliseconds of one processed scan per stage (what ``regformer bench`` prints)."""
         return {"decode_ms": scan.decode_ms, "clean_ms": scan.clean_ms, **step.stage_ms(),
                 "process_ms": process_ms,
@@ -617,7 +631,7 @@ class RegistrationNode(Node):
     def _child_frame(self, step: OdometryStep) -> str:
         return self.cfg.base_frame or step.frame_id
 
-    def _publish(self, step: OdometryStep, scan: _Scan) -> float:
+    def _publish(self, step: OdometryStep, scan: _Received) -> float:
         """Publish the outputs of one scan -> latency (ms) from arrival to odometry sent."""
         child = self._child_frame(step)
         odom_frame = self.cfg.odom_frame

@@ -262,133 +262,178 @@ class NodeConfig:
 
     @classmethod
     def from_parameters(cls, g: Mapping[str, Any]) -> "NodeConfig":
-        """Parameter values by name (every name of ``PARAMETERS``) -> NodeConfig.
+        """Parameter values by name (every name of ``PARAMETERS``) -> NodeConfig, checked
+        group by group (the network and sensor, frames, covariances, the stream's policies,
+        refinement, transport).
 
         Raises:
             ConfigError: a value is unusable (one line naming the parameter).
         """
-        from ..registration.compiled import BACKENDS
+        v = _Values(g)
+        return cls(**_network_fields(v), **_frame_fields(v), **_covariance_fields(v),
+                   **_stream_fields(v), **_refine_fields(v), **_transport_fields(v))
 
+
+class _Values:
+    """The parameter values by name, read as checked types (ConfigError naming the
+    parameter otherwise)."""
+
+    def __init__(self, g: Mapping[str, Any]):
         missing = [n for n in PARAMETERS if n not in g]
         if missing:
             raise ConfigError(f"parameters missing: {', '.join(missing)}")
-        p: Dict[str, Any] = {}
+        self.g = g
 
-        def as_int(name: str, lo: int) -> int:
-            v = g[name]
-            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-                raise ConfigError(f"parameter {name} must be an integer >= {lo}, got {v!r}")
-            return int(v)
+    def integer(self, name: str, lo: int) -> int:
+        v = self.g[name]
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            raise ConfigError(f"parameter {name} must be an integer >= {lo}, got {v!r}")
+        return int(v)
 
-        def as_float(name: str, lo: float) -> float:
-            v = g[name]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
-                    or v < lo:
-                raise ConfigError(f"parameter {name} must be a number >= {lo}, got {v!r}")
-            return float(v)
+    def number(self, name: str, lo: float) -> float:
+        v = self.g[name]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                or v < lo:
+            raise ConfigError(f"parameter {name} must be a number >= {lo}, got {v!r}")
+        return float(v)
 
-        def as_str(name: str) -> str:
-            v = g[name]
-            if not isinstance(v, str):
-                raise ConfigError(f"parameter {name} must be a string, got {v!r}")
-            return v.strip()
+    def text(self, name: str) -> str:
+        v = self.g[name]
+        if not isinstance(v, str):
+            raise ConfigError(f"parameter {name} must be a string, got {v!r}")
+        return v.strip()
 
-        def as_choice(name: str, choices: Sequence[str], listing: str = "") -> str:
-            v = as_str(name).lower()
-            if v not in choices:
-                raise ConfigError(f"parameter {name} must be {listing or ' or '.join(choices)}, "
-                                  f"got {g[name]!r}")
-            return v
+    def choice(self, name: str, choices: Sequence[str], listing: str = "") -> str:
+        v = self.text(name).lower()
+        if v not in choices:
+            raise ConfigError(f"parameter {name} must be {listing or ' or '.join(choices)}, "
+                              f"got {self.g[name]!r}")
+        return v
 
-        def as_bool(name: str) -> bool:
-            v = g[name]
-            if not isinstance(v, bool):
-                raise ConfigError(f"parameter {name} must be true or false, got {v!r}")
-            return v
+    def flag(self, name: str) -> bool:
+        v = self.g[name]
+        if not isinstance(v, bool):
+            raise ConfigError(f"parameter {name} must be true or false, got {v!r}")
+        return v
 
-        p["weights"] = as_str("weights") or "default"
-        p["device"] = as_str("device") or "cpu"
-        from ..sensors import sensor_from_options
-        p["sensor"] = as_str("sensor").lower() or "auto"
-        p["sensor_rows"] = as_int("sensor_rows", 0)
-        fov = _as_float_list("sensor_fov", g["sensor_fov"], (2,))
-        p["sensor_fov"] = () if fov == [0.0, 0.0] else tuple(fov)
-        p["sensor_columns"] = as_int("sensor_columns", 0)
-        try:
-            p["sensor_geometry"] = sensor_from_options(p["sensor"], p["sensor_rows"],
-                                                       p["sensor_fov"], p["sensor_columns"])
-        except ValueError as exc:
-            raise ConfigError(f"parameter sensor: {exc}") from None
-        p["min_points"] = as_int("min_points", 1)
-        p["gap"] = as_int("gap", 1)
-        p["odom_frame"] = as_str("odom_frame")
-        if not p["odom_frame"]:
-            raise ConfigError("parameter odom_frame must not be empty")
-        p["base_frame"] = as_str("base_frame")
-        p["lidar_frame"] = as_str("lidar_frame")
-        t = _as_float_list("extrinsic_translation", g["extrinsic_translation"], (3,))
-        r = _as_float_list("extrinsic_rotation", g["extrinsic_rotation"], (3, 4))
-        try:
-            p["extrinsic"] = extrinsic_matrix(t, r)
-        except ValueError as exc:
-            raise ConfigError(f"extrinsic: {exc}") from None
-        p["extrinsic_from_tf"] = as_bool("extrinsic_from_tf")
-        p["tf_timeout"] = as_float("tf_timeout", 0.0)
-        if not p["base_frame"] and not np.allclose(p["extrinsic"], np.eye(4)):
-            raise ConfigError("base_frame is empty (odometry of the LiDAR frame itself) but an "
-                              "extrinsic is set: set base_frame or leave the extrinsic identity")
-        if p["base_frame"] and p["base_frame"] == p["odom_frame"]:
-            raise ConfigError(f"base_frame and odom_frame are both {p['odom_frame']!r}")
-        p["pose_cov"] = _diag6("pose_covariance_diagonal", g["pose_covariance_diagonal"])
-        p["twist_cov"] = _diag6("twist_covariance_diagonal", g["twist_covariance_diagonal"])
-        p["relative_cov"] = _diag6("relative_covariance_diagonal",
-                                   g["relative_covariance_diagonal"])
-        p["relative_floor"] = _diag6("relative_covariance_floor", g["relative_covariance_floor"])
-        p["relative_map_shift"] = as_bool("relative_covariance_map_shift")
-        p["refine"] = as_choice("refine", REFINE_MODES, f"one of {', '.join(REFINE_MODES)}")
-        p["backend"] = as_choice("backend", BACKENDS, f"one of {', '.join(BACKENDS)}")
-        p["compiled_dir"] = as_str("compiled_dir")
-        p["on_time_jump"] = as_choice("on_time_jump", ("reset", "reject"))
-        p["on_frame_change"] = as_choice("on_frame_change", ("reset", "reject"))
-        p["time_jump_threshold"] = as_float("time_jump_threshold", 0.0)
-        p["deskew"] = as_bool("deskew")
-        p["deskew_passes"] = as_int("deskew_passes", 1)
-        if p["deskew_passes"] > 2:
-            raise ConfigError(f"parameter deskew_passes must be 1 or 2, got "
-                              f"{g['deskew_passes']!r}")
-        p["max_prior_gap"] = as_float("max_prior_gap", 0.0)
-        p["odometry_mode"] = as_choice("odometry_mode", ODOMETRY_MODES)
-        p["network"] = as_choice("network", NETWORK_MODES)
-        p["network_every"] = as_int("network_every", 1)
-        p["on_reject"] = as_choice("on_reject", ("inflate", "skip"))
-        p["max_outage"] = as_float("max_outage", 0.0)
-        try:
-            p["refine_config"] = RefineConfig(
-                fine_voxel=as_float("fine_voxel", 0.0), max_range=as_float("refine_max_range", 0.0),
-                threads=as_int("refine_threads", 1),
-                min_structure_inliers=as_float("min_structure_inliers", 0.0),
-                inlier_distance=as_float("inlier_distance", 0.0),
-                inlier_ring_share=as_float("inlier_ring_share", 0.0),
-                tilt_floor_share=as_float("tilt_floor_share", 0.0),
-                max_sigma_m=as_float("max_sigma_m", 0.0),
-                max_sigma_deg=as_float("max_sigma_deg", 0.0),
-                max_free_space=as_float("max_free_space", 0.0),
-                free_space_trim_sectors=as_int("free_space_trim_sectors", 0),
-                max_slide_gain=as_float("max_slide_gain", 0.0),
-                min_constraint_share=as_float("min_constraint_share", 0.0),
-                area_waiver_share=as_float("area_waiver_share", 0.0))
-        except ValueError as exc:
-            raise ConfigError(f"parameter {exc}") from None
-        p["publish_tf"] = as_bool("publish_tf")
-        p["qos_reliability"] = as_str("qos_reliability").lower().replace("-", "_")
-        if p["qos_reliability"] not in ("best_effort", "reliable"):
-            raise ConfigError(f"parameter qos_reliability must be best_effort or reliable, got "
-                              f"{g['qos_reliability']!r}")
-        p["qos_depth"] = as_int("qos_depth", 1)
-        p["queue_size"] = as_int("queue_size", 1)
-        p["path_max_poses"] = as_int("path_max_poses", 1)
-        p["path_interval"] = as_float("path_interval", 0.0)
-        p["stats_interval"] = as_float("stats_interval", 0.0)
-        p["warn_throttle"] = as_float("warn_throttle", 0.0)
-        p["torch_threads"] = as_int("torch_threads", 0)
-        return cls(**p)
+    def floats(self, name: str, lengths: Sequence[int]) -> List[float]:
+        return _as_float_list(name, self.g[name], lengths)
+
+    def diag6(self, name: str) -> List[float]:
+        return _diag6(name, self.g[name])
+
+
+def _network_fields(v: _Values) -> Dict[str, Any]:
+    """weights, device, backend and the sensor the network sees."""
+    from ..registration.compiled import BACKENDS
+    from ..sensors import sensor_from_options
+
+    p: Dict[str, Any] = {"weights": v.text("weights") or "default",
+                         "device": v.text("device") or "cpu",
+                         "sensor": v.text("sensor").lower() or "auto",
+                         "sensor_rows": v.integer("sensor_rows", 0)}
+    fov = v.floats("sensor_fov", (2,))
+    p["sensor_fov"] = () if fov == [0.0, 0.0] else tuple(fov)
+    p["sensor_columns"] = v.integer("sensor_columns", 0)
+    try:
+        p["sensor_geometry"] = sensor_from_options(p["sensor"], p["sensor_rows"],
+                                                   p["sensor_fov"], p["sensor_columns"])
+    except ValueError as exc:
+        raise ConfigError(f"parameter sensor: {exc}") from None
+    p["min_points"] = v.integer("min_points", 1)
+    p["backend"] = v.choice("backend", BACKENDS, f"one of {', '.join(BACKENDS)}")
+    p["compiled_dir"] = v.text("compiled_dir")
+    p["torch_threads"] = v.integer("torch_threads", 0)
+    return p
+
+
+def _frame_fields(v: _Values) -> Dict[str, Any]:
+    """The odom, base and LiDAR frames and the extrinsic between them."""
+    p: Dict[str, Any] = {"odom_frame": v.text("odom_frame")}
+    if not p["odom_frame"]:
+        raise ConfigError("parameter odom_frame must not be empty")
+    p["base_frame"] = v.text("base_frame")
+    p["lidar_frame"] = v.text("lidar_frame")
+    t = v.floats("extrinsic_translation", (3,))
+    r = v.floats("extrinsic_rotation", (3, 4))
+    try:
+        p["extrinsic"] = extrinsic_matrix(t, r)
+    except ValueError as exc:
+        raise ConfigError(f"extrinsic: {exc}") from None
+    p["extrinsic_from_tf"] = v.flag("extrinsic_from_tf")
+    p["tf_timeout"] = v.number("tf_timeout", 0.0)
+    if not p["base_frame"] and not np.allclose(p["extrinsic"], np.eye(4)):
+        raise ConfigError("base_frame is empty (odometry of the LiDAR frame itself) but an "
+                          "extrinsic is set: set base_frame or leave the extrinsic identity")
+    if p["base_frame"] and p["base_frame"] == p["odom_frame"]:
+        raise ConfigError(f"base_frame and odom_frame are both {p['odom_frame']!r}")
+    return p
+
+
+def _covariance_fields(v: _Values) -> Dict[str, Any]:
+    return {"pose_cov": v.diag6("pose_covariance_diagonal"),
+            "twist_cov": v.diag6("twist_covariance_diagonal"),
+            "relative_cov": v.diag6("relative_covariance_diagonal"),
+            "relative_floor": v.diag6("relative_covariance_floor"),
+            "relative_map_shift": v.flag("relative_covariance_map_shift")}
+
+
+def _stream_fields(v: _Values) -> Dict[str, Any]:
+    """Pairing, stamps, deskew, odometry mode, the network's cadence, rejects and outages."""
+    p: Dict[str, Any] = {"gap": v.integer("gap", 1),
+                         "on_time_jump": v.choice("on_time_jump", ("reset", "reject")),
+                         "on_frame_change": v.choice("on_frame_change", ("reset", "reject")),
+                         "time_jump_threshold": v.number("time_jump_threshold", 0.0),
+                         "deskew": v.flag("deskew"),
+                         "deskew_passes": v.integer("deskew_passes", 1)}
+    if p["deskew_passes"] > 2:
+        raise ConfigError(f"parameter deskew_passes must be 1 or 2, got "
+                          f"{v.g['deskew_passes']!r}")
+    p.update(max_prior_gap=v.number("max_prior_gap", 0.0),
+             odometry_mode=v.choice("odometry_mode", ODOMETRY_MODES),
+             network=v.choice("network", NETWORK_MODES),
+             network_every=v.integer("network_every", 1),
+             on_reject=v.choice("on_reject", ("inflate", "skip")),
+             max_outage=v.number("max_outage", 0.0))
+    return p
+
+
+def _refine_fields(v: _Values) -> Dict[str, Any]:
+    """refine and the RefineConfig of the geometric stage."""
+    p: Dict[str, Any] = {"refine": v.choice("refine", REFINE_MODES,
+                                            f"one of {', '.join(REFINE_MODES)}")}
+    try:
+        p["refine_config"] = RefineConfig(
+            fine_voxel=v.number("fine_voxel", 0.0), max_range=v.number("refine_max_range", 0.0),
+            threads=v.integer("refine_threads", 1),
+            min_structure_inliers=v.number("min_structure_inliers", 0.0),
+            inlier_distance=v.number("inlier_distance", 0.0),
+            inlier_ring_share=v.number("inlier_ring_share", 0.0),
+            tilt_floor_share=v.number("tilt_floor_share", 0.0),
+            max_sigma_m=v.number("max_sigma_m", 0.0),
+            max_sigma_deg=v.number("max_sigma_deg", 0.0),
+            max_free_space=v.number("max_free_space", 0.0),
+            free_space_trim_sectors=v.integer("free_space_trim_sectors", 0),
+            max_slide_gain=v.number("max_slide_gain", 0.0),
+            min_constraint_share=v.number("min_constraint_share", 0.0),
+            area_waiver_share=v.number("area_waiver_share", 0.0))
+    except ConfigError:
+        raise                # a value's own type or range: it names the parameter already
+    except ValueError as exc:
+        raise ConfigError(f"parameter {exc}") from None    # RefineConfig's own checks
+    return p
+
+
+def _transport_fields(v: _Values) -> Dict[str, Any]:
+    """TF, QoS, the hand-over queue, the path, statistics and log throttling."""
+    p: Dict[str, Any] = {"publish_tf": v.flag("publish_tf"),
+                         "qos_reliability": v.text("qos_reliability").lower().replace("-", "_")}
+    if p["qos_reliability"] not in ("best_effort", "reliable"):
+        raise ConfigError(f"parameter qos_reliability must be best_effort or reliable, got "
+                          f"{v.g['qos_reliability']!r}")
+    p.update(qos_depth=v.integer("qos_depth", 1), queue_size=v.integer("queue_size", 1),
+             path_max_poses=v.integer("path_max_poses", 1),
+             path_interval=v.number("path_interval", 0.0),
+             stats_interval=v.number("stats_interval", 0.0),
+             warn_throttle=v.number("warn_throttle", 0.0))
+    return p

@@ -254,7 +254,24 @@ def decode(msg: Any, fields: Sequence[str] = _COORDS, skip_nans: bool = True,
 
     sdt, columns = _layout(msg, fields, big_endian, point_step)
     n_cols = sum(c for _, c in columns)
+    buf = _checked_data(msg, height, width, point_step, row_step)
+    if n_points == 0:
+        return np.zeros((0, n_cols), dtype=out_dtype)
 
+    # (height, width) read-only structured view: no bytes are copied here.
+    view = np.ndarray(shape=(height, width), dtype=sdt, buffer=buf, offset=0,
+                      strides=(row_step, point_step))
+    view.flags.writeable = False
+    out, coord_cols = _columns(view, columns, out_dtype)
+    if skip_nans and coord_cols:
+        out = _finite_rows(out, coord_cols)
+    return out
+
+
+def _checked_data(msg: Any, height: int, width: int, point_step: int, row_step: int
+                  ) -> np.ndarray:
+    """The message's data as uint8 bytes, checked against its layout (PointCloud2Error:
+    rows shorter than their points, truncated, or longer than width x height says)."""
     if row_step < width * point_step:
         raise PointCloud2Error(
             f"PointCloud2 row_step {row_step} < width * point_step = {width} * {point_step}")
@@ -269,14 +286,15 @@ def decode(msg: Any, fields: Sequence[str] = _COORDS, skip_nans: bool = True,
             f"PointCloud2 width/height inconsistent with data: {buf.size} bytes, but "
             f"row_step * height = {row_step} * {height} = {expected} "
             f"(width {width}, point_step {point_step})")
-    if n_points == 0:
-        return np.zeros((0, n_cols), dtype=out_dtype)
+    return buf
 
-    # (height, width) read-only structured view: no bytes are copied here.
-    view = np.ndarray(shape=(height, width), dtype=sdt, buffer=buf, offset=0,
-                      strides=(row_step, point_step))
-    view.flags.writeable = False
 
+def _columns(view: np.ndarray, columns: Sequence[Tuple[str, int]], out_dtype: np.dtype
+             ) -> Tuple[np.ndarray, List[int]]:
+    """(height, width) structured view -> ((N, K) array of the requested fields' columns, the
+    column indices of x / y / z)."""
+    height, width = view.shape
+    n_cols = sum(c for _, c in columns)
     out = np.empty((height, width, n_cols), dtype=out_dtype)
     coord_cols: List[int] = []
     col = 0
@@ -289,16 +307,18 @@ def decode(msg: Any, fields: Sequence[str] = _COORDS, skip_nans: bool = True,
         if name in _COORDS:
             coord_cols.extend(range(col, col + count))
         col += count
-    out = out.reshape(n_points, n_cols)
+    return out.reshape(height * width, n_cols), coord_cols
 
-    if skip_nans and coord_cols:
-        # Column by column: much faster than isfinite(out).all(axis=1) on a narrow array.
-        finite = np.isfinite(out[:, coord_cols[0]])
-        for c in coord_cols[1:]:
-            finite &= np.isfinite(out[:, c])
-        if not finite.all():
-            out = np.compress(finite, out, axis=0)  # faster than out[finite] for 2-D rows
-    return out
+
+def _finite_rows(out: np.ndarray, coord_cols: Sequence[int]) -> np.ndarray:
+    """The rows of ``out`` (N, K) whose coordinate columns are all finite."""
+    # Column by column: much faster than isfinite(out).all(axis=1) on a narrow array.
+    finite = np.isfinite(out[:, coord_cols[0]])
+    for c in coord_cols[1:]:
+        finite &= np.isfinite(out[:, c])
+    if finite.all():
+        return out
+    return np.compress(finite, out, axis=0)  # faster than out[finite] for 2-D rows
 
 
 def decode_xyz(msg: Any, intensity: Union[bool, str] = False, skip_nans: bool = True,
@@ -448,25 +468,8 @@ def encode(points: np.ndarray, frame_id: str = "", stamp: Any = 0,
         rosbags: ``data`` is a uint8 numpy array).
     """
     pts = np.asarray(points)
-    if pts.ndim != 2:
-        raise ValueError(f"encode: points must be (N, K), got shape {pts.shape}")
-    if pts.dtype.kind not in "fiub":
-        raise ValueError(f"encode: points must be numeric, got dtype {pts.dtype}")
+    fields = _encode_fields(pts, fields)
     n, k = pts.shape
-    if fields is None:
-        defaults = {3: ("x", "y", "z"), 4: ("x", "y", "z", "intensity")}
-        if k not in defaults:
-            raise ValueError(f"encode: points have {k} columns; pass fields= with {k} names")
-        fields = defaults[k]
-    if isinstance(fields, str):
-        fields = (fields,)
-    fields = tuple(str(f) for f in fields)
-    if len(fields) != k:
-        raise ValueError(f"encode: {len(fields)} field names for {k} columns")
-    if k == 0:
-        raise ValueError("encode: points need at least one column")
-    if any(not f for f in fields) or len(set(fields)) != k:
-        raise ValueError(f"encode: field names must be non-empty and unique: {fields}")
     sec, nanosec = ns_to_sec_nanosec(stamp_to_ns(stamp))
 
     # A fresh little-endian float32 copy: the message never shares memory with `points`.
@@ -491,8 +494,36 @@ def encode(points: np.ndarray, frame_id: str = "", stamp: Any = 0,
         header = Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=str(frame_id))
         return msg_cls(header=header, fields=pfields, data=packed.reshape(-1).view(np.uint8),
                        **layout)
+    return _rclpy_cloud(msg_cls, fields, packed, layout, str(frame_id), sec, nanosec)
 
-    # rclpy (or any rosidl-generated) message class.
+
+def _encode_fields(pts: np.ndarray, fields: Optional[Sequence[str]]) -> Tuple[str, ...]:
+    """Check ``encode``'s points (N, K) -> its K field names (the defaults for K = 3, 4)."""
+    if pts.ndim != 2:
+        raise ValueError(f"encode: points must be (N, K), got shape {pts.shape}")
+    if pts.dtype.kind not in "fiub":
+        raise ValueError(f"encode: points must be numeric, got dtype {pts.dtype}")
+    k = pts.shape[1]
+    if fields is None:
+        defaults = {3: ("x", "y", "z"), 4: ("x", "y", "z", "intensity")}
+        if k not in defaults:
+            raise ValueError(f"encode: points have {k} columns; pass fields= with {k} names")
+        fields = defaults[k]
+    if isinstance(fields, str):
+        fields = (fields,)
+    fields = tuple(str(f) for f in fields)
+    if len(fields) != k:
+        raise ValueError(f"encode: {len(fields)} field names for {k} columns")
+    if k == 0:
+        raise ValueError("encode: points need at least one column")
+    if any(not f for f in fields) or len(set(fields)) != k:
+        raise ValueError(f"encode: field names must be non-empty and unique: {fields}")
+    return fields
+
+
+def _rclpy_cloud(msg_cls: type, fields: Sequence[str], packed: np.ndarray, layout: dict,
+                 frame_id: str, sec: int, nanosec: int) -> Any:
+    """An rclpy (or any rosidl-generated) PointCloud2 of ``packed`` (N, K) float32."""
     import array
     import importlib
     pkg = importlib.import_module(msg_cls.__module__.rsplit(".", 1)[0])
@@ -500,7 +531,7 @@ def encode(points: np.ndarray, frame_id: str = "", stamp: Any = 0,
     if PointField is None:
         from sensor_msgs.msg import PointField  # type: ignore[no-redef]
     msg = msg_cls()
-    msg.header.frame_id = str(frame_id)
+    msg.header.frame_id = frame_id
     msg.header.stamp.sec = sec
     msg.header.stamp.nanosec = nanosec
     msg.fields = [PointField(name=f, offset=4 * i, datatype=_FLOAT32, count=1)
