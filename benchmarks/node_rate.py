@@ -78,12 +78,35 @@ def load_input(spec: str, n: int):
     return scans, ks.poses_lidar, order
 
 
-def velodyne_points(scan: np.ndarray) -> np.ndarray:
-    """(N, 4) -> (N, 8) float32: x y z intensity ring and 3 reserved floats (32 bytes)."""
+def laser_elevations_deg(scan: np.ndarray) -> np.ndarray:
+    """The lasers' elevations (degrees, ascending) of the sensor that recorded ``scan``
+    (N, 3+): the model detected from its points alone (``sensors.detect_sensor``, as the
+    node does without a ring field), with its nominal laser table (the HDL-64E's, else
+    evenly spaced over the model's FOV)."""
+    from regformer_ros.protocol import HDL64E_ELEVATIONS_DEG
+    from regformer_ros.sensors import LIDAR_MODELS, detect_sensor
+
+    d = detect_sensor(scan[:, :3])
+    if not d.preset:
+        g = d.geometry
+        return np.linspace(g.fov_down_deg, g.fov_up_deg, g.height)
+    m = LIDAR_MODELS[d.preset]
+    if m.rows == len(HDL64E_ELEVATIONS_DEG) and d.preset in ("hdl64e", "kitti"):
+        return np.sort(np.asarray(HDL64E_ELEVATIONS_DEG))
+    return np.linspace(m.fov_down_deg, m.fov_up_deg, m.rows)
+
+
+def velodyne_points(scan: np.ndarray, lasers_deg: np.ndarray) -> np.ndarray:
+    """(N, 4) -> (N, 8) float32: x y z intensity ring and 3 reserved floats (32 bytes).
+
+    ``ring`` is what a driver writes: each point's laser (the nearest of ``lasers_deg``,
+    ascending), numbered from the lowest as Velodyne does. (Until 2026-12-20 it was the
+    elevation binned at 0.42 deg: on the real drives the node then detected a 72-86 channel
+    custom sensor, for which no compiled network exists, and ran the network eagerly.)"""
     out = np.zeros((len(scan), 8), dtype=np.float32)
     out[:, :4] = scan[:, :4]
     elev = np.degrees(np.arctan2(scan[:, 2], np.hypot(scan[:, 0], scan[:, 1])))
-    out[:, 4] = np.clip(np.round((elev + 25.0) / 0.42), 0, 127)   # a plausible ring number
+    out[:, 4] = np.searchsorted((lasers_deg[1:] + lasers_deg[:-1]) / 2, elev)
     return out
 
 
@@ -107,7 +130,9 @@ def one_run(name: str, spec: str, busy: int, args, out: Path) -> dict:
     from regformer_ros.ros.pointcloud2 import encode
 
     scans, poses_ref, order = load_input(spec, args.scans)
-    msgs_pts = [velodyne_points(s) for s in scans]
+    lasers = (laser_elevations_deg(scans[0]) if args.ring == "laser"
+              else np.arange(-25.0, 30.0, 0.42))   # the old bins: round((el + 25) / 0.42)
+    msgs_pts = [velodyne_points(s, lasers) for s in scans]
     tag = f"{name}_busy{busy}"
     node, log = start_node(out / f"{tag}.log", ["qos_reliability:=reliable",
                                                 "stats_interval:=1.0"] + list(args.param))
@@ -250,6 +275,10 @@ def main(argv=None) -> int:
     p.add_argument("--dds-profile", metavar="XML",
                    help="Fast DDS profile for the node and this process")
     p.add_argument("--out", default="node_rate_out", help="output folder (default %(default)s)")
+    p.add_argument("--ring", choices=("laser", "binned"), default="laser",
+                   help="the ring field sent: laser (default: each point's laser, as a driver "
+                        "writes it) or binned (the elevation in 0.42 deg bins: what this "
+                        "benchmark sent until 2026-12-20; the node then saw a custom sensor)")
     args = p.parse_args(argv)
     if args.scans < 2 or args.rate <= 0 or any(b < 0 for b in args.busy):
         p.error("--scans >= 2, --rate > 0 and --busy >= 0 are needed")
