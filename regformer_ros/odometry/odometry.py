@@ -541,9 +541,9 @@ class Odometry:
         Returns the step (``accepted`` False when the pair failed verification), or raises
         ScanRejected when the scan cannot be used at all (then nothing changes).
 
-        One named step each; the state changes in three places only: ``_track`` (the pair
-        buffer and the velocity history), ``self.map`` (the local map) and ``_record`` (the
-        published pose and stamp).
+        One named step each. The pair buffer and the velocity history change only in
+        ``_track``, the local map only through ``self.map``, the held pose and stamp only in
+        ``_record``; the candidate anchor and the outage's start in ``_commit`` / ``_reject``.
         """
         scan = self._admit(points, int(stamp_ns), str(frame_id))     # clean, or ScanRejected
         deskew_ms = self._deskew(scan)                                # to mid-sweep
