@@ -197,3 +197,24 @@ def test_the_channel_spacing_is_measured_from_one_scan():
     assert told == pytest.approx(2.0, abs=0.06)
     # levelled points alone smear every channel over +-10 deg of elevation
     assert math.degrees(refiner.preprocess(level).channel_spacing) < 1.0
+
+
+def test_node_rate_sends_a_drivers_ring_field_and_the_node_detects_the_real_sensor():
+    """benchmarks/node_rate.py's ring field is each point's laser, as a driver writes it: the
+    node's detection then finds the real HDL-64E (and its compiled network). The field it
+    made up before (the elevation in 0.42 deg bins) made it detect a custom sensor."""
+    import importlib.util
+
+    root = SHARED / "kitti00_frames0-5"
+    if not (root / "sequences" / "00").is_dir():
+        pytest.skip("the shared real KITTI frames are not here")
+    spec = importlib.util.spec_from_file_location("node_rate", REPO / "benchmarks" / "node_rate.py")
+    node_rate = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(node_rate)
+    scan = KittiSequence(root, "00").scan(0)
+    pts = node_rate.velodyne_points(scan, node_rate.laser_elevations_deg(scan))
+    found = detect_sensor(pts[:, :3], rings=pts[:, 4])
+    assert found.how == "ring field" and found.preset == "hdl64e", found
+    assert pts[:, 4].min() >= 0 and pts[:, 4].max() <= 63
+    binned = node_rate.velodyne_points(scan, np.arange(-25.0, 30.0, 0.42))
+    assert detect_sensor(binned[:, :3], rings=binned[:, 4]).preset == ""
