@@ -54,6 +54,7 @@ from regformer_ros.data.kitti import KittiSequence, write_calib, write_poses  # 
 from regformer_ros.data.simulate import SimConfig, simulate_sequence  # noqa: E402
 from regformer_ros.protocol import SENSOR_PRESETS  # noqa: E402
 from regformer_ros.train import read_metrics  # noqa: E402
+from regformer_ros.train.checkpoint import load_checkpoint  # noqa: E402
 
 import _adaptation  # noqa: E402
 from _adaptation import teacher_errors  # noqa: E402
@@ -255,7 +256,8 @@ def main(argv=None) -> int:
         m = read_metrics(run / "metrics.csv")["val"]
         res["val"]["curve"] = {"step": [int(x) for x in m["step"]],
                                "rr0": [float(x) for x in m["val_rr0"]]}
-        res["val"]["best_step"] = int(m["step"][int(np.argmax(m["val_rr0"]))]) if len(m["step"]) else None
+        # the step of the checkpoint exported (the trainer ranks by RR, then RTE)
+        res["val"]["best_step"] = int(load_checkpoint(run / "best.pt")["best_val"]["step"])
         res["val"]["after"] = val_scores(work, val_seqs, val_sensors, str(adapted),
                                          args.val_gaps, "after")
         print(f"val/ after (best step {res['val']['best_step']}): {res['val']['after']}",

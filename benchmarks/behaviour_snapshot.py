@@ -7,7 +7,7 @@ simulated street (seed 5151) at gap 1 and gap 3, and 6 scans with per-point time
 on). Everything runs eagerly on one thread (GICP too) (``backend="eager"``, one thread) with the weights given
 (default: the file recorded with the snapshot), so the compiled artifact plays no part.
 Recorded per step: the network's levels, the published relative pose, its covariance, the
-accumulated pose and the accepted flag; with ``EXTENDED`` (issue 24) also the base pose, twist
+accumulated pose and the accepted flag; since issue 24 also the base pose, twist
 and its outage covariance, reason, re-anchoring, outage time, target and the odometry's
 counters, over stream scenarios too: an outage of noise scans with a 3 s stamp gap and a stamp
 going backwards (gap 1 and 3), a tilted offset mount, pairs mode at gap 2, the network on
@@ -46,31 +46,24 @@ def _steps(odo, clouds, tag):
         out[f"{tag}/{k}/pose_lidar"] = s.pose_lidar
         out[f"{tag}/{k}/pose_cov"] = s.pose_cov
         out[f"{tag}/{k}/accepted"] = np.array(s.accepted)
-        if EXTENDED:
-            out[f"{tag}/{k}/pose"] = s.pose
-            out[f"{tag}/{k}/twist"] = s.twist
-            out[f"{tag}/{k}/reason"] = np.array(s.reason)
-            out[f"{tag}/{k}/reanchored"] = np.array(s.reanchored)
-            out[f"{tag}/{k}/outage_s"] = np.array(s.outage_s)
-            out[f"{tag}/{k}/target_index"] = np.array(-1 if s.target_index is None
-                                                      else s.target_index)
-            if s.twist_cov is not None:
-                out[f"{tag}/{k}/twist_cov"] = s.twist_cov
+        out[f"{tag}/{k}/pose"] = s.pose
+        out[f"{tag}/{k}/twist"] = s.twist
+        out[f"{tag}/{k}/reason"] = np.array(s.reason)
+        out[f"{tag}/{k}/reanchored"] = np.array(s.reanchored)
+        out[f"{tag}/{k}/outage_s"] = np.array(s.outage_s)
+        out[f"{tag}/{k}/target_index"] = np.array(-1 if s.target_index is None
+                                                  else s.target_index)
+        if s.twist_cov is not None:
+            out[f"{tag}/{k}/twist_cov"] = s.twist_cov
         if s.target_index is not None:
             if s.relative_lidar is not None:
                 out[f"{tag}/{k}/relative_lidar"] = s.relative_lidar
                 out[f"{tag}/{k}/relative_cov"] = s.relative_cov
             if s.estimate is not None and s.estimate.levels is not None:
                 out[f"{tag}/{k}/levels"] = np.stack(s.estimate.levels)
-    if EXTENDED:
-        out[f"{tag}/counters"] = np.array([odo.n_rejected, odo.n_reanchored, odo.map.n_refined,
-                                           odo.map.n_refused, odo.n_network, odo.n_frames])
+    out[f"{tag}/counters"] = np.array([odo.n_rejected, odo.n_reanchored, odo.map.n_refined,
+                                       odo.map.n_refused, odo.n_network, odo.n_frames])
     return out
-
-
-#: the stream scenarios of issue 24 (outages, stamps, mount, modes) and every step field;
-#: off = the arrays of the issue-13 snapshot only (docs/redesign/behaviour_before.npz)
-EXTENDED = True
 
 
 def snapshot(weights) -> dict:
@@ -107,8 +100,6 @@ def snapshot(weights) -> dict:
                       int(sim.times[i] * 1e9)))
     odo = Odometry(Pipe(), gap=1)
     out.update(_steps(odo, [(p, s) for p, s in timed], "sim_timed"))
-    if not EXTENDED:
-        return out
     # an outage: scans 4-6 are noise that cannot verify (rejected, then re-anchored or
     # resumed); a stamp gap of 3 s before scan 9; a stamp that goes backwards at scan 10
     rng = np.random.default_rng(24)

@@ -92,11 +92,13 @@ class StreamMap:
     def clear(self) -> None:
         """Forget every scan and the counters (the odometry's reset)."""
         self.n_refined = self.n_refused = 0
-        self._restart(())
+        self.restart(())
 
     def restart(self, scans: Iterable[Tuple[Scan, np.ndarray]]) -> None:
-        """Start over from ``scans`` [(scan, (4, 4) odom pose)] (re-anchoring)."""
-        self._restart(scans)
+        """Start over from ``scans`` [(scan, (4, 4) odom pose)] (re-anchoring, or the map
+        refused too often): the refusal count starts over too."""
+        self._refusals = 0
+        self.rebuild(scans)
 
     def rebuild(self, scans: Iterable[Tuple[Scan, np.ndarray]]) -> None:
         """The same held scans again after their points moved (deskewed): the refusal count
@@ -107,10 +109,6 @@ class StreamMap:
         self._map.reset()
         for scan, pose in scans:
             self._add(scan, pose)
-
-    def _restart(self, scans) -> None:
-        self._refusals = 0
-        self.rebuild(scans)
 
     def _add(self, scan: Scan, pose: np.ndarray) -> None:
         """Insert a scan at its odom pose, preprocessing it if it was not yet (it is the next
@@ -154,4 +152,4 @@ class StreamMap:
         if self._refusals == 0:
             self._add(scan, pose)
         elif self._refusals >= MAP_RESTART_REFUSALS:
-            self._restart([(scan, pose)])
+            self.restart([(scan, pose)])
