@@ -69,6 +69,22 @@ def summary_row(s) -> dict:
             for k in keys if k in s}
 
 
+def _set_heading(reg, seq, args, pipe) -> None:
+    """--heading for one sequence: auto measures its driving direction on its first scans with
+    GICP alone (``odometry.runner.measure_heading``: what the node does online, and no ground
+    truth), a number sets it, off turns nothing."""
+    mode = getattr(args, "heading", "off")
+    if reg is None or not hasattr(reg, "set_heading"):
+        return
+    if mode == "auto":
+        from ..odometry.runner import kitti_frames, measure_heading
+        est = measure_heading(kitti_frames(seq), pipe.refine_config)
+        reg.set_heading(est.heading_deg or 0.0)
+        print(f"seq {seq.seq}: {est.describe()}", file=sys.stderr)
+    else:
+        reg.set_heading(0.0 if mode == "off" else mode)
+
+
 def _evaluate_sequence(pipe, seq, pairs, args):
     """Register the pairs of one sequence -> (levels (P,4,4,4), final (P,4,4), accepted (P,),
     network ms (P,), refine ms (P,))."""
@@ -206,10 +222,12 @@ def run(args) -> int:
             pairs = pairs[: args.max_pairs]
         if not pairs:
             raise CliError(f"sequence {seq.seq}: no pairs at gap {args.gap} ({len(seq)} scans)")
+        _set_heading(reg, seq, args, pipe)
         levels, final, accepted, net_ms, ref_ms = _evaluate_sequence(pipe, seq, pairs, args)
         gts = np.stack([seq.pair_gt(i, j) for i, j in pairs])
         per_seq[seq.seq] = {"levels": _summaries(levels, final, accepted, gts),
-                            "network_ms": _median(net_ms), "refine_ms": _median(ref_ms)}
+                            "network_ms": _median(net_ms), "refine_ms": _median(ref_ms),
+                            "heading_deg": float(getattr(reg, "heading_deg", 0.0))}
         all_levels.append(levels)
         all_final.append(final)
         all_acc.append(accepted)

@@ -67,10 +67,23 @@ def add_pipeline_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--odometry", choices=ODOMETRY_MODES, default="local_map",
                    help="odometry (run): local_map (default) refines each verified pair against "
                         "a local map of recent scans; pairs chains the pair estimates")
+    g.add_argument("--heading", default="auto", type=_heading_arg, metavar="auto|off|DEG",
+                   help="the driving direction in the LiDAR frame, which the network's input is "
+                        "turned by (it learnt a forward-looking LiDAR): auto (default) measures "
+                        "it from the first 2 m of GICP-verified motion and leaves a LiDAR "
+                        "within 20 deg of forward as it is; off; or degrees about z")
     g.add_argument("--refine-set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a refinement setting (regformer_ros.registration.refine"
                         ".RefineConfig), e.g. --refine-set fine_voxel=0.4; repeatable")
     add_sensor_arguments(p)
+
+
+def _heading_arg(value: str):
+    from ..odometry.heading import parse_heading
+    try:
+        return parse_heading(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def add_sensor_arguments(p: argparse.ArgumentParser, default: str = "auto") -> None:

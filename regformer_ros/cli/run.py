@@ -205,7 +205,7 @@ def run(args) -> int:
     pipe = load_pipeline(args, sample=first_scan)
     try:
         odo = Odometry(pipe, gap=args.gap, network=args.network,
-                       network_every=args.network_every)
+                       network_every=args.network_every, heading=args.heading)
     except ValueError as exc:
         raise CliError(str(exc)) from None
     rec = run_odometry(odo, frames, total, progress=not args.no_progress)
@@ -218,7 +218,7 @@ def run(args) -> int:
           f"pair; accepted {len(ms) - len(rec.rejected)}, rejected {len(rec.rejected)} "
           f"(published with inflated covariance), re-anchored {rec.reanchored} times; the "
           f"network ran on {odo.n_network} of them (--network {args.network})")
-    if getattr(pipe, "local_map", None) is not None:
+    if odo.map.enabled:
         print(f"local map: {odo.map.n_refined} pair estimates refined against it, "
               f"{odo.map.n_refused} corrections refused (kept out of the map)")
     _report(args, pipe, rec, gt_of(rec) if gt_of is not None else None, Tr, out_poses, fmt)

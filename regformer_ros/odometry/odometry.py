@@ -43,6 +43,7 @@ from typing import Any, Callable, Deque, Dict, Optional, Sequence, Tuple
 import numpy as np
 
 from .deskew import motion_compensate, sweep_mid
+from .heading import HeadingConfig, HeadingEstimator, parse_heading
 from .local_map import MAP_RESTART_REFUSALS, StreamMap
 from ..geometry import (check_transform, compose_covariance, conjugate_covariance,
                        floor_covariance, invert_transform, orthonormalize, pose_difference,
@@ -205,6 +206,8 @@ class OdometryStep:
         estimate: the pipeline's ``PairEstimate`` (None for scan 0).
         info: a custom registration function's own result (``FunctionPipeline``), else the
             estimate.
+        heading_note: a log line when this scan decided the driving direction
+            (``heading="auto"``), else "".
     """
 
     index: int
@@ -230,6 +233,7 @@ class OdometryStep:
     twist_cov: Optional[np.ndarray] = None
     estimate: Any = None
     info: Any = None
+    heading_note: str = ""
 
     def stage_ms(self) -> Dict[str, float]:
         """Milliseconds of this scan per stage of ``Odometry.process``: deskew, projection,
@@ -343,6 +347,13 @@ class Odometry:
             than 1.5 times the previous pair's time), after a rejected pair, and at least
             every ``network_every``-th pair (see ``pipeline.NETWORK_MODES``).
         network_every: see ``network`` (>= 1; 1 = on every pair, as "always").
+        heading: the driving direction in the (level) LiDAR frame, which the network's input
+            is turned by (``Registrar.set_heading``; ``odometry.heading``): "auto" (default)
+            measures it from the first ``heading_config.min_travel_m`` of verified motion,
+            with a GICP pipeline only (refine "none" verifies nothing, so nothing is
+            measured); a number (degrees) sets it; "off" turns nothing. The decision is kept
+            across :meth:`reset` (it belongs to the mount).
+        heading_config: when "auto" decides (``heading.HeadingConfig``).
 
     Local map (``map``, a ``local_map.StreamMap``): when the pipeline's odometry mode is
     "local_map" (``RegistrationPipeline(odometry="local_map")``, the default), each verified
@@ -389,7 +400,8 @@ class Odometry:
                  unknown_speed: Sequence[float] = (20.0, 1.0),
                  deskew: bool = True,
                  deskew_passes: int = 2, network: str = "always", network_every: int = 10,
-                 level: bool = True, map_disagreement: bool = True):
+                 level: bool = True, map_disagreement: bool = True,
+                 heading: Any = "auto", heading_config: HeadingConfig = HeadingConfig()):
         if hasattr(pipeline, "admit") and hasattr(pipeline, "register"):
             if prepare is not None:
                 raise ValueError("prepare is for plain register functions; a pipeline admits "
@@ -437,7 +449,33 @@ class Odometry:
         self.map_disagreement = bool(map_disagreement)
         #: the local map of this stream (the one place it changes; no-op without one)
         self.map = StreamMap(self.pipeline)
+        self._set_heading_mode(parse_heading(heading), heading_config)
         self.reset()
+
+    def _set_heading_mode(self, mode: Any, config: HeadingConfig) -> None:
+        registrar = getattr(self.pipeline, "registrar", None)
+        self._registrar = registrar if hasattr(registrar, "set_heading") else None
+        #: "auto", "off" or degrees, as given
+        self.heading_mode = mode
+        #: measures the driving direction while heading is "auto" and unknown, else None
+        self.heading = None
+        if self._registrar is None:
+            return
+        if mode == "auto":
+            if getattr(self.pipeline, "mode", "none") == "gicp":
+                self.heading = HeadingEstimator(config)
+        else:
+            self._registrar.set_heading(0.0 if mode == "off" else mode)
+
+    def _observe_heading(self, T: np.ndarray, step: OdometryStep) -> None:
+        """A verified motion for the heading estimator; sets the network's heading once."""
+        if self.heading is None or self.heading.heading_deg is not None:
+            return
+        h = self.heading.add(T, self.gap)
+        if h is None:
+            return
+        self._registrar.set_heading(h)
+        step.heading_note = self.heading.describe()
 
     def set_extrinsic(self, extrinsic: np.ndarray) -> None:
         """Set the LiDAR -> base extrinsic (4, 4): at construction, or before the first scan
@@ -741,6 +779,7 @@ class Odometry:
             estimate=est, info=est.extra if getattr(est, "extra", None) is not None else est)
         insert_ms = self._commit(Frame(self.n_frames, scan, pose_lidar, pose_cov), step)
         step.map_ms = motion.map_ms + insert_ms
+        self._observe_heading(T, step)
         return self._record(step, pose_lidar, pose_cov, deskew_ms + motion.deskew_ms)
 
     def outage_s(self, stamp_ns: int) -> float:

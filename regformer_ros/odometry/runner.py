@@ -77,6 +77,8 @@ def run_odometry(odo: Odometry, frames: Iterable[FrameIn], total: Optional[int] 
                 skipped.append((k, str(exc)))
                 tqdm.write(f"WARNING: scan {k} skipped: {exc}")
                 continue
+            if step.heading_note:
+                tqdm.write(f"scan {k}: {step.heading_note}")
             idx.append(k)
             stamps.append(stamp)
             poses.append(step.pose_lidar)
@@ -115,3 +117,32 @@ def kitti_frames(seq, start: int = 0, stop: Optional[int] = None) -> Iterable[Fr
     times.txt, frame id "velodyne")."""
     for i in range(start, len(seq) if stop is None else min(stop, len(seq))):
         yield i, int(round(seq.times[i] * 1e9)), "velodyne", seq.scan(i)
+
+
+def measure_heading(frames: Iterable[FrameIn], refine_config=None, max_scans: int = 80,
+                    config=None):
+    """The driving direction of a recording's first scans, measured as the node measures it
+    (``Odometry(heading="auto")``), with GICP alone (constant-velocity and identity seeds, no
+    network: the direction must not depend on the network it is for) -> the
+    ``heading.HeadingEstimator`` (``heading_deg`` None when ``max_scans`` did not decide it).
+    For the network-alone evaluation, where nothing else verifies motion. Unusable scans are
+    skipped."""
+    from ..registration.pipeline import RegistrationPipeline
+    from ..registration.refine import RefineConfig
+    from .heading import HeadingConfig, HeadingEstimator
+
+    pipe = RegistrationPipeline(None, refine="gicp", refine_config=refine_config or RefineConfig(),
+                                seeds=("prior", "identity"), odometry="pairs")
+    odo = Odometry(pipe, gap=1, heading="off")
+    est = HeadingEstimator(config or HeadingConfig())
+    for n, (_, stamp, frame_id, pts) in enumerate(frames):
+        if n >= max_scans:
+            break
+        try:
+            step = odo.process(pts, stamp, frame_id)
+        except ScanRejected:
+            continue
+        if step.accepted and step.relative_lidar is not None \
+                and est.add(step.relative_lidar, 1) is not None:
+            break
+    return est

@@ -105,6 +105,7 @@ class Scan:
             the stamp (None: the same frame). Deskewed scans are expressed at mid-sweep,
             which keeps velocity errors out of the scan's estimated pose.
         encoding: the network's encoder outputs (None until first needed).
+        encoded_heading: the registrar's heading the encoding was made at (degrees).
         geometry: the GICP preprocessing, a ``refine.GeoCloud`` (None until first needed).
     """
 
@@ -112,6 +113,7 @@ class Scan:
     stamp_ns: int = 0
     frame_id: str = ""
     encoding: Optional[list] = None
+    encoded_heading: float = 0.0
     geometry: Any = None
     times: Optional[np.ndarray] = None
     deskewed: bool = False
@@ -279,14 +281,15 @@ class RegistrationPipeline:
     def _encode(self, scans: Sequence[Scan], split: Optional[Dict[str, float]] = None) -> float:
         """Encode the scans that have no encoding yet -> ms; ``split`` gets projection_ms and
         encoder_ms."""
-        todo = [s for s in scans if s.encoding is None]
+        heading = float(getattr(self.registrar, "heading_deg", 0.0))
+        todo = [s for s in scans if s.encoding is None or s.encoded_heading != heading]
         if split is not None:
             split.update(projection_ms=0.0, encoder_ms=0.0)
         if not todo:
             return 0.0
         t0 = time.perf_counter()
         for s, enc in zip(todo, self.registrar.encode([s.points for s in todo])):
-            s.encoding = enc
+            s.encoding, s.encoded_heading = enc, heading
         if split is not None:
             timing = getattr(self.registrar, "timing", {})
             split.update(projection_ms=timing.get("projection_ms", 0.0),

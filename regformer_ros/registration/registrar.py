@@ -183,6 +183,52 @@ class Registrar:
         # are treated as immutable once registered (clear_cache() after changing one in place).
         self.cache_size = int(cache_size)
         self._cache: "OrderedDict[int, Tuple[weakref.ref, list]]" = OrderedDict()
+        #: the driving direction in the scans' frame, degrees about z (``set_heading``)
+        self.heading_deg = 0.0
+        self._to_network: Optional[np.ndarray] = None    # (4, 4) Rz(-heading), None at 0
+
+    def set_heading(self, degrees: float) -> None:
+        """Show the network its scans turned so that the driving direction is its +x.
+
+        The weights learnt the motion of a car whose LiDAR looks forward: on a LiDAR mounted
+        turned about z (the HDL-32E drive's points move at 124 deg), the network alone fails
+        until its input is turned back (``odometry.heading``). ``encode`` turns the points by
+        Rz(-degrees); estimates come back conjugated into the scans' own frame, so callers
+        see no difference but accuracy. Changing it drops cached encodings (the pipeline's
+        ``Scan.encoding`` records the heading it was made at). 0 turns nothing.
+
+        Raises:
+            ValueError: a non-finite angle.
+        """
+        degrees = float(degrees)
+        if not np.isfinite(degrees):
+            raise ValueError(f"heading must be a finite angle in degrees, got {degrees}")
+        degrees = (degrees + 180.0) % 360.0 - 180.0
+        if degrees == self.heading_deg:
+            return
+        self.heading_deg = degrees
+        if degrees == 0.0:
+            self._to_network = None
+        else:
+            a = np.radians(-degrees)
+            M = np.eye(4)
+            M[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+            self._to_network = M
+        self.clear_cache()
+
+    def _network_frame(self, cloud: np.ndarray) -> np.ndarray:
+        """(N, 3) points in the scans' frame -> (N, 3) float32 in the network's frame."""
+        if self._to_network is None:
+            return cloud
+        return (cloud[:, :3] @ self._to_network[:3, :3].T.astype(np.float32)).astype(
+            np.float32, copy=False)
+
+    def _scan_frame(self, levels: np.ndarray) -> np.ndarray:
+        """(..., 4, 4) estimates in the network's frame -> the same in the scans' frame."""
+        if self._to_network is None:
+            return levels
+        M = self._to_network
+        return M.T @ levels @ M
 
     @property
     def sensor(self) -> SensorConfig:
@@ -362,6 +408,7 @@ class Registrar:
             for :meth:`register_encoded`.
         """
         t0 = time.perf_counter()
+        clouds = [self._network_frame(c) for c in clouds]
         if self.compiled is not None:      # batch of one: the compiled graphs' static shape
             imgs = [self.compiled.project(pad_batch([c], self.device)[0], self.sensor)
                     for c in clouds]
@@ -389,7 +436,7 @@ class Registrar:
         else:
             out = self.model.forward_features(source_enc, target_enc)
             levels = torch.stack([T[0] for T in out.level_transforms()])
-        levels = levels.double().cpu().numpy()
+        levels = self._scan_frame(levels.double().cpu().numpy())
         self.timing["pair_ms"] = (time.perf_counter() - t0) * 1e3
         if not np.isfinite(levels).all():
             raise FloatingPointError("network produced a non-finite pose")
@@ -422,11 +469,11 @@ class Registrar:
                        ) -> Tuple[np.ndarray, float]:
         """Register several pairs in one forward pass -> ((B, 4, 4, 4) levels, ms per pair)."""
         t0 = time.perf_counter()
-        srcs = [self.clean(p, f"source[{i}]") for i, p in enumerate(sources)]
-        tgts = [self.clean(p, f"target[{i}]") for i, p in enumerate(targets)]
+        srcs = [self._network_frame(self.clean(p, f"source[{i}]")) for i, p in enumerate(sources)]
+        tgts = [self._network_frame(self.clean(p, f"target[{i}]")) for i, p in enumerate(targets)]
         s, vs = pad_batch(srcs, self.device)
         t, vt = pad_batch(tgts, self.device)
         out = self.model(s, t, vs, vt)
-        levels = torch.stack(out.level_transforms(), 1).double().cpu().numpy()
+        levels = self._scan_frame(torch.stack(out.level_transforms(), 1).double().cpu().numpy())
         ms = (time.perf_counter() - t0) * 1e3 / max(len(srcs), 1)
         return levels, ms
