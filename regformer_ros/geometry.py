@@ -101,6 +101,11 @@ def euler_to_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
     return Rz @ Ry @ Rx
 
 
+def yaw_transform(degrees: float) -> np.ndarray:
+    """(4, 4) rotation about z by ``degrees``, no translation."""
+    return make_transform(euler_to_matrix(0.0, 0.0, math.radians(degrees)))
+
+
 def matrix_to_yaw(R: np.ndarray) -> float:
     """Yaw (radians) of a rotation matrix in the Rz Ry Rx convention."""
     return math.atan2(R[1, 0], R[0, 0])

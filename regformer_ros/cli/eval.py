@@ -279,6 +279,7 @@ def run(args) -> int:
                           else dataclasses.asdict(pipe.refine_config)),
         "thresholds": {"rte_m": protocol.RTE_THRESHOLD_M, "rre_deg": protocol.RRE_THRESHOLD_DEG},
         "sequences": {s: {"network_ms": v["network_ms"], "refine_ms": v["refine_ms"],
+                          "heading_deg": v["heading_deg"],
                           "levels": {k: summary_row(x) for k, x in v["levels"].items()}}
                       for s, v in per_seq.items()},
         "overall": {"network_ms": net_overall, "refine_ms": ref_overall,

@@ -55,6 +55,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     d.add_argument("--aug-tilt", type=float, default=None, metavar="DEG",
                    help=f"source rotation pitch and roll range +-DEG (default: the paper's "
                         f"{PAPER_AUGMENTATION.pitch_deg:g})")
+    d.add_argument("--heading", default="auto", metavar="auto|off|DEG",
+                   help="turn each sequence so that it drives along +x, as the node turns the "
+                        "network's input: auto (default) measures the direction from the "
+                        "sequence's poses (or pseudo labels) and leaves one within 20 deg of "
+                        "+x as it is; off; or degrees")
     d.add_argument("--workers", type=int, default=2,
                    help="DataLoader worker processes (read + project scans; default %(default)s)")
     d.add_argument("--project-on-device", action="store_true",
@@ -256,8 +261,13 @@ def run(args: argparse.Namespace) -> int:
         aug = dataclasses.replace(aug, yaw_deg=args.aug_yaw)
     if args.aug_tilt is not None:
         aug = dataclasses.replace(aug, pitch_deg=args.aug_tilt, roll_deg=args.aug_tilt)
+    from ..odometry.heading import parse_heading
+    try:
+        heading = parse_heading(args.heading)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
     cfg = TrainConfig(
-        root=args.root, out=args.out, train_seqs=args.train_seqs, val_seqs=args.val_seqs,
+        heading=heading, root=args.root, out=args.out, train_seqs=args.train_seqs, val_seqs=args.val_seqs,
         gaps=args.gaps, val_gaps=args.val_gaps, augment=not args.no_augment, augmentation=aug,
         epochs=args.epochs, max_steps=args.max_steps, batch_size=args.batch_size, lr=args.lr,
         betas=tuple(args.betas), weight_decay=args.weight_decay, lr_decay=args.lr_decay,

@@ -11,6 +11,12 @@ by default). With p_s' = R_aug p_s the ground truth becomes T_ts' = T_ts A^-1, A
 so that T_ts' p_s' = T_ts p_s still lands on the target. R_aug is drawn from a generator
 seeded by (seed, epoch, index): reproducible, independent of worker count and order.
 
+Heading (``heading``): each sequence can be turned about z so that its driving direction is
++x, as the network sees scans at run time (``Registrar.set_heading``, ``odometry.heading``):
+"auto" measures it from the sequence's poses (its own or the pseudo labels) with the same
+estimator; both scans are turned by Rz(-h) and the ground truth conjugated,
+``T' = M T M^-1``. A forward-looking LiDAR's sequences are left as they are (deadband).
+
 Items are either raw points (``sensor=None``) or, to keep projection off the training
 process, range images projected in the DataLoader workers (``sensor`` given); the model then
 runs ``RegFormer.forward_images``. ``collate_pairs`` batches both kinds.
@@ -26,7 +32,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..geometry import euler_to_matrix, invert_transform, make_transform, matrix_to_quat_np
+from ..geometry import (euler_to_matrix, invert_transform, make_transform, matrix_to_quat_np,
+                        yaw_transform)
 from ..protocol import PAPER_AUGMENTATION, PAPER_GAP, Augmentation, SensorConfig
 from .kitti import KittiFormatError, KittiSequence
 
@@ -77,7 +84,8 @@ class PairDataset(Dataset):
                  augmentation: Optional[Augmentation] = PAPER_AUGMENTATION,
                  sensor: Union[SensorConfig, Mapping[str, SensorConfig], None] = None,
                  seed: int = 0,
-                 max_pairs: Optional[int] = None, labels: Optional[Dict[str, object]] = None):
+                 max_pairs: Optional[int] = None, labels: Optional[Dict[str, object]] = None,
+                 heading: Union[str, float, Mapping[str, float]] = "off"):
         self.root = Path(root)
         if not self.root.is_dir():
             raise DatasetError(f"dataset root not found: {self.root}")
@@ -104,6 +112,8 @@ class PairDataset(Dataset):
         self.sequences: Dict[str, KittiSequence] = {}
         self.pseudo: Dict[str, object] = {}       # sequences trained on pseudo labels
         self.pairs: List[Pair] = []
+        #: degrees each sequence is turned by (0: as it is); see the module docstring
+        self.headings: Dict[str, float] = {}
         labels = {_norm_seq(k): v for k, v in (labels or {}).items()}
         for seq in dict.fromkeys(seqs):
             try:
@@ -123,6 +133,7 @@ class PairDataset(Dataset):
                                        f"scans, the sequence has {len(s)}")
                 self.pseudo[s.seq] = lab
             self.sequences[s.seq] = s
+            self.headings[s.seq] = self._heading_of(s, lab, heading)
             for g in gaps:
                 if g < len(s):
                     self.pairs.extend((s.seq, i, j) for i, j in s.pairs(g)
@@ -133,6 +144,26 @@ class PairDataset(Dataset):
         if max_pairs is not None and 0 < max_pairs < len(self.pairs):
             keep = np.unique(np.round(np.linspace(0, len(self.pairs) - 1, max_pairs)).astype(int))
             self.pairs = [self.pairs[k] for k in keep]
+
+    @staticmethod
+    def _heading_of(s: KittiSequence, lab, heading) -> float:
+        from ..odometry.heading import heading_from_poses, parse_heading
+
+        if isinstance(heading, Mapping):
+            return float({_norm_seq(k): v for k, v in heading.items()}.get(s.seq, 0.0))
+        mode = parse_heading(heading)
+        if mode == "off":
+            return 0.0
+        if mode != "auto":
+            return float(mode)
+        poses = lab.poses_lidar if lab is not None else s.poses_lidar
+        poses = poses[np.isfinite(poses).all(axis=(1, 2))]
+        return float(heading_from_poses(poses).heading_deg or 0.0)
+
+    def _turn(self, seq: str) -> Optional[np.ndarray]:
+        """(4, 4) Rz(-heading) of a sequence, or None when it is not turned."""
+        h = self.headings.get(seq, 0.0)
+        return None if h == 0.0 else yaw_transform(-h)
 
     # -------------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -146,6 +177,7 @@ class PairDataset(Dataset):
         """Plain-data summary (for checkpoints and model cards)."""
         return {"root": str(self.root), "seqs": list(self.sequences), "gaps": list(self.gaps),
                 "pairs": len(self.pairs), "pseudo_labelled": sorted(self.pseudo),
+                "headings_deg": {k: v for k, v in self.headings.items() if v != 0.0},
                 "scans": {k: len(v) for k, v in self.sequences.items()},
                 "augmentation": (None if self.augmentation is None
                                  else dataclasses.asdict(self.augmentation))}
@@ -163,8 +195,8 @@ class PairDataset(Dataset):
 
         Returns:
             dict with ``source`` (N, 3) float32 (augmented), ``target`` (M, 3) float32,
-            ``T`` (4, 4) float64 ground truth of the augmented pair, ``T_raw`` (4, 4) of the
-            un-augmented pair, ``R_aug`` (3, 3), ``pair`` (seq, i, j).
+            both turned by the sequence's heading, ``T`` (4, 4) float64 ground truth of the
+            augmented pair, ``T_raw`` (4, 4) of the un-augmented (turned) pair, ``R_aug`` (3, 3), ``pair`` (seq, i, j).
         """
         if not 0 <= index < len(self.pairs):
             raise IndexError(f"pair index {index} out of range [0, {len(self.pairs)})")
@@ -173,6 +205,11 @@ class PairDataset(Dataset):
         target = np.ascontiguousarray(s.scan(i)[:, :3], dtype=np.float32)
         source = s.scan(j)[:, :3].astype(np.float64)
         T_raw = self.pseudo[seq].pair_gt(i, j) if seq in self.pseudo else s.pair_gt(i, j)
+        M = self._turn(seq)
+        if M is not None:        # the sequence seen driving along +x (module docstring)
+            target = np.ascontiguousarray(target @ M[:3, :3].T, dtype=np.float32)
+            source = source @ M[:3, :3].T
+            T_raw = M @ T_raw @ M.T
         R = self.rotation(index, epoch)
         source = (source @ R.T).astype(np.float32)
         T = T_raw @ invert_transform(make_transform(R))

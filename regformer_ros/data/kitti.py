@@ -19,7 +19,7 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from ..geometry import invert_transform
+from ..geometry import invert_transform, yaw_transform
 
 
 class KittiFormatError(ValueError):
@@ -181,6 +181,29 @@ def cam_to_lidar_poses(poses_cam: np.ndarray, Tr: np.ndarray) -> np.ndarray:
 def lidar_to_cam_poses(poses_lidar: np.ndarray, Tr: np.ndarray) -> np.ndarray:
     """LiDAR-frame poses -> camera-frame poses: Tr T_velo Tr^-1 (inverse of the above)."""
     return Tr @ poses_lidar @ invert_transform(Tr)
+
+
+def turn_sequence(src_root: str | os.PathLike, seq: str, degrees: float,
+                  dst_root: str | os.PathLike, dst_seq: str = "00") -> Path:
+    """Copy a sequence with every scan turned about the LiDAR's z axis by ``degrees``, as if
+    the LiDAR had been mounted turned by ``-degrees``: points p' = Rz p, LiDAR poses
+    P' = Rz P Rz^-1 (its calib Tr and times kept) -> the new sequence folder. For the heading
+    checks (``odometry.heading``, ``benchmarks/turned_mounts.py``)."""
+    src = KittiSequence(src_root, seq)
+    M = yaw_transform(degrees)
+    out = Path(dst_root) / "sequences" / dst_seq
+    (out / "velodyne").mkdir(parents=True, exist_ok=True)
+    for i, path in enumerate(src.scan_paths):
+        pts = src.scan(i)
+        pts[:, :3] = pts[:, :3] @ M[:3, :3].T.astype(np.float32)
+        write_scan(out / "velodyne" / path.name, pts)
+    write_calib(out / "calib.txt", src.Tr)
+    np.savetxt(out / "times.txt", src.times, fmt="%.6f")
+    if src.poses_lidar is not None:
+        (Path(dst_root) / "poses").mkdir(parents=True, exist_ok=True)
+        write_poses(Path(dst_root) / "poses" / f"{dst_seq}.txt",
+                    lidar_to_cam_poses(M @ src.poses_lidar @ M.T, src.Tr))
+    return out
 
 
 def read_reference_increments(path: str | os.PathLike) -> Dict[Tuple[int, int], np.ndarray]:

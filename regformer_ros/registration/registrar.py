@@ -24,6 +24,7 @@ import torch
 from ..model.projection import pad_batch, project
 from ..model.regformer import RegFormer, RegFormerConfig
 from .pipeline import InsufficientPointsError, clean_points  # noqa: F401 (re-exported)
+from ..geometry import yaw_transform
 from ..protocol import network_geometry, SensorConfig
 
 log = logging.getLogger(__name__)
@@ -207,13 +208,7 @@ class Registrar:
         if degrees == self.heading_deg:
             return
         self.heading_deg = degrees
-        if degrees == 0.0:
-            self._to_network = None
-        else:
-            a = np.radians(-degrees)
-            M = np.eye(4)
-            M[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
-            self._to_network = M
+        self._to_network = None if degrees == 0.0 else yaw_transform(-degrees)
         self.clear_cache()
 
     def _network_frame(self, cloud: np.ndarray) -> np.ndarray:

@@ -40,6 +40,9 @@ class TrainConfig:
     val_gaps: Sequence[int] = (PAPER_GAP,)
     augment: bool = True                         # --no-augment: False
     augmentation: Augmentation = PAPER_AUGMENTATION   # --aug-yaw / --aug-tilt, when augment
+    #: --heading: "auto" turns each sequence so that it drives along +x, measured from its
+    #: poses (as the node turns the network's input; data.dataset), "off", or degrees
+    heading: str = "auto"
     workers: int = 2
     project_in_workers: bool = True              # --project-on-device: False
     pseudo_labels: bool = False                  # train sequences without poses on the

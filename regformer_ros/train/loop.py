@@ -132,9 +132,10 @@ def _datasets(cfg: TrainConfig, out: Path, d: Dist, proj_sensor):
     try:
         train_ds = PairDataset(cfg.root, cfg.train_seqs, cfg.gaps,
                                cfg.augmentation if cfg.augment else None, proj_sensor, cfg.seed,
-                               labels=labels)
+                               labels=labels, heading=cfg.heading)
         val_ds = (PairDataset(cfg.root, cfg.val_seqs, cfg.val_gaps, None, proj_sensor,
-                              max_pairs=cfg.val_pairs) if cfg.val_seqs else None)
+                              max_pairs=cfg.val_pairs, heading=cfg.heading)
+                  if cfg.val_seqs else None)
     except DatasetError as exc:
         raise TrainError(str(exc)) from None
     return train_ds, val_ds
