@@ -61,6 +61,11 @@
     network: "always"
     # with network on_demand: run the network at least every this many pairs
     network_every: 10
+    # the driving direction in the LiDAR frame, which the network's input is turned by (its
+    # weights learnt a forward-looking LiDAR): auto measures it from the first 2 m of verified
+    # motion and leaves a LiDAR within 20 deg of forward as it is; off; or degrees about z as
+    # a string, e.g. '124'
+    heading: "auto"
     # local_map: refine each verified pair against a local map of recent scans (less drift);
     # pairs: chain the pair estimates
     odometry_mode: "local_map"

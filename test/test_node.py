@@ -497,6 +497,7 @@ def test_gap2_lidar_frame_odometry_with_sim_time(ros_domain_id, weights, tmp_pat
     (dict(deskew_passes=3), "deskew_passes must be 1 or 2"),
     (dict(deskew_passes=0), "deskew_passes must be an integer >= 1"),
     (dict(weights="/nonexistent/w.pt"), "weight file not found"),
+    (dict(heading="sideways"), "heading must be auto, off or an angle in degrees"),
 ])
 def test_bad_parameters_are_refused_with_a_reason(ros_domain_id, weights, params, words):
     from rclpy.parameter import Parameter

@@ -82,3 +82,13 @@ def test_sensor_options_are_checked_at_start():
     assert NodeConfig.from_parameters(_values()).sensor_geometry is None      # auto
     with pytest.raises(ConfigError, match="unknown sensor 'os3'"):
         NodeConfig.from_parameters(_values(sensor="os3"))
+
+
+def test_heading_parameter():
+    assert NodeConfig.from_parameters(_values()).heading == "auto"
+    assert NodeConfig.from_parameters(_values(heading="124")).heading == 124.0
+    assert NodeConfig.from_parameters(_values(heading=" Off")).heading == "off"
+    with pytest.raises(ConfigError, match="parameter heading must be auto, off or an angle"):
+        NodeConfig.from_parameters(_values(heading="sideways"))
+    with pytest.raises(ConfigError, match="parameter heading must be a string"):
+        NodeConfig.from_parameters(_values(heading=124.0))

@@ -554,7 +554,7 @@ class RegistrationNode(Node):
                                  relative_floor=p.relative_floor,
                                  max_prior_gap_s=p.max_prior_gap, deskew=p.deskew,
                                  deskew_passes=p.deskew_passes, network=p.network,
-                                 network_every=p.network_every,
+                                 network_every=p.network_every, heading=p.heading,
                                  map_disagreement=p.relative_map_shift)
 
     def _work(self, p: NodeConfig, ready: threading.Event) -> None:
@@ -606,6 +606,8 @@ class RegistrationNode(Node):
                     # arrival -> taken by this thread, beyond decoding and cleaning
                     stages["queue_ms"] = max(0.0, (taken - scan.received) * 1e3
                                              - scan.decode_ms - scan.clean_ms)
+                    if step.heading_note:
+                        self._log.info(step.heading_note)
                     if step.reanchored:
                         self._log.info(f"tracking re-anchored at {scan.stamp_ns * 1e-9:.3f} s "
                                        "after rejected scans")

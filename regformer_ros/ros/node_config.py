@@ -67,6 +67,11 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
                           "README, 'Speed')"),
     "network_every": (10, "with network on_demand: run the network at least every this many "
                           "pairs"),
+    "heading": ("auto", "the driving direction in the LiDAR frame, which the network's input is "
+                        "turned by (its weights learnt a forward-looking LiDAR): auto measures "
+                        "it from the first 2 m of verified motion and leaves a LiDAR within 20 "
+                        "deg of forward as it is; off; or degrees about z as a string, e.g. "
+                        "'124'"),
     "odometry_mode": ("local_map", "local_map: refine each verified pair against a local map "
                                    "of recent scans (less drift); pairs: chain the pair "
                                    "estimates"),
@@ -247,6 +252,7 @@ class NodeConfig:
     odometry_mode: str
     network: str
     network_every: int
+    heading: Any              # "auto", "off" or degrees (odometry.heading.parse_heading)
     on_reject: str
     max_outage: float
     refine_config: RefineConfig    # fine_voxel, refine_max_range, refine_threads, min_structure_inliers, inlier_distance, inlier_ring_share, tilt_floor_share, max_sigma_m, max_sigma_deg, max_free_space, free_space_trim_sectors, max_slide_gain, min_constraint_share, area_waiver_share
@@ -378,6 +384,14 @@ def _covariance_fields(v: _Values) -> Dict[str, Any]:
             "relative_map_shift": v.flag("relative_covariance_map_shift")}
 
 
+def _heading(v: _Values) -> Any:
+    from ..odometry.heading import parse_heading
+    try:
+        return parse_heading(v.text("heading"))
+    except ValueError as exc:
+        raise ConfigError(f"parameter {exc}") from None
+
+
 def _stream_fields(v: _Values) -> Dict[str, Any]:
     """Pairing, stamps, deskew, odometry mode, the network's cadence, rejects and outages."""
     p: Dict[str, Any] = {"gap": v.integer("gap", 1),
@@ -393,6 +407,7 @@ def _stream_fields(v: _Values) -> Dict[str, Any]:
              odometry_mode=v.choice("odometry_mode", ODOMETRY_MODES),
              network=v.choice("network", NETWORK_MODES),
              network_every=v.integer("network_every", 1),
+             heading=_heading(v),
              on_reject=v.choice("on_reject", ("inflate", "skip")),
              max_outage=v.number("max_outage", 0.0))
     return p
