@@ -188,3 +188,14 @@ def test_eval_heading_auto_on_a_turned_lidar(sim, capsys):
     assert recall(rr["plain"]) >= 0.5
     assert recall(rr["auto"]) >= recall(rr["plain"]) - 0.15
     assert recall(rr["off"]) <= recall(rr["plain"]) - 0.3
+
+
+def test_run_network_alone_measures_the_heading_first(sim, capsys):
+    from regformer_ros.cli.main import main
+
+    _, turned = sim
+    assert main(["run", "--kitti", str(turned), "--seq", "00", "--stop", "10", "--refine",
+                 "none", "--backend", "eager", "--no-progress",
+                 "--out", str(turned / "traj_none.txt")]) == 0
+    err = capsys.readouterr().err
+    assert "heading: driving direction +1" in err and "turned by" in err

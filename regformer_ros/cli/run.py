@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from pathlib import Path
 
 from .main import CliError, add_pipeline_arguments, load_pipeline
@@ -203,9 +204,17 @@ def run(args) -> int:
         raise ValueError("the input holds no scan")
 
     pipe = load_pipeline(args, sample=first_scan)
+    heading = args.heading
+    if heading == "auto" and pipe.mode == "none":
+        # the network alone verifies nothing to measure the direction from: measure it first
+        # with GICP alone, as eval does (odometry.runner.measure_heading)
+        from ..odometry.runner import measure_heading
+        est = measure_heading(_open_input(args)[0])
+        print(f"heading: {est.describe()}", file=sys.stderr)
+        heading = est.heading_deg or 0.0
     try:
         odo = Odometry(pipe, gap=args.gap, network=args.network,
-                       network_every=args.network_every, heading=args.heading)
+                       network_every=args.network_every, heading=heading)
     except ValueError as exc:
         raise CliError(str(exc)) from None
     rec = run_odometry(odo, frames, total, progress=not args.no_progress)
