@@ -7,9 +7,10 @@ wrong way, and the network alone fails. Measured with the shipped v4 weights, ne
 (``docs/adaptation/README.md``, "The heading"):
 
 - the HDL-32E drive moves at 124 deg in its LiDAR's frame: gap 5 RR 0.0 %; the same scans
-  turned so that it moves along +x: 75.0 %;
+  turned by -124 deg, so that it moves along +x: 75.0 %; with the direction measured here
+  (128 deg, from the half's first 2.4 m): 68.2 %;
 - the KITTI raw drive (moving along +x): gap 10 RR 40.3 %; the same scans turned by 180 deg:
-  0.0 %.
+  0.0 %, and 40.3 % again with the measured direction.
 
 So the network is shown its scans turned by the driving direction (``Registrar.set_heading``).
 That direction is a property of the mount, and the odometry measures it from the motion that
