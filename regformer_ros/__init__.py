@@ -15,3 +15,8 @@ Layers, each importing only the ones above it:
 - ``cli/``: the ``regformer`` tools.
 """
 __version__ = "0.1.0"
+
+from .blas import limit_blas_threads as _limit_blas_threads
+
+#: numpy's BLAS threads (1 unless OPENBLAS_NUM_THREADS says otherwise; ``blas``)
+BLAS_THREADS = _limit_blas_threads()
