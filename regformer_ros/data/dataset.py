@@ -196,7 +196,8 @@ class PairDataset(Dataset):
         Returns:
             dict with ``source`` (N, 3) float32 (augmented), ``target`` (M, 3) float32,
             both turned by the sequence's heading, ``T`` (4, 4) float64 ground truth of the
-            augmented pair, ``T_raw`` (4, 4) of the un-augmented (turned) pair, ``R_aug`` (3, 3), ``pair`` (seq, i, j).
+            augmented pair, ``T_raw`` (4, 4) of the un-augmented (turned) pair, ``R_aug``
+            (3, 3), ``pair`` (seq, i, j).
         """
         if not 0 <= index < len(self.pairs):
             raise IndexError(f"pair index {index} out of range [0, {len(self.pairs)})")
