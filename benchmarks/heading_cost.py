@@ -49,7 +49,8 @@ def main(argv=None) -> int:
     n = len(scans[0])
     for h, v in times.items():
         print(f"heading {h:+7.1f} deg: encode median {np.median(v):.1f} ms "
-              f"(p10 {np.percentile(v, 10):.1f}, p90 {np.percentile(v, 90):.1f}) over {len(v)} scans")
+              f"(p10 {np.percentile(v, 10):.1f}, p90 {np.percentile(v, 90):.1f}) "
+              f"over {len(v)} scans")
     print(f"the turn alone: median {np.median(turn):.3f} ms for about {n} points")
     return 0
 

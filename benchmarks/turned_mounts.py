@@ -62,7 +62,8 @@ def main(argv=None) -> int:
         p.error(f"{len(args.yaws)} yaws for {len(sources)} sequences")
     rows, pooled = [], {}
     for (name, root, seq), yaw in zip(sources, args.yaws):
-        turned = work / f"turned_{name.replace(' ', '_').replace('/', '_').replace(':', '_')}_{yaw:g}"
+        slug = name.replace(" ", "_").replace("/", "_").replace(":", "_")
+        turned = work / f"turned_{slug}_{yaw:g}"
         if not (turned / "poses" / "00.txt").is_file():
             turn_sequence(root, seq, yaw, turned, "00")
         for refine in args.refine:

@@ -58,7 +58,8 @@ def test_heading_from_poses_of_a_turning_drive():
         P = P @ step
     M = yaw_transform(90.0)
     assert heading_from_poses(np.stack(poses)).heading_deg == 0.0
-    assert heading_from_poses(M @ np.stack(poses) @ M.T).heading_deg == pytest.approx(90.0, abs=1e-6)
+    turned = heading_from_poses(M @ np.stack(poses) @ M.T)
+    assert turned.heading_deg == pytest.approx(90.0, abs=1e-6)
 
 
 def test_parse_heading():

@@ -267,7 +267,8 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(str(exc)) from None
     cfg = TrainConfig(
-        heading=heading, root=args.root, out=args.out, train_seqs=args.train_seqs, val_seqs=args.val_seqs,
+        root=args.root, out=args.out, train_seqs=args.train_seqs, val_seqs=args.val_seqs,
+        heading=heading,
         gaps=args.gaps, val_gaps=args.val_gaps, augment=not args.no_augment, augmentation=aug,
         epochs=args.epochs, max_steps=args.max_steps, batch_size=args.batch_size, lr=args.lr,
         betas=tuple(args.betas), weight_decay=args.weight_decay, lr_decay=args.lr_decay,

@@ -107,7 +107,8 @@ class HeadingEstimator:
             return None
         self.sum_xy += t
         self.travel_m += n
-        if self.travel_m < self.cfg.min_travel_m - 1e-9 or self.consistency < self.cfg.min_consistency:
+        if self.travel_m < self.cfg.min_travel_m - 1e-9 \
+                or self.consistency < self.cfg.min_consistency:
             return None
         self.measured_deg = math.degrees(math.atan2(self.sum_xy[1], self.sum_xy[0]))
         self.heading_deg = (0.0 if abs(self.measured_deg) <= self.cfg.deadband_deg

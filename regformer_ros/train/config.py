@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 from .. import protocol
 from ..model.regformer import RegFormerConfig
@@ -42,7 +42,7 @@ class TrainConfig:
     augmentation: Augmentation = PAPER_AUGMENTATION   # --aug-yaw / --aug-tilt, when augment
     #: --heading: "auto" turns each sequence so that it drives along +x, measured from its
     #: poses (as the node turns the network's input; data.dataset), "off", or degrees
-    heading: str = "auto"
+    heading: Union[str, float] = "auto"
     workers: int = 2
     project_in_workers: bool = True              # --project-on-device: False
     pseudo_labels: bool = False                  # train sequences without poses on the
