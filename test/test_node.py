@@ -868,3 +868,40 @@ def test_real_hdl32e_scans_with_no_parameters_give_verified_poses(ros_domain_id,
     for k in range(1, len(seq)):
         err = invert_transform(seq.pair_gt(k - 1, k)) @ rel[stamps[k]]
         assert np.linalg.norm(err[:3, 3]) < 0.03, (k, err[:3, 3])
+
+
+def test_a_turned_lidar_gets_its_heading_measured_and_logged_over_dds(ros_domain_id, weights,
+                                                                      tmp_path):
+    """heading auto (the default): a LiDAR mounted turned by -110 deg drives at +110 deg in
+    its own frame. The node measures that from the verified motion, says so once, and keeps
+    publishing verified relative poses."""
+    import re
+
+    from regformer_ros.data.simulate import SimConfig, Simulator
+    from regformer_ros.geometry import yaw_transform
+
+    town = Simulator(SimConfig(seed=5403, frames=10))
+    M = yaw_transform(110.0)
+    log = tmp_path / "heading.log"
+    ns = "/t_heading"
+    proc = start_node(log, ns, weights=str(weights), gap=1, qos_reliability="reliable",
+                      qos_depth=50, stats_interval=0.0, torch_threads=1)
+    peer = Peer(ros_domain_id, ns)
+    stamps = [T0 + k * DT for k in range(10)]
+    try:
+        peer.wait_ready(proc)
+        for i, s in enumerate(stamps):
+            peer.send((town.scan(i)[:, :3] @ M[:3, :3].T).astype(np.float32), s)
+            peer.wait_odom(s, proc, timeout=60)
+        peer.spin_until(lambda: len(peer.rel) == 9, 10, proc, "relative poses")
+    finally:
+        peer.close()
+        rc, text = stop_node(proc, log)
+    assert rc == 0, text
+    found = re.findall(r"driving direction ([+-][0-9.]+) deg in the LiDAR frame, measured", text)
+    assert len(found) == 1 and abs(float(found[0]) - 110.0) < 5.0, text
+    assert "the network now sees the scans turned by" in text
+    rel = {stamp_to_ns(m.header.stamp): pose_msg_to_matrix(m.pose.pose) for m in peer.rel}
+    for k in range(1, 10):
+        gt = M @ town.pair_gt(k - 1, k) @ M.T
+        assert np.linalg.norm(rel[stamps[k]][:3, 3] - gt[:3, 3]) < 0.05, k
