@@ -73,9 +73,7 @@ def _set_heading(reg, seq, args, pipe) -> None:
     """--heading for one sequence: auto measures its driving direction on its first scans with
     GICP alone (``odometry.runner.measure_heading``: what the node does online, and no ground
     truth), a number sets it, off turns nothing."""
-    mode = getattr(args, "heading", "off")
-    if reg is None or not hasattr(reg, "set_heading"):
-        return
+    mode = args.heading
     if mode == "auto":
         from ..odometry.runner import kitti_frames, measure_heading
         est = measure_heading(kitti_frames(seq), pipe.refine_config)
@@ -227,7 +225,7 @@ def run(args) -> int:
         gts = np.stack([seq.pair_gt(i, j) for i, j in pairs])
         per_seq[seq.seq] = {"levels": _summaries(levels, final, accepted, gts),
                             "network_ms": _median(net_ms), "refine_ms": _median(ref_ms),
-                            "heading_deg": float(getattr(reg, "heading_deg", 0.0))}
+                            "heading_deg": reg.heading_deg}
         all_levels.append(levels)
         all_final.append(final)
         all_acc.append(accepted)

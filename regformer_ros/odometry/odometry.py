@@ -455,8 +455,6 @@ class Odometry:
     def _set_heading_mode(self, mode: Any, config: HeadingConfig) -> None:
         registrar = getattr(self.pipeline, "registrar", None)
         self._registrar = registrar if hasattr(registrar, "set_heading") else None
-        #: "auto", "off" or degrees, as given
-        self.heading_mode = mode
         #: measures the driving direction while heading is "auto" and unknown, else None
         self.heading = None
         if self._registrar is None:

@@ -215,17 +215,10 @@ class Registrar:
         """(N, 3) points in the scans' frame -> (N, 3) float32 in the network's frame."""
         if self._to_network is None:
             return cloud
-        # element-wise, not a matmul: with more than one BLAS thread (a user's
-        # OPENBLAS_NUM_THREADS; ``regformer_ros.blas``) numpy's product starts threads that keep
-        # spinning after this 0.2 ms turn: they slowed the encoder next to it from 32 to 73 ms
-        # on 2 cores (benchmarks/heading_cost.py)
-        (c, ms), (s, _) = self._to_network[:2, :2].astype(np.float32)
-        x, y = cloud[:, 0], cloud[:, 1]
-        out = np.empty((len(cloud), 3), dtype=np.float32)
-        out[:, 0] = c * x + ms * y
-        out[:, 1] = s * x + c * y
-        out[:, 2] = cloud[:, 2]
-        return out
+        # a plain product: numpy's BLAS runs on one thread (``regformer_ros.blas``), so it
+        # leaves no spinning threads beside the encoder (benchmarks/heading_cost.py)
+        return np.ascontiguousarray(cloud[:, :3] @ self._to_network[:3, :3].T.astype(np.float32),
+                                    dtype=np.float32)
 
     def _scan_frame(self, levels: np.ndarray) -> np.ndarray:
         """(..., 4, 4) estimates in the network's frame -> the same in the scans' frame."""
