@@ -13,6 +13,26 @@ from typing import Optional, Sequence, Tuple
 REPO = Path(__file__).resolve().parents[1]
 
 
+def ros_env() -> dict:
+    """One private ROS domain, Fast DDS, discovery on this machine: set in this process and
+    returned as the environment of the processes it starts."""
+    domain = 1 + os.getpid() % 100
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), RMW_IMPLEMENTATION="rmw_fastrtps_cpp",
+               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
+    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "RMW_IMPLEMENTATION",
+                                           "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    return env
+
+
+def start_process(log_path, cmd: Sequence[str]) -> Tuple[subprocess.Popen, object]:
+    """Start ``cmd`` in the private domain (``ros_env``), its output to ``log_path``, in its
+    own process group -> (process, open log file)."""
+    log = open(log_path, "w")
+    proc = subprocess.Popen(list(cmd), env=ros_env(), stdout=log, stderr=subprocess.STDOUT,
+                            cwd=REPO, start_new_session=True)
+    return proc, log
+
+
 def start_node(log_path, params: Sequence[str], profile: Optional[str] = None,
                profile_period_s: float = 60.0) -> Tuple[subprocess.Popen, object]:
     """Start ``registration_node`` with ``-p NAME:=VALUE`` ``params``, its output to
@@ -21,21 +41,13 @@ def start_node(log_path, params: Sequence[str], profile: Optional[str] = None,
     spends its time, per ``profile_period_s`` window).
 
     Returns (process, open log file)."""
-    domain = 1 + os.getpid() % 100
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), RMW_IMPLEMENTATION="rmw_fastrtps_cpp",
-               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
-    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "RMW_IMPLEMENTATION",
-                                           "ROS_AUTOMATIC_DISCOVERY_RANGE")})
-    log = open(log_path, "w")
     cmd = [sys.executable, "-m", "regformer_ros.ros.node", "--ros-args"]
     if profile:
         cmd = [sys.executable, str(REPO / "benchmarks" / "_stack_sampler.py"), str(profile),
                str(profile_period_s), "--", "--ros-args"]
     for kv in params:
         cmd += ["-p", kv]
-    node = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=REPO,
-                            start_new_session=True)
-    return node, log
+    return start_process(log_path, cmd)
 
 
 def stop_node(node: subprocess.Popen, log) -> bool:

@@ -1,20 +1,30 @@
 #!/usr/bin/env python3
-"""Does the node keep a 10 Hz LiDAR, on real scans, also when the CPU is shared?
+"""Does the node keep a 10 Hz LiDAR, on real scans, also when the CPU is shared, as well as
+KISS-ICP does on the same machine in the same run?
 
-For each input and each load, a fresh ``registration_node`` (its own process, default
-parameters unless ``--param``) is fed the input's scans at ``--rate`` Hz over DDS, reliable
-QoS, as Velodyne-like 32-byte points (x y z intensity ring + 3 reserved floats). Meanwhile
-``--busy`` other processes each keep one core busy (a plain busy loop, as another node on a
-robot would). Printed per run, and written to OUT/node_rate.json:
+For each input, each load and each round, two fresh nodes in turn, each in its own process
+and fed the same scans at ``--rate`` Hz over DDS, reliable QoS, as Velodyne-like 32-byte points
+(x y z intensity ring + 3 reserved floats):
 
-- processed: scans that got an ordinary odometry message (verified; an inflated
-  prediction after a rejected pair does not count) / scans published;
+- ``regformer``: the registration node (default parameters unless ``--param``);
+- ``kiss``: the peer, KISS-ICP inside a minimal rclpy node with the same drop policy
+  (``benchmarks/kiss_node.py``; ``--no-peer`` leaves it out).
+
+Meanwhile ``--busy`` other processes each keep one core busy (a plain busy loop, as another
+node on a robot would). Printed per run, and written to OUT/node_rate.json:
+
+- odometry: scans that got an ordinary odometry message (verified; an inflated prediction
+  after a rejected scan does not count) / scans published;
 - latency p50 / p99: cloud published -> its odometry received (ms);
-- the node's own stage split: medians over the run of the per-scan stage times the node
-  reports in ``regformer/diagnostics`` (every 1 s);
-- accuracy: every two consecutive published poses against the reference of the two scans
-  they connect: RTE / RRE medians and the share within 0.5 m / 1 deg (a wrong pose counts
-  however fast it came).
+- accuracy: every two consecutive ordinary poses against the reference of the two scans
+  they connect: RTE / RRE medians and the share within 0.5 m / 1 deg;
+- regformer's network lane: gap pairs with a published relative pose / pairs tracking
+  offered, how right they are against the reference (share within 0.5 m / 1 deg, the
+  paper's RR), and their lag (the newer scan published -> its relative pose received);
+- the node's own stage split: medians of the per-scan stage times it reports in
+  ``regformer/diagnostics`` (every 1 s).
+
+Then the ratios of the two nodes in the same round (count difference, latency ratio).
 
 Inputs (``--input NAME=ROOT[:SEQ]``, repeatable; default: every one of these that exists):
   kitti64     ../shared/data/kitti00_frames0-5 (6 real HDL-64E scans, played forwards then
@@ -23,8 +33,10 @@ Inputs (``--input NAME=ROOT[:SEQ]``, repeatable; default: every one of these tha
   hdl32e      .cache/real/hdl32e (97 real HDL-32E scans; scripts/real_drives.sh)
   sim         a simulated street (seed 9090, generated here: no training or test seed)
 
-    .venv/bin/python benchmarks/node_rate.py --busy 0 1 2 --scans 100 --out docs/speed/node_rate
-    .venv/bin/python benchmarks/node_rate.py --input kitti_raw=.cache/real/kitti_raw --busy 1
+    .venv/bin/pip install -r benchmarks/requirements.txt     # the peer, once
+    .venv/bin/python benchmarks/node_rate.py --input kitti_raw=.cache/real/kitti_raw \
+        --busy 0 1 --scans 50 --rounds 2 --out docs/speed/lanes/node_rate
+    .venv/bin/python benchmarks/node_rate.py --input kitti_raw=.cache/real/kitti_raw --param gap:=10
 """
 from __future__ import annotations
 
@@ -42,7 +54,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from _node_process import start_node, stop_node, thread_cpu_s  # noqa: E402
+from _node_process import start_node, start_process, stop_node, thread_cpu_s  # noqa: E402
 
 NS = 1_000_000_000
 SHARED = REPO.parent / "shared" / "data"
@@ -52,9 +64,11 @@ DEFAULT_INPUTS = {
     "hdl32e": f"{REPO / '.cache/real/hdl32e'}:00",
     "sim": "sim",
 }
-#: the node's per-scan stages as its diagnostics name them (``last_<stage>_ms``)
-STAGES = ("decode", "clean", "queue", "deskew", "projection", "encoder", "bat_heads",
-          "refine_preprocess", "refine", "map", "publish", "scan")
+#: the node's per-scan stages as its diagnostics name them (``last_<stage>_ms``): the tracking
+#: lane's, then the network lane's on its last pair (``last_pair_<stage>_ms``)
+STAGES = ("decode", "clean", "queue", "deskew", "track_preprocess", "track", "map", "publish",
+          "scan")
+PAIR_STAGES = ("projection", "encoder", "bat_heads", "refine_preprocess", "refine", "lane")
 
 
 def load_input(spec: str, n: int):
@@ -117,10 +131,11 @@ def busy_loops(n: int):
     return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
 
 
-def one_run(name: str, spec: str, busy: int, args, out: Path) -> dict:
+def one_run(name: str, spec: str, busy: int, args, out: Path, who: str, tag: str) -> dict:
+    """One node (``who``: "regformer" or "kiss") fed one input under one load -> results."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
-    from nav_msgs.msg import Odometry
+    from nav_msgs.msg import Odometry, Path as PathMsg
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2
 
@@ -133,15 +148,20 @@ def one_run(name: str, spec: str, busy: int, args, out: Path) -> dict:
     lasers = (laser_elevations_deg(scans[0]) if args.ring == "laser"
               else np.arange(-25.0, 30.0, 0.42))   # the old bins: round((el + 25) / 0.42)
     msgs_pts = [velodyne_points(s, lasers) for s in scans]
-    tag = f"{name}_busy{busy}"
-    node, log = start_node(out / f"{tag}.log", ["qos_reliability:=reliable",
-                                                "stats_interval:=1.0"] + list(args.param))
+    if who == "regformer":
+        node, log = start_node(out / f"{tag}.log", ["qos_reliability:=reliable",
+                                                    "stats_interval:=1.0"] + list(args.param))
+        odom_topic = "regformer/odometry"
+    else:
+        node, log = start_process(out / f"{tag}.log", [
+            sys.executable, str(REPO / "benchmarks" / "kiss_node.py"), "--reliable"])
+        odom_topic = "kiss/odometry"
     rclpy.init(args=[])   # not this script's argv (its --param items look like remaps)
     peer = rclpy.create_node("regformer_node_rate")
     qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
     pub = peer.create_publisher(PointCloud2, "points", QoSProfile(
         depth=10, reliability=ReliabilityPolicy.RELIABLE))
-    sent, arrivals, diags = {}, [], []
+    sent, arrivals, diags, pairs = {}, [], [], []
     frame_of = {}
 
     def on_odom(m):
@@ -152,16 +172,26 @@ def one_run(name: str, spec: str, busy: int, args, out: Path) -> dict:
     def on_diag(m):
         diags.append({kv.key: kv.value for kv in m.status[0].values})
 
-    peer.create_subscription(Odometry, "regformer/odometry", on_odom, qos)
+    def on_pair(m):
+        pairs.append((stamp_to_ns(m.poses[0].header.stamp), stamp_to_ns(m.poses[1].header.stamp),
+                      time.monotonic(), pose_msg_to_matrix(m.poses[1].pose)))
+
+    peer.create_subscription(Odometry, odom_topic, on_odom, qos)
     peer.create_subscription(DiagnosticArray, "regformer/diagnostics", on_diag, qos)
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and not (pub.get_subscription_count() > 0 and diags):
+    peer.create_subscription(PathMsg, "regformer/relative_pose_scans", on_pair, qos)
+    deadline = time.monotonic() + 180
+    ready = (lambda: pub.get_subscription_count() > 0 and (diags or who == "kiss")
+             and peer.count_publishers(odom_topic) > 0)
+    while time.monotonic() < deadline and not ready():
         rclpy.spin_once(peer, timeout_sec=0.05)
-    if not diags:
+    if not ready():
         stop_node(node, log)
         peer.destroy_node()
         rclpy.try_shutdown()
-        raise RuntimeError(f"the node did not come up; see {out / (tag + '.log')}")
+        raise RuntimeError(f"the {who} node did not come up; see {out / (tag + '.log')}")
+    t_up = time.monotonic() + 1.0          # matching on the node's side
+    while time.monotonic() < t_up:
+        rclpy.spin_once(peer, timeout_sec=0.05)
     loads = busy_loops(busy)
     time.sleep(1.0 if busy else 0.0)
     n_diag0 = len(diags)
@@ -195,7 +225,7 @@ def one_run(name: str, spec: str, busy: int, args, out: Path) -> dict:
     # not a scan with odometry, nor is the step out of it an increment to score
     ordinary, prev_trace = [], None
     for s, t, P, tr in arrivals:
-        if prev_trace is not None and tr >= 99.0 * prev_trace:
+        if prev_trace is not None and tr >= 99.0 * prev_trace and tr > 0:
             prev_trace = tr
             continue
         ordinary.append((s, t, P))
@@ -210,21 +240,36 @@ def one_run(name: str, spec: str, busy: int, args, out: Path) -> dict:
         T_ref = invert_transform(poses_ref[a]) @ poses_ref[b]
         err.append((float(rte(T_est, T_ref)), float(rre_deg(T_est, T_ref))))
     err = np.array(err).reshape(-1, 2)
+    pair_err, pair_lag = [], []
+    for s_old, s_new, t, T in pairs:
+        a, b = frame_of.get(s_old), frame_of.get(s_new)
+        if s_new in sent:
+            pair_lag.append((t - sent[s_new]) * 1e3)
+        if a is None or b is None or poses_ref is None:
+            continue
+        T_ref = invert_transform(poses_ref[a]) @ poses_ref[b]
+        pair_err.append((float(rte(T, T_ref)), float(rre_deg(T, T_ref))))
+    pair_err = np.array(pair_err).reshape(-1, 2)
     window = diags[n_diag0:] or diags
-    stages = {}
+    stages, pair_stages = {}, {}
     for st in STAGES:
         v = [float(d[f"last_{st}_ms"]) for d in window if f"last_{st}_ms" in d]
         if v:
             stages[st] = round(float(np.median(v)), 2)
+    for st in PAIR_STAGES:
+        v = [float(d[f"last_pair_{st}_ms"]) for d in window if f"last_pair_{st}_ms" in d]
+        if v:
+            pair_stages[st] = round(float(np.median(v)), 2)
     last = diags[-1] if diags else {}
+    offered = int(last.get("pairs_offered", 0))
     res = {
-        "input": name, "spec": spec, "busy_cores": busy, "rate_hz": args.rate,
+        "node": who, "input": name, "spec": spec, "busy_cores": busy, "rate_hz": args.rate,
         "points_per_scan": int(np.median([len(s) for s in scans])),
         "published": len(order), "odometry_messages": len(arrivals),
         "processed": len(ordinary), "processed_pct": 100.0 * len(ordinary) / max(len(order), 1),
         "latency_p50_ms": float(np.percentile(lat, 50)) if len(lat) else None,
         "latency_p99_ms": float(np.percentile(lat, 99)) if len(lat) else None,
-        "node_stage_ms": stages,
+        "node_stage_ms": stages, "node_pair_stage_ms": pair_stages,
         "node_dropped": int(last.get("dropped", -1)),
         "node_rejected": int(last.get("rejected", -1)),
         "increments_scored": len(err),
@@ -232,6 +277,15 @@ def one_run(name: str, spec: str, busy: int, args, out: Path) -> dict:
         "rre_median_deg": float(np.median(err[:, 1])) if len(err) else None,
         "increments_ok_pct": (100.0 * float(((err[:, 0] < 0.5) & (err[:, 1] < 1.0)).mean())
                               if len(err) else None),
+        "pairs_offered": offered, "pairs_published": len(pairs),
+        "pairs_published_pct": 100.0 * len(pairs) / offered if offered else None,
+        "pairs_ok_pct": (100.0 * float(((pair_err[:, 0] < 0.5) & (pair_err[:, 1] < 1.0)).mean())
+                         if len(pair_err) else None),
+        "pairs_rr_pct": (100.0 * float(((pair_err[:, 0] < 2.0) & (pair_err[:, 1] < 5.0)).mean())
+                         if len(pair_err) else None),
+        "pair_rte_median_m": float(np.median(pair_err[:, 0])) if len(pair_err) else None,
+        "pair_lag_p50_ms": float(np.percentile(pair_lag, 50)) if pair_lag else None,
+        "backend": last.get("backend", ""),
         "node_alive_at_end": alive,
         # while publishing: % of one core per node thread (>= 2 %), and this publisher's own
         "node_threads_pct": dict(sorted(((k, round(100 * (v - cpu0.get(k, 0.0)) / t_pub, 1))
@@ -239,24 +293,39 @@ def one_run(name: str, spec: str, busy: int, args, out: Path) -> dict:
                                          if 100 * (v - cpu0.get(k, 0.0)) / t_pub >= 2.0),
                                         key=lambda kv: -kv[1])),
         "publisher_cpu_pct": round(100 * (own1 - own0) / t_pub, 1),
-        "params": list(args.param),
+        "params": list(args.param) if who == "regformer" else [],
     }
     return res
 
 
 def fmt(r: dict) -> str:
-    st = r["node_stage_ms"]
-    split = " ".join(f"{k} {st[k]:.0f}" for k in ("queue", "encoder", "bat_heads",
-                                                    "refine_preprocess", "refine", "map")
+    st, ps = r["node_stage_ms"], r["node_pair_stage_ms"]
+    split = " ".join(f"{k} {st[k]:.0f}" for k in ("queue", "track_preprocess", "track", "map")
                      if k in st)
-    lat = (f"{r['latency_p50_ms']:6.0f} / {r['latency_p99_ms']:6.0f} ms"
-           if r["latency_p50_ms"] is not None else "      - /      - ms")
-    acc = (f"RTE {r['rte_median_m']:.3f} m, RRE {r['rre_median_deg']:.3f} deg, "
-           f"{r['increments_ok_pct']:.0f} % ok" if r["rte_median_m"] is not None else "no increments")
-    return (f"{r['input']:10s} busy {r['busy_cores']}  {r['points_per_scan']:>6d} pts  "
-            f"processed {r['processed']:3d}/{r['published']:3d} ({r['processed_pct']:5.1f} %)  "
-            f"latency p50/p99 {lat}  scan {st.get('scan', float('nan')):.0f} ms "
-            f"[{split}]  {acc}")
+    lat = (f"{r['latency_p50_ms']:5.0f} / {r['latency_p99_ms']:5.0f} ms"
+           if r["latency_p50_ms"] is not None else "    - /     - ms")
+    acc = (f"RTE {100 * r['rte_median_m']:.1f} cm, {r['increments_ok_pct']:.0f} % ok"
+           if r["rte_median_m"] is not None else "no increments")
+    line = (f"{r['node']:9s} {r['input']:10s} busy {r['busy_cores']}  "
+            f"odometry {r['processed']:3d}/{r['published']:3d}  latency p50/p99 {lat}  {acc}")
+    if r["node"] == "regformer":
+        pairs = (f"; pairs {r['pairs_published']}/{r['pairs_offered']} "
+                 f"({r['pairs_published_pct'] or 0:.0f} %), "
+                 + (f"{r['pairs_ok_pct']:.0f} % ok, RR {r['pairs_rr_pct']:.0f} %, "
+                    f"lag {r['pair_lag_p50_ms']:.0f} ms" if r["pairs_ok_pct"] is not None
+                    else "none scored")
+                 + f"; scan [{split}] lane [" + " ".join(f"{k} {ps[k]:.0f}" for k in ps) + "]")
+        line += pairs
+    return line
+
+
+def compare(ours: dict, kiss: dict) -> str:
+    """One line: our node against the peer of the same round."""
+    d = ours["processed"] - kiss["processed"]
+    ratio = (ours["latency_p50_ms"] / kiss["latency_p50_ms"]
+             if ours["latency_p50_ms"] and kiss["latency_p50_ms"] else float("nan"))
+    return (f"{'':9s} regformer - kiss: odometry {d:+d} of {ours['published']}, latency p50 "
+            f"x{ratio:.2f}")
 
 
 def main(argv=None) -> int:
@@ -279,9 +348,17 @@ def main(argv=None) -> int:
                    help="the ring field sent: laser (default: each point's laser, as a driver "
                         "writes it) or binned (the elevation in 0.42 deg bins: what this "
                         "benchmark sent until 2026-12-20; the node then saw a custom sensor)")
+    p.add_argument("--rounds", type=int, default=1, help="rounds per input and load (default 1)")
+    p.add_argument("--no-peer", action="store_true", help="leave the KISS-ICP node out")
     args = p.parse_args(argv)
-    if args.scans < 2 or args.rate <= 0 or any(b < 0 for b in args.busy):
-        p.error("--scans >= 2, --rate > 0 and --busy >= 0 are needed")
+    if args.scans < 2 or args.rate <= 0 or any(b < 0 for b in args.busy) or args.rounds < 1:
+        p.error("--scans >= 2, --rate > 0, --rounds >= 1 and --busy >= 0 are needed")
+    if not args.no_peer:
+        try:
+            import kiss_icp  # noqa: F401
+        except ImportError:
+            p.error("the peer needs kiss-icp: .venv/bin/pip install -r benchmarks/requirements.txt "
+                    "(or --no-peer)")
     if args.dds_profile:
         xml = Path(args.dds_profile).resolve()
         if not xml.is_file():
@@ -299,15 +376,26 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results = []
+    who_all = ("regformer",) if args.no_peer else ("regformer", "kiss")
     for name, spec in inputs.items():
         for busy in args.busy:
-            r = one_run(name, spec, busy, args, out)
-            results.append(r)
-            print(fmt(r), flush=True)
-            print(f"{'':10s} node threads (% of a core): "
-                  + ", ".join(f"{k} {v:.0f}" for k, v in r["node_threads_pct"].items())
-                  + f"; publisher {r['publisher_cpu_pct']:.0f}", flush=True)
-            (out / "node_rate.json").write_text(json.dumps(results, indent=2))
+            for rnd in range(args.rounds):
+                # alternate which node goes first: the machine drifts within minutes
+                order = who_all if rnd % 2 == 0 else tuple(reversed(who_all))
+                got = {}
+                for who in order:
+                    r = one_run(name, spec, busy, args, out, who,
+                                f"{name}_busy{busy}_r{rnd}_{who}")
+                    r["round"] = rnd
+                    got[who] = r
+                    results.append(r)
+                    print(fmt(r), flush=True)
+                    (out / "node_rate.json").write_text(json.dumps(results, indent=2))
+                if len(got) == 2:
+                    print(compare(got["regformer"], got["kiss"]), flush=True)
+                print(f"{'':9s} regformer node threads (% of a core): " + ", ".join(
+                    f"{k} {v:.0f}" for k, v in got["regformer"]["node_threads_pct"].items()),
+                    flush=True)
     print(f"wrote {out / 'node_rate.json'} and the node logs beside it")
     return 0
 

@@ -22,8 +22,9 @@
     sensor_columns: 0
     # scans with fewer finite, non-zero points are skipped
     min_points: 100
-    # pair each scan with the scan this many accepted scans before it (10 = the paper's
-    # protocol); the first scans pair with the first scan
+    # the network lane pairs each scan with the scan this many verified scans before it (10 =
+    # the paper's protocol; the first scans pair with the first scan); odometry is tracked on
+    # every scan whatever the gap
     gap: 1
     # header.frame_id of odometry, path and TF (REP-105)
     odom_frame: "odom"
@@ -51,30 +52,35 @@
     backend: "auto"
     # cache folder of compiled networks; '' = $REGFORMER_CACHE or ~/.cache/regformer_ros
     compiled_dir: ""
-    # gicp: the network proposes, GICP refines and verifies each pair; none: publish the
-    # network's estimate unverified
+    # gicp: the network proposes, GICP refines and verifies each gap pair; none: publish the
+    # network's estimate unverified (the network then registers every scan for the odometry
+    # too, in the tracking lane)
     refine: "gicp"
-    # always: RegFormer proposes on every pair (the default); on_demand: the constant-velocity
-    # prior alone where it verifies clearly, the network where it does not, at the start,
-    # after a stamp gap, a drop or a rejected pair, and every network_every-th pair (less CPU;
-    # README, 'Speed')
-    network: "always"
-    # with network on_demand: run the network at least every this many pairs
-    network_every: 10
+    # the network lane (RegFormer + GICP on the gap pairs): realtime = in its own process
+    # beside the tracking lane, on the newest gap pair whenever it is free (odometry never
+    # waits for it); every_pair = every gap pair, in order, before the next scan
+    # (deterministic; the odometry waits); off = tracking alone, no relative poses
+    network: "realtime"
+    # niceness added to the network lane's process (realtime): when the CPU is short, tracking
+    # keeps its rate and the lane's share falls
+    network_nice: 10
     # the driving direction in the LiDAR frame, which the network's input is turned by (its
     # weights learnt a forward-looking LiDAR): auto measures it from the first 2 m of verified
     # motion and leaves a LiDAR within 20 deg of forward as it is; off; or degrees about z as
     # a string, e.g. '124'
     heading: "auto"
-    # local_map: refine each verified pair against a local map of recent scans (less drift);
-    # pairs: chain the pair estimates
+    # how the tracking lane registers each scan: local_map = against a local map of recent
+    # verified scans (VGICP, 1 m voxels); pairs = against the previous verified scan (GICP
+    # coarse to fine)
     odometry_mode: "local_map"
     # GICP fine-stage voxel size, metres
     fine_voxel: 0.4
     # GICP uses points within this horizontal range, metres
     refine_max_range: 80.0
-    # small_gicp threads
-    refine_threads: 2
+    # small_gicp threads of the network lane's pair GICP
+    refine_threads: 1
+    # small_gicp threads of the tracking lane (preprocessing, map alignment, verification)
+    tracking_threads: 1
     # verification: reject a pair when fewer of the source's structure points (walls, poles:
     # not ground) lie within inlier_distance of the target
     min_structure_inliers: 0.35
@@ -91,12 +97,12 @@
     max_sigma_m: 0.5
     # verification: reject a degenerate pair whose rotation sigma exceeds this, degrees
     max_sigma_deg: 2.0
-    # odometry of a scan whose pair fails verification: inflate = publish the constant-
-    # velocity prediction with a covariance >= 100x the last one, growing with the time since
-    # the last verified scan; skip = publish nothing
+    # odometry of a scan tracking could not verify: inflate = publish the constant-velocity
+    # prediction with a covariance >= 100x the last one, growing with the time since the last
+    # verified scan; skip = publish nothing
     on_reject: "inflate"
-    # seconds: once no pair has verified for longer, odometry is not published at all
-    # (whatever on_reject says) and the diagnostics report ERROR, until a pair verifies again
+    # seconds: once no scan has verified for longer, odometry is not published at all
+    # (whatever on_reject says) and the diagnostics report ERROR, until a scan verifies again
     max_outage: 1.0
     # verification: reject a pair when more than this fraction of the source's structure lies
     # where the target scan saw through (free space; 1 = off)
@@ -125,10 +131,6 @@
     # floor of the relative pose covariance diagonal (GICP's Hessian covariance can be
     # optimistic)
     relative_covariance_floor: [0.0001, 0.0001, 0.0001, 1.0e-06, 1.0e-06, 1.0e-06]
-    # with odometry_mode local_map: add to the published relative covariance the square of how
-    # far the local map moved the pair's estimate, per axis (the published motion is the
-    # map's; the Hessian covariance is the pair's)
-    relative_covariance_map_shift: true
     # a cloud stamped more than time_jump_threshold s BEFORE the last one (a bag that loops or
     # restarts): reset = reset the odometry and start over from it; reject = skip it (and
     # every cloud until the stamps pass the last one again)
@@ -142,12 +144,13 @@
     # timestamp, Livox offset_time) with the last motion, to mid-sweep, before registration;
     # clouds without times are untouched
     deskew: true
-    # 1: deskew with the previous velocity only; 2: again with the pair's own motion before
-    # the local-map refinement (about 33 ms more per scan on 2 cores, 2-3x smaller rotation
-    # error on rolling-shutter scans)
-    deskew_passes: 2
-    # seconds: after a larger gap in the stream the constant-velocity prior is not used (the
-    # motion since is unknown); the network and the identity still propose
+    # 1: deskew with the predicted velocity only; 2: again with the scan's own tracked motion,
+    # aligned once more (a second GICP preprocessing per scan; for rolling-shutter scans at
+    # speed)
+    deskew_passes: 1
+    # seconds: after a larger gap in the stream the constant-velocity prediction is not used
+    # (the motion since is unknown): tracking starts from the last pose, and a network pair
+    # re-anchors it if that fails
     max_prior_gap: 1.0
     # broadcast odom -> base on /tf (needs tf2_ros; off with a log line where it is not
     # installed)
@@ -156,7 +159,7 @@
     qos_reliability: "best_effort"
     # input QoS history depth
     qos_depth: 5
-    # scans waiting for the network; when full the oldest is dropped (latest wins)
+    # scans waiting for the tracking lane; when full the oldest is dropped (latest wins)
     queue_size: 1
     # poses kept in regformer/path (oldest trimmed)
     path_max_poses: 5000
@@ -167,7 +170,7 @@
     stats_interval: 5.0
     # seconds between repeated warnings of one kind
     warn_throttle: 2.0
-    # torch intra-op threads; 0 = torch's default
-    torch_threads: 0
+    # torch intra-op threads of the network lane; 0 = torch's default
+    torch_threads: 1
     # use_sim_time (standard ROS parameter): true when replaying a bag with --clock
     use_sim_time: false

@@ -287,6 +287,17 @@ def compose_covariance(P: np.ndarray, cov_P: np.ndarray, T: np.ndarray, cov_T: n
     return 0.5 * (out + out.T)
 
 
+def covariance_in_frame(A: np.ndarray, cov_X: np.ndarray) -> np.ndarray:
+    """Covariance of ``A^-1 @ X`` (6, 6) from that of X (perturbed in the parent frame, ROS
+    order), A fixed: the perturbation rotated into A's frame (an odom-frame pose covariance as
+    that of the motion from A)."""
+    R = np.asarray(A, dtype=np.float64)[:3, :3]
+    B = np.zeros((6, 6))
+    B[:3, :3] = B[3:, 3:] = R.T
+    out = B @ np.asarray(cov_X, dtype=np.float64) @ B.T
+    return 0.5 * (out + out.T)
+
+
 def conjugate_covariance(T: np.ndarray, cov: np.ndarray, E: np.ndarray) -> np.ndarray:
     """Covariance of ``E T E^-1`` from that of T (the LiDAR -> base change of frame)."""
     E_inv = invert_transform(E)

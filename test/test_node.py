@@ -32,7 +32,7 @@ from regformer_ros.geometry import euler_to_matrix, invert_transform, make_trans
 from regformer_ros.geometry import (conjugate_covariance, extrinsic_matrix,  # noqa: E402
                                     twist_from_relative)
 from regformer_ros.odometry.odometry import DEFAULT_RELATIVE_FALLBACK  # noqa: E402
-from regformer_ros.ros.msgconv import pose_msg_to_matrix, stamp_to_ns  # noqa: E402
+from regformer_ros.ros.msgconv import pose_msg_to_matrix, set_pose, stamp_to_ns  # noqa: E402
 from regformer_ros.ros.pointcloud2 import encode  # noqa: E402
 from conftest import RosTestNode  # noqa: E402
 
@@ -208,10 +208,12 @@ def levelled_network(registrar, source, target):
     return E_t @ T @ invert_transform(E_t), (T, E_t)
 
 
-def assert_pairs_name_their_scans(peer):
+def assert_pairs_name_their_scans(peer, composes=True):
     """Every relative pose has a relative_pose_scans message that names both of its scans:
-    same header, [0] the older scan (identity), [1] the newer one (the relative pose), and the
-    odometry at those two stamps composes with it -> {newer stamp: older stamp}."""
+    same header, [0] the older scan (identity), [1] the newer one (the relative pose), and
+    (``composes``: where tracking and the network lane register the same pairs, gap 1 with
+    refine none) the odometry at those two stamps composes with it -> {newer stamp: older
+    stamp}."""
     rel = {stamp_to_ns(m.header.stamp): m for m in peer.rel}
     odom = {stamp_to_ns(m.header.stamp): pose_msg_to_matrix(m.pose.pose) for m in peer.odom}
     assert len(peer.pairs) == len(peer.rel)
@@ -225,7 +227,8 @@ def assert_pairs_name_their_scans(peer):
         np.testing.assert_allclose(pose_msg_to_matrix(m.poses[0].pose), np.eye(4), atol=1e-12)
         T = pose_msg_to_matrix(m.poses[1].pose)
         np.testing.assert_allclose(T, pose_msg_to_matrix(rel[newer].pose.pose), atol=1e-12)
-        np.testing.assert_allclose(odom[newer], odom[old_s] @ T, atol=1e-6)
+        if composes:
+            np.testing.assert_allclose(odom[newer], odom[old_s] @ T, atol=1e-6)
         older_of[newer] = old_s
     return older_of
 
@@ -444,7 +447,9 @@ def test_latest_wins_drops_are_counted_and_reported(main_node):
 
 def test_gap2_lidar_frame_odometry_with_sim_time(ros_domain_id, weights, tmp_path, registrar):
     """gap 2, base_frame '' (odometry of the LiDAR frame), use_sim_time without /clock,
-    best-effort input (the default), TF switched off."""
+    best-effort input (the default), TF switched off. Odometry is tracked scan to scan (with
+    refine none the network registers each scan against the previous one); the relative poses
+    are the gap-2 pairs, each naming its two scans."""
     log = tmp_path / "gap2.log"
     ns = "/t_gap2"
     proc = start_node(log, ns, weights=str(weights), gap=2, refine="none", base_frame="", sensor="weights",
@@ -457,11 +462,14 @@ def test_gap2_lidar_frame_odometry_with_sim_time(ros_domain_id, weights, tmp_pat
         stamps = [T0 + k * DT for k in range(n)]
         lockstep(peer, proc, range(n), stamps)
         peer.spin_until(lambda: len(peer.rel) == n - 1, 5, proc, "relative poses")
-        targets = [None, 0, 0, 1, 2, 3]  # scan i pairs with i - 2; the first ones with scan 0
-        poses, rel = assert_composes(peer.odom, peer.rel, targets)
+        # odometry: each scan tracked from the one before
+        assert_composes(peer.odom, _tracked_steps(registrar, peer.odom, n),
+                        [None] + list(range(n - 1)))
+        targets = [None, 0, 0, 1, 2, 3]  # pairs: scan i with i - 2; the first ones with scan 0
         peer.spin_until(lambda: len(peer.pairs) == n - 1, 5, proc, "relative pose scans")
-        assert assert_pairs_name_their_scans(peer) == {stamps[k]: stamps[targets[k]]
-                                                       for k in range(1, n)}
+        assert assert_pairs_name_their_scans(peer, composes=False) == {
+            stamps[k]: stamps[targets[k]] for k in range(1, n)}
+        rel = {stamp_to_ns(m.header.stamp): pose_msg_to_matrix(m.pose.pose) for m in peer.rel}
         for k in (1, 2, 4):
             T = registrar.register(scan(k), scan(targets[k])).transform
             np.testing.assert_allclose(rel[stamps[k]], T, atol=2e-5)
@@ -470,12 +478,24 @@ def test_gap2_lidar_frame_odometry_with_sim_time(ros_domain_id, weights, tmp_pat
         assert all(m.header.frame_id == FRAME for m in peer.rel)
         # Stats run on the wall clock: they arrive with use_sim_time and no /clock at all.
         v = peer.wait_diag(lambda v: int(v["processed"]) == n, proc)
-        assert v["gap"] == "2"
+        assert v["gap"] == "2" and v["pairs_published"] == str(n - 1)
     finally:
         peer.close()
         rc, text = stop_node(proc, log)
     assert rc == 0, text
     assert "publish_tf is false" in text
+
+
+def _tracked_steps(registrar, odom_msgs, n):
+    """The network's estimate of each scan against the one before, as relative-pose
+    messages stamped with the newer scan (what the odometry must compose with)."""
+    out = []
+    for k in range(1, n):
+        m = PoseWithCovarianceStamped()
+        m.header.stamp = odom_msgs[k].header.stamp
+        set_pose(m.pose.pose, registrar.register(scan(k), scan(k - 1)).transform)
+        out.append(m)
+    return out
 
 
 @pytest.mark.parametrize("params, words", [

@@ -1,12 +1,16 @@
 """``regformer run``: the node's registration and odometry straight over a KITTI sequence or a
 rosbag2 bag, without the middleware, at full speed and with no drops.
 
-It uses the same pieces as ``registration_node`` (RegistrationPipeline + odometry.Odometry),
-writes the trajectory (KITTI: in the dataset's camera frame, so it compares with
+It uses the same pieces as ``registration_node``: the tracking lane (``odometry.Odometry``) on
+every scan and the network lane (``odometry.lanes``) on the gap pairs, by default every pair in
+order (``--network every_pair``: deterministic, for evaluation), or in its own process on the
+newest pair whenever it is free, as in the node (``--network realtime``). It writes the
+tracked trajectory (KITTI: in the dataset's camera frame, so it compares with
 ``poses/XX.txt``; bag: the LiDAR odom frame, TUM format with stamps), and where ground truth
-exists prints the pair metrics of the registered pairs and the trajectory error (KITTI drift
-over 100-800 m segments, and ATE), for the pipeline and, side by side, for the network alone
-(its level-0 estimates of the same pairs, accumulated the same way).
+exists prints the pair metrics of the network lane's pairs and the trajectory error (KITTI
+drift over 100-800 m segments, and ATE): for the pipeline (verified pairs, tracked
+trajectory) and, side by side, for the network alone (its level-0 estimates of the same pairs,
+chained).
 """
 from __future__ import annotations
 
@@ -16,10 +20,11 @@ import sys
 from pathlib import Path
 
 from .main import CliError, add_pipeline_arguments, load_pipeline
+from ..registration.refine import RefineConfig
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from ..registration.pipeline import NETWORK_MODES
+    from ..odometry.lanes import NETWORK_MODES
 
     src = p.add_argument_group("input (one of)")
     src.add_argument("--kitti", metavar="ROOT", help="KITTI-layout dataset root (with --seq)")
@@ -42,13 +47,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--format", choices=("kitti", "tum"), default=None,
                    help="trajectory format (default: kitti for --kitti, tum for --bag)")
     p.add_argument("--plot", default=None, help="also write a top-down trajectory plot (PNG)")
-    p.add_argument("--network", choices=NETWORK_MODES, default="always",
-                   help="always (default): the network proposes on every pair; on_demand: "
-                        "the constant-velocity prior alone where it verifies clearly, the "
-                        "network where it does not (as the node's network parameter)")
-    p.add_argument("--network-every", type=int, default=10,
-                   help="with --network on_demand: the network at least every N pairs "
-                        "(default 10)")
+    p.add_argument("--network", choices=NETWORK_MODES, default="every_pair",
+                   help="the network lane: every_pair (default: every gap pair, in order, "
+                        "deterministic); realtime (its own process, the newest pair whenever "
+                        "it is free, as the node runs it; scans are fed as fast as tracking "
+                        "takes them); off (tracking alone)")
+    p.add_argument("--lane-threads", type=int, default=1,
+                   help="with --network realtime: torch threads of the lane's process "
+                        "(default 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_pipeline_arguments(p)
 
@@ -142,18 +148,21 @@ def _report(args, pipe, rec, gt, Tr, out_poses, fmt) -> None:
     T_gt = np.stack([invert_transform(gt_by_idx[i]) @ gt_by_idx[j] for i, j in rec.pairs])
     gt_eval = cam(gt)
     # (name, estimated pairs, their ground truth, trajectory or None)
-    rows = [("network", rec.rel_net, T_gt, rec.net_poses)]
-    if args.network == "on_demand":   # the network alone is measured where it ran
+    rows = [("network", rec.rel_net, T_gt, rec.net_poses)] if len(rec.pairs) else []
+    if args.network == "realtime":   # the network alone is measured where it answered
         ran = np.isfinite(rec.rel_net).all(axis=(1, 2))
         rows = [("network", rec.rel_net[ran], T_gt[ran], None)] if ran.any() else []
-    if pipe.mode == "gicp":
-        rows.append(("pipeline", rec.rel_est, T_gt, rec.poses))
+    if pipe.mode == "gicp" and len(rec.pairs):
+        rows.append(("pipeline", rec.rel_est, T_gt, None))
+    rows.append(("tracking", None, None, rec.poses))
     for name, rel, rel_gt, traj in rows:
-        s = registration_summary(rel, rel_gt)
-        print(f"{name:>8} pairs: RR {100 * s['rr']:.2f} % ({s['successes']}/{s['pairs']}), "
-              f"RTE {s['rte_mean']:.4f} ± {s['rte_std']:.4f} m, RRE {s['rre_mean']:.4f} ± "
-              f"{s['rre_std']:.4f} deg (over successes"
-              + ("; rejected pairs count as failures)" if name == "pipeline" else ")"))
+        if rel is not None:
+            s = registration_summary(rel, rel_gt)
+            print(f"{name:>8} pairs: RR {100 * s['rr']:.2f} % ({s['successes']}/{s['pairs']}), "
+                  f"RTE {s['rte_mean']:.4f} ± {s['rte_std']:.4f} m, RRE {s['rre_mean']:.4f} ± "
+                  f"{s['rre_std']:.4f} deg (over successes"
+                  + ("; pairs not published count as failures)" if name == "pipeline"
+                     else ")"))
         if traj is None:
             continue
         est_eval = cam(traj)
@@ -167,9 +176,9 @@ def _report(args, pipe, rec, gt, Tr, out_poses, fmt) -> None:
             print(f"{name:>8} trajectory: ATE {ate:.3f} m over a {d['path_length_m']:.0f} m "
                   f"path (KITTI drift needs >= 100 m: {d['reason']})")
     if args.plot:
-        curves = {"network alone": cam(rec.net_poses)} if args.network == "always" else {}
-        if pipe.mode == "gicp":
-            curves[f"pipeline ({pipe.odometry_mode})"] = cam(rec.poses)
+        curves = ({"network alone": cam(rec.net_poses)}
+                  if args.network == "every_pair" and len(rec.pairs) else {})
+        curves[f"tracking ({pipe.odometry_mode})"] = cam(rec.poses)
         trajectory_plot(args.plot, gt_eval, curves,
                         f"regformer run, gap {args.gap}, refine {pipe.mode}",
                         axes=(0, 2) if args.kitti else (0, 1))
@@ -213,22 +222,58 @@ def run(args) -> int:
         print(f"heading: {est.describe()}", file=sys.stderr)
         heading = est.heading_deg or 0.0
     try:
-        odo = Odometry(pipe, gap=args.gap, network=args.network,
-                       network_every=args.network_every, heading=heading)
+        odo = Odometry(pipe, gap=args.gap, heading=heading)
     except ValueError as exc:
         raise CliError(str(exc)) from None
-    rec = run_odometry(odo, frames, total, progress=not args.no_progress)
+    lane = _lane(args, pipe, odo)
+    try:
+        rec = run_odometry(odo, frames, total, progress=not args.no_progress, lane=lane)
+    finally:
+        if hasattr(lane, "close"):
+            lane.close()
     if len(rec.poses) < 2:
         raise CliError(f"fewer than 2 usable scans ({len(rec.poses)}; {len(rec.skipped)} skipped)")
     out_poses = _write_trajectory(args, rec, Tr, fmt)
-    ms = rec.reg_ms
     print(f"pipeline: {pipe.describe()}")
-    print(f"registration: {len(ms)} pairs at gap {args.gap}, median {np.median(ms):.1f} ms per "
-          f"pair; accepted {len(ms) - len(rec.rejected)}, rejected {len(rec.rejected)} "
-          f"(published with inflated covariance), re-anchored {rec.reanchored} times; the "
-          f"network ran on {odo.n_network} of them (--network {args.network})")
-    if odo.map.enabled:
-        print(f"local map: {odo.map.n_refined} pair estimates refined against it, "
-              f"{odo.map.n_refused} corrections refused (kept out of the map)")
+    tm = rec.track_ms[1:] if len(rec.track_ms) > 1 else rec.track_ms
+    print(f"tracking: {len(rec.poses)} scans, median {np.median(tm):.1f} ms per scan; verified "
+          f"{int(rec.verified.sum())}, rejected {len(rec.rejected)} (published as predictions "
+          f"with inflated covariance); re-anchored {rec.reanchored} times at a candidate "
+          f"anchor, {rec.pair_reanchored} times by a network pair")
+    if lane is not None:
+        ms = rec.reg_ms
+        print(f"network lane ({args.network}): {len(rec.pairs)} of {rec.offered} gap-{args.gap} "
+              f"pairs answered ({100 * rec.pair_share:.1f} %), median "
+              f"{np.median(ms) if len(ms) else float('nan'):.1f} ms per pair; published "
+              f"{int(rec.accepted.sum())}, not published {len(rec.pair_rejected)} "
+              f"({odo.n_pairs_inconsistent} of them disagreeing with tracking)")
     _report(args, pipe, rec, gt_of(rec) if gt_of is not None else None, Tr, out_poses, fmt)
     return 0 if math.isfinite(float(rec.poses.sum())) else 1
+
+
+def _lane(args, pipe, odo):
+    """The network lane --network asks for (None: off)."""
+    from ..odometry.lanes import NetworkLane
+
+    if args.network == "off":
+        return None
+    if args.network == "every_pair":
+        return NetworkLane(pipe)
+    from ..odometry.lane_process import LaneError, LaneProcess, LaneSpec
+
+    reg = pipe.registrar
+    spec = LaneSpec(weights=str(reg.weights_path) if reg.weights_path else "untrained",
+                    device=args.device, sensor=reg.lidar, min_points=pipe.min_points,
+                    backend=getattr(args, "backend", "auto"), mount=pipe.mount_rotation,
+                    refine=pipe.mode, refine_config=pipe.refine_config or RefineConfig(),
+                    torch_threads=args.lane_threads, nice=0)
+    lane = LaneProcess(spec, on_result=lambda *a: None)
+    try:
+        info = lane.wait_ready(600)
+    except LaneError as exc:
+        lane.close()
+        raise CliError(str(exc)) from None
+    print(f"network lane: its own process (pid {info['pid']}), {info['torch_threads']} torch "
+          f"thread(s), backend {info['backend']}, loaded in {info['load_s']:.1f} s",
+          file=sys.stderr)
+    return lane

@@ -1,68 +1,100 @@
-"""Scan-to-scan odometry on top of any pair registration: the ROS-free core of the node.
+"""The tracking lane: every scan registered against a local map, at the sensor's rate; and the
+gap pairs it hands to the network lane. The ROS-free core of the node.
 
 Nothing here imports rclpy: the node (``regformer_ros.ros.node``) is glue around these pieces,
 and they are unit-tested on their own with an injected ``register`` function.
 
-Pairing (``PairBuffer``)
-    Accepted scans are numbered 0, 1, 2, ... (rejected and dropped scans get no number).
-    Scan i is registered against the scan ``gap`` accepted scans before it (i - gap). The first
-    scans, which have no scan ``gap`` before them, are paired with the *oldest* scan still held,
-    i.e. scan 0: with gap = 3, scans 1, 2 and 3 all pair with scan 0, scan 4 with 1, 5 with 2.
-    Scan 0 has no pair: its pose is the identity (the odom frame is the base frame at scan 0).
+Two lanes (``docs/pipeline/lanes.md``; LOAM and ORB-SLAM split their work the same way)
+    The tracking lane (:meth:`Odometry.process`, every scan): admit -> deskew -> one
+    registration seeded by the best prediction (constant velocity, or the newest verified
+    network pair's when tracking has none) -> verify -> the odometry pose. It never runs the
+    network. The network lane (``odometry.lanes``, the gap pairs): RegFormer proposes, GICP
+    refines and verifies a pair (scan i against scan i - gap), and :meth:`Odometry.apply`
+    turns its answer into a published relative pose, a check of the tracked chain between the
+    two scans, and a re-anchoring of tracking when tracking had lost the scan. In the node the
+    network lane runs in its own process and takes the newest pair whenever it is free; in
+    ``regformer run`` / ``eval`` every pair goes through it, in order (deterministic).
+
+Tracking
+    With a ``RegistrationPipeline`` in odometry mode "local_map" (the default) each scan's
+    fine cloud is aligned against a local map of recent verified scans (VGICP,
+    ``local_map.StreamMap``) from its predicted pose, and the result is verified against the
+    last verified scan (``RegistrationPipeline.check``: structure inliers, free space,
+    degeneracy, the covariance bound). In mode "pairs", and with a plain register function,
+    the scan is registered against the last verified scan itself (``pipeline.track``).
+
+Pairing (``PairBuffer``) of the network lane
+    Verified scans are numbered 0, 1, 2, ... (every admitted scan gets a number; rejected and
+    dropped scans are not held). Scan i is paired with the verified scan ``gap`` verified
+    scans before it. The first scans, which have no scan ``gap`` before them, are paired with
+    the *oldest* scan still held, i.e. scan 0: with gap = 3, scans 1, 2 and 3 all pair with
+    scan 0, scan 4 with 1, 5 with 2. Scan 0 has no pair: its pose is the identity (the odom
+    frame is the base frame at scan 0). A scan tracking rejected is paired too: a verified
+    pair re-anchors tracking there.
 
 Poses
-    ``register(source, target)`` returns T_ts, mapping points of the SOURCE scan (the newer
-    one, i) into the TARGET scan's frame (the older one, j = pair of i), both in the LiDAR
-    frame. The accumulated LiDAR pose is ``P_i = P_j @ T_ts``. With the LiDAR -> base extrinsic
-    E (maps LiDAR points into the base frame, ``p_base = E p_lidar``), base poses and base
-    relative motions are the conjugates ``E P E^-1`` and ``E T E^-1``.
+    A registration of a SOURCE scan (the newer one, i) against a TARGET scan (the older one,
+    j) returns T_ts, mapping source points into the target's frame, both in the LiDAR frame.
+    The accumulated LiDAR pose is ``P_i = P_j @ T_ts``. With the LiDAR -> base extrinsic E
+    (``p_base = E p_lidar``), base poses and base relative motions are the conjugates
+    ``E P E^-1`` and ``E T E^-1``.
 
 Twist
     ``twist_from_relative(T_rel, dt)``: the constant body twist that moves the child frame by
-    T_rel (base frame, scan j -> scan i) in dt seconds, i.e. ``log(T_rel) / dt``: linear
-    (m/s) and angular (rad/s) velocity expressed in the child (base) frame, as
-    nav_msgs/Odometry wants it.
+    T_rel (base frame, the last verified scan -> this scan) in dt seconds, i.e.
+    ``log(T_rel) / dt``: linear (m/s) and angular (rad/s) velocity in the child (base) frame,
+    as nav_msgs/Odometry wants it.
 
 Time and frames
-    A scan whose stamp is not strictly after the last accepted scan's stamp (duplicate or
-    backwards) is rejected, as is a scan whose frame id differs from the first accepted scan's
-    (``reset()`` forgets both). Rejections raise :class:`ScanRejected` with a one-line reason
-    and a ``kind`` ("stamp", "frame", "points", "registration"); the state is left unchanged.
+    A scan whose stamp is not strictly after the last scan's stamp (duplicate or backwards) is
+    rejected, as is a scan whose frame id differs from the first scan's (``reset()`` forgets
+    both). Rejections raise :class:`ScanRejected` with a one-line reason and a ``kind``
+    ("stamp", "frame", "points", "registration"); the state is left unchanged.
 
 Where the rest lives: SE(3), twists and pose covariances in ``geometry``; deskewing in
-``deskew``; the node's latest-wins slot and statistics in ``slot`` and ``stats``.
+``deskew``; the network lane in ``lanes``; the node's latest-wins slot and statistics in
+``slot`` and ``stats``.
 """
 from __future__ import annotations
 
 import math
 import time
 from collections import deque
-from dataclasses import dataclass
-from typing import Any, Callable, Deque, Dict, Optional, Sequence, Tuple
+from dataclasses import dataclass, field
+from typing import Any, Callable, Deque, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from .deskew import motion_compensate, sweep_mid
 from .heading import HeadingConfig, HeadingEstimator, parse_heading
-from .local_map import MAP_RESTART_REFUSALS, StreamMap
+from .local_map import StreamMap
 from ..geometry import (check_transform, compose_covariance, conjugate_covariance,
-                       floor_covariance, invert_transform, orthonormalize, pose_difference,
-                       se3_exp, se3_log, twist_from_relative)
-from ..registration.pipeline import NETWORK_MODES, FunctionPipeline, Scan
+                        covariance_in_frame, floor_covariance, invert_transform,
+                        orthonormalize, pose_difference, se3_exp, se3_log,
+                        twist_from_relative)
+from ..registration.pipeline import FunctionPipeline, PairEstimate, Scan
 
 __all__ = [
     "ScanRejected",
     "Frame",
     "OdometryStep",
+    "PairJob",
+    "PairStep",
     "PairBuffer",
     "Odometry",
     "stamp_problem",
     "frame_problem",
+    "CHAIN_GATE",
 ]
 
 #: Kinds of rejection reported by ScanRejected.kind (and counted by Stats).
 REJECT_KINDS = ("stamp", "frame", "points", "registration", "verification",
                 "tf")      # tf: the node waits for the LiDAR mount in TF (extrinsic_from_tf)
+
+#: A verified network pair whose motion differs from the tracked chain between its two scans
+#: by more than this squared Mahalanobis distance (6 dof, under the sum of both covariances)
+#: is not published as verified: chi-square, 6 dof, p = 0.999.
+CHAIN_GATE = 22.46
 
 
 class ScanRejected(ValueError):
@@ -103,26 +135,33 @@ def _fmt_ns(ns: int) -> str:
     return f"{sec}.{nsec:09d}"
 
 
-
 # --------------------------------------------------------------------------------------------
-# pairing and accumulation
+# frames, steps and pairs
 # --------------------------------------------------------------------------------------------
 
 @dataclass
 class Frame:
-    """One scan as the pairing buffer holds it.
+    """One scan as the odometry holds it.
 
     Attributes:
         index: frame number (0 after a reset).
-        scan: the admitted scan (``pipeline.Scan``: points plus cached encoding/geometry).
-        pose_lidar: (4, 4) float64 LiDAR pose of this scan in the odom frame.
+        scan: the admitted scan (``pipeline.Scan``: points plus its encoding / GICP geometry).
+        pose_lidar: (4, 4) float64 pose of the scan's registration frame in the odom frame
+            (the LiDAR at mid-sweep when deskewed; a prediction when not ``verified``).
         pose_cov: (6, 6) covariance of pose_lidar (odom frame, ROS order).
+        verified: its pose was verified (tracking, or a verified network pair re-anchored it).
+        tracked_from: the index of the frame its pose was registered from (None: scan 0 or a
+            restart).
+        step_cov: (6, 6) covariance of that registration, in the ``tracked_from`` frame.
     """
 
     index: int
     scan: Scan
     pose_lidar: np.ndarray
     pose_cov: np.ndarray
+    verified: bool = True
+    tracked_from: Optional[int] = None
+    step_cov: Optional[np.ndarray] = None
 
     @property
     def stamp_ns(self) -> int:
@@ -138,7 +177,7 @@ class Frame:
 
 
 class PairBuffer:
-    """Holds the last ``gap`` accepted frames; the oldest one is the next scan's target.
+    """Holds the last ``gap`` verified frames; the oldest one is the next scan's pair target.
 
     With frames 0 .. i-1 pushed, the buffer holds frames max(0, i - gap) .. i-1, so
     :meth:`target` is frame i - gap once i >= gap, and frame 0 before that (see the module
@@ -152,7 +191,7 @@ class PairBuffer:
         self._frames: Deque[Frame] = deque(maxlen=self.gap)
 
     def target(self) -> Optional[Frame]:
-        """The frame the next accepted scan pairs with (None while empty)."""
+        """The frame the next scan pairs with (None while empty)."""
         return self._frames[0] if self._frames else None
 
     def newest(self) -> Optional[Frame]:
@@ -173,39 +212,72 @@ class PairBuffer:
 
 
 @dataclass
+class PairJob:
+    """A gap pair for the network lane (``odometry.lanes``): register ``source`` (the newer
+    scan) against ``target`` (the older, verified one).
+
+    Attributes:
+        epoch: the odometry's reset count when it was made (a result of an older epoch is
+            dropped by :meth:`Odometry.apply`).
+        source, target: the two frames (their scans carry what was computed from them).
+        prior: (4, 4) T_ts of the tracked chain between them, registration frames: a proposal
+            beside the network's (a prediction when the source was not verified).
+        prior_cov: (6, 6) its covariance in the target frame, None when the source's pose is a
+            prediction (then the pair result is not checked against it).
+        heading_deg: the driving direction the network's input is turned by.
+    """
+
+    epoch: int
+    source: Frame
+    target: Frame
+    prior: np.ndarray
+    prior_cov: Optional[np.ndarray]
+    heading_deg: float = 0.0
+
+    @property
+    def indices(self) -> Tuple[int, int]:
+        """(target index, source index)."""
+        return self.target.index, self.source.index
+
+
+@dataclass
 class OdometryStep:
-    """What one scan produced (construct with keywords).
+    """What the tracking lane made of one scan (construct with keywords).
 
     Attributes:
         index: frame number of the scan (0 = the first after start/reset).
         stamp_ns: the scan's stamp (every output of this scan carries it).
         frame_id: the scan's LiDAR frame id.
-        accepted: False when the pair failed verification: then ``relative`` is None, the pose
-            is the constant-velocity prediction and ``pose_cov`` is inflated; publish no
-            relative pose for it.
+        accepted: False when tracking failed verification: then ``relative`` is None, the pose
+            is the constant-velocity prediction and ``pose_cov`` is inflated (publish it only
+            flagged as a prediction, or not at all).
         reason: why it was rejected ("" when accepted).
-        target_index, target_stamp_ns: the scan it was paired with (None for scan 0).
-        relative_lidar: (4, 4) T_ts in the LiDAR frame (None for scan 0 and rejected scans).
+        target_index, target_stamp_ns: the verified scan it was tracked from (None for scan 0).
+        relative_lidar: (4, 4) the tracking step T_ts from that scan, LiDAR frame at the stamps
+            (None for scan 0 and rejected scans).
         relative: (4, 4) the same motion in the base frame, ``E T_ts E^-1``:
             ``pose = pose_of(target_index) @ relative``.
         relative_cov: (6, 6) covariance of ``relative`` (ROS order, in the target base frame).
-        pose_lidar: (4, 4) accumulated LiDAR pose in the odom frame.
-        pose: (4, 4) accumulated base pose in the odom frame.
+        pose_lidar: (4, 4) LiDAR pose in the odom frame at the stamp.
+        pose: (4, 4) base pose in the odom frame.
         pose_cov: (6, 6) covariance of ``pose`` (odom frame, ROS order).
         twist: (6,) linear (m/s) and angular (rad/s) velocity in the base frame.
         dt_s: stamp difference to the target in seconds (None for scan 0).
-        registration_ms: time the pipeline took for this scan (0 for scan 0), local-map
-            refinement included.
-        deskew_ms, map_ms: time spent on motion compensation and on the local map (refinement
-            against it and inserting the scan).
-        reanchored: True when this scan re-anchored tracking after rejected scans.
+        registration_ms: time of tracking's registration (alignment and check).
+        preprocess_ms: its GICP preprocessing of the scan (fine cloud).
+        deskew_ms, map_ms: time spent on motion compensation and inserting into the map.
+        reanchored: True when this scan re-anchored tracking at a candidate anchor (a
+            rejected scan before it) after rejected scans.
         outage_s: seconds since the last verified scan (0 when this one is verified): how long
             the published pose has been a prediction.
         twist_cov: (6, 6) covariance of ``twist`` during an outage (None when verified: the
             node derives it from the relative covariance).
-        estimate: the pipeline's ``PairEstimate`` (None for scan 0).
+        score: tracking's verification score (structure inlier fraction; NaN unscored).
+        estimate: a registration's ``PairEstimate`` where tracking ran one (mode "pairs",
+            a plain register function, the anchor), else None.
         info: a custom registration function's own result (``FunctionPipeline``), else the
             estimate.
+        job: the gap pair this scan closes, for the network lane (None for scan 0).
         heading_note: a log line when this scan decided the driving direction
             (``heading="auto"``), else "".
     """
@@ -226,152 +298,168 @@ class OdometryStep:
     relative_cov: Optional[np.ndarray] = None
     dt_s: Optional[float] = None
     registration_ms: float = 0.0
+    preprocess_ms: float = 0.0
     deskew_ms: float = 0.0
     map_ms: float = 0.0
     reanchored: bool = False
     outage_s: float = 0.0
     twist_cov: Optional[np.ndarray] = None
+    score: float = float("nan")
     estimate: Any = None
     info: Any = None
+    job: Optional[PairJob] = None
     heading_note: str = ""
 
     def stage_ms(self) -> Dict[str, float]:
-        """Milliseconds of this scan per stage of ``Odometry.process``: deskew, projection,
-        encoder, BAT + heads, GICP preprocessing, refine + verify, local map (0 where a stage
-        did not run; what ``regformer bench`` and the node's diagnostics report)."""
+        """Milliseconds of this scan per stage of the tracking lane: deskew, GICP
+        preprocessing, tracking (alignment + check), map insertion (what ``regformer bench``
+        and the node's diagnostics report)."""
+        return {"deskew_ms": self.deskew_ms, "track_preprocess_ms": self.preprocess_ms,
+                "track_ms": self.registration_ms, "map_ms": self.map_ms}
+
+
+@dataclass
+class PairStep:
+    """What the network lane's answer for one gap pair became (:meth:`Odometry.apply`).
+
+    Attributes:
+        target_index, source_index: the two scans (older, newer); their stamps
+            ``target_stamp_ns``, ``source_stamp_ns``, and the frame id.
+        accepted: the pair is published as a verified relative pose (verified by GICP, and
+            consistent with the tracked chain where both scans were tracked).
+        verified: GICP verified it (False with refine "none": the network's own estimate,
+            published with the fallback covariance).
+        reason: why it is not published ("" when accepted).
+        relative_lidar: (4, 4) T_ts at the stamps, LiDAR frame (None unless accepted).
+        relative: (4, 4) the same in the base frame (``pose_source = pose_target @ relative``).
+        relative_cov: (6, 6) its covariance (ROS order, the target's base frame).
+        chain_distance: squared Mahalanobis distance of the pair result from the tracked chain
+            (NaN where not checked: a source tracking had not verified, refine none).
+        reanchored: tracking had lost the source scan; it resumed from the pose this pair
+            gave it.
+        estimate: the lane's ``PairEstimate`` (network levels, seed, score, timings).
+    """
+
+    target_index: int
+    source_index: int
+    target_stamp_ns: int
+    source_stamp_ns: int
+    frame_id: str
+    accepted: bool
+    verified: bool
+    reason: str = ""
+    relative_lidar: Optional[np.ndarray] = None
+    relative: Optional[np.ndarray] = None
+    relative_cov: Optional[np.ndarray] = None
+    chain_distance: float = float("nan")
+    reanchored: bool = False
+    estimate: Any = None
+
+    @property
+    def dt_s(self) -> float:
+        return (self.source_stamp_ns - self.target_stamp_ns) * 1e-9
+
+    def stage_ms(self) -> Dict[str, float]:
+        """Milliseconds of the network lane on this pair: projection, encoder, BAT + heads,
+        GICP preprocessing, refine + verify."""
         est = self.estimate
         split = getattr(est, "network_split", None) or {}
-        return {"deskew_ms": self.deskew_ms,
-                "projection_ms": split.get("projection_ms", 0.0),
+        return {"projection_ms": split.get("projection_ms", 0.0),
                 "encoder_ms": split.get("encoder_ms", 0.0),
                 "bat_heads_ms": split.get("pair_ms", 0.0),
                 "refine_preprocess_ms": getattr(est, "preprocess_ms", 0.0),
-                "refine_ms": getattr(est, "refine_ms", 0.0), "map_ms": self.map_ms}
+                "refine_ms": getattr(est, "refine_ms", 0.0)}
 
 
 RegisterFn = Callable[[np.ndarray, np.ndarray], Any]
 
 
 @dataclass
-class _Pair:
-    """One registration of the stream's new scan (``Odometry._register``).
+class _Track:
+    """One registration of the stream's new scan by the tracking lane.
 
     Attributes:
-        target: the frame it was registered against.
-        estimate: the pipeline's estimate (``accepted``, ``transform``, ``covariance``, ...).
-        ms: wall time of the registration(s), in milliseconds.
+        target: the verified frame it was registered from.
+        transform: (4, 4) T_ts (target -> scan), registration frames.
+        accepted, reason: the verdict.
+        covariance: (6, 6) of transform in the target frame (None: the fallback applies).
+        ms, preprocess_ms: wall time of the registration and of the scan's preprocessing.
+        score: the verification score.
+        estimate: the ``PairEstimate`` where a pair registration ran (else None).
         reanchored: the target is the candidate anchor, and tracking restarted from it.
     """
 
-    target: "Frame"
-    estimate: Any
-    ms: float
+    target: Frame
+    transform: np.ndarray
+    accepted: bool
+    reason: str = ""
+    covariance: Optional[np.ndarray] = None
+    ms: float = 0.0
+    preprocess_ms: float = 0.0
+    score: float = float("nan")
+    estimate: Any = None
     reanchored: bool = False
 
-
-@dataclass
-class _Motion:
-    """The motion a verified pair publishes (``Odometry._map_step``).
-
-    Attributes:
-        transform: (4, 4) T_ts, map-refined where the map's correction verified.
-        map_shift: (6,) the map-refined motion minus the pair estimate, per axis (None when
-            the map did not refine it, or ``map_disagreement`` is off).
-        map_ms, deskew_ms: time of the map refinement and of the second deskew pass.
-    """
-
-    transform: np.ndarray
-    map_shift: Optional[np.ndarray] = None
-    map_ms: float = 0.0
-    deskew_ms: float = 0.0
 
 #: Default relative-pose covariance diagonal when the registration gives none (refine none).
 DEFAULT_RELATIVE_FALLBACK = (0.0025, 0.0025, 0.0025, 2.5e-5, 2.5e-5, 2.5e-5)
 #: Default floor of every relative-pose covariance diagonal (GICP's can be optimistic).
 DEFAULT_RELATIVE_FLOOR = (1e-4, 1e-4, 1e-4, 1e-6, 1e-6, 1e-6)
+#: Frames kept beyond the pair buffer, so that a network-lane answer that comes back late
+#: still finds its scans (the node's lane answers within a few scans).
+_RECENT_EXTRA = 64
 
 
 class Odometry:
-    """Pairs scans at a gap, registers each pair with a pipeline, accumulates poses.
+    """The tracking lane over a stream of scans, and its gap pairs for the network lane.
 
     Args:
-        pipeline: a ``pipeline.RegistrationPipeline`` (``admit`` + ``register``), or a plain
-            ``register(source, target)`` function returning a (4, 4) T_ts or an object with a
-            ``transform`` attribute (wrapped in ``pipeline.FunctionPipeline``). Source is the
-            newer scan, target the older one. A ValueError, ArithmeticError or RuntimeError
-            from it rejects the scan (kind "registration"; an ``InsufficientPointsError`` is a
-            ValueError).
-        gap: pair distance in accepted scans (>= 1; see the module docstring).
+        pipeline: a ``pipeline.RegistrationPipeline`` (``admit``, ``preprocess``, ``check``,
+            ``track``, ``register``), or a plain ``register(source, target)`` function
+            returning a (4, 4) T_ts or an object with a ``transform`` attribute (wrapped in
+            ``pipeline.FunctionPipeline``: tracking then registers each scan against the last
+            verified one with it). Source is the newer scan, target the older one. A
+            ValueError, ArithmeticError or RuntimeError from it rejects the scan (kind
+            "registration"; an ``InsufficientPointsError`` is a ValueError).
+        gap: pair distance of the network lane, in verified scans (>= 1; see the module
+            docstring).
         extrinsic: (4, 4) LiDAR -> base transform E (identity by default). With a
             ``RegistrationPipeline`` its rotation R is applied to the scans first
             (``set_mount``: a tilted or inverted LiDAR registers as a level one); poses and
             ``pose_lidar`` are then those of the level frame R (LiDAR), and ``extrinsic`` is the
             translation alone. A plain register function works in the LiDAR frame as given.
-        level: False registers in the LiDAR frame as given also with a pipeline (the
-            behaviour before mounts were levelled; benchmarks/tilted_mount.py compares).
+        level: False registers in the LiDAR frame as given also with a pipeline.
         prepare: with a plain function only: ``prepare(points) -> points`` run on every scan
             first (ValueError rejects the scan with kind "points").
-        relative_fallback: (6,) covariance diagonal of a pair whose estimate has none.
-        relative_floor: (6,) floor of every pair covariance diagonal.
+        relative_fallback: (6,) covariance diagonal of a registration that gives none.
+        relative_floor: (6,) floor of every registration covariance diagonal.
         reject_inflation: a rejected scan's pose covariance is at least this factor (>= 100)
-            times the last accepted scan's pose covariance (plus as much of the last pair's
+            times the last verified scan's pose covariance (plus as much of the last step's
             covariance), and at least ``reject_covariance`` (6,) on the diagonal.
         reject_covariance: (6,) diagonal floor of a rejected scan's pose covariance.
-        max_prior_gap_s: no constant-velocity prior for a scan more than this many seconds
-            after the last accepted one (the motion since is unknown).
+        max_prior_gap_s: no constant-velocity prediction for a scan more than this many
+            seconds after the last verified one (the motion since is unknown).
         unknown_speed: (m/s, rad/s) the motion a rejected scan's covariance allows for while
-            no velocity is known (before two scans have verified, and after re-anchoring):
-            see "Outages" below. 20 m/s covers a road vehicle at 72 km/h; a slower robot
-            can give its own top speed.
+            no velocity is known (see "Outages" below). 20 m/s covers a road vehicle at
+            72 km/h; a slower robot can give its own top speed.
         outage_accel: (m/s^2, rad/s^2) the unknown acceleration an outage's covariance allows
             for (see "Outages" below).
-        deskew: motion-compensate scans that carry per-point times (``Scan.times``) with
-            the constant-velocity twist of the last two accepted scans before they are
-            registered (as KISS-ICP does), to mid-sweep (see ``_deskew``). Scans without
-            times are untouched.
-        map_disagreement: True (default): with the local map, the published motion is the
-            map-refined one, not the pair's, so its covariance is the pair's plus the
-            squared difference of the two per axis (``diag(d d^T)``, d = the map-refined
-            motion minus the pair estimate). The pair's Hessian describes the pair estimate
-            only; how far the map moved it is the one measured sign of that estimate's error.
-            Without it the published relative poses of the real HDL-32E drive were
-            optimistic (NEES 2.0-6.9 per axis, ``benchmarks/covariance_calibration.py``).
-            False: the pair's covariance alone (the behaviour before 2026-12-20).
-        deskew_passes: 2 (default) deskews each scan a second time from its raw points with
-            the verified pair's own motion before the local-map refinement (``_redeskew``);
-            1 keeps the first pass only.
-        network: "always" (default) runs the network on every pair; "on_demand" lets the
-            constant-velocity prior alone register a pair when it verifies clearly, and runs
-            the network where it does not, where there is no prior (start, a stamp gap
-            beyond ``max_prior_gap_s``, re-anchoring), after a drop (the pair spans more
-            than 1.5 times the previous pair's time), after a rejected pair, and at least
-            every ``network_every``-th pair (see ``pipeline.NETWORK_MODES``).
-        network_every: see ``network`` (>= 1; 1 = on every pair, as "always").
+        deskew: motion-compensate scans that carry per-point times (``Scan.times``) with the
+            velocity before they are registered (as KISS-ICP does), to mid-sweep (see
+            ``_deskew``). Scans without times are untouched.
+        deskew_passes: 1 (default) deskews with the predicted velocity only; 2 deskews a
+            verified scan again from its raw points with its own tracked motion, aligns it
+            once more from there and inserts that into the map (a second GICP preprocessing
+            per scan: for rolling-shutter scans at speed).
         heading: the driving direction in the (level) LiDAR frame, which the network's input
-            is turned by (``Registrar.set_heading``; ``odometry.heading``): "auto" (default)
-            measures it from the first ``heading_config.min_travel_m`` of verified motion,
-            with a GICP pipeline only (refine "none" verifies nothing, so nothing is
-            measured); a number (degrees) sets it; "off" turns nothing. The decision is kept
-            across :meth:`reset` (it belongs to the mount).
+            is turned by (``PairJob.heading_deg``; ``odometry.heading``): "auto" (default)
+            measures it from the first ``heading_config.min_travel_m`` of verified tracking,
+            with a GICP pipeline only; a number (degrees) sets it; "off" turns nothing. The
+            decision is kept across :meth:`reset` (it belongs to the mount).
         heading_config: when "auto" decides (``heading.HeadingConfig``).
-
-    Local map (``map``, a ``local_map.StreamMap``): when the pipeline's odometry mode is
-    "local_map" (``RegistrationPipeline(odometry="local_map")``, the default), each verified
-    pair estimate is refined against a local map of recent accepted scans (the published
-    relative pose is then ``pose_target^-1 @ pose_new``, so poses still compose) and the scan
-    is inserted at its pose; re-anchoring and reset restart the map. The map's correction is
-    verified like a pair; a scan whose correction is refused keeps its pair estimate and
-    stays out of the map, and after ``MAP_RESTART_REFUSALS`` refusals in a row the map
-    restarts from the newest scan.
-
-    Verification rejects and re-anchoring: a pair the pipeline does not accept yields a step
-    with ``accepted=False`` (pose = constant-velocity prediction, inflated covariance, no
-    relative pose) and the scan is kept as a *candidate anchor*. The next scan is registered
-    against its normal target first; if that is rejected too, it is registered against the
-    candidate anchor, and if that pair is accepted, tracking re-anchors there: the buffer
-    restarts from the anchor (pose = its prediction), so odometry resumes after a jump (a
-    kidnapped sensor, a bag that skips to another place) instead of failing forever, while a
-    single bad scan between good ones is simply skipped.
+        chain_gate: a verified network pair farther than this (squared Mahalanobis, 6 dof)
+            from the tracked chain between its scans is not published as verified
+            (:data:`CHAIN_GATE`).
 
     Outages (rejected scans): the published pose is the constant-velocity extrapolation from
     the last verified scan for up to ``max_prior_gap_s``, then held there: it never moves back
@@ -383,11 +471,23 @@ class Odometry:
     the pose is held, with a covariance that covers the difference ((a t)^2 + v^2). While no
     velocity is known (the first scans, or just after re-anchoring) the pose stays where the
     last verified scan was, and the variances gain (u t)^2 with u = ``unknown_speed`` (the
-    twist's u^2): on an open simulated town whose first pairs did not verify, the held pose
-    was 4.6 m behind at a published sigma of 1.0 m before this term. A rejected scan never
-    enters the local map.
+    twist's u^2). A rejected scan never enters the local map.
 
-    Not thread-safe: the node serialises :meth:`process` and :meth:`reset` with a lock.
+    Re-anchoring, two ways:
+
+    - by the network lane (:meth:`apply`): a verified pair whose source tracking had not
+      verified, while tracking has verified nothing newer, gives that scan its pose (the
+      target's times the pair's motion); tracking resumes from it. This is how large motion
+      at the start, after a drop or a stamp gap is recovered: the network survives motion
+      from which the map alignment diverges.
+    - at a candidate anchor: a rejected scan is kept as the candidate anchor; the next scan
+      is tracked as usual first, and when that is rejected too, registered against the
+      anchor (``pipeline.track``): if that verifies, tracking restarts there (the map too),
+      so odometry resumes after a jump (a kidnapped sensor, a bag that skips to another
+      place) instead of failing forever, while a single bad scan between good ones is simply
+      skipped.
+
+    Not thread-safe: the node serialises :meth:`process`, :meth:`apply` and :meth:`reset`.
     """
 
     def __init__(self, pipeline: Any, gap: int = 1, extrinsic: Optional[np.ndarray] = None,
@@ -398,10 +498,9 @@ class Odometry:
                  reject_covariance: Sequence[float] = (1.0, 1.0, 1.0, 0.1, 0.1, 0.1),
                  max_prior_gap_s: float = 1.0, outage_accel: Sequence[float] = (3.0, 1.0),
                  unknown_speed: Sequence[float] = (20.0, 1.0),
-                 deskew: bool = True,
-                 deskew_passes: int = 2, network: str = "always", network_every: int = 10,
-                 level: bool = True, map_disagreement: bool = True,
-                 heading: Any = "auto", heading_config: HeadingConfig = HeadingConfig()):
+                 deskew: bool = True, deskew_passes: int = 1, level: bool = True,
+                 heading: Any = "auto", heading_config: HeadingConfig = HeadingConfig(),
+                 chain_gate: float = CHAIN_GATE):
         if hasattr(pipeline, "admit") and hasattr(pipeline, "register"):
             if prepare is not None:
                 raise ValueError("prepare is for plain register functions; a pipeline admits "
@@ -438,41 +537,34 @@ class Odometry:
         if int(deskew_passes) not in (1, 2):
             raise ValueError(f"deskew_passes must be 1 or 2, got {deskew_passes}")
         self.deskew_passes = int(deskew_passes)
-        if network not in NETWORK_MODES:
-            raise ValueError(f"network must be one of {', '.join(NETWORK_MODES)}, got "
-                             f"{network!r}")
-        if isinstance(network_every, bool) or int(network_every) != network_every \
-                or network_every < 1:
-            raise ValueError(f"network_every must be an integer >= 1, got {network_every!r}")
-        self.network = network
-        self.network_every = int(network_every)
-        self.map_disagreement = bool(map_disagreement)
+        if not (math.isfinite(chain_gate) and chain_gate > 0):
+            raise ValueError(f"chain_gate must be > 0, got {chain_gate}")
+        self.chain_gate = float(chain_gate)
         #: the local map of this stream (the one place it changes; no-op without one)
         self.map = StreamMap(self.pipeline)
         self._set_heading_mode(parse_heading(heading), heading_config)
+        self.epoch = 0
         self.reset()
 
     def _set_heading_mode(self, mode: Any, config: HeadingConfig) -> None:
-        registrar = getattr(self.pipeline, "registrar", None)
-        self._registrar = registrar if hasattr(registrar, "set_heading") else None
+        #: the driving direction the network's input is turned by (degrees; lanes apply it)
+        self.heading_deg = 0.0
         #: measures the driving direction while heading is "auto" and unknown, else None
         self.heading = None
-        if self._registrar is None:
-            return
         if mode == "auto":
             if getattr(self.pipeline, "mode", "none") == "gicp":
                 self.heading = HeadingEstimator(config)
-        else:
-            self._registrar.set_heading(0.0 if mode == "off" else mode)
+        elif mode != "off":
+            self.heading_deg = float(mode)
 
     def _observe_heading(self, T: np.ndarray, step: OdometryStep) -> None:
-        """A verified motion for the heading estimator; sets the network's heading once."""
+        """A verified tracking step for the heading estimator; decides the heading once."""
         if self.heading is None or self.heading.heading_deg is not None:
             return
-        h = self.heading.add(T, self.gap)
+        h = self.heading.add(T, 1)
         if h is None:
             return
-        self._registrar.set_heading(h)
+        self.heading_deg = float(h)
         step.heading_note = self.heading.describe()
 
     def set_extrinsic(self, extrinsic: np.ndarray) -> None:
@@ -502,7 +594,7 @@ class Odometry:
 
     def set_relative_covariances(self, fallback: Sequence[float], floor: Sequence[float]
                                  ) -> None:
-        """Replace ``relative_fallback`` and ``relative_floor`` (6,) from the next pair on."""
+        """Replace ``relative_fallback`` and ``relative_floor`` (6,) from the next scan on."""
         self.relative_fallback = np.diag(self._diag6("relative_fallback", fallback))
         self.relative_floor = self._diag6("relative_floor", floor)
 
@@ -518,7 +610,9 @@ class Odometry:
         return self.buffer.gap
 
     def reset(self) -> None:
-        """Forget every scan: the next accepted scan is scan 0 again, at the identity pose."""
+        """Forget every scan: the next scan is scan 0 again, at the identity pose. Network
+        answers to pairs made before it are dropped (:attr:`epoch`)."""
+        self.epoch += 1
         self.buffer.clear()
         self.n_frames = 0
         self.last_stamp_ns: Optional[int] = None
@@ -526,22 +620,31 @@ class Odometry:
         self.pose_lidar = np.eye(4)
         self.pose_cov = np.zeros((6, 6))
         self.last_step: Optional[OdometryStep] = None
-        self._history: Deque[Frame] = deque(maxlen=2)   # last two accepted frames (velocity)
-        self.last_verified_ns: Optional[int] = None     # stamp of the newest accepted scan
+        self._history: Deque[Frame] = deque(maxlen=2)   # last two verified frames (velocity)
+        self._recent: Deque[Frame] = deque(maxlen=self.gap + _RECENT_EXTRA)  # every frame
+        self.last_verified_ns: Optional[int] = None     # stamp of the newest verified scan
         self._last_twist = np.zeros(6)                  # its twist (base frame)
         self._anchor: Optional[Frame] = None            # newest rejected scan
-        # the last verified pair's published covariance: a rejected scan inflates it
-        self._last_pair_cov = np.diag(self.relative_floor)
-        self.n_rejected = 0
-        self.n_reanchored = 0
-        self.n_network = 0            # pairs on which the network ran
-        self._pairs_since_network = 0
+        self._pair_velocity: Optional[Tuple[np.ndarray, int]] = None  # (xi, stamp ns)
+        # the last verified step's covariance: a rejected scan inflates it
+        self._last_step_cov = np.diag(self.relative_floor)
+        self.n_rejected = 0           # scans tracking rejected
+        self.n_reanchored = 0         # re-anchorings at a candidate anchor
+        self.n_pairs = 0              # network-lane answers applied
+        self.n_pairs_accepted = 0     # ... published as verified relative poses
+        self.n_pairs_inconsistent = 0  # ... verified by GICP, refused by the chain check
+        self.n_pairs_reanchored = 0   # ... that re-anchored tracking
         self.map.clear()
 
     @property
     def pose(self) -> np.ndarray:
         """(4, 4) current base pose in the odom frame."""
         return self.extrinsic @ self.pose_lidar @ self._extrinsic_inv
+
+    @property
+    def _last(self) -> Optional[Frame]:
+        """The newest verified frame (tracking goes on from it)."""
+        return self._history[-1] if self._history else None
 
     def check(self, stamp_ns: int, frame_id: str) -> None:
         """Raise ScanRejected if a scan with this stamp / frame id cannot be accepted now."""
@@ -553,44 +656,54 @@ class Odometry:
             raise ScanRejected("frame", problem)
 
     def predict(self, stamp_ns: int) -> Optional[np.ndarray]:
-        """Constant-velocity LiDAR pose at ``stamp_ns`` from the last two accepted scans."""
+        """Constant-velocity registration-frame pose at ``stamp_ns`` from the last verified
+        scan (None while no velocity is known)."""
         xi = self.velocity(stamp_ns)
         if xi is None:
             return None
-        b = self._history[-1]
+        b = self._last
         return b.pose_lidar @ se3_exp(xi * ((stamp_ns - b.stamp_ns) * 1e-9))
 
     def velocity(self, stamp_ns: int) -> Optional[np.ndarray]:
-        """(6,) body twist (v, w) of the last two accepted scans, or None (unknown / stale)."""
-        if len(self._history) < 2:
-            return None
-        a, b = self._history
-        dt = (b.stamp_ns - a.stamp_ns) * 1e-9
-        if dt <= 0 or stamp_ns - b.stamp_ns > self.max_prior_gap_ns:
-            return None
-        return se3_log(invert_transform(a.pose_lidar) @ b.pose_lidar) / dt
+        """(6,) body twist (v, w) in the LiDAR frame: of the last two verified scans, else of
+        the newest verified network pair; None when unknown or older than max_prior_gap."""
+        if len(self._history) == 2:
+            a, b = self._history
+            dt = (b.stamp_ns - a.stamp_ns) * 1e-9
+            if dt > 0 and stamp_ns - b.stamp_ns <= self.max_prior_gap_ns:
+                return se3_log(invert_transform(a.pose_lidar) @ b.pose_lidar) / dt
+        if self._pair_velocity is not None and self._last is not None:
+            xi, at = self._pair_velocity
+            if stamp_ns - at <= self.max_prior_gap_ns \
+                    and stamp_ns - self._last.stamp_ns <= self.max_prior_gap_ns:
+                return xi
+        return None
 
-    # ------------------------------------------------------------------ the stream loop
+    # ------------------------------------------------------------------ the tracking lane
     def process(self, points: Any, stamp_ns: int, frame_id: str = "") -> OdometryStep:
         """Take one scan (N, 3|4) or a ``pipeline.Scan``.
 
-        Returns the step (``accepted`` False when the pair failed verification), or raises
-        ScanRejected when the scan cannot be used at all (then nothing changes).
+        Returns the step (``accepted`` False when tracking failed verification; ``job`` the
+        gap pair it closes), or raises ScanRejected when the scan cannot be used at all
+        (then nothing changes).
 
         One named step each. The pair buffer and the velocity history change only in
-        ``_track``, the local map only through ``self.map``, the held pose and stamp only in
-        ``_record``; the candidate anchor and the outage's start in ``_commit`` / ``_reject``.
+        ``_commit`` (and at re-anchoring), the local map only through ``self.map``, the held
+        pose and stamp only in ``_record``; the candidate anchor and the outage's start in
+        ``_commit`` / ``_reject``.
         """
         scan = self._admit(points, int(stamp_ns), str(frame_id))     # clean, or ScanRejected
         deskew_ms = self._deskew(scan)                                # to mid-sweep
-        target = self.buffer.target()                                 # the scan `gap` before
-        if target is None:
+        if self._last is None:
             return self._first(scan, deskew_ms)
-        pair = self._register_pair(scan, target)                      # verified, or not
-        if not pair.estimate.accepted:
-            return self._reject(scan, pair, deskew_ms)                # predicted, inflated
-        motion = self._map_step(scan, pair)                           # refined by the map
-        return self._accept(scan, pair, motion, deskew_ms)            # published
+        track = self._track_with_anchor(scan)                         # verified, or not
+        target = self.buffer.target()                                 # the scan `gap` before
+        if not track.accepted:
+            step = self._reject(scan, track, deskew_ms)               # predicted, inflated
+        else:
+            step = self._accept(scan, track, deskew_ms)               # published
+        step.job = self._job(self._recent[-1], target)
+        return step
 
     def _admit(self, points: Any, stamp_ns: int, frame_id: str) -> Scan:
         self.check(stamp_ns, frame_id)
@@ -604,10 +717,11 @@ class Odometry:
 
     def _deskew(self, scan: Scan) -> float:
         """Deskew a new scan to mid-sweep (and, the first time a velocity is known, the
-        held scans, so that a pair never mixes a raw scan with a deskewed one) -> ms spent.
+        held scans, so that a registration never mixes a raw scan with a deskewed one) ->
+        ms spent.
 
         Mid-sweep, not the stamp: deskewing to the stamp shifts the whole scan rigidly by
-        t_mid * (velocity error); the pair estimate absorbs that shift, the next velocity
+        t_mid * (velocity error); the registration absorbs that shift, the next velocity
         inherits half of it with the opposite sign, and the loop oscillates (a root at -1:
         measured unstable). At mid-sweep the correction has no rigid part; the pose at the
         stamp is recovered afterwards with ``Scan.to_stamp``, outside the loop."""
@@ -628,111 +742,143 @@ class Odometry:
         return (time.perf_counter() - t0) * 1e3
 
     def _held_frames(self) -> Tuple[Frame, ...]:
-        """The pair buffer's frames, then the velocity history's not among them (the same
-        ``Frame`` objects can be in both)."""
-        held = list(self.buffer.frames())
-        held += [f for f in self._history if not any(f is g for g in held)]
+        """Every frame held (recent, pair buffer, velocity history; each once)."""
+        held: List[Frame] = []
+        for f in (*self._recent, *self.buffer.frames(), *self._history):
+            if not any(f is g for g in held):
+                held.append(f)
         return tuple(held)
 
-    def _redeskew(self, scan: Scan, T: np.ndarray, dt_s: float) -> bool:
-        """Second deskew pass: the scan deskewed again from its raw points with the twist of
-        the pair just estimated (``T``: target -> scan over ``dt_s``), its GICP preprocessing
-        redone, for the local-map refinement that follows -> whether it ran.
-
-        The first pass used the velocity of the two scans before, which lags the sweep by
-        one or more frame periods; the current pair's motion is the sweep's own for
-        end-stamped sweeps (Velodyne) and one period closer for start-stamped ones (Ouster).
-        The network encoding is kept (the proposal is made; the correction is millimetres).
-        Only with a local map (the pair estimate itself is not redone) and ``deskew_passes``
-        2."""
-        if (self.deskew_passes < 2 or not scan.deskewed or scan.raw_points is None
-                or not 0 < dt_s * 1e9 <= self.max_prior_gap_ns   # a stale pair's average
-                or not self.map.enabled):
-            return False
-        xi = se3_log(T) / dt_s
-        t_mid = sweep_mid(scan.times)
-        scan.points = motion_compensate(scan.raw_points, scan.times - t_mid, xi)
-        scan.to_stamp = se3_exp(-t_mid * xi)
-        scan.geometry = None
-        try:
-            self.pipeline.preprocess(scan)
-        except ValueError:
-            return False    # the map refinement is skipped (it needs the geometry)
-        return True
-
-    @staticmethod
-    def _at_stamp(pose: np.ndarray, scan: Scan) -> np.ndarray:
-        """A scan's registration-frame pose -> the pose of the sensor at its stamp."""
-        return pose if scan.to_stamp is None else pose @ scan.to_stamp
-
-    def _network_needed(self, scan: Scan, predicted: Optional[np.ndarray]) -> bool:
-        """Whether this pair must run the network (always, unless ``network="on_demand"``
-        finds a fresh prior on a regular stream; see the class docstring)."""
-        if self.network == "always" or predicted is None or len(self._history) < 2:
-            return True
-        if self.last_step is None or not self.last_step.accepted:
-            return True                   # after a rejected pair (or re-anchoring)
-        if self._pairs_since_network + 1 >= self.network_every:
-            return True
-        a, b = self._history
-        return scan.stamp_ns - b.stamp_ns > 1.5 * (b.stamp_ns - a.stamp_ns)   # a drop / gap
-
-    def _register(self, scan: Scan, target: Frame, predicted: Optional[np.ndarray]) -> _Pair:
-        prior = None if predicted is None else invert_transform(target.pose_lidar) @ predicted
-        kw = {} if self._network_needed(scan, predicted) else {"network": False}
-        t0 = time.perf_counter()
-        try:
-            est = self.pipeline.register(scan, target.scan, prior, **kw)
-        except (ValueError, ArithmeticError, RuntimeError) as exc:
-            raise ScanRejected("registration", f"registration failed: "
-                                               f"{type(exc).__name__}: {exc}") from None
-        ms = (time.perf_counter() - t0) * 1e3
-        if getattr(est, "levels", None) is not None:
-            self.n_network += 1
-            self._pairs_since_network = 0
-        else:
-            self._pairs_since_network += 1
-        problem = check_transform(est.transform)
-        if problem:
-            raise ScanRejected("registration", problem)
-        return _Pair(target, est, ms)
-
-    def _register_pair(self, scan: Scan, target: Frame) -> _Pair:
-        """The scan against its target with the constant-velocity prior; when that fails
-        verification and a rejected scan is waiting as the candidate anchor, against the
-        anchor too: if that verifies, tracking re-anchors there (see the class docstring)."""
-        pair = self._register(scan, target, self.predict(scan.stamp_ns))
-        if pair.estimate.accepted or self._anchor is None:
-            return pair
+    def _track_with_anchor(self, scan: Scan) -> _Track:
+        """The scan tracked from the last verified frame; when that fails verification and
+        a rejected scan is waiting as the candidate anchor, against the anchor too: if that
+        verifies, tracking re-anchors there (see the class docstring)."""
+        track = self._track(scan, self._last, self.predict(scan.stamp_ns))
+        if track.accepted or self._anchor is None:
+            return track
         anchor = self._anchor
         try:
             again = self._register(scan, anchor, None)
         except ScanRejected:
-            again = None
-        ms = pair.ms + (again.ms if again is not None else 0.0)
-        if again is None or not again.estimate.accepted:
-            return _Pair(target, pair.estimate, ms)
-        # re-anchor: pairing restarts from the rejected scan at its predicted pose
-        self._track(anchor, restart=True)
+            return track
+        again.ms += track.ms
+        if not again.accepted:
+            return track
+        # re-anchor: tracking restarts from the rejected scan at its predicted pose
+        self._history.clear()
+        self.buffer.clear()
+        anchor.verified, anchor.tracked_from = True, None
+        self._history.append(anchor)
+        self.buffer.push(anchor)
         self.map.restart([(anchor.scan, anchor.pose_lidar)])
         self.n_reanchored += 1
-        return _Pair(anchor, again.estimate, ms, reanchored=True)
+        again.reanchored = True
+        return again
 
-    def _map_step(self, scan: Scan, pair: _Pair) -> _Motion:
-        """The verified pair estimate refined against the local map (after the second deskew
-        pass), where there is one."""
-        T = np.array(pair.estimate.transform, dtype=np.float64)
+    def _track(self, scan: Scan, last: Frame, predicted: Optional[np.ndarray]) -> _Track:
+        """Tracking's registration of ``scan`` from the verified frame ``last``: against the
+        local map where there is one, else against ``last`` itself."""
         if not self.map.enabled:
-            return _Motion(T)
+            prior = None if predicted is None else invert_transform(last.pose_lidar) @ predicted
+            return self._register(scan, last, prior)
+        guess = last.pose_lidar if predicted is None else predicted
         t0 = time.perf_counter()
-        deskew_ms = 0.0
-        if self._redeskew(scan, T, (scan.stamp_ns - pair.target.stamp_ns) * 1e-9):
-            deskew_ms = (time.perf_counter() - t0) * 1e3
-            t0 = time.perf_counter()
-        c = self.map.correct(scan, pair.target, T)
-        shift = (pose_difference(c.transform, c.pair)
-                 if c.refined and self.map_disagreement else None)
-        return _Motion(c.transform, shift, (time.perf_counter() - t0) * 1e3, deskew_ms)
+        pre0 = scan.geometry.ms if scan.geometry is not None else None
+        try:
+            aligned = self.map.align(scan, guess)
+        except ValueError as exc:
+            raise ScanRejected("registration", f"registration failed: "
+                                               f"{type(exc).__name__}: {exc}") from None
+        pre_ms = scan.geometry.ms if pre0 is None else 0.0
+        T = orthonormalize(invert_transform(last.pose_lidar) @ aligned.pose)
+        if aligned.outcome != "aligned":
+            reason, score, cov = f"the map alignment {aligned.outcome}", float("nan"), None
+        else:
+            cov = (None if aligned.covariance is None
+                   else covariance_in_frame(last.pose_lidar, aligned.covariance))
+            reason, cand = self.pipeline.check(scan, last.scan, T, cov)
+            score = cand.structure_inliers
+            if cov is None and not reason:
+                reason = "degenerate alignment (singular Hessian)"
+        ms = (time.perf_counter() - t0) * 1e3 - pre_ms
+        return _Track(last, T, not reason, reason, cov, ms, pre_ms, score)
+
+    def _register(self, scan: Scan, target: Frame, prior: Optional[np.ndarray]) -> _Track:
+        """A pair registration by the tracking lane (``pipeline.track``: geometry alone)."""
+        t0 = time.perf_counter()
+        try:
+            est = self.pipeline.track(scan, target.scan, prior)
+        except (ValueError, ArithmeticError, RuntimeError) as exc:
+            raise ScanRejected("registration", f"registration failed: "
+                                               f"{type(exc).__name__}: {exc}") from None
+        ms = (time.perf_counter() - t0) * 1e3
+        problem = check_transform(est.transform)
+        if problem:
+            raise ScanRejected("registration", problem)
+        pre = getattr(est, "preprocess_ms", 0.0)
+        return _Track(target, np.array(est.transform, dtype=np.float64), bool(est.accepted),
+                      est.reason or ("" if est.accepted else "rejected"), est.covariance,
+                      ms - pre, pre, float(getattr(est, "score", float("nan"))), est)
+
+    def _second_pass(self, scan: Scan, track: _Track) -> Tuple[np.ndarray, float]:
+        """``deskew_passes`` 2: the verified scan deskewed again from its raw points with
+        its own tracked motion, and aligned once more from there -> (T_ts, ms); the first
+        pass's T when it does not apply or does not verify."""
+        dt_s = (scan.stamp_ns - track.target.stamp_ns) * 1e-9
+        T = track.transform
+        if (self.deskew_passes < 2 or not scan.deskewed or scan.raw_points is None
+                or not 0 < dt_s * 1e9 <= self.max_prior_gap_ns or not self.map.enabled):
+            return T, 0.0
+        t0 = time.perf_counter()
+        xi = se3_log(T) / dt_s
+        t_mid = sweep_mid(scan.times)
+        old = (scan.points, scan.to_stamp, scan.geometry)
+        scan.points = motion_compensate(scan.raw_points, scan.times - t_mid, xi)
+        scan.to_stamp = se3_exp(-t_mid * xi)
+        scan.geometry = None
+        scan.revision += 1
+        last = track.target
+        try:
+            again = self._track(scan, last, last.pose_lidar @ T)
+        except ScanRejected:
+            again = None
+        if again is None or not again.accepted:
+            scan.points, scan.to_stamp, scan.geometry = old
+            return T, (time.perf_counter() - t0) * 1e3
+        track.covariance = again.covariance
+        return again.transform, (time.perf_counter() - t0) * 1e3
+
+    def _job(self, frame: Frame, target: Optional[Frame]) -> Optional[PairJob]:
+        """The gap pair ``frame`` closes: against the verified scan ``gap`` verified scans
+        before it (the oldest held one at the start)."""
+        if target is None or target is frame:
+            return None
+        prior = invert_transform(target.pose_lidar) @ frame.pose_lidar
+        cov = self._chain_covariance(target, frame) if frame.verified else None
+        return PairJob(self.epoch, frame, target, prior, cov, self.heading_deg)
+
+    def _chain_covariance(self, target: Frame, source: Frame) -> Optional[np.ndarray]:
+        """(6, 6) covariance of the tracked motion target -> source (in the target frame),
+        composed along the tracking steps between them; None when they are not linked by
+        tracking (a restart in between)."""
+        by_index = {f.index: f for f in self._recent}
+        chain: List[Frame] = []
+        f = source
+        while f is not None and f.index != target.index:
+            if f.tracked_from is None or f.step_cov is None:
+                return None
+            chain.append(f)
+            f = by_index.get(f.tracked_from)
+        if f is None:
+            return None
+        X, cov = np.eye(4), np.zeros((6, 6))
+        prev = target
+        for g in reversed(chain):
+            T = invert_transform(prev.pose_lidar) @ g.pose_lidar
+            cov = compose_covariance(X, cov, T, g.step_cov)
+            X = X @ T
+            prev = g
+        return cov
 
     # --------------------------------------------------------------- publish decisions
     def _first(self, scan: Scan, deskew_ms: float) -> OdometryStep:
@@ -743,20 +889,19 @@ class Odometry:
                             frame_id=scan.frame_id, pose_lidar=pose_lidar,
                             pose=E @ pose_lidar @ E_inv, pose_cov=pose_cov,
                             twist=np.zeros(6))
-        step.map_ms = self._commit(Frame(self.n_frames, scan, pose_lidar, pose_cov), step)
-        return self._record(step, pose_lidar, pose_cov, deskew_ms)
+        frame = Frame(self.n_frames, scan, pose_lidar, pose_cov)
+        step.map_ms = self._commit(frame, step)
+        return self._record(step, frame, deskew_ms)
 
-    def _accept(self, scan: Scan, pair: _Pair, motion: _Motion,
-                deskew_ms: float) -> OdometryStep:
-        """A verified pair: the motion composed onto the target's pose, published at the
-        stamps."""
+    def _accept(self, scan: Scan, track: _Track, deskew_ms: float) -> OdometryStep:
+        """A verified tracking step: the motion composed onto the last verified pose,
+        published at the stamps."""
         E, E_inv = self.extrinsic, self._extrinsic_inv
-        target, est, T = pair.target, pair.estimate, motion.transform
-        cov_T = (self.relative_fallback if est.covariance is None
-                 else floor_covariance(est.covariance, self.relative_floor))
-        if motion.map_shift is not None:   # the published motion is the map's (see __init__)
-            cov_T = cov_T + np.diag(motion.map_shift ** 2)
-        self._last_pair_cov = cov_T
+        target = track.target
+        T, again_ms = self._second_pass(scan, track)
+        cov_T = (self.relative_fallback if track.covariance is None
+                 else floor_covariance(track.covariance, self.relative_floor))
+        self._last_step_cov = cov_T
         pose_lidar = orthonormalize(target.pose_lidar @ T)
         pose_cov = compose_covariance(target.pose_lidar, target.pose_cov, T, cov_T)
         # what is published: poses of the sensor at the stamps (deskewed scans are
@@ -765,6 +910,7 @@ class Odometry:
         T_pub = invert_transform(self._at_stamp(target.pose_lidar, target.scan)) @ pub
         relative = E @ T_pub @ E_inv
         dt = (scan.stamp_ns - target.stamp_ns) * 1e-9
+        est = track.estimate
         step = OdometryStep(
             index=self.n_frames, stamp_ns=scan.stamp_ns, frame_id=scan.frame_id,
             pose_lidar=pub, pose=E @ pub @ E_inv,
@@ -773,12 +919,14 @@ class Odometry:
             target_index=target.index, target_stamp_ns=target.stamp_ns,
             relative_lidar=T_pub, relative=relative,
             relative_cov=conjugate_covariance(T, cov_T, E), dt_s=dt,
-            registration_ms=float(pair.ms + motion.map_ms), reanchored=pair.reanchored,
-            estimate=est, info=est.extra if getattr(est, "extra", None) is not None else est)
-        insert_ms = self._commit(Frame(self.n_frames, scan, pose_lidar, pose_cov), step)
-        step.map_ms = motion.map_ms + insert_ms
+            registration_ms=float(track.ms + again_ms), preprocess_ms=track.preprocess_ms,
+            reanchored=track.reanchored, score=track.score, estimate=est,
+            info=getattr(est, "extra", None) if getattr(est, "extra", None) is not None
+            else est)
+        frame = Frame(self.n_frames, scan, pose_lidar, pose_cov, True, target.index, cov_T)
+        step.map_ms = self._commit(frame, step)
         self._observe_heading(T, step)
-        return self._record(step, pose_lidar, pose_cov, deskew_ms + motion.deskew_ms)
+        return self._record(step, frame, deskew_ms)
 
     def outage_s(self, stamp_ns: int) -> float:
         """Seconds from the last verified scan to ``stamp_ns`` (0 before any)."""
@@ -786,13 +934,12 @@ class Odometry:
             return 0.0
         return max(0.0, (int(stamp_ns) - self.last_verified_ns) * 1e-9)
 
-    def _reject(self, scan: Scan, pair: _Pair, deskew_ms: float) -> OdometryStep:
-        """A pair that failed verification: the pose predicted from the last verified scan,
+    def _reject(self, scan: Scan, track: _Track, deskew_ms: float) -> OdometryStep:
+        """A scan tracking could not verify: the pose predicted from the last verified scan,
         its covariance inflated and growing with the outage (see the class docstring); the
         scan becomes the candidate anchor."""
         E, E_inv = self.extrinsic, self._extrinsic_inv
-        target, est = pair.target, pair.estimate
-        last = self._history[-1] if self._history else self.buffer.newest()
+        last = self._last
         t = max(0.0, (scan.stamp_ns - last.stamp_ns) * 1e-9)
         horizon = self.max_prior_gap_ns * 1e-9
         xi = self.velocity(last.stamp_ns)     # the last velocity (None: unknown)
@@ -802,8 +949,8 @@ class Odometry:
         # extrapolated up to the horizon, then held: never back towards the last verified pose
         pose_lidar = orthonormalize(last.pose_lidar @ se3_exp(xi * min(t, horizon)))
         pub = self._at_stamp(pose_lidar, scan)
-        # inflated from the last ACCEPTED pose (consecutive rejects do not compound): the
-        # last pose covariance and pair covariance times reject_inflation, then floored; then
+        # inflated from the last VERIFIED pose (consecutive rejects do not compound): the
+        # last pose covariance and step covariance times reject_inflation, then floored; then
         # the outage's growth (see the class docstring), isotropic per block
         acc, ang = self.outage_accel
         held = max(0.0, t - horizon)
@@ -813,45 +960,116 @@ class Odometry:
         var_p += (u_p * t) ** 2
         var_r += (u_r * t) ** 2
         growth = np.diag([var_p] * 3 + [var_r] * 3)
-        lidar_cov = floor_covariance(self.reject_inflation * (self.pose_cov + self._last_pair_cov),
+        lidar_cov = floor_covariance(self.reject_inflation * (last.pose_cov + self._last_step_cov),
                                      self.reject_covariance)
-        last_cov = conjugate_covariance(self.pose_lidar, self.pose_cov, E)
+        last_cov = conjugate_covariance(last.pose_lidar, last.pose_cov, E)
         pose_cov = floor_covariance(conjugate_covariance(pose_lidar, lidar_cov, E)
                                     + self.reject_inflation * last_cov,
                                     self.reject_covariance) + growth
         lidar_cov = lidar_cov + growth
-        dt = (scan.stamp_ns - target.stamp_ns) * 1e-9
         v = self._last_twist
         twist = v.copy() if held == 0.0 else np.zeros(6)
         vv = float(v[:3] @ v[:3]) if held > 0.0 else 0.0
         ww = float(v[3:] @ v[3:]) if held > 0.0 else 0.0
         twist_cov = np.diag([(acc * t) ** 2 + vv + u_p ** 2] * 3
                             + [(ang * t) ** 2 + ww + u_r ** 2] * 3)
+        est = track.estimate
         step = OdometryStep(
             index=self.n_frames, stamp_ns=scan.stamp_ns, frame_id=scan.frame_id,
             pose_lidar=pub, pose=E @ pub @ E_inv, pose_cov=pose_cov, twist=twist,
-            accepted=False, reason=est.reason or "rejected", target_index=target.index,
-            target_stamp_ns=target.stamp_ns, dt_s=dt, registration_ms=float(pair.ms),
-            outage_s=self.outage_s(scan.stamp_ns), twist_cov=twist_cov,
-            estimate=est, info=est.extra if getattr(est, "extra", None) is not None else est)
-        self._anchor = Frame(self.n_frames, scan, pose_lidar, lidar_cov)
+            accepted=False, reason=track.reason or "rejected", target_index=last.index,
+            target_stamp_ns=last.stamp_ns, dt_s=t, registration_ms=float(track.ms),
+            preprocess_ms=track.preprocess_ms, outage_s=self.outage_s(scan.stamp_ns),
+            twist_cov=twist_cov, score=track.score, estimate=est,
+            info=getattr(est, "extra", None) if getattr(est, "extra", None) is not None
+            else est)
+        frame = Frame(self.n_frames, scan, pose_lidar, lidar_cov, verified=False)
+        self._anchor = frame
         self.n_rejected += 1
-        return self._record(step, self.pose_lidar, self.pose_cov, deskew_ms)
+        return self._record(step, frame, deskew_ms)
+
+    @staticmethod
+    def _at_stamp(pose: np.ndarray, scan: Scan) -> np.ndarray:
+        """A scan's registration-frame pose -> the pose of the sensor at its stamp."""
+        return pose if scan.to_stamp is None else pose @ scan.to_stamp
+
+    # ------------------------------------------------------------------ the network lane
+    def apply(self, job: PairJob, estimate: PairEstimate) -> Optional[PairStep]:
+        """The network lane's answer to ``job`` -> what to publish (None when the job is from
+        before a reset).
+
+        A pair GICP did not verify is not published. A verified pair whose source tracking
+        verified is checked against the tracked chain between the two scans: farther than
+        ``chain_gate`` (squared Mahalanobis under both covariances) it is not published as
+        verified (counted in ``n_pairs_inconsistent``). A verified pair whose source
+        tracking had lost, while tracking has verified nothing newer since, re-anchors
+        tracking at the source (its pose: the target's times the pair's motion).
+        """
+        if job.epoch != self.epoch:
+            return None
+        self.n_pairs += 1
+        src, tgt = job.source, job.target
+        verified = getattr(self.pipeline, "mode", "gicp") != "none"
+        T = np.array(estimate.transform, dtype=np.float64)
+        problem = check_transform(T)
+        step = PairStep(tgt.index, src.index, tgt.stamp_ns, src.stamp_ns, src.frame_id,
+                        accepted=bool(estimate.accepted) and not problem, verified=verified,
+                        reason=problem or estimate.reason or "", estimate=estimate)
+        if not step.accepted:
+            step.reason = step.reason or "rejected"
+            return step
+        cov = (self.relative_fallback if estimate.covariance is None
+               else floor_covariance(estimate.covariance, self.relative_floor))
+        if verified and src.verified and job.prior_cov is not None:
+            d = pose_difference(T, job.prior)
+            S = cov + job.prior_cov
+            try:
+                step.chain_distance = float(d @ np.linalg.solve(S, d))
+            except np.linalg.LinAlgError:
+                step.chain_distance = float("inf")
+            if not step.chain_distance <= self.chain_gate:
+                self.n_pairs_inconsistent += 1
+                step.accepted = False
+                step.reason = (f"disagrees with the tracked chain between the scans (squared "
+                               f"Mahalanobis distance {step.chain_distance:.1f} > "
+                               f"{self.chain_gate:g})")
+                return step
+        last = self._last
+        if verified and not src.verified and tgt.verified and last is not None \
+                and src.index > last.index and any(f is src for f in self._recent):
+            self._reanchor(src, tgt, T, cov)
+            step.reanchored = True
+        E, E_inv = self.extrinsic, self._extrinsic_inv
+        T_pub = invert_transform(_to_stamp(tgt.scan)) @ T @ _to_stamp(src.scan)
+        step.relative_lidar = T_pub
+        step.relative = E @ T_pub @ E_inv
+        step.relative_cov = conjugate_covariance(T, cov, E)
+        dt = step.dt_s
+        if dt > 0 and verified:
+            self._pair_velocity = (se3_log(T) / dt, src.stamp_ns)
+        self.n_pairs_accepted += 1
+        return step
+
+    def _reanchor(self, src: Frame, tgt: Frame, T: np.ndarray, cov: np.ndarray) -> None:
+        """Tracking resumes from ``src`` at the pose the verified pair gives it."""
+        src.pose_lidar = orthonormalize(tgt.pose_lidar @ T)
+        src.pose_cov = compose_covariance(tgt.pose_lidar, tgt.pose_cov, T, cov)
+        src.verified, src.tracked_from, src.step_cov = True, tgt.index, cov
+        self._history.clear()
+        self._history.extend([tgt, src])        # the velocity: the pair's average
+        self.buffer.push(src)
+        self.map.insert(src.scan, src.pose_lidar)
+        self._anchor = None
+        self.last_verified_ns = src.stamp_ns
+        self._last_step_cov = cov
+        self.n_pairs_reanchored += 1
 
     # ------------------------------------------------------------------ state changes
-    def _track(self, frame: Frame, restart: bool = False) -> None:
-        """A verified frame joins the pair buffer and the velocity history (``restart``:
-        both start over from it, at re-anchoring); ``reset`` empties them."""
-        if restart:
-            self.buffer.clear()
-            self._history.clear()
-        self.buffer.push(frame)
-        self._history.append(frame)
-
     def _commit(self, frame: Frame, step: OdometryStep) -> float:
         """A verified scan: tracked, the outage over, into the local map -> ms of the map
         insertion."""
-        self._track(frame)
+        self.buffer.push(frame)
+        self._history.append(frame)
         self._anchor = None
         self.last_verified_ns = frame.stamp_ns
         self._last_twist = step.twist
@@ -859,18 +1077,22 @@ class Odometry:
         self.map.insert(frame.scan, frame.pose_lidar)
         return (time.perf_counter() - t0) * 1e3 if self.map.enabled else 0.0
 
-    def _record(self, step: OdometryStep, pose_lidar: np.ndarray, pose_cov: np.ndarray,
-                deskew_ms: float) -> OdometryStep:
-        """The odometry's state after this scan: its stamp and frame id, the pose it holds
-        (registration frame) and the step published."""
+    def _record(self, step: OdometryStep, frame: Frame, deskew_ms: float) -> OdometryStep:
+        """The odometry's state after this scan: its stamp and frame id, the frame held and
+        the step published."""
         step.deskew_ms = deskew_ms
+        self._recent.append(frame)
         self.n_frames += 1
         self.last_stamp_ns = step.stamp_ns
         self.frame_id = step.frame_id
-        self.pose_lidar = pose_lidar
-        self.pose_cov = pose_cov
+        self.pose_lidar = frame.pose_lidar if frame.verified else self.pose_lidar
+        self.pose_cov = frame.pose_cov if frame.verified else self.pose_cov
         self.last_step = step
         return step
+
+
+def _to_stamp(scan: Scan) -> np.ndarray:
+    return np.eye(4) if scan.to_stamp is None else scan.to_stamp
 
 
 def _compensate(scan: Scan, xi: np.ndarray) -> bool:
@@ -883,4 +1105,5 @@ def _compensate(scan: Scan, xi: np.ndarray) -> bool:
     scan.points = motion_compensate(scan.points, scan.times - t_mid, xi)
     scan.to_stamp = se3_exp(-t_mid * xi)
     scan.deskewed = True
+    scan.revision += 1
     return True

@@ -1,6 +1,7 @@
 """The node's drop policy: a bounded, thread-safe "latest wins" queue between the thread that
-receives scans and the worker that runs the network. Putting into a full slot drops the oldest
-pending scan (counted), so the worker always takes the newest and the queue never grows.
+receives scans and the tracking lane's thread. Putting into a full slot drops the oldest
+pending scan (counted), so the tracking lane always takes the newest and the queue never
+grows; ``Inbox`` adds the network lane's answers, which are never dropped.
 """
 from __future__ import annotations
 
@@ -74,3 +75,43 @@ class LatestSlot(Generic[T_item]):
     def __len__(self) -> int:
         with self._cond:
             return len(self._items)
+
+
+class Inbox(LatestSlot[T_item]):
+    """The node's tracking thread takes two kinds of work: scans (a :class:`LatestSlot`:
+    latest wins, bounded) and the network lane's answers (first in, first out: every answer
+    is applied, in order). :meth:`get_any` returns an answer before a scan, so a pair's answer
+    is applied before the scan after it is tracked."""
+
+    def __init__(self, capacity: int = 1):
+        super().__init__(capacity)
+        self._answers: Deque[object] = deque()
+
+    def put_answer(self, item: object) -> None:
+        """Queue a network-lane answer (never dropped)."""
+        with self._cond:
+            if self._closed:
+                return
+            self._answers.append(item)
+            self._cond.notify()
+
+    def get_any(self, timeout: Optional[float] = None):
+        """-> ("answer", item), ("scan", item), or None after ``timeout`` / once closed."""
+        with self._cond:
+            deadline = None if timeout is None else time.monotonic() + timeout
+            while not self._answers and not self._items:
+                if self._closed:
+                    return None
+                remaining = None if deadline is None else deadline - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    return None
+                self._cond.wait(remaining)
+            if self._answers:
+                return "answer", self._answers.popleft()
+            return "scan", self._items.popleft()
+
+    def clear(self) -> int:
+        """Discard pending scans and answers; returns how many scans."""
+        with self._cond:
+            self._answers.clear()
+        return super().clear()

@@ -1,5 +1,5 @@
 """The node's counters and latency window (thread-safe), reported in its periodic log line and
-on its statistics topic.
+on its statistics topic: the tracking lane's scans and the network lane's gap pairs.
 """
 from __future__ import annotations
 
@@ -25,10 +25,17 @@ class StatsSnapshot:
         rejected: total rejected scans; ``rejected_by_kind`` per kind (bad input, stamps ...).
         window_s: length of the window the timings cover.
         window_processed, window_dropped, window_received: counts inside the window.
-        latency_ms_mean / _median / _max: receive -> outputs published, over the window.
+        latency_ms_mean / _median / _max: receive -> odometry published, over the window.
         latency_ms_median_total: the same median over the last 10,000 processed scans.
-        registration_ms_mean / _max: network time per pair, over the window.
+        registration_ms_mean / _max: the tracking lane's registration time per scan, over the
+            window.
         drop_rate: dropped / received over all time (0 when nothing was received).
+        pairs_offered, pairs_answered, pairs_published, pairs_dropped: gap pairs handed to the
+            network lane, answered by it, published as verified relative poses, and replaced
+            by a newer pair before the lane took them (totals).
+        window_pairs_offered, window_pairs_answered: the same two over the window.
+        pair_lag_ms_median: the newer scan's arrival -> its pair's relative pose published,
+            median over the window; lane_ms_median: the lane's own time per pair.
     """
 
     received: int
@@ -46,19 +53,38 @@ class StatsSnapshot:
     registration_ms_max: float
     latency_ms_median: float = 0.0
     latency_ms_median_total: float = 0.0
+    pairs_offered: int = 0
+    pairs_answered: int = 0
+    pairs_published: int = 0
+    pairs_dropped: int = 0
+    window_pairs_offered: int = 0
+    window_pairs_answered: int = 0
+    pair_lag_ms_median: float = 0.0
+    lane_ms_median: float = 0.0
 
     @property
     def drop_rate(self) -> float:
         return self.dropped / self.received if self.received else 0.0
 
+    @property
+    def pair_share(self) -> float:
+        """Share of the gap pairs the network lane answered, over the window (over all time
+        while the window saw none)."""
+        if self.window_pairs_offered:
+            return self.window_pairs_answered / self.window_pairs_offered
+        return self.pairs_answered / self.pairs_offered if self.pairs_offered else 0.0
+
     def summary(self) -> str:
         """One log line."""
         rej = ", ".join(f"{k} {v}" for k, v in sorted(self.rejected_by_kind.items()) if v)
+        pairs = (f"; network lane: {self.window_pairs_answered} of "
+                 f"{self.window_pairs_offered} gap pairs ({100 * self.pair_share:.0f} %), lag "
+                 f"median {self.pair_lag_ms_median:.0f} ms" if self.pairs_offered else "")
         return (f"{self.window_processed} scans in {self.window_s:.1f} s; latency mean "
                 f"{self.latency_ms_mean:.1f} ms median {self.latency_ms_median:.1f} ms max "
-                f"{self.latency_ms_max:.1f} ms (network "
-                f"{self.registration_ms_mean:.1f} ms); totals: received {self.received}, "
-                f"processed {self.processed}, dropped {self.dropped} "
+                f"{self.latency_ms_max:.1f} ms (tracking "
+                f"{self.registration_ms_mean:.1f} ms){pairs}; totals: received "
+                f"{self.received}, processed {self.processed}, dropped {self.dropped} "
                 f"({100 * self.drop_rate:.1f}%), rejected {self.rejected}"
                 + (f" ({rej})" if rej else ""))
 
@@ -78,6 +104,11 @@ class Stats:
         self._lat: List[float] = []
         self._reg: List[float] = []
         self._lat_total: Deque[float] = deque(maxlen=10_000)
+        self.pairs_offered = self.pairs_answered = self.pairs_published = 0
+        self.pairs_dropped = 0
+        self._w_offered = self._w_answered = 0
+        self._lag: List[float] = []
+        self._lane: List[float] = []
 
     def add_received(self, n: int = 1) -> None:
         with self._lock:
@@ -102,6 +133,22 @@ class Stats:
             if registration_ms is not None:
                 self._reg.append(float(registration_ms))
 
+    def add_pair_offered(self, dropped: bool = False) -> None:
+        """A gap pair handed to the network lane (``dropped``: it replaced one not taken)."""
+        with self._lock:
+            self.pairs_offered += 1
+            self._w_offered += 1
+            self.pairs_dropped += int(dropped)
+
+    def add_pair(self, lag_ms: float, lane_ms: float, published: bool) -> None:
+        """A gap pair the network lane answered."""
+        with self._lock:
+            self.pairs_answered += 1
+            self._w_answered += 1
+            self.pairs_published += int(published)
+            self._lag.append(float(lag_ms))
+            self._lane.append(float(lane_ms))
+
     def snapshot(self, reset_window: bool = True) -> StatsSnapshot:
         with self._lock:
             now = self._clock()
@@ -117,9 +164,15 @@ class Stats:
                 registration_ms_max=float(np.max(reg)) if reg else 0.0,
                 latency_ms_median=float(np.median(lat)) if lat else 0.0,
                 latency_ms_median_total=(float(np.median(self._lat_total))
-                                         if self._lat_total else 0.0))
+                                         if self._lat_total else 0.0),
+                pairs_offered=self.pairs_offered, pairs_answered=self.pairs_answered,
+                pairs_published=self.pairs_published, pairs_dropped=self.pairs_dropped,
+                window_pairs_offered=self._w_offered, window_pairs_answered=self._w_answered,
+                pair_lag_ms_median=float(np.median(self._lag)) if self._lag else 0.0,
+                lane_ms_median=float(np.median(self._lane)) if self._lane else 0.0)
             if reset_window:
                 self._window_start = now
                 self._w_received = self._w_processed = self._w_dropped = 0
-                self._lat, self._reg = [], []
+                self._w_offered = self._w_answered = 0
+                self._lat, self._reg, self._lag, self._lane = [], [], [], []
             return snap

@@ -43,15 +43,10 @@ __all__ = [
 
 #: Proposal kinds a pipeline may use (``seeds``): network levels, the caller's prior, identity.
 SEED_KINDS = ("network", "prior", "identity")
-#: Odometry modes: "local_map" refines each verified pair estimate against a local map of
-#: recent scans (default, measured better); "pairs" chains the pair estimates.
+#: How the tracking lane registers each scan (``odometry.Odometry``): "local_map" against a
+#: local map of recent verified scans (VGICP, default); "pairs" against the previous
+#: verified scan (GICP coarse to fine from the prediction and the identity).
 ODOMETRY_MODES = ("local_map", "pairs")
-#: When odometry runs the network (``odometry.Odometry(network=...)``, node parameter
-#: ``network``): "always" on every pair (default: the product's promise); "on_demand" only
-#: where the constant-velocity prior does not verify clearly, where there is none (start, a
-#: stamp gap, re-anchoring), after a drop or a rejected pair, and every ``network_every``-th
-#: pair.
-NETWORK_MODES = ("always", "on_demand")
 
 
 class InsufficientPointsError(ValueError):
@@ -107,6 +102,8 @@ class Scan:
         encoding: the network's encoder outputs (None until first needed).
         encoded_heading: the registrar's heading the encoding was made at (degrees).
         geometry: the GICP preprocessing, a ``refine.GeoCloud`` (None until first needed).
+        revision: counts the changes of ``points`` (deskewing): what was computed elsewhere
+            from an older revision (the network lane's own process) is stale.
     """
 
     points: np.ndarray
@@ -119,6 +116,7 @@ class Scan:
     deskewed: bool = False
     raw_points: Optional[np.ndarray] = None
     to_stamp: Optional[np.ndarray] = None
+    revision: int = 0
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -296,26 +294,32 @@ class RegistrationPipeline:
                          encoder_ms=timing.get("encoder_ms", 0.0))
         return (time.perf_counter() - t0) * 1e3
 
-    def preprocess(self, scan: Scan) -> float:
+    def preprocess(self, scan: Scan, coarse: bool = True) -> float:
         """The scan's GICP preprocessing (``scan.geometry``) when it has none -> ms.
+
+        ``coarse`` False leaves out the coarse cloud (the tracking lane needs only the fine
+        one; pair registration adds it when it needs it).
 
         Raises:
             InsufficientPointsError: too few points for GICP.
         """
-        return self._preprocess((scan,))
+        return self._preprocess((scan,), coarse)
 
-    def _preprocess(self, scans: Sequence[Scan]) -> float:
-        """GICP preprocessing of those of ``scans`` that have none -> ms (the one place a
-        ``RefineError`` for too few points becomes an ``InsufficientPointsError``)."""
+    def _preprocess(self, scans: Sequence[Scan], coarse: bool = True) -> float:
+        """GICP preprocessing of those of ``scans`` that have none (and their coarse cloud, with
+        ``coarse``) -> ms (the one place a ``RefineError`` for too few points becomes an
+        ``InsufficientPointsError``)."""
         from .refine import RefineError
         ms = 0.0
         for s in scans:
-            if s.geometry is None:
-                try:
-                    s.geometry = self.refiner.preprocess(s.points, self.mount_rotation)
-                except RefineError as exc:
-                    raise InsufficientPointsError(str(exc)) from None
-                ms += s.geometry.ms
+            try:
+                if s.geometry is None:
+                    s.geometry = self.refiner.preprocess(s.points, self.mount_rotation, coarse)
+                    ms += s.geometry.ms
+                elif coarse:
+                    ms += self.refiner.ensure_coarse(s.geometry)
+            except RefineError as exc:
+                raise InsufficientPointsError(str(exc)) from None
         return ms
 
     def propose(self, source: Scan, target: Scan, prior: Optional[np.ndarray] = None,
@@ -344,64 +348,71 @@ class RegistrationPipeline:
             seeds.append(("identity", np.eye(4)))
         return seeds, levels, ms
 
-    def register(self, source: Any, target: Any, prior: Optional[np.ndarray] = None,
-                 network: bool = True) -> PairEstimate:
-        """Estimate T_ts for a pair of Scans (or raw arrays, cleaned here, not cached).
+    def register(self, source: Any, target: Any, prior: Optional[np.ndarray] = None
+                 ) -> PairEstimate:
+        """Estimate T_ts for a pair of Scans (or raw arrays, cleaned here, not cached): what the
+        network lane runs on each gap pair.
 
         Args:
             source: the newer scan; target: the older one.
-            prior: optional (4, 4) guess of T_ts (odometry's constant-velocity prediction).
-            network: False (odometry's ``network="on_demand"``) tries the prior alone first,
-                without running the network: its refinement is the answer when it verifies
-                clearly (``RefineConfig.clear_structure_inliers``); otherwise the network
-                proposes and every seed is refined, as with True (the default). Ignored
-                without a prior or without GICP.
+            prior: optional (4, 4) guess of T_ts (in odometry the tracked chain between the
+                two scans: a proposal beside the network's).
         Raises:
             ValueError: a scan is unusable (too few points for the network or GICP).
             FloatingPointError: the network produced a non-finite pose.
         """
         source = self._as_scan(source, "source")
         target = self._as_scan(target, "target")
-        tried_ms = (0.0, 0.0)     # preprocessing / refinement spent on a prior that did not do
-        if not network and prior is not None and self.mode != "none" and "prior" in self.seeds:
-            quick, tried_ms = self._register_prior(source, target, prior)
-            if quick is not None:
-                return quick
         split: Dict[str, float] = {}
         seeds, levels, net_ms = self.propose(source, target, prior, split)
         if self.mode == "none":
             return PairEstimate(levels[-1].copy(), True, "", None, levels, "network",
                                 network_ms=net_ms, network_split=split)
         pre_ms = self._preprocess((target, source))
+        return self._refined(source, target, seeds, levels, net_ms, pre_ms, split)
+
+    def track(self, source: Scan, target: Scan, prior: Optional[np.ndarray] = None
+              ) -> PairEstimate:
+        """Geometry alone on a pair of scans: GICP coarse to fine from ``prior`` (when given)
+        and the identity, verified, without the network -> PairEstimate. The tracking lane's
+        registration against one scan: odometry mode "pairs", and a candidate anchor after
+        rejected scans. With refine "none" there is no geometry to track with: the network
+        registers the pair instead (unverified).
+
+        Raises:
+            ValueError: a scan is unusable (too few points for GICP or the network).
+        """
+        if self.refiner is None:     # refine none: the network registers every scan too
+            return self.register(source, target)
+        seeds = ([] if prior is None else [("prior", np.asarray(prior, dtype=np.float64))]) \
+            + [("identity", np.eye(4))]
+        pre_ms = self._preprocess((target, source))
+        return self._refined(source, target, seeds, None, 0.0, pre_ms, {})
+
+    def _refined(self, source: Scan, target: Scan, seeds, levels, net_ms: float,
+                 pre_ms: float, split: Dict[str, float]) -> PairEstimate:
         res = self.refiner.refine(source.geometry, target.geometry, seeds)
         best = res.best
         return PairEstimate(res.transform, res.accepted, res.reason, res.covariance, levels,
                             best.seed_name if best else "", best.structure_inliers if best
-                            else 0.0, net_ms, pre_ms + tried_ms[0], res.ms + tried_ms[1], res,
-                            network_split=split)
-
-    def _register_prior(self, source: Scan, target: Scan, prior: np.ndarray
-                        ) -> Tuple[Optional[PairEstimate], Tuple[float, float]]:
-        """The prior alone refined and verified -> (the estimate when it verifies clearly,
-        else None: the caller then asks the network; (preprocessing ms, refinement ms))."""
-        pre_ms = self._preprocess((target, source))
-        res = self.refiner.refine(source.geometry, target.geometry,
-                                  [("prior", np.asarray(prior, dtype=np.float64))])
-        best = res.best
-        if not (res.accepted and best.structure_inliers
-                >= self.refiner.cfg.clear_structure_inliers):
-            return None, (pre_ms, res.ms)
-        return PairEstimate(res.transform, True, "", res.covariance, None, "prior",
-                            best.structure_inliers, 0.0, pre_ms, res.ms, res), (0.0, 0.0)
+                            else 0.0, net_ms, pre_ms, res.ms, res, network_split=split)
 
     def verify(self, source: Scan, target: Scan, T: np.ndarray) -> str:
         """Why T_ts (4, 4) would be rejected as this pair's estimate ("" when it passes): the
         pair verification (``GeometricRefiner.verify_transform``) of a transform that did
-        not come from the refinement, such as a local-map correction."""
+        not come from the pair refinement, such as the tracking lane's map alignment."""
         if self.refiner is None:
             return ""
-        self._preprocess((target, source))
+        self._preprocess((target, source), coarse=False)
         return self.refiner.verify_transform(source.geometry, target.geometry, T)
+
+    def check(self, source: Scan, target: Scan, T: np.ndarray,
+              covariance: Optional[np.ndarray] = None):
+        """:meth:`verify` with the score, and the covariance bound when ``covariance`` (6, 6,
+        target frame) is given -> (reason, ``refine.Candidate``): the tracking lane's check
+        of each scan against the previous verified one."""
+        self._preprocess((target, source), coarse=False)
+        return self.refiner.check(source.geometry, target.geometry, T, covariance)
 
 
 class FunctionPipeline:
@@ -430,8 +441,8 @@ class FunctionPipeline:
             raise ValueError(f"expected a non-empty (N, 3|4) array, got shape {pts.shape}")
         return Scan(pts, int(stamp_ns), str(frame_id))
 
-    def register(self, source: Scan, target: Scan, prior: Optional[np.ndarray] = None,
-                 network: bool = True) -> PairEstimate:
+    def register(self, source: Scan, target: Scan, prior: Optional[np.ndarray] = None
+                 ) -> PairEstimate:
         t0 = time.perf_counter()
         out = self.fn(source.points, target.points)
         ms = (time.perf_counter() - t0) * 1e3
@@ -440,3 +451,6 @@ class FunctionPipeline:
                             str(getattr(out, "reason", "")), getattr(out, "covariance", None),
                             getattr(out, "levels", None), network_ms=ms,
                             extra=out if hasattr(out, "transform") else None)
+
+    #: the tracking lane registers with the same function (scan against the previous one)
+    track = register

@@ -46,6 +46,7 @@ except ImportError:  # pragma: no cover - exercised only where the wheel is miss
 __all__ = [
     "RefineConfig",
     "LocalMap",
+    "MapAlignment",
     "GeoCloud",
     "Candidate",
     "RefineResult",
@@ -118,11 +119,15 @@ class RefineConfig:
             wrong hypotheses under 20 m^2 on the development towns (7700-7703) had shares of
             0.045 and less.
         max_sigma_m, max_sigma_deg: reject when a covariance direction is less certain.
-        map_voxel, map_max_corr: voxel size of the local map (VGICP Gaussian voxels) and the
-            correspondence distance of the scan-to-map alignment (odometry mode local_map).
+        map_voxel, map_max_corr: voxel size of the tracking lane's local map (VGICP Gaussian
+            voxels) and the correspondence distance of its scan-to-map alignment (odometry
+            mode local_map). 1 m: 0.5 m voxels diverged on sparse sensors (a VLP-16 suburb and
+            an HDL-32E open town of the development set 9301-9304: ATE 7.7 and 35 m against
+            0.27 and 0.12 m at 1 m), at no gain on the real drives (KITTI raw 0.208 against
+            0.225 m, HDL-32E 0.94 both); docs/speed/lanes.
         map_horizon: voxels not seen by the last this many inserted scans are forgotten.
-        map_max_correction_m, map_max_correction_deg: a map alignment that moves the pair's
-            estimate farther than this is not trusted (the pair's estimate is kept).
+        track_covariance_scale: calibration of the tracking step's covariance (the VGICP
+            Hessian's, ``hessian_covariance``), as ``covariance_scale`` is the pair's.
         clear_structure_inliers: early exit. The first proposal (the network's level 0, or
             the first seed given) is refined alone first; when it verifies with at least
             this structure inlier fraction (and passes every other check), the other
@@ -201,11 +206,10 @@ class RefineConfig:
     max_sigma_deg: float = 2.0
     covariance_scale: float = 50.0
     tilt_floor_share: float = 0.05
-    map_voxel: float = 0.5
+    map_voxel: float = 1.0
     map_max_corr: float = 1.0
     map_horizon: int = 30
-    map_max_correction_m: float = 0.3
-    map_max_correction_deg: float = 1.0
+    track_covariance_scale: float = 50.0
     clear_structure_inliers: float = 0.6
     free_space_cell_deg: float = 1.0
     free_space_margin_m: float = 0.5
@@ -219,8 +223,7 @@ class RefineConfig:
         positive = ("coarse_voxel", "coarse_max_corr", "fine_voxel", "fine_max_corr",
                     "max_range", "seed_merge_m", "seed_merge_deg", "inlier_distance",
                     "max_sigma_m", "max_sigma_deg", "covariance_scale", "map_voxel",
-                    "map_max_corr", "map_max_correction_m", "map_max_correction_deg",
-                    "free_space_cell_deg")
+                    "map_max_corr", "track_covariance_scale", "free_space_cell_deg")
         for name in positive:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -299,7 +302,9 @@ class GeoCloud:
 
     Attributes:
         fine, fine_tree: small_gicp PointCloud (fine_voxel) with covariances, and its KD-tree.
-        coarse, coarse_tree: the same at coarse_voxel (downsampled from the fine cloud).
+        coarse, coarse_tree: the same at coarse_voxel (downsampled from the fine cloud); None
+            until ``GeometricRefiner.ensure_coarse`` (the tracking lane needs only the fine
+            cloud).
         fine_xyz: (Nf, 3) float64 fine voxel centres.
         normals: (Nf, 3) float64 their surface normals.
         structure: (Nf,) bool, fine points on non-horizontal surfaces.
@@ -568,8 +573,8 @@ class GeometricRefiner:
         self.cfg = config
 
     # ------------------------------------------------------------------ preprocessing
-    def preprocess(self, points: np.ndarray, level_rotation: Optional[np.ndarray] = None
-                   ) -> GeoCloud:
+    def preprocess(self, points: np.ndarray, level_rotation: Optional[np.ndarray] = None,
+                   coarse: bool = True) -> GeoCloud:
         """(N, 3+) finite points in the LiDAR frame -> GeoCloud (cropped, downsampled, covs).
 
         Args:
@@ -577,6 +582,9 @@ class GeometricRefiner:
             level_rotation: (3, 3) the rotation that levelled ``points`` (LiDAR -> level
                 frame), None when they are in the LiDAR's own frame: the channel spacing is
                 measured in the LiDAR's frame, where each channel has one elevation.
+            coarse: also build the coarse cloud (pair refinement needs it; the tracking lane
+                does not, and :meth:`ensure_coarse` adds it later: 6.5 of 42 ms on one thread
+                for a real HDL-64E scan).
         Raises:
             RefineError: fewer than 2 * num_neighbors points survive the crop.
         """
@@ -597,28 +605,67 @@ class GeometricRefiner:
         if fine.size() < 2 * c.num_neighbors:
             raise RefineError(f"scan downsamples to {fine.size()} voxels of {c.fine_voxel} m: "
                               "too few to refine")
-        fine_tree = sg.KdTree(fine, num_threads=c.threads)
-        sg.estimate_normals_covariances(fine, fine_tree, num_neighbors=c.num_neighbors,
-                                        num_threads=c.threads)
-        coarse = _thin(sg.voxelgrid_sampling(fine, c.coarse_voxel, num_threads=c.threads),
-                       c.max_coarse_points)
-        coarse_tree = sg.KdTree(coarse, num_threads=c.threads)
-        sg.estimate_covariances(coarse, coarse_tree, num_neighbors=c.num_neighbors,
-                                num_threads=c.threads)
-        if coarse.size() < c.num_neighbors:
-            raise RefineError(f"scan downsamples to {coarse.size()} voxels of "
-                              f"{c.coarse_voxel} m: too few to refine")
-        fine_xyz = np.asarray(fine.points())[:, :3].copy()
-        # a voxel's normal is the smallest eigenvector of its neighbourhood's covariance
-        normals = np.asarray(fine.normals())[:, :3].copy()
-        structure = np.abs(normals[:, 2]) < c.structure_max_normal_z
         # measured whatever inlier_ring_share is now: that setting is live, a scan's
         # preprocessing is not redone
         deg = channel_spacing_deg(p, level_rotation)
         spacing = math.radians(min(deg, c.max_channel_spacing_deg)) if math.isfinite(deg) else 0.0
-        return GeoCloud(fine, fine_tree, coarse, coarse_tree, fine_xyz, normals, structure,
-                        c.max_range, (time.perf_counter() - t0) * 1e3,
-                        channel_spacing=spacing)
+        return self._from_fine(fine, spacing, coarse, t0)
+
+    def preprocess_downsampled(self, fine_xyz: np.ndarray, channel_spacing: float,
+                               coarse: bool = True) -> GeoCloud:
+        """The GeoCloud of a scan another process already cropped and downsampled
+        (``GeoCloud.fine_xyz`` (Nf, 3) and ``channel_spacing`` of its :meth:`preprocess`): the
+        same fine points in the same order give the same neighbours, normals and covariances,
+        without the crop and the voxel grid again (the network lane's process)."""
+        sg = _need_sg()
+        t0 = time.perf_counter()
+        fine = sg.PointCloud(np.ascontiguousarray(fine_xyz, dtype=np.float64))
+        if fine.size() < 2 * self.cfg.num_neighbors:
+            raise RefineError(f"{fine.size()} fine points: too few to refine")
+        return self._from_fine(fine, float(channel_spacing), coarse, t0)
+
+    def _from_fine(self, fine, spacing: float, coarse: bool, t0: float) -> GeoCloud:
+        """The fine cloud's KD-tree, normals and covariances, structure mask -> GeoCloud."""
+        sg = _need_sg()
+        c = self.cfg
+        fine_tree = sg.KdTree(fine, num_threads=c.threads)
+        sg.estimate_normals_covariances(fine, fine_tree, num_neighbors=c.num_neighbors,
+                                        num_threads=c.threads)
+        fine_xyz = np.asarray(fine.points())[:, :3].copy()
+        # a voxel's normal is the smallest eigenvector of its neighbourhood's covariance
+        normals = np.asarray(fine.normals())[:, :3].copy()
+        structure = np.abs(normals[:, 2]) < c.structure_max_normal_z
+        geo = GeoCloud(fine, fine_tree, None, None, fine_xyz, normals, structure, c.max_range,
+                       0.0, channel_spacing=spacing)
+        geo.ms = (time.perf_counter() - t0) * 1e3
+        if coarse:
+            self.ensure_coarse(geo)
+        return geo
+
+    def ensure_coarse(self, geo: GeoCloud) -> float:
+        """Build the coarse cloud of a GeoCloud made without it (``preprocess(coarse=False)``)
+        -> ms spent (0 when it had one); the time is added to ``geo.ms``.
+
+        Raises:
+            RefineError: the scan downsamples to too few coarse voxels.
+        """
+        if geo.coarse is not None:
+            return 0.0
+        sg = _need_sg()
+        c = self.cfg
+        t0 = time.perf_counter()
+        coarse = _thin(sg.voxelgrid_sampling(geo.fine, c.coarse_voxel, num_threads=c.threads),
+                       c.max_coarse_points)
+        if coarse.size() < c.num_neighbors:
+            raise RefineError(f"scan downsamples to {coarse.size()} voxels of "
+                              f"{c.coarse_voxel} m: too few to refine")
+        coarse_tree = sg.KdTree(coarse, num_threads=c.threads)
+        sg.estimate_covariances(coarse, coarse_tree, num_neighbors=c.num_neighbors,
+                                num_threads=c.threads)
+        geo.coarse, geo.coarse_tree = coarse, coarse_tree
+        ms = (time.perf_counter() - t0) * 1e3
+        geo.ms += ms
+        return ms
 
     def _inlier_radius2(self, target: GeoCloud, p: np.ndarray):
         """Squared inlier distance for points ``p`` (M, 3) in the target's frame: (M,), or a
@@ -848,10 +895,18 @@ class GeometricRefiner:
         structure overlap and inlier fraction, free space and constraint of
         :meth:`reject_reason`. The covariance bound is left out: T did not come from this
         pair's GICP, so there is no Hessian."""
+        return self.check(source, target, T)[0]
+
+    def check(self, source: GeoCloud, target: GeoCloud, T: np.ndarray,
+              covariance: Optional[np.ndarray] = None) -> Tuple[str, Candidate]:
+        """-> (why T_ts (4, 4) is rejected, "" when it passes; the scored candidate): the
+        checks of :meth:`verify_transform`, and the covariance bound too when T comes with
+        its own ``covariance`` (6, 6, target frame: the tracking lane's map alignment)."""
         T = np.asarray(T, dtype=np.float64)
         sc = self.score(source, target, T)
-        cand = Candidate.scored(sc, seed_name="check", seed=T, transform=T)
-        return self.reject_reason(cand, covariance=False)
+        cand = Candidate.scored(sc, seed_name="check", seed=T, transform=T,
+                                covariance=covariance)
+        return self.reject_reason(cand, covariance=covariance is not None), cand
 
     def reject_reason(self, cand: Candidate, covariance: bool = True) -> str:
         """Why ``cand`` cannot be accepted ("" when it can); ``covariance`` False skips the
@@ -887,12 +942,34 @@ class GeometricRefiner:
         return ""
 
 
-class LocalMap:
-    """A local map of recent accepted scans for scan-to-map refinement (as KISS-ICP keeps).
+@dataclass
+class MapAlignment:
+    """One scan aligned against the local map (``LocalMap.align``).
 
-    small_gicp's incremental Gaussian voxel map (VGICP) in the odom frame: each accepted scan's
-    fine cloud is inserted at its pose; voxels not seen by the last ``map_horizon`` inserted
-    scans are dropped, so memory stays bounded on long drives.
+    Attributes:
+        pose: (4, 4) the scan's odom pose after the alignment (the guess when ``outcome`` is
+            not "aligned").
+        outcome: "aligned", "empty" (no scan in the map yet) or "diverged" (non-finite).
+        covariance: (6, 6) ROS-order covariance of ``pose`` as a perturbation in the odom frame
+            (``hessian_covariance`` of the VGICP Hessian, times ``track_covariance_scale``);
+            None when singular or not aligned.
+        inliers: source points with a map voxel in the end.
+        iterations: Gauss-Newton iterations used.
+    """
+
+    pose: np.ndarray
+    outcome: str
+    covariance: Optional[np.ndarray] = None
+    inliers: int = 0
+    iterations: int = 0
+
+
+class LocalMap:
+    """A local map of recent verified scans for scan-to-map tracking (as KISS-ICP keeps).
+
+    small_gicp's incremental Gaussian voxel map (VGICP, ``map_voxel``) in the odom frame: each
+    verified scan's fine cloud is inserted at its pose; voxels not seen by the last
+    ``map_horizon`` inserted scans are dropped, so memory stays bounded on long drives.
     """
 
     def __init__(self, config: RefineConfig = RefineConfig()):
@@ -915,24 +992,18 @@ class LocalMap:
         self._map.insert(geo.fine, np.asarray(pose, dtype=np.float64))
         self.scans += 1
 
-    def align(self, geo: GeoCloud, guess: np.ndarray) -> Tuple[np.ndarray, str]:
-        """Refine a scan's odom pose against the map, starting at ``guess`` (4, 4).
-
-        Returns:
-            (pose, outcome): the refined pose and "refined"; ``guess`` and "empty" when the
-            map holds no scan; ``guess`` and "refused" when the alignment diverged or moved
-            farther than the trusted correction (``odometry.local_map.StreamMap`` counts
-            the refusals).
-        """
+    def align(self, geo: GeoCloud, guess: np.ndarray) -> MapAlignment:
+        """Align a scan's fine cloud against the map, starting at ``guess`` (4, 4, its odom
+        pose predicted)."""
         c = self.cfg
+        guess = np.asarray(guess, dtype=np.float64)
         if self.scans == 0:
-            return guess, "empty"
+            return MapAlignment(guess, "empty")
         sg = _need_sg()
-        r = sg.align(self._map, geo.fine, np.asarray(guess, dtype=np.float64),
-                     max_correspondence_distance=c.map_max_corr, num_threads=c.threads,
-                     max_iterations=c.max_iterations)
-        T = np.asarray(r.T_target_source)
-        if not np.isfinite(T).all() or not _close(guess, T, c.map_max_correction_m,
-                                                   c.map_max_correction_deg):
-            return guess, "refused"
-        return T, "refined"
+        r = sg.align(self._map, geo.fine, guess, max_correspondence_distance=c.map_max_corr,
+                     num_threads=c.threads, max_iterations=c.max_iterations)
+        T = np.array(r.T_target_source, dtype=np.float64)
+        if not np.isfinite(T).all():
+            return MapAlignment(guess, "diverged")
+        cov = hessian_covariance(r.H, T, r.error, r.num_inliers, c.track_covariance_scale)
+        return MapAlignment(T, "aligned", cov, int(r.num_inliers), int(r.iterations))

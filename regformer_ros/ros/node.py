@@ -5,16 +5,23 @@
 
 Topics and services (relative names, so namespaces and remapping work):
     sub  points                     sensor_msgs/PointCloud2 (QoS: qos_reliability, qos_depth)
-    pub  regformer/relative_pose    geometry_msgs/PoseWithCovarianceStamped, one per pair
+    pub  regformer/relative_pose    geometry_msgs/PoseWithCovarianceStamped, one per verified
+                                    gap pair of the network lane
     pub  regformer/relative_pose_scans  nav_msgs/Path of two poses: which scans a pair connects
-    pub  regformer/odometry         nav_msgs/Odometry (REP-105), one per accepted scan
+    pub  regformer/odometry         nav_msgs/Odometry (REP-105), one per tracked scan
     pub  regformer/path             nav_msgs/Path, the accumulated trajectory
     pub  regformer/diagnostics      diagnostic_msgs/DiagnosticArray, every stats_interval s
     pub  /tf                        odom -> base, when publish_tf and tf2_ros is importable
     srv  regformer/reset            std_srvs/Trigger: forget all scans, restart at identity
 
-Registration (``refine``): the network proposes, GICP refines from each proposal and verifies
-(``regformer_ros.registration.pipeline``); ``refine:=none`` publishes the network's own estimate.
+Two lanes (``docs/pipeline/lanes.md``): the tracking lane (this node's worker thread) registers
+every scan against a local map from the best prediction, verifies it and publishes odometry
+and TF; the network lane (``network:=realtime``: its own process, ``odometry.lane_process``)
+runs RegFormer on the gap pairs (scan i against scan i - gap), GICP refines and verifies each,
+and its answers come back to the worker, which publishes them as relative poses and lets a
+verified pair re-anchor tracking where tracking had lost the scan. The lane takes the newest
+pair whenever it is free: tracking never waits for the network. ``network:=every_pair`` runs
+every pair before the next scan instead (deterministic; the odometry then waits for it).
 
 Relative pose: ``geometry_msgs/PoseWithCovarianceStamped`` with header.stamp = the newer scan's
 stamp and header.frame_id = the child (base) frame: the pose of the base frame at the newer
@@ -27,27 +34,27 @@ chosen over TransformStamped because it carries a covariance and because both en
 motion are the same frame id at two times, which a TransformStamped (two different frame ids,
 meant for /tf) cannot express.
 
-Covariances (6 x 6, ROS order x y z rotX rotY rotZ): the relative pose carries the GICP
+Covariances (6 x 6, ROS order x y z rotX rotY rotZ): the relative pose carries the pair GICP
 Hessian's covariance (``relative_covariance_floor`` as a floor; ``relative_covariance_diagonal``
-when there is none, i.e. with ``refine:=none``; with the local map plus the square of how far
-the map moved the pair's estimate, ``relative_covariance_map_shift``), expressed in its header
-frame; the odometry
-pose covariance is that covariance propagated along the trajectory (in the odom frame;
-``pose_covariance_diagonal`` as a floor), the twist covariance the relative one divided by dt^2
-(``twist_covariance_diagonal`` as a floor).
+when there is none, i.e. with ``refine:=none``), expressed in its header frame; the odometry
+pose covariance is the tracking steps' covariances propagated along the trajectory (in the
+odom frame; ``pose_covariance_diagonal`` as a floor), the twist covariance the last step's
+divided by dt^2 (``twist_covariance_diagonal`` as a floor).
 
-Rejected pairs (verification failed): no relative pose, no TF, no path entry; the odometry is
-the constant-velocity prediction (held after ``max_prior_gap``: it never moves back) with a
-pose covariance at least 100 times the last one that grows with the time since the last
-verified scan (``on_reject:=inflate``, default) or nothing (``on_reject:=skip``); counted in
-the diagnostics (``rejected_verification``), which report WARN with the reason during the
-outage. After ``max_outage`` seconds without a verified pair nothing is published and the
-diagnostics report ERROR. The next scans re-anchor tracking (see ``odometry.Odometry``).
+Rejected scans (tracking failed verification): no TF, no path entry; the odometry is the
+constant-velocity prediction (held after ``max_prior_gap``: it never moves back) with a pose
+covariance at least 100 times the last one that grows with the time since the last verified
+scan (``on_reject:=inflate``, default) or nothing (``on_reject:=skip``); counted in the
+diagnostics (``rejected_verification``), which report WARN with the reason during the outage.
+After ``max_outage`` seconds without a verified scan nothing is published and the diagnostics
+report ERROR. A verified network pair, or the next scans at a candidate anchor, re-anchor
+tracking (see ``odometry.Odometry``).
 
 Threads: the subscription callback (executor thread) decodes and checks each cloud, then puts
-it into a latest-wins slot (``queue_size`` scans; a full slot drops the oldest, counted); a
-worker thread takes the newest scan, runs the network and publishes. The reset service and
-the worker are serialised by a lock, so nothing computed before a reset is published after it.
+it into a latest-wins slot (``queue_size`` scans; a full slot drops the oldest, counted); the
+worker thread takes the newest scan, tracks it and publishes, and applies the network lane's
+answers as they come. The reset service and the worker are serialised by a lock, so nothing
+computed before a reset is published after it.
 
 Every parameter, its default and meaning: ``node_config.PARAMETERS`` (mirrored by
 ``config/registration_node.yaml``; a test checks they agree).
@@ -69,7 +76,9 @@ import math  # noqa: E402  (after the OpenMP policy above)
 import sys  # noqa: E402
 import threading
 import time
-from dataclasses import dataclass
+from collections import OrderedDict
+from dataclasses import dataclass, replace
+from pathlib import Path as FilePath
 from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
@@ -91,8 +100,9 @@ from ..geometry import floor_covariance
 from .msgconv import (covariance_field, ns_to_sec_nanosec, set_pose, stamp_to_ns,
                       tf_of_odometry)
 from .node_config import LIVE_PARAMETERS, PARAMETERS, ConfigError, NodeConfig
-from ..odometry.odometry import Odometry, OdometryStep, ScanRejected, frame_problem, stamp_problem
-from ..odometry.slot import LatestSlot
+from ..odometry.odometry import (Odometry, OdometryStep, PairJob, PairStep, ScanRejected,
+                                 frame_problem, stamp_problem)
+from ..odometry.slot import Inbox
 from ..odometry.stats import Stats
 from ..registration.pipeline import RegistrationPipeline, Scan
 from .pointcloud2 import PointCloud2Error, decode_scan
@@ -107,6 +117,10 @@ TOPIC_DIAGNOSTICS = "regformer/diagnostics"
 SERVICE_RESET = "regformer/reset"
 #: sensor auto: clouds tried for detection before the weights' geometry is kept
 DETECT_TRIES = 5
+#: network realtime: seconds the node waits at start for the network lane's process to load
+#: the weights before it subscribes anyway (a compile, backend aoti, can take minutes: the
+#: odometry starts without it; a bad weight file fails within this and stops the node)
+LANE_START_WAIT_S = 60.0
 
 @dataclass
 class _Received:
@@ -118,8 +132,8 @@ class _Received:
     stamp: Any            # the header stamp message (copied to every output)
     received: float       # time.monotonic() at arrival
     generation: int
-    decode_ms: float = 0.0  # PointCloud2 -> arrays
-    clean_ms: float = 0.0   # admit: finite / range checks
+    decode_ms: float = 0.0  # PointCloud2 -> arrays, and the LiDAR mount from TF
+    clean_ms: float = 0.0   # admit: finite / range checks, and sensor detection
 
 
 class RegistrationNode(Node):
@@ -131,16 +145,22 @@ class RegistrationNode(Node):
         p = self._read_parameters()
         self.cfg = p
         self._log = self.get_logger()
+        if p.weights not in ("default", "untrained") and not FilePath(p.weights).is_file():
+            raise ConfigError(f"cannot load the network: weight file not found: {p.weights}")
 
-        # The network is loaded, warmed up and run in the worker thread only: torch (eager
-        # and compiled) run from another thread than the one that loaded it measured 1.3-1.6x
-        # slower per scan (benchmarks/thread_check.py); see _start_worker.
-        self._stop = threading.Event()
-        self._start_worker(p)
         self.stats = Stats()
-        self._slot: LatestSlot[_Received] = LatestSlot(p.queue_size)
+        self._slot: Inbox[_Received] = Inbox(p.queue_size)
         self._lock = threading.Lock()
         self._generation = 0
+        self._arrival: "OrderedDict[int, float]" = OrderedDict()  # frame index -> arrival
+        self._stages: Dict[str, float] = {}
+        self._pair_stages: Dict[str, float] = {}
+        self._last_pair: Optional[PairStep] = None
+        # The tracking lane (and, with network every_pair or refine none, the network) is
+        # built and run in the worker thread only: torch run from another thread than the one
+        # that loaded it measured 1.3-1.6x slower per scan (benchmarks/thread_check.py).
+        self._stop = threading.Event()
+        self._start_worker(p)
         self._last_enqueued_stamp: Optional[int] = None
         self._enqueued_frame: Optional[str] = None
         self._path = Path()
@@ -169,7 +189,6 @@ class RegistrationNode(Node):
             # Wall (steady) clock: reports keep coming with use_sim_time and a paused /clock.
             self._stats_timer = self.create_timer(p.stats_interval, self._report_stats,
                                                   clock=Clock(clock_type=ClockType.STEADY_TIME))
-        self._last_estimate = None
         # sensor auto: the executor thread detects it on the first good clouds, the worker
         # adapts the network to it before registering the first one
         self._detect = p.sensor == "auto" and p.sensor_geometry is None
@@ -185,21 +204,16 @@ class RegistrationNode(Node):
                               "auto (not yet detected)" if self._detect else "weights")
         self._outage: Optional[Tuple[float, str]] = None   # (seconds, reason) while rejected
         self._warned_at: Dict[str, float] = {}   # kind -> monotonic time of its last warning
-        self._stages: Dict[str, float] = {}
         self.n_resets = 0
         self._initialised.set()     # the worker may take scans now
         self.sub_points = self.create_subscription(PointCloud2, TOPIC_POINTS, self._on_cloud,
                                                    in_qos)
-
-        s = self.registrar.sensor
         self._log.info(
-            f"ready: weights {self._weights_label} ({'trained' if self.registrar.trained else 'UNTRAINED'}), "
-            f"sensor {self._sensor_label} (network image {s.height}x{s.width}), device {self.registrar.device}, gap {p.gap}; "
-            f"subscribed to {self.sub_points.topic_name} ({p.qos_reliability}, depth "
-            f"{p.qos_depth}); odometry {p.odom_frame} -> "
-            f"{p.base_frame or '<lidar frame>'}; TF {'on' if self.tf_broadcaster else 'off'}; "
-            f"registration: {self.pipeline.describe()}; OpenMP wait policy "
-            f"{OMP_WAIT_POLICY}")
+            f"ready: tracking {self.tracking.describe()}; network lane {self._lane_label()}; "
+            f"sensor {self._sensor_label}, gap {p.gap}; subscribed to "
+            f"{self.sub_points.topic_name} ({p.qos_reliability}, depth {p.qos_depth}); "
+            f"odometry {p.odom_frame} -> {p.base_frame or '<lidar frame>'}; TF "
+            f"{'on' if self.tf_broadcaster else 'off'}; OpenMP wait policy {OMP_WAIT_POLICY}")
 
     # ------------------------------------------------------------------------------ parameters
     def _declare_parameters(self) -> None:
@@ -232,9 +246,10 @@ class RegistrationNode(Node):
             return SetParametersResult(successful=False, reason=str(exc))
         with self._lock:        # between two scans
             self.cfg = new
-            self.pipeline.set_refine_config(new.refine_config)
+            self.tracking.set_refine_config(self._tracking_config(new))
+            if self.lane_process is not None:
+                self.lane_process.set_refine_config(new.refine_config)
             self.odometry.set_relative_covariances(new.relative_cov, new.relative_floor)
-            self.odometry.map_disagreement = new.relative_map_shift
         changed = ", ".join(f"{p_.name}={p_.value!r}" for p_ in params)
         self._log.info(f"parameters changed: {changed} (from the next scan)")
         return SetParametersResult(successful=True)
@@ -243,22 +258,27 @@ class RegistrationNode(Node):
         return NodeConfig.from_parameters(
             {name: self.get_parameter(name).value for name in PARAMETERS})
 
+    @staticmethod
+    def _tracking_config(p: NodeConfig):
+        """The tracking lane's GICP settings: the node's, on ``tracking_threads``."""
+        return replace(p.refine_config, threads=p.tracking_threads)
+
     def _load_registrar(self, p: NodeConfig):
+        """The network in this process (network every_pair, or refine none)."""
         from ..registration.registrar import Registrar, WeightsError
 
         sensor = p.sensor_geometry
-        weights = p.weights
+        weights = None if p.weights == "untrained" else p.weights
         try:
-            if weights == "untrained":
-                reg = Registrar.load(None, p.device, sensor, p.min_points,
-                                     backend=p.backend, compiled_dir=p.compiled_dir or None)
-                self._weights_label = "untrained (seeded)"
-            else:
-                reg = Registrar.load(weights, p.device, sensor, p.min_points,
-                                     backend=p.backend, compiled_dir=p.compiled_dir or None)
-                self._weights_label = str(reg.weights_path) if reg.weights_path else weights
+            reg = Registrar.load(weights, p.device, sensor, p.min_points,
+                                 backend=p.backend, compiled_dir=p.compiled_dir or None)
         except (WeightsError, RuntimeError, ValueError) as exc:
             raise ConfigError(f"cannot load the network: {exc}") from None
+        self._lane_info = {"trained": bool(reg.trained), "backend": reg.backend,
+                           "weights": ("untrained (seeded)" if weights is None else
+                                       str(reg.weights_path or weights)),
+                           "device": str(reg.device),
+                           "image": f"{reg.sensor.height}x{reg.sensor.width}"}
         self.get_logger().info(reg.backend_note)
         if sensor is not None:
             self.get_logger().info(f"sensor {p.sensor} (given): "
@@ -266,7 +286,7 @@ class RegistrationNode(Node):
         if not reg.trained:
             self.get_logger().warning(
                 "the network weights are UNTRAINED (shipped weights missing or "
-                "weights:=untrained): the node runs, but its poses are meaningless")
+                "weights:=untrained): the node runs, but its relative poses are meaningless")
         # Warm-up pass: the first forward pass pays one-off initialisation costs.
         rng = np.random.default_rng(0)
         pts = rng.normal(size=(max(2000, 2 * p.min_points), 3)).astype(np.float32) * 10.0
@@ -275,6 +295,63 @@ class RegistrationNode(Node):
         except Exception as exc:  # noqa: BLE001 - a warm-up failure is reported, not fatal
             self.get_logger().warning(f"warm-up registration failed: {exc}")
         return reg
+
+    def _start_lane_process(self, p: NodeConfig):
+        """network realtime: the network lane in its own process; waits up to
+        LANE_START_WAIT_S for it to load (ConfigError when it fails to)."""
+        from ..odometry.lane_process import LaneError, LaneProcess, LaneSpec
+
+        spec = LaneSpec(weights=p.weights, device=p.device, sensor=p.sensor_geometry,
+                        min_points=p.min_points, backend=p.backend,
+                        compiled_dir=p.compiled_dir or None,
+                        mount=self.tracking.mount_rotation, refine=p.refine,
+                        refine_config=p.refine_config, torch_threads=p.torch_threads,
+                        refine_threads=p.refine_config.threads, nice=p.network_nice,
+                        cache_scans=2 * p.gap + 6)
+        lane = LaneProcess(spec, on_result=self._on_lane_answer, on_log=self._on_lane_log)
+        try:
+            info = lane.wait_ready(LANE_START_WAIT_S)
+        except LaneError as exc:
+            if lane.error is None:        # still loading: the odometry starts without it
+                self.get_logger().warning(f"{exc}: the odometry starts now, the network lane "
+                                          "when it is loaded")
+                return lane
+            lane.close()
+            raise ConfigError(f"cannot load the network: {exc}") from None
+        self._lane_ready(info)
+        return lane
+
+    def _lane_ready(self, info: Dict[str, Any]) -> None:
+        self._lane_info = info
+        for note in info.get("notes", ()):
+            self._log.info(f"network lane: {note}")
+        self._log.info(
+            f"network lane ready (pid {info['pid']}, {info['torch_threads']} torch thread(s), "
+            f"loaded in {info['load_s']:.1f} s): weights {info['weights']} "
+            f"({'trained' if info['trained'] else 'UNTRAINED'}), image {info['image']}, "
+            f"device {info['device']}, backend {info['backend']}; {info['describe']}")
+        if not info["trained"]:
+            self._log.warning("the network weights are UNTRAINED (shipped weights missing or "
+                              "weights:=untrained): its relative poses are meaningless")
+
+    def _on_lane_log(self, level: int, line: str) -> None:
+        import logging
+        if level >= logging.ERROR:
+            self._log.error(line)
+        else:
+            self._log.info(f"network lane: {line}")
+
+    def _on_lane_answer(self, job: PairJob, estimate: Any, lane_ms: float) -> None:
+        """The lane's feeder thread: hand the answer to the worker (never dropped)."""
+        self._slot.put_answer((job, estimate, lane_ms))
+
+    def _lane_label(self) -> str:
+        if self.cfg.network == "off":
+            return "off"
+        if self.lane_process is not None:
+            return (f"realtime (its own process, nice +{self.cfg.network_nice}: the newest gap "
+                    "pair whenever it is free)")
+        return "every_pair (every gap pair before the next scan: the odometry waits for it)"
 
     def _make_tf_listener(self, p: NodeConfig):
         """A TF buffer + listener for the LiDAR mount, where tf2_ros exists and is wanted."""
@@ -417,7 +494,7 @@ class RegistrationNode(Node):
             self._warn_identity_mount(frame_id)
         t_clean = time.perf_counter()
         try:
-            admitted = self.pipeline.admit(decoded.xyz, stamp_ns, frame_id,
+            admitted = self.tracking.admit(decoded.xyz, stamp_ns, frame_id,
                                            times=decoded.times)
         except ValueError as exc:
             self._skip("points", f"skipping a cloud at {stamp_ns * 1e-9:.3f} s: {exc}")
@@ -500,62 +577,101 @@ class RegistrationNode(Node):
 
     def _apply_detection(self) -> None:
         """Worker thread: adapt the network to the detected sensor (once) and to a mount
-        found in TF."""
+        found in TF (the lane's process, or the network here)."""
         mount = self._mount[:3, :3]
-        if not np.array_equal(mount, self._adapted_mount) and self.registrar.lidar is not None \
+        if not np.array_equal(mount, self._adapted_mount) \
                 and (self._sensor_applied or self._detection is None):
             self._adapted_mount = mount.copy()
-            self._log.info(f"network adapted to the mount from TF: "
-                           f"{self.registrar.adapt_to(self.registrar.lidar, mount)}")
+            line = self._adapt_network(None, mount)
+            if line:
+                self._log.info(f"network adapted to the mount from TF: {line}")
         det = self._detection
         if det is None or self._sensor_applied:
             return
         self._sensor_applied = True
         self._adapted_mount = mount.copy()
         geometry, how = det
-        line = self.registrar.adapt_to(geometry, mount)
+        line = self._adapt_network(geometry, mount)
         self._sensor_label = how.split(":")[0]
-        self._log.info(f"sensor detected: {how}; {line} (sensor:=NAME or sensor_rows / "
-                       "sensor_fov set it instead)")
+        self._log.info(f"sensor detected: {how}" + (f"; {line}" if line else "")
+                       + " (sensor:=NAME or sensor_rows / sensor_fov set it instead)")
+
+    def _adapt_network(self, geometry: Any, mount: np.ndarray) -> str:
+        """The network's image for this LiDAR geometry (None: the one it has) and mount ->
+        a log line ("" when the lane's process answers it in its own log line)."""
+        if self.lane_process is not None:
+            self.lane_process.set_sensor(geometry, self.tracking.mount_rotation)
+            return ""
+        reg = self.registrar
+        if reg is None:
+            return ""
+        if geometry is None:
+            if reg.lidar is None:
+                return ""
+            geometry = reg.lidar
+        return reg.adapt_to(geometry, mount)
 
     # --------------------------------------------------------------------------- worker thread
     def _start_worker(self, p: NodeConfig) -> None:
-        """Start the worker thread; it builds registrar, pipeline and odometry, then serves.
-
-        Returns once they are built; raises what building raised (ConfigError ...)."""
+        """Start the worker thread; it builds the tracking lane (and the network where it
+        runs in this process), then serves. Returns once they are built; raises what building
+        raised (ConfigError ...). The network lane's process (network realtime) is started
+        here too."""
         ready = threading.Event()
         self._initialised = threading.Event()
         self._init_error: Optional[BaseException] = None
         self._worker = threading.Thread(target=self._work, args=(p, ready),
-                                        name="regformer-worker", daemon=True)
+                                        name="regformer-tracking", daemon=True)
         self._worker.start()
         ready.wait()
         if self._init_error is not None:
             self._worker.join(timeout=5.0)
             raise self._init_error
+        self.lane_process = None
+        if p.network == "realtime" and p.refine != "none":
+            try:
+                self.lane_process = self._start_lane_process(p)
+            except BaseException:
+                self._stop.set()
+                self._slot.close()
+                self._worker.join(timeout=5.0)
+                raise
 
     def _build(self, p: NodeConfig) -> None:
-        """Worker thread: registrar (loaded and warmed up here), pipeline, odometry."""
+        """Worker thread: the tracking lane's pipeline and odometry; the network here where
+        it runs in this thread (network every_pair, or refine none)."""
+        from ..odometry.lanes import NetworkLane
         from ..registration.registrar import flush_denormals
 
         flush_denormals()   # this thread's OpenMP pool inherits FTZ / DAZ (see flush_denormals)
-        if p.torch_threads > 0:
-            import torch
-            torch.set_num_threads(p.torch_threads)
-        self.registrar = self._load_registrar(p)
+        self._lane_info: Dict[str, Any] = {}
+        here = p.refine == "none" or p.network == "every_pair"
+        self.registrar = None
         try:
-            self.pipeline = RegistrationPipeline(self.registrar, refine=p.refine,
-                                                 refine_config=p.refine_config,
-                                                 odometry=p.odometry_mode)
+            if here:
+                if p.torch_threads > 0:
+                    import torch
+                    torch.set_num_threads(p.torch_threads)
+                self.registrar = self._load_registrar(p)
+                # one pipeline for both lanes: each scan's preprocessing and encoding shared
+                self.pipeline = RegistrationPipeline(self.registrar, refine=p.refine,
+                                                     refine_config=self._tracking_config(p),
+                                                     odometry=p.odometry_mode)
+                self.tracking = self.pipeline
+            else:
+                self.tracking = RegistrationPipeline(None, refine="gicp",
+                                                     refine_config=self._tracking_config(p),
+                                                     seeds=("prior", "identity"),
+                                                     odometry=p.odometry_mode)
+                self.pipeline = None
         except (ValueError, RuntimeError) as exc:
             raise ConfigError(f"cannot build the registration pipeline: {exc}") from None
-        self.odometry = Odometry(self.pipeline, gap=p.gap, extrinsic=p.extrinsic,
+        self.odometry = Odometry(self.tracking, gap=p.gap, extrinsic=p.extrinsic,
                                  relative_fallback=p.relative_cov,
                                  relative_floor=p.relative_floor,
                                  max_prior_gap_s=p.max_prior_gap, deskew=p.deskew,
-                                 deskew_passes=p.deskew_passes, network=p.network,
-                                 network_every=p.network_every, heading=p.heading,
-                                 map_disagreement=p.relative_map_shift)
+                                 deskew_passes=p.deskew_passes, heading=p.heading)
+        self.lane = NetworkLane(self.pipeline) if here and p.network != "off" else None
 
     def _work(self, p: NodeConfig, ready: threading.Event) -> None:
         try:
@@ -568,95 +684,150 @@ class RegistrationNode(Node):
         while not self._initialised.wait(0.1):   # publishers and slot come after the build
             if self._stop.is_set():
                 return
+        lane_was_ready = self.lane_process is None or self.lane_process.ready
         while not self._stop.is_set():
-            scan = self._slot.get(timeout=0.2)
-            if scan is None:
+            item = self._slot.get_any(timeout=0.2)
+            if not lane_was_ready and self.lane_process.ready:
+                lane_was_ready = True
+                self._lane_ready(self.lane_process.info)
+            if item is None:
                 continue
-            taken = time.monotonic()
+            kind, payload = item
             try:
                 with self._lock:
-                    if scan.generation != self._generation:
-                        continue  # taken before a reset: belongs to the forgotten odometry
-                    self._apply_detection()
-                    t0 = time.perf_counter()
-                    try:
-                        step = self.odometry.process(scan.scan, scan.stamp_ns, scan.frame_id)
-                    except ScanRejected as exc:
-                        self._skip(exc.kind, f"skipping the scan at "
-                                             f"{scan.stamp_ns * 1e-9:.3f} s: {exc}",
-                                   warn_as="registration")
-                        continue
-                    if not step.accepted:
-                        self._skip("verification")
-                        self._outage = (step.outage_s, step.reason)
-                        silent = step.outage_s > self.cfg.max_outage
-                        publish = self.cfg.on_reject == "inflate" and not silent
-                        self._warn(
-                            "registration", f"pair at {scan.stamp_ns * 1e-9:.3f} s rejected by verification: "
-                            f"{step.reason}; " + (
-                                "odometry published with inflated covariance" if publish else
-                                f"no verified pair for {step.outage_s:.1f} s > max_outage "
-                                f"{self.cfg.max_outage:g} s: no odometry published" if silent
-                                else "no odometry published"))
-                        if publish:
-                            self._publish(step, scan)
-                        continue
-                    self._outage = None
-                    stages = self._stage_split(scan, step, (time.perf_counter() - t0) * 1e3)
-                    # arrival -> taken by this thread, beyond decoding and cleaning
-                    stages["queue_ms"] = max(0.0, (taken - scan.received) * 1e3
-                                             - scan.decode_ms - scan.clean_ms)
-                    if step.heading_note:
-                        self._log.info(step.heading_note)
-                    if step.reanchored:
-                        self._log.info(f"tracking re-anchored at {scan.stamp_ns * 1e-9:.3f} s "
-                                       "after rejected scans")
-                    t_pub = time.perf_counter()
-                    latency_ms = self._publish(step, scan)
-                    stages["publish_ms"] = (time.perf_counter() - t_pub) * 1e3
-                    self._stages = stages   # replaced whole: the stats timer reads it
-                    self.stats.add_processed(latency_ms, step.registration_ms
-                                             if step.relative is not None else None)
-                    self._last_estimate = step.estimate
+                    if kind == "answer":
+                        self._pair(*payload)
+                    elif payload.generation == self._generation:
+                        self._track(payload)      # else taken before a reset: forgotten
             except Exception as exc:  # noqa: BLE001 - the worker must survive anything
-                self._skip("registration")
-                self._log.error(f"scan at {scan.stamp_ns * 1e-9:.3f} s failed: "
-                                f"{type(exc).__name__}: {exc}", throttle_duration_sec=1.0)
+                if kind == "scan":
+                    self._skip("registration")
+                self._log.error(f"{'scan at ' + format(payload.stamp_ns * 1e-9, '.3f') + ' s' if kind == 'scan' else 'a network pair'} "
+                                f"failed: {type(exc).__name__}: {exc}",
+                                throttle_duration_sec=1.0)
+
+    def _track(self, scan: _Received) -> None:
+        """Worker thread, under the lock: the tracking lane on one scan, its outputs, its gap
+        pair to the network lane."""
+        taken = time.monotonic()
+        self._apply_detection()
+        t0 = time.perf_counter()
+        try:
+            step = self.odometry.process(scan.scan, scan.stamp_ns, scan.frame_id)
+        except ScanRejected as exc:
+            self._skip(exc.kind, f"skipping the scan at {scan.stamp_ns * 1e-9:.3f} s: {exc}",
+                       warn_as="registration")
+            return
+        self._arrival[step.index] = scan.received
+        while len(self._arrival) > self.odometry.gap + 64:
+            self._arrival.popitem(last=False)
+        if not step.accepted:
+            self._skip("verification")
+            self._outage = (step.outage_s, step.reason)
+            silent = step.outage_s > self.cfg.max_outage
+            publish = self.cfg.on_reject == "inflate" and not silent
+            self._warn(
+                "registration", f"scan at {scan.stamp_ns * 1e-9:.3f} s rejected by tracking: "
+                f"{step.reason}; " + (
+                    "odometry published with inflated covariance" if publish else
+                    f"no verified scan for {step.outage_s:.1f} s > max_outage "
+                    f"{self.cfg.max_outage:g} s: no odometry published" if silent
+                    else "no odometry published"))
+            if publish:
+                self._publish(step, scan)
+        else:
+            self._outage = None
+            stages = self._stage_split(scan, step, (time.perf_counter() - t0) * 1e3)
+            # arrival -> taken by this thread, beyond decoding and cleaning
+            stages["queue_ms"] = max(0.0, (taken - scan.received) * 1e3
+                                     - scan.decode_ms - scan.clean_ms)
+            if step.heading_note:
+                self._log.info(step.heading_note)
+            if step.reanchored:
+                self._log.info(f"tracking re-anchored at {scan.stamp_ns * 1e-9:.3f} s "
+                               "after rejected scans")
+            t_pub = time.perf_counter()
+            latency_ms = self._publish(step, scan)
+            stages["publish_ms"] = (time.perf_counter() - t_pub) * 1e3
+            self._stages = stages   # replaced whole: the stats timer reads it
+            self.stats.add_processed(latency_ms, step.registration_ms)
+        if step.job is not None:
+            self._offer(step.job)
+
+    def _offer(self, job: PairJob) -> None:
+        """A gap pair to the network lane: its process (latest wins), or here, now."""
+        if self.lane_process is not None:
+            if self.lane_process.alive:
+                dropped = self.lane_process.offer(job)
+                self.stats.add_pair_offered(dropped is not None)
+            return
+        if self.lane is None:
+            return
+        self.stats.add_pair_offered()
+        t0 = time.perf_counter()
+        est = self.lane.register(job)
+        self._pair(job, est, (time.perf_counter() - t0) * 1e3)
+
+    def _pair(self, job: PairJob, estimate: Any, lane_ms: float) -> None:
+        """Worker thread, under the lock: a network-lane answer -> relative pose published
+        (and tracking re-anchored, where the pair says so)."""
+        pair = self.odometry.apply(job, estimate)
+        if pair is None:
+            return                           # from before a reset
+        published = False
+        if pair.accepted:
+            self._publish_pair(pair)
+            published = True
+            if pair.reanchored:
+                self._outage = None
+                self._log.info(f"tracking re-anchored at {pair.source_stamp_ns * 1e-9:.3f} s "
+                               f"by a network pair (from the scan at "
+                               f"{pair.target_stamp_ns * 1e-9:.3f} s)")
+        elif pair.verified:
+            self._warn("pair", f"gap pair at {pair.source_stamp_ns * 1e-9:.3f} s not "
+                               f"published: {pair.reason}")
+        arrived = self._arrival.get(pair.source_index)
+        lag_ms = (time.monotonic() - arrived) * 1e3 if arrived is not None else float("nan")
+        self.stats.add_pair(lag_ms, lane_ms, published)
+        self._pair_stages = {**pair.stage_ms(), "lane_ms": lane_ms, "lag_ms": lag_ms}
+        self._last_pair = pair
 
     @staticmethod
     def _stage_split(scan: _Received, step: OdometryStep, process_ms: float) -> Dict[str, float]:
-        """Milliseconds of one processed scan per stage (what ``regformer bench`` prints)."""
+        """Milliseconds of one tracked scan per stage (what ``regformer bench`` prints)."""
         return {"decode_ms": scan.decode_ms, "clean_ms": scan.clean_ms, **step.stage_ms(),
                 "process_ms": process_ms,
                 "scan_ms": scan.decode_ms + scan.clean_ms + process_ms}
 
-    def _child_frame(self, step: OdometryStep) -> str:
-        return self.cfg.base_frame or step.frame_id
+    def _child_frame(self, frame_id: str) -> str:
+        return self.cfg.base_frame or frame_id
+
+    def _publish_pair(self, pair: PairStep) -> None:
+        """A verified gap pair: its relative pose, preceded by the two scans it connects."""
+        child = self._child_frame(pair.frame_id)
+        rel = PoseWithCovarianceStamped()
+        rel.header.stamp.sec, rel.header.stamp.nanosec = ns_to_sec_nanosec(pair.source_stamp_ns)
+        rel.header.frame_id = child
+        set_pose(rel.pose.pose, pair.relative)
+        rel.pose.covariance = covariance_field(pair.relative_cov)
+        # which two scans: the older one (the target, identity) and the newer one
+        scans = Path()
+        scans.header = rel.header
+        older, newer = PoseStamped(), PoseStamped()
+        older.header.frame_id = newer.header.frame_id = child
+        older.header.stamp.sec, older.header.stamp.nanosec = ns_to_sec_nanosec(
+            pair.target_stamp_ns)
+        older.pose.orientation.w = 1.0
+        newer.header.stamp = rel.header.stamp
+        newer.pose = rel.pose.pose
+        scans.poses = [older, newer]
+        self.pub_relative_scans.publish(scans)
+        self.pub_relative.publish(rel)
 
     def _publish(self, step: OdometryStep, scan: _Received) -> float:
-        """Publish the outputs of one scan -> latency (ms) from arrival to odometry sent."""
-        child = self._child_frame(step)
+        """Publish the odometry of one scan -> latency (ms) from arrival to odometry sent."""
+        child = self._child_frame(step.frame_id)
         odom_frame = self.cfg.odom_frame
-        if step.relative is not None:
-            rel = PoseWithCovarianceStamped()
-            rel.header.stamp = scan.stamp
-            rel.header.frame_id = child
-            set_pose(rel.pose.pose, step.relative)
-            rel.pose.covariance = covariance_field(step.relative_cov)
-            # which two scans: the older one (the target, identity) and the newer one
-            pair = Path()
-            pair.header = rel.header
-            older, newer = PoseStamped(), PoseStamped()
-            older.header.frame_id = newer.header.frame_id = child
-            older.header.stamp.sec, older.header.stamp.nanosec = ns_to_sec_nanosec(
-                step.target_stamp_ns)
-            older.pose.orientation.w = 1.0
-            newer.header.stamp = scan.stamp
-            newer.pose = rel.pose.pose
-            pair.poses = [older, newer]
-            self.pub_relative_scans.publish(pair)
-            self.pub_relative.publish(rel)
-
         odo = OdometryMsg()
         odo.header.stamp = scan.stamp
         odo.header.frame_id = odom_frame
@@ -703,11 +874,14 @@ class RegistrationNode(Node):
     # ------------------------------------------------------------------------ reset and stats
     def _reset_state(self, why: str) -> Tuple[int, int]:
         """Forget every scan (reset service, stamps jumping back, a new frame id) -> (scans,
-        pending scans) forgotten. The next scan starts at the identity pose."""
+        pending scans) forgotten. The next scan starts at the identity pose; the network
+        lane's answers to earlier pairs are dropped."""
         with self._lock:
             forgotten = self.odometry.n_frames
             self.odometry.reset()
             pending = self._slot.clear()
+            if self.lane_process is not None:
+                self.lane_process.clear()
             self._generation += 1
             self._last_enqueued_stamp = None
             self._enqueued_frame = None
@@ -715,6 +889,7 @@ class RegistrationNode(Node):
             self._path.header.frame_id = self.cfg.odom_frame
             self._path_sent_ns = None
             self._outage = None
+            self._arrival.clear()
             self.n_resets += 1
         self._log.warning(f"{why}: odometry reset ({forgotten} scans and {pending} pending "
                           "forgotten; the next scan starts at the identity pose)")
@@ -727,6 +902,29 @@ class RegistrationNode(Node):
         response.message = (f"odometry reset: {forgotten} scans and {pending} pending "
                             "forgotten; the next scan starts at the identity pose")
         return response
+
+    def _network_state(self) -> Tuple[List[str], Dict[str, Any]]:
+        """The network lane's problems (for the status message) and values."""
+        problems: List[str] = []
+        info = self._lane_info
+        lp = self.lane_process
+        values: Dict[str, Any] = {"network": self.cfg.network}
+        if lp is not None:
+            values.update(network_lane_alive=str(lp.alive).lower(),
+                          network_lane_ready=str(lp.ready).lower(),
+                          network_lane_busy=str(lp.busy).lower())
+            if not lp.alive:
+                problems.append(f"network lane stopped: {lp.error or 'its process exited'}; "
+                                "odometry goes on without relative poses")
+            elif not lp.ready:
+                problems.append("network lane still loading (no relative poses yet)")
+        if info:
+            values.update(weights=info.get("weights", ""), trained=str(info.get(
+                "trained", False)).lower(), backend=info.get("backend", ""),
+                network_image=info.get("image", ""))
+            if not info.get("trained", True):
+                problems.append("weights untrained")
+        return problems, values
 
     def _report_stats(self) -> None:
         snap = self.stats.snapshot()
@@ -742,20 +940,27 @@ class RegistrationNode(Node):
             # queued), so the output lags by at most one scan's processing
             problems.append(f"falling behind: {rate_out:.1f} of {rate_in:.1f} Hz processed, "
                             f"{snap.window_dropped} stale scans dropped (latest wins)")
-        if not self.registrar.trained:
-            problems.append("weights untrained")
+        lane_problems, lane_values = self._network_state()
+        problems += lane_problems
+        share = snap.pair_share
+        if snap.window_pairs_offered and share < 0.5 and self.lane_process is not None \
+                and self.lane_process.alive:
+            problems.append(f"the network lane answers {100 * share:.0f} % of the gap pairs "
+                            "(the CPU is short: tracking keeps its rate, the network's share "
+                            "falls)")
         outage = self._outage
         error = False
         if outage is not None:
             t, why = outage
             error = t > self.cfg.max_outage
-            problems.append(f"no verified pair for {t:.1f} s (last reason: {why}); " + (
+            problems.append(f"no verified scan for {t:.1f} s (last reason: {why}); " + (
                 f"odometry silent (> max_outage {self.cfg.max_outage:g} s)" if error else
                 "odometry is a prediction with inflated covariance"
                 if self.cfg.on_reject == "inflate" else "odometry not published"))
         status.level = (DiagnosticStatus.ERROR if error else
                         DiagnosticStatus.WARN if problems else DiagnosticStatus.OK)
         status.message = "; ".join(problems) if problems else "ok"
+        odo = self.odometry
         values = {
             "received": snap.received, "processed": snap.processed, "dropped": snap.dropped,
             "rejected": snap.rejected, "drop_rate": f"{snap.drop_rate:.4f}",
@@ -770,27 +975,36 @@ class RegistrationNode(Node):
             "latency_ms_median_total": f"{snap.latency_ms_median_total:.2f}",
             "registration_ms_mean": f"{snap.registration_ms_mean:.2f}",
             "registration_ms_max": f"{snap.registration_ms_max:.2f}",
-            "frames": self.odometry.n_frames, "gap": self.cfg.gap,
-            "refine": self.cfg.refine, "reanchored": self.odometry.n_reanchored,
-            "odometry_mode": self.pipeline.odometry_mode, "resets": self.n_resets,
-            "map_refined": self.odometry.map.n_refined,
-            "map_corrections_refused": self.odometry.map.n_refused,
+            "frames": odo.n_frames, "gap": self.cfg.gap,
+            "refine": self.cfg.refine, "reanchored": odo.n_reanchored,
+            "odometry_mode": self.tracking.odometry_mode, "resets": self.n_resets,
+            "map_scans": len(odo.map),
             "outage_s": f"{outage[0]:.2f}" if outage is not None else "0",
-            "network": self.cfg.network, "network_runs": self.odometry.n_network,
-            "weights": self._weights_label, "trained": str(self.registrar.trained).lower(),
-            "sensor": self._sensor_label,
+            "pairs_offered": snap.pairs_offered, "pairs_answered": snap.pairs_answered,
+            "pairs_published": snap.pairs_published, "pairs_dropped": snap.pairs_dropped,
+            "pairs_inconsistent": odo.n_pairs_inconsistent,
+            "pairs_reanchored": odo.n_pairs_reanchored,
+            "window_pairs_offered": snap.window_pairs_offered,
+            "window_pairs_answered": snap.window_pairs_answered,
+            "pair_share": f"{snap.pair_share:.3f}",
+            "pair_lag_ms_median": f"{snap.pair_lag_ms_median:.2f}",
+            "lane_ms_median": f"{snap.lane_ms_median:.2f}",
+            "sensor": self._sensor_label, **lane_values,
         }
         for kind, n in snap.rejected_by_kind.items():
             values[f"rejected_{kind}"] = n
-        values["backend"] = self.registrar.backend
-        est = self._last_estimate
-        if est is not None:  # the last accepted pair's stage split and verification score
-            values.update({"last_network_ms": f"{est.network_ms:.2f}",
-                           "last_preprocess_ms": f"{est.preprocess_ms:.2f}",
-                           "last_refine_ms": f"{est.refine_ms:.2f}",
-                           "last_score": f"{est.score:.3f}", "last_seed": est.seed})
-        # the last processed scan's time per stage (decode ... map; scan_ms = all of them)
+        pair = self._last_pair
+        if pair is not None:  # the last answered pair's verdict and score
+            values.update({"last_pair_score": f"{getattr(pair.estimate, 'score', float('nan')):.3f}",
+                           "last_pair_seed": getattr(pair.estimate, "seed", ""),
+                           "last_pair_published": str(pair.accepted).lower()})
+        step = odo.last_step
+        if step is not None:
+            values["last_track_score"] = f"{step.score:.3f}"
+        # the last tracked scan's time per stage (decode ... map; scan_ms = all of them), and
+        # the last pair's in the network lane (projection ... refine; lane_ms, lag_ms)
         values.update({f"last_{k}": f"{v:.2f}" for k, v in self._stages.items()})
+        values.update({f"last_pair_{k}": f"{v:.2f}" for k, v in self._pair_stages.items()})
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
@@ -798,10 +1012,13 @@ class RegistrationNode(Node):
         self.pub_diag.publish(arr)
 
     def close(self) -> None:
-        """Stop the worker thread (pending scans are discarded)."""
+        """Stop the worker thread and the network lane's process (pending scans are
+        discarded)."""
         self._stop.set()
         self._slot.close()
         self._worker.join(timeout=5.0)
+        if getattr(self, "lane_process", None) is not None:
+            self.lane_process.close()
 
 
 def usage() -> str:

@@ -16,7 +16,8 @@ import numpy as np
 
 from ..geometry import extrinsic_matrix
 from ..odometry.odometry import DEFAULT_RELATIVE_FALLBACK, DEFAULT_RELATIVE_FLOOR
-from ..registration.pipeline import NETWORK_MODES, ODOMETRY_MODES
+from ..odometry.lanes import NETWORK_MODES
+from ..registration.pipeline import ODOMETRY_MODES
 from ..registration.refine import REFINE_MODES, RefineConfig
 
 #: name -> (default, meaning). The single list of the node's parameters (README table source).
@@ -35,8 +36,9 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
                                "from the preset or detection"),
     "sensor_columns": (0, "firings per revolution; 0 = from the preset or detection"),
     "min_points": (100, "scans with fewer finite, non-zero points are skipped"),
-    "gap": (1, "pair each scan with the scan this many accepted scans before it (10 = the "
-               "paper's protocol); the first scans pair with the first scan"),
+    "gap": (1, "the network lane pairs each scan with the scan this many verified scans "
+               "before it (10 = the paper's protocol; the first scans pair with the first "
+               "scan); odometry is tracked on every scan whatever the gap"),
     "odom_frame": ("odom", "header.frame_id of odometry, path and TF (REP-105)"),
     "base_frame": ("base_link", "child_frame_id of odometry and TF; '' = report the LiDAR "
                                 "frame itself (extrinsic must then be identity)"),
@@ -58,27 +60,32 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
                         "minutes on 2 cores, once); eager = plain PyTorch"),
     "compiled_dir": ("", "cache folder of compiled networks; '' = $REGFORMER_CACHE or "
                          "~/.cache/regformer_ros"),
-    "refine": ("gicp", "gicp: the network proposes, GICP refines and verifies each pair; "
-                       "none: publish the network's estimate unverified"),
-    "network": ("always", "always: RegFormer proposes on every pair (the default); on_demand: "
-                          "the constant-velocity prior alone where it verifies clearly, the "
-                          "network where it does not, at the start, after a stamp gap, a drop "
-                          "or a rejected pair, and every network_every-th pair (less CPU; "
-                          "README, 'Speed')"),
-    "network_every": (10, "with network on_demand: run the network at least every this many "
-                          "pairs"),
+    "refine": ("gicp", "gicp: the network proposes, GICP refines and verifies each gap pair; "
+                       "none: publish the network's estimate unverified (the network then "
+                       "registers every scan for the odometry too, in the tracking lane)"),
+    "network": ("realtime", "the network lane (RegFormer + GICP on the gap pairs): realtime = "
+                            "in its own process beside the tracking lane, on the newest gap "
+                            "pair whenever it is free (odometry never waits for it); "
+                            "every_pair = every gap pair, in order, before the next scan "
+                            "(deterministic; the odometry waits); off = tracking alone, no "
+                            "relative poses"),
+    "network_nice": (10, "niceness added to the network lane's process (realtime): when the "
+                         "CPU is short, tracking keeps its rate and the lane's share falls"),
     "heading": ("auto", "the driving direction in the LiDAR frame, which the network's input is "
                         "turned by (its weights learnt a forward-looking LiDAR): auto measures "
                         "it from the first 2 m of verified motion and leaves a LiDAR within 20 "
                         "deg of forward as it is; off; or degrees about z as a string, e.g. "
                         "'124'"),
-    "odometry_mode": ("local_map", "local_map: refine each verified pair against a local map "
-                                   "of recent scans (less drift); pairs: chain the pair "
-                                   "estimates"),
+    "odometry_mode": ("local_map", "how the tracking lane registers each scan: local_map = "
+                                   "against a local map of recent verified scans (VGICP, "
+                                   "1 m voxels); pairs = against the previous verified scan "
+                                   "(GICP coarse to fine)"),
     "fine_voxel": (RefineConfig.fine_voxel, "GICP fine-stage voxel size, metres"),
     "refine_max_range": (RefineConfig.max_range, "GICP uses points within this horizontal "
                                                  "range, metres"),
-    "refine_threads": (RefineConfig.threads, "small_gicp threads"),
+    "refine_threads": (1, "small_gicp threads of the network lane's pair GICP"),
+    "tracking_threads": (1, "small_gicp threads of the tracking lane (preprocessing, map "
+                            "alignment, verification)"),
     "min_structure_inliers": (RefineConfig.min_structure_inliers,
                               "verification: reject a pair when fewer of the source's structure "
                               "points (walls, poles: not ground) lie within inlier_distance of "
@@ -97,13 +104,13 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
                                               "translation sigma exceeds this, metres"),
     "max_sigma_deg": (RefineConfig.max_sigma_deg, "verification: reject a degenerate pair "
                                                   "whose rotation sigma exceeds this, degrees"),
-    "on_reject": ("inflate", "odometry of a scan whose pair fails verification: inflate = "
+    "on_reject": ("inflate", "odometry of a scan tracking could not verify: inflate = "
                              "publish the constant-velocity prediction with a covariance >= 100x "
                              "the last one, growing with the time since the last verified "
                              "scan; skip = publish nothing"),
-    "max_outage": (1.0, "seconds: once no pair has verified for longer, odometry is not "
+    "max_outage": (1.0, "seconds: once no scan has verified for longer, odometry is not "
                         "published at all (whatever on_reject says) and the diagnostics "
-                        "report ERROR, until a pair verifies again"),
+                        "report ERROR, until a scan verifies again"),
     "max_free_space": (RefineConfig.max_free_space,
                        "verification: reject a pair when more than this fraction of the "
                        "source's structure lies where the target scan saw through (free "
@@ -135,12 +142,6 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
     "relative_covariance_floor": (list(DEFAULT_RELATIVE_FLOOR),
                                   "floor of the relative pose covariance diagonal (GICP's "
                                   "Hessian covariance can be optimistic)"),
-    "relative_covariance_map_shift": (True, "with odometry_mode local_map: add to the "
-                                            "published relative covariance the square of "
-                                            "how far the local map moved the pair's "
-                                            "estimate, per axis (the published motion is "
-                                            "the map's; the Hessian covariance is the "
-                                            "pair's)"),
     "on_time_jump": ("reset", "a cloud stamped more than time_jump_threshold s BEFORE the last "
                               "one (a bag that loops or restarts): reset = reset the odometry "
                               "and start over from it; reject = skip it (and every cloud until "
@@ -153,19 +154,19 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
     "deskew": (True, "motion-compensate clouds that carry per-point times (Velodyne time, "
                      "Ouster t, Hesai timestamp, Livox offset_time) with the last motion, to "
                      "mid-sweep, before registration; clouds without times are untouched"),
-    "deskew_passes": (2, "1: deskew with the previous velocity only; 2: again with the pair's "
-                         "own motion before the local-map refinement (about 33 ms more per "
-                         "scan on 2 cores, 2-3x smaller rotation error on rolling-shutter "
-                         "scans)"),
+    "deskew_passes": (1, "1: deskew with the predicted velocity only; 2: again with the "
+                         "scan's own tracked motion, aligned once more (a second GICP "
+                         "preprocessing per scan; for rolling-shutter scans at speed)"),
     "max_prior_gap": (1.0, "seconds: after a larger gap in the stream the constant-velocity "
-                           "prior is not used (the motion since is unknown); the network and "
-                           "the identity still propose"),
+                           "prediction is not used (the motion since is unknown): tracking "
+                           "starts from the last pose, and a network pair re-anchors it if "
+                           "that fails"),
     "publish_tf": (True, "broadcast odom -> base on /tf (needs tf2_ros; off with a log line "
                          "where it is not installed)"),
     "qos_reliability": ("best_effort", "input QoS: best_effort (sensor data) or reliable "
                                        "(bag replays of big clouds)"),
     "qos_depth": (5, "input QoS history depth"),
-    "queue_size": (1, "scans waiting for the network; when full the oldest is dropped "
+    "queue_size": (1, "scans waiting for the tracking lane; when full the oldest is dropped "
                       "(latest wins)"),
     "path_max_poses": (5000, "poses kept in regformer/path (oldest trimmed)"),
     "path_interval": (1.0, "publish regformer/path at most once per this many seconds of scan "
@@ -173,7 +174,7 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
     "stats_interval": (5.0, "seconds between latency/drop log lines and diagnostics (wall "
                             "clock; 0 = off)"),
     "warn_throttle": (2.0, "seconds between repeated warnings of one kind"),
-    "torch_threads": (0, "torch intra-op threads; 0 = torch's default"),
+    "torch_threads": (1, "torch intra-op threads of the network lane; 0 = torch's default"),
 }
 
 
@@ -185,8 +186,7 @@ LIVE_PARAMETERS: Tuple[str, ...] = (
     "max_sigma_m", "max_sigma_deg", "max_free_space", "free_space_trim_sectors",
     "max_slide_gain", "min_constraint_share", "area_waiver_share",
     "on_reject", "max_outage", "pose_covariance_diagonal", "twist_covariance_diagonal",
-    "relative_covariance_diagonal", "relative_covariance_floor",
-    "relative_covariance_map_shift", "on_time_jump",
+    "relative_covariance_diagonal", "relative_covariance_floor", "on_time_jump",
     "time_jump_threshold", "on_frame_change", "path_max_poses", "path_interval",
     "warn_throttle",
 )
@@ -239,7 +239,6 @@ class NodeConfig:
     twist_cov: List[float]    # twist_covariance_diagonal
     relative_cov: List[float]    # relative_covariance_diagonal
     relative_floor: List[float]    # relative_covariance_floor
-    relative_map_shift: bool    # relative_covariance_map_shift
     refine: str
     backend: str
     compiled_dir: str
@@ -251,7 +250,7 @@ class NodeConfig:
     max_prior_gap: float
     odometry_mode: str
     network: str
-    network_every: int
+    network_nice: int
     heading: Any              # "auto", "off" or degrees (odometry.heading.parse_heading)
     on_reject: str
     max_outage: float
@@ -265,6 +264,7 @@ class NodeConfig:
     stats_interval: float
     warn_throttle: float
     torch_threads: int
+    tracking_threads: int
 
     @classmethod
     def from_parameters(cls, g: Mapping[str, Any]) -> "NodeConfig":
@@ -350,6 +350,7 @@ def _network_fields(v: _Values) -> Dict[str, Any]:
     p["backend"] = v.choice("backend", BACKENDS, f"one of {', '.join(BACKENDS)}")
     p["compiled_dir"] = v.text("compiled_dir")
     p["torch_threads"] = v.integer("torch_threads", 0)
+    p["tracking_threads"] = v.integer("tracking_threads", 1)
     return p
 
 
@@ -380,8 +381,7 @@ def _covariance_fields(v: _Values) -> Dict[str, Any]:
     return {"pose_cov": v.diag6("pose_covariance_diagonal"),
             "twist_cov": v.diag6("twist_covariance_diagonal"),
             "relative_cov": v.diag6("relative_covariance_diagonal"),
-            "relative_floor": v.diag6("relative_covariance_floor"),
-            "relative_map_shift": v.flag("relative_covariance_map_shift")}
+            "relative_floor": v.diag6("relative_covariance_floor")}
 
 
 def _heading(v: _Values) -> Any:
@@ -393,7 +393,7 @@ def _heading(v: _Values) -> Any:
 
 
 def _stream_fields(v: _Values) -> Dict[str, Any]:
-    """Pairing, stamps, deskew, odometry mode, the network's cadence, rejects and outages."""
+    """Pairing, stamps, deskew, odometry mode, the network lane, rejects and outages."""
     p: Dict[str, Any] = {"gap": v.integer("gap", 1),
                          "on_time_jump": v.choice("on_time_jump", ("reset", "reject")),
                          "on_frame_change": v.choice("on_frame_change", ("reset", "reject")),
@@ -405,8 +405,8 @@ def _stream_fields(v: _Values) -> Dict[str, Any]:
                           f"{v.g['deskew_passes']!r}")
     p.update(max_prior_gap=v.number("max_prior_gap", 0.0),
              odometry_mode=v.choice("odometry_mode", ODOMETRY_MODES),
-             network=v.choice("network", NETWORK_MODES),
-             network_every=v.integer("network_every", 1),
+             network=v.choice("network", NETWORK_MODES, f"one of {', '.join(NETWORK_MODES)}"),
+             network_nice=v.integer("network_nice", 0),
              heading=_heading(v),
              on_reject=v.choice("on_reject", ("inflate", "skip")),
              max_outage=v.number("max_outage", 0.0))
