@@ -6,12 +6,14 @@ Inputs: the six real KITTI scans (gap 1, odometry with deskew-free clouds), 12 s
 simulated street (seed 5151) at gap 1 and gap 3, and 6 scans with per-point times (deskew
 on). Everything runs eagerly on one thread (GICP too) (``backend="eager"``, one thread) with the weights given
 (default: the file recorded with the snapshot), so the compiled artifact plays no part.
-Recorded per step: the network's levels, the published relative pose, its covariance, the
-accumulated pose and the accepted flag; since issue 24 also the base pose, twist
-and its outage covariance, reason, re-anchoring, outage time, target and the odometry's
-counters, over stream scenarios too: an outage of noise scans with a 3 s stamp gap and a stamp
-going backwards (gap 1 and 3), a tilted offset mount, pairs mode at gap 2, the network on
-demand, and one deskew pass without the map's disagreement term.
+Recorded per step (since issue 33: the two lanes, every gap pair through the network lane):
+the tracking lane's pose, covariance, base pose, twist and its outage covariance, verdict,
+reason, re-anchoring, outage time, the scan it was tracked from and its step; the network
+lane's pair (which scans, published or not, re-anchoring), its relative pose and covariance,
+the network's levels; and the odometry's counters, over stream scenarios too: an outage of
+noise scans with a 3 s stamp gap and a stamp going backwards (gap 1 and 3), a tilted offset
+mount, pairs mode at gap 2, and two deskew passes. (Snapshots recorded before issue 33 came
+from the serial pipeline and no longer compare.)
 
     .venv/bin/python benchmarks/behaviour_snapshot.py record .cache/behaviour_before.npz
     .venv/bin/python benchmarks/behaviour_snapshot.py compare .cache/behaviour_before.npz
@@ -32,10 +34,13 @@ DEFAULT_WEIGHTS = REPO / "docs" / "training_runs" / "sim_v3" / "regformer_synthe
 
 
 def _steps(odo, clouds, tag):
-    """Run ``clouds`` [(points, stamp_ns)] through ``odo`` -> the recorded arrays of each step
-    (a scan the odometry refuses records its rejection kind and reason instead)."""
+    """Run ``clouds`` [(points, stamp_ns)] through ``odo`` and every gap pair through the
+    network lane (``every_pair``) -> the recorded arrays of each step and each pair (a scan
+    the odometry refuses records its rejection kind and reason instead)."""
+    from regformer_ros.odometry.lanes import NetworkLane
     from regformer_ros.odometry.odometry import ScanRejected
 
+    lane = NetworkLane(odo.pipeline)
     out = {}
     for k, (pts, stamp) in enumerate(clouds):
         try:
@@ -55,14 +60,24 @@ def _steps(odo, clouds, tag):
                                                   else s.target_index)
         if s.twist_cov is not None:
             out[f"{tag}/{k}/twist_cov"] = s.twist_cov
-        if s.target_index is not None:
-            if s.relative_lidar is not None:
-                out[f"{tag}/{k}/relative_lidar"] = s.relative_lidar
-                out[f"{tag}/{k}/relative_cov"] = s.relative_cov
-            if s.estimate is not None and s.estimate.levels is not None:
-                out[f"{tag}/{k}/levels"] = np.stack(s.estimate.levels)
-    out[f"{tag}/counters"] = np.array([odo.n_rejected, odo.n_reanchored, odo.map.n_refined,
-                                       odo.map.n_refused, odo.n_network, odo.n_frames])
+        if s.relative_lidar is not None:
+            out[f"{tag}/{k}/relative_lidar"] = s.relative_lidar
+            out[f"{tag}/{k}/relative_cov"] = s.relative_cov
+        if s.job is None:
+            continue
+        p = odo.apply(s.job, lane.register(s.job))
+        out[f"{tag}/{k}/pair"] = np.array([p.target_index, p.source_index, p.accepted,
+                                           p.reanchored])
+        out[f"{tag}/{k}/pair_reason"] = np.array(p.reason)
+        if p.relative_lidar is not None:
+            out[f"{tag}/{k}/pair_relative_lidar"] = p.relative_lidar
+            out[f"{tag}/{k}/pair_relative_cov"] = p.relative_cov
+        if p.estimate is not None and p.estimate.levels is not None:
+            out[f"{tag}/{k}/levels"] = np.stack(p.estimate.levels)
+    out[f"{tag}/counters"] = np.array([odo.n_rejected, odo.n_reanchored, odo.map.n_aligned,
+                                       odo.map.n_restarts, odo.n_pairs, odo.n_pairs_accepted,
+                                       odo.n_pairs_inconsistent, odo.n_pairs_reanchored,
+                                       odo.n_frames])
     return out
 
 
@@ -123,10 +138,8 @@ def snapshot(weights) -> dict:
     E[:3, 3] = [1.2, -0.3, 1.8]
     out.update(_steps(Odometry(Pipe(), gap=1, extrinsic=E), clouds, "sim_mount"))
     out.update(_steps(Odometry(Pipe(odometry="pairs"), gap=2), clouds, "sim_pairs_gap2"))
-    out.update(_steps(Odometry(Pipe(), gap=1, network="on_demand", network_every=4), clouds,
-                      "sim_on_demand"))
-    out.update(_steps(Odometry(Pipe(), gap=1, deskew_passes=1, map_disagreement=False),
-                      [(p, s) for p, s in timed], "sim_timed_one_pass"))
+    out.update(_steps(Odometry(Pipe(), gap=1, deskew_passes=2),
+                      [(p, s) for p, s in timed], "sim_timed_two_passes"))
     return out
 
 

@@ -8,14 +8,13 @@ NEES per axis is the mean of e_k^2 / C_kk over the pairs (1 = consistent; above 
 covariance is optimistic, below 1 conservative). The factor that would make an axis
 consistent is ``covariance_scale * NEES``; the script prints it per axis and the largest.
 
-The "pairs" rows are the pair pipeline's estimates with the Hessian covariance and the
-odometry's relative floor (``DEFAULT_RELATIVE_FLOOR``): what the node publishes with
-``odometry_mode:=pairs``. The odometry (``regformer run``'s loop, local map, the node's
-default) is checked the same way: "odometry", at every scan the accumulated pose's error
-against the reference pose over the published pose covariance; "published rel", the
-published relative pose of every scan (the map-refined motion) over its published
-covariance (``Odometry(map_disagreement=True)``: the pair's plus the map's move;
-``--no-map-disagreement``: the pair's alone, as before 2026-12-20).
+The "pairs" rows are the network lane's pair estimates with the Hessian covariance and the
+odometry's relative floor (``DEFAULT_RELATIVE_FLOOR``): the relative poses the node
+publishes (factor: ``covariance_scale``). The tracking lane (``regformer run``'s loop, the
+node's odometry) is checked the same way: "tracking step", each verified scan's map-aligned
+motion from the last verified scan over its covariance (the VGICP Hessian's, factor:
+``track_covariance_scale``); "odometry", at every scan the accumulated pose's error against
+the reference pose over the published pose covariance.
 
 Reference quality matters: on real drives the references are registration chains (1.7-17 cm
 agreement, ``../shared/data/README.md``), so there the NEES also holds the reference's own
@@ -74,18 +73,17 @@ def pair_nees(pipe, seq: KittiSequence, gap: int, stride: int):
     return np.array(errs).reshape(-1, 6), np.array(covs).reshape(-1, 6, 6)
 
 
-def odometry_nees(pipe, seq: KittiSequence, ref_var=None, chained: bool = True,
-                  map_disagreement: bool = True):
+def odometry_nees(pipe, seq: KittiSequence, ref_var=None, chained: bool = True):
     """(errors, covariances) of the accumulated odometry pose at every verified scan, and
-    (errors, covariances) of the published relative pose of every verified scan (``regformer
-    run``'s loop: with the local map the map-refined motion, with its published covariance).
+    (errors, covariances) of the tracking step of every verified scan (``regformer run``'s
+    tracking lane: the map-aligned motion from the last verified scan, with its covariance).
 
     ``ref_var`` (6,): the reference's own variance, added to the covariance here. With
     ``chained`` it is per pair: a reference that is itself a registration chain drifts like a
     random walk, so at scan k its pose carries k times it (the two references of the HDL-32E
     drive disagree by 5.0 / 17.4 cm at gaps 1 / 10, about sqrt(10) apart). Without, it is
     per pose: an anchored reference (``benchmarks/anchored_reference.py``) does not drift."""
-    odo = Odometry(pipe, gap=1, map_disagreement=map_disagreement)
+    odo = Odometry(pipe, gap=1)
     P0 = seq.poses_lidar[0]
     errs, covs, rel_errs, rel_covs = [], [], [], []
     for i in range(len(seq)):
@@ -95,7 +93,7 @@ def odometry_nees(pipe, seq: KittiSequence, ref_var=None, chained: bool = True,
         errs.append(pose_difference(step.pose_lidar, invert_transform(P0) @ seq.poses_lidar[i]))
         k = i if chained else 1
         covs.append(step.pose_cov + (0.0 if ref_var is None else k * np.diag(ref_var)))
-        # the published relative pose (map-refined) and its covariance
+        # the tracking step and its covariance
         rel_errs.append(pose_difference(step.relative_lidar,
                                         seq.pair_gt(step.target_index, step.index)))
         rel_covs.append(step.relative_cov)
@@ -106,14 +104,13 @@ def odometry_nees(pipe, seq: KittiSequence, ref_var=None, chained: bool = True,
 def rows(pipe, seq: KittiSequence, args, ref_var):
     """(what, errors (N, 6), covariances (N, 6, 6)) of each row of one sequence, in turn:
     the pairs at each of ``args.gaps``, then (unless ``args.no_odometry``) the odometry pose
-    and the published relative pose, from one odometry run."""
+    and the tracking step, from one odometry run."""
     for g in args.gaps:
         yield (f"pairs gap {g}", *pair_nees(pipe, seq, g, args.stride))
     if not args.no_odometry:
-        odo, rel = odometry_nees(pipe, seq, ref_var, args.ref_model == "chain",
-                                 not args.no_map_disagreement)
+        odo, rel = odometry_nees(pipe, seq, ref_var, args.ref_model == "chain")
         yield ("odometry", *odo)
-        yield ("published rel", *rel)
+        yield ("tracking step", *rel)
 
 
 def main(argv=None) -> int:
@@ -125,10 +122,6 @@ def main(argv=None) -> int:
     p.add_argument("--gaps", type=int, nargs="+", default=[1, 10])
     p.add_argument("--stride", type=int, default=2)
     p.add_argument("--no-odometry", action="store_true", help="pairs only")
-    p.add_argument("--no-map-disagreement", action="store_true",
-                   help="the odometry without Odometry(map_disagreement=...): the published "
-                        "relative covariance is the pair's alone (the behaviour before "
-                        "2026-12-20)")
     p.add_argument("--ref-sigma", nargs=2, type=float, action="append", default=None,
                    metavar=("M", "DEG"),
                    help="the reference's own per-pair sigma (translation m, rotation deg), "
@@ -145,9 +138,12 @@ def main(argv=None) -> int:
     add_pipeline_arguments(p)
     args = p.parse_args(argv)
     pipe = load_pipeline(args)
-    scale = pipe.refine_config.covariance_scale
-    out = {"covariance_scale": scale, "rows": []}
-    print(f"covariance_scale {scale:g}; NEES per axis ({' '.join(AXES)}); 1 = consistent")
+    cfg = pipe.refine_config
+    scales = {"pairs": cfg.covariance_scale, "tracking step": cfg.track_covariance_scale}
+    out = {"covariance_scale": cfg.covariance_scale,
+           "track_covariance_scale": cfg.track_covariance_scale, "rows": []}
+    print(f"covariance_scale {cfg.covariance_scale:g}, track_covariance_scale "
+          f"{cfg.track_covariance_scale:g}; NEES per axis ({' '.join(AXES)}); 1 = consistent")
     if args.ref_sigma is not None and len(args.ref_sigma) != len(args.seq):
         p.error("give --ref-sigma once per --seq")
     for k, spec in enumerate(args.seq):
@@ -166,6 +162,7 @@ def main(argv=None) -> int:
                 print(f"{name:>16} {what:>12}: no verified pair")
                 continue
             v = nees(e, c, pair_ref_var if what != "odometry" else None)  # odometry: above
+            scale = scales.get(what.split(" gap")[0], float("nan"))
             row = {"seq": name, "what": what, "n": len(e), "nees": v.tolist(),
                    "ref_var": ref_var, "ref_model": args.ref_model,
                    "rms_error": np.sqrt(np.mean(e ** 2, axis=0)).tolist(),

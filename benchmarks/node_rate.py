@@ -31,7 +31,9 @@ Inputs (``--input NAME=ROOT[:SEQ]``, repeatable; default: every one of these tha
               backwards so that a run lasts ``--scans`` scans)
   kitti_raw   .cache/real/kitti_raw (154 real HDL-64E scans; scripts/real_drives.sh)
   hdl32e      .cache/real/hdl32e (97 real HDL-32E scans; scripts/real_drives.sh)
-  sim         a simulated street (seed 9090, generated here: no training or test seed)
+  sim         a simulated street (seed 9090, generated here: no training or test seed);
+              NAME=sim:PRESET the same street seen by a sensor preset, e.g. sim:pandar128
+              (Hesai Pandar128, about 230k points per scan)
 
     .venv/bin/pip install -r benchmarks/requirements.txt     # the peer, once
     .venv/bin/python benchmarks/node_rate.py --input kitti_raw=.cache/real/kitti_raw \
@@ -74,9 +76,11 @@ PAIR_STAGES = ("projection", "encoder", "bat_heads", "refine_preprocess", "refin
 def load_input(spec: str, n: int):
     """-> (scans [(N, 4) float32], reference poses (M, 4, 4) in the LiDAR frame, frame index
     of each published scan)."""
-    if spec == "sim":
+    if spec == "sim" or spec.startswith("sim:"):
         from regformer_ros.data.simulate import SimConfig, Simulator
-        sim = Simulator(SimConfig(seed=9090, frames=n))
+        from regformer_ros.protocol import sensor_preset
+        kw = {"sensor": sensor_preset(spec[4:])} if spec.startswith("sim:") else {}
+        sim = Simulator(SimConfig(seed=9090, frames=n, **kw))
         return [sim.scan(i) for i in range(n)], sim.poses_lidar, list(range(n))
     from regformer_ros.data.kitti import KittiSequence
     root, _, seq = spec.rpartition(":")
@@ -369,7 +373,7 @@ def main(argv=None) -> int:
         name, sep, spec = item.partition("=")
         if not sep:
             p.error(f"--input {item!r}: expected NAME=ROOT[:SEQ] or NAME=sim")
-        inputs[name] = spec if spec == "sim" or ":" in spec else f"{spec}:00"
+        inputs[name] = spec if spec.startswith("sim") or ":" in spec else f"{spec}:00"
     if not inputs:
         inputs = {k: v for k, v in DEFAULT_INPUTS.items()
                   if v == "sim" or Path(v.rpartition(":")[0]).is_dir()}

@@ -90,18 +90,30 @@ def test_the_compiled_network_runs_without_holding_the_gil(cache, scans):
 
 @needs_cxx
 def test_compiled_pipeline_odometry_matches_eager(cache, scans):
-    """Network + GICP + local map: the same relative poses from both backends."""
-    out = []
+    """Both lanes, every pair through the network lane: the same network levels and the same
+    published pairs from both backends."""
+    from regformer_ros.odometry.lanes import NetworkLane
+
+    levels, rel = [], []
     for backend in ("eager", "aoti"):
         reg = Registrar.load("default", backend=backend, compiled_dir=cache)
         assert reg.backend == backend
-        odo = Odometry(RegistrationPipeline(reg), gap=1)
-        steps = [odo.process(p, int(i * 1e8) + 1, "velodyne") for i, p in enumerate(scans)]
-        assert all(s.accepted for s in steps)
-        out.append(np.stack([s.pose_lidar for s in steps]))
-        split = steps[-1].estimate.network_split
+        pipe = RegistrationPipeline(reg)
+        odo, lane = Odometry(pipe, gap=1), NetworkLane(pipe)
+        pairs = []
+        for i, p in enumerate(scans):
+            step = odo.process(p, int(i * 1e8) + 1, "velodyne")
+            assert step.accepted
+            if step.job is not None:
+                pairs.append(odo.apply(step.job, lane.register(step.job)))
+        assert pairs and all(p.accepted for p in pairs)
+        levels.append(np.stack([p.estimate.levels for p in pairs]))
+        rel.append(np.stack([p.relative_lidar for p in pairs]))
+        split = pairs[-1].estimate.network_split
         assert split["encoder_ms"] > 0 and split["pair_ms"] > 0
-    assert np.abs(out[0] - out[1]).max() < aot.VERIFY_TOLERANCE
+    assert np.abs(levels[0] - levels[1]).max() < aot.VERIFY_TOLERANCE
+    # GICP refines both from (nearly) the same proposals: the same verified poses
+    assert np.abs(rel[0] - rel[1]).max() < 1e-3
 
 
 def test_auto_without_an_artifact_is_eager_and_says_how_to_build(tmp_path):
@@ -157,29 +169,34 @@ def test_verify_catches_a_network_that_disagrees(cache):
 
 
 def test_bench_prints_every_stage_and_the_odometry_loop(tmp_path, capsys):
-    """regformer bench: network stages, the node's per-scan path (decode ... local map) and
-    peak RSS, as text and JSON; the stages add up to about the whole scan."""
+    """regformer bench: network stages, the node's two lanes (the tracking lane per scan:
+    decode ... map insert; the network lane per pair: projection ... refine) and peak RSS, as
+    text and JSON; each lane's stages add up to about its whole."""
     import json
 
-    from regformer_ros.cli.bench import ODOMETRY_STAGES
+    from regformer_ros.cli.bench import LANE_STAGES, TRACKING_STAGES
     from regformer_ros.cli.main import main
 
     out = tmp_path / "bench.json"
     assert main(["bench", "--backend", "eager", "--points", "20000", "--runs", "1",
                  "--warmup", "0", "--scans", "3", "--json", str(out)]) == 0
     text = capsys.readouterr().out
-    for _, label in ODOMETRY_STAGES:
+    for _, label in TRACKING_STAGES + LANE_STAGES:
         assert label in text
     fig = json.loads(out.read_text())
     odo = fig["odometry"]
     assert fig["backend"] == "eager" and fig["peak_rss_mb"] > 100
     assert fig["encoder_ms_per_scan"] > 0 and fig["bat_heads_ms_per_pair"] > 0
-    assert odo["scans"] == 3 and odo["accepted"] == 3
-    for key, _ in ODOMETRY_STAGES:
+    assert odo["scans"] == 3 and odo["accepted"] == 3 and odo["pairs_published"] == 3
+    for key, _ in TRACKING_STAGES + LANE_STAGES:
         assert odo[key] >= 0, key
+    assert odo["track_ms"] > 0 and odo["track_preprocess_ms"] > 0
     assert odo["encoder_ms"] > 0 and odo["bat_heads_ms"] > 0 and odo["refine_ms"] > 0
-    parts = sum(odo[k] for k, _ in ODOMETRY_STAGES)
-    assert 0.7 * odo["scan_ms"] < parts <= 1.2 * odo["scan_ms"], (parts, odo["scan_ms"])
+    parts = sum(odo[k] for k, _ in TRACKING_STAGES)
+    assert 0.7 * odo["track_scan_ms"] < parts <= 1.2 * odo["track_scan_ms"], (
+        parts, odo["track_scan_ms"])
+    parts = sum(odo[k] for k, _ in LANE_STAGES)
+    assert 0.7 * odo["pair_ms"] < parts <= 1.2 * odo["pair_ms"], (parts, odo["pair_ms"])
 
 
 def test_compile_cli_help():

@@ -143,25 +143,32 @@ def test_odometry_measures_the_turned_lidar_and_turns_the_network(sim):
     from regformer_ros.registration.pipeline import RegistrationPipeline
     from regformer_ros.registration.registrar import Registrar
 
+    from regformer_ros.odometry.lanes import NetworkLane
+
     _, turned = sim
     seq = KittiSequence(turned, "00")
     reg = Registrar.load(None, seed=0, backend="eager")
-    odo = Odometry(RegistrationPipeline(reg), gap=1)
-    notes = []
+    pipe = RegistrationPipeline(reg)
+    odo, lane = Odometry(pipe, gap=1), NetworkLane(pipe)
+    notes, jobs = [], []
     for _, stamp, fid, pts in kitti_frames(seq, 0, 12):
         step = odo.process(pts, stamp, fid)
         notes += [step.heading_note] if step.heading_note else []
+        jobs += [step.job] if step.job is not None else []
     assert len(notes) == 1 and "turned by" in notes[0]
+    assert odo.heading_deg == pytest.approx(110.0, abs=3.0)
+    # the tracking lane decided it; the network lane turns the network by it per pair
+    assert jobs[0].heading_deg == 0.0 and jobs[-1].heading_deg == odo.heading_deg
+    assert reg.heading_deg == 0.0
+    lane.register(jobs[-1])
     assert reg.heading_deg == pytest.approx(110.0, abs=3.0)
     # a number sets it, off clears it; refine none measures nothing
-    Odometry(RegistrationPipeline(reg), heading=-30)
-    assert reg.heading_deg == -30.0
-    Odometry(RegistrationPipeline(reg), heading="off")
-    assert reg.heading_deg == 0.0
+    assert Odometry(RegistrationPipeline(reg), heading=-30).heading_deg == -30.0
+    assert Odometry(RegistrationPipeline(reg), heading="off").heading_deg == 0.0
     odo = Odometry(RegistrationPipeline(reg, refine="none"), gap=1)
     assert odo.heading is None
     run_odometry(odo, kitti_frames(seq, 0, 12), progress=False)
-    assert reg.heading_deg == 0.0
+    assert odo.heading_deg == 0.0
 
 
 def test_eval_heading_auto_on_a_turned_lidar(sim, capsys):

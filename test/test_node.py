@@ -580,9 +580,10 @@ def test_rviz_config_shows_cloud_odometry_and_path():
 
 def test_gicp_node_rejects_a_jump_to_another_town_and_reanchors(ros_domain_id, weights,
                                                                 tmp_path):
-    """refine gicp (the default) on simulated streets: accurate relative poses with a real
-    covariance; a jump to another town (stamps continuing) is rejected (no relative pose,
-    odometry with a >= 100x covariance), then tracking re-anchors in the new town."""
+    """refine gicp (the default) on simulated streets, every gap pair through the network
+    lane (network every_pair: deterministic): accurate relative poses with a real covariance;
+    a jump to another town (stamps continuing) is rejected (no relative pose, odometry with a
+    >= 100x covariance), then tracking re-anchors in the new town."""
     from regformer_ros.data.simulate import SimConfig, Simulator
 
     towns = [Simulator(SimConfig(seed=s, frames=6)) for s in (5401, 5402)]
@@ -590,7 +591,8 @@ def test_gicp_node_rejects_a_jump_to_another_town_and_reanchors(ros_domain_id, w
     log = tmp_path / "gicp.log"
     ns = "/t_gicp"
     proc = start_node(log, ns, weights=str(weights), gap=1, qos_reliability="reliable",
-                      qos_depth=50, stats_interval=0.3, torch_threads=1, warn_throttle=0.0)
+                      qos_depth=50, stats_interval=0.3, torch_threads=1, warn_throttle=0.0,
+                      network="every_pair")
     peer = Peer(ros_domain_id, ns)
     try:
         peer.wait_ready(proc)
@@ -620,19 +622,33 @@ def test_gicp_node_rejects_a_jump_to_another_town_and_reanchors(ros_domain_id, w
     cov = [np.array(m.pose.covariance).reshape(6, 6) for m in peer.odom]
     assert np.trace(cov[6]) >= 100 * np.trace(cov[5])
     assert int(v["rejected_verification"]) == 1 and int(v["reanchored"]) == 1
-    assert v["refine"] == "gicp" and float(v["last_score"]) > 0.5
-    # the last scan's stage split (what regformer bench prints); the network and GICP ran
+    assert v["refine"] == "gicp" and float(v["last_pair_score"]) > 0.5
+    assert float(v["last_track_score"]) > 0.5 and v["pairs_published"] == "10"
+    # the last scan's stage split in each lane (what regformer bench prints)
     stages = {k: float(v[f"last_{k}"]) for k in (
-        "decode_ms", "clean_ms", "deskew_ms", "projection_ms", "encoder_ms", "bat_heads_ms",
-        "refine_preprocess_ms", "refine_ms", "map_ms", "process_ms", "scan_ms")}
-    assert min(stages.values()) >= 0 and v["backend"] in ("eager", "aoti")
-    assert stages["encoder_ms"] > 0 and stages["bat_heads_ms"] > 0 and stages["refine_ms"] > 0
-    assert stages["scan_ms"] >= stages["process_ms"] >= stages["bat_heads_ms"] + stages["refine_ms"]
-    assert "rejected by verification" in text and "re-anchored" in text
+        "decode_ms", "clean_ms", "deskew_ms", "track_preprocess_ms", "track_ms", "map_ms",
+        "process_ms", "scan_ms")}
+    pair = {k: float(v[f"last_pair_{k}"]) for k in (
+        "projection_ms", "encoder_ms", "bat_heads_ms", "refine_preprocess_ms", "refine_ms",
+        "lane_ms")}
+    assert min(stages.values()) >= 0 and min(pair.values()) >= 0
+    assert v["backend"] in ("eager", "aoti") and v["network"] == "every_pair"
+    assert stages["track_ms"] > 0 and stages["scan_ms"] >= stages["process_ms"] >= stages["track_ms"]
+    assert pair["encoder_ms"] > 0 and pair["bat_heads_ms"] > 0 and pair["refine_ms"] > 0
+    assert pair["lane_ms"] >= pair["bat_heads_ms"] + pair["refine_ms"]
+    assert "rejected by tracking" in text and "re-anchored" in text
     # re-anchored: the pair after the jump connects the rejected scan (the anchor) to the
     # next, not the last scan before the jump; the consumer reads that from the pair itself
-    older = assert_pairs_name_their_scans(peer)
+    older = assert_pairs_name_their_scans(peer, composes=False)
     assert older[stamps[7]] == stamps[6]
+    # the two lanes are two estimates of the same motion: the tracked odometry between the
+    # two scans of each pair agrees with the pair within 2 cm
+    odom = {stamp_to_ns(m.header.stamp): pose_msg_to_matrix(m.pose.pose) for m in peer.odom}
+    for newer, old in older.items():
+        if newer == stamps[7]:
+            continue          # the anchor's odometry was a prediction
+        T = pose_msg_to_matrix(rel[newer].pose.pose)
+        assert np.linalg.norm((invert_transform(odom[old]) @ odom[newer] - T)[:3, 3]) < 0.02
     assert all(older[stamps[k]] == stamps[k - 1] for k in list(range(1, 6)) + list(range(8, 12)))
     # sensor auto: the simulated HDL-64E was recognised from its scan-line order
     assert "sensor detected: Velodyne HDL-64E S2 (KITTI) (preset hdl64e)" in text
@@ -725,7 +741,7 @@ def test_an_outage_over_dds_never_jumps_back_grows_goes_silent_and_resumes(ros_d
     ns = "/t_outage"
     proc = start_node(log, ns, weights=str(weights), gap=1, qos_reliability="reliable",
                       qos_depth=50, stats_interval=0.2, torch_threads=1, warn_throttle=0.0,
-                      max_outage=1.0)
+                      max_outage=1.0, network="every_pair")
     peer = Peer(ros_domain_id, ns)
     levels = []
     peer.node.create_subscription(
@@ -772,10 +788,10 @@ def test_an_outage_over_dds_never_jumps_back_grows_goes_silent_and_resumes(ros_d
     assert min(tr) >= 100 * last_ok and (np.diff(tr) >= 0).all(), tr
     # the diagnostics said so, with the reason, and recovered
     msgs = [m for lvl, m in levels if lvl != DiagnosticStatus.OK]
-    assert any(lvl == DiagnosticStatus.ERROR and "no verified pair" in m and "silent" in m
+    assert any(lvl == DiagnosticStatus.ERROR and "no verified scan" in m and "silent" in m
                for lvl, m in levels), levels
-    assert any(lvl == DiagnosticStatus.WARN and "no verified pair" in m for lvl, m in levels)
-    assert "no verified pair" not in levels[-1][1] and msgs
+    assert any(lvl == DiagnosticStatus.WARN and "no verified scan" in m for lvl, m in levels)
+    assert "no verified scan" not in levels[-1][1] and msgs
     assert "no odometry published" in text
 
 
@@ -803,7 +819,8 @@ def test_parameters_are_read_only_or_live_over_dds_and_the_ring_field_names_the_
     log = tmp_path / "params.log"
     ns = "/t_params"
     proc = start_node(log, ns, weights=str(weights), gap=1, qos_reliability="reliable",
-                      qos_depth=50, stats_interval=0.3, torch_threads=1, warn_throttle=0.0)
+                      qos_depth=50, stats_interval=0.3, torch_threads=1, warn_throttle=0.0,
+                      network="every_pair")
     peer = Peer(ros_domain_id, ns)
     client = peer.node.create_client(SetParameters, f"{ns}/registration_node/set_parameters")
 
@@ -861,7 +878,8 @@ def test_parameters_are_read_only_or_live_over_dds_and_the_ring_field_names_the_
 def test_real_hdl32e_scans_with_no_parameters_give_verified_poses(ros_domain_id, tmp_path):
     """A user with an HDL-32E starts the node with no parameter at all (shipped weights,
     sensor auto, refine gicp) and feeds it the real frames of ../shared/data over DDS: the
-    sensor is recognised and every pair is verified within 3 cm of the reference."""
+    sensor is recognised, every scan is tracked and every pair is verified within 3 cm of the
+    reference."""
     from regformer_ros.data.kitti import KittiSequence
 
     root = REPO.parent / "shared" / "data" / "hdl32e_frames0-7"
@@ -875,19 +893,24 @@ def test_real_hdl32e_scans_with_no_parameters_give_verified_poses(ros_domain_id,
     stamps = [T0 + k * DT for k in range(len(seq))]
     try:
         peer.wait_ready(proc, timeout=120)
-        for k, s in enumerate(stamps):
-            peer.send(seq.scan(k)[:, :3], s)
+        for k, s in enumerate(stamps):      # each after the last one's relative pose: the
+            peer.send(seq.scan(k)[:, :3], s)  # network lane then answers every pair
             peer.wait_odom(s, proc, timeout=60)
-        peer.spin_until(lambda: len(peer.rel) == len(seq) - 1, 10, proc, "relative poses")
+            peer.spin_until(lambda: len(peer.rel) == k, 60, proc, f"relative pose {k}")
     finally:
         peer.close()
         rc, text = stop_node(proc, log)
     assert rc == 0, text
     assert "sensor detected: Velodyne HDL-32E (preset hdl32e)" in text
     rel = {stamp_to_ns(m.header.stamp): pose_msg_to_matrix(m.pose.pose) for m in peer.rel}
+    odom = {stamp_to_ns(m.header.stamp): pose_msg_to_matrix(m.pose.pose) for m in peer.odom}
     for k in range(1, len(seq)):
         err = invert_transform(seq.pair_gt(k - 1, k)) @ rel[stamps[k]]
         assert np.linalg.norm(err[:3, 3]) < 0.03, (k, err[:3, 3])
+        err = invert_transform(seq.pair_gt(k - 1, k)) @ invert_transform(
+            odom[stamps[k - 1]]) @ odom[stamps[k]]
+        assert np.linalg.norm(err[:3, 3]) < 0.03, (k, err[:3, 3])
+    assert "network lane ready" in text and "realtime" in text
 
 
 def test_a_turned_lidar_gets_its_heading_measured_and_logged_over_dds(ros_domain_id, weights,
@@ -913,7 +936,7 @@ def test_a_turned_lidar_gets_its_heading_measured_and_logged_over_dds(ros_domain
         for i, s in enumerate(stamps):
             peer.send((town.scan(i)[:, :3] @ M[:3, :3].T).astype(np.float32), s)
             peer.wait_odom(s, proc, timeout=60)
-        peer.spin_until(lambda: len(peer.rel) == 9, 10, proc, "relative poses")
+            peer.spin_until(lambda: len(peer.rel) == i, 60, proc, f"relative pose {i}")
     finally:
         peer.close()
         rc, text = stop_node(proc, log)
@@ -925,3 +948,59 @@ def test_a_turned_lidar_gets_its_heading_measured_and_logged_over_dds(ros_domain
     for k in range(1, 10):
         gt = M @ town.pair_gt(k - 1, k) @ M.T
         assert np.linalg.norm(rel[stamps[k]][:3, 3] - gt[:3, 3]) < 0.05, k
+
+
+def test_realtime_lanes_at_10_hz_odometry_for_every_scan_and_right_network_pairs(
+        ros_domain_id, weights, tmp_path):
+    """network realtime (the default): a simulated street streamed at 10 Hz, nothing waited
+    for. The tracking lane publishes odometry for the scans it takes; the network lane, in its
+    own process, answers the newest gap pair whenever it is free: the relative poses it
+    publishes each name their two scans and are right, and the diagnostics count the pairs
+    offered and answered."""
+    import re
+
+    from regformer_ros.data.simulate import SimConfig, Simulator
+
+    town = Simulator(SimConfig(seed=5405, frames=30))
+    log = tmp_path / "realtime.log"
+    ns = "/t_realtime"
+    proc = start_node(log, ns, weights=str(weights), gap=2, qos_reliability="reliable",
+                      qos_depth=50, stats_interval=0.5, torch_threads=1)
+    peer = Peer(ros_domain_id, ns)
+    stamps = [T0 + k * DT for k in range(30)]
+    try:
+        peer.wait_ready(proc)
+        t0 = peer.node.get_clock().now().nanoseconds
+        for k, s in enumerate(stamps):
+            peer.send(town.scan(k), s)
+            peer.ros.spin_until(lambda: peer.node.get_clock().now().nanoseconds - t0
+                                >= (k + 1) * DT, 1.0, step=0.005)
+        v = peer.wait_diag(lambda v: int(v["pairs_answered"]) >= 1
+                           and int(v["processed"]) + int(v["dropped"]) >= 25, proc, timeout=30)
+        peer.ros.spin_until(lambda: False, 2.0, step=0.02)
+        v = diag_values(peer.diags[-1])
+    finally:
+        peer.close()
+        rc, text = stop_node(proc, log)
+    assert rc == 0, text
+    assert re.search(r"network lane ready \(pid \d+", text) and v["network"] == "realtime"
+    assert v["network_lane_alive"] == "true"
+    processed = int(v["processed"])
+    assert processed == len(peer.odom) and processed >= 20, v
+    # every scan tracking took closed a gap pair; the lane answered some of them, latest wins
+    assert int(v["pairs_offered"]) == processed - 1
+    answered, published = int(v["pairs_answered"]), int(v["pairs_published"])
+    assert 1 <= published <= answered <= processed - 1
+    assert int(v["pairs_dropped"]) + answered <= int(v["pairs_offered"]) + 1
+    assert len(peer.rel) == published == len(peer.pairs)
+    older = assert_pairs_name_their_scans(peer, composes=False)
+    index = {s: k for k, s in enumerate(stamps)}
+    for m in peer.rel:
+        newer = stamp_to_ns(m.header.stamp)
+        i, j = index[older[newer]], index[newer]
+        assert j - i == 2 or i == 0, (i, j)        # the gap (the first scans: with scan 0)
+        gt = town.pair_gt(i, j)
+        T = pose_msg_to_matrix(m.pose.pose)
+        assert np.linalg.norm(T[:3, 3] - gt[:3, 3]) < 0.05, (i, j)
+    assert 0.0 < float(v["pair_share"]) <= 1.0
+    assert any(float(diag_values(d).get("pair_lag_ms_median", 0)) > 0 for d in peer.diags)

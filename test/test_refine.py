@@ -43,55 +43,54 @@ def towns():
 
 @needs_real
 def test_real_kitti_pairs_match_the_reference(pipeline):
-    """Every gap-1 pair of the six real scans within 0.05 m / 0.1 deg of the reference."""
+    """Both lanes on the six real scans, every pair through the network lane: every tracked
+    step and every published gap-1 pair within 0.05 m / 0.1 deg of the reference, with a
+    usable covariance, the pair consistent with tracking."""
+    from regformer_ros.odometry.lanes import NetworkLane
+
     seq = KittiSequence(REAL, "00")
     ref = read_reference_increments(REAL / "reference_increments.txt")
-    odo = Odometry(pipeline, gap=1)
-    steps = [odo.process(seq.scan(i), int(seq.times[i] * 1e9) + 1, "velodyne")
-             for i in range(len(seq))]
-    assert len(steps) == 6
+    odo, lane = Odometry(pipeline, gap=1), NetworkLane(pipeline)
+    steps, pairs = [], []
+    for i in range(len(seq)):
+        s = odo.process(seq.scan(i), int(seq.times[i] * 1e9) + 1, "velodyne")
+        steps.append(s)
+        if s.job is not None:
+            pairs.append(odo.apply(s.job, lane.register(s.job)))
+    assert len(steps) == 6 and len(pairs) == 5
     for k in range(1, 6):
-        s = steps[k]
-        assert s.accepted, s.reason
         T_ref = ref[(k - 1, k)]
-        dt = np.linalg.norm(s.relative_lidar[:3, 3] - T_ref[:3, 3])
-        dr = rotation_angle_deg(s.relative_lidar[:3, :3] @ T_ref[:3, :3].T)
-        assert dt < 0.05 and dr < 0.1, (k, dt, dr)
-        # a usable covariance: symmetric positive definite, bounded
-        assert np.linalg.eigvalsh(s.relative_cov).min() > 0
-        assert np.sqrt(np.diag(s.relative_cov)[:3]).max() < 0.1
-        assert s.estimate.levels is not None and s.estimate.seed
+        for T, cov, what in ((steps[k].relative_lidar, steps[k].relative_cov, "tracking"),
+                             (pairs[k - 1].relative_lidar, pairs[k - 1].relative_cov, "pair")):
+            dt = np.linalg.norm(T[:3, 3] - T_ref[:3, 3])
+            dr = rotation_angle_deg(T[:3, :3] @ T_ref[:3, :3].T)
+            assert dt < 0.05 and dr < 0.1, (what, k, dt, dr)
+            # a usable covariance: symmetric positive definite, bounded
+            assert np.linalg.eigvalsh(cov).min() > 0
+            assert np.sqrt(np.diag(cov)[:3]).max() < 0.1
+        assert steps[k].accepted, steps[k].reason
+        p = pairs[k - 1]
+        assert p.accepted and p.estimate.levels is not None and p.estimate.seed
+        assert p.chain_distance < 1.0        # the lanes agree well inside the gate
 
 
-@needs_real
-def test_the_published_relative_covariance_holds_the_local_maps_move(pipeline):
-    """With the local map the published motion is the map-refined one: its covariance is the
-    pair's (floored) plus the squared map-minus-pair difference per axis, and the pair's
-    alone with ``map_disagreement=False`` (real KITTI scans, where the map moves each pair by
-    millimetres)."""
-    from regformer_ros.geometry import floor_covariance
-    from regformer_ros.odometry.odometry import DEFAULT_RELATIVE_FLOOR
-    seq = KittiSequence(REAL, "00")
-    out = {}
-    for flag in (True, False):
-        odo = Odometry(pipeline, gap=1, map_disagreement=flag)
-        out[flag] = [odo.process(seq.scan(i), int(seq.times[i] * 1e9) + 1, "velodyne")
-                     for i in range(len(seq))]
-        assert odo.map.n_refined >= 3
-    moved = 0
-    for s_on, s_off in zip(out[True][1:], out[False][1:]):
-        assert s_on.accepted and s_off.accepted
-        pair = floor_covariance(s_on.estimate.covariance, DEFAULT_RELATIVE_FLOOR)
-        d = pose_difference(s_on.relative_lidar, s_on.estimate.transform)
-        np.testing.assert_allclose(s_on.relative_cov, pair + np.diag(d ** 2), rtol=1e-9,
-                                   atol=1e-12)
-        np.testing.assert_allclose(s_off.relative_cov,
-                                   floor_covariance(s_off.estimate.covariance,
-                                                    DEFAULT_RELATIVE_FLOOR), rtol=1e-9, atol=1e-12)
-        moved += int(np.abs(d).max() > 1e-6)
-    assert moved >= 3              # the map did move the pairs, so the test can fail
-    # the pose covariance accumulates the larger relative covariances
-    assert np.trace(out[True][-1].pose_cov) > np.trace(out[False][-1].pose_cov)
+def test_tracking_covariances_are_honest_on_a_simulated_drive(towns):
+    """The tracking lane's step covariance (the VGICP Hessian's, floored) against exact
+    truth: consistent or conservative on every axis (mean NEES <= 1.5), yet not so loose that
+    it says nothing (translation sigma under 5 cm)."""
+    sim = towns[1]
+    odo = Odometry(RegistrationPipeline(None, seeds=("prior", "identity")), gap=1)
+    e, var = [], []
+    for i in range(30):
+        s = odo.process(sim.scan(i), i * 100_000_000 + 1, "lidar")
+        assert s.accepted or i == 0, s.reason
+        if i:
+            e.append(pose_difference(s.relative_lidar, sim.pair_gt(i - 1, i)))
+            var.append(np.diag(s.relative_cov))
+    e, var = np.array(e), np.array(var)
+    nees = (e ** 2 / var).mean(axis=0)
+    assert (nees <= 1.5).all(), nees
+    assert np.sqrt(var[:, :3]).max() < 0.05
 
 
 # --------------------------------------------------------------------------- unrelated pairs
@@ -275,30 +274,6 @@ def test_clear_structure_inliers_is_validated():
         RefineConfig(clear_structure_inliers=0.2)    # below min_structure_inliers
 
 
-@needs_real
-def test_network_on_demand_registers_the_real_scans_as_well_with_fewer_network_runs(pipeline):
-    """network="on_demand": the prior alone registers the real pairs where it verifies
-    clearly; the network runs on the first pair and every network_every-th; every pair is
-    still within 5 cm / 0.1 deg of the reference."""
-    seq = KittiSequence(REAL, "00")
-    ref = read_reference_increments(REAL / "reference_increments.txt")
-    odo = Odometry(pipeline, gap=1, network="on_demand", network_every=3)
-    steps = [odo.process(seq.scan(i), int(seq.times[i] * 1e9) + 1, "velodyne")
-             for i in range(len(seq))]
-    ran = [s.estimate.levels is not None for s in steps[1:]]
-    assert ran[0] and not all(ran), ran        # the first pair has no prior
-    assert odo.n_network == sum(ran)
-    for k in range(1, 6):
-        s = steps[k]
-        assert s.accepted, s.reason
-        if not ran[k - 1]:
-            assert s.estimate.seed == "prior" and s.estimate.network_ms == 0.0
-        T_ref = ref[(k - 1, k)]
-        dt = np.linalg.norm(s.relative_lidar[:3, 3] - T_ref[:3, 3])
-        dr = rotation_angle_deg(s.relative_lidar[:3, :3] @ T_ref[:3, :3].T)
-        assert dt < 0.05 and dr < 0.1, (k, dt, dr)
-
-
 # ------------------------------------------------------------------------------- free space
 
 def _street(rng, n=40000):
@@ -409,7 +384,7 @@ def test_wrong_starts_on_real_pairs_are_rejected_or_brought_back_to_the_referenc
 
 # ------------------------------------------------------------------------------- local map
 
-def test_the_map_survives_a_stamp_gap_and_refused_corrections_stay_out_of_it(towns):
+def test_the_map_survives_a_stamp_gap_and_rejected_scans_stay_out_of_it(towns):
     sim = towns[0]
     pts = [sim.scan(i) for i in range(8)]
     stamps = [k * 100_000_000 for k in range(4)] + [3_000_000_000 + k * 100_000_000
@@ -418,20 +393,20 @@ def test_the_map_survives_a_stamp_gap_and_refused_corrections_stay_out_of_it(tow
     odo = Odometry(pipe, gap=1, max_prior_gap_s=1.0)
     steps = [odo.process(p, s, "lidar") for p, s in zip(pts, stamps)]
     assert all(s.accepted for s in steps)
-    assert len(odo.map) == 8 and odo.map.n_refined >= 6   # no restart at the gap
-    # every correction refused (a trusted correction of 1 um): no scan after the first
-    # enters the map until MAP_RESTART_REFUSALS refusals in a row restart it
-    from regformer_ros.odometry.local_map import MAP_RESTART_REFUSALS
-    strict = RegistrationPipeline(None, seeds=("identity",), refine_config=RefineConfig(
-        map_max_correction_m=1e-6, map_max_correction_deg=1e-6))
-    odo = Odometry(strict, gap=1)
+    assert len(odo.map) == 8 and odo.map.n_aligned == 7     # no restart at the gap
+    # a garbage scan (random points) between good ones: rejected, kept out of the map, and
+    # the next scan is tracked from the last verified one
+    rng = np.random.default_rng(3)
+    odo = Odometry(pipe, gap=1)
     sizes = []
     for k, p in enumerate(pts):
-        assert odo.process(p, k * 100_000_000, "lidar").accepted
+        if k == 4:
+            p = rng.uniform(-30, 30, (20000, 3)).astype(np.float32)
+        s = odo.process(p, k * 100_000_000, "lidar")
+        assert s.accepted == (k != 4), (k, s.reason)
         sizes.append(len(odo.map))
-    assert odo.map.n_refined == 0 and odo.map.n_refused == 7
-    assert sizes[:MAP_RESTART_REFUSALS] == [1] * MAP_RESTART_REFUSALS
-    assert sizes[MAP_RESTART_REFUSALS] == 1 and len(odo.map) == 1
+    assert sizes == [1, 2, 3, 4, 4, 5, 6, 7]
+    assert odo.last_step.target_index == 6 and odo.n_rejected == 1
 
 
 def test_a_slide_along_a_street_canyon_is_rejected_as_ambiguous():

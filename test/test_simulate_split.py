@@ -11,14 +11,20 @@ shutter on and off, start and end stamps), sweep twists and a pair's ground trut
 (poses only); a written KITTI sequence (a part of a drive); beam_elevations, synthetic_scan and
 default_calibration. The test recomputes them all and compares.
 
-Float output is only bit-stable on one numpy build, so the test skips (saying so) where numpy's
-version differs from the recording's; re-record with ``python test/test_simulate_split.py``
-(only with a simulator known to be unchanged).
+Float output is only bit-stable on one numpy build and one OpenBLAS kernel: the hashes are
+recomputed in a child process with ``OPENBLAS_CORETYPE`` set to the kernel they were recorded
+with (``openblas_coretype``: SkylakeX; on the AMD EPYC of 2026-12-21 OpenBLAS's own choice,
+Zen, changed 64 of 464 hashes, and SkylakeX matched all), and the test skips (saying so) where
+numpy's version differs from the recording's or the CPU cannot run that kernel (no AVX-512);
+re-record with ``python test/test_simulate_split.py`` (only with a simulator known to be
+unchanged).
 """
 from __future__ import annotations
 
 import hashlib
 import json
+import os
+import subprocess
 import sys
 from dataclasses import asdict, fields
 from pathlib import Path
@@ -178,11 +184,25 @@ def compute_hashes(tmp_dir: Path) -> dict:
     return out
 
 
+def _avx512() -> bool:
+    try:
+        return " avx512f " in f" {Path('/proc/cpuinfo').read_text()} ".replace("\n", " ")
+    except OSError:
+        return False
+
+
 def test_simulator_output_is_bit_identical_to_the_recording(tmp_path):
     rec = json.loads(HASHES.read_text())
     if rec["numpy"] != np.__version__:
         pytest.skip(f"hashes recorded with numpy {rec['numpy']}, this is {np.__version__}")
-    now = compute_hashes(tmp_path)
+    core = rec.get("openblas_coretype", "SkylakeX")
+    if core == "SkylakeX" and not _avx512():
+        pytest.skip("hashes recorded with OpenBLAS's SkylakeX kernel; this CPU has no AVX-512")
+    env = dict(os.environ, OPENBLAS_CORETYPE=core)
+    out = tmp_path / "now.json"
+    subprocess.run([sys.executable, __file__, "--compute", str(out), str(tmp_path / "w")],
+                   env=env, check=True, timeout=600)
+    now = json.loads(out.read_text())
     want = rec["hashes"]
     assert sorted(now) == sorted(want)
     diff = [f"{case}/{k}" for case in want for k in sorted(set(want[case]) | set(now[case]))
@@ -190,13 +210,22 @@ def test_simulator_output_is_bit_identical_to_the_recording(tmp_path):
     assert not diff, f"{len(diff)} hashes differ: {diff[:20]}"
 
 
-if __name__ == "__main__":          # re-record (only with a simulator known to be unchanged)
+if __name__ == "__main__":
     import tempfile
 
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    if sys.argv[1:2] == ["--compute"]:      # the test's child: OPENBLAS_CORETYPE is set
+        Path(sys.argv[3]).mkdir(parents=True, exist_ok=True)
+        Path(sys.argv[2]).write_text(json.dumps(compute_hashes(Path(sys.argv[3]))))
+        sys.exit(0)
+    # re-record (only with a simulator known to be unchanged), with OpenBLAS's kernel named
+    core = os.environ.get("OPENBLAS_CORETYPE", "SkylakeX")
+    if os.environ.get("OPENBLAS_CORETYPE") != core:
+        sys.exit(subprocess.call([sys.executable, __file__],
+                                 env=dict(os.environ, OPENBLAS_CORETYPE=core)))
     with tempfile.TemporaryDirectory() as d:
         hashes = compute_hashes(Path(d))
     HASHES.parent.mkdir(exist_ok=True)
-    HASHES.write_text(json.dumps({"numpy": np.__version__, "hashes": hashes}, indent=1,
-                                 sort_keys=True) + "\n")
+    HASHES.write_text(json.dumps({"numpy": np.__version__, "openblas_coretype": core,
+                                  "hashes": hashes}, indent=1, sort_keys=True) + "\n")
     print(f"wrote {sum(len(v) for v in hashes.values())} hashes to {HASHES}")

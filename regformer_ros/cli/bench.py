@@ -3,10 +3,12 @@
 1. The network on a synthetic full-resolution pair (KITTI 64 x 1792 by default, about 120,000
    points per scan, fp32): projection, encoder, BAT + heads, the whole network per pair, with
    the backend in use (``--backend``: compiled if built, else eager).
-2. The whole per-scan cost in odometry, on the node's own path over a simulated street
-   sequence (seed 9090, no training or test seed): PointCloud2 decode, clean, deskew,
-   projection, encoder (the target's encoding is cached), BAT + heads, GICP preprocessing
-   (the target's cached), refinement + verification, local map.
+2. The node's two lanes, on its own path over a simulated street sequence (seed 9090, no
+   training or test seed), every gap-1 pair through the network lane: the tracking lane per
+   scan (PointCloud2 decode, clean, deskew, GICP preprocessing, the map alignment and its
+   check, the map insertion) and the network lane per pair (projection, encoder of the new
+   scan, BAT + heads, the coarse cloud, GICP refine + verify). In the node they run beside
+   each other (the network lane in its own process): this times each on its own.
 3. Peak RSS of the process.
 
 Warm-up runs are excluded; figures are medians. Runs unchanged on CUDA (``--amp fp16|bf16``
@@ -71,27 +73,37 @@ def _sim_pair(gap: int = 1):
 
 
 #: Stages of one scan in odometry, in order: (key, label). scan_ms is their sum.
-ODOMETRY_STAGES = (
+#: the tracking lane's stages per scan, then the network lane's per gap pair
+TRACKING_STAGES = (
     ("decode_ms", "decode PointCloud2"), ("clean_ms", "clean (admit)"),
-    ("deskew_ms", "deskew"), ("projection_ms", "projection"), ("encoder_ms", "encoder"),
+    ("deskew_ms", "deskew"), ("track_preprocess_ms", "GICP preprocessing"),
+    ("track_ms", "map alignment + check"), ("map_ms", "local map insert"),
+)
+LANE_STAGES = (
+    ("projection_ms", "projection"), ("encoder_ms", "encoder"),
     ("bat_heads_ms", "BAT + heads"), ("refine_preprocess_ms", "GICP preprocessing"),
-    ("refine_ms", "GICP refine + verify"), ("map_ms", "local map"),
+    ("refine_ms", "GICP refine + verify"),
 )
 
 
 def bench_odometry(reg, refine: str, refine_config, scans: int, warmup: int,
                    seed: int = 9090, kitti=None) -> dict:
-    """Run the node's per-scan path over a simulated street sequence -> stage medians (ms).
+    """Run the node's two lanes over a simulated street sequence, every gap-1 pair through
+    the network lane (``network`` every_pair) -> stage medians (ms).
 
-    Each scan goes through what the node does with it: encoded as a PointCloud2 (xyz +
-    intensity, 10 Hz stamps), decoded, admitted, then ``Odometry.process`` (network with the
-    target's encoding cached, GICP preprocessing of the new scan, refinement + verification,
-    local map). The first ``warmup`` pairs are not counted. ``kitti`` (a
+    Each scan goes through what the node's tracking lane does with it: encoded as a
+    PointCloud2 (xyz + intensity, 10 Hz stamps), decoded, admitted, then ``Odometry.process``
+    (deskew, GICP preprocessing of the fine cloud, the map alignment and its check, the map
+    insertion); its pair then through the network lane (``NetworkLane.register``: projection,
+    encoder for the new scan, BAT + heads, the coarse cloud, GICP refine + verify). Keys
+    ``track_scan_ms`` (the tracking lane's whole scan) and ``pair_ms`` (the network lane's whole
+    pair). The first ``warmup`` pairs are not counted. ``kitti`` (a
     ``data.kitti.KittiSequence``) replaces the simulated street by its first scans.
     """
     import numpy as np
 
     from ..data.simulate import SimConfig, Simulator
+    from ..odometry.lanes import NetworkLane
     from ..odometry.odometry import Odometry
     from ..registration.pipeline import RegistrationPipeline
     from ..ros.pointcloud2 import decode_scan, encode
@@ -107,7 +119,8 @@ def bench_odometry(reg, refine: str, refine_config, scans: int, warmup: int,
         msgs = [encode(sim.scan(i), "velodyne", stamp=int(i * 1e8)) for i in range(n)]
     pipe = RegistrationPipeline(reg, refine=refine, refine_config=refine_config)
     odo = Odometry(pipe, gap=1)
-    rows, accepted = [], 0
+    lane = NetworkLane(pipe)
+    rows, accepted, published = [], 0, 0
     for i, msg in enumerate(msgs):
         t0 = time.perf_counter()
         dec = decode_scan(msg)
@@ -116,15 +129,21 @@ def bench_odometry(reg, refine: str, refine_config, scans: int, warmup: int,
         t2 = time.perf_counter()
         step = odo.process(scan, int(i * 1e8), "velodyne")
         t3 = time.perf_counter()
+        pair = odo.apply(step.job, lane.register(step.job)) if step.job is not None else None
+        t4 = time.perf_counter()
         if i <= warmup:  # scan 0 has no pair; then the warm-up pairs
             continue
         accepted += bool(step.accepted)
+        published += bool(pair is not None and pair.accepted)
         rows.append({"decode_ms": (t1 - t0) * 1e3, "clean_ms": (t2 - t1) * 1e3,
-                     **step.stage_ms(), "scan_ms": (t3 - t0) * 1e3})
-    fig = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
-    fig["scan_ms_p90"] = float(np.percentile([r["scan_ms"] for r in rows], 90))
+                     **step.stage_ms(), "track_scan_ms": (t3 - t0) * 1e3,
+                     **(pair.stage_ms() if pair is not None else {}),
+                     "pair_ms": (t4 - t3) * 1e3})
+    fig = {k: float(np.median([r.get(k, 0.0) for r in rows])) for k in rows[0]}
+    fig["track_scan_ms_p90"] = float(np.percentile([r["track_scan_ms"] for r in rows], 90))
     fig["scans"] = len(rows)
     fig["accepted"] = accepted
+    fig["pairs_published"] = published
     fig["points_per_scan"] = float(np.median([len(m.data) // m.point_step for m in msgs]))
     return fig
 
@@ -257,12 +276,18 @@ def run(args) -> int:
         print(f"    eager batch {args.batch:<3d}        {fig['batched_network_ms_per_pair']:8.2f} ms per pair "
               f"({fig['precision']})")
     where = f"{args.kitti} seq {args.seq}" if args.kitti else "simulated street"
-    print(f"  per scan in odometry (node path, refine {args.refine}, {where}, "
-          f"{odo['points_per_scan']:.0f} points; median of {odo['scans']} scans, "
-          f"{odo['accepted']} accepted):")
-    for key, label in ODOMETRY_STAGES:
+    print(f"  the tracking lane per scan (node path, {where}, {odo['points_per_scan']:.0f} "
+          f"points; median of {odo['scans']} scans, {odo['accepted']} verified):")
+    for key, label in TRACKING_STAGES:
         print(f"    {label:22s} {odo[key]:8.2f} ms")
-    print(f"    whole scan             {odo['scan_ms']:8.2f} ms (p90 {odo['scan_ms_p90']:.2f})")
+    print(f"    whole scan             {odo['track_scan_ms']:8.2f} ms (p90 "
+          f"{odo['track_scan_ms_p90']:.2f})")
+    print(f"  the network lane per gap-1 pair (refine {args.refine}; {odo['pairs_published']} "
+          "published):")
+    for key, label in LANE_STAGES:
+        print(f"    {label:22s} {odo.get(key, 0.0):8.2f} ms")
+    print(f"    whole pair             {odo['pair_ms']:8.2f} ms (the node runs it beside the "
+          "tracking lane, in its own process)")
     print(f"  parameters            {fig['parameters']:,}")
     if "peak_gpu_memory_mb" in fig:
         print(f"  peak GPU memory       {fig['peak_gpu_memory_mb']:8.1f} MB")

@@ -5,8 +5,9 @@
 3. start ``registration_node`` in its own process (real DDS, reliable input QoS),
 4. replay the bag into it at 10 Hz with ``regformer replay``,
 5. record what the node publishes (odometry, relative poses, diagnostics) in this process,
-6. print the trajectory error against ground truth, the node's latency and drops, and write
-   a trajectory plot (PNG) and the recorded trajectory (TUM) to ``--out``.
+6. print, for both lanes, what the node did: the tracking lane's trajectory error against
+   ground truth, latency and drops; the network lane's share of the gap pairs, their accuracy
+   and lag; and write a trajectory plot (PNG) and the recorded trajectory (TUM) to ``--out``.
 """
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ DEMO_SEED = 4242  # never used by the training data (seeds 1000-1015, 2000-2001,
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from ..registration.pipeline import NETWORK_MODES
+    from ..odometry.lanes import NETWORK_MODES
     from ..registration.refine import REFINE_MODES
 
     p.add_argument("--frames", type=int, default=60, help="scans in the demo sequence (default 60)")
@@ -45,9 +46,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refine", choices=REFINE_MODES, default="gicp",
                    help="node parameter refine (default gicp: network proposes, GICP refines "
                         "and verifies)")
-    p.add_argument("--network", choices=NETWORK_MODES, default="always",
-                   help="node parameter network (default always: the network on every pair; "
-                        "on_demand: where the motion prior does not verify clearly)")
+    p.add_argument("--network", choices=NETWORK_MODES, default="realtime",
+                   help="node parameter network (default realtime: the network lane in its own "
+                        "process on the newest gap pair whenever it is free; every_pair: every "
+                        "pair before the next scan; off: tracking alone)")
 
 
 def _log(msg: str) -> None:
@@ -114,15 +116,17 @@ class _Recorder:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseWithCovarianceStamped
-        from nav_msgs.msg import Odometry
+        from nav_msgs.msg import Odometry, Path
         from rclpy.qos import QoSProfile, ReliabilityPolicy
 
         self.rclpy = rclpy
         rclpy.init()
         self.node = rclpy.create_node("regformer_demo_recorder")
         qos = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE)
-        self.odom, self.rel, self.diag = [], [], []
+        self.odom, self.rel, self.diag, self.pairs = [], [], [], []
         self.node.create_subscription(Odometry, "regformer/odometry", self.odom.append, qos)
+        self.node.create_subscription(Path, "regformer/relative_pose_scans", self.pairs.append,
+                                      qos)
         self.node.create_subscription(PoseWithCovarianceStamped, "regformer/relative_pose",
                                       self.rel.append, qos)
         self.node.create_subscription(DiagnosticArray, "regformer/diagnostics", self.diag.append, qos)
@@ -146,6 +150,29 @@ class _Recorder:
 
 def _diag_values(msg) -> dict:
     return {kv.key: kv.value for kv in msg.status[0].values} if msg.status else {}
+
+
+def _network_pairs(rec, gt_stamps, gt_poses) -> dict:
+    """The published relative poses (``relative_pose_scans``: both scans named) against the
+    ground truth of the two scans each connects -> registration_summary's scalars."""
+    import numpy as np
+
+    from ..geometry import invert_transform
+    from ..metrics import registration_summary
+    from ..ros.msgconv import pose_msg_to_matrix, stamp_to_ns
+
+    by_stamp = {int(s): P for s, P in zip(gt_stamps, gt_poses)}
+    est, ref = [], []
+    for m in rec.pairs:
+        a, b = (stamp_to_ns(p.header.stamp) for p in m.poses)
+        if a in by_stamp and b in by_stamp:
+            est.append(pose_msg_to_matrix(m.poses[1].pose))
+            ref.append(invert_transform(by_stamp[a]) @ by_stamp[b])
+    if not est:
+        return {"pairs": 0, "rr": float("nan"), "rte_mean": float("nan"),
+                "rre_mean": float("nan")}
+    s = registration_summary(np.stack(est), np.stack(ref))
+    return {k: s[k] for k in ("pairs", "rr", "rte_mean", "rre_mean")}
 
 
 def run(args) -> int:
@@ -232,6 +259,7 @@ def run(args) -> int:
     ate = ate_rmse(gt, est)
     path_len = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
     end_err = float(np.linalg.norm(est[-1, :3, 3] - gt[-1, :3, 3]))
+    net_pairs = _network_pairs(rec, gt_stamps, gt_poses)
     trajectory_plot(out / "trajectory.png", gt, est,
                     f"demo: node at {10 * args.rate:.0f} Hz, trained weights: {trained}",
                     axes=(0, 1))
@@ -255,6 +283,11 @@ def run(args) -> int:
         "latency_ms_median": float(diag.get("latency_ms_median_total", "nan")),
         "last_scan_stages_ms": {k[5:]: float(v) for k, v in diag.items()
                                 if k.startswith("last_") and k.endswith("_ms")},
+        "network": diag.get("network", args.network),
+        "pairs_offered": int(diag.get("pairs_offered", 0)),
+        "pairs_answered": int(diag.get("pairs_answered", 0)),
+        "pairs_published": int(diag.get("pairs_published", 0)),
+        "network_pairs": net_pairs,
     }
     windows = [_diag_values(d) for d in rec.diag]
     windows = [w for w in windows if int(w.get("window_processed", 0)) > 0]
@@ -265,13 +298,19 @@ def run(args) -> int:
         summary["latency_ms_mean"] = float(np.sum(lat) / n_win)
         summary["network_ms_mean"] = float(np.sum(net) / n_win)
         summary["latency_ms_max"] = max(float(w.get("latency_ms_max", "nan")) for w in windows)
-    # the node's per-scan stage split: medians over its diagnostics (one scan per report)
-    stages = {}
-    for key in ("queue", "encoder", "bat_heads", "refine_preprocess", "refine", "map", "scan"):
+    # each lane's stage split: medians over the node's diagnostics (its last scan and its
+    # last pair per report)
+    stages, lane = {}, {}
+    for key in ("queue", "track_preprocess", "track", "map", "scan"):
         v = [float(w[f"last_{key}_ms"]) for w in windows if f"last_{key}_ms" in w]
         if v:
             stages[key] = float(np.median(v))
+    for key in ("encoder", "bat_heads", "refine", "lane", "lag"):
+        v = [float(w[f"last_pair_{key}_ms"]) for w in windows if f"last_pair_{key}_ms" in w]
+        if v:
+            lane[key] = float(np.median(v))
     summary["stage_ms_median"] = stages
+    summary["lane_stage_ms_median"] = lane
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
 
     print()
@@ -288,23 +327,31 @@ def run(args) -> int:
           f"dropped {summary['node_dropped']} ({100 * summary['drop_rate']:.1f} %), "
           f"rejected {summary['node_rejected']}; {summary['processed_pct']:.1f} % processed")
     n_rej = summary["pairs_rejected_by_verification"]
-    if summary["refine"] == "gicp":
-        print(f"  pairs: accepted {summary['relative_pose_messages']}, rejected by verification "
-              f"{n_rej}, re-anchored {summary['reanchored']} times")
+    print(f"  tracking lane           every scan: {summary['node_processed']} verified, {n_rej} "
+          f"rejected, re-anchored {summary['reanchored']} times")
     if n_win:
-        print(f"  latency per scan        {summary['latency_ms_median']:.1f} ms median, "
+        print(f"    latency per scan      {summary['latency_ms_median']:.1f} ms median, "
               f"{summary['latency_ms_mean']:.1f} ms mean, {summary['latency_ms_max']:.0f} ms "
-              "max, receive -> odometry "
-              f"published (registration {summary['network_ms_mean']:.1f} ms per pair: network"
-              f"{' + GICP' if summary['refine'] == 'gicp' else ''})")
+              f"max, receive -> odometry published (tracking {summary['network_ms_mean']:.1f} "
+              "ms per scan)")
     if stages:
-        print("  node stages per scan    " + ", ".join(f"{k} {v:.0f}" for k, v in stages.items())
+        print("    stages per scan       " + ", ".join(f"{k} {v:.0f}" for k, v in stages.items())
               + " ms (medians of its diagnostics)")
-    print(f"  odometry messages       {summary['odometry_messages']} (relative poses {summary['relative_pose_messages']})")
-    print(f"  trajectory              path {path_len:.1f} m, ATE {ate:.3f} m, end-point error "
+    print(f"    trajectory            path {path_len:.1f} m, ATE {ate:.3f} m, end-point error "
           f"{end_err:.2f} m ({summary['end_point_error_pct']:.2f} % of the path)")
-    print(f"  consecutive published poses vs ground truth: RR {100 * pairs['rr']:.1f} %, "
+    print(f"    consecutive poses     vs ground truth: RR {100 * pairs['rr']:.1f} %, "
           f"RTE {pairs['rte_mean']:.3f} m, RRE {pairs['rre_mean']:.3f} deg (over successes)")
+    if summary["network"] != "off":
+        np_ = summary["network_pairs"]
+        print(f"  network lane ({summary['network']})   {summary['pairs_answered']} of "
+              f"{summary['pairs_offered']} gap-{args.gap} pairs answered, "
+              f"{summary['pairs_published']} published as verified relative poses")
+        if np_["pairs"]:
+            print(f"    published pairs       vs ground truth: RR {100 * np_['rr']:.1f} %, "
+                  f"RTE {np_['rte_mean']:.3f} m, RRE {np_['rre_mean']:.3f} deg (over successes)")
+        if lane:
+            print("    stages per pair       " + ", ".join(f"{k} {v:.0f}" for k, v in lane.items())
+                  + " ms (lag: the newer scan's arrival -> its relative pose)")
     print(f"  wrote {out / 'trajectory.png'}, {out / 'odometry_tum.txt'}, {out / 'summary.json'}, "
           f"{out / 'node.log'}")
     return 0

@@ -65,8 +65,9 @@ def add_pipeline_arguments(p: argparse.ArgumentParser) -> None:
                         f"{','.join(SEED_KINDS)} (default all; 'prior' = constant velocity, "
                         "odometry only)")
     g.add_argument("--odometry", choices=ODOMETRY_MODES, default="local_map",
-                   help="odometry (run): local_map (default) refines each verified pair against "
-                        "a local map of recent scans; pairs chains the pair estimates")
+                   help="the tracking lane (run): local_map (default) aligns each scan against "
+                        "a local map of recent verified scans; pairs against the previous "
+                        "verified scan")
     g.add_argument("--heading", default="auto", type=_heading_arg, metavar="auto|off|DEG",
                    help="the driving direction in the LiDAR frame, which the network's input is "
                         "turned by (it learnt a forward-looking LiDAR): auto (default) measures "

@@ -2,10 +2,12 @@
 
 Self-supervised adaptation (``regformer train --pseudo-labels``): a recording without poses (a
 KITTI-layout sequence without ``poses/XX.txt``, e.g. a bag written out by ``regformer
-bag2kitti``) is registered scan by scan with the full pipeline (network proposal, GICP
-refinement against the local map, verification), exactly as ``regformer run`` does. The
-accumulated odometry poses become the training targets; every pair whose span contains a step
-that verification rejected (or a scan that was skipped as malformed) is left out.
+bag2kitti``) is registered scan by scan with both lanes, as ``regformer run`` does (every
+pair through the network lane): the tracking lane aligns each scan against its local map
+(with the finer map on too, ``TEACHER_MAP_FINE_VOXEL``), the network lane registers each
+gap-1 pair (network proposal, GICP, verification, the check against tracking). The tracked
+poses become the training targets; every pair whose span contains a step that either lane did
+not verify (or a scan that was skipped as malformed) is left out.
 
 The teacher's relative poses are millimetre-accurate where verification accepts them
 (README, "Accuracy"), so over a training gap of 10 they carry centimetres of drift at most,
@@ -14,7 +16,7 @@ teacher's errors.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Optional
 
@@ -22,6 +24,10 @@ import numpy as np
 
 from ..fileio import atomic_write
 from ..geometry import invert_transform
+
+#: The teacher's tracking map continues on this finer voxel map (``RefineConfig.
+#: map_fine_voxel``): offline, the precision is worth its 30 ms per scan.
+TEACHER_MAP_FINE_VOXEL = 0.5
 
 
 @dataclass
@@ -77,7 +83,8 @@ class PseudoLabels:
 
 def pseudo_label_sequence(seq, pipeline, progress: bool = True,
                           stop: Optional[int] = None) -> PseudoLabels:
-    """Register a KittiSequence with ``pipeline`` at gap 1 and keep what verification accepts.
+    """Run both lanes over a KittiSequence with ``pipeline`` at gap 1 and keep the steps both
+    verified.
 
     Args:
         seq: a ``KittiSequence`` (its poses, if any, are not read).
@@ -87,6 +94,7 @@ def pseudo_label_sequence(seq, pipeline, progress: bool = True,
     Raises:
         ValueError: the pipeline does not refine.
     """
+    from ..odometry.lanes import NetworkLane
     from ..odometry.odometry import Odometry
     from ..odometry.runner import kitti_frames, run_odometry
 
@@ -94,11 +102,23 @@ def pseudo_label_sequence(seq, pipeline, progress: bool = True,
         raise ValueError("pseudo labels need the pipeline with GICP refinement and "
                          f"verification (refine gicp), not refine {pipeline.mode!r}")
     n = len(seq) if stop is None else min(stop, len(seq))
-    rec = run_odometry(Odometry(pipeline, gap=1), kitti_frames(seq, 0, n), total=n,
-                       progress=progress, desc=f"pseudo labels {seq.seq}")
+    # offline, precision before speed: the teacher's tracking continues on a finer map
+    cfg = pipeline.refine_config
+    pipeline.set_refine_config(replace(cfg, map_fine_voxel=TEACHER_MAP_FINE_VOXEL))
+    try:
+        rec = run_odometry(Odometry(pipeline, gap=1), kitti_frames(seq, 0, n), total=n,
+                           progress=progress, desc=f"pseudo labels {seq.seq}",
+                           lane=NetworkLane(pipeline))
+    finally:
+        pipeline.set_refine_config(cfg)
     poses = np.full((n, 4, 4), np.nan)
     poses[rec.indices] = rec.poses
-    ok = np.zeros(n, bool)
+    # a step is kept where both lanes verified it: tracking from the scan before (a step
+    # over a skipped scan is not kept), and the network lane's pair of the two, consistent
+    # with tracking (``Odometry.apply``'s chain check)
+    tracked = np.zeros(n, bool)
+    tracked[rec.indices] = rec.verified & (rec.tracked_from == rec.indices - 1)
+    paired = np.zeros(n, bool)
     for (i, j), good in zip(rec.pairs, rec.accepted):
-        ok[j] = bool(good) and i == j - 1          # a step over a skipped scan is not kept
-    return PseudoLabels(poses, ok, pipeline.describe())
+        paired[j] = bool(good) and i == j - 1
+    return PseudoLabels(poses, tracked & paired, pipeline.describe())

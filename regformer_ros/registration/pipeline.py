@@ -244,9 +244,10 @@ class RegistrationPipeline:
             return "network only (refine none: estimates are not verified)"
         c = self.refiner.cfg
         polish = f" then {c.polish_max_corr:g} m" if c.polish_max_corr > 0 else ""
-        mapping = (f"; odometry against a local map ({c.map_voxel:g} m voxels, last "
+        fine = f" then {c.map_fine_voxel:g} m" if c.map_fine_voxel > 0 else ""
+        mapping = (f"; tracking against a local map ({c.map_voxel:g} m voxels{fine}, last "
                    f"{c.map_horizon} scans)" if self.odometry_mode == "local_map" else
-                   "; odometry chains the pairs")
+                   "; tracking against the previous scan")
         ring = (f" or {c.inlier_ring_share:g} of the channel gap" if c.inlier_ring_share > 0
                 else "")
         return (f"proposals {'+'.join(self.seeds)} -> GICP {c.coarse_voxel:g} m voxels / "

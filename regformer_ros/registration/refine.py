@@ -125,6 +125,14 @@ class RefineConfig:
             an HDL-32E open town of the development set 9301-9304: ATE 7.7 and 35 m against
             0.27 and 0.12 m at 1 m), at no gain on the real drives (KITTI raw 0.208 against
             0.225 m, HDL-32E 0.94 both); docs/speed/lanes.
+        map_fine_voxel: a second, finer map the alignment continues on from the first one's
+            result (0 = none, the default): the precision the 1 m voxels lack, at a cost. On
+            the development set 9301-9304 and the real drives, 0.5 m gave ATE 0.006 / 0.289 /
+            0.009 / 0.080 m and 0.208 / 0.940 m (KITTI raw, HDL-32E) against 0.010 / 0.272 /
+            0.009 / 0.116 and 0.225 / 0.938 m with the 1 m map alone, but one iteration on it
+            costs 20 ms and its insertion 7 ms on one thread (the 1 m stage: 14 and 3 ms): too
+            much for the tracking lane at 10 Hz on 2 cores. The pseudo-label teacher, offline,
+            uses it.
         map_horizon: voxels not seen by the last this many inserted scans are forgotten.
         track_covariance_scale: calibration of the tracking step's covariance (the VGICP
             Hessian's, ``hessian_covariance``), as ``covariance_scale`` is the pair's.
@@ -207,6 +215,7 @@ class RefineConfig:
     covariance_scale: float = 50.0
     tilt_floor_share: float = 0.05
     map_voxel: float = 1.0
+    map_fine_voxel: float = 0.0
     map_max_corr: float = 1.0
     map_horizon: int = 30
     track_covariance_scale: float = 50.0
@@ -282,6 +291,8 @@ class RefineConfig:
             raise ValueError("refine min_structure_points must be >= 0")
         if self.fine_voxel > self.coarse_voxel:
             raise ValueError("refine fine_voxel must not exceed coarse_voxel")
+        if not (math.isfinite(self.map_fine_voxel) and 0 <= self.map_fine_voxel < self.map_voxel):
+            raise ValueError("refine map_fine_voxel must be >= 0 and below map_voxel (0 = off)")
 
     @classmethod
     def field_names(cls) -> Tuple[str, ...]:
@@ -967,9 +978,11 @@ class MapAlignment:
 class LocalMap:
     """A local map of recent verified scans for scan-to-map tracking (as KISS-ICP keeps).
 
-    small_gicp's incremental Gaussian voxel map (VGICP, ``map_voxel``) in the odom frame: each
-    verified scan's fine cloud is inserted at its pose; voxels not seen by the last
-    ``map_horizon`` inserted scans are dropped, so memory stays bounded on long drives.
+    small_gicp's incremental Gaussian voxel maps (VGICP) in the odom frame, at two
+    resolutions: ``map_voxel`` (1 m: robust from a poor prediction, on sparse sensors too) and
+    ``map_fine_voxel`` (0.5 m: the precision; 0 = none), which the alignment visits in turn.
+    Each verified scan's fine cloud is inserted at its pose in both; voxels not seen by the
+    last ``map_horizon`` inserted scans are dropped, so memory stays bounded on long drives.
     """
 
     def __init__(self, config: RefineConfig = RefineConfig()):
@@ -980,8 +993,10 @@ class LocalMap:
     def reset(self) -> None:
         """Forget every scan (start, reset, re-anchoring)."""
         sg = _need_sg()
-        self._map = sg.GaussianVoxelMap(self.cfg.map_voxel)
-        self._map.set_lru(horizon=self.cfg.map_horizon, clear_cycle=10)
+        c = self.cfg
+        self._maps = [sg.GaussianVoxelMap(v) for v in (c.map_voxel, c.map_fine_voxel) if v > 0]
+        for m in self._maps:
+            m.set_lru(horizon=c.map_horizon, clear_cycle=10)
         self.scans = 0
 
     def __len__(self) -> int:
@@ -989,21 +1004,26 @@ class LocalMap:
 
     def insert(self, geo: GeoCloud, pose: np.ndarray) -> None:
         """Add a scan's fine cloud at ``pose`` (4, 4) LiDAR pose in the odom frame."""
-        self._map.insert(geo.fine, np.asarray(pose, dtype=np.float64))
+        pose = np.asarray(pose, dtype=np.float64)
+        for m in self._maps:
+            m.insert(geo.fine, pose)
         self.scans += 1
 
     def align(self, geo: GeoCloud, guess: np.ndarray) -> MapAlignment:
         """Align a scan's fine cloud against the map, starting at ``guess`` (4, 4, its odom
-        pose predicted)."""
+        pose predicted): the coarse map first, then the fine one from there."""
         c = self.cfg
         guess = np.asarray(guess, dtype=np.float64)
         if self.scans == 0:
             return MapAlignment(guess, "empty")
         sg = _need_sg()
-        r = sg.align(self._map, geo.fine, guess, max_correspondence_distance=c.map_max_corr,
-                     num_threads=c.threads, max_iterations=c.max_iterations)
-        T = np.array(r.T_target_source, dtype=np.float64)
-        if not np.isfinite(T).all():
-            return MapAlignment(guess, "diverged")
+        T, r, iterations = guess, None, 0
+        for m in self._maps:
+            r = sg.align(m, geo.fine, T, max_correspondence_distance=c.map_max_corr,
+                         num_threads=c.threads, max_iterations=c.max_iterations)
+            T = np.array(r.T_target_source, dtype=np.float64)
+            iterations += int(r.iterations)
+            if not np.isfinite(T).all():
+                return MapAlignment(guess, "diverged")
         cov = hessian_covariance(r.H, T, r.error, r.num_inliers, c.track_covariance_scale)
-        return MapAlignment(T, "aligned", cov, int(r.num_inliers), int(r.iterations))
+        return MapAlignment(T, "aligned", cov, int(r.num_inliers), iterations)
