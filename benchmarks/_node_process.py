@@ -71,6 +71,32 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
+def descendants(pid: int) -> list:
+    """The pids of ``pid``'s children, grandchildren, ... (from /proc/PID/task/*/children)."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        for task in Path(f"/proc/{p}/task").glob("*"):
+            try:
+                kids = [int(x) for x in (task / "children").read_text().split()]
+            except (OSError, ValueError):
+                continue
+            out += kids
+            todo += kids
+    return out
+
+
+def rss_tree_mb(pid: int) -> float:
+    """RSS of ``pid`` and of every process it started (the network lane's), MB."""
+    total = 0.0
+    for p in [pid] + descendants(pid):
+        try:
+            total += rss_mb(p)
+        except OSError:
+            pass
+    return total
+
+
 def _stat_cpu_s(raw: str) -> float:
     """utime + stime in seconds from a /proc/.../stat line."""
     fields = raw.rsplit(")", 1)[1].split()

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Does the node keep a 10 Hz LiDAR, on real scans, also when the CPU is shared, as well as
+r"""Does the node keep a 10 Hz LiDAR, on real scans, also when the CPU is shared, as well as
 KISS-ICP does on the same machine in the same run?
 
 For each input, each load and each round, two fresh nodes in turn, each in its own process
@@ -39,6 +39,8 @@ Inputs (``--input NAME=ROOT[:SEQ]``, repeatable; default: every one of these tha
     .venv/bin/python benchmarks/node_rate.py --input kitti_raw=.cache/real/kitti_raw \
         --busy 0 1 --scans 50 --rounds 2 --out docs/speed/lanes/node_rate
     .venv/bin/python benchmarks/node_rate.py --input kitti_raw=.cache/real/kitti_raw --param gap:=10
+    .venv/bin/python benchmarks/node_rate.py --input kitti_raw=.cache/real/kitti_raw \
+        --variant tracking2=tracking_threads:=2 --rounds 3     # settings A/B, same peer
 """
 from __future__ import annotations
 
@@ -135,8 +137,10 @@ def busy_loops(n: int):
     return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
 
 
-def one_run(name: str, spec: str, busy: int, args, out: Path, who: str, tag: str) -> dict:
-    """One node (``who``: "regformer" or "kiss") fed one input under one load -> results."""
+def one_run(name: str, spec: str, busy: int, args, out: Path, who: str, tag: str,
+            params=()) -> dict:
+    """One node (``who``: "kiss", or "regformer" / a variant's name with its ``params``) fed
+    one input under one load -> results."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from nav_msgs.msg import Odometry, Path as PathMsg
@@ -152,9 +156,9 @@ def one_run(name: str, spec: str, busy: int, args, out: Path, who: str, tag: str
     lasers = (laser_elevations_deg(scans[0]) if args.ring == "laser"
               else np.arange(-25.0, 30.0, 0.42))   # the old bins: round((el + 25) / 0.42)
     msgs_pts = [velodyne_points(s, lasers) for s in scans]
-    if who == "regformer":
+    if who != "kiss":
         node, log = start_node(out / f"{tag}.log", ["qos_reliability:=reliable",
-                                                    "stats_interval:=1.0"] + list(args.param))
+                                                    "stats_interval:=1.0"] + list(params))
         odom_topic = "regformer/odometry"
     else:
         node, log = start_process(out / f"{tag}.log", [
@@ -297,7 +301,7 @@ def one_run(name: str, spec: str, busy: int, args, out: Path, who: str, tag: str
                                          if 100 * (v - cpu0.get(k, 0.0)) / t_pub >= 2.0),
                                         key=lambda kv: -kv[1])),
         "publisher_cpu_pct": round(100 * (own1 - own0) / t_pub, 1),
-        "params": list(args.param) if who == "regformer" else [],
+        "params": list(params),
     }
     return res
 
@@ -312,7 +316,7 @@ def fmt(r: dict) -> str:
            if r["rte_median_m"] is not None else "no increments")
     line = (f"{r['node']:9s} {r['input']:10s} busy {r['busy_cores']}  "
             f"odometry {r['processed']:3d}/{r['published']:3d}  latency p50/p99 {lat}  {acc}")
-    if r["node"] == "regformer":
+    if r["node"] != "kiss":
         pairs = (f"; pairs {r['pairs_published']}/{r['pairs_offered']} "
                  f"({r['pairs_published_pct'] or 0:.0f} %), "
                  + (f"{r['pairs_ok_pct']:.0f} % ok, RR {r['pairs_rr_pct']:.0f} %, "
@@ -324,12 +328,12 @@ def fmt(r: dict) -> str:
 
 
 def compare(ours: dict, kiss: dict) -> str:
-    """One line: our node against the peer of the same round."""
+    """One line: our node (or a variant) against the peer of the same round."""
     d = ours["processed"] - kiss["processed"]
     ratio = (ours["latency_p50_ms"] / kiss["latency_p50_ms"]
              if ours["latency_p50_ms"] and kiss["latency_p50_ms"] else float("nan"))
-    return (f"{'':9s} regformer - kiss: odometry {d:+d} of {ours['published']}, latency p50 "
-            f"x{ratio:.2f}")
+    return (f"{'':9s} {ours['node']} - kiss: odometry {d:+d} of {ours['published']}, latency "
+            f"p50 x{ratio:.2f}")
 
 
 def main(argv=None) -> int:
@@ -354,6 +358,9 @@ def main(argv=None) -> int:
                         "benchmark sent until 2026-12-20; the node then saw a custom sensor)")
     p.add_argument("--rounds", type=int, default=1, help="rounds per input and load (default 1)")
     p.add_argument("--no-peer", action="store_true", help="leave the KISS-ICP node out")
+    p.add_argument("--variant", action="append", default=[], metavar="NAME=P:=V[,P:=V]",
+                   help="also run the node with these parameters in every round, as NAME "
+                        "(repeatable; A/B of settings against the same peer)")
     args = p.parse_args(argv)
     if args.scans < 2 or args.rate <= 0 or any(b < 0 for b in args.busy) or args.rounds < 1:
         p.error("--scans >= 2, --rate > 0, --rounds >= 1 and --busy >= 0 are needed")
@@ -380,26 +387,34 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results = []
-    who_all = ("regformer",) if args.no_peer else ("regformer", "kiss")
+    variants = {"regformer": list(args.param)}
+    for item in args.variant:
+        vname, sep, plist = item.partition("=")
+        if not sep or vname in ("kiss", "regformer"):
+            p.error(f"--variant {item!r}: expected NAME=PARAM:=VALUE[,PARAM:=VALUE...]")
+        variants[vname] = list(args.param) + [x for x in plist.split(",") if x]
+    who_all = tuple(variants) + (() if args.no_peer else ("kiss",))
     for name, spec in inputs.items():
         for busy in args.busy:
             for rnd in range(args.rounds):
-                # alternate which node goes first: the machine drifts within minutes
-                order = who_all if rnd % 2 == 0 else tuple(reversed(who_all))
+                # rotate which node goes first: the machine drifts within minutes
+                k = rnd % len(who_all)
+                order = who_all[k:] + who_all[:k]
                 got = {}
                 for who in order:
                     r = one_run(name, spec, busy, args, out, who,
-                                f"{name}_busy{busy}_r{rnd}_{who}")
+                                f"{name}_busy{busy}_r{rnd}_{who}", variants.get(who, ()))
                     r["round"] = rnd
                     got[who] = r
                     results.append(r)
                     print(fmt(r), flush=True)
                     (out / "node_rate.json").write_text(json.dumps(results, indent=2))
-                if len(got) == 2:
-                    print(compare(got["regformer"], got["kiss"]), flush=True)
-                print(f"{'':9s} regformer node threads (% of a core): " + ", ".join(
-                    f"{k} {v:.0f}" for k, v in got["regformer"]["node_threads_pct"].items()),
-                    flush=True)
+                for v in variants:
+                    if "kiss" in got:
+                        print(compare(got[v], got["kiss"]), flush=True)
+                    print(f"{'':9s} {v} node threads (% of a core): " + ", ".join(
+                        f"{k} {x:.0f}" for k, x in got[v]["node_threads_pct"].items()),
+                        flush=True)
     print(f"wrote {out / 'node_rate.json'} and the node logs beside it")
     return 0
 

@@ -1,9 +1,10 @@
 #!/usr/bin/env python3
-"""Soak the registration node: a simulated drive published back and forth at 10 Hz over DDS.
+"""Soak the registration node: a drive published back and forth at 10 Hz over DDS.
 
 The node runs in its own process with default settings (shipped weights, refinement on,
 reliable input for bag-like replays). This process publishes the scans of a simulated
-sequence (``--frames``, seed ``--sim-seed``) forwards, then backwards, and so on, with stamps
+sequence (``--frames``, seed ``--sim-seed``) or of a real one (``--kitti``) forwards, then
+backwards, and so on, with stamps
 that keep increasing at ``--rate`` Hz, for ``--duration`` seconds. Every ``--sample`` seconds
 it records the node's RSS and CPU (from /proc), the end-to-end latency percentiles (cloud
 published -> its odometry received, over the window), and the node's own counters from
@@ -37,8 +38,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from _node_process import (cpu_s, rss_mb, start_node, stop_node,  # noqa: E402
-                           thread_cpu_s)
+from _node_process import (cpu_s, rss_mb, rss_tree_mb, start_node,  # noqa: E402
+                           stop_node, thread_cpu_s)
 
 NS = 1_000_000_000
 
@@ -50,6 +51,9 @@ def main(argv=None) -> int:
     p.add_argument("--rate", type=float, default=10.0, help="publish rate, Hz")
     p.add_argument("--frames", type=int, default=300, help="scans in the simulated sequence")
     p.add_argument("--sim-seed", type=int, default=9401)
+    p.add_argument("--kitti", metavar="ROOT[:SEQ]",
+                   help="real scans instead: a KITTI-layout sequence (with poses), played "
+                        "forwards then backwards, e.g. .cache/real/kitti_raw")
     p.add_argument("--sample", type=float, default=10.0, help="seconds per sample window")
     p.add_argument("--out", default="soak_out", help="output folder (soak.json, soak.png, "
                                                      "node.log)")
@@ -84,10 +88,22 @@ def main(argv=None) -> int:
     from regformer_ros.ros.msgconv import pose_msg_to_matrix, stamp_to_ns
     from regformer_ros.ros.pointcloud2 import encode
 
-    print(f"simulating {args.frames} scans (seed {args.sim_seed}) ...", flush=True)
-    sim = Simulator(SimConfig(seed=args.sim_seed, frames=args.frames))
-    scans = [sim.scan(i)[:, :3].copy() for i in range(args.frames)]
-    max_step = float(np.linalg.norm(np.diff(sim.poses_lidar[:, :3, 3], axis=0), axis=1).max())
+    if args.kitti:
+        from regformer_ros.data.kitti import KittiSequence
+        root, _, sq = args.kitti.rpartition(":") if ":" in args.kitti else (args.kitti, "", "00")
+        seq = KittiSequence(root, sq or "00")
+        print(f"reading {len(seq)} real scans of {args.kitti} ...", flush=True)
+        scans = [seq.scan(i)[:, :3].copy() for i in range(len(seq))]
+        poses_ref = seq.poses_lidar
+
+        def pair_gt(a, b):
+            return np.linalg.inv(poses_ref[a]) @ poses_ref[b]
+    else:
+        print(f"simulating {args.frames} scans (seed {args.sim_seed}) ...", flush=True)
+        sim = Simulator(SimConfig(seed=args.sim_seed, frames=args.frames))
+        scans = [sim.scan(i)[:, :3].copy() for i in range(args.frames)]
+        poses_ref, pair_gt = sim.poses_lidar, sim.pair_gt
+    max_step = float(np.linalg.norm(np.diff(poses_ref[:, :3, 3], axis=0), axis=1).max())
 
     node, log = start_node(out / "node.log", [f"qos_reliability:={args.qos}",
                                               "stats_interval:=2.0"] + list(args.param),
@@ -126,7 +142,7 @@ def main(argv=None) -> int:
     next_pub, next_sample = t_start, t_start + args.sample
     k, direction, idx = 0, 1, 0
     base = 1_700_000_000 * NS
-    rss0 = rss_mb(node.pid)
+    rss0, tree0 = rss_mb(node.pid), rss_tree_mb(node.pid)
     cpu_prev, t_prev, n_arr_prev = cpu_s(node.pid), t_start, 0
     threads_prev = thread_cpu_s(node.pid)
     late, own_prev = [], time.process_time()   # publisher: ms behind its schedule; its CPU
@@ -154,12 +170,15 @@ def main(argv=None) -> int:
             threads_prev = threads
             samples.append({
                 "t_s": now - t_start, "rss_mb": rss_mb(node.pid),
+                # the node with the network lane's process
+                "rss_tree_mb": rss_tree_mb(node.pid),
                 "cpu_pct": 100 * (cpu - cpu_prev) / max(now - t_prev, 1e-9),
                 "sent": k, "odometry": len(arrivals),
                 "latency_p50_ms": float(np.percentile(lat, 50)) if len(lat) else None,
                 "latency_p99_ms": float(np.percentile(lat, 99)) if len(lat) else None,
                 **{key: int(diag.get(key, -1)) for key in
-                   ("received", "processed", "dropped", "rejected", "rejected_verification")},
+                   ("received", "processed", "dropped", "rejected", "rejected_verification",
+                    "pairs_offered", "pairs_answered", "pairs_published")},
                 # the node's last scan per stage, and its busiest threads (% of one core)
                 "stages_ms": {key[5:-3]: float(v) for key, v in diag.items()
                               if key.startswith("last_") and key.endswith("_ms")},
@@ -209,7 +228,7 @@ def main(argv=None) -> int:
             inflated += 1   # a verification reject's prediction (or the step out of one)
             continue
         T_est = invert_transform(P[k2 - 1]) @ P[k2]
-        T_gt = sim.pair_gt(a, b)
+        T_gt = pair_gt(a, b)
         step_err.append((float(rte(T_est, T_gt)), float(rre_deg(T_est, T_gt)), a, b))
     bad_steps = [e for e in step_err if e[0] > 2.0 or e[1] > 5.0]
     res = {
@@ -221,6 +240,14 @@ def main(argv=None) -> int:
         "rss_mb_end": samples[-1]["rss_mb"] if samples else None,
         "rss_growth_after_1min_pct": (100 * (samples[-1]["rss_mb"] / after[0]["rss_mb"] - 1)
                                       if after else None),
+        "rss_tree_mb_start": tree0,
+        "rss_tree_mb_after_1min": after[0]["rss_tree_mb"] if after else None,
+        "rss_tree_mb_end": samples[-1]["rss_tree_mb"] if samples else None,
+        "rss_tree_growth_after_1min_pct": (
+            100 * (samples[-1]["rss_tree_mb"] / after[0]["rss_tree_mb"] - 1) if after else None),
+        "dropped_by_tracking": int(diag.get("dropped", -1)),
+        "pairs_offered": int(diag.get("pairs_offered", -1)),
+        "pairs_answered": int(diag.get("pairs_answered", -1)),
         "latency_p50_ms": float(np.percentile(lat_all, 50)) if len(lat_all) else None,
         "latency_p99_ms": float(np.percentile(lat_all, 99)) if len(lat_all) else None,
         "crashes": int((not alive) or "Traceback" in text),
@@ -259,8 +286,11 @@ def _plot(samples, path, args) -> None:
         return
     t = np.array([x["t_s"] for x in samples]) / 60.0
     fig, ax = plt.subplots(2, 2, figsize=(11, 7), constrained_layout=True)
-    ax[0, 0].plot(t, [x["rss_mb"] for x in samples])
-    ax[0, 0].set_ylabel("node RSS (MB)")
+    ax[0, 0].plot(t, [x["rss_mb"] for x in samples], label="node")
+    ax[0, 0].plot(t, [x.get("rss_tree_mb", np.nan) for x in samples],
+                  label="node + network lane")
+    ax[0, 0].set_ylabel("RSS (MB)")
+    ax[0, 0].legend()
     ax[0, 1].plot(t, [x["latency_p50_ms"] or np.nan for x in samples], label="p50")
     ax[0, 1].plot(t, [x["latency_p99_ms"] or np.nan for x in samples], label="p99")
     ax[0, 1].set_ylabel("latency, published -> odometry (ms)")

@@ -110,11 +110,19 @@ def test_a_late_network_pair_re_anchors_after_more_lost_scans():
     assert odo.n_pairs_reanchored == 1
 
 
-def test_a_verified_pair_that_disagrees_with_the_tracked_chain_is_not_published():
+def test_a_verified_pair_that_disagrees_with_the_tracked_chain_is_counted_or_refused():
+    """The lane's answer 1 m off the tracked chain: counted as inconsistent (and published,
+    by default: the gate is off); with ``chain_gate`` set, not published."""
+    from regformer_ros.odometry.odometry import CHAIN_GATE
+
     P = trajectory(5)
     off = make_transform(np.eye(3), [1.0, 0.0, 0.0])     # the lane's answer 1 m off
     pipe = TwoLanes(P, offset=off)
     odo = Odometry(pipe, gap=2)
+    _, pairs = feed(odo, NetworkLane(pipe), range(5))
+    assert pairs and all(p.accepted and p.chain_distance > CHAIN_GATE for p in pairs)
+    assert odo.n_pairs_inconsistent == len(pairs) == odo.n_pairs_accepted
+    odo = Odometry(pipe, gap=2, chain_gate=CHAIN_GATE)
     steps, pairs = feed(odo, NetworkLane(pipe), range(5))
     assert all(s.accepted for s in steps)
     assert pairs and not any(p.accepted for p in pairs)
@@ -123,9 +131,10 @@ def test_a_verified_pair_that_disagrees_with_the_tracked_chain_is_not_published(
     assert odo.n_pairs_inconsistent == len(pairs) and odo.n_pairs_accepted == 0
     # the same answers without the offset agree (distance ~0) and are published
     pipe2 = TwoLanes(P)
-    odo2 = Odometry(pipe2, gap=2)
+    odo2 = Odometry(pipe2, gap=2, chain_gate=CHAIN_GATE)
     _, pairs2 = feed(odo2, NetworkLane(pipe2), range(5))
     assert all(p.accepted and p.chain_distance < 1e-6 for p in pairs2)
+    assert odo2.n_pairs_inconsistent == 0
 
 
 def test_answers_to_pairs_from_before_a_reset_are_dropped():

@@ -245,8 +245,9 @@ def run(args) -> int:
         print(f"network lane ({args.network}): {len(rec.pairs)} of {rec.offered} gap-{args.gap} "
               f"pairs answered ({100 * rec.pair_share:.1f} %), median "
               f"{np.median(ms) if len(ms) else float('nan'):.1f} ms per pair; published "
-              f"{int(rec.accepted.sum())}, not published {len(rec.pair_rejected)} "
-              f"({odo.n_pairs_inconsistent} of them disagreeing with tracking)")
+              f"{int(rec.accepted.sum())}, not published {len(rec.pair_rejected)}; "
+              f"{odo.n_pairs_inconsistent} verified pairs disagreed with tracking beyond "
+              "its covariances")
     _report(args, pipe, rec, gt_of(rec) if gt_of is not None else None, Tr, out_poses, fmt)
     return 0 if math.isfinite(float(rec.poses.sum())) else 1
 

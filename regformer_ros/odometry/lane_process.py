@@ -141,6 +141,7 @@ def _child_main(conn, spec: LaneSpec) -> None:
                 if any(p is None and key not in cache for key, p in scans):
                     conn.send(("missing", job_id))   # the parent sends the points again
                     continue
+                t_in = time.perf_counter()
                 frames = []
                 for key, payload in scans:         # [target, source]
                     if payload is not None:
@@ -155,8 +156,10 @@ def _child_main(conn, spec: LaneSpec) -> None:
                     cache.popitem(last=False)
                 job = PairJob(0, frames[1], frames[0], prior, None, heading)
                 t0 = time.perf_counter()
-                est = lane.register(job)
-                conn.send(("result", job_id, lite(est), (time.perf_counter() - t0) * 1e3))
+                est = lite(lane.register(job))
+                # the scans' intake (their GICP preprocessing from the tracking lane's cloud)
+                est.network_split["intake_ms"] = (t0 - t_in) * 1e3
+                conn.send(("result", job_id, est, (time.perf_counter() - t0) * 1e3))
             elif kind == "refine_config":
                 pipe.set_refine_config(replace(msg[1], threads=pipe.refiner.cfg.threads)
                                        if pipe.refiner is not None else msg[1])

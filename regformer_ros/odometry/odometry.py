@@ -93,7 +93,10 @@ REJECT_KINDS = ("stamp", "frame", "points", "registration", "verification",
 
 #: A verified network pair whose motion differs from the tracked chain between its two scans
 #: by more than this squared Mahalanobis distance (6 dof, under the sum of both covariances)
-#: is not published as verified: chi-square, 6 dof, p = 0.999.
+#: disagrees with tracking (chi-square, 6 dof, p = 0.999): counted (``n_pairs_inconsistent``),
+#: and refused where ``Odometry(chain_gate=...)`` is set. Off by default: on the real HDL-32E
+#: drive it refused 10 of 96 right gap-1 pairs (the tracking steps' covariances there are
+#: optimistic: docs/pipeline/lanes.md, "Accuracy").
 CHAIN_GATE = 22.46
 
 
@@ -361,13 +364,15 @@ class PairStep:
 
     def stage_ms(self) -> Dict[str, float]:
         """Milliseconds of the network lane on this pair: projection, encoder, BAT + heads,
-        GICP preprocessing, refine + verify."""
+        GICP preprocessing (in the lane's own process: from the tracking lane's cloud, as the
+        scans arrive), refine + verify."""
         est = self.estimate
         split = getattr(est, "network_split", None) or {}
         return {"projection_ms": split.get("projection_ms", 0.0),
                 "encoder_ms": split.get("encoder_ms", 0.0),
                 "bat_heads_ms": split.get("pair_ms", 0.0),
-                "refine_preprocess_ms": getattr(est, "preprocess_ms", 0.0),
+                "refine_preprocess_ms": (getattr(est, "preprocess_ms", 0.0)
+                                         + split.get("intake_ms", 0.0)),
                 "refine_ms": getattr(est, "refine_ms", 0.0)}
 
 
@@ -458,8 +463,8 @@ class Odometry:
             decision is kept across :meth:`reset` (it belongs to the mount).
         heading_config: when "auto" decides (``heading.HeadingConfig``).
         chain_gate: a verified network pair farther than this (squared Mahalanobis, 6 dof)
-            from the tracked chain between its scans is not published as verified
-            (:data:`CHAIN_GATE`).
+            from the tracked chain between its scans is not published as verified; None (the
+            default) publishes it and counts it when it is farther than :data:`CHAIN_GATE`.
 
     Outages (rejected scans): the published pose is the constant-velocity extrapolation from
     the last verified scan for up to ``max_prior_gap_s``, then held there: it never moves back
@@ -500,7 +505,7 @@ class Odometry:
                  unknown_speed: Sequence[float] = (20.0, 1.0),
                  deskew: bool = True, deskew_passes: int = 1, level: bool = True,
                  heading: Any = "auto", heading_config: HeadingConfig = HeadingConfig(),
-                 chain_gate: float = CHAIN_GATE):
+                 chain_gate: Optional[float] = None):
         if hasattr(pipeline, "admit") and hasattr(pipeline, "register"):
             if prepare is not None:
                 raise ValueError("prepare is for plain register functions; a pipeline admits "
@@ -537,9 +542,9 @@ class Odometry:
         if int(deskew_passes) not in (1, 2):
             raise ValueError(f"deskew_passes must be 1 or 2, got {deskew_passes}")
         self.deskew_passes = int(deskew_passes)
-        if not (math.isfinite(chain_gate) and chain_gate > 0):
-            raise ValueError(f"chain_gate must be > 0, got {chain_gate}")
-        self.chain_gate = float(chain_gate)
+        if chain_gate is not None and not (math.isfinite(chain_gate) and chain_gate > 0):
+            raise ValueError(f"chain_gate must be > 0 (or None: off), got {chain_gate}")
+        self.chain_gate = None if chain_gate is None else float(chain_gate)
         #: the local map of this stream (the one place it changes; no-op without one)
         self.map = StreamMap(self.pipeline)
         self._set_heading_mode(parse_heading(heading), heading_config)
@@ -632,7 +637,7 @@ class Odometry:
         self.n_reanchored = 0         # re-anchorings at a candidate anchor
         self.n_pairs = 0              # network-lane answers applied
         self.n_pairs_accepted = 0     # ... published as verified relative poses
-        self.n_pairs_inconsistent = 0  # ... verified by GICP, refused by the chain check
+        self.n_pairs_inconsistent = 0  # ... verified by GICP, beyond CHAIN_GATE from tracking
         self.n_pairs_reanchored = 0   # ... that re-anchored tracking
         self.map.clear()
 
@@ -999,11 +1004,12 @@ class Odometry:
         before a reset).
 
         A pair GICP did not verify is not published. A verified pair whose source tracking
-        verified is checked against the tracked chain between the two scans: farther than
-        ``chain_gate`` (squared Mahalanobis under both covariances) it is not published as
-        verified (counted in ``n_pairs_inconsistent``). A verified pair whose source
-        tracking had lost, while tracking has verified nothing newer since, re-anchors
-        tracking at the source (its pose: the target's times the pair's motion).
+        verified is compared with the tracked chain between the two scans (``chain_distance``,
+        squared Mahalanobis under both covariances): farther than :data:`CHAIN_GATE` it is
+        counted in ``n_pairs_inconsistent``, and with ``chain_gate`` set, farther than that it
+        is not published. A verified pair whose source tracking had lost, while tracking has
+        verified nothing newer since, re-anchors tracking at the source (its pose: the
+        target's times the pair's motion).
         """
         if job.epoch != self.epoch:
             return None
@@ -1027,8 +1033,9 @@ class Odometry:
                 step.chain_distance = float(d @ np.linalg.solve(S, d))
             except np.linalg.LinAlgError:
                 step.chain_distance = float("inf")
-            if not step.chain_distance <= self.chain_gate:
+            if not step.chain_distance <= CHAIN_GATE:
                 self.n_pairs_inconsistent += 1
+            if self.chain_gate is not None and not step.chain_distance <= self.chain_gate:
                 step.accepted = False
                 step.reason = (f"disagrees with the tracked chain between the scans (squared "
                                f"Mahalanobis distance {step.chain_distance:.1f} > "
