@@ -47,6 +47,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -392,7 +393,9 @@ def main(argv=None) -> int:
         vname, sep, plist = item.partition("=")
         if not sep or vname in ("kiss", "regformer"):
             p.error(f"--variant {item!r}: expected NAME=PARAM:=VALUE[,PARAM:=VALUE...]")
-        variants[vname] = list(args.param) + [x for x in plist.split(",") if x]
+        # P:=V items split at the commas that start the next NAME:= (values may hold commas)
+        variants[vname] = list(args.param) + [x for x in re.split(r",(?=[A-Za-z_]\w*:=)",
+                                                                  plist) if x]
     who_all = tuple(variants) + (() if args.no_peer else ("kiss",))
     for name, spec in inputs.items():
         for busy in args.busy:

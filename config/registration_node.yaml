@@ -64,6 +64,15 @@
     # niceness added to the network lane's process (realtime): when the CPU is short, tracking
     # keeps its rate and the lane's share falls
     network_nice: 10
+    # seconds: with network realtime, gap pairs are withheld from the network lane for this
+    # long after the tracking lane fell behind (a scan dropped, or one that waited over half a
+    # period), so that the lane's process leaves the CPU to tracking; 0 = never (the default:
+    # 1 s cost half the network poses for no measured gain in odometry,
+    # docs/pipeline/lanes.md)
+    network_backoff: 0.0
+    # CPUs the network lane's process (realtime) may run on: [] = any; negative numbers count
+    # from the last (-1: the last CPU)
+    network_cpus: [-1.0]
     # the driving direction in the LiDAR frame, which the network's input is turned by (its
     # weights learnt a forward-looking LiDAR): auto measures it from the first 2 m of verified
     # motion and leaves a LiDAR within 20 deg of forward as it is; off; or degrees about z as

@@ -88,7 +88,23 @@ def test_heading_parameter():
     assert NodeConfig.from_parameters(_values()).heading == "auto"
     assert NodeConfig.from_parameters(_values(heading="124")).heading == 124.0
     assert NodeConfig.from_parameters(_values(heading=" Off")).heading == "off"
-    with pytest.raises(ConfigError, match="parameter heading must be auto, off or an angle"):
+    with pytest.raises(ConfigError, match="^parameter heading must be auto, off or an angle"):
         NodeConfig.from_parameters(_values(heading="sideways"))
-    with pytest.raises(ConfigError, match="parameter heading must be a string"):
-        NodeConfig.from_parameters(_values(heading=124.0))
+    # what `-p heading:=124` and `-p heading:=off` arrive as (an integer, YAML's false)
+    assert NodeConfig.from_parameters(_values(heading=124)).heading == 124.0
+    assert NodeConfig.from_parameters(_values(heading=-30.5)).heading == -30.5
+    assert NodeConfig.from_parameters(_values(heading=False)).heading == "off"
+    with pytest.raises(ConfigError, match="^parameter heading must be auto, off or an angle"):
+        NodeConfig.from_parameters(_values(heading=True))
+
+
+def test_network_parameter():
+    assert NodeConfig.from_parameters(_values()).network == "realtime"
+    assert NodeConfig.from_parameters(_values(network="Every_Pair")).network == "every_pair"
+    # `-p network:=off` arrives as YAML 1.1's false
+    assert NodeConfig.from_parameters(_values(network=False)).network == "off"
+    with pytest.raises(ConfigError, match="^parameter network must be one of realtime, "
+                                          "every_pair, off, got 'always'"):
+        NodeConfig.from_parameters(_values(network="always"))
+    with pytest.raises(ConfigError, match="^parameter network_nice must be an integer in 0-19"):
+        NodeConfig.from_parameters(_values(network_nice=20))

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import os
+import pickle
 import threading
 import time
 import traceback
@@ -44,6 +45,17 @@ log = logging.getLogger(__name__)
 ScanKey = Tuple[int, int, int]
 
 
+def _send(conn, msg: tuple) -> None:
+    """One message, pickled once (protocol 5) and written from a memoryview: Connection.send
+    slices the remaining bytes of a large message at every 64 KB write, copying them each
+    time with the GIL held (some 100 MB of copies for a job of two scans)."""
+    conn.send_bytes(pickle.dumps(msg, protocol=5))
+
+
+def _recv(conn) -> tuple:
+    return pickle.loads(conn.recv_bytes())
+
+
 class LaneError(RuntimeError):
     """The network lane's process could not start, or stopped."""
 
@@ -61,6 +73,7 @@ class LaneSpec:
         torch_threads: torch intra-op threads of the lane (>= 1).
         refine_threads: small_gicp threads of the lane's pair GICP (>= 1).
         nice: the process's niceness increment (0 = the node's priority).
+        cpus: the CPUs the process may run on (empty: any).
         cache_scans: scans the child keeps (their encodings and GICP preprocessing).
     """
 
@@ -76,6 +89,7 @@ class LaneSpec:
     torch_threads: int = 1
     refine_threads: int = 1
     nice: int = 10
+    cpus: Tuple[int, ...] = ()
     cache_scans: int = 8
 
 
@@ -89,6 +103,11 @@ def _child_main(conn, spec: LaneSpec) -> None:
             try:
                 os.nice(int(spec.nice))
             except OSError:
+                pass
+        if spec.cpus:
+            try:
+                os.sched_setaffinity(0, set(spec.cpus))
+            except (OSError, ValueError):
                 pass
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
         from .. import blas  # noqa: F401  (numpy's BLAS on one thread, before numpy works)
@@ -117,19 +136,19 @@ def _child_main(conn, spec: LaneSpec) -> None:
             notes.append(f"warm-up registration failed: {exc}")
         lane = NetworkLane(pipe)
         s = reg.sensor
-        conn.send(("ready", {
+        _send(conn, ("ready", {
             "trained": bool(reg.trained), "weights": str(reg.weights_path or spec.weights),
             "device": str(reg.device), "backend": reg.backend, "notes": notes,
             "image": f"{s.height}x{s.width}", "describe": pipe.describe(),
             "load_s": time.perf_counter() - t0, "pid": os.getpid(),
             "torch_threads": torch.get_num_threads()}))
     except BaseException as exc:  # noqa: BLE001 - handed to the parent
-        conn.send(("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
+        _send(conn, ("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
         return
     cache: "OrderedDict[ScanKey, Any]" = OrderedDict()
     while True:
         try:
-            msg = conn.recv()
+            msg = _recv(conn)
         except (EOFError, OSError):
             return
         kind = msg[0]
@@ -139,7 +158,7 @@ def _child_main(conn, spec: LaneSpec) -> None:
             if kind == "job":
                 _, job_id, scans, prior, heading = msg
                 if any(p is None and key not in cache for key, p in scans):
-                    conn.send(("missing", job_id))   # the parent sends the points again
+                    _send(conn, ("missing", job_id))   # the parent sends the points again
                     continue
                 t_in = time.perf_counter()
                 frames = []
@@ -159,7 +178,7 @@ def _child_main(conn, spec: LaneSpec) -> None:
                 est = lite(lane.register(job))
                 # the scans' intake (their GICP preprocessing from the tracking lane's cloud)
                 est.network_split["intake_ms"] = (t0 - t_in) * 1e3
-                conn.send(("result", job_id, est, (time.perf_counter() - t0) * 1e3))
+                _send(conn, ("result", job_id, est, (time.perf_counter() - t0) * 1e3))
             elif kind == "refine_config":
                 pipe.set_refine_config(replace(msg[1], threads=pipe.refiner.cfg.threads)
                                        if pipe.refiner is not None else msg[1])
@@ -169,17 +188,17 @@ def _child_main(conn, spec: LaneSpec) -> None:
                                     or reg.trained_sensor, mount)
                 pipe.set_mount(mount)
                 cache.clear()
-                conn.send(("log", line, reg.backend))
+                _send(conn, ("log", line, reg.backend))
             elif kind == "clear":
                 cache.clear()
         except Exception as exc:  # noqa: BLE001 - one bad job must not end the lane
             if kind == "job":
                 from .lanes import failed_estimate
-                conn.send(("result", msg[1], failed_estimate(
+                _send(conn, ("result", msg[1], failed_estimate(
                     f"network lane failed: {type(exc).__name__}: {exc}"), 0.0))
             else:
-                conn.send(("log", f"network lane: {kind} failed: {type(exc).__name__}: {exc}",
-                           None))
+                _send(conn, ("log", f"network lane: {kind} failed: {type(exc).__name__}: {exc}",
+                             None))
 
 
 # ------------------------------------------------------------------------------ this side
@@ -202,17 +221,22 @@ class LaneProcess:
     def __init__(self, spec: LaneSpec,
                  on_result: Callable[[PairJob, Any, float], None],
                  on_log: Optional[Callable[[int, str], None]] = None):
-        import multiprocessing as mp
+        import socket
+        import subprocess
+        import sys
+        from multiprocessing.connection import Connection
 
         self.spec = spec
         self._on_result = on_result
         self._on_log = on_log or (lambda level, line: log.log(level, line))
-        ctx = mp.get_context("spawn")      # a fresh interpreter: no forked DDS or OpenMP
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_child_main, args=(child, spec),
-                                 name="regformer-network-lane", daemon=True)
-        self._proc.start()
-        child.close()
+        # A fresh interpreter (no forked DDS or OpenMP state), started as this module, not by
+        # multiprocessing's spawn, which would import the caller's main script again.
+        ours, theirs = socket.socketpair()
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", __name__, str(theirs.fileno())], pass_fds=(theirs.fileno(),))
+        theirs.close()
+        self._conn = Connection(ours.detach())
+        _send(self._conn, ("spec", spec))
         self._cond = threading.Condition()
         self._job: Optional[PairJob] = None
         self._controls: Deque[tuple] = deque()
@@ -231,7 +255,7 @@ class LaneProcess:
     # ---------------------------------------------------------------- public
     @property
     def alive(self) -> bool:
-        return self.error is None and self._proc.is_alive()
+        return self.error is None and self._proc.poll() is None
 
     def wait_ready(self, timeout: Optional[float] = None) -> Dict[str, Any]:
         """Block until the network is loaded and warmed up -> its info (weights, trained,
@@ -280,13 +304,17 @@ class LaneProcess:
             self._cond.notify()
         self._thread.join(timeout)
         try:
-            self._conn.send(("stop",))
+            _send(self._conn, ("stop",))
         except (OSError, ValueError):
             pass
-        self._proc.join(timeout)
-        if self._proc.is_alive():
+        try:
+            self._proc.wait(timeout)
+        except Exception:  # noqa: BLE001 - subprocess.TimeoutExpired: it did not stop
             self._proc.terminate()
-            self._proc.join(timeout)
+            try:
+                self._proc.wait(timeout)
+            except Exception:  # noqa: BLE001
+                self._proc.kill()
         self._conn.close()
 
     # ---------------------------------------------------------------- feeder thread
@@ -312,7 +340,7 @@ class LaneProcess:
                 for msg in controls:
                     if msg[0] in ("clear", "sensor"):
                         self._sent.clear()         # the child forgets its scans too
-                    self._conn.send(msg)
+                    _send(self._conn, msg)
                 if job is not None:
                     self._run(job)
         except (EOFError, OSError, BrokenPipeError) as exc:
@@ -326,7 +354,7 @@ class LaneProcess:
     def _handshake(self) -> None:
         while True:
             if self._conn.poll(0.2):
-                kind, payload = self._conn.recv()
+                kind, payload = _recv(self._conn)
                 if kind == "ready":
                     self.info = payload
                 else:
@@ -336,8 +364,8 @@ class LaneProcess:
                 if kind != "ready":
                     raise EOFError
                 return
-            if not self._proc.is_alive():
-                self.error = f"the network lane's process exited ({self._proc.exitcode})"
+            if self._proc.poll() is not None:
+                self.error = f"the network lane's process exited ({self._proc.returncode})"
                 self._ready.set()
                 raise EOFError
             with self._cond:
@@ -346,7 +374,7 @@ class LaneProcess:
 
     def _drain(self) -> None:
         while self._conn.poll(0):
-            self._dispatch(self._conn.recv())
+            self._dispatch(_recv(self._conn))
 
     def _dispatch(self, msg: tuple) -> Optional[tuple]:
         if msg[0] == "log":
@@ -379,10 +407,10 @@ class LaneProcess:
         job_id = self._next_id
         self.busy = True
         t0 = time.perf_counter()
-        self._conn.send(("job", job_id, scans, np.asarray(job.prior, dtype=np.float64),
-                         float(job.heading_deg)))
+        _send(self._conn, ("job", job_id, scans, np.asarray(job.prior, dtype=np.float64),
+                           float(job.heading_deg)))
         while True:
-            msg = self._dispatch(self._conn.recv())
+            msg = self._dispatch(_recv(self._conn))
             if msg is not None and msg[0] == "missing" and msg[1] == job_id and not resend:
                 self._run(job, resend=True)
                 return
@@ -391,3 +419,12 @@ class LaneProcess:
         self.busy = False
         self.answered += 1
         self._on_result(job, msg[2], (time.perf_counter() - t0) * 1e3)
+
+
+if __name__ == "__main__":      # the lane's process (LaneProcess starts it): fd of its socket
+    import sys as _sys
+    from multiprocessing.connection import Connection as _Connection
+
+    _conn = _Connection(int(_sys.argv[1]))
+    _kind, _spec = _recv(_conn)
+    _child_main(_conn, _spec)

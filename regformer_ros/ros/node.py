@@ -156,6 +156,8 @@ class RegistrationNode(Node):
         self._stages: Dict[str, float] = {}
         self._pair_stages: Dict[str, float] = {}
         self._last_pair: Optional[PairStep] = None
+        self._behind_since = -math.inf     # monotonic time the tracking lane last fell behind
+        self.n_pairs_withheld = 0
         # The tracking lane (and, with network every_pair or refine none, the network) is
         # built and run in the worker thread only: torch run from another thread than the one
         # that loaded it measured 1.3-1.6x slower per scan (benchmarks/thread_check.py).
@@ -307,7 +309,7 @@ class RegistrationNode(Node):
                         mount=self.tracking.mount_rotation, refine=p.refine,
                         refine_config=p.refine_config, torch_threads=p.torch_threads,
                         refine_threads=p.refine_config.threads, nice=p.network_nice,
-                        cache_scans=2 * p.gap + 6)
+                        cpus=p.network_cpus, cache_scans=2 * p.gap + 6)
         lane = LaneProcess(spec, on_result=self._on_lane_answer, on_log=self._on_lane_log)
         try:
             info = lane.wait_ready(LANE_START_WAIT_S)
@@ -469,6 +471,7 @@ class RegistrationNode(Node):
             return
         if dropped is not None:
             self.stats.add_dropped()
+            self._behind_since = time.monotonic()
             self._warn("drop", "inference is slower than the input: dropping stale scans "
                        "(latest wins; counts in regformer/diagnostics)", info=True)
 
@@ -751,15 +754,34 @@ class RegistrationNode(Node):
             stages["publish_ms"] = (time.perf_counter() - t_pub) * 1e3
             self._stages = stages   # replaced whole: the stats timer reads it
             self.stats.add_processed(latency_ms, step.registration_ms)
+            if stages["queue_ms"] > self._period_s() * 500:     # it waited over half a period
+                self._behind_since = time.monotonic()
         if step.job is not None:
             self._offer(step.job)
 
+    def _period_s(self) -> float:
+        """The stream's scan period, seconds (from the last two verified stamps; 0.1 until
+        known)."""
+        h = self.odometry._history
+        if len(h) == 2 and h[1].stamp_ns > h[0].stamp_ns:
+            return min((h[1].stamp_ns - h[0].stamp_ns) * 1e-9, 1.0)
+        return 0.1
+
     def _offer(self, job: PairJob) -> None:
-        """A gap pair to the network lane: its process (latest wins), or here, now."""
+        """A gap pair to the network lane: its process (latest wins), or here, now.
+
+        Real time: while the tracking lane is behind (it dropped a scan, or a scan waited
+        over half a period for it, within the last ``network_backoff`` seconds) the pair is
+        withheld: the network lane's process then leaves its CPU to tracking."""
         if self.lane_process is not None:
-            if self.lane_process.alive:
-                dropped = self.lane_process.offer(job)
-                self.stats.add_pair_offered(dropped is not None)
+            if not self.lane_process.alive:
+                return
+            if time.monotonic() - self._behind_since < self.cfg.network_backoff:
+                self.stats.add_pair_offered(dropped=True)
+                self.n_pairs_withheld += 1
+                return
+            dropped = self.lane_process.offer(job)
+            self.stats.add_pair_offered(dropped is not None)
             return
         if self.lane is None:
             return
@@ -981,6 +1003,7 @@ class RegistrationNode(Node):
             "map_scans": len(odo.map),
             "outage_s": f"{outage[0]:.2f}" if outage is not None else "0",
             "pairs_offered": snap.pairs_offered, "pairs_answered": snap.pairs_answered,
+            "pairs_withheld": self.n_pairs_withheld,
             "pairs_published": snap.pairs_published, "pairs_dropped": snap.pairs_dropped,
             "pairs_inconsistent": odo.n_pairs_inconsistent,
             "pairs_reanchored": odo.n_pairs_reanchored,

@@ -9,6 +9,7 @@ check and conversion (lists to matrices, choices, ranges) happens here and raise
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 from typing import Any, Dict, List, Mapping, Sequence, Tuple
 
@@ -71,6 +72,14 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
                             "relative poses"),
     "network_nice": (10, "niceness added to the network lane's process (realtime): when the "
                          "CPU is short, tracking keeps its rate and the lane's share falls"),
+    "network_backoff": (0.0, "seconds: with network realtime, gap pairs are withheld from the "
+                             "network lane for this long after the tracking lane fell behind (a "
+                             "scan dropped, or one that waited over half a period), so that "
+                             "the lane's process leaves the CPU to tracking; 0 = never (the "
+                             "default: 1 s cost half the network poses for no measured gain "
+                             "in odometry, docs/pipeline/lanes.md)"),
+    "network_cpus": ([-1], "CPUs the network lane's process (realtime) may run on: [] = any; "
+                           "negative numbers count from the last (-1: the last CPU)"),
     "heading": ("auto", "the driving direction in the LiDAR frame, which the network's input is "
                         "turned by (its weights learnt a forward-looking LiDAR): auto measures "
                         "it from the first 2 m of verified motion and leaves a LiDAR within 20 "
@@ -251,6 +260,8 @@ class NodeConfig:
     odometry_mode: str
     network: str
     network_nice: int
+    network_backoff: float
+    network_cpus: Tuple[int, ...]    # resolved against os.cpu_count() at start
     heading: Any              # "auto", "off" or degrees (odometry.heading.parse_heading)
     on_reject: str
     max_outage: float
@@ -310,7 +321,12 @@ class _Values:
         return v.strip()
 
     def choice(self, name: str, choices: Sequence[str], listing: str = "") -> str:
-        v = self.text(name).lower()
+        raw = self.g[name]
+        if isinstance(raw, bool) and "off" in choices:
+            # ROS parses `-p network:=off` as YAML 1.1's boolean false
+            v = "off" if not raw else "on"
+        else:
+            v = self.text(name).lower()
         if v not in choices:
             raise ConfigError(f"parameter {name} must be {listing or ' or '.join(choices)}, "
                               f"got {self.g[name]!r}")
@@ -385,9 +401,16 @@ def _covariance_fields(v: _Values) -> Dict[str, Any]:
 
 
 def _heading(v: _Values) -> Any:
+    """auto, off or degrees: ``-p heading:=124`` arrives as an integer and ``heading:=off`` as
+    YAML 1.1's boolean false; both mean what they say."""
     from ..odometry.heading import parse_heading
+    raw = v.g["heading"]
+    if isinstance(raw, bool):
+        raw = "off" if not raw else "true"       # true is no heading: refused below
+    elif not isinstance(raw, (int, float)):
+        raw = v.text("heading")
     try:
-        return parse_heading(v.text("heading"))
+        return parse_heading(raw)
     except ValueError as exc:
         raise ConfigError(f"parameter {exc}") from None
 
@@ -407,9 +430,23 @@ def _stream_fields(v: _Values) -> Dict[str, Any]:
              odometry_mode=v.choice("odometry_mode", ODOMETRY_MODES),
              network=v.choice("network", NETWORK_MODES, f"one of {', '.join(NETWORK_MODES)}"),
              network_nice=v.integer("network_nice", 0),
+             network_backoff=v.number("network_backoff", 0.0),
              heading=_heading(v),
              on_reject=v.choice("on_reject", ("inflate", "skip")),
              max_outage=v.number("max_outage", 0.0))
+    cpus = v.g["network_cpus"]
+    try:
+        cpus = [int(c) for c in cpus if float(c) == int(c)] if len(cpus) else []
+    except (TypeError, ValueError):
+        raise ConfigError(f"parameter network_cpus must be a list of integers, got "
+                          f"{v.g['network_cpus']!r}") from None
+    n = os.cpu_count() or 1
+    if any(not -n <= c < n for c in cpus):
+        raise ConfigError(f"parameter network_cpus: this machine has CPUs 0-{n - 1}, got {cpus}")
+    p["network_cpus"] = tuple(sorted({c % n for c in cpus}))
+    if p["network_nice"] > 19:
+        raise ConfigError(f"parameter network_nice must be an integer in 0-19, got "
+                          f"{v.g['network_nice']!r}")
     return p
 
 
