@@ -70,6 +70,11 @@
     # 1 s cost half the network poses for no measured gain in odometry,
     # docs/pipeline/lanes.md)
     network_backoff: 0.0
+    # with network realtime: the share of the time the network lane may work, in (0, 1]: after
+    # a pair that took t it waits t (1 / duty - 1) before the next (1 = at once); 0 = auto:
+    # 0.5 on a CPU (the lane's process shares the cores with tracking: at full duty it cost
+    # tracking 3-8 of 50 real scans against 2-3 at 0.5, docs/pipeline/lanes.md), 1 on a GPU
+    network_duty: 0.0
     # CPUs the network lane's process (realtime) may run on: [] = any; negative numbers count
     # from the last (-1: the last CPU)
     network_cpus: [-1.0]

@@ -74,6 +74,8 @@ class LaneSpec:
         refine_threads: small_gicp threads of the lane's pair GICP (>= 1).
         nice: the process's niceness increment (0 = the node's priority).
         cpus: the CPUs the process may run on (empty: any).
+        duty: the share of the time the lane may work (0 < duty <= 1): after a pair that took
+            t, the next is sent no sooner than t (1 / duty - 1) later (1: at once).
         cache_scans: scans the child keeps (their encodings and GICP preprocessing).
     """
 
@@ -90,6 +92,7 @@ class LaneSpec:
     refine_threads: int = 1
     nice: int = 10
     cpus: Tuple[int, ...] = ()
+    duty: float = 1.0
     cache_scans: int = 8
 
 
@@ -342,7 +345,9 @@ class LaneProcess:
                         self._sent.clear()         # the child forgets its scans too
                     _send(self._conn, msg)
                 if job is not None:
+                    t0 = time.monotonic()
                     self._run(job)
+                    self._rest(time.monotonic() - t0)
         except (EOFError, OSError, BrokenPipeError) as exc:
             if not self._stop:
                 self.error = f"the network lane's process stopped ({type(exc).__name__})"
@@ -350,6 +355,16 @@ class LaneProcess:
                                                          "network poses")
         finally:
             self._ready.set()
+
+    def _rest(self, worked_s: float) -> None:
+        """``duty`` < 1: wait (worked_s (1 / duty - 1)) before the next job, or until close."""
+        duty = self.spec.duty
+        if duty >= 1.0:
+            return
+        until = time.monotonic() + worked_s * (1.0 / max(duty, 1e-3) - 1.0)
+        with self._cond:
+            while not self._stop and time.monotonic() < until:
+                self._cond.wait(until - time.monotonic())
 
     def _handshake(self) -> None:
         while True:

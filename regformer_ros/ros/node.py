@@ -309,7 +309,8 @@ class RegistrationNode(Node):
                         mount=self.tracking.mount_rotation, refine=p.refine,
                         refine_config=p.refine_config, torch_threads=p.torch_threads,
                         refine_threads=p.refine_config.threads, nice=p.network_nice,
-                        cpus=p.network_cpus, cache_scans=2 * p.gap + 6)
+                        cpus=p.network_cpus, duty=self._lane_duty(p),
+                        cache_scans=2 * p.gap + 6)
         lane = LaneProcess(spec, on_result=self._on_lane_answer, on_log=self._on_lane_log)
         try:
             info = lane.wait_ready(LANE_START_WAIT_S)
@@ -322,6 +323,14 @@ class RegistrationNode(Node):
             raise ConfigError(f"cannot load the network: {exc}") from None
         self._lane_ready(info)
         return lane
+
+    @staticmethod
+    def _lane_duty(p: NodeConfig) -> float:
+        """network_duty, with 0 (auto): 1 where the network runs on a GPU, 0.5 on the CPU
+        (where its process shares the cores with the tracking lane)."""
+        if p.network_duty > 0:
+            return p.network_duty
+        return 1.0 if str(p.device).startswith("cuda") else 0.5
 
     def _lane_ready(self, info: Dict[str, Any]) -> None:
         self._lane_info = info
@@ -351,8 +360,8 @@ class RegistrationNode(Node):
         if self.cfg.network == "off":
             return "off"
         if self.lane_process is not None:
-            return (f"realtime (its own process, nice +{self.cfg.network_nice}: the newest gap "
-                    "pair whenever it is free)")
+            return (f"realtime (its own process, nice +{self.cfg.network_nice}, duty "
+                    f"{self.lane_process.spec.duty:g}: the newest gap pair whenever it is free)")
         return "every_pair (every gap pair before the next scan: the odometry waits for it)"
 
     def _make_tf_listener(self, p: NodeConfig):

@@ -78,6 +78,12 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
                              "the lane's process leaves the CPU to tracking; 0 = never (the "
                              "default: 1 s cost half the network poses for no measured gain "
                              "in odometry, docs/pipeline/lanes.md)"),
+    "network_duty": (0.0, "with network realtime: the share of the time the network lane may "
+                          "work, in (0, 1]: after a pair that took t it waits t (1 / duty - 1) "
+                          "before the next (1 = at once); 0 = auto: 0.5 on a CPU (the lane's "
+                          "process shares the cores with tracking: at full duty it cost "
+                          "tracking 3-8 of 50 real scans against 2-3 at 0.5, "
+                          "docs/pipeline/lanes.md), 1 on a GPU"),
     "network_cpus": ([-1], "CPUs the network lane's process (realtime) may run on: [] = any; "
                            "negative numbers count from the last (-1: the last CPU)"),
     "heading": ("auto", "the driving direction in the LiDAR frame, which the network's input is "
@@ -261,6 +267,7 @@ class NodeConfig:
     network: str
     network_nice: int
     network_backoff: float
+    network_duty: float
     network_cpus: Tuple[int, ...]    # resolved against os.cpu_count() at start
     heading: Any              # "auto", "off" or degrees (odometry.heading.parse_heading)
     on_reject: str
@@ -431,6 +438,7 @@ def _stream_fields(v: _Values) -> Dict[str, Any]:
              network=v.choice("network", NETWORK_MODES, f"one of {', '.join(NETWORK_MODES)}"),
              network_nice=v.integer("network_nice", 0),
              network_backoff=v.number("network_backoff", 0.0),
+             network_duty=v.number("network_duty", 0.0),
              heading=_heading(v),
              on_reject=v.choice("on_reject", ("inflate", "skip")),
              max_outage=v.number("max_outage", 0.0))
@@ -444,6 +452,9 @@ def _stream_fields(v: _Values) -> Dict[str, Any]:
     if any(not -n <= c < n for c in cpus):
         raise ConfigError(f"parameter network_cpus: this machine has CPUs 0-{n - 1}, got {cpus}")
     p["network_cpus"] = tuple(sorted({c % n for c in cpus}))
+    if not 0.0 <= p["network_duty"] <= 1.0:
+        raise ConfigError(f"parameter network_duty must be in (0, 1] or 0 (auto), got "
+                          f"{v.g['network_duty']!r}")
     if p["network_nice"] > 19:
         raise ConfigError(f"parameter network_nice must be an integer in 0-19, got "
                           f"{v.g['network_nice']!r}")
