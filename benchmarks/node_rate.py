@@ -138,6 +138,26 @@ def busy_loops(n: int):
     return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
 
 
+#: a prediction's covariance trace is at least that of ``Odometry``'s reject_covariance floor
+#: (1, 1, 1, 0.1, 0.1, 0.1): 3.3
+PREDICTION_TRACE = 3.0
+
+
+def verified_flags(traces):
+    """Odometry messages' pose-covariance traces, in order -> whether each is a verified pose
+    (False: a rejected scan's prediction, whose covariance is >= 100x the last verified one and
+    at least the reject floor). The trace alone at 99x the last one is not enough: the first
+    tracked scan's covariance is 100x scan 0's (its floor); a covariance that is 0 (a peer that
+    publishes none) is always a pose."""
+    out, last_ok = [], None
+    for tr in traces:
+        ok = last_ok is None or tr < PREDICTION_TRACE or tr < 99.0 * last_ok
+        out.append(ok)
+        if ok:
+            last_ok = tr
+    return out
+
+
 def one_run(name: str, spec: str, busy: int, args, out: Path, who: str, tag: str,
             params=()) -> dict:
     """One node (``who``: "kiss", or "regformer" / a variant's name with its ``params``) fed
@@ -230,15 +250,10 @@ def one_run(name: str, spec: str, busy: int, args, out: Path, who: str, tag: str
         peer.destroy_node()
         rclpy.try_shutdown()
 
-    # ordinary odometry only: an inflated prediction (>= 100x the covariance before it) is
-    # not a scan with odometry, nor is the step out of it an increment to score
-    ordinary, prev_trace = [], None
-    for s, t, P, tr in arrivals:
-        if prev_trace is not None and tr >= 99.0 * prev_trace and tr > 0:
-            prev_trace = tr
-            continue
-        ordinary.append((s, t, P))
-        prev_trace = tr
+    # ordinary odometry only: an inflated prediction is not a scan with odometry, nor is the
+    # step out of it an increment to score
+    ordinary = [(s, t, P) for (s, t, P, _), ok in zip(arrivals, verified_flags(
+        [tr for *_, tr in arrivals])) if ok]
     lat = np.array([(t - sent[s]) * 1e3 for s, t, _ in ordinary if s in sent])
     err = []
     for (s0, _, P0), (s1, _, P1) in zip(ordinary, ordinary[1:]):

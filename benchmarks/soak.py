@@ -213,12 +213,8 @@ def main(argv=None) -> int:
     # verified scan's (and grows through an outage): classify each message against the last
     # one classified verified, not against its neighbour (two predictions in a row differ
     # by less than 100x and are still no estimate).
-    verified, last_ok = [], None
-    for tr in traces:
-        ok = last_ok is None or tr < 99.0 * last_ok
-        verified.append(ok)
-        if ok:
-            last_ok = tr
+    from node_rate import verified_flags        # one rule for both benchmarks
+    verified = verified_flags(traces)
     step_err, inflated = [], 0
     for k2 in range(1, len(arrivals)):
         a, b = frame_of.get(arrivals[k2 - 1][0]), frame_of.get(arrivals[k2][0])

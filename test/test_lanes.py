@@ -148,6 +148,24 @@ def test_answers_to_pairs_from_before_a_reset_are_dropped():
     assert odo.n_pairs == 0
 
 
+def test_the_inbox_hands_answers_before_scans_and_keeps_the_newest_scan():
+    from regformer_ros.odometry.slot import Inbox
+
+    box = Inbox(1)
+    assert box.get_any(timeout=0.01) is None
+    assert box.put("scan 1") is None and box.put("scan 2") == "scan 1"   # latest wins
+    box.put_answer("pair a")
+    box.put_answer("pair b")                                             # never dropped
+    assert [box.get_any(0.01) for _ in range(4)] == [
+        ("answer", "pair a"), ("answer", "pair b"), ("scan", "scan 2"), None]
+    box.put("scan 3")
+    box.put_answer("pair c")
+    assert box.clear() == 1 and box.get_any(timeout=0.01) is None        # a reset
+    box.close()
+    box.put_answer("late")                                               # ignored once closed
+    assert box.get_any(timeout=0.01) is None
+
+
 def test_a_lane_that_cannot_register_answers_a_rejected_pair():
     P = trajectory(3)
     pipe = TwoLanes(P)

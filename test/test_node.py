@@ -602,7 +602,8 @@ def test_gicp_node_rejects_a_jump_to_another_town_and_reanchors(ros_domain_id, w
             peer.wait_odom(s, proc, timeout=60)
         peer.spin_until(lambda: len(peer.rel) == 10 and len(peer.pairs) == 10, 10, proc,
                         "relative poses")
-        v = peer.wait_diag(lambda v: int(v["processed"]) == 11, proc)
+        v = peer.wait_diag(lambda v: int(v["processed"]) == 11
+                           and int(v["pairs_answered"]) == 11, proc)
     finally:
         peer.close()
         rc, text = stop_node(proc, log)

@@ -411,8 +411,9 @@ DEFAULT_RELATIVE_FALLBACK = (0.0025, 0.0025, 0.0025, 2.5e-5, 2.5e-5, 2.5e-5)
 #: Default floor of every relative-pose covariance diagonal (GICP's can be optimistic).
 DEFAULT_RELATIVE_FLOOR = (1e-4, 1e-4, 1e-4, 1e-6, 1e-6, 1e-6)
 #: Frames kept beyond the pair buffer, so that a network-lane answer that comes back late
-#: still finds its scans (the node's lane answers within a few scans).
-_RECENT_EXTRA = 64
+#: still finds its scans (the node's lane answered within 0.5-1.5 s on 2 cores: 5-15 scans;
+#: each frame holds its scan's points and GICP clouds, a few MB).
+_RECENT_EXTRA = 24
 
 
 class Odometry:

@@ -712,10 +712,11 @@ class RegistrationNode(Node):
                     elif payload.generation == self._generation:
                         self._track(payload)      # else taken before a reset: forgotten
             except Exception as exc:  # noqa: BLE001 - the worker must survive anything
+                what = "a network pair"
                 if kind == "scan":
                     self._skip("registration")
-                self._log.error(f"{'scan at ' + format(payload.stamp_ns * 1e-9, '.3f') + ' s' if kind == 'scan' else 'a network pair'} "
-                                f"failed: {type(exc).__name__}: {exc}",
+                    what = f"scan at {payload.stamp_ns * 1e-9:.3f} s"
+                self._log.error(f"{what} failed: {type(exc).__name__}: {exc}",
                                 throttle_duration_sec=1.0)
 
     def _track(self, scan: _Received) -> None:
@@ -805,10 +806,14 @@ class RegistrationNode(Node):
         pair = self.odometry.apply(job, estimate)
         if pair is None:
             return                           # from before a reset
-        published = False
+        arrived = self._arrival.get(pair.source_index)
+        lag_ms = (time.monotonic() - arrived) * 1e3 if arrived is not None else float("nan")
+        # counted before it is sent: a report never lags the relative poses received
+        self.stats.add_pair(lag_ms, lane_ms, pair.accepted)
+        self._pair_stages = {**pair.stage_ms(), "lane_ms": lane_ms, "lag_ms": lag_ms}
+        self._last_pair = pair
         if pair.accepted:
             self._publish_pair(pair)
-            published = True
             if pair.reanchored:
                 self._outage = None
                 self._log.info(f"tracking re-anchored at {pair.source_stamp_ns * 1e-9:.3f} s "
@@ -817,11 +822,6 @@ class RegistrationNode(Node):
         elif pair.verified:
             self._warn("pair", f"gap pair at {pair.source_stamp_ns * 1e-9:.3f} s not "
                                f"published: {pair.reason}")
-        arrived = self._arrival.get(pair.source_index)
-        lag_ms = (time.monotonic() - arrived) * 1e3 if arrived is not None else float("nan")
-        self.stats.add_pair(lag_ms, lane_ms, published)
-        self._pair_stages = {**pair.stage_ms(), "lane_ms": lane_ms, "lag_ms": lag_ms}
-        self._last_pair = pair
 
     @staticmethod
     def _stage_split(scan: _Received, step: OdometryStep, process_ms: float) -> Dict[str, float]:
