@@ -58,9 +58,12 @@ def test_installed_node_starts_and_joins_the_graph(install_space, ros_domain_id)
 
     env = dict(os.environ)
     setup = install_space / "setup.sh"
+    # a namespace of its own: a node of an earlier test on this domain (or its participant,
+    # still in discovery for a while after a kill) has the same name
+    namespace = f"/packaging_{os.getpid()}"
     cmd = (f". {setup} && python3 -c 'import regformer_ros, sys; print(regformer_ros.__file__)' && "
            f"exec {install_space}/regformer_ros/lib/regformer_ros/registration_node "
-           f"--ros-args -p weights:=untrained")
+           f"--ros-args -r __ns:={namespace} -p weights:=untrained")
     env["PATH"] = f"{VENV_BIN}:{env['PATH']}"
     proc = subprocess.Popen(["bash", "-c", cmd], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, start_new_session=True,
@@ -71,11 +74,10 @@ def test_installed_node_starts_and_joins_the_graph(install_space, ros_domain_id)
         found = False
         deadline = time.time() + 60
         while time.time() < deadline and proc.poll() is None:
-            if "registration_node" in node.get_node_names():
+            if ("registration_node", namespace) in node.get_node_names_and_namespaces():
                 found = True
                 break
             rclpy.spin_once(node, timeout_sec=0.2)
-        assert found, "registration_node never appeared on the graph"
     finally:
         node.destroy_node()
         rclpy.shutdown()
@@ -86,5 +88,6 @@ def test_installed_node_starts_and_joins_the_graph(install_space, ros_domain_id)
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             out = proc.communicate()[0]
-    first = out.splitlines()[0]
-    assert first.startswith(str(install_space)), f"module not loaded from the install space: {first}"
+    assert found, f"registration_node never appeared in {namespace}:\n{out[-3000:]}"
+    first = out.splitlines()[0] if out else ""
+    assert first.startswith(str(install_space)), f"module not loaded from the install space:\n{out[-3000:]}"
