@@ -3,6 +3,7 @@
 this machine; and its RSS and CPU, per process and per thread, from /proc."""
 from __future__ import annotations
 
+import atexit
 import os
 import signal
 import subprocess
@@ -24,12 +25,35 @@ def ros_env() -> dict:
     return env
 
 
+_STARTED: list = []      # every process started here, stopped at exit (Ctrl-C included)
+
+
+def _stop_started() -> None:
+    """At exit: SIGINT (SIGKILL after 10 s) to every group started here and still alive; a
+    benchmark stopped with Ctrl-C must not leave its node (in its own session) running."""
+    for proc in _STARTED:
+        if proc.poll() is not None:
+            continue
+        try:
+            os.killpg(proc.pid, signal.SIGINT)
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+atexit.register(_stop_started)
+
+
 def start_process(log_path, cmd: Sequence[str]) -> Tuple[subprocess.Popen, object]:
     """Start ``cmd`` in the private domain (``ros_env``), its output to ``log_path``, in its
-    own process group -> (process, open log file)."""
+    own process group (stopped at this process's exit if still running) -> (process, open
+    log file)."""
     log = open(log_path, "w")
     proc = subprocess.Popen(list(cmd), env=ros_env(), stdout=log, stderr=subprocess.STDOUT,
                             cwd=REPO, start_new_session=True)
+    _STARTED.append(proc)
     return proc, log
 
 

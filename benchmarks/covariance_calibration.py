@@ -40,16 +40,10 @@ from regformer_ros.cli.main import add_pipeline_arguments, load_pipeline  # noqa
 from regformer_ros.data.kitti import KittiSequence  # noqa: E402
 from regformer_ros.geometry import (floor_covariance, invert_transform,  # noqa: E402
                                     pose_difference)
+from regformer_ros.metrics import nees  # noqa: E402
 from regformer_ros.odometry.odometry import DEFAULT_RELATIVE_FLOOR, Odometry  # noqa: E402
 
 AXES = ("x", "y", "z", "rotX", "rotY", "rotZ")
-
-
-def nees(errors: np.ndarray, covs: np.ndarray, ref_var=None) -> np.ndarray:
-    """(N, 6) errors, (N, 6, 6) covariances -> (6,) mean e_k^2 / C_kk per axis; ``ref_var``
-    (6,) is the reference's own variance, added to each C_kk."""
-    var = np.einsum("nkk->nk", covs) + (0.0 if ref_var is None else np.asarray(ref_var))
-    return np.mean(errors ** 2 / var, axis=0)
 
 
 def pair_nees(pipe, seq: KittiSequence, gap: int, stride: int):

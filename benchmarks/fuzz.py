@@ -112,7 +112,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     import rclpy
-    from geometry_msgs.msg import PoseWithCovarianceStamped
+    from nav_msgs.msg import Path as PathMsg
     from nav_msgs.msg import Odometry
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2
@@ -132,10 +132,10 @@ def main(argv=None) -> int:
     peer = rclpy.create_node("regformer_fuzz")
     qos = QoSProfile(depth=500, reliability=ReliabilityPolicy.RELIABLE)
     pub = peer.create_publisher(PointCloud2, "points", qos)
-    odom, rel = [], []
+    odom, predicted, pairs = [], [], []
     peer.create_subscription(Odometry, "regformer/odometry", odom.append, qos)
-    peer.create_subscription(PoseWithCovarianceStamped, "regformer/relative_pose", rel.append,
-                             qos)
+    peer.create_subscription(Odometry, "regformer/odometry_predicted", predicted.append, qos)
+    peer.create_subscription(PathMsg, "regformer/relative_pose_scans", pairs.append, qos)
 
     def spin(seconds, until=None):
         end = time.monotonic() + seconds
@@ -170,40 +170,34 @@ def main(argv=None) -> int:
         pub.publish(encode(valid[c], "velodyne", s))
         valid_stamps.append(s)
         last_valid = s
-        spin(args.wait, lambda: any(stamp_to_ns(m.header.stamp) == s for m in odom))
+        spin(args.wait, lambda: any(stamp_to_ns(m.header.stamp) == s
+                                    for m in odom + predicted))
         if node.poll() is not None:
             break
         if (c + 1) % 10 == 0:
-            got = {stamp_to_ns(m.header.stamp) for m in rel}
+            got = {stamp_to_ns(m.header.stamp) for m in odom}
             print(f"cycle {c + 1}/{args.cycles}: {sum(v in got for v in valid_stamps)} of "
                   f"{len(valid_stamps)} valid scans have verified odometry", flush=True)
     spin(3.0)
     alive = stop_node(node, log)
     text = Path(args.log).read_text()
-    got_odom = {stamp_to_ns(m.header.stamp): m for m in odom}
-    got_rel = {stamp_to_ns(m.header.stamp) for m in rel}
-    # a valid scan "has odometry" when its pair verified (a relative pose was published for
-    # it); an inflated prediction published for it is counted apart, not as a success. The
-    # first scan (the origin) has no pair.
-    valid_ok = sum(s in got_rel for s in valid_stamps[1:]) + int(
-        bool(valid_stamps) and valid_stamps[0] in got_odom)
-    valid_predicted = sum(s in got_odom and s not in got_rel for s in valid_stamps[1:])
-    def trace(s):
-        return float(np.trace(np.array(got_odom[s].pose.covariance).reshape(6, 6)))
-
+    # regformer/odometry carries verified scans only; predictions have their own topic
+    got_odom = {stamp_to_ns(m.header.stamp) for m in odom}
+    got_pred = {stamp_to_ns(m.header.stamp) for m in predicted}
+    paired = [{stamp_to_ns(q.header.stamp) for q in m.poses} for m in pairs]
+    # a valid scan "has odometry" when tracking verified it (a message on regformer/odometry);
+    # a prediction published for it is counted apart, not as a success
+    valid_ok = sum(s in got_odom for s in valid_stamps)
+    valid_predicted = sum(s in got_pred for s in valid_stamps)
     ok_valid = sorted(s for s in valid_stamps if s in got_odom)
-    bad_odom = sorted(s for s in bad_stamps if s in got_odom)
-    # a bad cloud's odometry is "ordinary" unless its covariance is >= 100x that of the valid
-    # scan published before it (what a verification reject publishes)
     ordinary, origin = [], []
-    for s in bad_odom:
-        before = [v for v in ok_valid if v < s]
-        if not before:
+    for s in sorted(bad_stamps & got_odom):
+        if not [v for v in ok_valid if v < s]:
             # odometry's first scan is its origin (identity, nothing to verify it against):
             # a garbage cloud that arrives first becomes the origin until the next scans
             # re-anchor on the valid stream
             origin.append(s)
-        elif trace(s) < 99.0 * trace(before[-1]):
+        else:
             ordinary.append(s)
     res = {
         "bad_clouds": int(sum(counts.values())), "by_kind": counts,
@@ -212,10 +206,10 @@ def main(argv=None) -> int:
         "valid_with_inflated_prediction_only": int(valid_predicted),
         "crashes": int((not alive) or ("Traceback" in text)),
         "node_exit_code": node.returncode,
-        "relative_poses_from_bad_input": int(len(got_rel & bad_stamps)),
+        "relative_poses_from_bad_input": int(sum(bool(st & bad_stamps) for st in paired)),
         "ordinary_odometry_from_bad_input": len(ordinary),
         "origin_from_bad_input": len(origin),
-        "inflated_predictions_for_bad_input": len(bad_odom) - len(ordinary) - len(origin),
+        "inflated_predictions_for_bad_input": len(bad_stamps & got_pred),
         "wall_s": time.monotonic() - t0,
     }
     print(json.dumps(res, indent=2))

@@ -79,9 +79,10 @@
     # from the last (-1: the last CPU)
     network_cpus: [-1.0]
     # the driving direction in the LiDAR frame, which the network's input is turned by (its
-    # weights learnt a forward-looking LiDAR): auto measures it from the first 2 m of verified
-    # motion and leaves a LiDAR within 20 deg of forward as it is; off; or degrees about z as
-    # a string, e.g. '124'
+    # weights learnt a forward-looking LiDAR): auto measures it from straight verified motion
+    # (decided after 2 m, revised while the evidence changes, measured again after a reset; a
+    # LiDAR within 20 deg of forward is left as it is; 0 when the mount is known from TF or
+    # extrinsic_*); off; or degrees about z, e.g. 124
     heading: "auto"
     # how the tracking lane registers each scan: local_map = against a local map of recent
     # verified scans (VGICP, 1 m voxels); pairs = against the previous verified scan (GICP
@@ -111,10 +112,12 @@
     max_sigma_m: 0.5
     # verification: reject a degenerate pair whose rotation sigma exceeds this, degrees
     max_sigma_deg: 2.0
-    # odometry of a scan tracking could not verify: inflate = publish the constant-velocity
-    # prediction with a covariance >= 100x the last one, growing with the time since the last
-    # verified scan; skip = publish nothing
-    on_reject: "inflate"
+    # odometry of a scan tracking could not verify (the constant-velocity prediction, its
+    # covariance >= 100x the last one and growing with the time since the last verified scan):
+    # separate = on regformer/odometry_predicted only, so that regformer/odometry carries
+    # measurements alone (what a fusion filter takes); inflate = on regformer/odometry too;
+    # skip = nowhere
+    on_reject: "separate"
     # seconds: once no scan has verified for longer, odometry is not published at all
     # (whatever on_reject says) and the diagnostics report ERROR, until a scan verifies again
     max_outage: 1.0

@@ -298,12 +298,33 @@ def covariance_in_frame(A: np.ndarray, cov_X: np.ndarray) -> np.ndarray:
     return 0.5 * (out + out.T)
 
 
-def conjugate_covariance(T: np.ndarray, cov: np.ndarray, E: np.ndarray) -> np.ndarray:
-    """Covariance of ``E T E^-1`` from that of T (the LiDAR -> base change of frame)."""
-    E_inv = invert_transform(E)
-    J = _jacobian(lambda X: E @ X @ E_inv, T)
-    out = J @ cov @ J.T
+def propagate_covariance(f: Callable[[np.ndarray], np.ndarray], X: np.ndarray,
+                         cov: np.ndarray) -> np.ndarray:
+    """Covariance (6, 6) of the pose ``f(X)`` from that of the (4, 4) pose X (both perturbed
+    in the parent frame, ROS order), to first order (numerical Jacobian)."""
+    J = _jacobian(f, np.asarray(X, dtype=np.float64))
+    out = J @ np.asarray(cov, dtype=np.float64) @ J.T
     return 0.5 * (out + out.T)
+
+
+def conjugate_covariance(T: np.ndarray, cov: np.ndarray, E: np.ndarray,
+                         left: Optional[np.ndarray] = None,
+                         right: Optional[np.ndarray] = None) -> np.ndarray:
+    """Covariance of ``E L T R E^-1`` from that of T (the LiDAR -> base change of frame; L and
+    R (4, 4) fixed, identity when None: a mid-sweep motion moved to the scans' stamps)."""
+    E_inv = invert_transform(E)
+    A = E if left is None else E @ left
+    B = E_inv if right is None else right @ E_inv
+    return propagate_covariance(lambda X: A @ X @ B, T, cov)
+
+
+def covariance_upper_bound(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """The smallest change of B (6, 6) that is at least both A and B in the PSD order:
+    ``B + (A - B)_+`` (the positive part of A - B), so that ``C - A`` and ``C - B`` are PSD."""
+    D = 0.5 * ((A - B) + (A - B).T)
+    w, V = np.linalg.eigh(D)
+    C = B + (V * np.clip(w, 0.0, None)) @ V.T
+    return 0.5 * (C + C.T)
 
 
 def floor_covariance(cov: np.ndarray, floor: Sequence[float]) -> np.ndarray:

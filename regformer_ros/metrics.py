@@ -145,6 +145,17 @@ def registration_summary(T_est: np.ndarray, T_gt: np.ndarray,
     }
 
 
+def nees(errors: np.ndarray, covs: np.ndarray, ref_var=None) -> np.ndarray:
+    """Normalised estimation error squared per axis: (N, 6) errors (``pose_difference`` of
+    estimate and truth, ROS order), (N, 6, 6) covariances -> (6,) mean e_k^2 / C_kk (1 =
+    consistent, above 1 optimistic). ``ref_var`` (6,): the reference's own variance, added to
+    each C_kk."""
+    errors = np.asarray(errors, dtype=np.float64).reshape(-1, 6)
+    covs = np.asarray(covs, dtype=np.float64).reshape(-1, 6, 6)
+    var = np.einsum("nkk->nk", covs) + (0.0 if ref_var is None else np.asarray(ref_var))
+    return np.mean(errors ** 2 / var, axis=0)
+
+
 def format_summary(summary: Mapping[str, object], name: str = "") -> str:
     """One line: ``name: RR 99.80 % (998/1000)  RTE 0.080 +- 0.110 m  RRE 0.230 +- 0.210 deg``."""
     s = summary

@@ -136,3 +136,38 @@ def test_the_ros_free_core_loads_without_torch():
             "print(sorted(m for m in sys.modules if m == 'torch' or m.startswith('torch.')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout[:300]
+
+
+def test_conjugate_covariance_with_stamp_corrections_matches_sampled_poses():
+    """The covariance of E L T R E^-1 (the mid-sweep motion T moved to the scans' stamps by L
+    and R, then into the base frame) is that of sampled poses, to first order."""
+    rng = np.random.default_rng(3)
+    T = g.make_transform(g.euler_to_matrix(0.01, -0.02, 0.3), [4.0, 0.5, 0.1])
+    E = g.make_transform(g.euler_to_matrix(0.02, 0.01, 1.2), [1.4, -0.2, 1.7])
+    L = g.se3_exp(np.array([-0.5, 0.0, 0.0, 0.0, 0.0, -0.02]))
+    R = g.se3_exp(np.array([3.0, 1.0, 0.0, 0.0, 0.0, 0.03]))
+    A = np.diag([4e-4, 1e-4, 2e-5, 1e-5, 2e-5, 4e-5])
+    A[0, 5] = A[5, 0] = 1e-5
+    cov = A
+    L_chol = np.linalg.cholesky(cov)
+    E_inv = g.invert_transform(E)
+    Y = E @ L @ T @ R @ E_inv
+    d = np.array([g.pose_difference(E @ L @ g.perturb(T, L_chol @ rng.normal(size=6)) @ R @ E_inv, Y)
+                  for _ in range(20000)])
+    want = np.cov(d.T)
+    got = g.conjugate_covariance(T, cov, E, left=L, right=R)
+    np.testing.assert_allclose(np.sqrt(np.diag(got)), np.sqrt(np.diag(want)), rtol=0.03)
+    # without the corrections the lever arm of R (3 m here; a sweep's half is 0.5 m at 10 m/s) is missed
+    plain = g.conjugate_covariance(T, cov, E)
+    assert np.abs(np.sqrt(np.diag(plain)) / np.sqrt(np.diag(want)) - 1).max() > 0.03
+
+
+def test_covariance_upper_bound_dominates_both():
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        M, N = rng.normal(size=(2, 6, 6))
+        A, B = M @ M.T, N @ N.T
+        C = g.covariance_upper_bound(A, B)
+        assert np.linalg.eigvalsh(C - A).min() >= -1e-9
+        assert np.linalg.eigvalsh(C - B).min() >= -1e-9
+    np.testing.assert_allclose(g.covariance_upper_bound(A, A + np.eye(6)), A + np.eye(6))

@@ -49,17 +49,84 @@ def test_estimator_waits_on_back_and_forth():
 
 
 def test_heading_from_poses_of_a_turning_drive():
-    # a car driving along its own x while turning: the direction stays +x (then turned by 90)
+    # a car driving along its own x through a gentle curve (radius 29 m): the direction stays
+    # +x (then turned by 90)
     P, poses = np.eye(4), []
     for _ in range(20):
         poses.append(P.copy())
         step = _step(0.0, 0.5)
-        step[:3, :3] = yaw_transform(4.0)[:3, :3]
+        step[:3, :3] = yaw_transform(1.0)[:3, :3]
         P = P @ step
     M = yaw_transform(90.0)
     assert heading_from_poses(np.stack(poses)).heading_deg == 0.0
     turned = heading_from_poses(M @ np.stack(poses) @ M.T)
     assert turned.heading_deg == pytest.approx(90.0, abs=1e-6)
+
+
+def test_a_reversing_start_is_revised_once_the_robot_drives_forward():
+    """Issue 34: a drive that backs up 2.5 m first decides -180 deg; driving forward, the
+    direction of all the straight motion turns round and the heading follows (once, with a
+    note), then stays."""
+    est = HeadingEstimator(HeadingConfig(min_travel_m=2.0))
+    got = [est.add(_step(180.0)) for _ in range(5)]
+    assert got[3] == pytest.approx(180.0) and est.n_revisions == 0
+    got = [est.add(_step(0.0)) for _ in range(30)]
+    changes = [(k, h) for k, h in enumerate(got) if h is not None]
+    assert changes == [(8, 0.0)], changes          # 4.5 m forward: 2 m net ahead
+    assert est.heading_deg == 0.0 and est.n_revisions == 1
+    assert "revised" in est.describe()
+
+
+def test_turning_in_place_with_a_lever_arm_is_not_a_driving_direction():
+    """A LiDAR 0.3 m ahead of the axle of a robot that turns in place moves sideways (about
+    +95 deg in its frame); those steps turn far more than max_turn_per_m and do not count.
+    The forward drive after them decides +x."""
+    L = np.eye(4)
+    L[0, 3] = 0.3
+    turn = np.linalg.inv(L) @ yaw_transform(10.0) @ L        # the LiDAR's motion in its frame
+    assert math.degrees(math.atan2(turn[1, 3], turn[0, 3])) == pytest.approx(95.0)
+    est = HeadingEstimator()
+    for _ in range(72):                                       # two full turns
+        assert est.add(turn) is None
+    assert est.heading_deg is None and est.turning_m == pytest.approx(72 * 0.0523, rel=1e-2)
+    hs = [est.add(_step(3.0)) for _ in range(6)]
+    assert hs[3] == 0.0 and est.measured_deg == pytest.approx(3.0)
+
+
+def _odometry_drive(direction_deg, n, extrinsic=None, heading="auto"):
+    from regformer_ros.odometry.odometry import Odometry
+    from test_lanes import TwoLanes
+    from test_odometry import scan
+    P = np.stack([np.eye(4)] * n)
+    P[:, 0, 3] = 0.5 * np.arange(n) * math.cos(math.radians(direction_deg))
+    P[:, 1, 3] = 0.5 * np.arange(n) * math.sin(math.radians(direction_deg))
+    odo = Odometry(TwoLanes(P), gap=1, extrinsic=extrinsic, heading=heading)
+    feed = lambda: [odo.process(scan(i), (5 + i) * 10**8 + 10**9, "l") for i in range(n)]  # noqa: E731
+    return odo, feed
+
+
+def test_odometry_heading_reset_known_mount_and_numbers():
+    odo, feed = _odometry_drive(124.0, 8)
+    notes = [s.heading_note for s in feed() if s.heading_note]
+    assert len(notes) == 1 and "+124.0 deg" in notes[0]
+    assert odo.heading_deg == pytest.approx(124.0)
+    odo.reset()                          # a reset measures again
+    assert odo.heading_deg == 0.0 and odo.heading.heading_deg is None
+    feed()
+    assert odo.heading_deg == pytest.approx(124.0)
+    # a known mount: the scans are turned by it, the base drives along +x: 0, nothing measured
+    odo, feed = _odometry_drive(124.0, 8, extrinsic=yaw_transform(-124.0))
+    assert not any(s.heading_note for s in feed())
+    assert odo.heading is None and odo.heading_deg == 0.0 and odo.mount_known
+    assert "mount is known" in odo.describe_heading()
+    # a number is kept through a reset; off is 0
+    odo, feed = _odometry_drive(124.0, 8, heading=124)
+    feed()
+    odo.reset()
+    assert odo.heading_deg == 124.0 and "given" in odo.describe_heading()
+    odo, feed = _odometry_drive(124.0, 8, heading="off")
+    feed()
+    assert odo.heading_deg == 0.0
 
 
 def test_parse_heading():

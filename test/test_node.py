@@ -108,8 +108,11 @@ class Peer:
         self.ns = ns
         self.pub = self.node.create_publisher(PointCloud2, f"{ns}/points", qos)
         self.odom, self.rel, self.paths, self.diags, self.pairs = [], [], [], [], []
+        self.predicted = []
         n = self.node
         n.create_subscription(Odometry, f"{ns}/regformer/odometry", self.odom.append, qos)
+        n.create_subscription(Odometry, f"{ns}/regformer/odometry_predicted",
+                              self.predicted.append, qos)
         n.create_subscription(PoseWithCovarianceStamped, f"{ns}/regformer/relative_pose",
                               self.rel.append, qos)
         n.create_subscription(PathMsg, f"{ns}/regformer/relative_pose_scans", self.pairs.append,
@@ -154,8 +157,27 @@ class Peer:
         return fut.result()
 
     def clear(self):
-        for lst in (self.odom, self.rel, self.paths, self.diags, self.pairs):
+        for lst in (self.odom, self.rel, self.paths, self.diags, self.pairs, self.predicted):
             lst.clear()
+
+    def rel_by_newer(self):
+        """{newer scan's stamp: relative pose message}. A relative pose is stamped with its
+        OLDER scan; the relative_pose_scans message with the same header and pose names the
+        newer one ([1])."""
+        out = {}
+        for m in self.rel:
+            old = stamp_to_ns(m.header.stamp)
+            T = pose_msg_to_matrix(m.pose.pose)
+            match = [stamp_to_ns(p.poses[1].header.stamp) for p in self.pairs
+                     if stamp_to_ns(p.header.stamp) == old
+                     and np.allclose(pose_msg_to_matrix(p.poses[1].pose), T, atol=1e-12)]
+            assert match, f"no relative_pose_scans message for the relative pose at {old}"
+            out[match[0]] = m
+        return out
+
+    def newer_stamps(self):
+        """The newer scans' stamps of the pairs published so far (relative_pose_scans)."""
+        return {stamp_to_ns(p.poses[1].header.stamp) for p in self.pairs}
 
     def odom_stamps(self):
         return [stamp_to_ns(m.header.stamp) for m in self.odom]
@@ -163,6 +185,12 @@ class Peer:
     def wait_odom(self, stamp_ns, proc, timeout=30):
         self.spin_until(lambda: stamp_ns in self.odom_stamps(), timeout, proc,
                         f"odometry stamped {stamp_ns}")
+
+    def wait_odom_or_prediction(self, stamp_ns, proc, timeout=30):
+        """Odometry (verified) or a prediction (regformer/odometry_predicted) for a scan."""
+        self.spin_until(lambda: stamp_ns in self.odom_stamps() or stamp_ns in {
+            stamp_to_ns(m.header.stamp) for m in self.predicted}, timeout, proc,
+            f"odometry or a prediction stamped {stamp_ns}")
 
     def fresh_diag(self, proc):
         """Values of a diagnostics message published after this call (not one in flight)."""
@@ -185,10 +213,10 @@ def lockstep(peer, proc, indices, stamps, frame=FRAME):
 
 
 def assert_composes(odom_msgs, rel_msgs, targets):
-    """odometry[k] == odometry[targets[k]] @ relative(for k); rel stamps are the newer scans'."""
+    """odometry[k] == odometry[targets[k]] @ relative(for k); ``rel_msgs``: {newer scan's
+    stamp: relative pose message}."""
     poses = [pose_msg_to_matrix(m.pose.pose) for m in odom_msgs]
-    rel_by_stamp = {stamp_to_ns(m.header.stamp): pose_msg_to_matrix(m.pose.pose)
-                    for m in rel_msgs}
+    rel_by_stamp = {s: pose_msg_to_matrix(m.pose.pose) for s, m in rel_msgs.items()}
     np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-12)
     for k in range(1, len(poses)):
         s = stamp_to_ns(odom_msgs[k].header.stamp)
@@ -210,20 +238,20 @@ def levelled_network(registrar, source, target):
 
 def assert_pairs_name_their_scans(peer, composes=True):
     """Every relative pose has a relative_pose_scans message that names both of its scans:
-    same header, [0] the older scan (identity), [1] the newer one (the relative pose), and
-    (``composes``: where tracking and the network lane register the same pairs, gap 1 with
-    refine none) the odometry at those two stamps composes with it -> {newer stamp: older
-    stamp}."""
-    rel = {stamp_to_ns(m.header.stamp): m for m in peer.rel}
+    same header (stamped with the older scan), [0] the older scan (identity), [1] the newer
+    one (the relative pose), and (``composes``: where tracking and the network lane register
+    the same pairs, gap 1 with refine none) the odometry at those two stamps composes with it
+    -> {newer stamp: older stamp}."""
+    rel = peer.rel_by_newer()
     odom = {stamp_to_ns(m.header.stamp): pose_msg_to_matrix(m.pose.pose) for m in peer.odom}
     assert len(peer.pairs) == len(peer.rel)
     older_of = {}
     for m in peer.pairs:
-        newer = stamp_to_ns(m.header.stamp)
-        assert newer in rel and m.header.frame_id == rel[newer].header.frame_id
         assert len(m.poses) == 2
-        old_s, new_s = (stamp_to_ns(p.header.stamp) for p in m.poses)
-        assert new_s == newer and old_s < newer
+        old_s, newer = (stamp_to_ns(p.header.stamp) for p in m.poses)
+        assert newer in rel and m.header.frame_id == rel[newer].header.frame_id
+        assert stamp_to_ns(m.header.stamp) == old_s == stamp_to_ns(rel[newer].header.stamp)
+        assert old_s < newer
         np.testing.assert_allclose(pose_msg_to_matrix(m.poses[0].pose), np.eye(4), atol=1e-12)
         T = pose_msg_to_matrix(m.poses[1].pose)
         np.testing.assert_allclose(T, pose_msg_to_matrix(rel[newer].pose.pose), atol=1e-12)
@@ -289,14 +317,16 @@ def test_every_pair_composes_with_frames_stamps_twist_and_network(main_node, reg
     lockstep(peer, proc, range(n), stamps)
     peer.spin_until(lambda: len(peer.rel) == n - 1, 5, proc, "relative poses")
     assert peer.odom_stamps() == stamps
-    assert [stamp_to_ns(m.header.stamp) for m in peer.rel] == stamps[1:]
-    poses, rel = assert_composes(peer.odom, peer.rel, [None] + list(range(n - 1)))
+    # stamped with the older scan: tf2 transforming a relative pose into odom at its stamp
+    # gives the newer scan's pose
+    assert [stamp_to_ns(m.header.stamp) for m in peer.rel] == stamps[:-1]
     peer.spin_until(lambda: len(peer.pairs) == n - 1, 5, proc, "relative pose scans")
+    poses, rel = assert_composes(peer.odom, peer.rel_by_newer(), [None] + list(range(n - 1)))
     assert assert_pairs_name_their_scans(peer) == dict(zip(stamps[1:], stamps[:-1]))
 
     E = extrinsic_matrix(EXT_T, EXT_R)
-    rel_cov_by_stamp = {stamp_to_ns(m.header.stamp): np.array(m.pose.covariance).reshape(6, 6)
-                        for m in peer.rel}
+    rel_cov_by_stamp = {s: np.array(m.pose.covariance).reshape(6, 6)
+                        for s, m in peer.rel_by_newer().items()}
     pose_var = []
     for k, m in enumerate(peer.odom):
         assert m.header.frame_id == "odom_t" and m.child_frame_id == "base_t"
@@ -378,7 +408,7 @@ def test_bad_clouds_are_skipped_and_good_ones_after_them_processed(main_node, re
     v = peer.wait_diag(lambda v: int(v["processed"]) >= int(before["processed"]) + 2, proc)
 
     assert peer.odom_stamps() == [s0, s1]       # nothing published for the bad ones
-    assert [stamp_to_ns(m.header.stamp) for m in peer.rel] == [s1]
+    assert [stamp_to_ns(m.header.stamp) for m in peer.rel] == [s0]    # the older scan
     d = {k: int(v[k]) - int(before[k]) for k in
          ("received", "processed", "rejected_points", "rejected_stamp", "rejected_frame",
           "dropped")}
@@ -441,8 +471,9 @@ def test_latest_wins_drops_are_counted_and_reported(main_node):
     # Accepted scans still compose one after the other (pairing is over accepted scans).
     got = peer.odom_stamps()
     assert got == sorted(got) and set(got) <= set(stamps)
-    peer.spin_until(lambda: len(peer.rel) == len(peer.odom) - 1, 5, proc, "relative poses")
-    assert_composes(peer.odom, peer.rel, [None] + list(range(len(peer.odom) - 1)))
+    peer.spin_until(lambda: len(peer.rel) == len(peer.pairs) == len(peer.odom) - 1, 5, proc,
+                    "relative poses")
+    assert_composes(peer.odom, peer.rel_by_newer(), [None] + list(range(len(peer.odom) - 1)))
 
 
 def test_gap2_lidar_frame_odometry_with_sim_time(ros_domain_id, weights, tmp_path, registrar):
@@ -469,7 +500,7 @@ def test_gap2_lidar_frame_odometry_with_sim_time(ros_domain_id, weights, tmp_pat
         peer.spin_until(lambda: len(peer.pairs) == n - 1, 5, proc, "relative pose scans")
         assert assert_pairs_name_their_scans(peer, composes=False) == {
             stamps[k]: stamps[targets[k]] for k in range(1, n)}
-        rel = {stamp_to_ns(m.header.stamp): pose_msg_to_matrix(m.pose.pose) for m in peer.rel}
+        rel = {s: pose_msg_to_matrix(m.pose.pose) for s, m in peer.rel_by_newer().items()}
         for k in (1, 2, 4):
             T = registrar.register(scan(k), scan(targets[k])).transform
             np.testing.assert_allclose(rel[stamps[k]], T, atol=2e-5)
@@ -488,13 +519,13 @@ def test_gap2_lidar_frame_odometry_with_sim_time(ros_domain_id, weights, tmp_pat
 
 def _tracked_steps(registrar, odom_msgs, n):
     """The network's estimate of each scan against the one before, as relative-pose
-    messages stamped with the newer scan (what the odometry must compose with)."""
-    out = []
+    messages by the newer scan's stamp (what the odometry must compose with)."""
+    out = {}
     for k in range(1, n):
         m = PoseWithCovarianceStamped()
-        m.header.stamp = odom_msgs[k].header.stamp
+        m.header.stamp = odom_msgs[k - 1].header.stamp
         set_pose(m.pose.pose, registrar.register(scan(k), scan(k - 1)).transform)
-        out.append(m)
+        out[stamp_to_ns(odom_msgs[k].header.stamp)] = m
     return out
 
 
@@ -506,7 +537,7 @@ def _tracked_steps(registrar, odom_msgs, n):
     (dict(extrinsic_rotation=[0.0, 0.0, 0.0, 0.0]), "quaternion is zero"),
     (dict(pose_covariance_diagonal=[1.0] * 5), "needs 6 values"),
     (dict(refine="icp"), "refine must be one of gicp, none"),
-    (dict(on_reject="drop"), "on_reject must be inflate or skip"),
+    (dict(on_reject="drop"), "on_reject must be separate or inflate or skip"),
     (dict(min_structure_inliers=1.5), "min_structure_inliers must be in"),
     (dict(twist_covariance_diagonal=[-1.0] * 6), "non-negative"),
     (dict(base_frame="", extrinsic_translation=[0.0, 0.0, 1.0]), "extrinsic is set"),
@@ -599,7 +630,7 @@ def test_gicp_node_rejects_a_jump_to_another_town_and_reanchors(ros_domain_id, w
         stamps = [T0 + k * DT for k in range(len(clouds))]
         for (town, i), s in zip(clouds, stamps):
             peer.send(town.scan(i), s)
-            peer.wait_odom(s, proc, timeout=60)
+            peer.wait_odom_or_prediction(s, proc, timeout=60)
         peer.spin_until(lambda: len(peer.rel) == 10 and len(peer.pairs) == 10, 10, proc,
                         "relative poses")
         v = peer.wait_diag(lambda v: int(v["processed"]) == 11
@@ -608,9 +639,11 @@ def test_gicp_node_rejects_a_jump_to_another_town_and_reanchors(ros_domain_id, w
         peer.close()
         rc, text = stop_node(proc, log)
     assert rc == 0, text
-    assert peer.odom_stamps() == stamps           # on_reject inflate: every scan has odometry
-    rel = {stamp_to_ns(m.header.stamp): m for m in peer.rel}
+    # on_reject separate: the rejected scan's prediction on its own topic, not on odometry
     jump = stamps[6]
+    assert peer.odom_stamps() == stamps[:6] + stamps[7:]
+    assert [stamp_to_ns(m.header.stamp) for m in peer.predicted] == [jump]
+    rel = peer.rel_by_newer()
     assert jump not in rel and set(rel) == set(stamps[1:6] + stamps[7:])
     for k in list(range(1, 6)) + list(range(7, 12)):
         town, i = clouds[k]
@@ -621,7 +654,8 @@ def test_gicp_node_rejects_a_jump_to_another_town_and_reanchors(ros_domain_id, w
         cov = np.array(m.pose.covariance).reshape(6, 6)
         assert np.linalg.eigvalsh(cov).min() > 0 and np.sqrt(cov[0, 0]) < 0.1
     cov = [np.array(m.pose.covariance).reshape(6, 6) for m in peer.odom]
-    assert np.trace(cov[6]) >= 100 * np.trace(cov[5])
+    predicted = np.array(peer.predicted[0].pose.covariance).reshape(6, 6)
+    assert np.trace(predicted) >= 100 * np.trace(cov[5])
     assert int(v["rejected_verification"]) == 1 and int(v["reanchored"]) == 1
     assert v["refine"] == "gicp" and float(v["last_pair_score"]) > 0.5
     assert float(v["last_track_score"]) > 0.5 and v["pairs_published"] == "10"
@@ -756,7 +790,8 @@ def test_an_outage_over_dds_never_jumps_back_grows_goes_silent_and_resumes(ros_d
             peer.send(cloud, s)
 
             def done(s=s, k=k):
-                if s in peer.odom_stamps():
+                if s in peer.odom_stamps() or s in {stamp_to_ns(m.header.stamp)
+                                                    for m in peer.predicted}:
                     return True
                 v = diag_values(peer.diags[-1]) if peer.diags else {}
                 return int(v.get("processed", 0)) + int(v.get("rejected_verification", 0)) \
@@ -769,7 +804,12 @@ def test_an_outage_over_dds_never_jumps_back_grows_goes_silent_and_resumes(ros_d
         rc, text = stop_node(proc, log)
     assert rc == 0, text
     by_stamp = {stamp_to_ns(m.header.stamp): m for m in peer.odom}
-    rel = {stamp_to_ns(m.header.stamp) for m in peer.rel}
+    predicted = {stamp_to_ns(m.header.stamp): m for m in peer.predicted}
+    # measurements and predictions on their own topics
+    assert not any(stamps[k] in by_stamp for k in blind)
+    assert set(predicted) <= {stamps[k] for k in blind}
+    by_stamp.update(predicted)
+    rel = set(peer.rel_by_newer())
     # verified before the outage, resumed within 3 scans after it
     assert all(stamps[k] in rel for k in range(1, 5))
     assert any(stamps[k] in rel for k in (25, 26, 27)), sorted(rel)
@@ -787,6 +827,11 @@ def test_an_outage_over_dds_never_jumps_back_grows_goes_silent_and_resumes(ros_d
     tr = [np.trace(np.array(m.pose.covariance).reshape(6, 6)) for m in out]
     last_ok = np.trace(np.array(by_stamp[stamps[4]].pose.covariance).reshape(6, 6))
     assert min(tr) >= 100 * last_ok and (np.diff(tr) >= 0).all(), tr
+    # ... in every direction: each message's covariance minus the one before is PSD
+    cov = [np.array(m.pose.covariance).reshape(6, 6) for m in out]
+    for a, b in zip(cov, cov[1:]):
+        w = np.linalg.eigvalsh(b - a)
+        assert w.min() >= -1e-9 * np.abs(w).max(), w
     # the diagnostics said so, with the reason, and recovered
     msgs = [m for lvl, m in levels if lvl != DiagnosticStatus.OK]
     assert any(lvl == DiagnosticStatus.ERROR and "no verified scan" in m and "silent" in m
@@ -840,7 +885,7 @@ def test_parameters_are_read_only_or_live_over_dds_and_the_ring_field_names_the_
 
         def send(k):
             peer.send_msg(encode(_ring_cloud(sim, k), FRAME, stamps[k], fields=fields))
-            peer.wait_odom(stamps[k], proc, timeout=60)
+            peer.wait_odom_or_prediction(stamps[k], proc, timeout=60)
 
         for k in range(3):
             send(k)
@@ -860,14 +905,14 @@ def test_parameters_are_read_only_or_live_over_dds_and_the_ring_field_names_the_
         for k in range(6, 9):
             send(k)
         # (topics are not ordered against each other: the last pair may follow its odometry)
-        peer.spin_until(lambda: stamps[8] in {stamp_to_ns(m.header.stamp) for m in peer.rel},
-                        10, proc, "the last relative pose")
+        peer.spin_until(lambda: stamps[8] in peer.newer_stamps()
+                        and len(peer.rel) == len(peer.pairs), 10, proc, "the last relative pose")
         v = peer.wait_diag(lambda v: int(v["processed"]) >= 6, proc)
     finally:
         peer.close()
         rc, text = stop_node(proc, log)
     assert rc == 0, text
-    rel = {stamp_to_ns(m.header.stamp) for m in peer.rel}
+    rel = set(peer.rel_by_newer())
     assert rel.isdisjoint(stamps[3:6]), "pairs verified at a 1 mm inlier distance"
     assert {stamps[1], stamps[2]} <= rel and stamps[8] in rel
     assert int(v["rejected_verification"]) >= 3
@@ -897,13 +942,14 @@ def test_real_hdl32e_scans_with_no_parameters_give_verified_poses(ros_domain_id,
         for k, s in enumerate(stamps):      # each after the last one's relative pose: the
             peer.send(seq.scan(k)[:, :3], s)  # network lane then answers every pair
             peer.wait_odom(s, proc, timeout=60)
-            peer.spin_until(lambda: len(peer.rel) == k, 60, proc, f"relative pose {k}")
+            peer.spin_until(lambda: len(peer.rel) == len(peer.pairs) == k, 60, proc,
+                            f"relative pose {k}")
     finally:
         peer.close()
         rc, text = stop_node(proc, log)
     assert rc == 0, text
     assert "sensor detected: Velodyne HDL-32E (preset hdl32e)" in text
-    rel = {stamp_to_ns(m.header.stamp): pose_msg_to_matrix(m.pose.pose) for m in peer.rel}
+    rel = {s: pose_msg_to_matrix(m.pose.pose) for s, m in peer.rel_by_newer().items()}
     odom = {stamp_to_ns(m.header.stamp): pose_msg_to_matrix(m.pose.pose) for m in peer.odom}
     for k in range(1, len(seq)):
         err = invert_transform(seq.pair_gt(k - 1, k)) @ rel[stamps[k]]
@@ -937,15 +983,16 @@ def test_a_turned_lidar_gets_its_heading_measured_and_logged_over_dds(ros_domain
         for i, s in enumerate(stamps):
             peer.send((town.scan(i)[:, :3] @ M[:3, :3].T).astype(np.float32), s)
             peer.wait_odom(s, proc, timeout=60)
-            peer.spin_until(lambda: len(peer.rel) == i, 60, proc, f"relative pose {i}")
+            peer.spin_until(lambda: len(peer.rel) == len(peer.pairs) == i, 60, proc,
+                            f"relative pose {i}")
     finally:
         peer.close()
         rc, text = stop_node(proc, log)
     assert rc == 0, text
-    found = re.findall(r"driving direction ([+-][0-9.]+) deg in the LiDAR frame, measured", text)
+    found = re.findall(r"driving direction ([+-][0-9.]+) deg in the LiDAR frame \(measured", text)
     assert len(found) == 1 and abs(float(found[0]) - 110.0) < 5.0, text
     assert "the network now sees the scans turned by" in text
-    rel = {stamp_to_ns(m.header.stamp): pose_msg_to_matrix(m.pose.pose) for m in peer.rel}
+    rel = {s: pose_msg_to_matrix(m.pose.pose) for s, m in peer.rel_by_newer().items()}
     for k in range(1, 10):
         gt = M @ town.pair_gt(k - 1, k) @ M.T
         assert np.linalg.norm(rel[stamps[k]][:3, 3] - gt[:3, 3]) < 0.05, k
@@ -996,8 +1043,7 @@ def test_realtime_lanes_at_10_hz_odometry_for_every_scan_and_right_network_pairs
     assert len(peer.rel) == published == len(peer.pairs)
     older = assert_pairs_name_their_scans(peer, composes=False)
     index = {s: k for k, s in enumerate(stamps)}
-    for m in peer.rel:
-        newer = stamp_to_ns(m.header.stamp)
+    for newer, m in peer.rel_by_newer().items():
         i, j = index[older[newer]], index[newer]
         assert j - i == 2 or i == 0, (i, j)        # the gap (the first scans: with scan 0)
         gt = town.pair_gt(i, j)

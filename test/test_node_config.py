@@ -108,3 +108,24 @@ def test_network_parameter():
         NodeConfig.from_parameters(_values(network="always"))
     with pytest.raises(ConfigError, match="^parameter network_nice must be an integer in 0-19"):
         NodeConfig.from_parameters(_values(network_nice=20))
+
+
+def test_robot_localization_recipe_takes_the_verified_twist():
+    """config/robot_localization_ekf.yaml (the README's recipe): ekf_node fuses the node's
+    odometry topic (verified scans only, not the predictions' topic) by its six velocities,
+    nothing absolute, and names the node's default frames."""
+    from pathlib import Path
+
+    import yaml
+
+    from regformer_ros.ros.node import TOPIC_ODOMETRY, TOPIC_PREDICTED
+
+    repo = Path(__file__).resolve().parents[1]
+    cfg = yaml.safe_load((repo / "config" / "robot_localization_ekf.yaml").read_text())
+    p = cfg["ekf_filter_node"]["ros__parameters"]
+    assert p["odom0"] == TOPIC_ODOMETRY and TOPIC_PREDICTED not in str(cfg)
+    flags = p["odom0_config"]
+    assert len(flags) == 15 and flags[6:12] == [True] * 6
+    assert not any(flags[:6]) and not any(flags[12:])
+    assert p["odom_frame"] == PARAMETERS["odom_frame"][0]
+    assert p["base_link_frame"] == PARAMETERS["base_frame"][0]

@@ -589,6 +589,48 @@ def test_an_outage_grows_the_covariance_with_time_and_never_moves_the_pose_back(
     assert np.diag(rejected[-1].twist_cov)[0] >= float(xi[:3] @ xi[:3])
 
 
+def test_a_rejected_scan_inflates_the_last_covariances_once():
+    """The first rejected scan's pose covariance is reject_inflation times (the last verified
+    pose covariance + its step covariance), counted once each (issue 34: the pose covariance
+    was added twice); below the horizon, with no outage growth, nothing else."""
+    P = trajectory(10)
+    place = ["a"] * 5 + ["garbage"] * 5
+    reg = Verified(P, {i: (p if p == "a" else f"g{i}") for i, p in enumerate(place)})
+    odo = Odometry(reg, gap=1, max_prior_gap_s=1.0, outage_accel=(0.0, 0.0),
+                   reject_covariance=[1e-12] * 6)
+    steps = run(odo, range(10))
+    assert [s.accepted for s in steps] == [True] * 5 + [False] * 5
+    want = odo.reject_inflation * (steps[4].pose_cov + steps[4].relative_cov)
+    np.testing.assert_allclose(steps[5].pose_cov, want, rtol=1e-6, atol=1e-12)
+
+
+def test_an_outage_covariance_only_grows_while_the_predicted_pose_turns():
+    """A turning drive, a LiDAR mounted 1.5 m ahead of and 1.8 m above the base and yawed:
+    over 20 rejected scans in the middle of the drive the published pose covariance never
+    shrinks in any direction (each message's minus the one before is PSD), although the
+    predicted pose turns by tens of degrees; it resets when tracking verifies again."""
+    n = 40
+    poses = [np.eye(4)]
+    for _ in range(n - 1):        # 1 m and 3 deg of yaw per 0.1 s scan
+        poses.append(poses[-1] @ se3_exp(np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.05])))
+    P = np.stack(poses)
+    E = make_transform(euler_to_matrix(0.02, -0.03, 0.6), [1.5, 0.1, 1.8])
+    lost = set(range(10, 30))
+    reg = Verified(P, {i: ("a" if i not in lost else f"g{i}") for i in range(n)},
+                   cov=np.diag([2e-3, 1e-3, 5e-4, 1e-5, 2e-5, 4e-5]))
+    odo = Odometry(reg, gap=1, extrinsic=E, max_prior_gap_s=3.0)
+    steps = run(odo, range(n))
+    rejected = [s for s in steps if not s.accepted]
+    assert [s.index for s in rejected] == sorted(lost)
+    yaw = math.degrees(se3_log(invert_transform(rejected[0].pose) @ rejected[-1].pose)[5])
+    assert abs(yaw) > 40
+    for a, b in zip(rejected, rejected[1:]):
+        w = np.linalg.eigvalsh(b.pose_cov - a.pose_cov)
+        assert w.min() >= -1e-9 * np.abs(w).max(), (b.index, w)
+    after = steps[max(lost) + 2]
+    assert after.accepted and np.trace(after.pose_cov) < np.trace(rejected[-1].pose_cov)
+
+
 def test_rejects_before_any_velocity_is_known_cover_an_unknown_speed():
     """The first scans do not verify (an open place at the start of a drive): no velocity
     is known, so the pose stays at the first scan's while the vehicle moves on. Its
@@ -726,3 +768,36 @@ def test_the_extrinsic_is_set_before_the_first_scan_only():
     odo.process(rng.normal(size=(3000, 3)).astype(np.float32) * 10, 1, "lidar")
     with pytest.raises(ValueError, match="before the first scan"):
         odo.set_extrinsic(np.eye(4))
+
+
+def test_odometry_covariances_against_exact_poses_on_a_simulated_drive():
+    """NEES of the tracking lane against the simulator's exact poses (issue 34): per axis,
+    the published pose covariance and each tracking step's covariance are not optimistic
+    (mean e^2 / C at most NEES_MAX: 1 is consistent, and 40 samples of a consistent chi^2(1)
+    average 1 +- 0.22), on a held-out town driven at 9-11 m/s."""
+    from regformer_ros.data.simulate import SimConfig, Simulator
+    from regformer_ros.metrics import nees
+    from regformer_ros.geometry import pose_difference
+    from regformer_ros.registration.pipeline import RegistrationPipeline
+
+    NEES_MAX = 3.0
+    sim = Simulator(SimConfig(seed=6101, frames=41, speed_min=9.0, speed_max=11.0))
+    pipe = RegistrationPipeline(None, seeds=("prior", "identity"))
+    odo = Odometry(pipe, gap=1, heading="off")
+    P0 = sim.poses_lidar[0]
+    pose_e, pose_c, step_e, step_c = [], [], [], []
+    for i in range(41):
+        step = odo.process(sim.scan(i), 5 * NS + i * DT_NS, "lidar")
+        if i == 0:
+            continue
+        assert step.accepted, (i, step.reason)
+        gt = invert_transform(P0) @ sim.poses_lidar[i]
+        pose_e.append(pose_difference(step.pose_lidar, gt))
+        pose_c.append(step.pose_cov)
+        step_e.append(pose_difference(step.relative_lidar,
+                                      invert_transform(sim.poses_lidar[i - 1]) @ sim.poses_lidar[i]))
+        step_c.append(step.relative_cov)
+    n_pose, n_step = nees(pose_e, pose_c), nees(step_e, step_c)
+    print("pose NEES", np.round(n_pose, 3), "step NEES", np.round(n_step, 3))
+    assert (n_pose <= NEES_MAX).all(), n_pose
+    assert (n_step <= NEES_MAX).all(), n_step

@@ -203,6 +203,6 @@ def test_replay_a_bag_into_the_node(tiny_bag, ros_test_node, tmp_path):
             node_proc.send_signal(signal.SIGINT)
             node_proc.wait(10)
     assert [stamp_to_ns(m.header.stamp) for m in odom] == stamps, log.read_text()
-    assert [stamp_to_ns(m.header.stamp) for m in rel] == stamps[1:]
+    assert [stamp_to_ns(m.header.stamp) for m in rel] == stamps[:-1]   # the older scans
     assert all(m.header.frame_id == "odom" and m.child_frame_id == "base_link" for m in odom)
     assert node_proc.returncode == 0 and "Traceback" not in log.read_text()

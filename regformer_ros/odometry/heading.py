@@ -16,13 +16,20 @@ So the network is shown its scans turned by the driving direction (``Registrar.s
 That direction is a property of the mount, and the odometry measures it from the motion that
 GICP verified (no network needed: at small motion identity and constant-velocity seeds
 verify), as the sum of the pair translations in each pair's own frame: turns do not move it,
-since the car always moves along its own x. :class:`HeadingEstimator` decides once, after
-``min_travel_m`` of consistent planar motion; a heading within ``deadband_deg`` of +x is
-left at 0 (the network turns nothing, which keeps every forward-looking LiDAR exactly as
-before).
+since the car always moves along its own x. Only nearly straight steps count (at most
+``max_turn_per_m`` of yaw per metre): turning in place, a LiDAR ahead of the axle moves
+sideways (its lever arm), and that is not the driving direction.
 
-A robot that reverses for its first metres, or that moves sideways (a holonomic base), gets
-the direction it moved in: give the heading as a number (``heading``: degrees) there.
+:class:`HeadingEstimator` decides after ``min_travel_m`` of consistent planar motion, and keeps
+revising: when the direction of all the straight motion so far moves more than ``revise_deg``
+from the decision (a robot that reversed for its first metres, then drove forward), the
+heading follows it. A heading within ``deadband_deg`` of +x is 0 (the network turns nothing,
+which keeps every forward-looking LiDAR exactly as before). The odometry uses 0 when the mount
+is known (the scans are then turned by the mount, whose base drives along +x), and a reset
+starts the measurement again.
+
+A holonomic base that moves sideways gets the direction it moved in: give the heading as a
+number (``heading``: degrees) there.
 """
 from __future__ import annotations
 
@@ -50,12 +57,20 @@ class HeadingConfig:
         deadband_deg: a heading within this of +x is taken as 0 (nothing turned). The network
             alone on the six real KITTI scans turned by 45 deg: 0.313 m RTE against 0.260 at
             0 (v4), 0.366 at 124 deg and 0.691 at 180 deg.
+        max_turn_per_m: steps that turn more than this (rad of yaw per metre of planar
+            travel, 0.05: a turn of radius under 20 m) do not count: turning in place, or
+            tightly, the LiDAR's lever arm moves it sideways.
+        revise_deg: once decided, the heading follows the direction of all the straight
+            motion so far (at least ``min_travel_m`` of it) when that direction moves further
+            than this from the decision.
     """
 
     min_travel_m: float = 2.0
     min_step_m: float = 0.02
     min_consistency: float = 0.8
     deadband_deg: float = 20.0
+    max_turn_per_m: float = 0.05
+    revise_deg: float = 30.0
 
 
 def parse_heading(value: Union[str, float, int, None]) -> Union[str, float]:
@@ -78,7 +93,8 @@ def parse_heading(value: Union[str, float, int, None]) -> Union[str, float]:
 
 
 class HeadingEstimator:
-    """Accumulates verified pair motions -> the driving direction (degrees about z), once.
+    """Accumulates verified pair motions -> the driving direction (degrees about z), decided
+    and then revised while the evidence changes.
 
     ``add(T, gap)`` takes a verified (4, 4) T_ts (source = the newer scan, so its translation
     is where the LiDAR went, in the older scan's frame) over ``gap`` frames.
@@ -88,29 +104,56 @@ class HeadingEstimator:
         self.cfg = config
         self.sum_xy = np.zeros(2)
         self.travel_m = 0.0
-        #: the decided heading (degrees, 0 inside the deadband), or None while undecided
+        #: the heading in use (degrees, 0 inside the deadband), or None while undecided
         self.heading_deg: Optional[float] = None
         #: the measured direction before the deadband (degrees), once decided
         self.measured_deg: Optional[float] = None
+        #: times the decision changed after the first
+        self.n_revisions = 0
+        #: metres of motion left out as turning (more than ``max_turn_per_m``)
+        self.turning_m = 0.0
 
     @property
     def consistency(self) -> float:
         return float(np.linalg.norm(self.sum_xy) / self.travel_m) if self.travel_m > 0 else 0.0
 
+    @property
+    def direction_deg(self) -> float:
+        """The direction of all the straight motion so far (degrees)."""
+        return math.degrees(math.atan2(self.sum_xy[1], self.sum_xy[0]))
+
     def add(self, T: np.ndarray, gap: int = 1) -> Optional[float]:
-        """Take one verified motion -> the heading when this call decides it, else None."""
-        if self.heading_deg is not None:
-            return None
-        t = np.asarray(T, dtype=np.float64)[:2, 3] / max(int(gap), 1)
+        """Take one verified motion -> the heading when this call decides or changes it,
+        else None."""
+        T = np.asarray(T, dtype=np.float64)
+        g = max(int(gap), 1)
+        t = T[:2, 3] / g
         n = float(np.linalg.norm(t))
-        if not np.isfinite(n) or n < self.cfg.min_step_m:
+        yaw = abs(math.atan2(T[1, 0], T[0, 0])) / g
+        if not (np.isfinite(n) and np.isfinite(yaw)) or n < self.cfg.min_step_m:
+            return None
+        if yaw > self.cfg.max_turn_per_m * n:
+            self.turning_m += n
             return None
         self.sum_xy += t
         self.travel_m += n
-        if self.travel_m < self.cfg.min_travel_m - 1e-9 \
-                or self.consistency < self.cfg.min_consistency:
+        if self.heading_deg is None:
+            if self.travel_m < self.cfg.min_travel_m - 1e-9 \
+                    or self.consistency < self.cfg.min_consistency:
+                return None
+            return self._decide()
+        if float(np.linalg.norm(self.sum_xy)) < self.cfg.min_travel_m - 1e-9:
             return None
-        self.measured_deg = math.degrees(math.atan2(self.sum_xy[1], self.sum_xy[0]))
+        off = abs((self.direction_deg - self.measured_deg + 180.0) % 360.0 - 180.0)
+        if off <= self.cfg.revise_deg:
+            return None
+        before = self.heading_deg
+        self.n_revisions += 1
+        h = self._decide()
+        return h if h != before else None
+
+    def _decide(self) -> float:
+        self.measured_deg = self.direction_deg
         self.heading_deg = (0.0 if abs(self.measured_deg) <= self.cfg.deadband_deg
                             else self.measured_deg)
         return self.heading_deg
@@ -120,21 +163,23 @@ class HeadingEstimator:
         if self.heading_deg is None:
             return (f"driving direction not known yet ({self.travel_m:.1f} of "
                     f"{self.cfg.min_travel_m:g} m travelled, consistency {self.consistency:.2f})")
+        how = ("revised" if self.n_revisions else "measured") + \
+            f" over {self.travel_m:.1f} m of straight verified motion"
         if self.heading_deg == 0.0:
-            return (f"driving direction {self.measured_deg:+.1f} deg in the LiDAR frame (within "
-                    f"{self.cfg.deadband_deg:g} deg of +x): the network sees the scans as they are")
-        return (f"driving direction {self.measured_deg:+.1f} deg in the LiDAR frame, measured over "
-                f"{self.travel_m:.1f} m of verified motion: the network now sees the scans turned "
-                f"by {-self.measured_deg:+.1f} deg (its training data drove along +x)")
+            return (f"driving direction {self.measured_deg:+.1f} deg in the LiDAR frame ({how}; "
+                    f"within {self.cfg.deadband_deg:g} deg of +x): the network sees the scans "
+                    "as they are")
+        return (f"driving direction {self.measured_deg:+.1f} deg in the LiDAR frame ({how}): the "
+                f"network now sees the scans turned by {-self.measured_deg:+.1f} deg (its "
+                "training data drove along +x)")
 
 
 def heading_from_motions(motions: Iterable[Tuple[np.ndarray, int]],
                          config: HeadingConfig = HeadingConfig()) -> HeadingEstimator:
-    """An estimator fed (T (4, 4), gap) motions in order, stopped at its decision."""
+    """An estimator fed every (T (4, 4), gap) motion, in order (decided, then revised)."""
     est = HeadingEstimator(config)
     for T, gap in motions:
-        if est.add(T, gap) is not None:
-            break
+        est.add(T, gap)
     return est
 
 

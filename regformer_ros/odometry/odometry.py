@@ -69,8 +69,8 @@ from .deskew import motion_compensate, sweep_mid
 from .heading import HeadingConfig, HeadingEstimator, parse_heading
 from .local_map import StreamMap
 from ..geometry import (check_transform, compose_covariance, conjugate_covariance,
-                        covariance_in_frame, floor_covariance, invert_transform,
-                        orthonormalize, pose_difference, se3_exp, se3_log,
+                        covariance_in_frame, covariance_upper_bound, floor_covariance,
+                        invert_transform, orthonormalize, pose_difference, se3_exp, se3_log,
                         twist_from_relative)
 from ..registration.pipeline import FunctionPipeline, PairEstimate, Scan
 
@@ -459,9 +459,11 @@ class Odometry:
             per scan: for rolling-shutter scans at speed).
         heading: the driving direction in the (level) LiDAR frame, which the network's input
             is turned by (``PairJob.heading_deg``; ``odometry.heading``): "auto" (default)
-            measures it from the first ``heading_config.min_travel_m`` of verified tracking,
-            with a GICP pipeline only; a number (degrees) sets it; "off" turns nothing. The
-            decision is kept across :meth:`reset` (it belongs to the mount).
+            measures it from the straight verified tracking steps (decided after
+            ``heading_config.min_travel_m``, revised while the evidence changes), with a GICP
+            pipeline only, and is 0 when a mount other than the identity is set (the scans
+            are turned by it); a number (degrees) sets it; "off" turns nothing.
+            :meth:`reset` measures it again.
         heading_config: when "auto" decides (``heading.HeadingConfig``).
         chain_gate: a verified network pair farther than this (squared Mahalanobis, 6 dof)
             from the tracked chain between its scans is not published as verified; None (the
@@ -553,19 +555,53 @@ class Odometry:
         self.reset()
 
     def _set_heading_mode(self, mode: Any, config: HeadingConfig) -> None:
+        self._heading_mode, self._heading_config = mode, config
+        self._reset_heading()
+
+    def set_heading(self, heading: Any) -> None:
+        """Change the heading setting ("auto", "off" or degrees; ``parse_heading``) from the
+        next pair on; "auto" measures again. Raises ValueError."""
+        self._set_heading_mode(parse_heading(heading), self._heading_config)
+
+    @property
+    def mount_known(self) -> bool:
+        """Whether a LiDAR mount (extrinsic) other than the identity was set."""
+        return not np.allclose(self.mount, np.eye(4))
+
+    def _reset_heading(self) -> None:
+        """The heading from its mode: "auto" measures from scratch (0 until decided), or is 0
+        when the mount is known; a number is kept; "off" is 0."""
+        mode = getattr(self, "_heading_mode", None)
+        if mode is None:
+            return                      # set_extrinsic at construction, before the mode
         #: the driving direction the network's input is turned by (degrees; lanes apply it)
         self.heading_deg = 0.0
-        #: measures the driving direction while heading is "auto" and unknown, else None
+        #: measures the driving direction while heading is "auto", else None
         self.heading = None
         if mode == "auto":
-            if getattr(self.pipeline, "mode", "none") == "gicp":
-                self.heading = HeadingEstimator(config)
+            if getattr(self.pipeline, "mode", "none") == "gicp" and not self.mount_known:
+                self.heading = HeadingEstimator(self._heading_config)
         elif mode != "off":
             self.heading_deg = float(mode)
 
+    def describe_heading(self) -> str:
+        """One line: how the heading is set now."""
+        mode = self._heading_mode
+        if mode == "auto" and self.heading is not None:
+            return self.heading.describe()
+        if mode == "auto" and self.mount_known:
+            return ("driving direction: the base's +x (the LiDAR mount is known; the scans are "
+                    "turned by it)")
+        if mode == "auto":
+            return "driving direction: not measured (refine none); the scans as they are"
+        if mode == "off":
+            return "driving direction: off (the scans as they are)"
+        return f"driving direction: {self.heading_deg:+.1f} deg in the LiDAR frame (given)"
+
     def _observe_heading(self, T: np.ndarray, step: OdometryStep) -> None:
-        """A verified tracking step for the heading estimator; decides the heading once."""
-        if self.heading is None or self.heading.heading_deg is not None:
+        """A verified tracking step for the heading estimator; a note when it decides or
+        revises the heading."""
+        if self.heading is None:
             return
         h = self.heading.add(T, 1)
         if h is None:
@@ -597,6 +633,7 @@ class Odometry:
                 E[:3, 3] = self.mount[:3, 3]
         self.extrinsic = E
         self._extrinsic_inv = invert_transform(E)
+        self._reset_heading()
 
     def set_relative_covariances(self, fallback: Sequence[float], floor: Sequence[float]
                                  ) -> None:
@@ -619,6 +656,7 @@ class Odometry:
         """Forget every scan: the next scan is scan 0 again, at the identity pose. Network
         answers to pairs made before it are dropped (:attr:`epoch`)."""
         self.epoch += 1
+        self._reset_heading()
         self.buffer.clear()
         self.n_frames = 0
         self.last_stamp_ns: Optional[int] = None
@@ -631,6 +669,7 @@ class Odometry:
         self.last_verified_ns: Optional[int] = None     # stamp of the newest verified scan
         self._last_twist = np.zeros(6)                  # its twist (base frame)
         self._anchor: Optional[Frame] = None            # newest rejected scan
+        self._outage_cov: Optional[np.ndarray] = None   # the outage's last pose covariance
         self._pair_velocity: Optional[Tuple[np.ndarray, int]] = None  # (xi, stamp ns)
         # the last verified step's covariance: a rejected scan inflates it
         self._last_step_cov = np.diag(self.relative_floor)
@@ -920,11 +959,13 @@ class Odometry:
         step = OdometryStep(
             index=self.n_frames, stamp_ns=scan.stamp_ns, frame_id=scan.frame_id,
             pose_lidar=pub, pose=E @ pub @ E_inv,
-            pose_cov=conjugate_covariance(pub, pose_cov, E),
+            pose_cov=conjugate_covariance(pose_lidar, pose_cov, E, right=_to_stamp(scan)),
             twist=twist_from_relative(relative, dt), accepted=True,
             target_index=target.index, target_stamp_ns=target.stamp_ns,
             relative_lidar=T_pub, relative=relative,
-            relative_cov=conjugate_covariance(T, cov_T, E), dt_s=dt,
+            relative_cov=conjugate_covariance(T, cov_T, E,
+                                              left=invert_transform(_to_stamp(target.scan)),
+                                              right=_to_stamp(scan)), dt_s=dt,
             registration_ms=float(track.ms + again_ms), preprocess_ms=track.preprocess_ms,
             reanchored=track.reanchored, score=track.score, estimate=est,
             info=getattr(est, "extra", None) if getattr(est, "extra", None) is not None
@@ -956,8 +997,10 @@ class Odometry:
         pose_lidar = orthonormalize(last.pose_lidar @ se3_exp(xi * min(t, horizon)))
         pub = self._at_stamp(pose_lidar, scan)
         # inflated from the last VERIFIED pose (consecutive rejects do not compound): the
-        # last pose covariance and step covariance times reject_inflation, then floored; then
-        # the outage's growth (see the class docstring), isotropic per block
+        # last pose covariance and step covariance times reject_inflation, once, then floored;
+        # then the outage's growth (see the class docstring), isotropic per block. In the base
+        # frame at the last verified pose, so that the mount's lever arm does not turn with
+        # the predicted yaw; never below the outage's previous message (PSD order)
         acc, ang = self.outage_accel
         held = max(0.0, t - horizon)
         var_p = (0.5 * acc * t * t) ** 2 + (np.linalg.norm(xi[:3]) * held) ** 2
@@ -968,10 +1011,11 @@ class Odometry:
         growth = np.diag([var_p] * 3 + [var_r] * 3)
         lidar_cov = floor_covariance(self.reject_inflation * (last.pose_cov + self._last_step_cov),
                                      self.reject_covariance)
-        last_cov = conjugate_covariance(last.pose_lidar, last.pose_cov, E)
-        pose_cov = floor_covariance(conjugate_covariance(pose_lidar, lidar_cov, E)
-                                    + self.reject_inflation * last_cov,
+        pose_cov = floor_covariance(conjugate_covariance(last.pose_lidar, lidar_cov, E),
                                     self.reject_covariance) + growth
+        if self._outage_cov is not None:
+            pose_cov = covariance_upper_bound(self._outage_cov, pose_cov)
+        self._outage_cov = pose_cov
         lidar_cov = lidar_cov + growth
         v = self._last_twist
         twist = v.copy() if held == 0.0 else np.zeros(6)
@@ -1051,7 +1095,9 @@ class Odometry:
         T_pub = invert_transform(_to_stamp(tgt.scan)) @ T @ _to_stamp(src.scan)
         step.relative_lidar = T_pub
         step.relative = E @ T_pub @ E_inv
-        step.relative_cov = conjugate_covariance(T, cov, E)
+        step.relative_cov = conjugate_covariance(T, cov, E,
+                                                 left=invert_transform(_to_stamp(tgt.scan)),
+                                                 right=_to_stamp(src.scan))
         dt = step.dt_s
         if dt > 0 and verified:
             self._pair_velocity = (se3_log(T) / dt, src.stamp_ns)
@@ -1065,6 +1111,7 @@ class Odometry:
         src.verified, src.tracked_from, src.step_cov = True, tgt.index, cov
         self._history.clear()
         self._history.extend([tgt, src])        # the velocity: the pair's average
+        self._outage_cov = None
         self.buffer.push(src)
         self.map.insert(src.scan, src.pose_lidar)
         self._anchor = None
@@ -1079,6 +1126,7 @@ class Odometry:
         self.buffer.push(frame)
         self._history.append(frame)
         self._anchor = None
+        self._outage_cov = None
         self.last_verified_ns = frame.stamp_ns
         self._last_twist = step.twist
         t0 = time.perf_counter()

@@ -230,7 +230,8 @@ def measure_heading(frames: Iterable[FrameIn], refine_config=None, max_scans: in
     """The driving direction of a recording's first scans, measured as the node measures it
     (``Odometry(heading="auto")``: from tracking's verified steps, GICP alone, no network:
     the direction must not depend on the network it is for) -> the
-    ``heading.HeadingEstimator`` (``heading_deg`` None when ``max_scans`` did not decide it).
+    ``heading.HeadingEstimator`` over the first ``max_scans`` (decided, then revised;
+    ``heading_deg`` None when they did not decide it).
     For the network-alone evaluation, where nothing else verifies motion. Unusable scans are
     skipped."""
     from ..registration.pipeline import RegistrationPipeline
@@ -247,6 +248,4 @@ def measure_heading(frames: Iterable[FrameIn], refine_config=None, max_scans: in
             odo.process(pts, stamp, frame_id)
         except ScanRejected:
             continue
-        if odo.heading.heading_deg is not None:
-            break
     return odo.heading

@@ -8,7 +8,9 @@ Topics and services (relative names, so namespaces and remapping work):
     pub  regformer/relative_pose    geometry_msgs/PoseWithCovarianceStamped, one per verified
                                     gap pair of the network lane
     pub  regformer/relative_pose_scans  nav_msgs/Path of two poses: which scans a pair connects
-    pub  regformer/odometry         nav_msgs/Odometry (REP-105), one per tracked scan
+    pub  regformer/odometry         nav_msgs/Odometry (REP-105), one per verified scan
+    pub  regformer/odometry_predicted  nav_msgs/Odometry, one per scan tracking rejected: the
+                                    constant-velocity prediction (``on_reject``)
     pub  regformer/path             nav_msgs/Path, the accumulated trajectory
     pub  regformer/diagnostics      diagnostic_msgs/DiagnosticArray, every stats_interval s
     pub  /tf                        odom -> base, when publish_tf and tf2_ros is importable
@@ -23,13 +25,14 @@ verified pair re-anchor tracking where tracking had lost the scan. The lane take
 pair whenever it is free: tracking never waits for the network. ``network:=every_pair`` runs
 every pair before the next scan instead (deterministic; the odometry then waits for it).
 
-Relative pose: ``geometry_msgs/PoseWithCovarianceStamped`` with header.stamp = the newer scan's
-stamp and header.frame_id = the child (base) frame: the pose of the base frame at the newer
-scan expressed in the base frame at the older scan (``pose_new = pose_old @ relative``).
-Which older scan: with gap > 1, dropped scans and re-anchoring it is not simply the previous
-one, so each relative pose is preceded by ``regformer/relative_pose_scans``, a nav_msgs/Path
-with the same header and two poses: [0] stamped with the older scan (the identity: the
-frame the motion is expressed in), [1] stamped with the newer scan (the relative pose). It is
+Relative pose: ``geometry_msgs/PoseWithCovarianceStamped`` with header.frame_id = the child
+(base) frame and header.stamp = the OLDER scan's stamp: the pose of the base frame at the
+newer scan expressed in the base frame as it was at header.stamp (``pose_new = pose_old @
+relative``), which is what a stamped pose means to tf2 (transformed into odom at its stamp it
+is the newer scan's pose). Which newer scan: each relative pose is preceded by
+``regformer/relative_pose_scans``, a nav_msgs/Path with the same header and two poses: [0]
+stamped with the older scan (the identity: the frame the motion is expressed in), [1] stamped
+with the newer scan (the relative pose). It is
 chosen over TransformStamped because it carries a covariance and because both ends of the
 motion are the same frame id at two times, which a TransformStamped (two different frame ids,
 meant for /tf) cannot express.
@@ -41,11 +44,14 @@ pose covariance is the tracking steps' covariances propagated along the trajecto
 odom frame; ``pose_covariance_diagonal`` as a floor), the twist covariance the last step's
 divided by dt^2 (``twist_covariance_diagonal`` as a floor).
 
-Rejected scans (tracking failed verification): no TF, no path entry; the odometry is the
-constant-velocity prediction (held after ``max_prior_gap``: it never moves back) with a pose
-covariance at least 100 times the last one that grows with the time since the last verified
-scan (``on_reject:=inflate``, default) or nothing (``on_reject:=skip``); counted in the
-diagnostics (``rejected_verification``), which report WARN with the reason during the outage.
+Rejected scans (tracking failed verification): no TF, no path entry, nothing on
+``regformer/odometry`` (a fusion filter takes every message there as a measurement); the
+constant-velocity prediction (held after ``max_prior_gap``: it never moves back), with a pose
+covariance 100 times the last one that grows with the time since the last verified scan and
+never shrinks during the outage, goes to ``regformer/odometry_predicted``
+(``on_reject:=separate``, default), to both topics (``inflate``) or nowhere (``skip``);
+counted in the diagnostics (``rejected_verification``), which report WARN with the reason
+during the outage.
 After ``max_outage`` seconds without a verified scan nothing is published and the diagnostics
 report ERROR. A verified network pair, or the next scans at a candidate anchor, re-anchor
 tracking (see ``odometry.Odometry``).
@@ -112,6 +118,7 @@ TOPIC_POINTS = "points"
 TOPIC_RELATIVE = "regformer/relative_pose"
 TOPIC_RELATIVE_SCANS = "regformer/relative_pose_scans"
 TOPIC_ODOMETRY = "regformer/odometry"
+TOPIC_PREDICTED = "regformer/odometry_predicted"
 TOPIC_PATH = "regformer/path"
 TOPIC_DIAGNOSTICS = "regformer/diagnostics"
 SERVICE_RESET = "regformer/reset"
@@ -176,6 +183,7 @@ class RegistrationNode(Node):
                                                   out_qos)
         self.pub_relative_scans = self.create_publisher(Path, TOPIC_RELATIVE_SCANS, out_qos)
         self.pub_odometry = self.create_publisher(OdometryMsg, TOPIC_ODOMETRY, out_qos)
+        self.pub_predicted = self.create_publisher(OdometryMsg, TOPIC_PREDICTED, out_qos)
         self.pub_path = self.create_publisher(Path, TOPIC_PATH, out_qos)
         self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, out_qos)
         self.tf_broadcaster = self._make_tf_broadcaster(p.publish_tf)
@@ -252,6 +260,11 @@ class RegistrationNode(Node):
             if self.lane_process is not None:
                 self.lane_process.set_refine_config(new.refine_config)
             self.odometry.set_relative_covariances(new.relative_cov, new.relative_floor)
+            heading_changed = any(p_.name == "heading" for p_ in params)
+            if heading_changed:
+                self.odometry.set_heading(new.heading)
+        if heading_changed:
+            self._log.info(self.odometry.describe_heading())
         changed = ", ".join(f"{p_.name}={p_.value!r}" for p_ in params)
         self._log.info(f"parameters changed: {changed} (from the next scan)")
         return SetParametersResult(successful=True)
@@ -738,11 +751,11 @@ class RegistrationNode(Node):
             self._skip("verification")
             self._outage = (step.outage_s, step.reason)
             silent = step.outage_s > self.cfg.max_outage
-            publish = self.cfg.on_reject == "inflate" and not silent
+            publish = self.cfg.on_reject != "skip" and not silent
             self._warn(
                 "registration", f"scan at {scan.stamp_ns * 1e-9:.3f} s rejected by tracking: "
                 f"{step.reason}; " + (
-                    "odometry published with inflated covariance" if publish else
+                    f"the prediction published on {self._prediction_topics()}" if publish else
                     f"no verified scan for {step.outage_s:.1f} s > max_outage "
                     f"{self.cfg.max_outage:g} s: no odometry published" if silent
                     else "no odometry published"))
@@ -756,6 +769,8 @@ class RegistrationNode(Node):
                                      - scan.decode_ms - scan.clean_ms)
             if step.heading_note:
                 self._log.info(step.heading_note)
+            elif step.index == 0:
+                self._log.info(self.odometry.describe_heading())
             if step.reanchored:
                 self._log.info(f"tracking re-anchored at {scan.stamp_ns * 1e-9:.3f} s "
                                "after rejected scans")
@@ -830,14 +845,23 @@ class RegistrationNode(Node):
                 "process_ms": process_ms,
                 "scan_ms": scan.decode_ms + scan.clean_ms + process_ms}
 
+    def _prediction_topics(self) -> str:
+        return TOPIC_PREDICTED + (f" and {TOPIC_ODOMETRY}" if self.cfg.on_reject == "inflate"
+                                  else "")
+
     def _child_frame(self, frame_id: str) -> str:
         return self.cfg.base_frame or frame_id
 
     def _publish_pair(self, pair: PairStep) -> None:
-        """A verified gap pair: its relative pose, preceded by the two scans it connects."""
+        """A verified gap pair: its relative pose, preceded by the two scans it connects.
+
+        The pose of the base at the newer scan in the base frame as it was at the older scan:
+        header.frame_id the base, header.stamp the OLDER scan's stamp (a PoseStamped's
+        meaning, so that tf2 transforming it into odom at its stamp gives the newer scan's
+        pose). The newer scan's stamp is in ``relative_pose_scans`` (poses[1])."""
         child = self._child_frame(pair.frame_id)
         rel = PoseWithCovarianceStamped()
-        rel.header.stamp.sec, rel.header.stamp.nanosec = ns_to_sec_nanosec(pair.source_stamp_ns)
+        rel.header.stamp.sec, rel.header.stamp.nanosec = ns_to_sec_nanosec(pair.target_stamp_ns)
         rel.header.frame_id = child
         set_pose(rel.pose.pose, pair.relative)
         rel.pose.covariance = covariance_field(pair.relative_cov)
@@ -849,7 +873,8 @@ class RegistrationNode(Node):
         older.header.stamp.sec, older.header.stamp.nanosec = ns_to_sec_nanosec(
             pair.target_stamp_ns)
         older.pose.orientation.w = 1.0
-        newer.header.stamp = rel.header.stamp
+        newer.header.stamp.sec, newer.header.stamp.nanosec = ns_to_sec_nanosec(
+            pair.source_stamp_ns)
         newer.pose = rel.pose.pose
         scans.poses = [older, newer]
         self.pub_relative_scans.publish(scans)
@@ -880,7 +905,12 @@ class RegistrationNode(Node):
             if step.twist_cov is not None:       # the outage's own (grows with its length)
                 twist_cov = twist_cov + step.twist_cov
         odo.twist.covariance = covariance_field(twist_cov)
-        self.pub_odometry.publish(odo)
+        if step.accepted:
+            self.pub_odometry.publish(odo)
+        else:                  # a prediction: its own topic (and odometry with inflate)
+            self.pub_predicted.publish(odo)
+            if self.cfg.on_reject == "inflate":
+                self.pub_odometry.publish(odo)
         latency_ms = (time.monotonic() - scan.received) * 1e3
         if not step.accepted:
             return latency_ms  # a prediction: no TF, no path entry
@@ -986,8 +1016,8 @@ class RegistrationNode(Node):
             error = t > self.cfg.max_outage
             problems.append(f"no verified scan for {t:.1f} s (last reason: {why}); " + (
                 f"odometry silent (> max_outage {self.cfg.max_outage:g} s)" if error else
-                "odometry is a prediction with inflated covariance"
-                if self.cfg.on_reject == "inflate" else "odometry not published"))
+                f"predictions on {self._prediction_topics()}"
+                if self.cfg.on_reject != "skip" else "odometry not published"))
         status.level = (DiagnosticStatus.ERROR if error else
                         DiagnosticStatus.WARN if problems else DiagnosticStatus.OK)
         status.message = "; ".join(problems) if problems else "ok"
@@ -1010,6 +1040,9 @@ class RegistrationNode(Node):
             "refine": self.cfg.refine, "reanchored": odo.n_reanchored,
             "odometry_mode": self.tracking.odometry_mode, "resets": self.n_resets,
             "map_scans": len(odo.map),
+            "heading_deg": f"{odo.heading_deg:.1f}",
+            "heading_decided": str(odo.heading is None or odo.heading.heading_deg is not None
+                                   ).lower(),
             "outage_s": f"{outage[0]:.2f}" if outage is not None else "0",
             "pairs_offered": snap.pairs_offered, "pairs_answered": snap.pairs_answered,
             "pairs_withheld": self.n_pairs_withheld,
@@ -1060,7 +1093,7 @@ def usage() -> str:
              "| -r points:=TOPIC | -r __ns:=/NS]", "",
              "RegFormer LiDAR odometry node. Subscribes to 'points' (sensor_msgs/PointCloud2);",
              f"publishes {TOPIC_RELATIVE}, {TOPIC_RELATIVE_SCANS}, {TOPIC_ODOMETRY},",
-             f"{TOPIC_PATH}, {TOPIC_DIAGNOSTICS};",
+             f"{TOPIC_PREDICTED}, {TOPIC_PATH}, {TOPIC_DIAGNOSTICS};",
              f"serves {SERVICE_RESET} (std_srvs/Trigger).", "", "parameters (default):"]
     for name, (default, meaning) in PARAMETERS.items():
         lines.append(f"  {name} ({default!r})")

@@ -21,6 +21,9 @@ from ..odometry.lanes import NETWORK_MODES
 from ..registration.pipeline import ODOMETRY_MODES
 from ..registration.refine import REFINE_MODES, RefineConfig
 
+#: on_reject's choices (the first is the default)
+ON_REJECT = ("separate", "inflate", "skip")
+
 #: name -> (default, meaning). The single list of the node's parameters (README table source).
 PARAMETERS: Dict[str, Tuple[Any, str]] = {
     "weights": ("default", "weight file path; 'default' = the shipped weights (an untrained "
@@ -88,9 +91,10 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
                            "negative numbers count from the last (-1: the last CPU)"),
     "heading": ("auto", "the driving direction in the LiDAR frame, which the network's input is "
                         "turned by (its weights learnt a forward-looking LiDAR): auto measures "
-                        "it from the first 2 m of verified motion and leaves a LiDAR within 20 "
-                        "deg of forward as it is; off; or degrees about z as a string, e.g. "
-                        "'124'"),
+                        "it from straight verified motion (decided after 2 m, revised while "
+                        "the evidence changes, measured again after a reset; a LiDAR within 20 "
+                        "deg of forward is left as it is; 0 when the mount is known from TF or "
+                        "extrinsic_*); off; or degrees about z, e.g. 124"),
     "odometry_mode": ("local_map", "how the tracking lane registers each scan: local_map = "
                                    "against a local map of recent verified scans (VGICP, "
                                    "1 m voxels); pairs = against the previous verified scan "
@@ -119,10 +123,13 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
                                               "translation sigma exceeds this, metres"),
     "max_sigma_deg": (RefineConfig.max_sigma_deg, "verification: reject a degenerate pair "
                                                   "whose rotation sigma exceeds this, degrees"),
-    "on_reject": ("inflate", "odometry of a scan tracking could not verify: inflate = "
-                             "publish the constant-velocity prediction with a covariance >= 100x "
-                             "the last one, growing with the time since the last verified "
-                             "scan; skip = publish nothing"),
+    "on_reject": ("separate", "odometry of a scan tracking could not verify (the "
+                              "constant-velocity prediction, its covariance >= 100x the last "
+                              "one and growing with the time since the last verified scan): "
+                              "separate = on regformer/odometry_predicted only, so that "
+                              "regformer/odometry carries measurements alone (what a fusion "
+                              "filter takes); inflate = on regformer/odometry too; skip = "
+                              "nowhere"),
     "max_outage": (1.0, "seconds: once no scan has verified for longer, odometry is not "
                         "published at all (whatever on_reject says) and the diagnostics "
                         "report ERROR, until a scan verifies again"),
@@ -203,7 +210,7 @@ LIVE_PARAMETERS: Tuple[str, ...] = (
     "on_reject", "max_outage", "pose_covariance_diagonal", "twist_covariance_diagonal",
     "relative_covariance_diagonal", "relative_covariance_floor", "on_time_jump",
     "time_jump_threshold", "on_frame_change", "path_max_poses", "path_interval",
-    "warn_throttle",
+    "warn_throttle", "heading",
 )
 
 
@@ -440,7 +447,7 @@ def _stream_fields(v: _Values) -> Dict[str, Any]:
              network_backoff=v.number("network_backoff", 0.0),
              network_duty=v.number("network_duty", 0.0),
              heading=_heading(v),
-             on_reject=v.choice("on_reject", ("inflate", "skip")),
+             on_reject=v.choice("on_reject", ON_REJECT),
              max_outage=v.number("max_outage", 0.0))
     cpus = v.g["network_cpus"]
     try:
