@@ -71,8 +71,9 @@ def add_pipeline_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--heading", default="auto", type=_heading_arg, metavar="auto|off|DEG",
                    help="the driving direction in the LiDAR frame, which the network's input is "
                         "turned by (it learnt a forward-looking LiDAR): auto (default) measures "
-                        "it from the first 2 m of GICP-verified motion and leaves a LiDAR "
-                        "within 20 deg of forward as it is; off; or degrees about z")
+                        "it from straight GICP-verified motion (decided after 2 m, then "
+                        "revised) and leaves a LiDAR within 20 deg of forward as it is; off; "
+                        "or degrees about z")
     g.add_argument("--refine-set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a refinement setting (regformer_ros.registration.refine"
                         ".RefineConfig), e.g. --refine-set fine_voxel=0.4; repeatable")
