@@ -274,3 +274,27 @@ def test_run_network_alone_measures_the_heading_first(sim, capsys):
                  "--out", str(turned / "traj_none.txt")]) == 0
     err = capsys.readouterr().err
     assert "heading: driving direction +1" in err and "turned by" in err
+
+
+def test_pipeline_encodes_again_after_the_sensor_geometry_changes(sim):
+    """Issue 34: a sensor detected after the first scans were encoded (or changed) must not
+    pair encodings of two projection geometries: a scan encoded before ``adapt_to`` is
+    encoded again with the new geometry."""
+    from regformer_ros.registration.pipeline import RegistrationPipeline
+    from regformer_ros.registration.registrar import Registrar
+    from regformer_ros.sensors import sensor_from_options
+
+    root, _ = sim
+    seq = KittiSequence(root, "00")
+    reg = Registrar.load(None, seed=0, backend="eager")
+    pipe = RegistrationPipeline(reg, refine="none")
+    s, t = pipe.admit(seq.scan(4)), pipe.admit(seq.scan(0))
+    pipe.register(s, t)
+    before = reg.sensor
+    assert s.encoded_sensor == before
+    reg.adapt_to(sensor_from_options("hdl32e"))
+    assert reg.sensor != before
+    fresh = pipe.register(pipe.admit(seq.scan(4)), pipe.admit(seq.scan(0))).transform
+    again = pipe.register(s, t).transform          # stale encodings would mix geometries
+    assert s.encoded_sensor == reg.sensor and t.encoded_sensor == reg.sensor
+    np.testing.assert_allclose(again, fresh, atol=1e-6)

@@ -8,7 +8,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from typing import Deque, Generic, Optional, TypeVar
+from typing import Callable, Deque, Generic, Optional, TypeVar
 
 
 T_item = TypeVar("T_item")
@@ -46,17 +46,24 @@ class LatestSlot(Generic[T_item]):
             self._cond.notify()
             return dropped
 
+    def _wait(self, ready: Callable[[], bool], timeout: Optional[float]) -> bool:
+        """With the lock held: wait until ``ready()`` -> True, or False after ``timeout``
+        seconds or once closed (and not ready)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not ready():
+            if self._closed:
+                return False
+            remaining = None if deadline is None else deadline - time.monotonic()
+            if remaining is not None and remaining <= 0:
+                return False
+            self._cond.wait(remaining)
+        return True
+
     def get(self, timeout: Optional[float] = None) -> Optional[T_item]:
         """Oldest pending item, or None after ``timeout`` seconds or once closed and empty."""
         with self._cond:
-            deadline = None if timeout is None else time.monotonic() + timeout
-            while not self._items:
-                if self._closed:
-                    return None
-                remaining = None if deadline is None else deadline - time.monotonic()
-                if remaining is not None and remaining <= 0:
-                    return None
-                self._cond.wait(remaining)
+            if not self._wait(lambda: bool(self._items), timeout):
+                return None
             return self._items.popleft()
 
     def clear(self) -> int:
@@ -98,14 +105,8 @@ class Inbox(LatestSlot[T_item]):
     def get_any(self, timeout: Optional[float] = None):
         """-> ("answer", item), ("scan", item), or None after ``timeout`` / once closed."""
         with self._cond:
-            deadline = None if timeout is None else time.monotonic() + timeout
-            while not self._answers and not self._items:
-                if self._closed:
-                    return None
-                remaining = None if deadline is None else deadline - time.monotonic()
-                if remaining is not None and remaining <= 0:
-                    return None
-                self._cond.wait(remaining)
+            if not self._wait(lambda: bool(self._answers or self._items), timeout):
+                return None
             if self._answers:
                 return "answer", self._answers.popleft()
             return "scan", self._items.popleft()

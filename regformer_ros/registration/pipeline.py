@@ -101,6 +101,8 @@ class Scan:
             which keeps velocity errors out of the scan's estimated pose.
         encoding: the network's encoder outputs (None until first needed).
         encoded_heading: the registrar's heading the encoding was made at (degrees).
+        encoded_sensor: the registrar's projection geometry it was made with (a
+            ``SensorConfig``): one geometry per pair, re-encoded when it changes.
         geometry: the GICP preprocessing, a ``refine.GeoCloud`` (None until first needed).
         revision: counts the changes of ``points`` (deskewing): what was computed elsewhere
             from an older revision (the network lane's own process) is stale.
@@ -111,6 +113,7 @@ class Scan:
     frame_id: str = ""
     encoding: Optional[list] = None
     encoded_heading: float = 0.0
+    encoded_sensor: Any = None
     geometry: Any = None
     times: Optional[np.ndarray] = None
     deskewed: bool = False
@@ -281,14 +284,16 @@ class RegistrationPipeline:
         """Encode the scans that have no encoding yet -> ms; ``split`` gets projection_ms and
         encoder_ms."""
         heading = float(getattr(self.registrar, "heading_deg", 0.0))
-        todo = [s for s in scans if s.encoding is None or s.encoded_heading != heading]
+        sensor = getattr(self.registrar, "sensor", None)
+        todo = [s for s in scans if s.encoding is None or s.encoded_heading != heading
+                or s.encoded_sensor != sensor]
         if split is not None:
             split.update(projection_ms=0.0, encoder_ms=0.0)
         if not todo:
             return 0.0
         t0 = time.perf_counter()
         for s, enc in zip(todo, self.registrar.encode([s.points for s in todo])):
-            s.encoding, s.encoded_heading = enc, heading
+            s.encoding, s.encoded_heading, s.encoded_sensor = enc, heading, sensor
         if split is not None:
             timing = getattr(self.registrar, "timing", {})
             split.update(projection_ms=timing.get("projection_ms", 0.0),
