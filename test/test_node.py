@@ -893,13 +893,18 @@ def test_parameters_are_read_only_or_live_over_dds_and_the_ring_field_names_the_
         assert not r.successful and "read-only" in r.reason
         r = set_param("max_outage", -1.0)
         assert not r.successful and "max_outage must be a number >= 0" in r.reason
-        # 1 mm and no ring allowance (this is a VLP-16): nothing verifies any more
-        for name, value in (("inlier_distance", 0.001), ("inlier_ring_share", 0.0)):
+        # 1 mm and no ring allowance (this is a VLP-16): nothing verifies any more; the
+        # heading is live too (issue 34)
+        for name, value in (("inlier_distance", 0.001), ("inlier_ring_share", 0.0),
+                            ("heading", "124")):
             r = set_param(name, value)
             assert r.successful, r.reason
+        assert not set_param("heading", "sideways").successful
+        heading_live = peer.wait_diag(lambda v: v.get("heading_deg") == "124.0", proc)
         for k in range(3, 6):
             send(k)
-        for name, value in (("inlier_distance", 0.3), ("inlier_ring_share", 0.5)):
+        for name, value in (("inlier_distance", 0.3), ("inlier_ring_share", 0.5),
+                            ("heading", "auto")):
             r = set_param(name, value)
             assert r.successful, r.reason
         for k in range(6, 9):
@@ -919,6 +924,40 @@ def test_parameters_are_read_only_or_live_over_dds_and_the_ring_field_names_the_
     assert "parameters changed: inlier_distance=0.001" in text
     assert "sensor detected: Velodyne VLP-16 (Puck) (preset vlp16): 16 channels from the ring " \
            "field" in text
+    assert heading_live["heading_decided"] == "true"
+    assert "driving direction: +124.0 deg in the LiDAR frame (given)" in text
+    assert "matched no preset" not in text
+
+
+def test_a_lidar_that_matches_no_preset_is_warned_about_with_what_to_set(
+        ros_domain_id, tmp_path):
+    """Issue 34: sensor auto on a 50-channel LiDAR over +5 / -40 deg (no preset): the node
+    says what it detected, WARNs that the network runs eagerly on a FOV measured from one
+    cloud, and names the parameters that fix it; odometry goes on."""
+    from regformer_ros.data.simulate import SimConfig, Simulator
+    from regformer_ros.model.projection import SensorConfig
+
+    sim = Simulator(SimConfig(seed=5901, frames=3, sensor=SensorConfig(
+        height=50, width=1024, fov_up_deg=5.0, fov_down_deg=-40.0)))
+    log = tmp_path / "custom.log"
+    ns = "/t_custom"
+    proc = start_node(log, ns, weights="untrained", gap=1, qos_reliability="reliable",
+                      network="off", stats_interval=0.3)
+    peer = Peer(ros_domain_id, ns)
+    try:
+        peer.wait_ready(proc)
+        stamps = [T0 + k * DT for k in range(3)]
+        for k, s in enumerate(stamps):
+            peer.send(sim.scan(k)[:, :3], s)
+            peer.wait_odom(s, proc, timeout=60)
+    finally:
+        peer.close()
+        rc, text = stop_node(proc, log)
+    assert rc == 0, text
+    assert "sensor detected: a custom 50-channel sensor" in text
+    warn = [line for line in text.splitlines() if "matched no preset" in line]
+    assert len(warn) == 1 and "WARN" in warn[0], text
+    assert "sensor:=NAME (" in warn[0] and "vlp16" in warn[0] and "sensor_fov" in warn[0]
 
 
 def test_real_hdl32e_scans_with_no_parameters_give_verified_poses(ros_domain_id, tmp_path):

@@ -203,7 +203,7 @@ class RegistrationNode(Node):
         # adapts the network to it before registering the first one
         self._detect = p.sensor == "auto" and p.sensor_geometry is None
         self._detect_tries = 0
-        self._detection: Optional[Tuple[Any, str]] = None
+        self._detection: Optional[Tuple[Any, str, str]] = None
         self._sensor_applied = False
         self._adapted_mount = p.extrinsic[:3, :3].copy()   # the mount the network is adapted to
         self._mount = p.extrinsic                          # LiDAR -> base in use
@@ -598,7 +598,7 @@ class RegistrationNode(Node):
                                "next")
             return
         self._detect = False
-        self._detection = (geometry, found.describe())
+        self._detection = (geometry, found.describe(), found.preset)
 
     def _apply_detection(self) -> None:
         """Worker thread: adapt the network to the detected sensor (once) and to a mount
@@ -615,11 +615,20 @@ class RegistrationNode(Node):
             return
         self._sensor_applied = True
         self._adapted_mount = mount.copy()
-        geometry, how = det
+        geometry, how, preset = det
         line = self._adapt_network(geometry, mount)
         self._sensor_label = how.split(":")[0]
         self._log.info(f"sensor detected: {how}" + (f"; {line}" if line else "")
                        + " (sensor:=NAME or sensor_rows / sensor_fov set it instead)")
+        if not preset:
+            from ..sensors import preset_names
+            self._log.warning(
+                f"the LiDAR matched no preset ({how.split(':')[0]}): the network's image spans "
+                f"the FOV measured from one cloud, and `regformer compile` builds the presets "
+                f"only, so the network runs eagerly (3-4x slower). A cropped or self-filtered "
+                f"cloud, or top "
+                f"channels that only see sky, give this too: name the sensor with "
+                f"sensor:=NAME ({', '.join(preset_names())}) or give sensor_rows and sensor_fov")
 
     def _adapt_network(self, geometry: Any, mount: np.ndarray) -> str:
         """The network's image for this LiDAR geometry (None: the one it has) and mount ->
