@@ -406,6 +406,8 @@ def test_bad_clouds_are_skipped_and_good_ones_after_them_processed(main_node, re
     peer.send(good, s1)
     peer.wait_odom(s1, proc)
     v = peer.wait_diag(lambda v: int(v["processed"]) >= int(before["processed"]) + 2, proc)
+    assert v["mount"] == "parameters"           # extrinsic_* given: no mount warning
+    assert "LiDAR mount unknown" not in peer.diags[-1].status[0].message
 
     assert peer.odom_stamps() == [s0, s1]       # nothing published for the bad ones
     assert [stamp_to_ns(m.header.stamp) for m in peer.rel] == [s0]    # the older scan
@@ -510,6 +512,7 @@ def test_gap2_lidar_frame_odometry_with_sim_time(ros_domain_id, weights, tmp_pat
         # Stats run on the wall clock: they arrive with use_sim_time and no /clock at all.
         v = peer.wait_diag(lambda v: int(v["processed"]) == n, proc)
         assert v["gap"] == "2" and v["pairs_published"] == str(n - 1)
+        assert v["mount"] == "none needed"      # base_frame '': the LiDAR's own odometry
     finally:
         peer.close()
         rc, text = stop_node(proc, log)
@@ -657,6 +660,11 @@ def test_gicp_node_rejects_a_jump_to_another_town_and_reanchors(ros_domain_id, w
     predicted = np.array(peer.predicted[0].pose.covariance).reshape(6, 6)
     assert np.trace(predicted) >= 100 * np.trace(cov[5])
     assert int(v["rejected_verification"]) == 1 and int(v["reanchored"]) == 1
+    # identity mount (the default) under base_link: WARN in the diagnostics, every message
+    assert v["mount"] == "identity"
+    assert all("LiDAR mount unknown" in m.status[0].message
+               and m.status[0].level in (DiagnosticStatus.WARN, DiagnosticStatus.ERROR)
+               for m in peer.diags[-3:])
     assert v["refine"] == "gicp" and float(v["last_pair_score"]) > 0.5
     assert float(v["last_track_score"]) > 0.5 and v["pairs_published"] == "10"
     # the last scan's stage split in each lane (what regformer bench prints)

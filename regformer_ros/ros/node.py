@@ -208,6 +208,7 @@ class RegistrationNode(Node):
         self._adapted_mount = p.extrinsic[:3, :3].copy()   # the mount the network is adapted to
         self._mount = p.extrinsic                          # LiDAR -> base in use
         self._tf_buffer, self._tf_listener = self._make_tf_listener(p)
+        self._mount_from_tf = False
         self._tf_first_cloud: Optional[float] = None
         self._identity_warned = False
         self._sensor_label = (p.sensor if p.sensor_geometry is not None else
@@ -409,6 +410,7 @@ class RegistrationNode(Node):
                 with self._lock:
                     self.odometry.set_extrinsic(E)
                     self._mount = E
+                    self._mount_from_tf = True
                 note = ("" if np.allclose(E, p.extrinsic, atol=1e-6) else
                         " (it replaces the extrinsic_* parameters)")
                 self._log.info(f"LiDAR mount from TF: {p.base_frame} <- {lidar_frame}, "
@@ -429,6 +431,23 @@ class RegistrationNode(Node):
         self._log.info(f"waiting for the LiDAR mount in TF ({p.base_frame} <- {lidar_frame}): "
                        "skipping this cloud", throttle_duration_sec=1.0)
         return False
+
+    def _mount_state(self) -> Tuple[str, str]:
+        """-> (where the LiDAR mount comes from: "tf", "parameters", "identity" or "none
+        needed", the diagnostics' problem line or "")."""
+        base, lidar = self.cfg.base_frame, self._enqueued_frame
+        if not base or (lidar is not None and lidar == base):
+            return "none needed", ""
+        if self._tf_buffer is not None and self.odometry.n_frames == 0:
+            return "waiting for TF", ""
+        if self._mount_from_tf:
+            return "tf", ""
+        if not np.allclose(self._mount, np.eye(4)):
+            return "parameters", ""
+        return "identity", (f"LiDAR mount unknown ({base} <- {lidar or 'the LiDAR'} is the "
+                            f"identity): the odometry of '{base}' is the LiDAR's own motion; "
+                            "set extrinsic_translation / extrinsic_rotation or publish the "
+                            "mount in TF")
 
     def _warn_identity_mount(self, lidar_frame: str) -> None:
         """Once: LiDAR motion published as base motion because the mount is the identity."""
@@ -1012,6 +1031,9 @@ class RegistrationNode(Node):
                             f"{snap.window_dropped} stale scans dropped (latest wins)")
         lane_problems, lane_values = self._network_state()
         problems += lane_problems
+        mount, mount_problem = self._mount_state()
+        if mount_problem:
+            problems.append(mount_problem)
         share = snap.pair_share
         if snap.window_pairs_offered and share < 0.5 and self.lane_process is not None \
                 and self.lane_process.alive:
@@ -1048,7 +1070,7 @@ class RegistrationNode(Node):
             "frames": odo.n_frames, "gap": self.cfg.gap,
             "refine": self.cfg.refine, "reanchored": odo.n_reanchored,
             "odometry_mode": self.tracking.odometry_mode, "resets": self.n_resets,
-            "map_scans": len(odo.map),
+            "map_scans": len(odo.map), "mount": mount,
             "heading_deg": f"{odo.heading_deg:.1f}",
             "heading_decided": str(odo.heading is None or odo.heading.heading_deg is not None
                                    ).lower(),
