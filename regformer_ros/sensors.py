@@ -349,3 +349,31 @@ def apply_overrides(geometry: SensorConfig, rows: int = 0, fov: Sequence[float] 
 def preset_names() -> Tuple[str, ...]:
     """Every name the sensor option takes."""
     return (AUTO, WEIGHTS) + tuple(sorted(SENSOR_PRESETS))
+
+
+def vote_detections(found: Sequence[SensorDetection]) -> Tuple[SensorDetection, str]:
+    """Several clouds' detections -> (the one most of them agree on, a note on the
+    disagreement or "" when they all agree).
+
+    A preset counts by its name, a custom geometry by its rows and FOV (to 0.5 deg). One
+    cloud can mislead (cropped, self-filtered, the top channels seeing only sky): the
+    majority wins; on a tie a preset wins over a custom geometry, then the earlier cloud.
+    Raises ValueError for no detections.
+    """
+    if not found:
+        raise ValueError("no detections to vote on")
+
+    def key(d: SensorDetection):
+        g = d.geometry
+        return ("preset", d.preset) if d.preset else (
+            "custom", g.height, round(2 * g.fov_up_deg) / 2, round(2 * g.fov_down_deg) / 2)
+
+    keys = [key(d) for d in found]
+    counts = {k: keys.count(k) for k in keys}
+    best = max(range(len(found)), key=lambda i: (counts[keys[i]], keys[i][0] == "preset", -i))
+    if len(counts) == 1:
+        return found[best], ""
+    others = sorted({d.describe().split(":")[0] for d, k in zip(found, keys)
+                     if k != keys[best]})
+    return found[best], (f"{counts[keys[best]]} of {len(found)} clouds agree; the others gave "
+                         + "; ".join(others))

@@ -218,3 +218,25 @@ def test_node_rate_sends_a_drivers_ring_field_and_the_node_detects_the_real_sens
     assert pts[:, 4].min() >= 0 and pts[:, 4].max() <= 63
     binned = node_rate.velodyne_points(scan, np.arange(-25.0, 30.0, 0.42))
     assert detect_sensor(binned[:, :3], rings=binned[:, 4]).preset == ""
+
+
+def test_a_cropped_cloud_is_outvoted_by_the_clouds_around_it():
+    """Issue 34: detection looks at several clouds. A VLP-16 cloud with its top eight
+    channels cropped away (a self-filter, a roof) alone is not the VLP-16; voted with two
+    whole clouds it is, and the note names what the odd one gave."""
+    from regformer_ros.sensors import vote_detections
+
+    sim = Simulator(SimConfig(seed=8022, frames=3, sensor=SENSOR_PRESETS["vlp16"]))
+    whole = [detect_sensor(sim.scan(i)[:, :3]) for i in (0, 2)]
+    pts = sim.scan(1)[:, :3]
+    el = np.degrees(np.arctan2(pts[:, 2], np.linalg.norm(pts[:, :2], axis=1)))
+    cropped = detect_sensor(pts[el < -1.0])
+    assert [d.preset for d in whole] == ["vlp16", "vlp16"] and cropped.preset == ""
+    found, note = vote_detections([cropped] + whole)
+    assert found.preset == "vlp16" and note.startswith("2 of 3 clouds agree")
+    assert cropped.describe().split(":")[0] in note
+    assert vote_detections(whole) == (whole[0], "")
+    found, _ = vote_detections([cropped, whole[0]])          # a tie: the preset wins
+    assert found.preset == "vlp16"
+    with pytest.raises(ValueError):
+        vote_detections([])

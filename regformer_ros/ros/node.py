@@ -124,6 +124,9 @@ TOPIC_DIAGNOSTICS = "regformer/diagnostics"
 SERVICE_RESET = "regformer/reset"
 #: sensor auto: clouds tried for detection before the weights' geometry is kept
 DETECT_TRIES = 5
+#: sensor auto: clouds whose detections are voted on (one cloud can mislead: cropped,
+#: self-filtered, top channels seeing only sky)
+DETECT_VOTES = 3
 #: network realtime: seconds the node waits at start for the network lane's process to load
 #: the weights before it subscribes anyway (a compile, backend aoti, can take minutes: the
 #: odometry starts without it; a bad weight file fails within this and stops the node)
@@ -203,6 +206,7 @@ class RegistrationNode(Node):
         # adapts the network to it before registering the first one
         self._detect = p.sensor == "auto" and p.sensor_geometry is None
         self._detect_tries = 0
+        self._detections: List[Any] = []      # sensor auto: the clouds' detections so far
         self._detection: Optional[Tuple[Any, str, str]] = None
         self._sensor_applied = False
         self._adapted_mount = p.extrinsic[:3, :3].copy()   # the mount the network is adapted to
@@ -585,12 +589,14 @@ class RegistrationNode(Node):
         return True
 
     def _detect_sensor(self, msg: PointCloud2) -> None:
-        """Executor thread: detect the LiDAR from one cloud (sensor auto); after
-        DETECT_TRIES failures, keep the weights' geometry."""
-        from ..sensors import apply_overrides, detect_sensor
+        """Executor thread: detect the LiDAR from this cloud (sensor auto); once
+        DETECT_VOTES clouds were detected (or DETECT_TRIES tried), the vote of their
+        detections is applied; with none detected, the weights' geometry stays."""
+        from ..sensors import apply_overrides, detect_sensor, vote_detections
         from .pointcloud2 import decode, field_names
 
         p = self.cfg
+        self._detect_tries += 1
         try:
             rings = None
             organised = int(msg.height) > 1
@@ -599,25 +605,39 @@ class RegistrationNode(Node):
                 xyz, rings = arr[:, :3], arr[:, 3]
             else:     # an organised cloud keeps its NaN padding: row = channel
                 xyz = decode(msg, ("x", "y", "z"), skip_nans=not organised)
-            found = detect_sensor(xyz, rings,
-                                  organised_rows=int(msg.height) if organised and rings is None
-                                  else 0, columns=int(msg.width) if organised else 0)
-            geometry = apply_overrides(found.geometry, p.sensor_rows, p.sensor_fov,
-                                       p.sensor_columns)
+            self._detections.append(detect_sensor(
+                xyz, rings, organised_rows=int(msg.height) if organised and rings is None
+                else 0, columns=int(msg.width) if organised else 0))
         except (ValueError, PointCloud2Error) as exc:
-            self._detect_tries += 1
-            if self._detect_tries >= DETECT_TRIES:
+            if self._detect_tries >= DETECT_TRIES and not self._detections:
                 self._detect = False
                 self._sensor_label = "weights (detection failed)"
                 self._log.warning(f"sensor not detected from {DETECT_TRIES} clouds ({exc}): "
                                   "the network keeps the weights' geometry; set the sensor "
                                   "parameter (or sensor_rows and sensor_fov)")
-            else:
+            elif self._detect_tries < DETECT_TRIES:
                 self._log.info(f"sensor detection: not from this cloud ({exc}); trying the "
                                "next")
+        if len(self._detections) < DETECT_VOTES and self._detect_tries < DETECT_TRIES:
             return
+        if not self._detections:
+            return
+        found, disagreement = vote_detections(self._detections)
+        if disagreement:
+            self._log.warning(f"sensor detection: {disagreement}; taking "
+                              f"{found.describe().split(':')[0]} (sensor:=NAME fixes it)")
         self._detect = False
-        self._detection = (geometry, found.describe(), found.preset)
+        try:
+            geometry = apply_overrides(found.geometry, p.sensor_rows, p.sensor_fov,
+                                       p.sensor_columns)
+        except ValueError as exc:
+            self._sensor_label = "weights (detection unusable)"
+            self._log.warning(f"sensor detection: {exc}; the network keeps the weights' "
+                              "geometry")
+            return
+        how = found.describe() + (f" ({len(self._detections)} clouds)"
+                                  if len(self._detections) > 1 else "")
+        self._detection = (geometry, how, found.preset)
 
     def _apply_detection(self) -> None:
         """Worker thread: adapt the network to the detected sensor (once) and to a mount
