@@ -129,6 +129,8 @@ def registration_summary(T_est: np.ndarray, T_gt: np.ndarray,
     k = int(ok.sum())
     rte_mean, rte_std = _mean_std(e_t[ok])
     rre_mean, rre_std = _mean_std(e_r[ok])
+    along, across = track_errors(T_est, T_gt)
+    use = ok & np.isfinite(along)
     return {
         "pairs": n,
         "successes": k,
@@ -142,7 +144,36 @@ def registration_summary(T_est: np.ndarray, T_gt: np.ndarray,
         "success": ok,
         "rte_threshold": float(rte_threshold),
         "rre_threshold": float(rre_threshold),
+        # the translation error split along / across the true motion, over the successful
+        # pairs that moved: a mean along-track error is a bias (over- or undershoot)
+        "along_mean": float(np.mean(along[use])) if use.any() else math.nan,
+        "along_abs_mean": float(np.mean(np.abs(along[use]))) if use.any() else math.nan,
+        "across_mean": float(np.mean(across[use])) if use.any() else math.nan,
+        "along": along, "across": across,
     }
+
+
+#: pairs that moved less than this (m) have no along-track direction
+MIN_TRACK_MOTION_M = 0.05
+
+
+def track_errors(T_est: np.ndarray, T_gt: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """(N, 4, 4) estimated and true T_ts -> (along (N,), across (N,)) metres: the translation
+    error projected on the true motion's direction (positive: overshoot) and its norm
+    across it. NaN where the true motion is under ``MIN_TRACK_MOTION_M`` or the estimate is
+    not finite."""
+    T_est, T_gt = np.asarray(T_est, dtype=np.float64), np.asarray(T_gt, dtype=np.float64)
+    if T_est.ndim == 2:
+        T_est, T_gt = T_est[None], T_gt[None]
+    t_gt = T_gt[:, :3, 3]
+    e = T_est[:, :3, 3] - t_gt
+    n = np.linalg.norm(t_gt, axis=1)
+    moved = n >= MIN_TRACK_MOTION_M
+    u = np.where(moved[:, None], t_gt / np.where(moved, n, 1.0)[:, None], np.nan)
+    along = np.einsum("ij,ij->i", e, u)
+    across = np.linalg.norm(e - along[:, None] * u, axis=1)
+    bad = ~np.isfinite(along) | ~np.isfinite(across)
+    return np.where(bad, np.nan, along), np.where(bad, np.nan, across)
 
 
 def nees(errors: np.ndarray, covs: np.ndarray, ref_var=None) -> np.ndarray:

@@ -313,3 +313,22 @@ def test_kitti_drift_matches_devkit_port():
     assert d["segments"] == n_ref > 0
     assert d["t_err_pct"] == pytest.approx(t_ref, rel=1e-9)
     assert d["r_err_deg_per_100m"] == pytest.approx(r_ref, rel=1e-6)
+
+
+def test_track_errors_split_an_overshoot_from_a_sideways_error():
+    """Issue 35's report: the translation error along the true motion (signed: overshoot > 0)
+    and across it; standing pairs have no along-track direction."""
+    from regformer_ros.metrics import registration_summary, track_errors
+    gt = np.stack([np.eye(4)] * 3)
+    gt[0, :3, 3] = [4.8, 0.0, 0.0]          # along x
+    gt[1, :3, 3] = [0.0, 3.0, 0.0]          # along y
+    est = gt.copy()
+    est[0, :3, 3] += [0.6, 0.1, 0.0]         # 0.6 m overshoot, 0.1 m across
+    est[1, :3, 3] += [0.2, -0.3, 0.0]        # 0.3 m short, 0.2 m across
+    along, across = track_errors(est, gt)
+    np.testing.assert_allclose(along[:2], [0.6, -0.3], atol=1e-12)
+    np.testing.assert_allclose(across[:2], [0.1, 0.2], atol=1e-12)
+    assert np.isnan(along[2]) and np.isnan(across[2])       # did not move
+    s = registration_summary(est, gt, rte_threshold=2.0)
+    assert s["along_mean"] == pytest.approx(0.15) and s["across_mean"] == pytest.approx(0.15)
+    assert s["along_abs_mean"] == pytest.approx(0.45)

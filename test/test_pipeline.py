@@ -114,9 +114,10 @@ def test_eval_table_json_plot_and_pairs(sim_root, tmp_path, capsys):
                "--out", str(out), "--save-pairs", str(out / "pairs.npz"), "--batch", "2", "--no-progress"])
     assert rc == 0
     text = capsys.readouterr().out
-    assert "overall" in text and "RR %" in text
+    assert "overall" in text and "RR %" in text and "along / across the true motion" in text
     res = json.loads((out / "eval.json").read_text())
     lv = res["overall"]["levels"]["0"]
+    assert "along_mean" in lv and "across_mean" in res["overall"]["levels"]["final"]
     assert lv["pairs"] == FRAMES - 2
     assert (out / "rr_curves.png").stat().st_size > 1000
     z = np.load(out / "pairs.npz")

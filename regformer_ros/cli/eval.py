@@ -64,6 +64,7 @@ def _fmt(x: float, nd: int = 3) -> str:
 def summary_row(s) -> dict:
     """JSON-friendly scalar part of a metrics.registration_summary dict."""
     keys = ("pairs", "successes", "rr", "rte_mean", "rte_std", "rre_mean", "rre_std",
+            "along_mean", "along_abs_mean", "across_mean",
             "accepted", "rejected", "false_rejects", "false_accepts")
     return {k: (None if isinstance(s[k], float) and math.isnan(s[k]) else s[k])
             for k in keys if k in s}
@@ -266,6 +267,13 @@ def run(args) -> int:
                   f"{_fmt(s['rte_mean'], 4):>7} ± {_fmt(s['rte_std'], 4):<6} "
                   f"{_fmt(s['rre_mean'], 4):>7} ± {_fmt(s['rre_std'], 4):<6} "
                   f"{_fmt(ms_v, 1):>7}{extra}")
+    print("along / across the true motion (m, mean over successful pairs that moved; "
+          "along > 0: overshoot):")
+    for name, block in [*((s, v["levels"]) for s, v in per_seq.items()), ("overall", overall)]:
+        for row in ("0",) + show[4:]:
+            s = block[row]
+            print(f"{name:>7} {row:>5}  along {_fmt(s['along_mean'], 4):>8} "
+                  f"(|along| {_fmt(s['along_abs_mean'], 4)})  across {_fmt(s['across_mean'], 4)}")
     if pipe.mode == "gicp":
         print("ms: network rows = network per pair; final = GICP preprocessing + refinement per "
               "pair (each scan preprocessed once); acc / rej = accepted / rejected pairs, FR = "
