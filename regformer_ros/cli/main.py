@@ -255,4 +255,7 @@ def main(argv: Optional[List[str]] = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # run as the package's module (python -m regformer_ros.cli.main): the subcommands raise
+    # regformer_ros.cli.main.CliError, not this __main__ module's own copy of the class
+    from regformer_ros.cli.main import main as _main
+    sys.exit(_main())
