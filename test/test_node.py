@@ -478,6 +478,57 @@ def test_latest_wins_drops_are_counted_and_reported(main_node):
     assert_composes(peer.odom, peer.rel_by_newer(), [None] + list(range(len(peer.odom) - 1)))
 
 
+def _set_parameters(peer, proc, ns, **values):
+    """ros2 param set over DDS (the node's SetParameters service) -> the results, in order."""
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter
+
+    client = peer.node.create_client(SetParameters, f"{ns}/registration_node/set_parameters")
+    try:
+        peer.spin_until(client.service_is_ready, 10, proc, "the parameter service")
+        req = SetParameters.Request()
+        req.parameters = [Parameter(k, value=v).to_parameter_msg() for k, v in values.items()]
+        fut = client.call_async(req)
+        peer.spin_until(fut.done, 10, proc, "set parameters")
+        return fut.result().results
+    finally:
+        peer.node.destroy_client(client)
+
+
+def test_live_covariance_and_path_parameters_take_effect_from_the_next_scan(main_node):
+    """Issue 34: four more live parameters shown to act, over DDS, from the next scan:
+    the floors of the published pose, twist and (refine none) relative covariances, and the
+    length of the published path; then set back."""
+    from regformer_ros.ros.node_config import PARAMETERS
+    proc, peer, _log = main_node
+    ns = peer.ns
+    assert peer.reset(proc).success
+    peer.clear()
+    live = dict(pose_covariance_diagonal=[0.7] * 6, twist_covariance_diagonal=[3.0] * 6,
+                relative_covariance_diagonal=[0.2] * 6, path_max_poses=2)
+    try:
+        assert all(r.successful for r in _set_parameters(peer, proc, ns, **live))
+        stamps = [T0 + (300 + k) * DT for k in range(4)]
+        lockstep(peer, proc, range(4), stamps)
+        peer.spin_until(lambda: len(peer.rel) == len(peer.pairs) == 3, 5, proc, "pairs")
+        peer.spin_until(lambda: peer.paths and stamp_to_ns(
+            peer.paths[-1].poses[-1].header.stamp) == stamps[-1], 5, proc, "the path")
+    finally:
+        assert all(r.successful for r in _set_parameters(
+            peer, proc, ns, **{k: PARAMETERS[k][0] for k in live}))
+    for m in peer.odom:
+        assert (np.diag(np.array(m.pose.covariance).reshape(6, 6)) >= 0.7 - 1e-12).all()
+        assert (np.diag(np.array(m.twist.covariance).reshape(6, 6)) >= 3.0 - 1e-12).all()
+    for m in peer.rel:       # the fallback 0.2, conjugated by the mount: at least 0.2
+        d = np.diag(np.array(m.pose.covariance).reshape(6, 6))
+        assert (d >= 0.2 * (1 - 1e-6)).all() and d.min() < 0.7, d
+    assert len(peer.paths[-1].poses) == 2
+    # the defaults are back: the next scan's covariances are the small accumulated ones
+    peer.clear()
+    lockstep(peer, proc, [4], [T0 + 304 * DT])
+    assert np.diag(np.array(peer.odom[-1].pose.covariance).reshape(6, 6)).min() < 0.7
+
+
 def test_gap2_lidar_frame_odometry_with_sim_time(ros_domain_id, weights, tmp_path, registrar):
     """gap 2, base_frame '' (odometry of the LiDAR frame), use_sim_time without /clock,
     best-effort input (the default), TF switched off. Odometry is tracked scan to scan (with
