@@ -119,7 +119,14 @@ def test_compiled_pipeline_odometry_matches_eager(cache, scans):
 def test_auto_without_an_artifact_is_eager_and_says_how_to_build(tmp_path):
     reg = Registrar.load("default", backend="auto", compiled_dir=tmp_path)
     assert reg.backend == "eager" and reg.compiled is None
-    assert "regformer compile" in reg.backend_note
+    assert "`regformer compile` builds one" in reg.backend_note
+    # issue 34: for a detected LiDAR the hint builds that LiDAR's image, or says it cannot
+    from regformer_ros.model.projection import SensorConfig
+    from regformer_ros.protocol import SENSOR_PRESETS
+    reg.adapt_to(SENSOR_PRESETS["hdl32e"])
+    assert reg.backend == "eager" and "`regformer compile --sensor hdl32e`" in reg.backend_note
+    reg.adapt_to(SensorConfig(height=50, width=1024, fov_up_deg=5.0, fov_down_deg=-40.0))
+    assert "no preset" in reg.backend_note and "sensor:=NAME" in reg.backend_note
 
 
 @needs_cxx

@@ -236,6 +236,19 @@ class Registrar:
         """'aoti' while compiled graphs are in use, else 'eager'."""
         return "eager" if self.compiled is None else "aoti"
 
+    def _compile_hint(self) -> str:
+        """How to build the compiled network for the geometry in use (the weights' own, or
+        the LiDAR ``adapt_to`` was given: the preset it is, if any)."""
+        from ..protocol import SENSOR_PRESETS
+
+        if self.lidar is None:
+            return "`regformer compile` builds one, about 1.5x faster"
+        names = [n for n, g in SENSOR_PRESETS.items() if g == self.lidar]
+        if names:
+            return f"`regformer compile --sensor {names[0]}` builds one, about 1.5x faster"
+        return ("this LiDAR is no preset, and `regformer compile --sensor` builds presets only: "
+                "name the sensor (sensor:=NAME) if it is one")
+
     def use_backend(self, backend: str = "auto", cache_dir: Optional[PathLike] = None,
                     progress=None) -> str:
         """Choose how the network runs (``compiled.BACKENDS``) -> a line for the log.
@@ -266,8 +279,8 @@ class Registrar:
             return f"network backend: eager PyTorch (compiled artifact unusable: {exc})"
         if net is None:
             where, _ = aot.artifact_dir(self.model, self.device, cache)
-            return ("network backend: eager PyTorch (no compiled network for these weights at "
-                    f"{where}; `regformer compile` builds one, about 1.5x faster)")
+            return ("network backend: eager PyTorch (no compiled network for these weights and "
+                    f"this image at {where}; {self._compile_hint()})")
         self.compiled = net
         gil = ("runs without holding the GIL" if net.releases_gil else
                "holds the GIL while it runs: `regformer compile` builds the no-GIL runner")
