@@ -529,6 +529,45 @@ def test_live_covariance_and_path_parameters_take_effect_from_the_next_scan(main
     assert np.diag(np.array(peer.odom[-1].pose.covariance).reshape(6, 6)).min() < 0.7
 
 
+def test_live_stream_parameters_take_effect_from_the_next_scan(main_node):
+    """Issue 34: on_frame_change, on_time_jump and time_jump_threshold set live over DDS act
+    on the next clouds (a new frame id resets instead of being skipped; a 0.5 s step back
+    resets once the threshold is 0.2 s, while it was skipped at the default 1 s); then set
+    back."""
+    from regformer_ros.ros.node_config import PARAMETERS
+    proc, peer, _log = main_node
+    ns = peer.ns
+    assert peer.reset(proc).success
+    peer.clear()
+    base = T0 + 400 * DT
+    lockstep(peer, proc, [0, 1], [base, base + DT])
+    before = peer.fresh_diag(proc)
+    # defaults: a 0.5 s step back is skipped (under the 1 s threshold), a new frame rejected
+    peer.send(scan(2), base - 4 * DT)
+    peer.send(scan(2), base + 2 * DT, frame="lidar_other")
+    v = peer.wait_diag(lambda v: int(v["rejected_frame"]) > int(before["rejected_frame"])
+                       and int(v["rejected_stamp"]) > int(before["rejected_stamp"]), proc)
+    assert v["resets"] == before["resets"]
+    live = dict(on_frame_change="reset", on_time_jump="reset", time_jump_threshold=0.2)
+    try:
+        assert all(r.successful for r in _set_parameters(peer, proc, ns, **live))
+        peer.clear()
+        peer.send(scan(3), base + 3 * DT, frame="lidar_other")      # resets, is scan 0
+        peer.wait_odom(base + 3 * DT, proc)
+        np.testing.assert_allclose(pose_msg_to_matrix(peer.odom[-1].pose.pose), np.eye(4),
+                                   atol=1e-12)
+        peer.send(scan(4), base - 2 * DT, frame="lidar_other")      # 0.5 s back: resets
+        peer.wait_odom(base - 2 * DT, proc)
+        v = peer.wait_diag(lambda v: int(v["resets"]) >= int(before["resets"]) + 2, proc)
+    finally:
+        assert all(r.successful for r in _set_parameters(
+            peer, proc, ns, **{k: PARAMETERS[k][0] for k in live}))
+    np.testing.assert_allclose(pose_msg_to_matrix(peer.odom[-1].pose.pose), np.eye(4),
+                               atol=1e-12)
+    assert int(v["resets"]) == int(before["resets"]) + 2
+    assert peer.reset(proc).success
+
+
 def test_gap2_lidar_frame_odometry_with_sim_time(ros_domain_id, weights, tmp_path, registrar):
     """gap 2, base_frame '' (odometry of the LiDAR frame), use_sim_time without /clock,
     best-effort input (the default), TF switched off. Odometry is tracked scan to scan (with
