@@ -600,8 +600,11 @@ def test_gap2_lidar_frame_odometry_with_sim_time(ros_domain_id, weights, tmp_pat
             assert m.header.frame_id == "odom" and m.child_frame_id == FRAME
         assert all(m.header.frame_id == FRAME for m in peer.rel)
         # Stats run on the wall clock: they arrive with use_sim_time and no /clock at all.
-        v = peer.wait_diag(lambda v: int(v["processed"]) == n, proc)
-        assert v["gap"] == "2" and v["pairs_published"] == str(n - 1)
+        # (topics are not ordered against each other: a diagnostics message published before
+        # the last pair can arrive after it)
+        v = peer.wait_diag(lambda v: int(v["processed"]) == n
+                           and int(v["pairs_published"]) == n - 1, proc)
+        assert v["gap"] == "2"
         assert v["mount"] == "none needed"      # base_frame '': the LiDAR's own odometry
     finally:
         peer.close()
