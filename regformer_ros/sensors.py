@@ -63,11 +63,16 @@ class SensorDetection:
     how: str
     measured: Tuple[float, float] = (math.nan, math.nan)
 
+    @property
+    def what(self) -> str:
+        """The sensor found, in a few words (the preset's label, or a custom geometry)."""
+        return (f"{LIDAR_MODELS[self.preset].label} (preset {self.preset})" if self.preset
+                else f"a custom {self.geometry.height}-channel sensor (no preset within "
+                     f"{FOV_TOLERANCE_DEG:g} deg)")
+
     def describe(self) -> str:
         g = self.geometry
-        what = (f"{LIDAR_MODELS[self.preset].label} (preset {self.preset})" if self.preset
-                else f"a custom {g.height}-channel sensor (no preset within "
-                     f"{FOV_TOLERANCE_DEG:g} deg)")
+        what = self.what
         counted = (f"{self.rows} channels from the {self.how}" if self.rows
                    else f"channels not countable, FOV from the {self.how}")
         up, down = self.measured
@@ -373,7 +378,6 @@ def vote_detections(found: Sequence[SensorDetection]) -> Tuple[SensorDetection, 
     best = max(range(len(found)), key=lambda i: (counts[keys[i]], keys[i][0] == "preset", -i))
     if len(counts) == 1:
         return found[best], ""
-    others = sorted({d.describe().split(":")[0] for d, k in zip(found, keys)
-                     if k != keys[best]})
+    others = sorted({d.what for d, k in zip(found, keys) if k != keys[best]})
     return found[best], (f"{counts[keys[best]]} of {len(found)} clouds agree; the others gave "
                          + "; ".join(others))

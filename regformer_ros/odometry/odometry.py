@@ -1092,12 +1092,12 @@ class Odometry:
             self._reanchor(src, tgt, T, cov)
             step.reanchored = True
         E, E_inv = self.extrinsic, self._extrinsic_inv
-        T_pub = invert_transform(_to_stamp(tgt.scan)) @ T @ _to_stamp(src.scan)
+        # the mid-sweep motion moved to the two scans' stamps, and its covariance with it
+        left, right = invert_transform(_to_stamp(tgt.scan)), _to_stamp(src.scan)
+        T_pub = left @ T @ right
         step.relative_lidar = T_pub
         step.relative = E @ T_pub @ E_inv
-        step.relative_cov = conjugate_covariance(T, cov, E,
-                                                 left=invert_transform(_to_stamp(tgt.scan)),
-                                                 right=_to_stamp(src.scan))
+        step.relative_cov = conjugate_covariance(T, cov, E, left=left, right=right)
         dt = step.dt_s
         if dt > 0 and verified:
             self._pair_velocity = (se3_log(T) / dt, src.stamp_ns)

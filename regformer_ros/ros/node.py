@@ -207,7 +207,7 @@ class RegistrationNode(Node):
         self._detect = p.sensor == "auto" and p.sensor_geometry is None
         self._detect_tries = 0
         self._detections: List[Any] = []      # sensor auto: the clouds' detections so far
-        self._detection: Optional[Tuple[Any, str, str]] = None
+        self._detection: Optional[Tuple[Any, Any, int]] = None   # geometry, found, clouds
         self._sensor_applied = False
         self._adapted_mount = p.extrinsic[:3, :3].copy()   # the mount the network is adapted to
         self._mount = p.extrinsic                          # LiDAR -> base in use
@@ -624,8 +624,8 @@ class RegistrationNode(Node):
             return
         found, disagreement = vote_detections(self._detections)
         if disagreement:
-            self._log.warning(f"sensor detection: {disagreement}; taking "
-                              f"{found.describe().split(':')[0]} (sensor:=NAME fixes it)")
+            self._log.warning(f"sensor detection: {disagreement}; taking {found.what} "
+                              "(sensor:=NAME fixes it)")
         self._detect = False
         try:
             geometry = apply_overrides(found.geometry, p.sensor_rows, p.sensor_fov,
@@ -635,9 +635,7 @@ class RegistrationNode(Node):
             self._log.warning(f"sensor detection: {exc}; the network keeps the weights' "
                               "geometry")
             return
-        how = found.describe() + (f" ({len(self._detections)} clouds)"
-                                  if len(self._detections) > 1 else "")
-        self._detection = (geometry, how, found.preset)
+        self._detection = (geometry, found, len(self._detections))
 
     def _apply_detection(self) -> None:
         """Worker thread: adapt the network to the detected sensor (once) and to a mount
@@ -654,19 +652,19 @@ class RegistrationNode(Node):
             return
         self._sensor_applied = True
         self._adapted_mount = mount.copy()
-        geometry, how, preset = det
+        geometry, found, clouds = det
         line = self._adapt_network(geometry, mount)
-        self._sensor_label = how.split(":")[0]
+        self._sensor_label = found.what
+        how = found.describe() + (f" ({clouds} clouds)" if clouds > 1 else "")
         self._log.info(f"sensor detected: {how}" + (f"; {line}" if line else "")
                        + " (sensor:=NAME or sensor_rows / sensor_fov set it instead)")
-        if not preset:
+        if not found.preset:
             from ..sensors import preset_names
             self._log.warning(
-                f"the LiDAR matched no preset ({how.split(':')[0]}): the network's image spans "
-                f"the FOV measured from one cloud, and `regformer compile` builds the presets "
-                f"only, so the network runs eagerly (3-4x slower). A cropped or self-filtered "
-                f"cloud, or top "
-                f"channels that only see sky, give this too: name the sensor with "
+                f"the LiDAR matched no preset ({found.what}): the network's image spans the "
+                "FOV measured from one cloud, and `regformer compile` builds the presets only, "
+                "so the network runs eagerly (3-4x slower). A cropped or self-filtered cloud, "
+                "or top channels that only see sky, give this too: name the sensor with "
                 f"sensor:=NAME ({', '.join(preset_names())}) or give sensor_rows and sensor_fov")
 
     def _adapt_network(self, geometry: Any, mount: np.ndarray) -> str:
