@@ -142,6 +142,13 @@ def main(argv=None) -> int:
     p.add_argument("--rehearse-frames", type=int, default=60)
     p.add_argument("--rehearse-towns", type=int, default=1,
                    help="rehearsal towns per drive (town j: seed --rehearse-seed + K + 1000 j)")
+    p.add_argument("--rehearse-v4", type=int, default=0, metavar="FRAMES",
+                   help="rehearsal at scale: v4's own 32 training sequences regenerated from "
+                        "their recipe and seeds (scripts/make_randomized_dataset.sh: random "
+                        "randomised towns 1100-1123, the street 1000-1007) with FRAMES scans "
+                        "each, as sequences 60-91 (0 = off)")
+    p.add_argument("--l2sp", type=float, default=0.0, metavar="W",
+                   help="L2-SP toward --weights (regformer train --l2sp W; 0 = off)")
     p.add_argument("--rehearse-sensor", default=None,
                    help="sensor preset of the rehearsal towns (default: each drive's own, so "
                         "the simulated pairs fill the same image as the real ones; kitti if "
@@ -204,6 +211,14 @@ def main(argv=None) -> int:
                                             frames=args.rehearse_frames, scene="random",
                                             randomize=True, sensor=SENSOR_PRESETS[name]),
                                   progress=False, overwrite=True)
+    for j in range(32 if args.rehearse_v4 else 0):      # v4's recipe, as in its dataset script
+        rid = f"{60 + j:02d}"
+        train_seqs.append(rid)
+        if not (work / "unlabelled" / "poses" / f"{rid}.txt").is_file():
+            cfg = (SimConfig(seed=1100 + j, frames=args.rehearse_v4, scene="random",
+                             randomize=True) if j < 24 else
+                   SimConfig(seed=1000 + j - 24, frames=args.rehearse_v4, scene="street"))
+            simulate_sequence(work / "unlabelled", rid, cfg, progress=False, overwrite=True)
     val_seqs = []
     if args.val_frac > 0:
         val_seqs = [d["heldout"] for d in drives]
@@ -220,7 +235,8 @@ def main(argv=None) -> int:
            "rehearse_towns": args.rehearse_towns, "rehearse_frames": args.rehearse_frames,
            "rehearse_sensor": args.rehearse_sensor or "each drive's", "lr": args.lr,
            "gaps": args.gaps, "strides": args.strides, "time_limit": args.time_limit,
-           "max_steps": args.max_steps, "val_frac": args.val_frac}
+           "max_steps": args.max_steps, "val_frac": args.val_frac,
+           "rehearse_v4_frames": args.rehearse_v4, "l2sp": args.l2sp}
     val_sensors = {d["heldout"]: d["sensor"] for d in drives}
     if val_seqs:
         res["val"] = {"seqs": val_seqs, "gaps": args.val_gaps,
@@ -247,6 +263,7 @@ def main(argv=None) -> int:
                           args.threads, run, adapted,
                           extra=["--sensor", train_sensor, "--save-every", "50",
                                  "--time-limit", args.time_limit, *val_extra,
+                                 *(["--l2sp", str(args.l2sp)] if args.l2sp else []),
                                  *(["--max-steps", str(args.max_steps)] if args.max_steps else [])],
                           checkpoint="best.pt" if val_seqs else "last.pt")
     res["train_s"] = round(time.perf_counter() - t0, 1)

@@ -252,6 +252,32 @@ def test_time_limit_stops_and_saves_and_init_loads_weights(root, tmp_path):
     assert float(loss.k_t) == pytest.approx(0.7) and float(loss.k_r) == pytest.approx(-3.3)
 
 
+def test_l2sp_pulls_toward_init_weights_also_after_resume(root, tmp_path):
+    """--l2sp: the penalty is logged, needs --init, keeps the weights nearer --init than
+    plain fine-tuning from the same start, and anchors on --init (not on the resumed
+    checkpoint) after --resume."""
+    start = train(tiny_cfg(root, tmp_path / "s", max_steps=1)).last
+    w0 = read_weights(start)["model"]
+
+    def dist(path):
+        w = read_weights(path)["model"]
+        return sum(float(((w[k].float() - w0[k].float()) ** 2).sum()) for k in w0
+                   if w0[k].is_floating_point())
+
+    kw = dict(max_steps=6, init=str(start), lr=1e-3, warmup_steps=0)
+    plain = train(tiny_cfg(root, tmp_path / "p", **kw))
+    held = train(tiny_cfg(root, tmp_path / "h", l2sp=1e4, **kw))
+    assert "l2sp" in held.history[-1] and "l2sp" not in plain.history[-1]
+    assert held.history[0]["l2sp"] == pytest.approx(0.0, abs=1e-12)   # starts at the anchor
+    assert dist(held.last) < 0.5 * dist(plain.last)
+    # resumed: the penalty still measures the distance to --init (grows from 0, not reset)
+    more = train(tiny_cfg(root, tmp_path / "h", l2sp=1e4, resume="auto",
+                          **{**kw, "max_steps": 8}))
+    assert more.history[0]["l2sp"] > 0
+    with pytest.raises(TrainError, match="--l2sp needs --init"):
+        train(tiny_cfg(root, tmp_path / "x", l2sp=1.0))
+
+
 def test_mixed_precision_step_on_cpu_autocast(root):
     """The AMP code path (autocast around the network, fp32 loss) on CPU bf16 autocast."""
     from regformer_ros.model.loss import RegFormerLoss

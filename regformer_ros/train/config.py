@@ -64,6 +64,10 @@ class TrainConfig:
     pose_solver: Optional[str] = None            # override RegFormerConfig.pose_solver
     corr_loss_weight: Optional[float] = None     # --corr-loss: RegFormerConfig.corr_loss_weight
     init: Optional[str] = None                   # weight file to start from
+    #: --l2sp W: L2-SP, a penalty W * sum((theta - theta_init)^2) over the network's
+    #: parameters toward --init's weights (Li et al. 2018), against forgetting when
+    #: fine-tuning; 0 = off
+    l2sp: float = 0.0
     model_config: Optional[RegFormerConfig] = None   # library only: a whole network config
     # ---- optimisation ("optimisation"; defaults: the authors', protocol.OptimConfig)
     epochs: int = _OPT.epochs
@@ -98,6 +102,8 @@ class TrainConfig:
              f"max_steps must be >= 1, got {self.max_steps}"),
             (self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}"),
             (self.lr > 0, f"lr must be positive, got {self.lr}"),
+            (self.l2sp >= 0, f"l2sp must be >= 0, got {self.l2sp}"),
+            (self.l2sp == 0 or self.init is not None, "--l2sp needs --init (its anchor)"),
             (0 < self.lr_decay <= 1, f"lr_decay must be in (0, 1], got {self.lr_decay}"),
             (self.lr_step_epochs > 0, f"lr_step_epochs must be positive, got {self.lr_step_epochs}"),
             (self.lr_floor >= 0, f"lr_floor must be >= 0, got {self.lr_floor}"),

@@ -4,6 +4,7 @@ runs a ``Trainer``: set-up in ``__init__``, then ``run`` -> ``_epoch`` -> ``_ste
 a step, ``_log`` / ``_validate`` / ``save``."""
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import os
@@ -220,6 +221,13 @@ class Trainer:
         else:
             self.engine = step_mod
         self.params = list(model.parameters()) + list(loss_fn.parameters())
+        # L2-SP anchor: --init's weights themselves (also when resuming), never the resumed ones
+        self.anchor: Optional[List[Tuple[torch.nn.Parameter, torch.Tensor]]] = None
+        if cfg.l2sp > 0:
+            init_model, _ = build(dataclasses.replace(cfg, resume=None), None)
+            self.anchor = [(p, q.detach().to(device)) for p, q in
+                           zip(model.parameters(), init_model.parameters())]
+            del init_model
         self.opt = torch.optim.Adam(self.params, lr=cfg.lr, betas=tuple(cfg.betas),
                                     weight_decay=cfg.weight_decay)
 
@@ -364,6 +372,10 @@ class Trainer:
         cfg, opt, scaler = self.cfg, self.opt, self.scaler
         b = to_device(batch, self.device)
         total, stats, _ = self.engine(b)
+        if self.anchor is not None:
+            l2sp = sum(((p - q) ** 2).sum() for p, q in self.anchor)
+            stats = {**stats, "l2sp": float(l2sp.detach())}
+            total = total + cfg.l2sp * l2sp
         opt.zero_grad(set_to_none=True)
         scaler.scale(total).backward()
         scaler.unscale_(opt)
