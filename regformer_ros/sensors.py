@@ -42,6 +42,11 @@ MIN_SEEN_CHANNELS = 0.75
 MIN_CHANNEL_POINTS = 20
 #: The special values of the ``sensor`` option: detect from the data, or keep the weights'.
 AUTO, WEIGHTS = "auto", "weights"
+#: sensor auto: clouds whose detections are voted on (one cloud can mislead: cropped,
+#: self-filtered, top channels seeing only sky), in the node and every tool
+DETECT_VOTES = 3
+#: sensor auto: clouds tried for detection before the weights' geometry is kept
+DETECT_TRIES = 5
 
 
 @dataclass(frozen=True)
@@ -354,6 +359,44 @@ def apply_overrides(geometry: SensorConfig, rows: int = 0, fov: Sequence[float] 
 def preset_names() -> Tuple[str, ...]:
     """Every name the sensor option takes."""
     return (AUTO, WEIGHTS) + tuple(sorted(SENSOR_PRESETS))
+
+
+def detect_cloud_msg(msg) -> SensorDetection:
+    """Detect the LiDAR from one sensor_msgs/PointCloud2 (rclpy or rosbags) as the node
+    does: its ``ring`` field where there is one, an organised cloud's rows (NaN padding
+    kept), else the points alone. Raises ValueError (or ``PointCloud2Error``) when it
+    cannot tell."""
+    from .ros.pointcloud2 import decode, field_names
+
+    rings = None
+    organised = int(msg.height) > 1
+    if "ring" in field_names(msg):
+        arr = decode(msg, ("x", "y", "z", "ring"))
+        xyz, rings = arr[:, :3], arr[:, 3]
+    else:     # an organised cloud keeps its NaN padding: row = channel
+        xyz = decode(msg, ("x", "y", "z"), skip_nans=not organised)
+    return detect_sensor(xyz, rings,
+                         organised_rows=int(msg.height) if organised and rings is None else 0,
+                         columns=int(msg.width) if organised else 0)
+
+
+def detect_over(clouds, detect=detect_sensor) -> Tuple[SensorDetection, str, int]:
+    """Detections over the first clouds of a stream, as the node makes them: up to
+    DETECT_TRIES clouds of ``clouds`` (an iterable) tried with ``detect`` until DETECT_VOTES
+    gave one, then voted on -> (detection, disagreement note or "", clouds detected).
+    Raises ValueError when none of them told anything (with the last reason)."""
+    found, last = [], None
+    for tries, cloud in enumerate(clouds, 1):
+        try:
+            found.append(detect(cloud))
+        except ValueError as exc:
+            last = exc
+        if len(found) >= DETECT_VOTES or tries >= DETECT_TRIES:
+            break
+    if not found:
+        raise ValueError(f"no cloud told the sensor ({last or 'no clouds'})")
+    best, note = vote_detections(found)
+    return best, note, len(found)
 
 
 def vote_detections(found: Sequence[SensorDetection]) -> Tuple[SensorDetection, str]:

@@ -1191,3 +1191,102 @@ def test_realtime_lanes_at_10_hz_odometry_for_every_scan_and_right_network_pairs
         assert np.linalg.norm(T[:3, 3] - gt[:3, 3]) < 0.05, (i, j)
     assert 0.0 < float(v["pair_share"]) <= 1.0
     assert any(float(diag_values(d).get("pair_lag_ms_median", 0)) > 0 for d in peer.diags)
+
+
+class LateTF:
+    """The tf2_ros ``Buffer`` calls the node makes (tf2_ros exists as no wheel here): no
+    transform until ``arrive()``, then ``mount`` (4, 4) as a real
+    geometry_msgs/TransformStamped."""
+
+    def __init__(self, mount):
+        self.mount, self.ready = np.asarray(mount, dtype=float), False
+
+    def arrive(self):
+        self.ready = True
+
+    def can_transform(self, target, source, when):
+        return self.ready
+
+    def lookup_transform(self, target, source, when):
+        from geometry_msgs.msg import TransformStamped
+        from regformer_ros.ros.msgconv import pose_fields
+        t = TransformStamped()
+        t.header.frame_id, t.child_frame_id = target, source
+        (x, y, z), (qx, qy, qz, qw) = pose_fields(self.mount)
+        tr, rot = t.transform.translation, t.transform.rotation
+        tr.x, tr.y, tr.z = x, y, z
+        rot.x, rot.y, rot.z, rot.w = qx, qy, qz, qw
+        return t
+
+
+def test_a_late_tf_mount_is_waited_for_warned_and_restarts_odometry_in_the_base_frame(
+        ros_domain_id, weights):
+    """Item 3 of issue 34: tf_timeout passes with no mount: the node runs on the identity
+    mount (odometry = the LiDAR's own motion) and says so in the diagnostics; the mount
+    arriving in TF later restarts the odometry, now in the base frame (the LiDAR is turned
+    90 deg: its +x motion becomes the base's +y)."""
+    import threading
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    from regformer_ros.data.simulate import SimConfig, Simulator
+    from regformer_ros.ros.node import RegistrationNode
+
+    town = Simulator(SimConfig(seed=5403, frames=60))
+    ns = "/t_late_tf"
+    E = extrinsic_matrix(EXT_T, EXT_R)
+    tf = LateTF(E)
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=ros_domain_id)
+    params = dict(weights=str(weights), gap=1, sensor="weights", network="off", qos_reliability="reliable", qos_depth=100,
+                  stats_interval=0.2, tf_timeout=0.4, odom_frame="odom_t",
+                  base_frame="base_t", warn_throttle=0.0, torch_threads=1)
+    node = RegistrationNode(tf_buffer=tf, context=ctx, namespace=ns,
+                            parameter_overrides=[Parameter(k, value=v)
+                                                 for k, v in params.items()])
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    spinner = threading.Thread(target=ex.spin, daemon=True)
+    spinner.start()
+    peer = Peer(ros_domain_id, ns)
+    try:
+        peer.wait_ready(None)
+        i = 0
+
+        def send_until(pred, what, most=30):
+            nonlocal i
+            for _ in range(most):
+                peer.send(town.scan(i), T0 + i * DT)
+                i += 1
+                peer.ros.spin_until(lambda: False, 0.1, step=0.02)
+                if pred():
+                    return
+            pytest.fail(f"no {what} after {most} clouds")
+
+        def mount_diag(want):
+            d = [diag_values(m) for m in peer.diags[-3:]]
+            return any(v.get("mount") == want for v in d)
+
+        send_until(lambda: len(peer.odom) >= 5 and mount_diag("identity (waiting for TF)"),
+                   "odometry on the identity mount")
+        status = peer.diags[-1].status[0]
+        assert status.level == DiagnosticStatus.WARN and "not in TF yet" in status.message
+        assert node.stats.snapshot(False).rejected_by_kind.get("tf", 0) >= 1         # clouds before tf_timeout
+        before = pose_msg_to_matrix(peer.odom[-1].pose.pose)
+        assert abs(before[0, 3]) > 3 * abs(before[1, 3])     # the LiDAR's own +x motion
+        tf.arrive()
+        n_before = len(peer.odom)
+        send_until(lambda: mount_diag("tf") and len(peer.odom) >= n_before + 6,
+                   "odometry with the TF mount")
+        assert node.n_resets == 1
+        after = [pose_msg_to_matrix(m.pose.pose) for m in peer.odom[n_before:]]
+        restarted = [k for k, P in enumerate(after) if np.allclose(P, np.eye(4), atol=1e-6)]
+        assert restarted, "no odometry restarted at the identity after the mount arrived"
+        last = after[-1]
+        assert abs(last[1, 3]) > 3 * abs(last[0, 3]) and last[1, 3] > 1.0   # base +y
+        assert diag_values(peer.diags[-1]).get("mount") == "tf"
+    finally:
+        peer.close()
+        ex.shutdown()
+        node.close()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)

@@ -240,3 +240,36 @@ def test_a_cropped_cloud_is_outvoted_by_the_clouds_around_it():
     assert found.preset == "vlp16"
     with pytest.raises(ValueError):
         vote_detections([])
+
+
+def test_a_stream_is_detected_over_its_first_clouds_and_a_bag_as_the_node_would():
+    """Issue 34: every tool detects over the first clouds (``sensors.detect_over``), and
+    ``regformer compile --sensor auto --bag`` finds what the node would in that bag."""
+    from regformer_ros.cli.compile import bag_sensor
+    from regformer_ros.cli.main import CliError, main
+    from regformer_ros.data.bag import write_kitti_bag
+    from regformer_ros.sensors import DETECT_VOTES, detect_over
+
+    sim = Simulator(SimConfig(seed=8023, frames=4, sensor=SENSOR_PRESETS["vlp16"]))
+    pts = sim.scan(0)[:, :3]
+    el = np.degrees(np.arctan2(pts[:, 2], np.linalg.norm(pts[:, :2], axis=1)))
+    stream = [pts[el < -1.0]] + [sim.scan(i)[:, :3] for i in (1, 2, 3)]
+    found, note, n = detect_over(stream)
+    assert (found.preset, n) == ("vlp16", DETECT_VOTES) and note.startswith("2 of 3")
+    found, note, n = detect_over([np.zeros((5, 3))] * 2 + stream[1:])   # unusable ones skipped
+    assert (found.preset, note, n) == ("vlp16", "", 3)
+    with pytest.raises(ValueError, match="no cloud told"):
+        detect_over([np.zeros((5, 3))] * 9)
+
+    root = SHARED / "hdl32e_frames0-7"
+    if not root.is_dir():
+        pytest.skip(f"{root} not present")
+    import tempfile
+    with tempfile.TemporaryDirectory() as tmp:
+        bag = Path(tmp) / "hdl32e_bag"
+        write_kitti_bag(KittiSequence(root, "00"), bag)
+        geometry = bag_sensor(bag, "/points")
+        assert geometry == SENSOR_PRESETS["hdl32e"]
+        with pytest.raises(CliError, match="no topic|not in|missing"):
+            bag_sensor(bag, "/nope")
+    assert main(["compile", "--sensor", "auto"]) != 0          # auto needs --bag: one line

@@ -204,8 +204,11 @@ def run(args) -> int:
         if not seq.has_ground_truth:
             raise CliError(f"sequence {seq.seq} has no ground truth (poses/{seq.seq}.txt): cannot evaluate")
         seqs.append(seq)
-    pipe = load_pipeline(args, sample=lambda: seqs[0].scan(seqs[0].pairs(args.gap)[0][0]
-                                                          if seqs[0].pairs(args.gap) else 0))
+    def first_scans():    # the first scans of the first sequence (sensor auto votes on them)
+        from ..sensors import DETECT_TRIES
+        return [seqs[0].scan(i) for i in range(min(DETECT_TRIES, len(seqs[0])))]
+
+    pipe = load_pipeline(args, sample=first_scans)
     reg = pipe.registrar
     if args.batch > 1 and pipe.mode != "none":
         print("note: --batch applies to --refine none only; pairs go one by one through the "

@@ -108,9 +108,10 @@ def add_sensor_arguments(p: argparse.ArgumentParser, default: str = "auto") -> N
 def sensor_from_args(args, sample=None):
     """The LiDAR geometry the CLI options ask for -> SensorConfig or None (the weights' own).
 
-    With ``--sensor auto`` it is detected from ``sample()`` (the first scan, (N, 3+)), and
-    one line says what was found (stderr). Raises CliError on bad options."""
-    from ..sensors import AUTO, apply_overrides, detect_sensor, sensor_from_options
+    With ``--sensor auto`` it is detected from ``sample()``: the first scans (a list of
+    (N, 3+), or one scan), voted on over up to DETECT_VOTES of them as the node does; one
+    line says what was found (stderr). Raises CliError on bad options."""
+    from ..sensors import AUTO, apply_overrides, detect_over, sensor_from_options
 
     name = getattr(args, "sensor", None) or "weights"
     rows = getattr(args, "sensor_rows", 0) or 0
@@ -128,12 +129,14 @@ def sensor_from_args(args, sample=None):
     if sample is None:
         return None
     try:
-        found = detect_sensor(sample())
+        scans = sample()
+        found, note, n = detect_over([scans] if hasattr(scans, "shape") else scans)
     except (ValueError, OSError) as exc:
-        print(f"sensor: not detected from the first scan ({exc}); using the weights' own "
+        print(f"sensor: not detected from the first scans ({exc}); using the weights' own "
               "geometry (give --sensor)", file=sys.stderr)
         return None
-    print(f"sensor detected from the first scan: {found.describe()}", file=sys.stderr)
+    print(f"sensor detected from {n} scan{'s' if n > 1 else ''}: {found.describe()}"
+          + (f" ({note})" if note else ""), file=sys.stderr)
     try:
         return apply_overrides(found.geometry, rows, fov, cols)
     except ValueError as exc:

@@ -207,12 +207,16 @@ def run(args) -> int:
         torch.set_num_threads(args.threads)
     frames, total, gt_of, Tr, fmt = _open_input(args)
 
-    def first_scan():     # a fresh reader: ``frames`` is consumed by the run itself
-        for _, _, _, pts in _open_input(args)[0]:
-            return pts
-        raise ValueError("the input holds no scan")
+    def first_scans():    # a fresh reader: ``frames`` is consumed by the run itself
+        from itertools import islice
 
-    pipe = load_pipeline(args, sample=first_scan)
+        from ..sensors import DETECT_TRIES
+        scans = [pts for _, _, _, pts in islice(_open_input(args)[0], DETECT_TRIES)]
+        if not scans:
+            raise ValueError("the input holds no scan")
+        return scans
+
+    pipe = load_pipeline(args, sample=first_scans)
     heading = args.heading
     if heading == "auto" and pipe.mode == "none":
         # the network alone verifies nothing to measure the direction from: measure it first

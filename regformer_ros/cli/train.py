@@ -169,7 +169,7 @@ def _sensor(args):
     validation sequence (first scan of each); where they differ, each sequence keeps its own
     (``TrainConfig.seq_sensors``) and the first is the one stored with the weights."""
     from ..protocol import sensor_preset
-    from ..sensors import AUTO, WEIGHTS
+    from ..sensors import AUTO, DETECT_TRIES, WEIGHTS
 
     exact = args.beams is not None or args.columns is not None
     given = exact or args.fov_up is not None or args.fov_down is not None
@@ -190,7 +190,9 @@ def _sensor(args):
             if len(seq):
                 if found:
                     print(f"sequence {seq.seq}: ", end="", file=sys.stderr)
-                found[seq.seq] = sensor_from_args(args, sample=lambda: seq.scan(0))
+                found[seq.seq] = sensor_from_args(
+                    args, sample=lambda: [seq.scan(i) for i in range(min(DETECT_TRIES,
+                                                                           len(seq)))])
         base = next(iter(found.values()), None)
         if base is None or given:
             found = {}

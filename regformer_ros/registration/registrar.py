@@ -236,7 +236,7 @@ class Registrar:
         """'aoti' while compiled graphs are in use, else 'eager'."""
         return "eager" if self.compiled is None else "aoti"
 
-    def _compile_hint(self) -> str:
+    def compile_hint(self) -> str:
         """How to build the compiled network for the geometry in use (the weights' own, or
         the LiDAR ``adapt_to`` was given: the preset it is, if any)."""
         from ..protocol import SENSOR_PRESETS
@@ -246,8 +246,9 @@ class Registrar:
         names = [n for n, g in SENSOR_PRESETS.items() if g == self.lidar]
         if names:
             return f"`regformer compile --sensor {names[0]}` builds one, about 1.5x faster"
-        return ("this LiDAR is no preset, and `regformer compile --sensor` builds presets only: "
-                "name the sensor (sensor:=NAME) if it is one")
+        return ("this LiDAR is no preset: `regformer compile --sensor auto --bag BAG` builds "
+                "one for the geometry detected in a recording of it, or name the sensor "
+                "(sensor:=NAME) if it is one")
 
     def use_backend(self, backend: str = "auto", cache_dir: Optional[PathLike] = None,
                     progress=None) -> str:
@@ -280,20 +281,23 @@ class Registrar:
         if net is None:
             where, _ = aot.artifact_dir(self.model, self.device, cache)
             return ("network backend: eager PyTorch (no compiled network for these weights and "
-                    f"this image at {where}; {self._compile_hint()})")
+                    f"this image at {where}; {self.compile_hint()})")
         self.compiled = net
         gil = ("runs without holding the GIL" if net.releases_gil else
                "holds the GIL while it runs: `regformer compile` builds the no-GIL runner")
         return (f"network backend: AOTInductor, {net.directory} (loaded in {net.load_s:.1f} s, "
                 f"matches eager to {net.verify_diff:.1e}; {gil})")
 
-    def adapt_to(self, lidar: SensorConfig, mount: Optional[np.ndarray] = None) -> str:
+    def adapt_to(self, lidar: SensorConfig, mount: Optional[np.ndarray] = None,
+                 build: bool = True) -> str:
         """Project this LiDAR (its own geometry) the way the network needs it -> a log line.
 
         The network keeps its weights and its image size; its image spans the LiDAR's FOV
         (``protocol.network_geometry``). The backend is chosen again (a compiled artifact is
         built per geometry: ``regformer compile --sensor``); cached encodings are dropped.
         ``mount`` (3, 3): the LiDAR's mount rotation when scans are registered level.
+        ``build`` False: never compile here (backend aoti acts as auto: an artifact built
+        for this geometry, else eager), for callers that must not block for minutes.
         """
         rot = None if mount is None or np.allclose(mount, np.eye(3), atol=1e-9) else mount
         geometry = network_geometry(lidar, self.trained_sensor, rot)
@@ -304,7 +308,10 @@ class Registrar:
             model.load_state_dict(self.model.state_dict())
             self.model = model.to(self.device).eval()
             self.clear_cache()
-            self.backend_note = self.use_backend(*self._backend_args)
+            backend, cache_dir = self._backend_args
+            self.backend_note = self.use_backend(
+                "auto" if backend == "aoti" and not build else backend, cache_dir)
+            self._backend_args = (backend, cache_dir)    # a later adapt_to may build
         t = self.trained_sensor
         # trained for this image: the same size over the same elevations (a sensor of other
         # channels filling it is not told apart: the weights do not record the data's sensor)

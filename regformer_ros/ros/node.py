@@ -122,11 +122,6 @@ TOPIC_PREDICTED = "regformer/odometry_predicted"
 TOPIC_PATH = "regformer/path"
 TOPIC_DIAGNOSTICS = "regformer/diagnostics"
 SERVICE_RESET = "regformer/reset"
-#: sensor auto: clouds tried for detection before the weights' geometry is kept
-DETECT_TRIES = 5
-#: sensor auto: clouds whose detections are voted on (one cloud can mislead: cropped,
-#: self-filtered, top channels seeing only sky)
-DETECT_VOTES = 3
 #: network realtime: seconds the node waits at start for the network lane's process to load
 #: the weights before it subscribes anyway (a compile, backend aoti, can take minutes: the
 #: odometry starts without it; a bad weight file fails within this and stops the node)
@@ -149,7 +144,10 @@ class _Received:
 class RegistrationNode(Node):
     """The registration node. Raises ConfigError from the constructor on bad parameters."""
 
-    def __init__(self, **node_kwargs: Any):
+    def __init__(self, tf_buffer: Any = None, **node_kwargs: Any):
+        """``tf_buffer``: a tf2_ros ``Buffer`` to read the LiDAR mount from instead of the
+        node's own (library use and tests; the node makes one where tf2_ros exists);
+        ``node_kwargs`` go to ``rclpy.node.Node``."""
         super().__init__(NODE_NAME, **node_kwargs)
         self._declare_parameters()
         p = self._read_parameters()
@@ -211,9 +209,14 @@ class RegistrationNode(Node):
         self._sensor_applied = False
         self._adapted_mount = p.extrinsic[:3, :3].copy()   # the mount the network is adapted to
         self._mount = p.extrinsic                          # LiDAR -> base in use
-        self._tf_buffer, self._tf_listener = self._make_tf_listener(p)
+        self._tf_buffer, self._tf_listener = (
+            (tf_buffer, None) if tf_buffer is not None and p.extrinsic_from_tf and p.base_frame
+            else self._make_tf_listener(p))
         self._mount_from_tf = False
         self._tf_first_cloud: Optional[float] = None
+        #: tf_timeout passed with the identity mount: the node runs on (the LiDAR's own
+        #: motion, WARNed) and keeps looking in TF; the odometry restarts once it arrives
+        self._tf_late = False
         self._identity_warned = False
         self._sensor_label = (p.sensor if p.sensor_geometry is not None else
                               "auto (not yet detected)" if self._detect else "weights")
@@ -396,9 +399,13 @@ class RegistrationNode(Node):
         return buf, TransformListener(buf, self)
 
     def _resolve_mount(self, lidar_frame: str) -> bool:
-        """Executor thread, before the first scan is admitted: the LiDAR mount from TF.
-        -> False while waiting for it (the cloud is skipped), True once settled (found in
-        TF, or tf_timeout passed: the parameters stay)."""
+        """Executor thread, for each cloud while TF is looked at: the LiDAR mount from TF.
+        -> False while waiting for it before the first scan (the cloud is skipped), True to
+        admit the cloud. Once found it is used (and TF no longer read). When tf_timeout
+        passes with an extrinsic_* mount, that mount stays. When it passes with the identity
+        mount (nothing given, base_frame not the LiDAR frame), the clouds are admitted with
+        the identity (the odometry is the LiDAR's own motion, WARNed until TF has it) and TF
+        is still read: a mount arriving late restarts the odometry in the base frame."""
         from rclpy.time import Time
 
         from .msgconv import transform_msg_to_matrix
@@ -408,25 +415,49 @@ class RegistrationNode(Node):
         if self._tf_first_cloud is None:
             self._tf_first_cloud = now
         try:
+            E = None
             if self._tf_buffer.can_transform(p.base_frame, lidar_frame, Time()):
                 tf = self._tf_buffer.lookup_transform(p.base_frame, lidar_frame, Time())
                 E = transform_msg_to_matrix(tf.transform)
-                with self._lock:
-                    self.odometry.set_extrinsic(E)
-                    self._mount = E
-                    self._mount_from_tf = True
-                note = ("" if np.allclose(E, p.extrinsic, atol=1e-6) else
-                        " (it replaces the extrinsic_* parameters)")
-                self._log.info(f"LiDAR mount from TF: {p.base_frame} <- {lidar_frame}, "
-                               f"translation {np.round(E[:3, 3], 4).tolist()}{note}")
-                self._tf_buffer = None
-                return True
         except Exception as exc:  # noqa: BLE001 - a TF failure keeps the parameters
             self._log.warning(f"TF lookup of the LiDAR mount failed ({exc}); using "
                               "extrinsic_translation / extrinsic_rotation")
+            self._tf_buffer, self._tf_late = None, False
+            return True
+        if E is not None:
+            waited = now - self._tf_first_cloud
+            if self._tf_late:      # scans so far are in the LiDAR's frame: start again
+                self._reset_state(f"the LiDAR mount arrived in TF {waited:.1f} s after the "
+                                  f"first cloud ({p.base_frame} <- {lidar_frame})",
+                                  extrinsic=E)
+            else:
+                with self._lock:
+                    self.odometry.set_extrinsic(E)
+            self._mount, self._mount_from_tf, self._tf_late = E, True, False
+            note = ("" if np.allclose(E, p.extrinsic, atol=1e-6) else
+                    " (it replaces the extrinsic_* parameters)")
+            self._log.info(f"LiDAR mount from TF: {p.base_frame} <- {lidar_frame}, "
+                           f"translation {np.round(E[:3, 3], 4).tolist()}{note}")
             self._tf_buffer = None
             return True
+        if self._tf_late:
+            self._warn(
+                "tf", f"still no transform {p.base_frame} <- {lidar_frame} in TF after "
+                f"{now - self._tf_first_cloud:.0f} s: the odometry of '{p.base_frame}' is the "
+                "LiDAR's own motion (identity mount) until it arrives; publish it on "
+                "/tf_static or set extrinsic_translation / extrinsic_rotation")
+            return True
         if now - self._tf_first_cloud > p.tf_timeout:
+            if lidar_frame != p.base_frame and np.allclose(p.extrinsic, np.eye(4)):
+                self._tf_late = True
+                self._identity_warned = True      # this warning says it, and repeats
+                self._log.warning(
+                    f"no transform {p.base_frame} <- {lidar_frame} in TF within "
+                    f"{p.tf_timeout:g} s and no extrinsic_* given: going on with the identity "
+                    f"mount (the odometry of '{p.base_frame}' is the LiDAR's own motion) and "
+                    "still waiting for TF; the odometry restarts in the base frame when the "
+                    "mount arrives")
+                return True
             self._log.warning(f"no transform {p.base_frame} <- {lidar_frame} in TF within "
                               f"{p.tf_timeout:g} s: using extrinsic_translation / "
                               "extrinsic_rotation")
@@ -442,6 +473,11 @@ class RegistrationNode(Node):
         base, lidar = self.cfg.base_frame, self._enqueued_frame
         if not base or (lidar is not None and lidar == base):
             return "none needed", ""
+        if self._tf_late:
+            return "identity (waiting for TF)", (
+                f"LiDAR mount not in TF yet ({base} <- {lidar or 'the LiDAR'}): the odometry "
+                f"of '{base}' is the LiDAR's own motion until it arrives (then it restarts); "
+                "publish it on /tf_static or set extrinsic_translation / extrinsic_rotation")
         if self._tf_buffer is not None and self.odometry.n_frames == 0:
             return "waiting for TF", ""
         if self._mount_from_tf:
@@ -592,22 +628,13 @@ class RegistrationNode(Node):
         """Executor thread: detect the LiDAR from this cloud (sensor auto); once
         DETECT_VOTES clouds were detected (or DETECT_TRIES tried), the vote of their
         detections is applied; with none detected, the weights' geometry stays."""
-        from ..sensors import apply_overrides, detect_sensor, vote_detections
-        from .pointcloud2 import decode, field_names
+        from ..sensors import (DETECT_TRIES, DETECT_VOTES, apply_overrides, detect_cloud_msg,
+                               vote_detections)
 
         p = self.cfg
         self._detect_tries += 1
         try:
-            rings = None
-            organised = int(msg.height) > 1
-            if "ring" in field_names(msg):
-                arr = decode(msg, ("x", "y", "z", "ring"))
-                xyz, rings = arr[:, :3], arr[:, 3]
-            else:     # an organised cloud keeps its NaN padding: row = channel
-                xyz = decode(msg, ("x", "y", "z"), skip_nans=not organised)
-            self._detections.append(detect_sensor(
-                xyz, rings, organised_rows=int(msg.height) if organised and rings is None
-                else 0, columns=int(msg.width) if organised else 0))
+            self._detections.append(detect_cloud_msg(msg))
         except (ValueError, PointCloud2Error) as exc:
             if self._detect_tries >= DETECT_TRIES and not self._detections:
                 self._detect = False
@@ -662,8 +689,9 @@ class RegistrationNode(Node):
             from ..sensors import preset_names
             self._log.warning(
                 f"the LiDAR matched no preset ({found.what}): the network's image spans the "
-                "FOV measured from one cloud, and `regformer compile` builds the presets only, "
-                "so the network runs eagerly (3-4x slower). A cropped or self-filtered cloud, "
+                "FOV measured from the clouds, and the network runs eagerly (3-4x slower) "
+                "unless `regformer compile --sensor auto --bag BAG` built it for this geometry "
+                "from a recording of the LiDAR. A cropped or self-filtered cloud, "
                 "or top channels that only see sky, give this too: name the sensor with "
                 f"sensor:=NAME ({', '.join(preset_names())}) or give sensor_rows and sensor_fov")
 
@@ -680,7 +708,15 @@ class RegistrationNode(Node):
             if reg.lidar is None:
                 return ""
             geometry = reg.lidar
-        return reg.adapt_to(geometry, mount)
+        # never compile in the worker (backend aoti would stop the odometry for minutes):
+        # a built artifact or eager; the network lane's process (network realtime) may
+        line = reg.adapt_to(geometry, mount, build=False)
+        if self.cfg.backend == "aoti" and reg.backend == "eager":
+            self._log.warning(
+                "backend aoti: the network for this LiDAR is not compiled inside the worker "
+                "(it would stop the odometry for minutes); it runs eagerly. Build it once "
+                f"({reg.compile_hint()}), then restart the node")
+        return line
 
     # --------------------------------------------------------------------------- worker thread
     def _start_worker(self, p: NodeConfig) -> None:
@@ -979,13 +1015,17 @@ class RegistrationNode(Node):
         return latency_ms
 
     # ------------------------------------------------------------------------ reset and stats
-    def _reset_state(self, why: str) -> Tuple[int, int]:
-        """Forget every scan (reset service, stamps jumping back, a new frame id) -> (scans,
+    def _reset_state(self, why: str, extrinsic: Optional[np.ndarray] = None
+                     ) -> Tuple[int, int]:
+        """Forget every scan (reset service, stamps jumping back, a new frame id, a LiDAR
+        mount arriving late in TF: ``extrinsic`` (4, 4), set with the reset) -> (scans,
         pending scans) forgotten. The next scan starts at the identity pose; the network
         lane's answers to earlier pairs are dropped."""
         with self._lock:
             forgotten = self.odometry.n_frames
             self.odometry.reset()
+            if extrinsic is not None:
+                self.odometry.set_extrinsic(extrinsic)
             pending = self._slot.clear()
             if self.lane_process is not None:
                 self.lane_process.clear()

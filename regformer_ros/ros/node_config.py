@@ -57,7 +57,9 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
                                 "robot_state_publisher's /tf_static) before the first scan, and "
                                 "use it instead of extrinsic_*; without tf2_ros, or when TF has "
                                 "none within tf_timeout, the parameters stay (logged)"),
-    "tf_timeout": (2.0, "seconds to wait for the LiDAR mount in TF at the first scan"),
+    "tf_timeout": (2.0, "seconds to wait for the LiDAR mount in TF at the first scan (with "
+                   "no extrinsic_* the node then runs on the identity mount, WARNs and "
+                   "keeps looking; a late mount restarts the odometry in the base frame)"),
     "backend": ("auto", "how the network runs: auto = the compiled network (AOTInductor) if "
                         "`regformer compile` built one for these weights, sensor and device, "
                         "else eager PyTorch; aoti = build it at start if missing (about 1.5 "
