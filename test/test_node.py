@@ -1290,3 +1290,84 @@ def test_a_late_tf_mount_is_waited_for_warned_and_restarts_odometry_in_the_base_
         node.close()
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
+
+
+#: issue 34: live verifier parameters over DDS on a plain simulated street, each setting
+#: (applied to the defaults, then restored) -> whether tracking then refuses the next scan.
+#: The pairs of settings show both parameters act: the inlier distance only bites once the
+#: sparse-sensor growth (inlier_ring_share) is off, the free-space bound only once no
+#: sector is trimmed, the inlier fraction bound only once the distance is tight.
+VERIFIER_CASES = [
+    ({"max_sigma_m": 1e-7}, True),
+    ({"max_sigma_deg": 1e-7}, True),
+    ({"min_constraint_share": 1 / 3}, True),
+    ({"inlier_distance": 1e-4}, False),
+    ({"inlier_ring_share": 0.0}, False),
+    ({"inlier_distance": 1e-4, "inlier_ring_share": 0.0}, True),
+    ({"inlier_distance": 0.1, "inlier_ring_share": 0.0}, False),
+    ({"inlier_distance": 0.1, "inlier_ring_share": 0.0, "min_structure_inliers": 0.6}, True),
+    ({"max_free_space": 0.0}, False),
+    ({"max_free_space": 0.0, "free_space_trim_sectors": 0}, True),
+]
+
+
+def test_live_verifier_parameters_change_what_tracking_refuses_over_dds(
+        ros_domain_id, weights, tmp_path):
+    """Issue 34, item 6: the verifier's live parameters act from the next scan (set and
+    restored over DDS). max_slide_gain and area_waiver_share only act on weakly
+    constrained pairs of the network lane, tilt_floor_share on its pair covariances: the
+    tests of the refiner show those (test_refine.py); they reach it the same way."""
+    from regformer_ros.data.simulate import SimConfig, Simulator
+    from regformer_ros.ros.node_config import PARAMETERS
+
+    town = Simulator(SimConfig(seed=5404, frames=5 + 2 * len(VERIFIER_CASES)))
+    log = tmp_path / "verifier.log"
+    ns = "/t_live_verifier"
+    proc = start_node(log, ns, weights=str(weights), gap=1, network="off",
+                      qos_reliability="reliable", qos_depth=50, stats_interval=0.3,
+                      warn_throttle=0.0, max_outage=30.0)
+    peer = Peer(ros_domain_id, ns)
+    outcome = []
+    try:
+        peer.wait_ready(proc)
+        i = 0
+
+        def step():
+            nonlocal i
+            s = T0 + i * DT
+            peer.send(town.scan(i), s)
+            peer.wait_odom_or_prediction(s, proc, timeout=60)
+            i += 1
+            return s in peer.odom_stamps()
+
+        assert step() and step()
+        for settings, _ in VERIFIER_CASES:
+            res = _set_parameters(peer, proc, ns, **settings)
+            assert all(r.successful for r in res), (settings, [r.reason for r in res])
+            refused = not step()
+            res = _set_parameters(peer, proc, ns, **{k: PARAMETERS[k][0] for k in settings})
+            assert all(r.successful for r in res)
+            outcome.append((refused, step()))
+        # on_reject and max_outage, live: a refused scan's prediction on regformer/odometry
+        # (inflate) with a covariance >= 100x the verified one's ...
+        verified_cov = np.array(peer.odom[-1].pose.covariance).reshape(6, 6)
+        assert all(r.successful for r in _set_parameters(
+            peer, proc, ns, max_sigma_m=1e-7, on_reject="inflate"))
+        assert step()                       # published on odometry although refused
+        inflated = np.array(peer.odom[-1].pose.covariance).reshape(6, 6)
+        assert np.trace(inflated) >= 100 * np.trace(verified_cov) > 0
+        # ... and nothing at all once the outage is longer than max_outage
+        assert all(r.successful for r in _set_parameters(peer, proc, ns, max_outage=0.05))
+        s = T0 + i * DT
+        n_pred = len(peer.predicted)
+        peer.send(town.scan(i), s)
+        i += 1
+        peer.wait_diag(lambda v: float(v["outage_s"]) >= 0.15, proc)   # that scan, refused
+        assert peer.diags[-1].status[0].level == DiagnosticStatus.ERROR
+        assert s not in peer.odom_stamps() and len(peer.predicted) == n_pred
+    finally:
+        peer.close()
+        rc, text = stop_node(proc, log)
+    assert rc == 0, text
+    want = [(refuses, True) for _, refuses in VERIFIER_CASES]   # restored: accepted again
+    assert outcome == want, [(c, o) for c, o in zip(VERIFIER_CASES, outcome)]
