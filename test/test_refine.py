@@ -516,6 +516,30 @@ def test_a_sparse_sensor_s_roll_and_pitch_sigma_is_floored_by_its_channel_spacin
         RefineConfig(tilt_floor_share=-1.0)
 
 
+def test_the_degeneracy_area_bound_is_waived_from_area_waiver_share_on():
+    """area_waiver_share (a live node parameter): a pair whose surface facing its weakest
+    direction is under min_constraint m^2 is refused as degenerate unless that surface is at
+    least area_waiver_share of the inlier surface. On a real scored pair of the VLP-16 town
+    (the area bound raised above its own area so that the bound applies), a waiver just
+    above its share refuses it and one just under accepts it."""
+    from dataclasses import replace
+
+    from regformer_ros.protocol import sensor_preset
+
+    sim = Simulator(SimConfig(seed=8531, frames=12, sensor=sensor_preset("vlp16"),
+                              scene="open", randomize=True))
+    refiner = GeometricRefiner(RefineConfig())
+    src, tgt = (refiner.preprocess(clean_points(sim.scan(k))) for k in (6, 5))
+    reason, cand = refiner.check(src, tgt, sim.pair_gt(5, 6))
+    assert reason == "" and cand.constraint_share > RefineConfig().min_constraint_share
+    share = cand.constraint_share
+    for waiver, refused in ((min(1.0, share * 1.05), True), (share * 0.95, False)):
+        r = GeometricRefiner(replace(RefineConfig(), min_constraint=cand.constraint + 1.0,
+                                     area_waiver_share=waiver))
+        why = r.reject_reason(cand, covariance=False)
+        assert bool(why) == refused and (not refused or "m^2 of surface" in why), why
+
+
 def test_free_space_leaves_out_the_few_sectors_a_moving_car_fills():
     """The street of facades and poles, with a van (a 6 x 2 x 2.5 m box) that drove into
     the road between the two scans: under the true motion its returns lie where the other
