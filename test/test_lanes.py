@@ -111,18 +111,19 @@ def test_a_late_network_pair_re_anchors_after_more_lost_scans():
 
 
 def test_a_verified_pair_that_disagrees_with_the_tracked_chain_is_counted_or_refused():
-    """The lane's answer 1 m off the tracked chain: counted as inconsistent (and published,
-    by default: the gate is off); with ``chain_gate`` set, not published."""
+    """The lane's answer 1 m off the tracked chain: counted as inconsistent and not published
+    (the default gate, issue 35); with ``chain_gate=None``, counted and published."""
     from regformer_ros.odometry.odometry import CHAIN_GATE
 
     P = trajectory(5)
     off = make_transform(np.eye(3), [1.0, 0.0, 0.0])     # the lane's answer 1 m off
     pipe = TwoLanes(P, offset=off)
-    odo = Odometry(pipe, gap=2)
+    odo = Odometry(pipe, gap=2, chain_gate=None)
     _, pairs = feed(odo, NetworkLane(pipe), range(5))
     assert pairs and all(p.accepted and p.chain_distance > CHAIN_GATE for p in pairs)
     assert odo.n_pairs_inconsistent == len(pairs) == odo.n_pairs_accepted
-    odo = Odometry(pipe, gap=2, chain_gate=CHAIN_GATE)
+    odo = Odometry(pipe, gap=2)
+    assert odo.chain_gate == CHAIN_GATE
     steps, pairs = feed(odo, NetworkLane(pipe), range(5))
     assert all(s.accepted for s in steps)
     assert pairs and not any(p.accepted for p in pairs)
@@ -135,6 +136,71 @@ def test_a_verified_pair_that_disagrees_with_the_tracked_chain_is_counted_or_ref
     _, pairs2 = feed(odo2, NetworkLane(pipe2), range(5))
     assert all(p.accepted and p.chain_distance < 1e-6 for p in pairs2)
     assert odo2.n_pairs_inconsistent == 0
+
+
+HESSIAN = COV / 100
+
+
+class RefusedLane(TwoLanes):
+    """The network lane's GICP refuses every pair as ``kind`` (as on a straight road seen
+    sparsely), its estimate ``offset`` from the truth, weakest direction ``weak`` (target
+    frame), with a Hessian covariance HESSIAN far tighter than the chain's (what a degenerate
+    GICP claims along its weak direction)."""
+
+    def __init__(self, poses, kind, offset, weak=(1.0, 0.0, 0.0), lost=()):
+        super().__init__(poses, lost=lost, offset=offset)
+        self.kind, self.weak = kind, np.asarray(weak, dtype=float)
+
+    def register(self, source, target, prior=None):
+        i, j, T = self._T(source, target)
+        # the offset in the target frame, where the weak direction is given
+        return PairEstimate(self.offset @ T, False, f"refused ({self.kind})", None,
+                            levels=np.stack([T] * 4), seed="net0", kind=self.kind,
+                            refused_covariance=HESSIAN, weak_axis=self.weak)
+
+
+def test_a_pair_the_scans_cannot_settle_is_fused_with_the_chain_along_its_weak_axis():
+    """Issue 35: a pair refused as degenerate (or with little overlap), 0.5 m long along its
+    weak direction: with a verified chain it is published fused, the weak direction taken
+    from the chain (so the 0.5 m is gone) and a covariance there near the chain's, not the
+    Hessian's. Off along a constrained direction, or refused for free space, or with no
+    verified chain, it is not published."""
+    from regformer_ros.geometry import pose_difference
+
+    P = trajectory(6)
+    along = make_transform(np.eye(3), [0.5, 0.0, 0.0])
+    for kind in ("degenerate", "overlap", "ambiguous"):
+        pipe = RefusedLane(P, kind, along)
+        odo = Odometry(pipe, gap=2, relative_floor=[1e-10] * 6)   # the Hessian's own
+        _, pairs = feed(odo, NetworkLane(pipe), range(6))
+        assert pairs and all(p.accepted and p.from_chain == kind for p in pairs), kind
+        assert odo.n_pairs_from_chain == len(pairs) == odo.n_pairs_accepted
+        for p in pairs:
+            truth = invert_transform(P[p.target_index]) @ P[p.source_index]
+            err = pose_difference(p.relative_lidar, truth)
+            assert np.abs(err[:3]).max() < 0.01, err        # the 0.5 m came from the chain
+            # along x the chain's sigma (two tracking steps of COV, or CHAIN_DRIFT of its
+            # length), not the Hessian's; across it the pair's own (fused: a little tighter)
+            sx, sy = np.sqrt(np.diag(p.relative_cov)[:2])
+            assert 0.7 * np.sqrt(2 * COV[0, 0]) < sx < 0.1, sx
+            assert sy <= np.sqrt(HESSIAN[1, 1]) * 1.001 and sx > 5 * sy, (sx, sy)
+    # the 0.5 m across the weak direction: the chain disagrees, nothing is published
+    pipe = RefusedLane(P, "degenerate", along, weak=(0.0, 1.0, 0.0))
+    odo = Odometry(pipe, gap=2)
+    _, pairs = feed(odo, NetworkLane(pipe), range(6))
+    assert pairs and not any(p.accepted for p in pairs)
+    assert all("does not settle it" in p.reason and p.chain_distance > odo.chain_gate
+               for p in pairs)
+    # refused for free space (the pose is wrong): never rescued, even right on the chain
+    pipe = RefusedLane(P, "free_space", np.eye(4))
+    odo = Odometry(pipe, gap=2)
+    _, pairs = feed(odo, NetworkLane(pipe), range(6))
+    assert pairs and not any(p.accepted for p in pairs) and odo.n_pairs_from_chain == 0
+    # no verified chain (tracking lost the sources): refused as before
+    pipe = RefusedLane(P, "degenerate", np.eye(4), lost=(2, 3, 4, 5))
+    odo = Odometry(pipe, gap=2)
+    _, pairs = feed(odo, NetworkLane(pipe), range(6))
+    assert pairs and not any(p.accepted for p in pairs if p.source_index >= 2)
 
 
 def test_answers_to_pairs_from_before_a_reset_are_dropped():

@@ -341,6 +341,10 @@ def test_free_space_rejects_a_slide_along_the_street_that_keeps_facades_on_facad
     assert refiner.verify_transform(s, t, slid)
     strict = GeometricRefiner(cfg.with_overrides(max_free_space=0.04))
     assert "free space" in strict.verify_transform(s, t, slid)
+    # the kinds: the default's refusal says "the scans cannot tell" (odometry's chain may
+    # settle its weak direction), the free-space one says "wrong" (never rescued)
+    assert refiner.reject_kind(refiner.check(s, t, slid)[1], False)[1] == "degenerate"
+    assert strict.reject_kind(strict.check(s, t, slid)[1], False)[1] == "free_space"
     assert not strict.verify_transform(s, t, truth)
     # off (max_free_space 1): the measure is not computed and nothing is rejected for it
     off = GeometricRefiner(cfg.with_overrides(max_free_space=1.0))
@@ -430,6 +434,7 @@ def test_a_slide_along_a_street_canyon_is_rejected_as_ambiguous():
         assert rte(res.transform, gt) > WRONG_POSE_M          # the objective's own optimum
         assert res.accepted is accepted, res.reason
     assert "ambiguous" in res.reason and res.best.slide_gain > 0.05
+    assert res.kind == "ambiguous"            # odometry may settle it with the chain
     # a right pair of the same canyon (gap 10) passes the check
     c, d = clean_points(sim.scan(10)), clean_points(sim.scan(20))
     gt = sim.pair_gt(10, 20)

@@ -250,8 +250,10 @@ def run(args) -> int:
               f"pairs answered ({100 * rec.pair_share:.1f} %), median "
               f"{np.median(ms) if len(ms) else float('nan'):.1f} ms per pair; published "
               f"{int(rec.accepted.sum())}, not published {len(rec.pair_rejected)}; "
-              f"{odo.n_pairs_inconsistent} verified pairs disagreed with tracking beyond "
-              "its covariances")
+              f"{odo.n_pairs_inconsistent} verified pairs disagreed with the tracked chain "
+              f"beyond the covariances (not published); {odo.n_pairs_from_chain} that the "
+              "scans alone could not settle (degenerate, little overlap) published fused with "
+              "the chain")
     _report(args, pipe, rec, gt_of(rec) if gt_of is not None else None, Tr, out_poses, fmt)
     return 0 if math.isfinite(float(rec.poses.sum())) else 1
 

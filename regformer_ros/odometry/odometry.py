@@ -70,7 +70,8 @@ from .heading import HeadingConfig, HeadingEstimator, parse_heading
 from .local_map import StreamMap
 from ..geometry import (check_transform, compose_covariance, conjugate_covariance,
                         covariance_in_frame, covariance_upper_bound, floor_covariance,
-                        invert_transform, orthonormalize, pose_difference, se3_exp, se3_log,
+                        invert_transform, orthonormalize, perturb, pose_difference, se3_exp,
+                        se3_log,
                         twist_from_relative)
 from ..registration.pipeline import FunctionPipeline, PairEstimate, Scan
 
@@ -85,19 +86,34 @@ __all__ = [
     "stamp_problem",
     "frame_problem",
     "CHAIN_GATE",
+    "fuse_with_chain",
 ]
 
 #: Kinds of rejection reported by ScanRejected.kind (and counted by Stats).
 REJECT_KINDS = ("stamp", "frame", "points", "registration", "verification",
                 "tf")      # tf: the node waits for the LiDAR mount in TF (extrinsic_from_tf)
 
-#: A verified network pair whose motion differs from the tracked chain between its two scans
-#: by more than this squared Mahalanobis distance (6 dof, under the sum of both covariances)
-#: disagrees with tracking (chi-square, 6 dof, p = 0.999): counted (``n_pairs_inconsistent``),
-#: and refused where ``Odometry(chain_gate=...)`` is set. Off by default: on the real HDL-32E
-#: drive it refused 10 of 96 right gap-1 pairs (the tracking steps' covariances there are
-#: optimistic: docs/pipeline/lanes.md, "Accuracy").
+#: A network pair whose motion differs from the tracked chain between its two scans by more
+#: than this squared Mahalanobis distance (6 dof, under the sum of both covariances, the
+#: chain's floored by CHAIN_DRIFT) disagrees with tracking (chi-square, 6 dof, p = 0.999):
+#: counted (``n_pairs_inconsistent``) and not published as verified (``Odometry(chain_gate)``,
+#: this by default; issue 35).
 CHAIN_GATE = 22.46
+#: The chain's covariance for that check is the sum of its tracking steps', which is
+#: optimistic on real scans (it refused 10 of 96 right gap-1 pairs of the real HDL-32E drive:
+#: docs/pipeline/lanes.md, "Accuracy"); it is floored by the drift of gap-1 LiDAR odometry over
+#: the chain's path length L: sigma = CHAIN_DRIFT x L per translation axis and
+#: CHAIN_DRIFT_DEG_PER_M x L per rotation axis (1 % and 0.01 deg/m: the scale of the KITTI
+#: odometry benchmark's translation and rotation errors of LiDAR odometry).
+CHAIN_DRIFT = 0.01
+CHAIN_DRIFT_DEG_PER_M = 0.01
+#: A pair the verifier refused because the scans alone cannot tell it (``refine``'s kinds
+#: overlap, degenerate, ambiguous) gets this sigma (m) along its weakest translation
+#: direction before it is fused with the chain: that direction comes from the chain, the
+#: others from the pair (issue 35: degeneracy as information, not as a veto).
+WEAK_AXIS_SIGMA_M = 10.0
+#: The refusal kinds the chain can settle (free space and divergence say the pose is wrong).
+CHAIN_SETTLES = ("overlap", "degenerate", "ambiguous")
 
 
 class ScanRejected(ValueError):
@@ -338,6 +354,10 @@ class PairStep:
         relative_cov: (6, 6) its covariance (ROS order, the target's base frame).
         chain_distance: squared Mahalanobis distance of the pair result from the tracked chain
             (NaN where not checked: a source tracking had not verified, refine none).
+        from_chain: the verifier refused the pair as one the scans alone cannot tell (its
+            ``refine`` kind: overlap, degenerate, ambiguous); it agreed with the tracked chain,
+            and the published pose is the two fused (its weakest direction from the chain),
+            with the fused covariance. "" for a pair verified on its own.
         reanchored: tracking had lost the source scan; it resumed from the pose this pair
             gave it.
         estimate: the lane's ``PairEstimate`` (network levels, seed, score, timings).
@@ -355,6 +375,7 @@ class PairStep:
     relative: Optional[np.ndarray] = None
     relative_cov: Optional[np.ndarray] = None
     chain_distance: float = float("nan")
+    from_chain: str = ""
     reanchored: bool = False
     estimate: Any = None
 
@@ -465,9 +486,10 @@ class Odometry:
             are turned by it); a number (degrees) sets it; "off" turns nothing.
             :meth:`reset` measures it again.
         heading_config: when "auto" decides (``heading.HeadingConfig``).
-        chain_gate: a verified network pair farther than this (squared Mahalanobis, 6 dof)
-            from the tracked chain between its scans is not published as verified; None (the
-            default) publishes it and counts it when it is farther than :data:`CHAIN_GATE`.
+        chain_gate: a network pair farther than this (squared Mahalanobis, 6 dof) from the
+            tracked chain between its scans is not published as verified (default
+            :data:`CHAIN_GATE`); None publishes it anyway and only counts it. It also bounds
+            the fusion of a pair the verifier could not settle alone (:meth:`apply`).
 
     Outages (rejected scans): the published pose is the constant-velocity extrapolation from
     the last verified scan for up to ``max_prior_gap_s``, then held there: it never moves back
@@ -508,7 +530,7 @@ class Odometry:
                  unknown_speed: Sequence[float] = (20.0, 1.0),
                  deskew: bool = True, deskew_passes: int = 1, level: bool = True,
                  heading: Any = "auto", heading_config: HeadingConfig = HeadingConfig(),
-                 chain_gate: Optional[float] = None):
+                 chain_gate: Optional[float] = CHAIN_GATE):
         if hasattr(pipeline, "admit") and hasattr(pipeline, "register"):
             if prepare is not None:
                 raise ValueError("prepare is for plain register functions; a pipeline admits "
@@ -678,6 +700,7 @@ class Odometry:
         self.n_pairs = 0              # network-lane answers applied
         self.n_pairs_accepted = 0     # ... published as verified relative poses
         self.n_pairs_inconsistent = 0  # ... verified by GICP, beyond CHAIN_GATE from tracking
+        self.n_pairs_from_chain = 0   # ... refused alone, settled with the tracked chain
         self.n_pairs_reanchored = 0   # ... that re-anchored tracking
         self.map.clear()
 
@@ -1048,13 +1071,23 @@ class Odometry:
         """The network lane's answer to ``job`` -> what to publish (None when the job is from
         before a reset).
 
-        A pair GICP did not verify is not published. A verified pair whose source tracking
-        verified is compared with the tracked chain between the two scans (``chain_distance``,
-        squared Mahalanobis under both covariances): farther than :data:`CHAIN_GATE` it is
-        counted in ``n_pairs_inconsistent``, and with ``chain_gate`` set, farther than that it
-        is not published. A verified pair whose source tracking had lost, while tracking has
-        verified nothing newer since, re-anchors tracking at the source (its pose: the
-        target's times the pair's motion).
+        Where tracking verified both scans, the tracked chain between them (``job.prior``,
+        its covariance floored by :data:`CHAIN_DRIFT`) checks the pair (issue 35):
+
+        - a pair GICP verified is compared with it (``chain_distance``, squared Mahalanobis
+          under both covariances): farther than :data:`CHAIN_GATE` it is counted in
+          ``n_pairs_inconsistent`` and, with ``chain_gate`` set (the default), not published;
+        - a pair GICP refused because the scans alone cannot tell it (``refine`` kinds
+          overlap, degenerate, ambiguous: a straight road seen sparsely, a corridor) is fused
+          with the chain, its weakest direction given :data:`WEAK_AXIS_SIGMA_M`: when the two
+          agree within ``chain_gate`` it is published with the fused pose and covariance
+          (``from_chain``, ``n_pairs_from_chain``), else not;
+        - any other refused pair (free space, divergence) is not published.
+
+        Without a verified chain (the source's pose a prediction), a refused pair is not
+        published and a verified one is not checked. A verified pair whose source tracking
+        had lost, while tracking has verified nothing newer since, re-anchors tracking at the
+        source (its pose: the target's times the pair's motion).
         """
         if job.epoch != self.epoch:
             return None
@@ -1066,26 +1099,41 @@ class Odometry:
         step = PairStep(tgt.index, src.index, tgt.stamp_ns, src.stamp_ns, src.frame_id,
                         accepted=bool(estimate.accepted) and not problem, verified=verified,
                         reason=problem or estimate.reason or "", estimate=estimate)
+        chain = verified and src.verified and job.prior_cov is not None
+        Q = self.chain_covariance(job) if chain else None
+        gate = self.chain_gate if self.chain_gate is not None else CHAIN_GATE
         if not step.accepted:
-            step.reason = step.reason or "rejected"
-            return step
-        cov = (self.relative_fallback if estimate.covariance is None
-               else floor_covariance(estimate.covariance, self.relative_floor))
-        if verified and src.verified and job.prior_cov is not None:
-            d = pose_difference(T, job.prior)
-            S = cov + job.prior_cov
-            try:
-                step.chain_distance = float(d @ np.linalg.solve(S, d))
-            except np.linalg.LinAlgError:
-                step.chain_distance = float("inf")
-            if not step.chain_distance <= CHAIN_GATE:
-                self.n_pairs_inconsistent += 1
-            if self.chain_gate is not None and not step.chain_distance <= self.chain_gate:
-                step.accepted = False
-                step.reason = (f"disagrees with the tracked chain between the scans (squared "
-                               f"Mahalanobis distance {step.chain_distance:.1f} > "
-                               f"{self.chain_gate:g})")
+            kind = getattr(estimate, "kind", "")
+            if not (chain and not problem and kind in CHAIN_SETTLES):
+                step.reason = step.reason or "rejected"
                 return step
+            P = self._weak_axis_covariance(estimate)
+            T_f, cov_f, d2 = fuse_with_chain(T, P, np.asarray(job.prior, np.float64), Q)
+            step.chain_distance = d2
+            if not d2 <= gate:
+                step.reason = (f"{step.reason}; the tracked chain does not settle it "
+                               f"(squared Mahalanobis distance {d2:.1f} > {gate:g})")
+                return step
+            step.accepted, step.reason, step.from_chain = True, "", kind
+            T, cov = T_f, floor_covariance(cov_f, self.relative_floor)
+            self.n_pairs_from_chain += 1
+        else:
+            cov = (self.relative_fallback if estimate.covariance is None
+                   else floor_covariance(estimate.covariance, self.relative_floor))
+            if chain:
+                d = pose_difference(T, job.prior)
+                try:
+                    step.chain_distance = float(d @ np.linalg.solve(cov + Q, d))
+                except np.linalg.LinAlgError:
+                    step.chain_distance = float("inf")
+                if not step.chain_distance <= CHAIN_GATE:
+                    self.n_pairs_inconsistent += 1
+                if self.chain_gate is not None and not step.chain_distance <= self.chain_gate:
+                    step.accepted = False
+                    step.reason = (f"disagrees with the tracked chain between the scans "
+                                   f"(squared Mahalanobis distance {step.chain_distance:.1f} > "
+                                   f"{self.chain_gate:g})")
+                    return step
         last = self._last
         if verified and not src.verified and tgt.verified and last is not None \
                 and src.index > last.index and any(f is src for f in self._recent):
@@ -1103,6 +1151,37 @@ class Odometry:
             self._pair_velocity = (se3_log(T) / dt, src.stamp_ns)
         self.n_pairs_accepted += 1
         return step
+
+    def chain_covariance(self, job: PairJob) -> np.ndarray:
+        """(6, 6) the covariance of ``job.prior`` (the tracked chain between the pair's scans)
+        for checking the pair: the chain's own, floored by :data:`CHAIN_DRIFT` and
+        :data:`CHAIN_DRIFT_DEG_PER_M` times the path length between the two scans."""
+        L = self.path_length(job.target, job.source)
+        st = CHAIN_DRIFT * L
+        sr = math.radians(CHAIN_DRIFT_DEG_PER_M) * L
+        return floor_covariance(np.asarray(job.prior_cov, dtype=np.float64),
+                                (st * st,) * 3 + (sr * sr,) * 3)
+
+    def path_length(self, a: Frame, b: Frame) -> float:
+        """Metres tracked from frame ``a`` to the later frame ``b`` (the straight distance
+        where the frames between them are no longer held)."""
+        frames = [f for f in self._recent if a.index <= f.index <= b.index]
+        if not frames or frames[0] is not a or frames[-1] is not b:
+            frames = [a, b]
+        pos = np.array([f.pose_lidar[:3, 3] for f in frames])
+        return float(np.linalg.norm(np.diff(pos, axis=0), axis=1).sum())
+
+    def _weak_axis_covariance(self, estimate: Any) -> np.ndarray:
+        """(6, 6) a refused pair's covariance for the fusion with the chain: the Hessian's
+        (or the fallback where it is singular), floored, plus WEAK_AXIS_SIGMA_M^2 along its
+        weakest translation direction (all three where that direction is unknown)."""
+        cov = getattr(estimate, "refused_covariance", None)
+        P = (self.relative_fallback.copy() if cov is None
+             else floor_covariance(np.asarray(cov, dtype=np.float64), self.relative_floor))
+        w = getattr(estimate, "weak_axis", None)
+        W = (np.eye(3) if w is None else np.outer(w, w) / max(float(np.dot(w, w)), 1e-12))
+        P[:3, :3] += WEAK_AXIS_SIGMA_M ** 2 * W
+        return P
 
     def _reanchor(self, src: Frame, tgt: Frame, T: np.ndarray, cov: np.ndarray) -> None:
         """Tracking resumes from ``src`` at the pose the verified pair gives it."""
@@ -1145,6 +1224,23 @@ class Odometry:
         self.pose_cov = frame.pose_cov if frame.verified else self.pose_cov
         self.last_step = step
         return step
+
+
+def fuse_with_chain(T: np.ndarray, P: np.ndarray, C: np.ndarray, Q: np.ndarray
+                    ) -> Tuple[np.ndarray, np.ndarray, float]:
+    """Fuse a pair estimate T (4, 4; covariance P (6, 6)) with the tracked chain C (4, 4;
+    covariance Q), both T_ts with perturbations in the target frame (``geometry.perturb``)
+    -> (the fused T_ts, its covariance (P^-1 + Q^-1)^-1, the squared Mahalanobis distance
+    d^T (P + Q)^-1 d of d = T - C). Linearised at C (the two are close when they agree)."""
+    d = pose_difference(T, C)
+    try:
+        Pi, Qi = np.linalg.inv(P), np.linalg.inv(Q)
+        cov = np.linalg.inv(Pi + Qi)
+        d2 = float(d @ np.linalg.solve(P + Q, d))
+    except np.linalg.LinAlgError:
+        return T, P, float("inf")
+    cov = 0.5 * (cov + cov.T)
+    return orthonormalize(perturb(C, cov @ Pi @ d)), cov, d2
 
 
 def _to_stamp(scan: Scan) -> np.ndarray:

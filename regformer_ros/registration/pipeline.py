@@ -147,6 +147,12 @@ class PairEstimate:
             pose head and refinement levels).
         refine: the full ``refine.RefineResult`` (None with refine "none").
         extra: whatever a custom registration function returned (``FunctionPipeline``).
+        kind: what refused it (``refine.REFUSAL_KINDS``; "" when accepted).
+        refused_covariance: (6, 6) the Hessian's covariance of the refused estimate (target
+            frame, as ``covariance``), None when accepted or singular: what odometry fuses
+            with the tracked chain when the refusal says the scans alone cannot tell.
+        weak_axis: (3,) unit vector in the target frame, the least constrained translation
+            direction of the selected estimate's inlier surface (None without one).
     """
 
     transform: np.ndarray
@@ -162,6 +168,9 @@ class PairEstimate:
     refine: Optional[RefineResult] = None
     extra: Any = None
     network_split: Dict[str, float] = field(default_factory=dict)
+    kind: str = ""
+    refused_covariance: Optional[np.ndarray] = None
+    weak_axis: Optional[np.ndarray] = None
 
     @property
     def elapsed_ms(self) -> float:
@@ -399,9 +408,16 @@ class RegistrationPipeline:
                  pre_ms: float, split: Dict[str, float]) -> PairEstimate:
         res = self.refiner.refine(source.geometry, target.geometry, seeds)
         best = res.best
+        weak = None
+        if best is not None and best.weakest is not None:     # source frame -> target frame
+            weak = np.asarray(best.transform, dtype=np.float64)[:3, :3] @ best.weakest
         return PairEstimate(res.transform, res.accepted, res.reason, res.covariance, levels,
                             best.seed_name if best else "", best.structure_inliers if best
-                            else 0.0, net_ms, pre_ms, res.ms, res, network_split=split)
+                            else 0.0, net_ms, pre_ms, res.ms, res, network_split=split,
+                            kind=res.kind,
+                            refused_covariance=(best.covariance if best is not None
+                                                and not res.accepted else None),
+                            weak_axis=weak)
 
     def verify(self, source: Scan, target: Scan, T: np.ndarray) -> str:
         """Why T_ts (4, 4) would be rejected as this pair's estimate ("" when it passes): the

@@ -435,6 +435,7 @@ class RefineResult:
         covariance: (6, 6) ROS-order covariance (target frame), None when rejected or singular.
         best: the selected Candidate (None when no seed survived).
         ms: refinement time (coarse + fine + verification), milliseconds, preprocessing excluded.
+        kind: what refused it (``REFUSAL_KINDS``; "" when accepted).
     """
 
     transform: np.ndarray
@@ -443,6 +444,18 @@ class RefineResult:
     covariance: Optional[np.ndarray]
     best: Optional[Candidate]
     ms: float
+    kind: str = ""
+
+
+#: What refused a pair (``RefineResult.kind``): "overlap" (too little structure seen from
+#: both scans, or too few of it within the inlier distance), "free_space" (structure where
+#: the other scan saw through: inconsistent), "degenerate" (consistent, but the surface
+#: leaves a direction weakly constrained, or the covariance is unbounded), "ambiguous"
+#: (a pose slid along that direction scores higher), "diverged" (no seed converged).
+#: Only free_space and diverged say the pose is wrong; overlap, degenerate and ambiguous say
+#: the scans cannot tell it alone (odometry takes the weak direction from the tracked chain:
+#: ``Odometry.apply``).
+REFUSAL_KINDS = ("overlap", "free_space", "degenerate", "ambiguous", "diverged")
 
 
 def _need_sg():
@@ -779,24 +792,26 @@ class GeometricRefiner:
         if not kept:
             return RefineResult(np.eye(4), False, f"no overlap: under every seed fewer than "
                                 f"{c.min_seed_overlap:.0%} of the points have a neighbour "
-                                f"within {c.coarse_max_corr:g} m", None, None, ms())
+                                f"within {c.coarse_max_corr:g} m", None, None, ms(),
+                                kind="diverged")
         coarse = self._coarse_stage(source, target, kept, memo)
         cands = self._fine_stage(source, target, coarse, memo)
         if not cands:
             return RefineResult(np.eye(4), False, "GICP diverged from every seed", None, None,
-                                ms())
+                                ms(), kind="diverged")
         # highest structure inlier fraction wins; seed order (stable sort) breaks exact ties
         cands.sort(key=lambda x: -x.structure_inliers)
         best = cands[0]
-        reason = self.reject_reason(best)
+        reason, kind = self.reject_kind(best)
         if not reason and c.max_slide_gain < 1.0 and best.constraint_share < c.slide_check_share:
             best.slide_gain, off = self.slide_gain(source, target, best.transform,
                                                    best.weakest)
             if best.slide_gain > c.max_slide_gain:
                 reason = (f"ambiguous along its weakest direction (slid {off:+.2f} m it scores "
                           f"{best.slide_gain:+.2f} higher)")
+                kind = "ambiguous"
         return RefineResult(best.transform, not reason, reason,
-                            None if reason else best.covariance, best, ms())
+                            None if reason else best.covariance, best, ms(), kind=kind)
 
     def _seed_overlap(self, source: GeoCloud, target: GeoCloud, seed: _Seed,
                       memo: Dict[Tuple[str, int], Any]) -> float:
@@ -922,35 +937,44 @@ class GeometricRefiner:
     def reject_reason(self, cand: Candidate, covariance: bool = True) -> str:
         """Why ``cand`` cannot be accepted ("" when it can); ``covariance`` False skips the
         covariance checks."""
+        return self.reject_kind(cand, covariance)[0]
+
+    def reject_kind(self, cand: Candidate, covariance: bool = True) -> Tuple[str, str]:
+        """-> (why ``cand`` cannot be accepted, which of ``REFUSAL_KINDS`` that is); ("", "")
+        when it can. ``covariance`` False skips the covariance checks."""
         c = self.cfg
         if cand.n_structure < c.min_structure_points:
             return (f"too little structure overlaps ({cand.n_structure} points < "
-                    f"{c.min_structure_points})")
+                    f"{c.min_structure_points})"), "overlap"
         if cand.structure_inliers < c.min_structure_inliers:
             return (f"structure inlier fraction {cand.structure_inliers:.2f} < "
-                    f"{c.min_structure_inliers:.2f}")
+                    f"{c.min_structure_inliers:.2f}"), "overlap"
         if cand.free_space > c.max_free_space:
             return (f"inconsistent with free space ({cand.free_space:.0%} of the structure "
-                    f"lies where the other scan saw through > {c.max_free_space:.0%})")
+                    f"lies where the other scan saw through > {c.max_free_space:.0%})"
+                    ), "free_space"
         if cand.constraint < c.min_constraint and cand.constraint_share < c.area_waiver_share:
             return (f"degenerate alignment (only {cand.constraint:.1f} m^2 of surface constrain "
                     f"the weakest direction < {c.min_constraint:g}, "
-                    f"{cand.constraint_share:.1%} of it < {c.area_waiver_share:.0%})")
+                    f"{cand.constraint_share:.1%} of it < {c.area_waiver_share:.0%})"
+                    ), "degenerate"
         if cand.constraint_share < c.min_constraint_share:
             return (f"degenerate alignment (only {cand.constraint_share:.1%} of the inlier "
-                    f"surface faces the weakest direction < {c.min_constraint_share:.0%})")
+                    f"surface faces the weakest direction < {c.min_constraint_share:.0%})"
+                    ), "degenerate"
         if not covariance:
-            return ""
+            return "", ""
         if cand.covariance is None:
-            return "degenerate alignment (singular Hessian)"
+            return "degenerate alignment (singular Hessian)", "degenerate"
         w = np.linalg.eigvalsh(cand.covariance[:3, :3])
         if math.sqrt(max(w.max(), 0.0)) > c.max_sigma_m:
-            return f"degenerate alignment (translation sigma {math.sqrt(w.max()):.2f} m)"
+            return (f"degenerate alignment (translation sigma {math.sqrt(w.max()):.2f} m)",
+                    "degenerate")
         wr = np.linalg.eigvalsh(cand.covariance[3:, 3:])
         if math.degrees(math.sqrt(max(wr.max(), 0.0))) > c.max_sigma_deg:
             return (f"degenerate alignment (rotation sigma "
-                    f"{math.degrees(math.sqrt(wr.max())):.2f} deg)")
-        return ""
+                    f"{math.degrees(math.sqrt(wr.max())):.2f} deg)"), "degenerate"
+        return "", ""
 
 
 @dataclass
