@@ -26,8 +26,9 @@ sys.path.insert(0, str(REPO))
 
 
 def run(seq, gap: int, weights: str, sensor):
-    from regformer_ros.geometry import invert_transform
+    from regformer_ros.geometry import invert_transform, rotation_angle_deg
     from regformer_ros.odometry.lanes import NetworkLane
+    from regformer_ros.protocol import WRONG_POSE_DEG, WRONG_POSE_M
     from regformer_ros.odometry.odometry import Odometry
     from regformer_ros.odometry.runner import kitti_frames, run_odometry
     from regformer_ros.registration.pipeline import RegistrationPipeline
@@ -61,13 +62,19 @@ def run(seq, gap: int, weights: str, sensor):
         # registration frames -> stamps: compare in the frames the pair and chain live in
         from regformer_ros.odometry.odometry import _to_stamp
         left, right = invert_transform(_to_stamp(job.target.scan)), _to_stamp(job.source.scan)
-        T = left @ np.asarray(est.transform) @ right
+        T = (step.relative_lidar if step.accepted else left @ np.asarray(est.transform) @ right)
         C = left @ np.asarray(job.prior) @ right
         u = G[:3, 3] / max(np.linalg.norm(G[:3, 3]), 1e-9)
         ep, ec = T[:3, 3] - G[:3, 3], C[:3, 3] - G[:3, 3]
         cov = None if est.covariance is None else np.asarray(est.covariance)
         out.append(dict(
             target=i, source=j, accepted=bool(step.accepted), reason=step.reason,
+            from_chain=step.from_chain, kind=getattr(est, "kind", ""),
+            wrong=bool(np.linalg.norm((T if step.accepted else np.asarray(est.transform))[:3, 3]
+                                      - G[:3, 3]) >= WRONG_POSE_M
+                       or rotation_angle_deg(invert_transform(G) @ (
+                           T if step.accepted else np.asarray(est.transform)))
+                       >= WRONG_POSE_DEG),
             pipeline_reason=est.reason or "", motion_m=float(np.linalg.norm(G[:3, 3])),
             pair_err_m=float(np.linalg.norm(ep)), pair_along_m=float(ep @ u),
             chain_err_m=float(np.linalg.norm(ec)), chain_along_m=float(ec @ u),
@@ -82,12 +89,22 @@ def run(seq, gap: int, weights: str, sensor):
 
 
 def summary(rows, gap):
+    """Prints the pairs of exactly ``gap`` (odometry's first scans pair at shorter gaps);
+    -> the protocol's counts: RR (published and right, of all pairs), FR (not published
+    but the pipeline's estimate right), FA (published and wrong), pairs fused with the
+    chain."""
+    rows = [r for r in rows if r["source"] - r["target"] == gap]
     acc = [r for r in rows if r["accepted"]]
     ref_ = [r for r in rows if not r["accepted"]]
+    counts = dict(pairs=len(rows), rr=sum(not r["wrong"] for r in acc) / max(len(rows), 1),
+                  fr=sum(not r["wrong"] for r in ref_), fa=sum(r["wrong"] for r in acc),
+                  from_chain=sum(bool(r["from_chain"]) for r in acc),
+                  refused=len(ref_))
+    print(f"gap {gap}: " + ", ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}"
+                                     for k, v in counts.items()))
     def m(key, rs):
         v = [r[key] for r in rs if r[key] is not None and np.isfinite(r[key])]
         return f"{np.mean(v):+.4f}" if v else "-"
-    print(f"gap {gap}: {len(rows)} pairs, {len(acc)} accepted, {len(ref_)} refused")
     print(f"  accepted: pair err {m('pair_err_m', acc)} along {m('pair_along_m', acc)}; "
           f"chain err {m('chain_err_m', acc)} along {m('chain_along_m', acc)}; "
           f"pair sigma along {m('pair_sigma_along_m', acc)}, chain {m('chain_sigma_along_m', acc)}")
@@ -97,7 +114,8 @@ def summary(rows, gap):
               f"{np.percentile(d, 90):.2f}, max {d.max():.1f}; > 22.46: {(d > 22.46).sum()}")
     for r in ref_:
         print(f"  refused ({r['target']}, {r['source']}): pair err {r['pair_err_m']:.3f} "
-              f"chain err {r['chain_err_m']:.3f}: {r['reason'][:90]}")
+              f"chain err {r['chain_err_m']:.3f}: {r['reason'][:110]}")
+    return counts
 
 
 def main(argv=None) -> int:
@@ -119,8 +137,7 @@ def main(argv=None) -> int:
     res = {}
     for g in args.gaps:
         rows = run(seq, g, args.weights, sensor)
-        summary(rows, g)
-        res[str(g)] = rows
+        res[str(g)] = {"summary": summary(rows, g), "pairs": rows}
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=0) + "\n")
     return 0

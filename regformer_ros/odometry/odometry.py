@@ -107,6 +107,12 @@ CHAIN_GATE = 22.46
 #: odometry benchmark's translation and rotation errors of LiDAR odometry).
 CHAIN_DRIFT = 0.01
 CHAIN_DRIFT_DEG_PER_M = 0.01
+#: ... and the check adds a floor for what two registrations of real scans disagree by
+#: whatever their covariances say (sigma per axis: 5 cm, 0.2 deg; the real HDL-32E drive's
+#: two references disagree by 5 cm at gap 1; without it the check refused 8 of 96 right
+#: gap-1 pairs there, docs/verification/chain.md): a bias of decimetres is still refused
+CHAIN_CHECK_FLOOR_M = 0.05
+CHAIN_CHECK_FLOOR_DEG = 0.2
 #: A pair the verifier refused because the scans alone cannot tell it (``refine``'s kinds
 #: overlap, degenerate, ambiguous) gets this sigma (m) along its weakest translation
 #: direction before it is fused with the chain: that direction comes from the chain, the
@@ -1101,6 +1107,8 @@ class Odometry:
                         reason=problem or estimate.reason or "", estimate=estimate)
         chain = verified and src.verified and job.prior_cov is not None
         Q = self.chain_covariance(job) if chain else None
+        floor = np.diag([CHAIN_CHECK_FLOOR_M ** 2] * 3
+                        + [math.radians(CHAIN_CHECK_FLOOR_DEG) ** 2] * 3)
         gate = self.chain_gate if self.chain_gate is not None else CHAIN_GATE
         if not step.accepted:
             kind = getattr(estimate, "kind", "")
@@ -1108,7 +1116,8 @@ class Odometry:
                 step.reason = step.reason or "rejected"
                 return step
             P = self._weak_axis_covariance(estimate)
-            T_f, cov_f, d2 = fuse_with_chain(T, P, np.asarray(job.prior, np.float64), Q)
+            T_f, cov_f, d2 = fuse_with_chain(T, P, np.asarray(job.prior, np.float64), Q,
+                                             check_floor=floor)
             step.chain_distance = d2
             if not d2 <= gate:
                 step.reason = (f"{step.reason}; the tracked chain does not settle it "
@@ -1123,7 +1132,7 @@ class Odometry:
             if chain:
                 d = pose_difference(T, job.prior)
                 try:
-                    step.chain_distance = float(d @ np.linalg.solve(cov + Q, d))
+                    step.chain_distance = float(d @ np.linalg.solve(cov + Q + floor, d))
                 except np.linalg.LinAlgError:
                     step.chain_distance = float("inf")
                 if not step.chain_distance <= CHAIN_GATE:
@@ -1226,17 +1235,20 @@ class Odometry:
         return step
 
 
-def fuse_with_chain(T: np.ndarray, P: np.ndarray, C: np.ndarray, Q: np.ndarray
+def fuse_with_chain(T: np.ndarray, P: np.ndarray, C: np.ndarray, Q: np.ndarray,
+                    check_floor: Optional[np.ndarray] = None
                     ) -> Tuple[np.ndarray, np.ndarray, float]:
     """Fuse a pair estimate T (4, 4; covariance P (6, 6)) with the tracked chain C (4, 4;
     covariance Q), both T_ts with perturbations in the target frame (``geometry.perturb``)
     -> (the fused T_ts, its covariance (P^-1 + Q^-1)^-1, the squared Mahalanobis distance
-    d^T (P + Q)^-1 d of d = T - C). Linearised at C (the two are close when they agree)."""
+    d^T (P + Q + check_floor)^-1 d of d = T - C). Linearised at C (the two are close when
+    they agree)."""
     d = pose_difference(T, C)
     try:
         Pi, Qi = np.linalg.inv(P), np.linalg.inv(Q)
         cov = np.linalg.inv(Pi + Qi)
-        d2 = float(d @ np.linalg.solve(P + Q, d))
+        d2 = float(d @ np.linalg.solve(P + Q + (0.0 if check_floor is None else check_floor),
+                                       d))
     except np.linalg.LinAlgError:
         return T, P, float("inf")
     cov = 0.5 * (cov + cov.T)
