@@ -89,11 +89,12 @@ def run(seq, gap: int, weights: str, sensor):
 
 
 def summary(rows, gap):
-    """Prints the pairs of exactly ``gap`` (odometry's first scans pair at shorter gaps);
+    """Prints the pairs of ``gap`` or more scans (odometry's first scans pair at shorter gaps;
+    a pair spans more than ``gap`` scans where tracking refused some between them);
     -> the protocol's counts: RR (published and right, of all pairs), FR (not published
     but the pipeline's estimate right), FA (published and wrong), pairs fused with the
     chain."""
-    rows = [r for r in rows if r["source"] - r["target"] == gap]
+    rows = [r for r in rows if r["source"] - r["target"] >= gap]
     acc = [r for r in rows if r["accepted"]]
     ref_ = [r for r in rows if not r["accepted"]]
     counts = dict(pairs=len(rows), rr=sum(not r["wrong"] for r in acc) / max(len(rows), 1),

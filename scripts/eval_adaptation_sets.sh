@@ -7,14 +7,15 @@
 #   .cache/sim_fresh_F --seq 0N --seed F+N-1 --frames 100 --scene random --randomize), gap 10;
 #   the six real KITTI scans (benchmarks/real_kitti_check.py, gap 1).
 # Writes docs/adaptation/eval/<set>_TAG.{txt,json} and prints the level-0 rows.
-# Usage: bash scripts/eval_adaptation_sets.sh WEIGHTS TAG [HELDOUT]
+#   FRESH="9811 9821 9831" picks other fresh sets (made the same way) instead.
+# Usage: [FRESH="F1 F2 .."] bash scripts/eval_adaptation_sets.sh WEIGHTS TAG [HELDOUT]
 set -euo pipefail
 cd "$(dirname "$0")/.."
-if [ $# -lt 2 ]; then sed -n 2,10p "$0" | sed 's/^# \{0,1\}//'; exit 2; fi
+if [ $# -lt 2 ]; then sed -n 2,12p "$0" | sed 's/^# \{0,1\}//'; exit 2; fi
 W=$1; T=$2; H=${3:-.cache/adapt_joint_rehearse6_kitti/heldout}
 E=docs/adaptation/eval; R=.venv/bin/regformer
 mkdir -p $E
-for F in 8411 8421 8701 8711; do
+for F in ${FRESH:-8411 8421 8701 8711}; do
   for n in 1 2 3 4; do
     [ -f .cache/sim_fresh_$F/poses/0$n.txt ] || $R simulate .cache/sim_fresh_$F --seq 0$n \
       --seed $((F + n - 1)) --frames 100 --scene random --randomize --quiet

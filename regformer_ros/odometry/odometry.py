@@ -118,6 +118,14 @@ CHAIN_CHECK_FLOOR_DEG = 0.2
 #: direction before it is fused with the chain: that direction comes from the chain, the
 #: others from the pair (issue 35: degeneracy as information, not as a veto).
 WEAK_AXIS_SIGMA_M = 10.0
+#: A tracking step verified with a weakly constrained direction (the verifier's
+#: ``constraint_share`` under TRACK_WEAK_SHARE, twice its refusal bound) gets variance
+#: (TRACK_WEAK_SIGMA_PER_M x its motion)^2 added along that direction: the VGICP Hessian
+#: does not see the degeneracy the verifier measures (on a sparse straight road the chain
+#: slid 1 m along it in 10 scans with a 5 cm sigma: docs/verification/chain.md), and the
+#: chain check and fusion need the chain's covariance honest there.
+TRACK_WEAK_SHARE = 0.06
+TRACK_WEAK_SIGMA_PER_M = 0.1
 #: The refusal kinds the chain can settle (free space and divergence say the pose is wrong).
 CHAIN_SETTLES = ("overlap", "degenerate", "ambiguous")
 
@@ -874,6 +882,8 @@ class Odometry:
             score = cand.structure_inliers
             if cov is None and not reason:
                 reason = "degenerate alignment (singular Hessian)"
+            if not reason:
+                cov = weak_direction_covariance(cov, T, cand)
         ms = (time.perf_counter() - t0) * 1e3 - pre_ms
         return _Track(last, T, not reason, reason, cov, ms, pre_ms, score)
 
@@ -1233,6 +1243,24 @@ class Odometry:
         self.pose_cov = frame.pose_cov if frame.verified else self.pose_cov
         self.last_step = step
         return step
+
+
+def weak_direction_covariance(cov: np.ndarray, T: np.ndarray, cand: Any) -> np.ndarray:
+    """A verified tracking step's covariance (6, 6, target frame) with
+    (TRACK_WEAK_SIGMA_PER_M x |t|)^2 added along its weakest translation direction when the
+    verifier found that direction weakly constrained (``cand.constraint_share`` under
+    :data:`TRACK_WEAK_SHARE`; ``cand.weakest`` in the source frame, turned by T (4, 4) into
+    the target's); unchanged otherwise."""
+    w = getattr(cand, "weakest", None)
+    share = float(getattr(cand, "constraint_share", 1.0))
+    if w is None or not share < TRACK_WEAK_SHARE:
+        return cov
+    u = np.asarray(T, dtype=np.float64)[:3, :3] @ np.asarray(w, dtype=np.float64)
+    u = u / max(float(np.linalg.norm(u)), 1e-12)
+    sigma = TRACK_WEAK_SIGMA_PER_M * float(np.linalg.norm(np.asarray(T)[:3, 3]))
+    out = np.array(cov, dtype=np.float64)
+    out[:3, :3] += sigma * sigma * np.outer(u, u)
+    return out
 
 
 def fuse_with_chain(T: np.ndarray, P: np.ndarray, C: np.ndarray, Q: np.ndarray,
