@@ -73,6 +73,7 @@ from ..geometry import (check_transform, compose_covariance, conjugate_covarianc
                         invert_transform, orthonormalize, perturb, pose_difference, se3_exp,
                         se3_log,
                         twist_from_relative)
+from ..protocol import WRONG_POSE_DEG, WRONG_POSE_M
 from ..registration.pipeline import FunctionPipeline, PairEstimate, Scan
 
 __all__ = [
@@ -126,6 +127,12 @@ WEAK_AXIS_SIGMA_M = 10.0
 #: chain check and fusion need the chain's covariance honest there.
 TRACK_WEAK_SHARE = 0.06
 TRACK_WEAK_SIGMA_PER_M = 0.1
+#: A pair fused with the chain is published only where the fusion pins it: translation sigma
+#: (largest) at most a third of ``protocol.WRONG_POSE_M`` (so that 3 sigma stays a right
+#: pose), rotation sigma a third of ``WRONG_POSE_DEG``; a chain that drifted along a long
+#: degenerate stretch (its own sigma 0.3 m) settles nothing.
+FUSED_MAX_SIGMA_M = WRONG_POSE_M / 3
+FUSED_MAX_SIGMA_DEG = WRONG_POSE_DEG / 3
 #: The refusal kinds the chain can settle (free space and divergence say the pose is wrong).
 CHAIN_SETTLES = ("overlap", "degenerate", "ambiguous")
 
@@ -1163,6 +1170,14 @@ class Odometry:
             if not d2 <= gate:
                 step.reason = (f"{step.reason}; the tracked chain does not settle it "
                                f"(squared Mahalanobis distance {d2:.1f} > {gate:g})")
+                return step
+            st = math.sqrt(max(float(np.linalg.eigvalsh(cov_f[:3, :3]).max()), 0.0))
+            sr = math.degrees(math.sqrt(max(float(np.linalg.eigvalsh(cov_f[3:, 3:]).max()),
+                                            0.0)))
+            if st > FUSED_MAX_SIGMA_M or sr > FUSED_MAX_SIGMA_DEG:
+                step.reason = (f"{step.reason}; fused with the tracked chain it is still "
+                               f"uncertain (sigma {st:.2f} m, {sr:.2f} deg > "
+                               f"{FUSED_MAX_SIGMA_M:.2f} m, {FUSED_MAX_SIGMA_DEG:.2f} deg)")
                 return step
             step.accepted, step.reason, step.from_chain = True, "", kind
             T, cov = T_f, floor_covariance(cov_f, self.relative_floor)
