@@ -17,6 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from regformer_ros.cli.main import add_pipeline_arguments, load_pipeline  # noqa: E402
 from regformer_ros.data.kitti import KittiSequence, read_reference_increments  # noqa: E402
 from regformer_ros.geometry import rotation_angle_deg  # noqa: E402
+from regformer_ros.odometry.lanes import NetworkLane  # noqa: E402
 from regformer_ros.odometry.odometry import Odometry  # noqa: E402
 
 
@@ -36,17 +37,20 @@ def main(argv=None) -> int:
     ref = read_reference_increments(Path(args.root) / "reference_increments.txt")
     pipe = load_pipeline(args)
     odo = Odometry(pipe, gap=1)
+    lane = NetworkLane(pipe)        # every pair through the network lane (network every_pair)
     print(f"pipeline: {pipe.describe()}")
     print(f"{'pair':>6} {'network m':>10} {'deg':>7} {'pipeline m':>11} {'deg':>7} {'accepted':>9} "
           f"{'sigma x m':>10}")
     worst = [0.0, 0.0]
     net = []
     for i in range(len(seq)):
-        s = odo.process(seq.scan(i), int(seq.times[i] * 1e9) + 1, "velodyne")
-        if s.target_index is None:
+        step = odo.process(seq.scan(i), int(seq.times[i] * 1e9) + 1, "velodyne")
+        if step.job is None:
             continue
+        est = lane.register(step.job)
+        s = odo.apply(step.job, est)
         R = ref[(i - 1, i)]
-        en = err(s.estimate.levels[-1], R)
+        en = err(est.levels[-1], R)
         net.append(en)
         ep = err(s.relative_lidar, R) if s.accepted else (float("nan"), float("nan"))
         worst = [max(worst[0], ep[0]), max(worst[1], ep[1])]
