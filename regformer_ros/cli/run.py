@@ -242,8 +242,7 @@ def run(args) -> int:
     tm = rec.track_ms[1:] if len(rec.track_ms) > 1 else rec.track_ms
     print(f"tracking: {len(rec.poses)} scans, median {np.median(tm):.1f} ms per scan; verified "
           f"{int(rec.verified.sum())}, rejected {len(rec.rejected)} (published as predictions "
-          f"with inflated covariance); {odo.n_steps_degenerate} verified with their weakly "
-          f"constrained direction from the prediction; re-anchored {rec.reanchored} times at a candidate "
+          f"with inflated covariance); re-anchored {rec.reanchored} times at a candidate "
           f"anchor, {rec.pair_reanchored} times by a network pair")
     if lane is not None:
         ms = rec.reg_ms

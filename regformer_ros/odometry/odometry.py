@@ -717,7 +717,6 @@ class Odometry:
         # the last verified step's covariance: a rejected scan inflates it
         self._last_step_cov = np.diag(self.relative_floor)
         self.n_rejected = 0           # scans tracking rejected
-        self.n_steps_degenerate = 0   # ... verified with the weak direction from the prediction
         self.n_reanchored = 0         # re-anchorings at a candidate anchor
         self.n_pairs = 0              # network-lane answers applied
         self.n_pairs_accepted = 0     # ... published as verified relative poses
@@ -890,40 +889,10 @@ class Odometry:
             score = cand.structure_inliers
             if cov is None and not reason:
                 reason = "degenerate alignment (singular Hessian)"
-            if reason and cov is not None and predicted is not None:
-                T, cov, reason = self._settle_degenerate(scan, last, T, cov, cand, reason,
-                                                         invert_transform(last.pose_lidar)
-                                                         @ predicted)
-            elif not reason:
+            if not reason:
                 cov = weak_direction_covariance(cov, T, cand)
         ms = (time.perf_counter() - t0) * 1e3 - pre_ms
         return _Track(last, T, not reason, reason, cov, ms, pre_ms, score)
-
-    def _settle_degenerate(self, scan: Scan, last: Frame, T: np.ndarray, cov: np.ndarray,
-                           cand: Any, reason: str, T_pred: np.ndarray
-                           ) -> Tuple[np.ndarray, np.ndarray, str]:
-        """A map alignment the verifier refused as degenerate only (a straight road seen
-        sparsely, a corridor): its weakest translation direction taken from the prediction
-        ``T_pred`` (4, 4, T_ts), that direction's variance (TRACK_WEAK_SIGMA_PER_M x the
-        motion)^2 added, and the result checked again (structure inliers, free space) ->
-        (T, cov, "" when it verifies so; else the original T, cov and reason). Issue 35:
-        degeneracy as information where the motion model constrains the weak direction."""
-        refiner = getattr(self.pipeline, "refiner", None)
-        w = getattr(cand, "weakest", None)
-        if refiner is None or w is None or refiner.reject_kind(cand)[1] != "degenerate":
-            return T, cov, reason
-        u = T[:3, :3] @ np.asarray(w, dtype=np.float64)
-        u = u / max(float(np.linalg.norm(u)), 1e-12)
-        T2 = T.copy()
-        T2[:3, 3] = T[:3, 3] + u * float(u @ (T_pred[:3, 3] - T[:3, 3]))
-        again, cand2 = self.pipeline.check(scan, last.scan, T2, None)
-        if again and refiner.reject_kind(cand2, covariance=False)[1] != "degenerate":
-            return T, cov, reason
-        sigma = TRACK_WEAK_SIGMA_PER_M * float(np.linalg.norm(T2[:3, 3]))
-        cov2 = np.array(cov, dtype=np.float64)
-        cov2[:3, :3] += sigma * sigma * np.outer(u, u)
-        self.n_steps_degenerate += 1
-        return T2, cov2, ""
 
     def _register(self, scan: Scan, target: Frame, prior: Optional[np.ndarray]) -> _Track:
         """A pair registration by the tracking lane (``pipeline.track``: geometry alone)."""

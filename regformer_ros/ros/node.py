@@ -1138,7 +1138,6 @@ class RegistrationNode(Node):
             "pairs_published": snap.pairs_published, "pairs_dropped": snap.pairs_dropped,
             "pairs_inconsistent": odo.n_pairs_inconsistent,
             "pairs_from_chain": odo.n_pairs_from_chain,
-            "steps_degenerate": odo.n_steps_degenerate,
             "pairs_reanchored": odo.n_pairs_reanchored,
             "window_pairs_offered": snap.window_pairs_offered,
             "window_pairs_answered": snap.window_pairs_answered,
