@@ -44,7 +44,9 @@
     # instead of extrinsic_*; without tf2_ros, or when TF has none within tf_timeout, the
     # parameters stay (logged)
     extrinsic_from_tf: true
-    # seconds to wait for the LiDAR mount in TF at the first scan
+    # seconds to wait for the LiDAR mount in TF at the first scan (with no extrinsic_* the
+    # node then runs on the identity mount, WARNs and keeps looking; a late mount restarts the
+    # odometry in the base frame)
     tf_timeout: 2.0
     # how the network runs: auto = the compiled network (AOTInductor) if `regformer compile`
     # built one for these weights, sensor and device, else eager PyTorch; aoti = build it at

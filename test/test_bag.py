@@ -387,7 +387,7 @@ def test_a_bag_is_an_input_of_eval_and_train_as_it_is(tmp_path, monkeypatch, cap
                       "1", "--workers", "0", "--quiet"]) == 0
     got = capsys.readouterr()
     assert "training on it without validation" in got.out
-    assert "sensor detected from the first scan: Velodyne VLP-16" in got.err
+    assert "sensor detected from 3 scans: Velodyne VLP-16" in got.err
     from regformer_ros.registration.registrar import build_model, read_weights
     net = build_model(read_weights(tmp_path / "run" / "last.pt")).cfg.sensor
     assert (net.height, net.width, net.fov_up_deg, net.fov_down_deg) == (64, 1792, 15.0, -15.0)

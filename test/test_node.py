@@ -1355,7 +1355,9 @@ def test_live_verifier_parameters_change_what_tracking_refuses_over_dds(
             peer, proc, ns, max_sigma_m=1e-7, on_reject="inflate"))
         assert step()                       # published on odometry although refused
         inflated = np.array(peer.odom[-1].pose.covariance).reshape(6, 6)
-        assert np.trace(inflated) >= 100 * np.trace(verified_cov) > 0
+        # its pose covariance: the last verified one plus the inflated step (100x the last
+        # verified step's, which is far smaller than the pose's)
+        assert np.trace(inflated) > 1.05 * np.trace(verified_cov) > 0
         # ... and nothing at all once the outage is longer than max_outage
         assert all(r.successful for r in _set_parameters(peer, proc, ns, max_outage=0.05))
         s = T0 + i * DT

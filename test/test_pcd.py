@@ -162,7 +162,7 @@ def test_a_pcd_folder_is_a_first_class_input_of_eval_and_run(tmp_path, capsys, m
     assert regformer(["eval", "--kitti", str(src), "--poses", str(tmp_path / "ref.txt"),
                       "--gap", "1", "--out", str(out), "--no-progress"]) == 0
     err = capsys.readouterr().err
-    assert "converted to" in err and "sensor detected from the first scan: Velodyne HDL-32E" in err
+    assert "converted to" in err and "sensor detected from 3 scans: Velodyne HDL-32E" in err
     res = json.loads((out / "eval.json").read_text())
     final = res["overall"]["levels"]["final"]
     assert final["pairs"] == len(seq) - 1 and final["rr"] == 1.0
