@@ -1353,7 +1353,10 @@ def test_live_verifier_parameters_change_what_tracking_refuses_over_dds(
         verified_cov = np.array(peer.odom[-1].pose.covariance).reshape(6, 6)
         assert all(r.successful for r in _set_parameters(
             peer, proc, ns, max_sigma_m=1e-7, on_reject="inflate"))
-        assert step()                       # published on odometry although refused
+        s = T0 + i * DT                     # published on odometry although refused (it is on
+        peer.send(town.scan(i), s)          # odometry_predicted too: wait for odometry itself)
+        i += 1
+        peer.wait_odom(s, proc, timeout=60)
         inflated = np.array(peer.odom[-1].pose.covariance).reshape(6, 6)
         # its pose covariance: the last verified one plus the inflated step (100x the last
         # verified step's, which is far smaller than the pose's)
