@@ -88,16 +88,19 @@ def run(seq, gap: int, weights: str, sensor):
     return out
 
 
-def summary(rows, gap):
+def summary(rows, gap, n_scans=None):
     """Prints the pairs of ``gap`` or more scans (odometry's first scans pair at shorter gaps;
     a pair spans more than ``gap`` scans where tracking refused some between them);
     -> the protocol's counts: RR (published and right, of all pairs), FR (not published
     but the pipeline's estimate right), FA (published and wrong), pairs fused with the
-    chain."""
+    chain. With ``n_scans``, RR is over every pair of the sequence at that gap: a pair the
+    lane was never offered (tracking lost its scan) is a failure too."""
     rows = [r for r in rows if r["source"] - r["target"] >= gap]
     acc = [r for r in rows if r["accepted"]]
     ref_ = [r for r in rows if not r["accepted"]]
-    counts = dict(pairs=len(rows), rr=sum(not r["wrong"] for r in acc) / max(len(rows), 1),
+    total = max(n_scans - gap, len(rows)) if n_scans else len(rows)
+    counts = dict(pairs=total, answered=len(rows),
+                  rr=sum(not r["wrong"] for r in acc) / max(total, 1),
                   fr=sum(not r["wrong"] for r in ref_), fa=sum(r["wrong"] for r in acc),
                   from_chain=sum(bool(r["from_chain"]) for r in acc),
                   refused=len(ref_))
@@ -138,7 +141,7 @@ def main(argv=None) -> int:
     res = {}
     for g in args.gaps:
         rows = run(seq, g, args.weights, sensor)
-        res[str(g)] = {"summary": summary(rows, g), "pairs": rows}
+        res[str(g)] = {"summary": summary(rows, g, len(seq)), "pairs": rows}
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=0) + "\n")
     return 0
