@@ -112,29 +112,39 @@ def test_a_late_network_pair_re_anchors_after_more_lost_scans():
 
 def test_a_verified_pair_that_disagrees_with_the_tracked_chain_is_counted_or_refused():
     """The lane's answer 1 m off the tracked chain: counted as inconsistent and not published
-    (the default gate, issue 35); with ``chain_gate=None``, counted and published."""
+    (the default gate, issue 35); with ``chain_gate=None``, counted and published. The first
+    pair (0, 1) spans one tracking step, tracking's own registration of the same two scans:
+    not checked (no scan between them)."""
     from regformer_ros.odometry.odometry import CHAIN_GATE
+
+    def split(pairs):
+        one = [p for p in pairs if p.source_index - p.target_index < 2]
+        return one, [p for p in pairs if p.source_index - p.target_index >= 2]
 
     P = trajectory(5)
     off = make_transform(np.eye(3), [1.0, 0.0, 0.0])     # the lane's answer 1 m off
     pipe = TwoLanes(P, offset=off)
     odo = Odometry(pipe, gap=2, chain_gate=None)
     _, pairs = feed(odo, NetworkLane(pipe), range(5))
+    one, pairs = split(pairs)
+    assert one and all(p.accepted and np.isnan(p.chain_distance) for p in one)
     assert pairs and all(p.accepted and p.chain_distance > CHAIN_GATE for p in pairs)
-    assert odo.n_pairs_inconsistent == len(pairs) == odo.n_pairs_accepted
+    assert odo.n_pairs_inconsistent == len(pairs) == odo.n_pairs_accepted - len(one)
     odo = Odometry(pipe, gap=2)
     assert odo.chain_gate == CHAIN_GATE
     steps, pairs = feed(odo, NetworkLane(pipe), range(5))
+    one, pairs = split(pairs)
     assert all(s.accepted for s in steps)
     assert pairs and not any(p.accepted for p in pairs)
     assert all("disagrees with the tracked chain" in p.reason for p in pairs)
     assert all(p.chain_distance > odo.chain_gate for p in pairs)
-    assert odo.n_pairs_inconsistent == len(pairs) and odo.n_pairs_accepted == 0
+    assert odo.n_pairs_inconsistent == len(pairs) and odo.n_pairs_accepted == len(one)
     # the same answers without the offset agree (distance ~0) and are published
     pipe2 = TwoLanes(P)
     odo2 = Odometry(pipe2, gap=2, chain_gate=CHAIN_GATE)
     _, pairs2 = feed(odo2, NetworkLane(pipe2), range(5))
-    assert all(p.accepted and p.chain_distance < 1e-6 for p in pairs2)
+    one, pairs2 = split(pairs2)
+    assert pairs2 and all(p.accepted and p.chain_distance < 1e-6 for p in pairs2)
     assert odo2.n_pairs_inconsistent == 0
 
 
@@ -173,6 +183,8 @@ def test_a_pair_the_scans_cannot_settle_is_fused_with_the_chain_along_its_weak_a
         pipe = RefusedLane(P, kind, along)
         odo = Odometry(pipe, gap=2, relative_floor=[1e-10] * 6)   # the Hessian's own
         _, pairs = feed(odo, NetworkLane(pipe), range(6))
+        assert not pairs[0].accepted          # (0, 1): one step, no chain to settle it
+        pairs = pairs[1:]
         assert pairs and all(p.accepted and p.from_chain == kind for p in pairs), kind
         assert odo.n_pairs_from_chain == len(pairs) == odo.n_pairs_accepted
         for p in pairs:
@@ -190,7 +202,7 @@ def test_a_pair_the_scans_cannot_settle_is_fused_with_the_chain_along_its_weak_a
     _, pairs = feed(odo, NetworkLane(pipe), range(6))
     assert pairs and not any(p.accepted for p in pairs)
     assert all("does not settle it" in p.reason and p.chain_distance > odo.chain_gate
-               for p in pairs)
+               for p in pairs[1:])
     # refused for free space (the pose is wrong): never rescued, even right on the chain
     pipe = RefusedLane(P, "free_space", np.eye(4))
     odo = Odometry(pipe, gap=2)

@@ -1094,8 +1094,9 @@ class Odometry:
         """The network lane's answer to ``job`` -> what to publish (None when the job is from
         before a reset).
 
-        Where tracking verified both scans, the tracked chain between them (``job.prior``,
-        its covariance floored by :data:`CHAIN_DRIFT`) checks the pair (issue 35):
+        Where tracking verified both scans and at least one scan lies between them, the
+        tracked chain between them (``job.prior``, its covariance floored by
+        :data:`CHAIN_DRIFT`) checks the pair (issue 35):
 
         - a pair GICP verified is compared with it (``chain_distance``, squared Mahalanobis
           under both covariances): farther than :data:`CHAIN_GATE` it is counted in
@@ -1122,7 +1123,10 @@ class Odometry:
         step = PairStep(tgt.index, src.index, tgt.stamp_ns, src.stamp_ns, src.frame_id,
                         accepted=bool(estimate.accepted) and not problem, verified=verified,
                         reason=problem or estimate.reason or "", estimate=estimate)
-        chain = verified and src.verified and job.prior_cov is not None
+        # the chain: tracking's steps between the two scans; at one step (gap 1) it is
+        # tracking's own registration of the same two scans, no second opinion of them
+        chain = (verified and src.verified and job.prior_cov is not None
+                 and src.index - tgt.index >= 2)
         Q = self.chain_covariance(job) if chain else None
         floor = np.diag([CHAIN_CHECK_FLOOR_M ** 2] * 3
                         + [math.radians(CHAIN_CHECK_FLOOR_DEG) ** 2] * 3)
