@@ -71,7 +71,11 @@ def test_real_kitti_pairs_match_the_reference(pipeline):
         assert steps[k].accepted, steps[k].reason
         p = pairs[k - 1]
         assert p.accepted and p.estimate.levels is not None and p.estimate.seed
-        assert p.chain_distance < 1.0        # the lanes agree well inside the gate
+        # gap 1: no scan between the two, so the chain (tracking's own registration of the
+        # same scans) does not check it; the two lanes agree anyway
+        assert np.isnan(p.chain_distance)
+        d = pose_difference(p.relative_lidar, steps[k].relative_lidar)
+        assert np.linalg.norm(d[:3]) < 0.02 and np.degrees(np.linalg.norm(d[3:])) < 0.05, d
 
 
 def test_tracking_covariances_are_honest_on_a_simulated_drive(towns):
