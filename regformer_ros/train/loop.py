@@ -4,7 +4,6 @@ runs a ``Trainer``: set-up in ``__init__``, then ``run`` -> ``_epoch`` -> ``_ste
 a step, ``_log`` / ``_validate`` / ``save``."""
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import os
@@ -28,7 +27,7 @@ from .config import TrainConfig, TrainError, TrainResult
 from .data import ResumableSampler, pseudo_labels, to_device
 from .distributed import Dist, all_reduce, gather_objects, setup_distributed
 from .log import csv_truncate, csv_write, plot_curves
-from .model import TrainStep, build
+from .model import TrainStep, build, read_init
 from .validate import val_score, validate
 
 log = logging.getLogger("regformer_ros.train")
@@ -224,10 +223,9 @@ class Trainer:
         # L2-SP anchor: --init's weights themselves (also when resuming), never the resumed ones
         self.anchor: Optional[List[Tuple[torch.nn.Parameter, torch.Tensor]]] = None
         if cfg.l2sp > 0:
-            init_model, _ = build(dataclasses.replace(cfg, resume=None), None)
-            self.anchor = [(p, q.detach().to(device)) for p, q in
-                           zip(model.parameters(), init_model.parameters())]
-            del init_model
+            init = read_init(cfg)["model"]
+            self.anchor = [(p, init[name].detach().to(device, p.dtype))
+                           for name, p in model.named_parameters()]
         self.opt = torch.optim.Adam(self.params, lr=cfg.lr, betas=tuple(cfg.betas),
                                     weight_decay=cfg.weight_decay)
 

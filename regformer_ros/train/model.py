@@ -77,6 +77,15 @@ def make_loss(mc: RegFormerConfig) -> RegFormerLoss:
     return RegFormerLoss(mc.loss_weights, mc.k_t_init, mc.k_r_init, mc.corr_loss_weight)
 
 
+def read_init(cfg: TrainConfig) -> Dict[str, Any]:
+    """The weight file or checkpoint ``cfg.init`` names ("default": the shipped weights), as
+    ``read_weights`` gives it. Raises TrainError for a missing or unusable file."""
+    try:
+        return read_weights(DEFAULT_WEIGHTS if str(cfg.init) == "default" else cfg.init)
+    except WeightsError as exc:
+        raise TrainError(str(exc)) from None
+
+
 def build(cfg: TrainConfig, ckpt: Optional[Dict[str, Any]]) -> Tuple[RegFormer, RegFormerLoss]:
     if ckpt is not None:
         model = build_model(ckpt, source="checkpoint")
@@ -91,8 +100,8 @@ def build(cfg: TrainConfig, ckpt: Optional[Dict[str, Any]]) -> Tuple[RegFormer, 
         return model, loss
     torch.manual_seed(cfg.seed)
     if cfg.init is not None:
+        blob = read_init(cfg)
         try:
-            blob = read_weights(DEFAULT_WEIGHTS if str(cfg.init) == "default" else cfg.init)
             base = build_model(blob, source=str(cfg.init))
             mc = with_overrides(base.cfg, cfg)
             model = build_model({"config": mc.to_dict(), "model": blob["model"]},
