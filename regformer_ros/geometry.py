@@ -15,7 +15,7 @@ torch; the differentiable torch half is ``regformer_ros.model.quaternion``.
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -325,6 +325,15 @@ def covariance_upper_bound(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     w, V = np.linalg.eigh(D)
     C = B + (V * np.clip(w, 0.0, None)) @ V.T
     return 0.5 * (C + C.T)
+
+
+def largest_sigmas(cov: np.ndarray) -> Tuple[float, float]:
+    """(6, 6) pose covariance (ROS order) -> (largest translation sigma in metres, largest
+    rotation sigma in degrees): the square roots of its blocks' largest eigenvalues."""
+    cov = np.asarray(cov, dtype=np.float64)
+    wt = float(np.linalg.eigvalsh(cov[:3, :3]).max())
+    wr = float(np.linalg.eigvalsh(cov[3:, 3:]).max())
+    return math.sqrt(max(wt, 0.0)), math.degrees(math.sqrt(max(wr, 0.0)))
 
 
 def floor_covariance(cov: np.ndarray, floor: Sequence[float]) -> np.ndarray:

@@ -70,9 +70,8 @@ from .heading import HeadingConfig, HeadingEstimator, parse_heading
 from .local_map import StreamMap
 from ..geometry import (check_transform, compose_covariance, conjugate_covariance,
                         covariance_in_frame, covariance_upper_bound, floor_covariance,
-                        invert_transform, orthonormalize, perturb, pose_difference, se3_exp,
-                        se3_log,
-                        twist_from_relative)
+                        invert_transform, largest_sigmas, orthonormalize, perturb,
+                        pose_difference, se3_exp, se3_log, twist_from_relative)
 from ..protocol import WRONG_POSE_DEG, WRONG_POSE_M
 from ..registration.pipeline import FunctionPipeline, PairEstimate, Scan
 
@@ -1144,9 +1143,7 @@ class Odometry:
                 step.reason = (f"{step.reason}; the tracked chain does not settle it "
                                f"(squared Mahalanobis distance {d2:.1f} > {gate:g})")
                 return step
-            st = math.sqrt(max(float(np.linalg.eigvalsh(cov_f[:3, :3]).max()), 0.0))
-            sr = math.degrees(math.sqrt(max(float(np.linalg.eigvalsh(cov_f[3:, 3:]).max()),
-                                            0.0)))
+            st, sr = largest_sigmas(cov_f)
             if st > FUSED_MAX_SIGMA_M or sr > FUSED_MAX_SIGMA_DEG:
                 step.reason = (f"{step.reason}; fused with the tracked chain it is still "
                                f"uncertain (sigma {st:.2f} m, {sr:.2f} deg > "

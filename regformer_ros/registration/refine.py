@@ -35,7 +35,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..geometry import floor_covariance
+from ..geometry import floor_covariance, largest_sigmas
 from ..sensors import channel_spacing_deg
 
 try:  # small_gicp is a hard dependency of refinement, imported lazily for a clear error
@@ -966,14 +966,11 @@ class GeometricRefiner:
             return "", ""
         if cand.covariance is None:
             return "degenerate alignment (singular Hessian)", "degenerate"
-        w = np.linalg.eigvalsh(cand.covariance[:3, :3])
-        if math.sqrt(max(w.max(), 0.0)) > c.max_sigma_m:
-            return (f"degenerate alignment (translation sigma {math.sqrt(w.max()):.2f} m)",
-                    "degenerate")
-        wr = np.linalg.eigvalsh(cand.covariance[3:, 3:])
-        if math.degrees(math.sqrt(max(wr.max(), 0.0))) > c.max_sigma_deg:
-            return (f"degenerate alignment (rotation sigma "
-                    f"{math.degrees(math.sqrt(wr.max())):.2f} deg)"), "degenerate"
+        st, sr = largest_sigmas(cand.covariance)
+        if st > c.max_sigma_m:
+            return f"degenerate alignment (translation sigma {st:.2f} m)", "degenerate"
+        if sr > c.max_sigma_deg:
+            return f"degenerate alignment (rotation sigma {sr:.2f} deg)", "degenerate"
         return "", ""
 
 
