@@ -149,6 +149,9 @@ def main(argv=None) -> int:
                         "each, as sequences 60-91 (0 = off)")
     p.add_argument("--l2sp", type=float, default=0.0, metavar="W",
                    help="L2-SP toward --weights (regformer train --l2sp W; 0 = off)")
+    p.add_argument("--distill", type=float, default=0.0, metavar="W",
+                   help="distillation from --weights on the labelled (simulated) pairs "
+                        "(regformer train --distill W; 0 = off)")
     p.add_argument("--rehearse-sensor", default=None,
                    help="sensor preset of the rehearsal towns (default: each drive's own, so "
                         "the simulated pairs fill the same image as the real ones; kitti if "
@@ -236,7 +239,8 @@ def main(argv=None) -> int:
            "rehearse_sensor": args.rehearse_sensor or "each drive's", "lr": args.lr,
            "gaps": args.gaps, "strides": args.strides, "time_limit": args.time_limit,
            "max_steps": args.max_steps, "val_frac": args.val_frac,
-           "rehearse_v4_frames": args.rehearse_v4, "l2sp": args.l2sp}
+           "rehearse_v4_frames": args.rehearse_v4, "l2sp": args.l2sp,
+           "distill": args.distill}
     val_sensors = {d["heldout"]: d["sensor"] for d in drives}
     if val_seqs:
         res["val"] = {"seqs": val_seqs, "gaps": args.val_gaps,
@@ -264,6 +268,7 @@ def main(argv=None) -> int:
                           extra=["--sensor", train_sensor, "--save-every", "50",
                                  "--time-limit", args.time_limit, *val_extra,
                                  *(["--l2sp", str(args.l2sp)] if args.l2sp else []),
+                                 *(["--distill", str(args.distill)] if args.distill else []),
                                  *(["--max-steps", str(args.max_steps)] if args.max_steps else [])],
                           checkpoint="best.pt" if val_seqs else "last.pt")
     res["train_s"] = round(time.perf_counter() - t0, 1)

@@ -278,6 +278,36 @@ def test_l2sp_pulls_toward_init_weights_also_after_resume(root, tmp_path):
         train(tiny_cfg(root, tmp_path / "x", l2sp=1.0))
 
 
+def test_distill_keeps_outputs_near_init_on_labelled_pairs(root, tmp_path):
+    """--distill: the loss against a frozen --init is logged, starts at 0 (student = teacher,
+    no dropout), keeps the network's outputs on the training pairs nearer --init's than plain
+    fine-tuning from the same start, and needs --init."""
+    from regformer_ros.train.model import run_model
+    from regformer_ros.registration.registrar import build_model
+
+    start = train(tiny_cfg(root, tmp_path / "s", max_steps=1, dropout=0.0)).last
+    batch = collate_pairs([PairDataset(root, ["00"], gaps=[2], sensor=TINY)[i]
+                           for i in range(4)])
+
+    def gap(path):
+        a = build_model(read_weights(path), source="test").eval()
+        b = build_model(read_weights(start), source="test").eval()
+        with torch.no_grad():
+            oa, ob = run_model(a, batch), run_model(b, batch)
+        return float(sum((x - y).abs().sum() for x, y in zip(oa.trans, ob.trans)))
+
+    kw = dict(max_steps=6, init=str(start), lr=1e-3, warmup_steps=0, dropout=0.0)
+    plain = train(tiny_cfg(root, tmp_path / "p", **kw))
+    held = train(tiny_cfg(root, tmp_path / "h", distill=100.0, **kw))
+    assert "distill" in held.history[-1] and "distill" not in plain.history[-1]
+    assert held.history[0]["distill"] == pytest.approx(0.0, abs=1e-5)
+    assert held.history[0]["distill_pairs"] == 2          # the whole batch has poses
+    assert held.history[-1]["distill"] > 0
+    assert gap(held.last) < 0.5 * gap(plain.last)
+    with pytest.raises(TrainError, match="--distill needs --init"):
+        train(tiny_cfg(root, tmp_path / "x", distill=1.0))
+
+
 def test_mixed_precision_step_on_cpu_autocast(root):
     """The AMP code path (autocast around the network, fp32 loss) on CPU bf16 autocast."""
     from regformer_ros.model.loss import RegFormerLoss
@@ -423,6 +453,14 @@ def test_cli_trains_on_pseudo_labels(unlabelled, tmp_path):
                  "--pseudo-labels", "--max-steps", "2", "--batch-size", "2", "--workers", "0",
                  "--threads", "1", "--out", str(out), "--quiet", *TINY_CLI]) == 0
     assert (out / "pseudo_labels" / "00.npz").is_file() and (out / "last.pt").is_file()
+    # --distill matches the teacher on labelled pairs only: none here (all pseudo-labelled)
+    more = tmp_path / "distilled"
+    assert main(["train", "--root", str(r), "--train-seqs", "00", "--val-seqs", "--gaps", "2",
+                 "--pseudo-labels", "--max-steps", "2", "--batch-size", "2", "--workers", "0",
+                 "--threads", "1", "--out", str(more), "--quiet", "--init", str(out / "last.pt"),
+                 "--distill", "1", *TINY_CLI]) == 0
+    rows = read_metrics(more / "metrics.csv")["train"]
+    assert rows["distill_pairs"].size and not rows["distill_pairs"].any() and not rows["distill"].any()
 
 
 # ------------------------------------------------------------------ several sensors in one root

@@ -95,6 +95,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="L2-SP: add W * sum((theta - theta_init)^2) over the network's "
                         "parameters, a pull toward --init's weights against forgetting when "
                         "fine-tuning (default 0 = off)")
+    m.add_argument("--distill", type=float, default=0.0, metavar="W",
+                   help="distillation: add W * the pose loss between the network's outputs "
+                        "and a frozen --init's on the batch's labelled pairs (the "
+                        "sequences with poses; not the pseudo-labelled ones), at every "
+                        "level, against forgetting when fine-tuning (default 0 = off)")
     m.add_argument("--corr-loss", type=float, default=None, metavar="W",
                    help="weight of the auxiliary correspondence loss (L1 metres of each "
                         "level's soft matches against ground truth; needs --pose-solver "
@@ -285,7 +290,7 @@ def run(args: argparse.Namespace) -> int:
         amp=args.amp, amp_dtype=args.amp_dtype, threads=args.threads, seed=args.seed,
         resume=args.resume, init=args.init, sensor=sensor, sensor_exact=exact, seq_sensors=seq_sensors,
         dropout=args.dropout,
-        pose_solver=args.pose_solver, corr_loss_weight=args.corr_loss, l2sp=args.l2sp,
+        pose_solver=args.pose_solver, corr_loss_weight=args.corr_loss, l2sp=args.l2sp, distill=args.distill,
         time_limit_s=time_limit, progress=not args.quiet, pseudo_labels=args.pseudo_labels,
         teacher=args.teacher)
     try:

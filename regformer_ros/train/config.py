@@ -68,6 +68,11 @@ class TrainConfig:
     #: parameters toward --init's weights (Li et al. 2018), against forgetting when
     #: fine-tuning; 0 = off
     l2sp: float = 0.0
+    #: --distill W: distillation from --init's network (a frozen copy, eval mode) on the
+    #: labelled pairs of each batch (the sequences with poses, not the pseudo-labelled ones):
+    #: W * sum_l w_l (|t_l - t_l^init|_1 + |q_l - q_l^init|) over the pose levels (the
+    #: loss's level weights), Learning without Forgetting's output matching; 0 = off
+    distill: float = 0.0
     model_config: Optional[RegFormerConfig] = None   # library only: a whole network config
     # ---- optimisation ("optimisation"; defaults: the authors', protocol.OptimConfig)
     epochs: int = _OPT.epochs
@@ -104,6 +109,8 @@ class TrainConfig:
             (self.lr > 0, f"lr must be positive, got {self.lr}"),
             (self.l2sp >= 0, f"l2sp must be >= 0, got {self.l2sp}"),
             (self.l2sp == 0 or self.init is not None, "--l2sp needs --init (its anchor)"),
+            (self.distill >= 0, f"distill must be >= 0, got {self.distill}"),
+            (self.distill == 0 or self.init is not None, "--distill needs --init (its teacher)"),
             (0 < self.lr_decay <= 1, f"lr_decay must be in (0, 1], got {self.lr_decay}"),
             (self.lr_step_epochs > 0, f"lr_step_epochs must be positive, got {self.lr_step_epochs}"),
             (self.lr_floor >= 0, f"lr_floor must be >= 0, got {self.lr_floor}"),

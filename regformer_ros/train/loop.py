@@ -27,7 +27,7 @@ from .config import TrainConfig, TrainError, TrainResult
 from .data import ResumableSampler, pseudo_labels, to_device
 from .distributed import Dist, all_reduce, gather_objects, setup_distributed
 from .log import csv_truncate, csv_write, plot_curves
-from .model import TrainStep, build, read_init
+from .model import TrainStep, batch_subset, build, distill_loss, read_init, run_model, teacher_network
 from .validate import val_score, validate
 
 log = logging.getLogger("regformer_ros.train")
@@ -226,6 +226,8 @@ class Trainer:
             init = read_init(cfg)["model"]
             self.anchor = [(p, init[name].detach().to(device, p.dtype))
                            for name, p in model.named_parameters()]
+        # distillation teacher: --init's network, frozen (also when resuming)
+        self.teacher = teacher_network(cfg, model).to(device) if cfg.distill > 0 else None
         self.opt = torch.optim.Adam(self.params, lr=cfg.lr, betas=tuple(cfg.betas),
                                     weight_decay=cfg.weight_decay)
 
@@ -369,7 +371,9 @@ class Trainer:
         """
         cfg, opt, scaler = self.cfg, self.opt, self.scaler
         b = to_device(batch, self.device)
-        total, stats, _ = self.engine(b)
+        total, stats, out = self.engine(b)
+        if self.teacher is not None:
+            total, stats = self._distill(b, out, total, stats)
         if self.anchor is not None:
             l2sp = sum(((p - q) ** 2).sum() for p, q in self.anchor)
             stats = {**stats, "l2sp": float(l2sp.detach())}
@@ -401,6 +405,23 @@ class Trainer:
         self.window.append(rec)
         self.bar.update(1)
         return rec, stats
+
+    def _distill(self, b, out, total, stats):
+        """``total`` + W x the distillation loss on the batch's labelled pairs (those of
+        sequences with poses); logs ``distill`` (the unweighted loss, 0 when the batch has
+        none) and ``distill_pairs``."""
+        keep = torch.tensor([seq not in self.train_ds.pseudo for seq, _, _ in b["pairs"]])
+        n = int(keep.sum())
+        if n == 0:
+            return total, {**stats, "distill": 0.0, "distill_pairs": 0.0}
+        sub = batch_subset(b, keep)
+        with torch.no_grad(), self.autocast():
+            ref = run_model(self.teacher, sub)
+        idx = keep.nonzero().flatten().to(out.trans[0].device)
+        mine = type(out)([q[idx] for q in out.quats], [t[idx] for t in out.trans])
+        loss = distill_loss(mine, ref, self.loss_fn.level_weights)
+        stats = {**stats, "distill": float(loss.detach()), "distill_pairs": float(n)}
+        return total + self.cfg.distill * loss, stats
 
     def _epoch(self, stop_flag: StopFlag) -> str:
         """The rest of the current epoch -> why the run stopped ('' to go on)."""

@@ -11,6 +11,7 @@ import torch
 import torch.nn as nn
 
 from ..model.loss import RegFormerLoss
+from ..model.quaternion import quat_normalize
 from ..model.regformer import RegFormer, RegFormerConfig, RegFormerOutput
 from ..protocol import SensorConfig, network_geometry
 from ..registration.registrar import DEFAULT_WEIGHTS, WeightsError, build_model, read_weights
@@ -47,6 +48,59 @@ def run_model(model: RegFormer, batch: Dict[str, torch.Tensor]) -> RegFormerOutp
     if "img_s" in batch:
         return model.forward_images(batch["img_s"], batch["m_s"], batch["img_t"], batch["m_t"])
     return model(batch["source"], batch["target"], batch["source_valid"], batch["target_valid"])
+
+
+def batch_subset(batch: Dict[str, Any], keep: torch.Tensor) -> Dict[str, Any]:
+    """The items of a collated batch where ``keep`` (B,) bool is set: every batch-first
+    tensor sliced, ``pairs`` filtered; ``T`` (B, 4, 4) too."""
+    idx = keep.nonzero().flatten()
+    out: Dict[str, Any] = {}
+    for k, v in batch.items():
+        if isinstance(v, torch.Tensor):
+            out[k] = v[idx.to(v.device)]
+        elif k == "pairs":
+            out[k] = [v[i] for i in idx.tolist()]
+        else:
+            out[k] = v
+    return out
+
+
+def teacher_network(cfg: TrainConfig, model: RegFormer) -> RegFormer:
+    """``--init``'s network in ``model``'s config (the run's overrides: image size, solver),
+    frozen and in eval mode: the distillation teacher (also after a resume, whose ``model``
+    holds the resumed weights)."""
+    blob = read_init(cfg)
+    try:
+        teacher = build_model({"config": model.cfg.to_dict(), "model": blob["model"]},
+                              source=str(cfg.init))
+    except WeightsError as exc:
+        raise TrainError(str(exc)) from None
+    teacher.eval()
+    for p in teacher.parameters():
+        p.requires_grad_(False)
+    return teacher
+
+
+def distill_loss(student: RegFormerOutput, teacher: RegFormerOutput,
+                 level_weights) -> torch.Tensor:
+    """Output matching against the teacher (Learning without Forgetting) over the pose levels.
+
+    Args:
+        student, teacher: per-level ``quats`` (B, 4) and ``trans`` (B, 3), levels 3 .. 0,
+            of the same B pairs.
+        level_weights: one weight per level (the loss's).
+    Returns:
+        scalar tensor sum_l w_l (mean_b |t_l - t_l^T|_1 + mean_b |q_l - s q_l^T|_2), the
+        quaternions normalised and sign-aligned as in the pose loss.
+    """
+    total = student.trans[0].new_zeros(())
+    for w, q, t, qt, tt in zip(level_weights, student.quats, student.trans, teacher.quats,
+                               teacher.trans):
+        qn, qtn = quat_normalize(q.float()), quat_normalize(qt.float())
+        sign = torch.where((qn * qtn).sum(-1, keepdim=True) < 0, -1.0, 1.0)
+        total = total + w * ((t.float() - tt.float()).abs().sum(-1).mean()
+                             + (qn - sign * qtn).norm(dim=-1).mean())
+    return total
 
 
 def network_sensor(cfg: TrainConfig, image: SensorConfig) -> Optional[SensorConfig]:
