@@ -60,6 +60,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
 from _node_process import start_node, start_process, stop_node, thread_cpu_s  # noqa: E402
+from regformer_ros.sensors import VELODYNE_FIELDS, laser_elevations_deg, velodyne_points  # noqa: E402
 
 NS = 1_000_000_000
 SHARED = REPO.parent / "shared" / "data"
@@ -97,41 +98,6 @@ def load_input(spec: str, n: int):
             d = -d
         i += d
     return scans, ks.poses_lidar, order
-
-
-def laser_elevations_deg(scan: np.ndarray) -> np.ndarray:
-    """The lasers' elevations (degrees, ascending) of the sensor that recorded ``scan``
-    (N, 3+): the model detected from its points alone (``sensors.detect_sensor``, as the
-    node does without a ring field), with its nominal laser table (the HDL-64E's, else
-    evenly spaced over the model's FOV)."""
-    from regformer_ros.protocol import HDL64E_ELEVATIONS_DEG
-    from regformer_ros.sensors import LIDAR_MODELS, detect_sensor
-
-    d = detect_sensor(scan[:, :3])
-    if not d.preset:
-        g = d.geometry
-        return np.linspace(g.fov_down_deg, g.fov_up_deg, g.height)
-    m = LIDAR_MODELS[d.preset]
-    if m.rows == len(HDL64E_ELEVATIONS_DEG) and d.preset in ("hdl64e", "kitti"):
-        return np.sort(np.asarray(HDL64E_ELEVATIONS_DEG))
-    return np.linspace(m.fov_down_deg, m.fov_up_deg, m.rows)
-
-
-def velodyne_points(scan: np.ndarray, lasers_deg: np.ndarray) -> np.ndarray:
-    """(N, 4) -> (N, 8) float32: x y z intensity ring and 3 reserved floats (32 bytes).
-
-    ``ring`` is what a driver writes: each point's laser (the nearest of ``lasers_deg``,
-    ascending), numbered from the lowest as Velodyne does. (Until 2026-12-20 it was the
-    elevation binned at 0.42 deg: on the real drives the node then detected a 72-86 channel
-    custom sensor, for which no compiled network exists, and ran the network eagerly.)"""
-    out = np.zeros((len(scan), 8), dtype=np.float32)
-    out[:, :4] = scan[:, :4]
-    elev = np.degrees(np.arctan2(scan[:, 2], np.hypot(scan[:, 0], scan[:, 1])))
-    out[:, 4] = np.searchsorted((lasers_deg[1:] + lasers_deg[:-1]) / 2, elev)
-    return out
-
-
-VELODYNE_FIELDS = ("x", "y", "z", "intensity", "ring", "reserved0", "reserved1", "reserved2")
 
 
 def busy_loops(n: int):

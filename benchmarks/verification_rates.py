@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import math
 import sys
 import time
 from collections import OrderedDict
@@ -46,41 +45,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from regformer_ros.cli.main import add_pipeline_arguments, load_pipeline  # noqa: E402
 from regformer_ros.data.kitti import KittiSequence, read_reference_increments  # noqa: E402
-from regformer_ros.geometry import invert_transform  # noqa: E402
-from regformer_ros.metrics import rre_deg, rte  # noqa: E402
+from regformer_ros.metrics import adversarial_starts, is_wrong_pose as is_wrong, rre_deg, rte  # noqa: E402
 from regformer_ros.protocol import WRONG_POSE_DEG, WRONG_POSE_M  # noqa: E402
 from regformer_ros.registration.pipeline import RegistrationPipeline  # noqa: E402
 
 #: Seed sets: name -> the pipeline's proposal kinds (pairs have no odometry prior).
 SEED_SETS = {"all": ("network", "identity"), "identity": ("identity",),
              "network": ("network",)}
-
-
-def _yaw(deg: float) -> np.ndarray:
-    a = math.radians(deg)
-    T = np.eye(4)
-    T[:2, :2] = [[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]
-    return T
-
-
-def adversarial_starts(T_gt: np.ndarray):
-    """(name, (4, 4) start) wrong starts built from a true T_ts (see the module doc)."""
-    t = T_gt[:3, 3]
-    d = t / np.linalg.norm(t) if np.linalg.norm(t) > 0.05 else np.array([1.0, 0.0, 0.0])
-    out = []
-    for m in (-5, -3, -1, 1, 3, 5):
-        S = np.eye(4)
-        S[:3, 3] = m * d
-        out.append((f"shift{m:+d}m", S @ T_gt))
-    for a in (-30, -15, -5, 5, 15, 30):
-        out.append((f"yaw{a:+d}", T_gt @ _yaw(a)))
-    out.append(("mirrored", T_gt @ _yaw(180.0)))
-    out.append(("reversed", invert_transform(T_gt)))
-    return out
-
-
-def is_wrong(T: np.ndarray, T_gt: np.ndarray) -> bool:
-    return bool(rte(T, T_gt) > WRONG_POSE_M or rre_deg(T, T_gt) > WRONG_POSE_DEG)
 
 
 def parse_seq(text: str):

@@ -87,6 +87,41 @@ def success_mask(rte_m: np.ndarray, rre: np.ndarray,
         return (rte_m < rte_threshold) & (rre < rre_threshold)
 
 
+def is_wrong_pose(T_est: np.ndarray, T_gt: np.ndarray) -> bool:
+    """(4, 4), (4, 4) -> whether T_est is a wrong pose by the verification protocol: farther
+    than ``protocol.WRONG_POSE_M`` or ``WRONG_POSE_DEG`` from T_gt (an accepted wrong pose is
+    a false accept)."""
+    return bool(rte(T_est, T_gt) > protocol.WRONG_POSE_M
+                or rre_deg(T_est, T_gt) > protocol.WRONG_POSE_DEG)
+
+
+def _yaw(deg: float) -> np.ndarray:
+    a = math.radians(deg)
+    T = np.eye(4)
+    T[:2, :2] = [[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]
+    return T
+
+
+def adversarial_starts(T_gt: np.ndarray):
+    """Wrong starts for a verifier built from a true T_ts (4, 4): shifted along the travel by
+    +-1, 3, 5 m, yawed by +-5, 15, 30 deg, mirrored (yaw 180 deg) and reversed (the inverse)
+    -> list of (name, (4, 4) start). ``benchmarks/verification_rates.py`` and the refiner's
+    tests refine each and count an accepted wrong result (``is_wrong_pose``) as a false
+    accept."""
+    t = T_gt[:3, 3]
+    d = t / np.linalg.norm(t) if np.linalg.norm(t) > 0.05 else np.array([1.0, 0.0, 0.0])
+    out = []
+    for m in (-5, -3, -1, 1, 3, 5):
+        S = np.eye(4)
+        S[:3, 3] = m * d
+        out.append((f"shift{m:+d}m", S @ T_gt))
+    for a in (-30, -15, -5, 5, 15, 30):
+        out.append((f"yaw{a:+d}", T_gt @ _yaw(a)))
+    out.append(("mirrored", T_gt @ _yaw(180.0)))
+    out.append(("reversed", invert_transform(T_gt)))
+    return out
+
+
 def _mean_std(x: np.ndarray) -> Tuple[float, float]:
     if x.size == 0:
         return math.nan, math.nan

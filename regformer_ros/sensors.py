@@ -424,3 +424,40 @@ def vote_detections(found: Sequence[SensorDetection]) -> Tuple[SensorDetection, 
     others = sorted({d.what for d, k in zip(found, keys) if k != keys[best]})
     return found[best], (f"{counts[keys[best]]} of {len(found)} clouds agree; the others gave "
                          + "; ".join(others))
+
+
+# ------------------------------------------------------- clouds as a Velodyne driver writes them
+
+#: the fields of a Velodyne driver's 32-byte point (``velodyne_points``)
+VELODYNE_FIELDS = ("x", "y", "z", "intensity", "ring", "reserved0", "reserved1", "reserved2")
+
+
+def laser_elevations_deg(scan: np.ndarray) -> np.ndarray:
+    """The lasers' elevations (degrees, ascending) of the sensor that recorded ``scan``
+    (N, 3+): the model detected from its points alone (``sensors.detect_sensor``, as the
+    node does without a ring field), with its nominal laser table (the HDL-64E's, else
+    evenly spaced over the model's FOV)."""
+    from .protocol import HDL64E_ELEVATIONS_DEG
+
+    d = detect_sensor(scan[:, :3])
+    if not d.preset:
+        g = d.geometry
+        return np.linspace(g.fov_down_deg, g.fov_up_deg, g.height)
+    m = LIDAR_MODELS[d.preset]
+    if m.rows == len(HDL64E_ELEVATIONS_DEG) and d.preset in ("hdl64e", "kitti"):
+        return np.sort(np.asarray(HDL64E_ELEVATIONS_DEG))
+    return np.linspace(m.fov_down_deg, m.fov_up_deg, m.rows)
+
+
+def velodyne_points(scan: np.ndarray, lasers_deg: np.ndarray) -> np.ndarray:
+    """(N, 4) -> (N, 8) float32: x y z intensity ring and 3 reserved floats (32 bytes).
+
+    ``ring`` is what a driver writes: each point's laser (the nearest of ``lasers_deg``,
+    ascending), numbered from the lowest as Velodyne does: what ``benchmarks/node_rate.py``
+    sends the node (the elevation binned at 0.42 deg instead made the node detect a 72-86
+    channel custom sensor on the real drives)."""
+    out = np.zeros((len(scan), 8), dtype=np.float32)
+    out[:, :4] = scan[:, :4]
+    elev = np.degrees(np.arctan2(scan[:, 2], np.hypot(scan[:, 0], scan[:, 1])))
+    out[:, 4] = np.searchsorted((lasers_deg[1:] + lasers_deg[:-1]) / 2, elev)
+    return out

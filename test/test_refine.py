@@ -364,14 +364,10 @@ def test_wrong_starts_on_real_pairs_are_rejected_or_brought_back_to_the_referenc
     from the true motion shifted along the travel by +-1..5 m, yawed by +-5..30 deg,
     mirrored and reversed, GICP either returns to the reference or the verifier rejects:
     no false accept (wrong = farther than protocol.WRONG_POSE_M / _DEG)."""
-    import importlib.util
+    from regformer_ros.metrics import adversarial_starts, is_wrong_pose
     root = SHARED / name
     if not (root / "sequences" / "00").is_dir():
         pytest.skip(f"{root} not found")
-    spec = importlib.util.spec_from_file_location("vr", REPO / "benchmarks" /
-                                                  "verification_rates.py")
-    vr = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(vr)
     seq = KittiSequence(root, "00")
     ref = read_reference_increments(root / "reference_increments.txt")
     refiner = GeometricRefiner(RefineConfig())
@@ -379,9 +375,9 @@ def test_wrong_starts_on_real_pairs_are_rejected_or_brought_back_to_the_referenc
     wrong = accepted_right = 0
     for i in range(len(seq) - 1):
         gt = ref[(i, i + 1)]
-        for what, T0 in vr.adversarial_starts(gt):
+        for what, T0 in adversarial_starts(gt):
             res = refiner.refine(geo[i + 1], geo[i], [(what, T0)])
-            if vr.is_wrong(res.transform, gt):
+            if is_wrong_pose(res.transform, gt):
                 wrong += 1
                 assert not res.accepted, (i, what, res.best.structure_inliers,
                                           res.best.free_space)

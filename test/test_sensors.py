@@ -203,20 +203,17 @@ def test_node_rate_sends_a_drivers_ring_field_and_the_node_detects_the_real_sens
     """benchmarks/node_rate.py's ring field is each point's laser, as a driver writes it: the
     node's detection then finds the real HDL-64E (and its compiled network). The field it
     made up before (the elevation in 0.42 deg bins) made it detect a custom sensor."""
-    import importlib.util
+    from regformer_ros.sensors import laser_elevations_deg, velodyne_points
 
     root = SHARED / "kitti00_frames0-5"
     if not (root / "sequences" / "00").is_dir():
         pytest.skip("the shared real KITTI frames are not here")
-    spec = importlib.util.spec_from_file_location("node_rate", REPO / "benchmarks" / "node_rate.py")
-    node_rate = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(node_rate)
     scan = KittiSequence(root, "00").scan(0)
-    pts = node_rate.velodyne_points(scan, node_rate.laser_elevations_deg(scan))
+    pts = velodyne_points(scan, laser_elevations_deg(scan))
     found = detect_sensor(pts[:, :3], rings=pts[:, 4])
     assert found.how == "ring field" and found.preset == "hdl64e", found
     assert pts[:, 4].min() >= 0 and pts[:, 4].max() <= 63
-    binned = node_rate.velodyne_points(scan, np.arange(-25.0, 30.0, 0.42))
+    binned = velodyne_points(scan, np.arange(-25.0, 30.0, 0.42))
     assert detect_sensor(binned[:, :3], rings=binned[:, 4]).preset == ""
 
 

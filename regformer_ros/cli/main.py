@@ -24,6 +24,7 @@ SUBCOMMANDS: Dict[str, str] = {
     "run": "run registration + odometry over a KITTI sequence or a bag, write a trajectory",
     "eval": "evaluate pair registration with the paper's protocol (RR, RTE, RRE)",
     "train": "train the network on KITTI-layout data",
+    "interpolate": "average two weight files of one network (WiSE-FT), e.g. shipped and fine-tuned",
     "replay": "publish a rosbag2 bag's topics through rclpy (ros2 bag play stand-in)",
 }
 

@@ -104,6 +104,38 @@ def read_weights(path: PathLike) -> Dict[str, Any]:
     return blob
 
 
+
+def interpolate_weights(a: Dict[str, Any], b: Dict[str, Any], alpha: float) -> Dict[str, Any]:
+    """Weight-space interpolation of two weight blobs (``read_weights``) of one network
+    (WiSE-FT, Wortsman et al., CVPR 2022): theta = (1 - alpha) theta_A + alpha theta_B.
+
+    Floating-point tensors are averaged in float32; other tensors (counts) are taken from B.
+    The two must hold the same network (config without the sensor, tensor names and shapes);
+    A's config is kept, its sensor geometry included (either is only the default image).
+    Raises WeightsError otherwise, or for alpha outside [0, 1].
+    """
+    if not 0.0 <= alpha <= 1.0:
+        raise WeightsError(f"alpha must be in [0, 1], got {alpha}")
+    net = lambda blob: {k: v for k, v in blob["config"].items() if k != "sensor"}  # noqa: E731
+    if net(a) != net(b):
+        raise WeightsError("the two weight files hold different networks (configs differ)")
+    ka, kb = set(a["model"]), set(b["model"])
+    if ka != kb:
+        raise WeightsError(f"the two weight files differ in tensors: {sorted(ka ^ kb)[:5]}")
+    model = {}
+    for k, tb in b["model"].items():
+        ta = a["model"][k]
+        if ta.shape != tb.shape:
+            raise WeightsError(f"tensor {k}: shapes {tuple(ta.shape)} and {tuple(tb.shape)}")
+        if tb.is_floating_point():
+            model[k] = (1.0 - alpha) * ta.float() + alpha * tb.float()
+        else:
+            model[k] = tb.clone()
+    meta = {"interpolated": {"alpha": alpha, "a": dict(a.get("meta", {})).get("data"),
+                             "b_meta": dict(b.get("meta", {}))}}
+    return {**{k: v for k, v in a.items() if k not in ("model", "meta")}, "model": model,
+            "meta": meta}
+
 def build_model(blob: Dict[str, Any], sensor: Optional[SensorConfig] = None,
                 source: str = "weights") -> RegFormer:
     """Instantiate the network from a loaded weight dict, optionally for another LiDAR.
