@@ -3,7 +3,7 @@
 numpy's bundled OpenBLAS starts one thread per core for any matrix product past a small size
 (an (N, 3) @ (3, 3) of 1,000 points already), and those threads keep spinning after it. On 2
 cores they took the CPU from the torch encoder that ran next: 34 -> 49-84 ms for one HDL-32E
-scan after a product of 1,000 / 64,000 points (``benchmarks/blas_threads.py``;
+scan after a product of 1,000 / 64,000 points (``docs/speed/probes/blas_threads.py``;
 ``docs/speed/README.md``, "BLAS threads"). Every product here is small
 (points times a 3 x 3 rotation, 4 x 4 poses); torch and small_gicp bring their own threads.
 

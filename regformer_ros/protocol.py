@@ -126,7 +126,7 @@ def network_geometry(lidar: SensorConfig, trained: SensorConfig, rotation=None
     ones. A 16- or 32-channel sensor fills every 4th or 2nd row; a 128-channel one keeps the
     nearest return of each pair of channels.
 
-    Chosen by measurement (docs/sensors/README.md, "Sensors"; benchmarks/network_image.py): on
+    Chosen by measurement (docs/sensors/README.md, "Sensors"; docs/sensors/probes/network_image.py): on
     the real HDL-32E drive the network alone registered 28.3 % of the gap-5 pairs this way,
     20.7 % in the trained 64 x 1792 FOV (which cuts its channels above +2 and below -24.8 deg),
     78.2 % against 30.9 % on a fresh simulated VLP-16; a sensor's own 16 or 32 rows do not fit the

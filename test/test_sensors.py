@@ -135,14 +135,14 @@ def test_a_sideways_tilted_mount_registers_exactly_as_the_level_scans():
         truth = invert_transform(gt[k - 1]) @ gt[k]
         assert np.linalg.norm(b.relative[:3, 3] - truth[:3, 3]) < 0.03
     # (GICP itself is frame-independent: this sideways mount also registers as given. What
-    # levelling changes is the network's view and the z-up checks: benchmarks/tilted_mount.py)
+    # levelling changes is the network's view and the z-up checks: docs/sensors/probes/tilted_mount.py)
 
 
 def test_a_simulated_10_deg_pitched_sensor_registers_as_well_as_a_level_one():
     """The simulator's own tilted mount (its beams tilted on the vehicle), the mount as the
     extrinsic: every gap-1 base motion within 3 cm of the truth, as for the level sensor
     driving the same street (geometry-only pipeline; the network's side is in
-    benchmarks/tilted_mount.py)."""
+    docs/sensors/probes/tilted_mount.py)."""
     from regformer_ros.odometry.odometry import Odometry
     from regformer_ros.registration.pipeline import RegistrationPipeline
     from regformer_ros.registration.refine import RefineConfig

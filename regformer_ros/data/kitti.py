@@ -188,7 +188,7 @@ def turn_sequence(src_root: str | os.PathLike, seq: str, degrees: float,
     """Copy a sequence with every scan turned about the LiDAR's z axis by ``degrees``, as if
     the LiDAR had been mounted turned by ``-degrees``: points p' = Rz p, LiDAR poses
     P' = Rz P Rz^-1 (its calib Tr and times kept) -> the new sequence folder. For the heading
-    checks (``odometry.heading``, ``benchmarks/turned_mounts.py``)."""
+    checks (``odometry.heading``, ``docs/adaptation/probes/turned_mounts.py``)."""
     src = KittiSequence(src_root, seq)
     M = yaw_transform(degrees)
     out = Path(dst_root) / "sequences" / dst_seq

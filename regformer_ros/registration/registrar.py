@@ -248,7 +248,7 @@ class Registrar:
         if self._to_network is None:
             return cloud
         # a plain product: numpy's BLAS runs on one thread (``regformer_ros.blas``), so it
-        # leaves no spinning threads beside the encoder (benchmarks/heading_cost.py)
+        # leaves no spinning threads beside the encoder (docs/speed/probes/heading_cost.py)
         return np.ascontiguousarray(cloud[:, :3] @ self._to_network[:3, :3].T.astype(np.float32),
                                     dtype=np.float32)
 

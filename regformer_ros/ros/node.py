@@ -168,7 +168,7 @@ class RegistrationNode(Node):
         self.n_pairs_withheld = 0
         # The tracking lane (and, with network every_pair or refine none, the network) is
         # built and run in the worker thread only: torch run from another thread than the one
-        # that loaded it measured 1.3-1.6x slower per scan (benchmarks/thread_check.py).
+        # that loaded it measured 1.3-1.6x slower per scan (docs/speed/probes/thread_check.py).
         self._stop = threading.Event()
         self._start_worker(p)
         self._last_enqueued_stamp: Optional[int] = None

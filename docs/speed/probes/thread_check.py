@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Why the node loads and runs the network in one thread: the per-scan cost by thread layout.
 
-    .venv/bin/python benchmarks/thread_check.py [--backend auto|eager] [--scans 8]
+    .venv/bin/python docs/speed/probes/thread_check.py [--backend auto|eager] [--scans 8]
 
 Each layout runs in a fresh process (``regformer bench``'s odometry loop, simulated street):
   same-thread   load the registrar and run odometry in the main thread;

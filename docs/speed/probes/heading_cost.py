@@ -2,7 +2,7 @@
 """What turning the network's input costs (``Registrar.set_heading``): the network's encode of
 real scans with heading 0 and with a heading, interleaved, and the turn itself.
 
-    .venv/bin/python benchmarks/heading_cost.py [--root .cache/real/hdl32e] [--rounds 20]
+    .venv/bin/python docs/speed/probes/heading_cost.py [--root .cache/real/hdl32e] [--rounds 20]
 
 Run with nothing else on the machine; prints medians in ms.
 """
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parents[1]
+HERE = next(p for p in Path(__file__).resolve().parents if (p / "package.xml").is_file())
 sys.path.insert(0, str(HERE))
 
 from regformer_ros.data.kitti import KittiSequence  # noqa: E402

@@ -6,7 +6,7 @@ interleaved on the same preprocessed pairs, alternating which goes first.
 Preprocessing is outside the timing; it now also measures the scan's channel spacing
 (``sensors.channel_spacing_deg``, timed on its own here as well).
 
-    .venv/bin/python benchmarks/verifier_cost.py --seq .cache/real/kitti_raw:00 \\
+    .venv/bin/python docs/pipeline/probes/verifier_cost.py --seq .cache/real/kitti_raw:00 \\
         --seq .cache/real/hdl32e:00 --pairs 30
 """
 from __future__ import annotations
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(next(p for p in Path(__file__).resolve().parents if (p / "package.xml").is_file())))
 
 from regformer_ros.data.kitti import KittiSequence  # noqa: E402
 from regformer_ros.registration.pipeline import clean_points  # noqa: E402

@@ -9,7 +9,7 @@ turned back; ``odometry.heading``). Fresh simulated towns are made with ``regfor
 --scene random --randomize`` from the given seeds (never trained on); real sequences can be
 given as ROOT:SEQ.
 
-    .venv/bin/python benchmarks/turned_mounts.py --seeds 8721 8722 8723 8724 \\
+    .venv/bin/python docs/adaptation/probes/turned_mounts.py --seeds 8721 8722 8723 8724 \\
         --yaws 180 90 -135 124 --gap 10 --refine none gicp --work .cache/turned \\
         --json docs/adaptation/turned_mounts.json
 
@@ -21,7 +21,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parents[1]
+HERE = next(p for p in Path(__file__).resolve().parents if (p / "package.xml").is_file())
 sys.path.insert(0, str(HERE))
 
 from regformer_ros.data.kitti import turn_sequence  # noqa: E402

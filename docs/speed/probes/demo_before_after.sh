@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # The demo (node at 10 Hz over DDS) with an older checkout and with this one, back to back.
-#   bash benchmarks/demo_before_after.sh /tmp/before [OUT_DIR] [ROUNDS]
+#   bash docs/speed/probes/demo_before_after.sh /tmp/before [OUT_DIR] [ROUNDS]
 # /tmp/before: e.g. `git worktree add /tmp/before e2d9506`. Runs: before; this checkout with
 # the eager network; this checkout with the compiled network (built first if missing).
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../../.."
 BEFORE=${1:?usage: demo_before_after.sh BEFORE_CHECKOUT [OUT_DIR]}
 OUT=${2:-docs/speed/demo}
 PY=$PWD/.venv/bin/python

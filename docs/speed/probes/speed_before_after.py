@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Per-scan odometry cost of several code versions, measured back to back in one run.
 
-    .venv/bin/python benchmarks/speed_before_after.py --before /tmp/before --rounds 3
+    .venv/bin/python docs/speed/probes/speed_before_after.py --before /tmp/before --rounds 3
 
 Each round runs, one after the other in fresh processes, the same loop for every variant:
 ``before`` (another checkout of this repository, e.g. ``git worktree add /tmp/before
@@ -23,7 +23,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = next(p for p in Path(__file__).resolve().parents if (p / "package.xml").is_file())
 
 CHILD = r"""
 import inspect, json, sys, time, resource

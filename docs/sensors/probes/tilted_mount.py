@@ -10,7 +10,7 @@ the LiDAR frame as given (``Odometry(level=False)``, the behaviour before). Each
 base motion published is compared with the truth: RR (rejected pairs are failures), median
 RTE / RRE, rejections; the network alone (its level-0 estimate, conjugated the same way) too.
 
-    .venv/bin/python benchmarks/tilted_mount.py --seed 8010 --frames 40 --pitch 10 --gap 1 5
+    .venv/bin/python docs/sensors/probes/tilted_mount.py --seed 8010 --frames 40 --pitch 10 --gap 1 5
 """
 import argparse
 import sys
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(next(p for p in Path(__file__).resolve().parents if (p / "package.xml").is_file())))
 
 from regformer_ros.cli.main import add_pipeline_arguments, load_pipeline  # noqa: E402
 from regformer_ros.data.simulate import SimConfig, Simulator  # noqa: E402

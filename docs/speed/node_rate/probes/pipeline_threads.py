@@ -8,8 +8,8 @@ previous one, insert it into a local map and align it there. "par" runs the netw
 thread and GICP on another over the same scans at once; its time per scan is the slower
 thread's.
 
-    .venv/bin/python benchmarks/pipeline_threads.py 2 2 seq     # torch threads, GICP threads
-    .venv/bin/python benchmarks/pipeline_threads.py 2 1 par
+    .venv/bin/python docs/speed/node_rate/probes/pipeline_threads.py 2 2 seq     # torch threads, GICP threads
+    .venv/bin/python docs/speed/node_rate/probes/pipeline_threads.py 2 1 par
 
 Needs .cache/real/kitti_raw (scripts/real_drives.sh). Results: docs/speed/node_rate/README.md.
 """
@@ -26,7 +26,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")   # as the node runs (before
 
 import numpy as np  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = next(p for p in Path(__file__).resolve().parents if (p / "package.xml").is_file())
 sys.path.insert(0, str(REPO))
 
 

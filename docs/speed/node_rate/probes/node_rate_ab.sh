@@ -7,9 +7,9 @@
 #
 #   git worktree add /tmp/before 6f60c36 && cp benchmarks/node_rate.py benchmarks/_node_process.py /tmp/before/benchmarks/
 #   ln -s "$PWD/.venv" /tmp/before/.venv
-#   bash benchmarks/node_rate_ab.sh /tmp/before 3 docs/speed/node_rate/interleaved
+#   bash docs/speed/node_rate/probes/node_rate_ab.sh /tmp/before 3 docs/speed/node_rate/interleaved
 set -u
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../../../.."
 BEFORE=${1:?usage: node_rate_ab.sh BEFORE_WORKTREE [ROUNDS] [OUT]}; ROUNDS=${2:-3}; OUT=${3:-node_rate_ab}
 HERE=$PWD
 DRIVE=$HERE/.cache/real/kitti_raw

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Is this machine's CPU steady under sustained load? (For reading soak curves.)
 
-    .venv/bin/python benchmarks/cpu_steadiness.py --duration 420 --workers 2
+    .venv/bin/python docs/reliability/probes/cpu_steadiness.py --duration 420 --workers 2
 
 Runs ``--workers`` processes that multiply 256 x 256 float64 matrices in a loop (one thread
 each) and prints, every 10 s, the total matrix products per second and each worker's CPU

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """How to split 2 cores between the network and GICP: sequential vs overlapped, measured.
 
-    .venv/bin/python benchmarks/overlap_check.py [--rounds 3]
+    .venv/bin/python docs/speed/probes/overlap_check.py [--rounds 3]
 
 Per scan the network (encode the new scan + BAT and heads, target cached) and the GICP
 preprocessing of the new scan are independent. Timed, median of 15 each, in one process:

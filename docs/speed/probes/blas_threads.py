@@ -3,8 +3,8 @@
 product, with numpy's OpenBLAS on one thread (``regformer_ros.blas``, the default) or on the
 count ``OPENBLAS_NUM_THREADS`` gives (2 = OpenBLAS's own default here, one per core).
 
-    .venv/bin/python benchmarks/blas_threads.py
-    OPENBLAS_NUM_THREADS=2 .venv/bin/python benchmarks/blas_threads.py
+    .venv/bin/python docs/speed/probes/blas_threads.py
+    OPENBLAS_NUM_THREADS=2 .venv/bin/python docs/speed/probes/blas_threads.py
 
 Prints the median encode ms over the rounds ("none": no product before it).
 """
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parents[1]
+HERE = next(p for p in Path(__file__).resolve().parents if (p / "package.xml").is_file())
 sys.path.insert(0, str(HERE))
 
 from regformer_ros.data.kitti import KittiSequence  # noqa: E402

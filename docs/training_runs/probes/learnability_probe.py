@@ -6,18 +6,18 @@ RTE next to the RTE of the constant mean predictor, and the correlation and spre
 predicted forward translation. A collapsed run predicts one constant translation (spread 0.00).
 
     bash scripts/make_synthetic_dataset.sh
-    .venv/bin/python benchmarks/learnability_probe.py base 150          # paper defaults
-    .venv/bin/python benchmarks/learnability_probe.py k16 150           # authors' 16-NN gathering
-    .venv/bin/python benchmarks/learnability_probe.py xs0.5_ts10 150    # xyz_scale 0.5, t x10
-    .venv/bin/python benchmarks/learnability_probe.py wd0 150           # no Adam L2 weight decay
-    .venv/bin/python benchmarks/learnability_probe.py bn 150            # BatchNorm on the pooled vector
-    .venv/bin/python benchmarks/learnability_probe.py bnmlp 150         # BatchNorm in the gathering MLP
-    .venv/bin/python benchmarks/learnability_probe.py lr1e-4 150        # Adam lr 1e-4
-    .venv/bin/python benchmarks/learnability_probe.py proc_rc 150       # Procrustes solver + corr. loss
-    .venv/bin/python benchmarks/learnability_probe.py g12_proc_rc 150   # same, gaps 1-2 only
-    .venv/bin/python benchmarks/learnability_probe.py g12 150           # paper head, gaps 1-2 only
-    .venv/bin/python benchmarks/learnability_probe.py proc_rc_crop80 150  # 80 m crop, not 50 m
-    .venv/bin/python benchmarks/learnability_probe.py proc_rc_nodist 150  # no distance penalty
+    .venv/bin/python docs/training_runs/probes/learnability_probe.py base 150          # paper defaults
+    .venv/bin/python docs/training_runs/probes/learnability_probe.py k16 150           # authors' 16-NN gathering
+    .venv/bin/python docs/training_runs/probes/learnability_probe.py xs0.5_ts10 150    # xyz_scale 0.5, t x10
+    .venv/bin/python docs/training_runs/probes/learnability_probe.py wd0 150           # no Adam L2 weight decay
+    .venv/bin/python docs/training_runs/probes/learnability_probe.py bn 150            # BatchNorm on the pooled vector
+    .venv/bin/python docs/training_runs/probes/learnability_probe.py bnmlp 150         # BatchNorm in the gathering MLP
+    .venv/bin/python docs/training_runs/probes/learnability_probe.py lr1e-4 150        # Adam lr 1e-4
+    .venv/bin/python docs/training_runs/probes/learnability_probe.py proc_rc 150       # Procrustes solver + corr. loss
+    .venv/bin/python docs/training_runs/probes/learnability_probe.py g12_proc_rc 150   # same, gaps 1-2 only
+    .venv/bin/python docs/training_runs/probes/learnability_probe.py g12 150           # paper head, gaps 1-2 only
+    .venv/bin/python docs/training_runs/probes/learnability_probe.py proc_rc_crop80 150  # 80 m crop, not 50 m
+    .venv/bin/python docs/training_runs/probes/learnability_probe.py proc_rc_nodist 150  # no distance penalty
     (a third argument, an integer, changes the seed of the initialisation and the batches)
 
 Measured on 2026-12-13 (2-core CPU, 150 steps each, about 90 s): base, k16, ts10, xs0.5 and wd0
@@ -30,7 +30,7 @@ Variants since removed from this script: an ActNorm (data-initialised affine) on
 vector collapsed (std tx 0.01 m), as did adding a soft-correspondence displacement to the motion embedding (disp: std tx 0.00 m) and
 an auxiliary correspondence loss on it (disp_corr: std 0.01 m, corr 0.21). Even gaps 1-2 only
 collapse with the paper's head (g12: std tx 0.00 m, RTE 0.57 m vs 0.52 m mean predictor).
-`benchmarks/linear_probe.py`, a ridge regression from the pooled head vectors of the untrained
+`docs/training_runs/probes/linear_probe.py`, a ridge regression from the pooled head vectors of the untrained
 network, finds no forward-translation signal (held-out corr <= 0.17 at every level): the pooled regression has nothing to start from.
 What escapes is the Procrustes solver with the correspondence loss (pose_solver="procrustes",
 corr_loss_weight=1): proc_rc reaches RTE 3.12 m (corr 0.44, std tx 0.56 m) at gaps 1-10 and
@@ -139,5 +139,8 @@ def report(variant, out, vb, t0, steps):
 
 
 if __name__ == "__main__":
+    if {"-h", "--help"} & set(sys.argv[1:]):
+        print(__doc__)
+        sys.exit(0)
     main(sys.argv[1] if len(sys.argv) > 1 else "base", int(sys.argv[2]) if len(sys.argv) > 2 else 150,
          int(sys.argv[3]) if len(sys.argv) > 3 else 0)

@@ -4,7 +4,7 @@ each pair are turned by a common yaw (the motion then points that way in the LiD
 the reference is conjugated, Rz T Rz^-1). The network sees the scans as they come
 (heading 0).
 
-    .venv/bin/python benchmarks/heading_prior.py regformer_ros/weights/regformer_synthetic.pt \\
+    .venv/bin/python docs/adaptation/probes/heading_prior.py regformer_ros/weights/regformer_synthetic.pt \\
         [MORE_WEIGHTS ...] [--yaws 0 45 90 124 180 270]
 
 Prints, per weight file, the mean RTE (m) of the network alone over the five pairs at each yaw.
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parents[1]
+HERE = next(p for p in Path(__file__).resolve().parents if (p / "package.xml").is_file())
 sys.path.insert(0, str(HERE))
 
 from regformer_ros.data.kitti import KittiSequence, read_reference_increments  # noqa: E402

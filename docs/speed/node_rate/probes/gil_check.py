@@ -6,7 +6,7 @@ A Python thread ticks every 1 ms while the plain AOTInductor runner and the no-G
 Prints whether both give the same output, the ms per call, and the longest stall of the
 ticker during each (a runner that holds the GIL stalls it for the whole call).
 
-    .venv/bin/python benchmarks/gil_check.py      # after `regformer compile`; needs
+    .venv/bin/python docs/speed/node_rate/probes/gil_check.py      # after `regformer compile`; needs
                                                   # .cache/real/kitti_raw (scripts/real_drives.sh)
 """
 from __future__ import annotations
@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = next(p for p in Path(__file__).resolve().parents if (p / "package.xml").is_file())
 sys.path.insert(0, str(REPO))
 
 

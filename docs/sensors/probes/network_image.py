@@ -8,7 +8,7 @@
   native    one row per channel (the sensor's own geometry: does not fit the trained windows
             for fewer than 64 rows, reported as such)
 
-    .venv/bin/python benchmarks/network_image.py --seq .cache/real/hdl32e:00 --gap 5 --stride 2 \\
+    .venv/bin/python docs/sensors/probes/network_image.py --seq .cache/real/hdl32e:00 --gap 5 --stride 2 \\
         --sensor hdl32e
 """
 import argparse
@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(next(p for p in Path(__file__).resolve().parents if (p / "package.xml").is_file())))
 
 from regformer_ros.data.kitti import KittiSequence  # noqa: E402
 from regformer_ros.geometry import invert_transform, rotation_angle_deg  # noqa: E402

@@ -5,7 +5,7 @@ scans, so machine drift hits both alike. Each refiner preprocesses the scans its
 target's free-space image (built once per scan, at its first verification) is inside the
 timed call, as it is in odometry.
 
-    .venv/bin/python benchmarks/free_space_cost.py --seq .cache/real/kitti_raw:00 --pairs 40
+    .venv/bin/python docs/pipeline/probes/free_space_cost.py --seq .cache/real/kitti_raw:00 --pairs 40
 """
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(next(p for p in Path(__file__).resolve().parents if (p / "package.xml").is_file())))
 
 from regformer_ros.data.kitti import KittiSequence  # noqa: E402
 from regformer_ros.registration.pipeline import clean_points  # noqa: E402

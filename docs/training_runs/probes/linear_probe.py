@@ -6,7 +6,7 @@ sequences 00-03 (gaps 1-10), records the pooled vector v each pose head feeds it
 and correlation of the forward translation. Low numbers mean the pooled regression head has
 no signal to start learning from.
 
-    .venv/bin/python benchmarks/linear_probe.py [WIDTH] [GAPS, e.g. 1,2,3]
+    .venv/bin/python docs/training_runs/probes/linear_probe.py [WIDTH] [GAPS, e.g. 1,2,3]
 
 Measured on 2026-12-13 (2-core CPU, about 30 s): held-out corr(tx) between -0.06 and 0.17 at
 every level and every ridge weight (R^2 of tx negative throughout).
@@ -17,6 +17,9 @@ from regformer_ros.model.regformer import RegFormer, RegFormerConfig
 from regformer_ros.protocol import Augmentation, SensorConfig
 from regformer_ros.train import run_model
 torch.manual_seed(0); torch.set_num_threads(2)
+if {"-h", "--help"} & set(sys.argv[1:]):
+    print(__doc__)
+    sys.exit(0)
 W = int(sys.argv[1]) if len(sys.argv) > 1 else 512
 gaps = [int(g) for g in sys.argv[2].split(",")] if len(sys.argv) > 2 else list(range(1, 11))
 sensor = SensorConfig(height=64, width=W)
