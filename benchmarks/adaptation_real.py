@@ -51,6 +51,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from regformer_ros.data.kitti import KittiSequence, write_calib, write_poses  # noqa: E402
+from regformer_ros.data.recipes import randomized_dataset  # noqa: E402
 from regformer_ros.data.simulate import SimConfig, simulate_sequence  # noqa: E402
 from regformer_ros.protocol import SENSOR_PRESETS  # noqa: E402
 from regformer_ros.train import read_metrics  # noqa: E402
@@ -214,13 +215,13 @@ def main(argv=None) -> int:
                                             frames=args.rehearse_frames, scene="random",
                                             randomize=True, sensor=SENSOR_PRESETS[name]),
                                   progress=False, overwrite=True)
-    for j in range(32 if args.rehearse_v4 else 0):      # v4's recipe, as in its dataset script
+    v4_train = [r for r in randomized_dataset() if r.split == "train"]
+    for j, r in enumerate(v4_train if args.rehearse_v4 else []):   # v4's own recipe
         rid = f"{60 + j:02d}"
         train_seqs.append(rid)
         if not (work / "unlabelled" / "poses" / f"{rid}.txt").is_file():
-            cfg = (SimConfig(seed=1100 + j, frames=args.rehearse_v4, scene="random",
-                             randomize=True) if j < 24 else
-                   SimConfig(seed=1000 + j - 24, frames=args.rehearse_v4, scene="street"))
+            cfg = SimConfig(seed=r.seed, frames=args.rehearse_v4, scene=r.scene,
+                            randomize=r.randomize)
             simulate_sequence(work / "unlabelled", rid, cfg, progress=False, overwrite=True)
     val_seqs = []
     if args.val_frac > 0:

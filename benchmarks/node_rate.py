@@ -72,7 +72,7 @@ DEFAULT_INPUTS = {
 }
 #: the node's per-scan stages as its diagnostics name them (``last_<stage>_ms``): the tracking
 #: lane's, then the network lane's on its last pair (``last_pair_<stage>_ms``)
-STAGES = ("decode", "clean", "queue", "deskew", "track_preprocess", "track", "map", "publish",
+STAGES = ("decode", "mount", "clean", "detect", "queue", "deskew", "track_preprocess", "track", "map", "publish",
           "scan")
 PAIR_STAGES = ("projection", "encoder", "bat_heads", "refine_preprocess", "refine", "lane")
 

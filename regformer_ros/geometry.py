@@ -327,6 +327,16 @@ def covariance_upper_bound(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return 0.5 * (C + C.T)
 
 
+def covariance_diagonal(name: str, values) -> np.ndarray:
+    """Six variances (x y z rotX rotY rotZ, ROS order) -> (6,) float64 array; the one check
+    of a covariance diagonal given as a setting (odometry's, the node's parameters).
+    Raises ValueError naming ``name`` unless they are 6 finite non-negative values."""
+    d = np.asarray(values, dtype=np.float64).reshape(-1)
+    if d.shape != (6,) or not np.isfinite(d).all() or (d < 0).any():
+        raise ValueError(f"{name} needs 6 finite non-negative values, got {d.tolist()}")
+    return d
+
+
 def largest_sigmas(cov: np.ndarray) -> Tuple[float, float]:
     """(6, 6) pose covariance (ROS order) -> (largest translation sigma in metres, largest
     rotation sigma in degrees): the square roots of its blocks' largest eigenvalues."""

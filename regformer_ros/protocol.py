@@ -43,6 +43,16 @@ class SensorConfig:
             raise ValueError("max_range must be positive")
 
 
+#: The network's coarsest stride along the columns: an image width is a multiple of it.
+COLUMN_STRIDE = 64
+
+
+def image_width(columns: int) -> int:
+    """A sensor's columns per turn -> the network image width: rounded down to a multiple of
+    ``COLUMN_STRIDE``, at least one stride."""
+    return max(COLUMN_STRIDE, int(columns) // COLUMN_STRIDE * COLUMN_STRIDE)
+
+
 @dataclass(frozen=True)
 class LidarModel:
     """A spinning LiDAR as its datasheet gives it (what detection matches against).
@@ -63,7 +73,7 @@ class LidarModel:
     def geometry(self, **overrides) -> SensorConfig:
         """The sensor's own projection geometry: one row per channel, its FOV, its columns
         (rounded down to a multiple of 64, the network's coarsest stride)."""
-        kw = dict(height=self.rows, width=max(64, self.columns // 64 * 64),
+        kw = dict(height=self.rows, width=image_width(self.columns),
                   fov_up_deg=self.fov_up_deg, fov_down_deg=self.fov_down_deg)
         kw.update({k: v for k, v in overrides.items() if v is not None})
         return SensorConfig(**kw)

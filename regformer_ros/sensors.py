@@ -23,11 +23,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Optional, Sequence, Tuple
+from typing import Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .protocol import LIDAR_MODELS, SENSOR_PRESETS, SensorConfig
+from .protocol import LIDAR_MODELS, SENSOR_PRESETS, SensorConfig, image_width
 
 #: Returns nearer than this (metres) do not measure a channel's elevation (laser offsets).
 FAR_M = 5.0
@@ -307,10 +307,10 @@ def detect_sensor(xyz: np.ndarray, rings: Optional[np.ndarray] = None, organised
     if preset:
         geometry = LIDAR_MODELS[preset].geometry()
         if columns:
-            geometry = replace(geometry, width=max(64, columns // 64 * 64))
+            geometry = replace(geometry, width=image_width(columns))
     else:
         n = rows or len(channels)
-        geometry = SensorConfig(height=max(2, n), width=max(64, (columns or 1792) // 64 * 64),
+        geometry = SensorConfig(height=max(2, n), width=image_width(columns or 1792),
                                 fov_up_deg=round(up, 2), fov_down_deg=round(down, 2))
     return SensorDetection(geometry, preset, rows, how, (up, down))
 
@@ -334,7 +334,7 @@ def sensor_from_options(name: str = AUTO, rows: int = 0, fov: Sequence[float] = 
         raise ValueError(f"a FOV is two values (up, down degrees), got {len(fov)}")
     if name in (AUTO, WEIGHTS):
         if name == AUTO and rows and fov:
-            return SensorConfig(height=int(rows), width=int(columns or 1792) // 64 * 64,
+            return SensorConfig(height=int(rows), width=image_width(columns or 1792),
                                 fov_up_deg=fov[0], fov_down_deg=fov[1])
         return None
     if name not in SENSOR_PRESETS:
@@ -352,7 +352,7 @@ def apply_overrides(geometry: SensorConfig, rows: int = 0, fov: Sequence[float] 
     if fov:
         over["fov_up_deg"], over["fov_down_deg"] = (float(v) for v in fov)
     if columns:
-        over["width"] = max(64, int(columns) // 64 * 64)
+        over["width"] = image_width(columns)
     return replace(geometry, **over) if over else geometry
 
 
@@ -380,23 +380,49 @@ def detect_cloud_msg(msg) -> SensorDetection:
                          columns=int(msg.width) if organised else 0)
 
 
+class StreamDetection:
+    """Detection over a stream's first clouds, one cloud at a time: the one home of the
+    stopping rule (DETECT_VOTES clouds detected, or DETECT_TRIES tried) and the vote, which
+    the node (cloud by cloud) and the tools (``detect_over``) share."""
+
+    def __init__(self):
+        self.found: List[SensorDetection] = []
+        self.tries = 0
+        self.last_error: Optional[ValueError] = None
+
+    def add(self, detect: Callable[[], SensorDetection]) -> bool:
+        """Try one more cloud (``detect()``, a ValueError meaning "not from this cloud")
+        -> whether the stream is decided (``done``)."""
+        self.tries += 1
+        try:
+            self.found.append(detect())
+        except ValueError as exc:
+            self.last_error = exc
+        return self.done
+
+    @property
+    def done(self) -> bool:
+        return len(self.found) >= DETECT_VOTES or self.tries >= DETECT_TRIES
+
+    def result(self) -> Tuple[SensorDetection, str, int]:
+        """(the voted detection, disagreement note or "", clouds detected). Raises ValueError
+        when no cloud told anything (with the last reason)."""
+        if not self.found:
+            raise ValueError(f"no cloud told the sensor ({self.last_error or 'no clouds'})")
+        best, note = vote_detections(self.found)
+        return best, note, len(self.found)
+
+
 def detect_over(clouds, detect=detect_sensor) -> Tuple[SensorDetection, str, int]:
     """Detections over the first clouds of a stream, as the node makes them: up to
     DETECT_TRIES clouds of ``clouds`` (an iterable) tried with ``detect`` until DETECT_VOTES
     gave one, then voted on -> (detection, disagreement note or "", clouds detected).
     Raises ValueError when none of them told anything (with the last reason)."""
-    found, last = [], None
-    for tries, cloud in enumerate(clouds, 1):
-        try:
-            found.append(detect(cloud))
-        except ValueError as exc:
-            last = exc
-        if len(found) >= DETECT_VOTES or tries >= DETECT_TRIES:
+    vote = StreamDetection()
+    for cloud in clouds:
+        if vote.add(lambda: detect(cloud)):
             break
-    if not found:
-        raise ValueError(f"no cloud told the sensor ({last or 'no clouds'})")
-    best, note = vote_detections(found)
-    return best, note, len(found)
+    return vote.result()
 
 
 def vote_detections(found: Sequence[SensorDetection]) -> Tuple[SensorDetection, str]:

@@ -111,13 +111,13 @@ def test_odometry_heading_reset_known_mount_and_numbers():
     assert len(notes) == 1 and "+124.0 deg" in notes[0]
     assert odo.heading_deg == pytest.approx(124.0)
     odo.reset()                          # a reset measures again
-    assert odo.heading_deg == 0.0 and odo.heading.heading_deg is None
+    assert odo.heading_deg == 0.0 and odo.heading_estimator.heading_deg is None
     feed()
     assert odo.heading_deg == pytest.approx(124.0)
     # a known mount: the scans are turned by it, the base drives along +x: 0, nothing measured
     odo, feed = _odometry_drive(124.0, 8, extrinsic=yaw_transform(-124.0))
     assert not any(s.heading_note for s in feed())
-    assert odo.heading is None and odo.heading_deg == 0.0 and odo.mount_known
+    assert odo.heading_estimator is None and odo.heading_deg == 0.0 and odo.mount_known
     assert "mount is known" in odo.describe_heading()
     # a number is kept through a reset; off is 0
     odo, feed = _odometry_drive(124.0, 8, heading=124)
@@ -233,7 +233,7 @@ def test_odometry_measures_the_turned_lidar_and_turns_the_network(sim):
     assert Odometry(RegistrationPipeline(reg), heading=-30).heading_deg == -30.0
     assert Odometry(RegistrationPipeline(reg), heading="off").heading_deg == 0.0
     odo = Odometry(RegistrationPipeline(reg, refine="none"), gap=1)
-    assert odo.heading is None
+    assert odo.heading_estimator is None
     run_odometry(odo, kitti_frames(seq, 0, 12), progress=False)
     assert odo.heading_deg == 0.0
 

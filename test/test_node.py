@@ -762,8 +762,8 @@ def test_gicp_node_rejects_a_jump_to_another_town_and_reanchors(ros_domain_id, w
     assert float(v["last_track_score"]) > 0.5 and v["pairs_published"] == "10"
     # the last scan's stage split in each lane (what regformer bench prints)
     stages = {k: float(v[f"last_{k}"]) for k in (
-        "decode_ms", "clean_ms", "deskew_ms", "track_preprocess_ms", "track_ms", "map_ms",
-        "process_ms", "scan_ms")}
+        "decode_ms", "mount_ms", "clean_ms", "detect_ms", "deskew_ms", "track_preprocess_ms",
+        "track_ms", "map_ms", "process_ms", "scan_ms")}
     pair = {k: float(v[f"last_pair_{k}"]) for k in (
         "projection_ms", "encoder_ms", "bat_heads_ms", "refine_preprocess_ms", "refine_ms",
         "lane_ms")}
@@ -789,7 +789,7 @@ def test_gicp_node_rejects_a_jump_to_another_town_and_reanchors(ros_domain_id, w
     # sensor auto: the simulated HDL-64E was recognised from its scan-line order
     assert "sensor detected: Velodyne HDL-64E S2 (KITTI) (preset hdl64e)" in text
     # identity mount (the default) under base_link: said once
-    assert text.count("is the identity: the odometry of 'base_link' is the LiDAR's own") == 1
+    assert text.count("is the identity): the odometry of 'base_link' is the LiDAR's own") == 1
     assert v["sensor"].startswith("Velodyne HDL-64E")
 
 

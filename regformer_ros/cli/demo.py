@@ -41,7 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: from the pid)")
     p.add_argument("--backend", choices=("aoti", "auto", "eager"), default="aoti",
                    help="the node's network backend: aoti (default) builds the compiled network "
-                        "first if it is not built yet (once, about 1.5 minutes on 2 cores), then "
+                        "first if it is not built yet (once, about 4 minutes on a fresh 2-core machine), then "
                         "the node uses it; auto: whatever is built; eager: plain PyTorch")
     p.add_argument("--refine", choices=REFINE_MODES, default="gicp",
                    help="node parameter refine (default gicp: network proposes, GICP refines "
@@ -77,7 +77,7 @@ def _prepare_compiled(args) -> None:
     if (directory / aot.MANIFEST).is_file():
         _log(f"compiled network: {directory}")
         return
-    _log("building the compiled network once (about 1.5 minutes on 2 cores; later runs and "
+    _log("building the compiled network once (about 4 minutes on a fresh 2-core machine; later runs and "
          "node starts reuse it) ...")
     try:
         aot.build(reg.model, reg.device)

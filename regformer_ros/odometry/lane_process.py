@@ -121,8 +121,7 @@ def _child_main(conn, spec: LaneSpec) -> None:
         from .lanes import NetworkLane, lite
 
         t0 = time.perf_counter()
-        weights = None if spec.weights == "untrained" else spec.weights
-        reg = Registrar.load(weights, spec.device, spec.sensor, spec.min_points,
+        reg = Registrar.load(spec.weights, spec.device, spec.sensor, spec.min_points,
                              backend=spec.backend, compiled_dir=spec.compiled_dir)
         cfg = replace(spec.refine_config, threads=max(1, int(spec.refine_threads)))
         pipe = RegistrationPipeline(reg, refine=spec.refine, refine_config=cfg,

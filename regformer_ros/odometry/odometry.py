@@ -69,9 +69,9 @@ from .deskew import motion_compensate, sweep_mid
 from .heading import HeadingConfig, HeadingEstimator, parse_heading
 from .local_map import StreamMap
 from ..geometry import (check_transform, compose_covariance, conjugate_covariance,
-                        covariance_in_frame, covariance_upper_bound, floor_covariance,
-                        invert_transform, largest_sigmas, orthonormalize, perturb,
-                        pose_difference, se3_exp, se3_log, twist_from_relative)
+                        covariance_diagonal, covariance_in_frame, covariance_upper_bound,
+                        floor_covariance, invert_transform, largest_sigmas, orthonormalize,
+                        perturb, pose_difference, se3_exp, se3_log, twist_from_relative)
 from ..protocol import WRONG_POSE_DEG, WRONG_POSE_M
 from ..registration.pipeline import FunctionPipeline, PairEstimate, Scan
 
@@ -564,12 +564,12 @@ class Odometry:
         self.buffer = PairBuffer(gap)
         self._level = bool(level)
         self.set_extrinsic(np.eye(4) if extrinsic is None else extrinsic)
-        self.relative_fallback = np.diag(self._diag6("relative_fallback", relative_fallback))
-        self.relative_floor = self._diag6("relative_floor", relative_floor)
+        self.relative_fallback = np.diag(covariance_diagonal("relative_fallback", relative_fallback))
+        self.relative_floor = covariance_diagonal("relative_floor", relative_floor)
         if not reject_inflation >= 100:
             raise ValueError(f"reject_inflation must be >= 100, got {reject_inflation}")
         self.reject_inflation = float(reject_inflation)
-        self.reject_covariance = self._diag6("reject_covariance", reject_covariance)
+        self.reject_covariance = covariance_diagonal("reject_covariance", reject_covariance)
         if not (math.isfinite(max_prior_gap_s) and max_prior_gap_s >= 0):
             raise ValueError(f"max_prior_gap_s must be >= 0, got {max_prior_gap_s}")
         self.max_prior_gap_ns = int(max_prior_gap_s * 1e9)
@@ -619,18 +619,18 @@ class Odometry:
         #: the driving direction the network's input is turned by (degrees; lanes apply it)
         self.heading_deg = 0.0
         #: measures the driving direction while heading is "auto", else None
-        self.heading = None
+        self.heading_estimator = None
         if mode == "auto":
             if getattr(self.pipeline, "mode", "none") == "gicp" and not self.mount_known:
-                self.heading = HeadingEstimator(self._heading_config)
+                self.heading_estimator = HeadingEstimator(self._heading_config)
         elif mode != "off":
             self.heading_deg = float(mode)
 
     def describe_heading(self) -> str:
         """One line: how the heading is set now."""
         mode = self._heading_mode
-        if mode == "auto" and self.heading is not None:
-            return self.heading.describe()
+        if mode == "auto" and self.heading_estimator is not None:
+            return self.heading_estimator.describe()
         if mode == "auto" and self.mount_known:
             return ("driving direction: the base's +x (the LiDAR mount is known; the scans are "
                     "turned by it)")
@@ -643,13 +643,13 @@ class Odometry:
     def _observe_heading(self, T: np.ndarray, step: OdometryStep) -> None:
         """A verified tracking step for the heading estimator; a note when it decides or
         revises the heading."""
-        if self.heading is None:
+        if self.heading_estimator is None:
             return
-        h = self.heading.add(T, 1)
+        h = self.heading_estimator.add(T, 1)
         if h is None:
             return
         self.heading_deg = float(h)
-        step.heading_note = self.heading.describe()
+        step.heading_note = self.heading_estimator.describe()
 
     def set_extrinsic(self, extrinsic: np.ndarray) -> None:
         """Set the LiDAR -> base extrinsic (4, 4): at construction, or before the first scan
@@ -680,15 +680,8 @@ class Odometry:
     def set_relative_covariances(self, fallback: Sequence[float], floor: Sequence[float]
                                  ) -> None:
         """Replace ``relative_fallback`` and ``relative_floor`` (6,) from the next scan on."""
-        self.relative_fallback = np.diag(self._diag6("relative_fallback", fallback))
-        self.relative_floor = self._diag6("relative_floor", floor)
-
-    @staticmethod
-    def _diag6(name: str, v: Sequence[float]) -> np.ndarray:
-        d = np.asarray(v, dtype=np.float64).reshape(-1)
-        if d.shape != (6,) or not np.isfinite(d).all() or (d < 0).any():
-            raise ValueError(f"{name} needs 6 finite non-negative values, got {list(d)}")
-        return d
+        self.relative_fallback = np.diag(covariance_diagonal("relative_fallback", fallback))
+        self.relative_floor = covariance_diagonal("relative_floor", floor)
 
     @property
     def gap(self) -> int:

@@ -248,4 +248,4 @@ def measure_heading(frames: Iterable[FrameIn], refine_config=None, max_scans: in
             odo.process(pts, stamp, frame_id)
         except ScanRejected:
             continue
-    return odo.heading
+    return odo.heading_estimator

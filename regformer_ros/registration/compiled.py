@@ -7,8 +7,9 @@ so its shapes are static: three graphs are exported for a batch of one scan,
     encoder     image, mask                               -> 4 stages x (feat, xyz, valid)
     pair        source stages, target stages (24 tensors) -> (1, 4, 4, 4) levels 3, 2, 1, 0
 
-and compiled by AOTInductor into shared-library packages (``.pt2``). Building takes about 1.5
-minutes on 2 CPU cores; loading a built artifact about 3 s. Eager PyTorch stays the fall-back and the reference: every load
+and compiled by AOTInductor into shared-library packages (``.pt2``). Building takes about 4
+minutes on a fresh 2-core machine (240 s measured on a fresh clone, plus the no-GIL runner's
+build); loading a built artifact about 3 s. Eager PyTorch stays the fall-back and the reference: every load
 checks the compiled graphs against the eager network on a synthetic scan (``verify``).
 
 Artifacts live in ``<cache>/compiled/<key>/`` (``default_cache_dir``); the key hashes the

@@ -283,14 +283,16 @@ class Registrar:
                 "(sensor:=NAME) if it is one")
 
     def use_backend(self, backend: str = "auto", cache_dir: Optional[PathLike] = None,
-                    progress=None) -> str:
+                    progress=None, build: bool = True) -> str:
         """Choose how the network runs (``compiled.BACKENDS``) -> a line for the log.
 
         auto: the compiled artifact for these weights, sensor, torch and device if one is
-        built (``regformer compile``), else eager; aoti: build it first if missing (about 1.5
-        minutes on 2 cores, progress through ``progress``); eager: plain PyTorch. A loaded
-        artifact is checked against the eager network first (``compiled.verify``); an artifact
-        that is broken or disagrees is not used (auto: eager with a warning; aoti: CompiledError).
+        built (``regformer compile``), else eager; aoti: build it first if missing (4 minutes
+        on a fresh 2-core machine, progress through ``progress``); eager: plain PyTorch. A
+        loaded artifact is checked against the eager network first (``compiled.verify``); an
+        artifact that is broken or disagrees is not used (auto: eager with a warning; aoti:
+        CompiledError). ``build`` False: aoti builds nothing this time and acts as auto (the
+        choice is kept, for a later ``adapt_to``).
         """
         from . import compiled as aot
 
@@ -300,6 +302,8 @@ class Registrar:
         self.compiled = None
         if backend == "eager":
             return "network backend: eager PyTorch"
+        if not build:
+            backend = "auto"
         cache = Path(cache_dir) if cache_dir else None
         try:
             if backend == "aoti":   # builds what is missing: the graphs, the no-GIL runner
@@ -340,10 +344,7 @@ class Registrar:
             model.load_state_dict(self.model.state_dict())
             self.model = model.to(self.device).eval()
             self.clear_cache()
-            backend, cache_dir = self._backend_args
-            self.backend_note = self.use_backend(
-                "auto" if backend == "aoti" and not build else backend, cache_dir)
-            self._backend_args = (backend, cache_dir)    # a later adapt_to may build
+            self.backend_note = self.use_backend(*self._backend_args, build=build)
         t = self.trained_sensor
         # trained for this image: the same size over the same elevations (a sensor of other
         # channels filling it is not told apart: the weights do not record the data's sensor)

@@ -137,8 +137,28 @@ class _Received:
     stamp: Any            # the header stamp message (copied to every output)
     received: float       # time.monotonic() at arrival
     generation: int
-    decode_ms: float = 0.0  # PointCloud2 -> arrays, and the LiDAR mount from TF
-    clean_ms: float = 0.0   # admit: finite / range checks, and sensor detection
+    decode_ms: float = 0.0  # PointCloud2 -> arrays
+    mount_ms: float = 0.0   # the LiDAR mount from TF (0 once resolved, or without TF)
+    clean_ms: float = 0.0   # admit: finite / range checks, the stream's stamp / frame checks
+    detect_ms: float = 0.0  # sensor detection (its first clouds only)
+
+    @property
+    def before_worker_ms(self) -> float:
+        """Milliseconds this cloud spent in the executor thread (every stage above)."""
+        return self.decode_ms + self.mount_ms + self.clean_ms + self.detect_ms
+
+
+def identity_mount_text(base: str, lidar: str, waiting: bool = False) -> str:
+    """What the identity mount means, in one wording for the log and the diagnostics:
+    ``waiting`` while TF may still bring the mount (the odometry restarts then)."""
+    if waiting:
+        return (f"LiDAR mount not in TF yet ({base} <- {lidar}): the odometry of '{base}' is "
+                "the LiDAR's own motion until it arrives (then it restarts); publish it on "
+                "/tf_static or set extrinsic_translation / extrinsic_rotation")
+    return (f"LiDAR mount unknown ({base} <- {lidar} is the identity): the odometry of "
+            f"'{base}' is the LiDAR's own motion; set extrinsic_translation / "
+            "extrinsic_rotation, publish the mount on /tf_static (where tf2_ros is installed), "
+            "or set base_frame:='' to name the LiDAR frame itself")
 
 
 class RegistrationNode(Node):
@@ -203,8 +223,9 @@ class RegistrationNode(Node):
         # sensor auto: the executor thread detects it on the first good clouds, the worker
         # adapts the network to it before registering the first one
         self._detect = p.sensor == "auto" and p.sensor_geometry is None
-        self._detect_tries = 0
-        self._detections: List[Any] = []      # sensor auto: the clouds' detections so far
+        from ..sensors import StreamDetection
+
+        self._detect_vote = StreamDetection()   # sensor auto: the first clouds' detections
         self._detection: Optional[Tuple[Any, Any, int]] = None   # geometry, found, clouds
         self._sensor_applied = False
         self._adapted_mount = p.extrinsic[:3, :3].copy()   # the mount the network is adapted to
@@ -291,15 +312,15 @@ class RegistrationNode(Node):
         from ..registration.registrar import Registrar, WeightsError
 
         sensor = p.sensor_geometry
-        weights = None if p.weights == "untrained" else p.weights
         try:
-            reg = Registrar.load(weights, p.device, sensor, p.min_points,
+            reg = Registrar.load(p.weights, p.device, sensor, p.min_points,
                                  backend=p.backend, compiled_dir=p.compiled_dir or None)
         except (WeightsError, RuntimeError, ValueError) as exc:
             raise ConfigError(f"cannot load the network: {exc}") from None
         self._lane_info = {"trained": bool(reg.trained), "backend": reg.backend,
-                           "weights": ("untrained (seeded)" if weights is None else
-                                       str(reg.weights_path or weights)),
+                           "weights": ("untrained (seeded)" if reg.weights_path is None
+                                       and not reg.trained else
+                                       str(reg.weights_path or p.weights)),
                            "device": str(reg.device),
                            "image": f"{reg.sensor.height}x{reg.sensor.width}"}
         self.get_logger().info(reg.backend_note)
@@ -441,11 +462,8 @@ class RegistrationNode(Node):
             self._tf_buffer = None
             return True
         if self._tf_late:
-            self._warn(
-                "tf", f"still no transform {p.base_frame} <- {lidar_frame} in TF after "
-                f"{now - self._tf_first_cloud:.0f} s: the odometry of '{p.base_frame}' is the "
-                "LiDAR's own motion (identity mount) until it arrives; publish it on "
-                "/tf_static or set extrinsic_translation / extrinsic_rotation")
+            self._warn("tf", f"{now - self._tf_first_cloud:.0f} s after the first cloud: "
+                             + identity_mount_text(p.base_frame, lidar_frame, waiting=True))
             return True
         if now - self._tf_first_cloud > p.tf_timeout:
             if lidar_frame != p.base_frame and np.allclose(p.extrinsic, np.eye(4)):
@@ -474,31 +492,22 @@ class RegistrationNode(Node):
         if not base or (lidar is not None and lidar == base):
             return "none needed", ""
         if self._tf_late:
-            return "identity (waiting for TF)", (
-                f"LiDAR mount not in TF yet ({base} <- {lidar or 'the LiDAR'}): the odometry "
-                f"of '{base}' is the LiDAR's own motion until it arrives (then it restarts); "
-                "publish it on /tf_static or set extrinsic_translation / extrinsic_rotation")
+            return "identity (waiting for TF)", identity_mount_text(
+                base, lidar or "the LiDAR", waiting=True)
         if self._tf_buffer is not None and self.odometry.n_frames == 0:
             return "waiting for TF", ""
         if self._mount_from_tf:
             return "tf", ""
         if not np.allclose(self._mount, np.eye(4)):
             return "parameters", ""
-        return "identity", (f"LiDAR mount unknown ({base} <- {lidar or 'the LiDAR'} is the "
-                            f"identity): the odometry of '{base}' is the LiDAR's own motion; "
-                            "set extrinsic_translation / extrinsic_rotation or publish the "
-                            "mount in TF")
+        return "identity", identity_mount_text(base, lidar or "the LiDAR")
 
     def _warn_identity_mount(self, lidar_frame: str) -> None:
         """Once: LiDAR motion published as base motion because the mount is the identity."""
         self._identity_warned = True
         base = self.cfg.base_frame
         if base and lidar_frame != base and np.allclose(self._mount, np.eye(4)):
-            self._log.warning(
-                f"the LiDAR mount ({base} <- {lidar_frame}) is the identity: the odometry of "
-                f"'{base}' is the LiDAR's own motion. Set extrinsic_translation / "
-                "extrinsic_rotation (or publish the mount on /tf_static where tf2_ros is "
-                "installed), or base_frame:='' to name the LiDAR frame itself")
+            self._log.warning(identity_mount_text(base, lidar_frame))
 
     def _make_tf_broadcaster(self, enabled: bool):
         # The broadcast itself is not under test in this repository: tf2_ros and tf2_msgs
@@ -571,6 +580,7 @@ class RegistrationNode(Node):
         if decoded.note:
             self._log.warning(f"cloud at {stamp_ns * 1e-9:.3f} s: {decoded.note}",
                               throttle_duration_sec=self.cfg.warn_throttle)
+        t_mount = time.perf_counter()
         if self._tf_buffer is not None and not self._resolve_mount(frame_id):
             self._skip("tf")            # _resolve_mount says why
             return None
@@ -585,11 +595,14 @@ class RegistrationNode(Node):
             return None
         if not self._continues_stream(stamp_ns, frame_id):
             return None
+        t_detect = time.perf_counter()
         if self._detect:
             self._detect_sensor(msg)
         t_done = time.perf_counter()
         return _Received(admitted, stamp_ns, frame_id, msg.header.stamp, received,
-                         self._generation, (t_clean - t_decode) * 1e3, (t_done - t_clean) * 1e3)
+                         self._generation, decode_ms=(t_mount - t_decode) * 1e3,
+                         mount_ms=(t_clean - t_mount) * 1e3, clean_ms=(t_detect - t_clean) * 1e3,
+                         detect_ms=(t_done - t_detect) * 1e3)
 
     def _continues_stream(self, stamp_ns: int, frame_id: str) -> bool:
         """Whether a cloud can follow what was ENQUEUED (stamp strictly later, same frame id;
@@ -625,35 +638,32 @@ class RegistrationNode(Node):
         return True
 
     def _detect_sensor(self, msg: PointCloud2) -> None:
-        """Executor thread: detect the LiDAR from this cloud (sensor auto); once
-        DETECT_VOTES clouds were detected (or DETECT_TRIES tried), the vote of their
-        detections is applied; with none detected, the weights' geometry stays."""
-        from ..sensors import (DETECT_TRIES, DETECT_VOTES, apply_overrides, detect_cloud_msg,
-                               vote_detections)
+        """Executor thread: detect the LiDAR from this cloud (sensor auto); once the stream
+        is decided (``sensors.StreamDetection``: DETECT_VOTES clouds detected, or
+        DETECT_TRIES tried), the vote of their detections is applied; with none detected,
+        the weights' geometry stays."""
+        from ..sensors import DETECT_TRIES, apply_overrides, detect_cloud_msg
 
-        p = self.cfg
-        self._detect_tries += 1
+        p, vote = self.cfg, self._detect_vote
+        before = len(vote.found)
+        done = vote.add(lambda: detect_cloud_msg(msg))
+        if not done:
+            if len(vote.found) == before:       # this cloud told nothing
+                self._log.info(f"sensor detection: not from this cloud ({vote.last_error}); "
+                               "trying the next")
+            return
+        self._detect = False
         try:
-            self._detections.append(detect_cloud_msg(msg))
-        except (ValueError, PointCloud2Error) as exc:
-            if self._detect_tries >= DETECT_TRIES and not self._detections:
-                self._detect = False
-                self._sensor_label = "weights (detection failed)"
-                self._log.warning(f"sensor not detected from {DETECT_TRIES} clouds ({exc}): "
-                                  "the network keeps the weights' geometry; set the sensor "
-                                  "parameter (or sensor_rows and sensor_fov)")
-            elif self._detect_tries < DETECT_TRIES:
-                self._log.info(f"sensor detection: not from this cloud ({exc}); trying the "
-                               "next")
-        if len(self._detections) < DETECT_VOTES and self._detect_tries < DETECT_TRIES:
+            found, disagreement, n = vote.result()
+        except ValueError as exc:
+            self._sensor_label = "weights (detection failed)"
+            self._log.warning(f"sensor not detected from {DETECT_TRIES} clouds ({exc}): "
+                              "the network keeps the weights' geometry; set the sensor "
+                              "parameter (or sensor_rows and sensor_fov)")
             return
-        if not self._detections:
-            return
-        found, disagreement = vote_detections(self._detections)
         if disagreement:
             self._log.warning(f"sensor detection: {disagreement}; taking {found.what} "
                               "(sensor:=NAME fixes it)")
-        self._detect = False
         try:
             geometry = apply_overrides(found.geometry, p.sensor_rows, p.sensor_fov,
                                        p.sensor_columns)
@@ -662,7 +672,7 @@ class RegistrationNode(Node):
             self._log.warning(f"sensor detection: {exc}; the network keeps the weights' "
                               "geometry")
             return
-        self._detection = (geometry, found, len(self._detections))
+        self._detection = (geometry, found, n)
 
     def _apply_detection(self) -> None:
         """Worker thread: adapt the network to the detected sensor (once) and to a mount
@@ -846,9 +856,9 @@ class RegistrationNode(Node):
         else:
             self._outage = None
             stages = self._stage_split(scan, step, (time.perf_counter() - t0) * 1e3)
-            # arrival -> taken by this thread, beyond decoding and cleaning
+            # arrival -> taken by this thread, beyond the executor thread's stages
             stages["queue_ms"] = max(0.0, (taken - scan.received) * 1e3
-                                     - scan.decode_ms - scan.clean_ms)
+                                     - scan.before_worker_ms)
             if step.heading_note:
                 self._log.info(step.heading_note)
             elif step.index == 0:
@@ -923,9 +933,9 @@ class RegistrationNode(Node):
     @staticmethod
     def _stage_split(scan: _Received, step: OdometryStep, process_ms: float) -> Dict[str, float]:
         """Milliseconds of one tracked scan per stage (what ``regformer bench`` prints)."""
-        return {"decode_ms": scan.decode_ms, "clean_ms": scan.clean_ms, **step.stage_ms(),
-                "process_ms": process_ms,
-                "scan_ms": scan.decode_ms + scan.clean_ms + process_ms}
+        return {"decode_ms": scan.decode_ms, "mount_ms": scan.mount_ms,
+                "clean_ms": scan.clean_ms, "detect_ms": scan.detect_ms, **step.stage_ms(),
+                "process_ms": process_ms, "scan_ms": scan.before_worker_ms + process_ms}
 
     def _prediction_topics(self) -> str:
         return TOPIC_PREDICTED + (f" and {TOPIC_ODOMETRY}" if self.cfg.on_reject == "inflate"
@@ -1130,7 +1140,7 @@ class RegistrationNode(Node):
             "odometry_mode": self.tracking.odometry_mode, "resets": self.n_resets,
             "map_scans": len(odo.map), "mount": mount,
             "heading_deg": f"{odo.heading_deg:.1f}",
-            "heading_decided": str(odo.heading is None or odo.heading.heading_deg is not None
+            "heading_decided": str(odo.heading_estimator is None or odo.heading_estimator.heading_deg is not None
                                    ).lower(),
             "outage_s": f"{outage[0]:.2f}" if outage is not None else "0",
             "pairs_offered": snap.pairs_offered, "pairs_answered": snap.pairs_answered,

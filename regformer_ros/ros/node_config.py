@@ -62,8 +62,8 @@ PARAMETERS: Dict[str, Tuple[Any, str]] = {
                    "keeps looking; a late mount restarts the odometry in the base frame)"),
     "backend": ("auto", "how the network runs: auto = the compiled network (AOTInductor) if "
                         "`regformer compile` built one for these weights, sensor and device, "
-                        "else eager PyTorch; aoti = build it at start if missing (about 1.5 "
-                        "minutes on 2 cores, once); eager = plain PyTorch"),
+                        "else eager PyTorch; aoti = build it at start if missing (about 4 "
+                        "minutes on a fresh 2-core machine, once); eager = plain PyTorch"),
     "compiled_dir": ("", "cache folder of compiled networks; '' = $REGFORMER_CACHE or "
                          "~/.cache/regformer_ros"),
     "refine": ("gicp", "gicp: the network proposes, GICP refines and verifies each gap pair; "
@@ -234,10 +234,12 @@ def _as_float_list(name: str, value: Any, lengths: Sequence[int]) -> List[float]
 
 
 def _diag6(name: str, value: Any) -> List[float]:
-    d = _as_float_list(name, value, (6,))
-    if any(v < 0 for v in d):
-        raise ConfigError(f"parameter {name} must be non-negative, got {d}")
-    return d
+    from ..geometry import covariance_diagonal
+
+    try:
+        return covariance_diagonal(f"parameter {name}", _as_float_list(name, value, (6,))).tolist()
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 @dataclass(frozen=True)
