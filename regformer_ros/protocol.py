@@ -43,6 +43,16 @@ class SensorConfig:
             raise ValueError("max_range must be positive")
 
 
+#: The network's coarsest stride along the columns: an image width is a multiple of it.
+COLUMN_STRIDE = 64
+
+
+def image_width(columns: int) -> int:
+    """A sensor's columns per turn -> the network image width: rounded down to a multiple of
+    ``COLUMN_STRIDE``, at least one stride."""
+    return max(COLUMN_STRIDE, int(columns) // COLUMN_STRIDE * COLUMN_STRIDE)
+
+
 @dataclass(frozen=True)
 class LidarModel:
     """A spinning LiDAR as its datasheet gives it (what detection matches against).
@@ -63,7 +73,7 @@ class LidarModel:
     def geometry(self, **overrides) -> SensorConfig:
         """The sensor's own projection geometry: one row per channel, its FOV, its columns
         (rounded down to a multiple of 64, the network's coarsest stride)."""
-        kw = dict(height=self.rows, width=max(64, self.columns // 64 * 64),
+        kw = dict(height=self.rows, width=image_width(self.columns),
                   fov_up_deg=self.fov_up_deg, fov_down_deg=self.fov_down_deg)
         kw.update({k: v for k, v in overrides.items() if v is not None})
         return SensorConfig(**kw)
@@ -126,7 +136,7 @@ def network_geometry(lidar: SensorConfig, trained: SensorConfig, rotation=None
     ones. A 16- or 32-channel sensor fills every 4th or 2nd row; a 128-channel one keeps the
     nearest return of each pair of channels.
 
-    Chosen by measurement (docs/sensors/README.md, "Sensors"; benchmarks/network_image.py): on
+    Chosen by measurement (docs/sensors/README.md, "Sensors"; docs/sensors/probes/network_image.py): on
     the real HDL-32E drive the network alone registered 28.3 % of the gap-5 pairs this way,
     20.7 % in the trained 64 x 1792 FOV (which cuts its channels above +2 and below -24.8 deg),
     78.2 % against 30.9 % on a fresh simulated VLP-16; a sensor's own 16 or 32 rows do not fit the

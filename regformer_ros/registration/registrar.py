@@ -104,6 +104,38 @@ def read_weights(path: PathLike) -> Dict[str, Any]:
     return blob
 
 
+
+def interpolate_weights(a: Dict[str, Any], b: Dict[str, Any], alpha: float) -> Dict[str, Any]:
+    """Weight-space interpolation of two weight blobs (``read_weights``) of one network
+    (WiSE-FT, Wortsman et al., CVPR 2022): theta = (1 - alpha) theta_A + alpha theta_B.
+
+    Floating-point tensors are averaged in float32; other tensors (counts) are taken from B.
+    The two must hold the same network (config without the sensor, tensor names and shapes);
+    A's config is kept, its sensor geometry included (either is only the default image).
+    Raises WeightsError otherwise, or for alpha outside [0, 1].
+    """
+    if not 0.0 <= alpha <= 1.0:
+        raise WeightsError(f"alpha must be in [0, 1], got {alpha}")
+    net = lambda blob: {k: v for k, v in blob["config"].items() if k != "sensor"}  # noqa: E731
+    if net(a) != net(b):
+        raise WeightsError("the two weight files hold different networks (configs differ)")
+    ka, kb = set(a["model"]), set(b["model"])
+    if ka != kb:
+        raise WeightsError(f"the two weight files differ in tensors: {sorted(ka ^ kb)[:5]}")
+    model = {}
+    for k, tb in b["model"].items():
+        ta = a["model"][k]
+        if ta.shape != tb.shape:
+            raise WeightsError(f"tensor {k}: shapes {tuple(ta.shape)} and {tuple(tb.shape)}")
+        if tb.is_floating_point():
+            model[k] = (1.0 - alpha) * ta.float() + alpha * tb.float()
+        else:
+            model[k] = tb.clone()
+    meta = {"interpolated": {"alpha": alpha, "a": dict(a.get("meta", {})).get("data"),
+                             "b_meta": dict(b.get("meta", {}))}}
+    return {**{k: v for k, v in a.items() if k not in ("model", "meta")}, "model": model,
+            "meta": meta}
+
 def build_model(blob: Dict[str, Any], sensor: Optional[SensorConfig] = None,
                 source: str = "weights") -> RegFormer:
     """Instantiate the network from a loaded weight dict, optionally for another LiDAR.
@@ -216,7 +248,7 @@ class Registrar:
         if self._to_network is None:
             return cloud
         # a plain product: numpy's BLAS runs on one thread (``regformer_ros.blas``), so it
-        # leaves no spinning threads beside the encoder (benchmarks/heading_cost.py)
+        # leaves no spinning threads beside the encoder (docs/speed/probes/heading_cost.py)
         return np.ascontiguousarray(cloud[:, :3] @ self._to_network[:3, :3].T.astype(np.float32),
                                     dtype=np.float32)
 
@@ -251,14 +283,16 @@ class Registrar:
                 "(sensor:=NAME) if it is one")
 
     def use_backend(self, backend: str = "auto", cache_dir: Optional[PathLike] = None,
-                    progress=None) -> str:
+                    progress=None, build: bool = True) -> str:
         """Choose how the network runs (``compiled.BACKENDS``) -> a line for the log.
 
         auto: the compiled artifact for these weights, sensor, torch and device if one is
-        built (``regformer compile``), else eager; aoti: build it first if missing (about 1.5
-        minutes on 2 cores, progress through ``progress``); eager: plain PyTorch. A loaded
-        artifact is checked against the eager network first (``compiled.verify``); an artifact
-        that is broken or disagrees is not used (auto: eager with a warning; aoti: CompiledError).
+        built (``regformer compile``), else eager; aoti: build it first if missing (4 minutes
+        on a fresh 2-core machine, progress through ``progress``); eager: plain PyTorch. A
+        loaded artifact is checked against the eager network first (``compiled.verify``); an
+        artifact that is broken or disagrees is not used (auto: eager with a warning; aoti:
+        CompiledError). ``build`` False: aoti builds nothing this time and acts as auto (the
+        choice is kept, for a later ``adapt_to``).
         """
         from . import compiled as aot
 
@@ -268,6 +302,8 @@ class Registrar:
         self.compiled = None
         if backend == "eager":
             return "network backend: eager PyTorch"
+        if not build:
+            backend = "auto"
         cache = Path(cache_dir) if cache_dir else None
         try:
             if backend == "aoti":   # builds what is missing: the graphs, the no-GIL runner
@@ -308,10 +344,7 @@ class Registrar:
             model.load_state_dict(self.model.state_dict())
             self.model = model.to(self.device).eval()
             self.clear_cache()
-            backend, cache_dir = self._backend_args
-            self.backend_note = self.use_backend(
-                "auto" if backend == "aoti" and not build else backend, cache_dir)
-            self._backend_args = (backend, cache_dir)    # a later adapt_to may build
+            self.backend_note = self.use_backend(*self._backend_args, build=build)
         t = self.trained_sensor
         # trained for this image: the same size over the same elevations (a sensor of other
         # channels filling it is not told apart: the weights do not record the data's sensor)
