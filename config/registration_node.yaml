@@ -50,7 +50,8 @@
     tf_timeout: 2.0
     # how the network runs: auto = the compiled network (AOTInductor) if `regformer compile`
     # built one for these weights, sensor and device, else eager PyTorch; aoti = build it at
-    # start if missing (about 1.5 minutes on 2 cores, once); eager = plain PyTorch
+    # start if missing (about 4 minutes on a fresh 2-core machine, once); eager = plain
+    # PyTorch
     backend: "auto"
     # cache folder of compiled networks; '' = $REGFORMER_CACHE or ~/.cache/regformer_ros
     compiled_dir: ""
