@@ -176,13 +176,7 @@ def _network_pairs(rec, gt_stamps, gt_poses) -> dict:
 
 
 def run(args) -> int:
-    import numpy as np
-
-    from ..data.bag import match_stamps, read_bag_odometry
-    from ..ros.msgconv import pose_msg_to_matrix, stamp_to_ns
-    from ..geometry import invert_transform
-    from ..metrics import (ate_rmse, registration_summary, trajectory_plot, write_tum_traj)
-
+    """Data -> the node over DDS fed the bag -> the report (summary.json, plot, printout)."""
     if args.frames < 3 or args.gap < 1 or args.rate <= 0:
         raise CliError("--frames must be >= 3, --gap >= 1 and --rate > 0")
     out = Path(args.out)
@@ -190,6 +184,17 @@ def run(args) -> int:
     bag = _prepare_data(args)
     if args.backend == "aoti":
         _prepare_compiled(args)
+    rec, run_info = _run_node(args, bag, out)
+    summary = _summarize(args, rec, bag, out, run_info)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    _print_report(args, summary, out)
+    return 0
+
+
+def _run_node(args, bag: Path, out: Path):
+    """Start registration_node in its own process on a private ROS domain, replay ``bag``
+    into it and record what it publishes -> (the recorder, {wall_s, node_startup_s,
+    node_peak_rss_mb})."""
     domain = args.domain_id if args.domain_id is not None else 1 + os.getpid() % 100
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), RMW_IMPLEMENTATION="rmw_fastrtps_cpp",
                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
@@ -239,8 +244,19 @@ def run(args) -> int:
                 os.killpg(node.pid, signal.SIGKILL)
         node_log.close()
         rec.close()
+    return rec, {"wall_s": wall, "node_startup_s": startup_s, "node_peak_rss_mb": node_rss_mb}
 
-    # ---- report -----------------------------------------------------------------------------
+
+def _summarize(args, rec, bag: Path, out: Path, run_info: dict) -> dict:
+    """What the node published against the bag's ground truth -> the summary (summary.json);
+    writes odometry_tum.txt and trajectory.png."""
+    import numpy as np
+
+    from ..data.bag import match_stamps, read_bag_odometry
+    from ..geometry import invert_transform
+    from ..metrics import ate_rmse, registration_summary, trajectory_plot, write_tum_traj
+    from ..ros.msgconv import pose_msg_to_matrix, stamp_to_ns
+
     if not rec.odom:
         raise CliError(f"the node published no odometry (see {out / 'node.log'})")
     diag = _diag_values(rec.diag[-1]) if rec.diag else {}
@@ -277,7 +293,7 @@ def run(args) -> int:
         "end_point_error_pct": 100 * end_err / max(path_len, 1e-9),
         "consecutive_pairs": pairs["pairs"], "pair_rr": pairs["rr"],
         "pair_rte_mean_m": pairs["rte_mean"], "pair_rre_mean_deg": pairs["rre_mean"],
-        "wall_s": wall, "node_startup_s": startup_s, "node_peak_rss_mb": node_rss_mb,
+        **run_info,
         "backend": diag.get("backend"),
         "processed_pct": 100.0 * int(diag.get("processed", 0)) / max(int(diag.get("received", 0)), 1),
         "latency_ms_median": float(diag.get("latency_ms_median_total", "nan")),
@@ -289,17 +305,24 @@ def run(args) -> int:
         "pairs_published": int(diag.get("pairs_published", 0)),
         "network_pairs": net_pairs,
     }
-    windows = [_diag_values(d) for d in rec.diag]
-    windows = [w for w in windows if int(w.get("window_processed", 0)) > 0]
-    lat = [float(w["latency_ms_mean"]) * int(w["window_processed"]) for w in windows]
-    net = [float(w["registration_ms_mean"]) * int(w["window_processed"]) for w in windows]
+    summary.update(_window_figures([_diag_values(d) for d in rec.diag]))
+    return summary
+
+
+def _window_figures(diags) -> dict:
+    """The node's diagnostics windows -> latency / tracking means and max over the processed
+    scans, and each lane's stage medians (its last scan and last pair per report)."""
+    import numpy as np
+
+    windows = [w for w in diags if int(w.get("window_processed", 0)) > 0]
+    out: dict = {}
     n_win = sum(int(w["window_processed"]) for w in windows)
     if n_win:
-        summary["latency_ms_mean"] = float(np.sum(lat) / n_win)
-        summary["network_ms_mean"] = float(np.sum(net) / n_win)
-        summary["latency_ms_max"] = max(float(w.get("latency_ms_max", "nan")) for w in windows)
-    # each lane's stage split: medians over the node's diagnostics (its last scan and its
-    # last pair per report)
+        lat = [float(w["latency_ms_mean"]) * int(w["window_processed"]) for w in windows]
+        net = [float(w["registration_ms_mean"]) * int(w["window_processed"]) for w in windows]
+        out["latency_ms_mean"] = float(np.sum(lat) / n_win)
+        out["network_ms_mean"] = float(np.sum(net) / n_win)
+        out["latency_ms_max"] = max(float(w.get("latency_ms_max", "nan")) for w in windows)
     stages, lane = {}, {}
     for key in ("queue", "track_preprocess", "track", "map", "scan"):
         v = [float(w[f"last_{key}_ms"]) for w in windows if f"last_{key}_ms" in w]
@@ -309,43 +332,50 @@ def run(args) -> int:
         v = [float(w[f"last_pair_{key}_ms"]) for w in windows if f"last_pair_{key}_ms" in w]
         if v:
             lane[key] = float(np.median(v))
-    summary["stage_ms_median"] = stages
-    summary["lane_stage_ms_median"] = lane
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    out["stage_ms_median"] = stages
+    out["lane_stage_ms_median"] = lane
+    return out
 
+
+def _print_report(args, summary: dict, out: Path) -> None:
+    """The demo's printout, from the summary."""
+    s = summary
+    trained, stages, lane = s["trained"], s["stage_ms_median"], s["lane_stage_ms_median"]
     print()
     print("regformer demo: registration_node over real DDS, fed a generated bag at "
           f"{10 * args.rate:.0f} Hz")
     if trained != "true":
         print("  NOTE: the weights are UNTRAINED (no shipped weights found): the poses are noise; "
               "the demo still shows the whole pipeline working")
-    print(f"  weights                 {summary['weights']}  (refine {summary['refine']}, network "
-          f"backend {summary['backend']}; node up in {startup_s:.1f} s, peak RSS "
-          f"{node_rss_mb:.0f} MB)")
-    print(f"  scans in bag            {summary['scans_in_bag']}")
-    print(f"  node: received {summary['node_received']}, processed {summary['node_processed']}, "
-          f"dropped {summary['node_dropped']} ({100 * summary['drop_rate']:.1f} %), "
-          f"rejected {summary['node_rejected']}; {summary['processed_pct']:.1f} % processed")
-    n_rej = summary["pairs_rejected_by_verification"]
-    print(f"  tracking lane           every scan: {summary['node_processed']} verified, {n_rej} "
-          f"rejected, re-anchored {summary['reanchored']} times")
-    if n_win:
-        print(f"    latency per scan      {summary['latency_ms_median']:.1f} ms median, "
-              f"{summary['latency_ms_mean']:.1f} ms mean, {summary['latency_ms_max']:.0f} ms "
-              f"max, receive -> odometry published (tracking {summary['network_ms_mean']:.1f} "
+    print(f"  weights                 {s['weights']}  (refine {s['refine']}, network "
+          f"backend {s['backend']}; node up in {s['node_startup_s']:.1f} s, peak RSS "
+          f"{s['node_peak_rss_mb']:.0f} MB)")
+    print(f"  scans in bag            {s['scans_in_bag']}")
+    print(f"  node: received {s['node_received']}, processed {s['node_processed']}, "
+          f"dropped {s['node_dropped']} ({100 * s['drop_rate']:.1f} %), "
+          f"rejected {s['node_rejected']}; {s['processed_pct']:.1f} % processed")
+    n_rej = s["pairs_rejected_by_verification"]
+    print(f"  tracking lane           every scan: {s['node_processed']} verified, {n_rej} "
+          f"rejected, re-anchored {s['reanchored']} times")
+    if "latency_ms_mean" in s:
+        print(f"    latency per scan      {s['latency_ms_median']:.1f} ms median, "
+              f"{s['latency_ms_mean']:.1f} ms mean, {s['latency_ms_max']:.0f} ms "
+              f"max, receive -> odometry published (tracking {s['network_ms_mean']:.1f} "
               "ms per scan)")
     if stages:
         print("    stages per scan       " + ", ".join(f"{k} {v:.0f}" for k, v in stages.items())
               + " ms (medians of its diagnostics)")
-    print(f"    trajectory            path {path_len:.1f} m, ATE {ate:.3f} m, end-point error "
-          f"{end_err:.2f} m ({summary['end_point_error_pct']:.2f} % of the path)")
-    print(f"    consecutive poses     vs ground truth: RR {100 * pairs['rr']:.1f} %, "
-          f"RTE {pairs['rte_mean']:.3f} m, RRE {pairs['rre_mean']:.3f} deg (over successes)")
-    if summary["network"] != "off":
-        np_ = summary["network_pairs"]
-        print(f"  network lane ({summary['network']})   {summary['pairs_answered']} of "
-              f"{summary['pairs_offered']} gap-{args.gap} pairs answered, "
-              f"{summary['pairs_published']} published as verified relative poses")
+    print(f"    trajectory            path {s['path_length_m']:.1f} m, ATE {s['ate_rmse_m']:.3f} m, "
+          f"end-point error {s['end_point_error_m']:.2f} m ({s['end_point_error_pct']:.2f} % of "
+          "the path)")
+    print(f"    consecutive poses     vs ground truth: RR {100 * s['pair_rr']:.1f} %, "
+          f"RTE {s['pair_rte_mean_m']:.3f} m, RRE {s['pair_rre_mean_deg']:.3f} deg "
+          "(over successes)")
+    if s["network"] != "off":
+        np_ = s["network_pairs"]
+        print(f"  network lane ({s['network']})   {s['pairs_answered']} of "
+              f"{s['pairs_offered']} gap-{args.gap} pairs answered, "
+              f"{s['pairs_published']} published as verified relative poses")
         if np_["pairs"]:
             print(f"    published pairs       vs ground truth: RR {100 * np_['rr']:.1f} %, "
                   f"RTE {np_['rte_mean']:.3f} m, RRE {np_['rre_mean']:.3f} deg (over successes)")
@@ -354,4 +384,3 @@ def run(args) -> int:
                   + " ms (lag: the newer scan's arrival -> its relative pose)")
     print(f"  wrote {out / 'trajectory.png'}, {out / 'odometry_tum.txt'}, {out / 'summary.json'}, "
           f"{out / 'node.log'}")
-    return 0
