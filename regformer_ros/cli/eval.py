@@ -176,17 +176,38 @@ def _summaries(levels, final, accepted, gts):
 
 
 def run(args) -> int:
-    import numpy as np
+    """Sequences -> the pipeline over their gap pairs -> the table, eval.json, the RR curves
+    and (``--save-pairs``) every pair."""
     import torch
-
-    from ..data.kitti import KittiFormatError, KittiSequence
-    from ..metrics import recall_curve_plot
 
     if args.gap < 1 or args.stride < 1 or args.batch < 1:
         raise CliError("--gap, --stride and --batch must be >= 1")
     if args.threads:
         torch.set_num_threads(args.threads)
+    seqs = _load_sequences(args)
+
+    def first_scans():    # the first scans of the first sequence (sensor auto votes on them)
+        from ..sensors import DETECT_TRIES
+        return [seqs[0].scan(i) for i in range(min(DETECT_TRIES, len(seqs[0])))]
+
+    pipe = load_pipeline(args, sample=first_scans)
+    if args.batch > 1 and pipe.mode != "none":
+        print("note: --batch applies to --refine none only; pairs go one by one through the "
+              "pipeline")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    ev = _evaluate_all(pipe, seqs, args)
+    _print_table(args, pipe, ev)
+    _write_outputs(args, pipe, ev, out)
+    return 0
+
+
+def _load_sequences(args) -> list:
+    """``--kitti`` (a KITTI root, a bag or a PCD folder, converted once) and ``--seqs`` -> the
+    sequences, each with ground truth (CliError otherwise)."""
     from ..data.inputs import as_kitti
+    from ..data.kitti import KittiFormatError, KittiSequence
+
     try:
         root, seq0 = as_kitti(args.kitti, None, args.topic, args.gt_topic, args.poses,
                               progress=not args.no_progress)
@@ -204,18 +225,16 @@ def run(args) -> int:
         if not seq.has_ground_truth:
             raise CliError(f"sequence {seq.seq} has no ground truth (poses/{seq.seq}.txt): cannot evaluate")
         seqs.append(seq)
-    def first_scans():    # the first scans of the first sequence (sensor auto votes on them)
-        from ..sensors import DETECT_TRIES
-        return [seqs[0].scan(i) for i in range(min(DETECT_TRIES, len(seqs[0])))]
+    return seqs
 
-    pipe = load_pipeline(args, sample=first_scans)
+
+def _evaluate_all(pipe, seqs, args) -> dict:
+    """Every sequence's gap pairs through the pipeline -> {per_seq (summaries, timings,
+    heading per sequence), overall, net_ms / ref_ms (overall medians), rows (seq, i, j),
+    levels (P, 4, 4, 4), final (P, 4, 4), accepted (P,), gts (P, 4, 4)}."""
+    import numpy as np
+
     reg = pipe.registrar
-    if args.batch > 1 and pipe.mode != "none":
-        print("note: --batch applies to --refine none only; pairs go one by one through the "
-              "pipeline")
-
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     per_seq = OrderedDict()
     all_levels, all_final, all_acc, all_gt, rows, net_all, ref_all = [], [], [], [], [], [], []
     for seq in seqs:
@@ -237,17 +256,23 @@ def run(args) -> int:
         net_all.append(net_ms)
         ref_all.append(ref_ms)
         rows.extend((seq.seq, i, j) for i, j in pairs)
+    ev = {"per_seq": per_seq, "rows": rows, "levels": np.concatenate(all_levels),
+          "final": np.concatenate(all_final), "accepted": np.concatenate(all_acc),
+          "gts": np.concatenate(all_gt), "net_ms": _median(np.concatenate(net_all)),
+          "ref_ms": _median(np.concatenate(ref_all))}
+    ev["overall"] = _summaries(ev["levels"], ev["final"], ev["accepted"], ev["gts"])
+    return ev
 
-    levels = np.concatenate(all_levels)
-    final = np.concatenate(all_final)
-    accepted = np.concatenate(all_acc)
-    gts = np.concatenate(all_gt)
-    overall = _summaries(levels, final, accepted, gts)
-    net_overall, ref_overall = _median(np.concatenate(net_all)), _median(np.concatenate(ref_all))
 
-    # ---- report -------------------------------------------------------------------------------
-    wname = str(reg.weights_path) if reg.trained else "UNTRAINED"
-    print(f"\nregformer eval  root={args.kitti}  gap={args.gap}  weights={wname}  "
+def _weights_name(reg) -> str:
+    return str(reg.weights_path) if reg.trained else "UNTRAINED"
+
+
+def _print_table(args, pipe, ev: dict) -> None:
+    """The per-sequence and overall table, per network level and the pipeline's final row,
+    and the along / across-track errors."""
+    reg, per_seq, overall = pipe.registrar, ev["per_seq"], ev["overall"]
+    print(f"\nregformer eval  root={args.kitti}  gap={args.gap}  weights={_weights_name(reg)}  "
           f"device={reg.device}  refine={pipe.mode}")
     print(f"pipeline: {pipe.describe()}")
     print(f"success: RTE < {protocol.RTE_THRESHOLD_M} m and RRE < {protocol.RRE_THRESHOLD_DEG} deg; "
@@ -257,10 +282,10 @@ def run(args) -> int:
            f"{'ms':>7} {'acc':>5} {'rej':>4} {'FR':>3} {'FA':>3}")
     print(hdr)
     print("-" * len(hdr))
-    show = ("3", "2", "1", "0") + ((FINAL,) if pipe.mode == "gicp" else ())
+    show = _shown_rows(pipe)
     for name, block, ms_net, ms_ref in [
             *((s, v["levels"], v["network_ms"], v["refine_ms"]) for s, v in per_seq.items()),
-            ("overall", overall, net_overall, ref_overall)]:
+            ("overall", overall, ev["net_ms"], ev["ref_ms"])]:
         for row in (show if name == "overall" else ("0", "3") + show[4:]):
             s = block[row]
             ms_v = ms_ref if row == FINAL else ms_net
@@ -281,8 +306,20 @@ def run(args) -> int:
         print("ms: network rows = network per pair; final = GICP preprocessing + refinement per "
               "pair (each scan preprocessed once); acc / rej = accepted / rejected pairs, FR = "
               "false rejects (rejected but correct), FA = false accepts (accepted but wrong)")
+
+
+def _shown_rows(pipe) -> tuple:
+    return ("3", "2", "1", "0") + ((FINAL,) if pipe.mode == "gicp" else ())
+
+
+def _write_outputs(args, pipe, ev: dict, out: Path) -> None:
+    """eval.json (``--json``), the RR curves (``--plot``) and ``--save-pairs``."""
+    from ..metrics import recall_curve_plot
+
+    reg, per_seq, overall = pipe.registrar, ev["per_seq"], ev["overall"]
     res = {
-        "root": str(args.kitti), "gap": args.gap, "stride": args.stride, "weights": wname,
+        "root": str(args.kitti), "gap": args.gap, "stride": args.stride,
+        "weights": _weights_name(reg),
         "device": str(reg.device), "refine": pipe.mode, "pipeline": pipe.describe(),
         "refine_config": (None if pipe.refine_config is None
                           else dataclasses.asdict(pipe.refine_config)),
@@ -291,7 +328,7 @@ def run(args) -> int:
                           "heading_deg": v["heading_deg"],
                           "levels": {k: summary_row(x) for k, x in v["levels"].items()}}
                       for s, v in per_seq.items()},
-        "overall": {"network_ms": net_overall, "refine_ms": ref_overall,
+        "overall": {"network_ms": ev["net_ms"], "refine_ms": ev["ref_ms"],
                     "levels": {k: summary_row(x) for k, x in overall.items()}},
     }
     json_path = Path(args.json) if args.json else out / "eval.json"
@@ -307,9 +344,9 @@ def run(args) -> int:
     recall_curve_plot(curves, plot_path, title=f"Registration recall, gap {args.gap}")
     print(f"\nwrote {json_path} and {plot_path}")
     if args.save_pairs:
-        save_pairs(args.save_pairs, rows, levels, gts, final, accepted)
-        print(f"wrote {len(rows)} pairs to {args.save_pairs}")
-    return 0
+        save_pairs(args.save_pairs, ev["rows"], ev["levels"], ev["gts"], ev["final"],
+                   ev["accepted"])
+        print(f"wrote {len(ev['rows'])} pairs to {args.save_pairs}")
 
 
 def _median(x) -> float:
