@@ -174,19 +174,35 @@ def _peak_rss_mb() -> float:
 
 
 def run(args) -> int:
-    import numpy as np
+    """The network's stages on a synthetic pair, then both lanes per scan / pair in odometry
+    -> the printout and ``--json``."""
     import torch
-
-    from ..registration.compiled import CompiledError
-    from ..geometry import euler_to_matrix
-    from ..model.projection import project
-    from ..protocol import sensor_preset
-    from ..registration.registrar import Registrar, WeightsError, resolve_device
-    from .main import refine_config_from_args
 
     if (args.points < 1000 or args.runs < 1 or args.batch < 1 or args.warmup < 0
             or args.scans < 1):
         raise CliError("--points must be >= 1000, --runs, --scans and --batch >= 1, --warmup >= 0")
+    reg, sensor, device = _load(args)
+    rss_before = _peak_rss_mb()
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    times = _time_network(reg, sensor, device, args)
+    fig = _figures(args, reg, sensor, device, times, _bench_lanes(args, reg))
+    fig["peak_rss_before_mb"] = rss_before
+    _print_bench(args, fig)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(fig, f, indent=2)
+    return 0
+
+
+def _load(args):
+    """-> (registrar, sensor geometry, torch device) as the options ask (CliError if not)."""
+    import torch
+
+    from ..protocol import sensor_preset
+    from ..registration.compiled import CompiledError
+    from ..registration.registrar import Registrar, WeightsError, resolve_device
+
     try:
         sensor = sensor_preset(args.sensor)
         device = resolve_device(args.device)
@@ -196,12 +212,22 @@ def run(args) -> int:
         torch.set_num_threads(args.threads)
     if args.amp and device.type != "cuda":
         raise CliError("--amp needs a CUDA device")
-    refine_config = refine_config_from_args(args)
     try:
         reg = Registrar.load(args.weights, device=str(device), sensor=sensor, backend=args.backend)
     except (WeightsError, CompiledError) as exc:
         raise CliError(str(exc)) from None
-    model = reg.model
+    return reg, sensor, device
+
+
+def _time_network(reg, sensor, device, args) -> dict:
+    """Milliseconds (lists of ``--runs``) of the projection, the encoder, BAT + heads, the
+    whole network on a synthetic pair, and (``--batch`` / ``--amp``) an eager batch."""
+    import numpy as np
+    import torch
+
+    from ..geometry import euler_to_matrix
+    from ..model.projection import project
+
     tgt = synthetic_scan(args.points, sensor, 0)
     T = np.eye(4)
     T[:3, :3] = euler_to_matrix(0.01, -0.01, 0.2)
@@ -211,25 +237,29 @@ def run(args) -> int:
     def timeit(fn):
         return time_ms(fn, args.runs, args.warmup, device)
 
-    rss_before = _peak_rss_mb()
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(device)
     s1 = torch.from_numpy(src).to(device).unsqueeze(0)
+    out = {"batched": None}
     with torch.inference_mode():
         proj = reg.compiled.project if reg.compiled is not None else project
-        proj_ms = timeit(lambda: proj(s1, sensor))
-        enc_ms = timeit(lambda: reg.encode([src]))
+        out["proj"] = timeit(lambda: proj(s1, sensor))
+        out["enc"] = timeit(lambda: reg.encode([src]))
         es, et = reg.encode([src])[0], reg.encode([tgt])[0]
-        pair_ms = timeit(lambda: reg.register_encoded(es, et))
-        net_ms = timeit(lambda: reg.register_encoded(*reg.encode([src, tgt])))
-        batched = None
+        out["pair"] = timeit(lambda: reg.register_encoded(es, et))
+        out["net"] = timeit(lambda: reg.register_encoded(*reg.encode([src, tgt])))
         if args.batch > 1 or args.amp:   # eager batched forward (GPU throughput)
             s = s1.repeat(args.batch, 1, 1)
             t = torch.from_numpy(tgt).to(device).unsqueeze(0).repeat(args.batch, 1, 1)
             ctx = (torch.autocast("cuda", dtype=torch.bfloat16 if args.amp == "bf16" else torch.float16)
                    if args.amp else torch.autocast("cpu", enabled=False))
             with ctx:
-                batched = timeit(lambda: model(s, t))
+                out["batched"] = timeit(lambda: reg.model(s, t))
+    return out
+
+
+def _bench_lanes(args, reg) -> dict:
+    """Both lanes in odometry over ``--scans`` scans (a simulated street, or ``--kitti``)."""
+    from .main import refine_config_from_args
+
     kitti = None
     if args.kitti:
         from ..data.kitti import KittiFormatError, KittiSequence
@@ -237,8 +267,15 @@ def run(args) -> int:
             kitti = KittiSequence(args.kitti, args.seq)
         except KittiFormatError as exc:
             raise CliError(str(exc)) from None
-    odo = bench_odometry(reg, args.refine, refine_config, args.scans, max(args.warmup, 1),
-                         kitti=kitti)
+    return bench_odometry(reg, args.refine, refine_config_from_args(args), args.scans,
+                          max(args.warmup, 1), kitti=kitti)
+
+
+def _figures(args, reg, sensor, device, times: dict, odo: dict) -> dict:
+    """The timings as the figures printed and written (medians, per scan / pair)."""
+    import torch
+
+    med = statistics.median
     fig = {
         "device": str(device) + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""),
         "torch": torch.__version__,
@@ -247,23 +284,27 @@ def run(args) -> int:
         "sensor": f"{args.sensor} {sensor.height}x{sensor.width}",
         "points_per_scan": args.points,
         "runs": args.runs,
-        "projection_ms_per_scan": statistics.median(proj_ms),
-        "encoder_ms_per_scan": statistics.median(enc_ms) - statistics.median(proj_ms),
-        "bat_heads_ms_per_pair": statistics.median(pair_ms),
-        "network_ms_per_pair": statistics.median(net_ms),
-        "network_ms_min": min(net_ms),
-        "parameters": model.num_parameters(),
+        "projection_ms_per_scan": med(times["proj"]),
+        "encoder_ms_per_scan": med(times["enc"]) - med(times["proj"]),
+        "bat_heads_ms_per_pair": med(times["pair"]),
+        "network_ms_per_pair": med(times["net"]),
+        "network_ms_min": min(times["net"]),
+        "parameters": reg.model.num_parameters(),
         "precision": f"{args.amp} autocast" if args.amp else "fp32",
         "refine": args.refine,
         "odometry": odo,
     }
-    if batched is not None:
+    if times["batched"] is not None:
         fig["batch"] = args.batch
-        fig["batched_network_ms_per_pair"] = statistics.median(batched) / args.batch
+        fig["batched_network_ms_per_pair"] = med(times["batched"]) / args.batch
     if device.type == "cuda":
         fig["peak_gpu_memory_mb"] = torch.cuda.max_memory_allocated(device) / 2 ** 20
     fig["peak_rss_mb"] = _peak_rss_mb()
-    fig["peak_rss_before_mb"] = rss_before
+    return fig
+
+
+def _print_bench(args, fig: dict) -> None:
+    odo = fig["odometry"]
     print(f"regformer bench  device={fig['device']}  torch={fig['torch']}  threads={fig['threads']}  "
           f"backend={fig['backend']}  sensor={fig['sensor']}  {fig['precision']}")
     print(f"  network on a synthetic pair ({args.points} points per scan; median of {args.runs}):")
@@ -272,7 +313,7 @@ def run(args) -> int:
     print(f"    BAT + heads            {fig['bat_heads_ms_per_pair']:8.2f} ms per pair")
     print(f"    whole network          {fig['network_ms_per_pair']:8.2f} ms per pair, both scans "
           f"encoded (min {fig['network_ms_min']:.2f})")
-    if batched is not None:
+    if "batched_network_ms_per_pair" in fig:
         print(f"    eager batch {args.batch:<3d}        {fig['batched_network_ms_per_pair']:8.2f} ms per pair "
               f"({fig['precision']})")
     where = f"{args.kitti} seq {args.seq}" if args.kitti else "simulated street"
@@ -291,8 +332,5 @@ def run(args) -> int:
     print(f"  parameters            {fig['parameters']:,}")
     if "peak_gpu_memory_mb" in fig:
         print(f"  peak GPU memory       {fig['peak_gpu_memory_mb']:8.1f} MB")
-    print(f"  peak RSS              {fig['peak_rss_mb']:8.1f} MB (process, incl. {rss_before:.0f} MB before the timed runs)")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(fig, f, indent=2)
-    return 0
+    print(f"  peak RSS              {fig['peak_rss_mb']:8.1f} MB (process, incl. "
+          f"{fig['peak_rss_before_mb']:.0f} MB before the timed runs)")
