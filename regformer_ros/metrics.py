@@ -27,7 +27,7 @@ import numpy as np
 from . import protocol
 from .data.kitti import read_poses, write_poses
 from .fileio import atomic_write
-from .geometry import invert_transform, matrix_to_quat_np, quat_to_matrix_np
+from .geometry import invert_transform, matrix_to_quat_np, quat_to_matrix_np, yaw_transform
 
 ArrayPair = Tuple[np.ndarray, np.ndarray]
 
@@ -95,13 +95,6 @@ def is_wrong_pose(T_est: np.ndarray, T_gt: np.ndarray) -> bool:
                 or rre_deg(T_est, T_gt) > protocol.WRONG_POSE_DEG)
 
 
-def _yaw(deg: float) -> np.ndarray:
-    a = math.radians(deg)
-    T = np.eye(4)
-    T[:2, :2] = [[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]
-    return T
-
-
 def adversarial_starts(T_gt: np.ndarray):
     """Wrong starts for a verifier built from a true T_ts (4, 4): shifted along the travel by
     +-1, 3, 5 m, yawed by +-5, 15, 30 deg, mirrored (yaw 180 deg) and reversed (the inverse)
@@ -116,8 +109,8 @@ def adversarial_starts(T_gt: np.ndarray):
         S[:3, 3] = m * d
         out.append((f"shift{m:+d}m", S @ T_gt))
     for a in (-30, -15, -5, 5, 15, 30):
-        out.append((f"yaw{a:+d}", T_gt @ _yaw(a)))
-    out.append(("mirrored", T_gt @ _yaw(180.0)))
+        out.append((f"yaw{a:+d}", T_gt @ yaw_transform(a)))
+    out.append(("mirrored", T_gt @ yaw_transform(180.0)))
     out.append(("reversed", invert_transform(T_gt)))
     return out
 

@@ -27,7 +27,8 @@ from typing import Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .protocol import LIDAR_MODELS, SENSOR_PRESETS, SensorConfig, image_width
+from .protocol import (HDL64E_ELEVATIONS_DEG, LIDAR_MODELS, SENSOR_PRESETS, SensorConfig,
+                       image_width)
 
 #: Returns nearer than this (metres) do not measure a channel's elevation (laser offsets).
 FAR_M = 5.0
@@ -463,8 +464,6 @@ def laser_elevations_deg(scan: np.ndarray) -> np.ndarray:
     (N, 3+): the model detected from its points alone (``sensors.detect_sensor``, as the
     node does without a ring field), with its nominal laser table (the HDL-64E's, else
     evenly spaced over the model's FOV)."""
-    from .protocol import HDL64E_ELEVATIONS_DEG
-
     d = detect_sensor(scan[:, :3])
     if not d.preset:
         g = d.geometry

@@ -290,7 +290,8 @@ def run(args: argparse.Namespace) -> int:
         amp=args.amp, amp_dtype=args.amp_dtype, threads=args.threads, seed=args.seed,
         resume=args.resume, init=args.init, sensor=sensor, sensor_exact=exact, seq_sensors=seq_sensors,
         dropout=args.dropout,
-        pose_solver=args.pose_solver, corr_loss_weight=args.corr_loss, l2sp=args.l2sp, distill=args.distill,
+        pose_solver=args.pose_solver, corr_loss_weight=args.corr_loss, l2sp=args.l2sp,
+        distill=args.distill,
         time_limit_s=time_limit, progress=not args.quiet, pseudo_labels=args.pseudo_labels,
         teacher=args.teacher)
     try:

@@ -17,6 +17,21 @@ import torch.nn as nn
 from .quaternion import quat_normalize, quat_rotate
 
 
+def pose_errors(q: torch.Tensor, t: torch.Tensor, q_ref: torch.Tensor, t_ref: torch.Tensor
+                ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The pose loss's two terms against a reference pose (ground truth, or a teacher's).
+
+    Args:
+        q: (B, 4) quaternions (normalised here); t: (B, 3).
+        q_ref: (B, 4) unit quaternions; t_ref: (B, 3).
+    Returns:
+        (mean_b |t - t_ref|_1, mean_b |q - s q_ref|_2), s the sign that aligns q_ref with q.
+    """
+    qn = quat_normalize(q)
+    sign = torch.where((qn * q_ref).sum(-1, keepdim=True) < 0, -1.0, 1.0)
+    return (t - t_ref).abs().sum(-1).mean(), (qn - sign * q_ref).norm(dim=-1).mean()
+
+
 class RegFormerLoss(nn.Module):
     """Holds the learnable k_t, k_r (shared across levels, as in PWCLO-Net)."""
 
@@ -47,10 +62,7 @@ class RegFormerLoss(nn.Module):
         total = q_gt.new_zeros(())
         stats: Dict[str, float] = {}
         for lvl, (w, q, t) in enumerate(zip(self.level_weights, quats, trans)):
-            qn = quat_normalize(q)
-            sign = torch.where((qn * q_gt).sum(-1, keepdim=True) < 0, -1.0, 1.0)
-            l_rot = (qn - sign * q_gt).norm(dim=-1).mean()
-            l_trans = (t - t_gt).abs().sum(-1).mean()
+            l_trans, l_rot = pose_errors(q, t, q_gt, t_gt)
             L = l_trans * torch.exp(-self.k_t) + self.k_t + l_rot * torch.exp(-self.k_r) + self.k_r
             total = total + w * L
             name = 3 - lvl

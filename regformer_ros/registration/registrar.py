@@ -104,7 +104,6 @@ def read_weights(path: PathLike) -> Dict[str, Any]:
     return blob
 
 
-
 def interpolate_weights(a: Dict[str, Any], b: Dict[str, Any], alpha: float) -> Dict[str, Any]:
     """Weight-space interpolation of two weight blobs (``read_weights``) of one network
     (WiSE-FT, Wortsman et al., CVPR 2022): theta = (1 - alpha) theta_A + alpha theta_B.
@@ -135,6 +134,7 @@ def interpolate_weights(a: Dict[str, Any], b: Dict[str, Any], alpha: float) -> D
                              "b_meta": dict(b.get("meta", {}))}}
     return {**{k: v for k, v in a.items() if k not in ("model", "meta")}, "model": model,
             "meta": meta}
+
 
 def build_model(blob: Dict[str, Any], sensor: Optional[SensorConfig] = None,
                 source: str = "weights") -> RegFormer:

@@ -12,7 +12,8 @@ from ..metrics import save_figure
 
 #: metrics.csv columns (training rows leave the val_* columns empty and vice versa).
 CSV_FIELDS = ("step", "epoch", "loss", "trans3", "rot3", "trans2", "rot2", "trans1", "rot1",
-              "trans0", "rot0", "corr3", "corr2", "corr1", "corr0", "k_t", "k_r", "l2sp", "distill", "distill_pairs", "lr", "grad_norm",
+              "trans0", "rot0", "corr3", "corr2", "corr1", "corr0", "k_t", "k_r", "l2sp", "distill",
+              "distill_pairs", "lr", "grad_norm",
               "pairs_per_s", "wall_s",
               "val_pairs", "val_rr3", "val_rte3", "val_rre3", "val_rr0", "val_rte0", "val_rre0")
 

@@ -27,7 +27,8 @@ from .config import TrainConfig, TrainError, TrainResult
 from .data import ResumableSampler, pseudo_labels, to_device
 from .distributed import Dist, all_reduce, gather_objects, setup_distributed
 from .log import csv_truncate, csv_write, plot_curves
-from .model import TrainStep, batch_subset, build, distill_loss, read_init, run_model, teacher_network
+from .model import (TrainStep, batch_subset, build, distill_loss, read_init, run_model,
+                    teacher_network)
 from .validate import val_score, validate
 
 log = logging.getLogger("regformer_ros.train")
@@ -410,14 +411,14 @@ class Trainer:
         """``total`` + W x the distillation loss on the batch's labelled pairs (those of
         sequences with poses); logs ``distill`` (the unweighted loss, 0 when the batch has
         none) and ``distill_pairs``."""
-        keep = torch.tensor([seq not in self.train_ds.pseudo for seq, _, _ in b["pairs"]])
-        n = int(keep.sum())
+        idx = torch.tensor([k for k, (seq, _, _) in enumerate(b["pairs"])
+                            if seq not in self.train_ds.pseudo], dtype=torch.long)
+        n = len(idx)
         if n == 0:
             return total, {**stats, "distill": 0.0, "distill_pairs": 0.0}
-        sub = batch_subset(b, keep)
         with torch.no_grad(), self.autocast():
-            ref = run_model(self.teacher, sub)
-        idx = keep.nonzero().flatten().to(out.trans[0].device)
+            ref = run_model(self.teacher, batch_subset(b, idx))
+        idx = idx.to(out.trans[0].device)
         mine = type(out)([q[idx] for q in out.quats], [t[idx] for t in out.trans])
         loss = distill_loss(mine, ref, self.loss_fn.level_weights)
         stats = {**stats, "distill": float(loss.detach()), "distill_pairs": float(n)}

@@ -10,7 +10,7 @@ from typing import Any, Callable, Dict, Optional, Tuple
 import torch
 import torch.nn as nn
 
-from ..model.loss import RegFormerLoss
+from ..model.loss import RegFormerLoss, pose_errors
 from ..model.quaternion import quat_normalize
 from ..model.regformer import RegFormer, RegFormerConfig, RegFormerOutput
 from ..protocol import SensorConfig, network_geometry
@@ -50,10 +50,9 @@ def run_model(model: RegFormer, batch: Dict[str, torch.Tensor]) -> RegFormerOutp
     return model(batch["source"], batch["target"], batch["source_valid"], batch["target_valid"])
 
 
-def batch_subset(batch: Dict[str, Any], keep: torch.Tensor) -> Dict[str, Any]:
-    """The items of a collated batch where ``keep`` (B,) bool is set: every batch-first
-    tensor sliced, ``pairs`` filtered; ``T`` (B, 4, 4) too."""
-    idx = keep.nonzero().flatten()
+def batch_subset(batch: Dict[str, Any], idx: torch.Tensor) -> Dict[str, Any]:
+    """The items ``idx`` (K,) long of a collated batch: every batch-first tensor sliced,
+    ``pairs`` filtered; ``T`` (B, 4, 4) too."""
     out: Dict[str, Any] = {}
     for k, v in batch.items():
         if isinstance(v, torch.Tensor):
@@ -96,10 +95,9 @@ def distill_loss(student: RegFormerOutput, teacher: RegFormerOutput,
     total = student.trans[0].new_zeros(())
     for w, q, t, qt, tt in zip(level_weights, student.quats, student.trans, teacher.quats,
                                teacher.trans):
-        qn, qtn = quat_normalize(q.float()), quat_normalize(qt.float())
-        sign = torch.where((qn * qtn).sum(-1, keepdim=True) < 0, -1.0, 1.0)
-        total = total + w * ((t.float() - tt.float()).abs().sum(-1).mean()
-                             + (qn - sign * qtn).norm(dim=-1).mean())
+        l_trans, l_rot = pose_errors(q.float(), t.float(), quat_normalize(qt.float()),
+                                     tt.float())
+        total = total + w * (l_trans + l_rot)
     return total
 
 
