@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from regformer_ros.cli.main import add_pipeline_arguments, load_pipeline  # noqa: E402
 from regformer_ros.data.simulate import SimConfig, Simulator  # noqa: E402
 from regformer_ros.metrics import registration_summary  # noqa: E402
-from regformer_ros.odometry.deskew import motion_compensate  # noqa: E402
+from regformer_ros.geometry import motion_compensate  # noqa: E402
 from regformer_ros.odometry.odometry import Odometry  # noqa: E402
 
 

@@ -129,7 +129,7 @@ def test_the_ros_free_core_loads_without_torch():
     import sys
 
     code = ("import sys; import regformer_ros.geometry, regformer_ros.odometry.odometry, "
-            "regformer_ros.registration.pipeline, regformer_ros.registration.refine, regformer_ros.odometry.deskew, "
+            "regformer_ros.registration.pipeline, regformer_ros.registration.refine, "
             "regformer_ros.odometry.slot, regformer_ros.odometry.stats, regformer_ros.ros.pointcloud2, "
             "regformer_ros.data.kitti, regformer_ros.data.bag, regformer_ros.data.simulate, "
             "regformer_ros.data.pseudo, regformer_ros.metrics; "

@@ -657,7 +657,7 @@ def test_rejects_before_any_velocity_is_known_cover_an_unknown_speed():
 
 def test_motion_compensation_matches_the_exponential_and_undoes_a_rolling_shutter():
     from regformer_ros.data.simulate import SimConfig, Simulator
-    from regformer_ros.odometry.deskew import motion_compensate
+    from regformer_ros.geometry import motion_compensate
     from regformer_ros.geometry import se3_exp
     rng = np.random.default_rng(0)
     p = rng.normal(size=(40, 3)) * 10

@@ -45,7 +45,8 @@ class DatasetError(ValueError):
     """The requested data (root, sequences, gaps) cannot form a pair data set."""
 
 
-def _norm_seq(seq) -> str:
+def sequence_key(seq) -> str:
+    """A sequence name as the data set keys it: digits -> two digits (7 -> "07"), else as given."""
     s = str(seq).strip()
     return f"{int(s):02d}" if s.isdigit() else s
 
@@ -89,7 +90,7 @@ class PairDataset(Dataset):
         self.root = Path(root)
         if not self.root.is_dir():
             raise DatasetError(f"dataset root not found: {self.root}")
-        seqs = [_norm_seq(s) for s in seqs]
+        seqs = [sequence_key(s) for s in seqs]
         if not seqs:
             raise DatasetError("no sequences given")
         gaps = [int(g) for g in gaps]
@@ -98,7 +99,7 @@ class PairDataset(Dataset):
         self.gaps = gaps
         self.augmentation = augmentation
         if isinstance(sensor, Mapping):
-            sensor = {_norm_seq(k): v for k, v in sensor.items()}
+            sensor = {sequence_key(k): v for k, v in sensor.items()}
             missing = [q for q in seqs if q not in sensor]
             if missing:
                 raise DatasetError(f"no sensor geometry for sequence(s) {missing}")
@@ -114,7 +115,7 @@ class PairDataset(Dataset):
         self.pairs: List[Pair] = []
         #: degrees each sequence is turned by (0: as it is); see the module docstring
         self.headings: Dict[str, float] = {}
-        labels = {_norm_seq(k): v for k, v in (labels or {}).items()}
+        labels = {sequence_key(k): v for k, v in (labels or {}).items()}
         for seq in dict.fromkeys(seqs):
             try:
                 s = KittiSequence(self.root, seq)
@@ -150,7 +151,7 @@ class PairDataset(Dataset):
         from ..odometry.heading import heading_from_poses, parse_heading
 
         if isinstance(heading, Mapping):
-            return float({_norm_seq(k): v for k, v in heading.items()}.get(s.seq, 0.0))
+            return float({sequence_key(k): v for k, v in heading.items()}.get(s.seq, 0.0))
         mode = parse_heading(heading)
         if mode == "off":
             return 0.0

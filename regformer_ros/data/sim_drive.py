@@ -1,9 +1,9 @@
 """The ego drive of the simulator: lane wander, speed profile and the sensor poses.
 
-``_drive`` integrates the ego's speed along the road (``_SIM_DT`` steps): cruising targets
+``drive_profile`` integrates the ego's speed along the road (``_SIM_DT`` steps): cruising targets
 around ``speed_typical``, stops (``stop_prob``), acceleration and braking limits, and the
-curve speed that ``max_lateral_accel`` allows on the road ahead. ``_LaneWander`` is the ego's
-lateral offset (its lane plus a slow sinusoidal wander). ``_ego_poses`` turns arc lengths into
+curve speed that ``max_lateral_accel`` allows on the road ahead. ``LaneWander`` is the ego's
+lateral offset (its lane plus a slow sinusoidal wander). ``ego_poses`` turns arc lengths into
 sensor poses: heading along the offset path, pitch and roll from the terrain slope, a nose dip
 when braking, a suspension bounce, and the sensor's fixed mount tilt. Random streams: the
 speed targets ``[seed, 3]``, the bounce ``[seed, 9]``, the lane wander ``[seed, 11]``.
@@ -13,21 +13,20 @@ Part of ``data/simulate.py`` (which re-exports the public names).
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Tuple
+from typing import Tuple
 
 import numpy as np
 
 from ..geometry import euler_to_matrix, make_transform
-from .sim_scene import _ROAD_DS, _Road, _Terrain
+from .sim_config import SimConfig
+from .sim_scene import ROAD_DS, Road, Terrain
 
-if TYPE_CHECKING:                       # annotations only: simulate.py imports this module
-    from .simulate import SimConfig
 
 _EGO_LANE = -1.75        # ego lane: lateral offset from the road centre line (left positive), m
 _SIM_DT = 0.02           # speed integration step, seconds
 
 
-class _LaneWander:
+class LaneWander:
     """Ego lateral offset along the road: the lane centre plus a slow sinusoidal wander."""
 
     def __init__(self, rng: np.random.Generator):
@@ -43,7 +42,7 @@ class _LaneWander:
         return self.amp * w * np.cos(w * np.asarray(s) + self.phase)
 
 
-def _drive(rng: np.random.Generator, road: _Road, lane: _LaneWander, cfg: SimConfig
+def drive_profile(rng: np.random.Generator, road: Road, lane: LaneWander, cfg: SimConfig
            ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ego arc length, speed and acceleration at the frame times -> three (N,) arrays.
 
@@ -69,8 +68,8 @@ def _drive(rng: np.random.Generator, road: _Road, lane: _LaneWander, cfg: SimCon
             if t >= t_next:
                 target = new_target()
                 t_next = t + (rng.uniform(2.0, 5.0) if target == vmin else rng.uniform(4.0, 12.0))
-            i0 = min(int((s - road.s_min) / _ROAD_DS), len(abs_k) - 1)
-            k_ahead = abs_k[i0: i0 + int((2.5 * v + 10.0) / _ROAD_DS) + 1].max(initial=0.0)
+            i0 = min(int((s - road.s_min) / ROAD_DS), len(abs_k) - 1)
+            k_ahead = abs_k[i0: i0 + int((2.5 * v + 10.0) / ROAD_DS) + 1].max(initial=0.0)
             v_curve = math.sqrt(cfg.max_lateral_accel / k_ahead) if k_ahead > 1e-9 else math.inf
             goal = min(max(min(target, v_curve), vmin), vmax)
             dv = min(max(goal - v, -cfg.max_decel * dt), cfg.max_accel * dt)
@@ -83,8 +82,8 @@ def _drive(rng: np.random.Generator, road: _Road, lane: _LaneWander, cfg: SimCon
     return S, V, A
 
 
-def _ego_poses(rng: np.random.Generator, S: np.ndarray, accel: np.ndarray, road: _Road,
-               lane: _LaneWander, terrain: _Terrain, times: np.ndarray, cfg: SimConfig
+def ego_poses(rng: np.random.Generator, S: np.ndarray, accel: np.ndarray, road: Road,
+               lane: LaneWander, terrain: Terrain, times: np.ndarray, cfg: SimConfig
                ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sensor poses at arc lengths S (N,) -> world poses (N, 4, 4), yaw (N,), tilt (N,).
 

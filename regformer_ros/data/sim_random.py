@@ -1,6 +1,6 @@
 """Domain randomisation of the simulator: the layout and the per-seed sensor and drive draws.
 
-``_draw_style`` resolves ``SimConfig.scene`` to a layout (``sim_scene.SceneStyle``; "random"
+``draw_style`` resolves ``SimConfig.scene`` to a layout (``sim_scene.SceneStyle``; "random"
 draws one of ``SCENES`` per seed) and, with ``SimConfig.randomize``, draws the settings that
 replace the config's own: range noise, dropouts, per-beam dropouts, the beam table (64-beam
 sensors: the HDL-64E table or a spacing in [0.5, 0.8]), mount height and tilt, terrain
@@ -12,19 +12,17 @@ Part of ``data/simulate.py`` (which re-exports the public names).
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Tuple
+from typing import Tuple
 
 import numpy as np
 
 from ..protocol import HDL64E_ELEVATIONS_DEG
-from .sim_scene import _LAYOUTS, SCENES, SceneStyle
-from .sim_sensor import beam_elevations
-
-if TYPE_CHECKING:                       # annotations only: simulate.py imports this module
-    from .simulate import SimConfig
+from .sim_config import SCENES, SimConfig, beam_elevations
+from .sim_scene import LAYOUTS, SceneStyle
 
 
-def _draw_style(cfg: SimConfig) -> Tuple[SceneStyle, dict]:
+
+def draw_style(cfg: SimConfig) -> Tuple[SceneStyle, dict]:
     """The layout of ``cfg.scene`` and, with ``cfg.randomize``, the drawn config overrides.
 
     Draws come from a stream of their own ([seed, 20]), so a "street" config without
@@ -34,7 +32,7 @@ def _draw_style(cfg: SimConfig) -> Tuple[SceneStyle, dict]:
         return SceneStyle(), {}
     rng = np.random.default_rng([int(cfg.seed), 20])
     layout = SCENES[int(rng.integers(len(SCENES)))] if cfg.scene == "random" else cfg.scene
-    style = SceneStyle(layout=layout, **_LAYOUTS.get(layout, {}))
+    style = SceneStyle(layout=layout, **LAYOUTS.get(layout, {}))
     if not cfg.randomize:
         return style, {}
     u = rng.uniform

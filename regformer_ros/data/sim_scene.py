@@ -1,14 +1,14 @@
 """Scene kinds of the simulator: layouts, terrain, road, objects and the scene built along it.
 
-A layout (``SceneStyle``; the kinds are ``SCENES``, their settings ``_LAYOUTS``) sets the road's
-shape and what lines it. ``_Terrain`` is the ground height field (a sum of three
-long-wavelength sinusoids, with its own ray intersection), ``_Road`` the centre line (straights,
-clothoid-eased arcs). ``_build_scene`` places along the whole road, from the seed, building
+A layout (``SceneStyle``; the kinds are ``SCENES``, their settings ``LAYOUTS``) sets the road's
+shape and what lines it. ``Terrain`` is the ground height field (a sum of three
+long-wavelength sinusoids, with its own ray intersection), ``Road`` the centre line (straights,
+clothoid-eased arcs). ``build_scene`` places along the whole road, from the seed, building
 facades on both sides with gaps (some with glass windows), parked cars, poles, trees (trunk
 cylinder plus ellipsoid crown) and the traffic (moving cars, outliers for registration);
 ``_clutter`` adds the kerbs, fences and bushes of the layouts other than the original street.
-The object tables are ``Boxes``, ``_Cylinders``, ``_Ellipsoids`` and ``_Traffic``;
-``_traffic_boxes`` puts the traffic on the road at a time, and ``_Index`` finds the objects
+The object tables are ``Boxes``, ``Cylinders``, ``Ellipsoids`` and ``Traffic``;
+``traffic_boxes`` puts the traffic on the road at a time, and ``SpatialIndex`` finds the objects
 within range of a point. Every kind of object draws from a random stream of its own
 (``[seed, 4..8, side or lane]``, ``[seed, 21..24, side]``), so the original street's seeds give
 the same scene as before the other layouts existed.
@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields, replace
-from typing import TYPE_CHECKING, List, Optional, Tuple
+from typing import List, Optional, Tuple
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-if TYPE_CHECKING:                       # annotations only: simulate.py imports this module
-    from .simulate import SimConfig
+from .sim_config import SimConfig
+
 
 #: Surface class of each returned point (``Simulator.scan_with_labels``), index = label value.
 SURFACE_CLASSES: Tuple[str, ...] = (
@@ -36,16 +36,14 @@ SURFACE_CLASSES: Tuple[str, ...] = (
 #: Labels of surfaces that do not move (everything but moving cars).
 STATIC_LABELS: Tuple[int, ...] = (GROUND, BUILDING, POLE, TRUNK, CROWN, PARKED_CAR, BUSH, FENCE,
                                   KERB)
-#: Scene layouts (``SimConfig.scene``); "random" draws one per seed.
-SCENES: Tuple[str, ...] = ("street", "canyon", "grid", "suburb", "open")
 
 #: (lateral offset from the road centre line, metres, left positive; direction along the road)
 #: of the lanes moving cars drive in.
 _TRAFFIC_LANES = ((-5.25, +1.0), (1.75, -1.0), (5.25, -1.0))
 _ROAD_PRE = 150.0        # road (and scene) before the start, metres
-_ROAD_POST = 200.0       # road beyond the farthest reachable point
-_ROAD_DS = 0.25          # centre-line sampling step
-_TRAFFIC_SPEED = (6.0, 14.0)   # lane speeds of the moving cars, m/s
+ROAD_POST = 200.0       # road beyond the farthest reachable point
+ROAD_DS = 0.25          # centre-line sampling step
+TRAFFIC_SPEED = (6.0, 14.0)   # lane speeds of the moving cars, m/s
 
 
 # ------------------------------------------------------------------------------------------------
@@ -92,7 +90,7 @@ class SceneStyle:
 
 
 #: The layouts besides "street" (which is ``SceneStyle()``): keyword overrides.
-_LAYOUTS = {
+LAYOUTS = {
     "canyon": dict(gentle_prob=0.6, sharp_radius=(15.0, 40.0), sharp_angle_deg=(60.0, 95.0),
                    sharp_ramp=(5.0, 12.0), straight=(40.0, 150.0), building_gap_prob=0.08,
                    building_length=(15.0, 50.0), building_depth=(10.0, 25.0),
@@ -129,7 +127,7 @@ _LAYOUTS = {
 # ------------------------------------------------------------------------------------------------
 
 
-class _Terrain:
+class Terrain:
     """Ground height z = g(x, y): a sum of three long-wavelength sinusoids."""
 
     def __init__(self, rng: np.random.Generator, amplitude: float,
@@ -187,8 +185,8 @@ class _Terrain:
         return t
 
 
-class _Road:
-    """Centre line sampled every ``_ROAD_DS`` m: arc length s, position, heading, curvature.
+class Road:
+    """Centre line sampled every ``ROAD_DS`` m: arc length s, position, heading, curvature.
 
     Curvature is piecewise linear in s (straights, arcs, linear ramps between them), so the
     heading is smooth.
@@ -211,15 +209,15 @@ class _Road:
             s += rng.uniform(*style.straight)
             ks.append(s)
             kk.append(0.0)
-        self.s = np.arange(-_ROAD_PRE, length + _ROAD_DS, _ROAD_DS)
+        self.s = np.arange(-_ROAD_PRE, length + ROAD_DS, ROAD_DS)
         self.kappa = np.interp(self.s, ks, kk)
-        dtheta = 0.5 * (self.kappa[1:] + self.kappa[:-1]) * _ROAD_DS
+        dtheta = 0.5 * (self.kappa[1:] + self.kappa[:-1]) * ROAD_DS
         theta = np.concatenate([[0.0], np.cumsum(dtheta)])
         theta -= np.interp(0.0, self.s, theta)
         self.theta = theta
         c, sn = np.cos(theta), np.sin(theta)
-        x = np.concatenate([[0.0], np.cumsum(0.5 * (c[1:] + c[:-1]) * _ROAD_DS)])
-        y = np.concatenate([[0.0], np.cumsum(0.5 * (sn[1:] + sn[:-1]) * _ROAD_DS)])
+        x = np.concatenate([[0.0], np.cumsum(0.5 * (c[1:] + c[:-1]) * ROAD_DS)])
+        y = np.concatenate([[0.0], np.cumsum(0.5 * (sn[1:] + sn[:-1]) * ROAD_DS)])
         self.x = x - np.interp(0.0, self.s, x)
         self.y = y - np.interp(0.0, self.s, y)
         # balanced_tree=False: scipy's median build crashed (segfault) on this road in a
@@ -287,7 +285,7 @@ class Boxes:
 
 
 @dataclass
-class _Cylinders:
+class Cylinders:
     """Vertical cylinders: axis xy (K, 2), radius, bottom z0, top z1 (K,)."""
 
     xy: np.ndarray
@@ -299,7 +297,7 @@ class _Cylinders:
 
 
 @dataclass
-class _Ellipsoids:
+class Ellipsoids:
     """Axis-aligned ellipsoids: centre (K, 3), radii (K, 3) with rx == ry."""
 
     center: np.ndarray
@@ -309,7 +307,7 @@ class _Ellipsoids:
 
 
 @dataclass
-class _Traffic:
+class Traffic:
     """Moving cars: arc length at t = 0, signed speed along s, lane offset, half size."""
 
     s0: np.ndarray
@@ -327,7 +325,7 @@ def _stack_boxes(rows: List[Tuple], label: int) -> Boxes:
     return Boxes(a[:, 0:3], a[:, 3:6], a[:, 6], np.full(len(a), label, np.int8), a[:, 7])
 
 
-def _concat_boxes(parts: List[Boxes]) -> Boxes:
+def concat_boxes(parts: List[Boxes]) -> Boxes:
     out = Boxes(*(np.concatenate([getattr(p, f) for p in parts])
                   for f in ("center", "half", "yaw", "label", "albedo")))
     if any(p.glass is not None for p in parts):
@@ -336,13 +334,13 @@ def _concat_boxes(parts: List[Boxes]) -> Boxes:
     return out
 
 
-def _take(objs, idx: np.ndarray):
+def take_objects(objs, idx: np.ndarray):
     """The subset idx of an object table (every array field indexed; None fields kept)."""
     return replace(objs, **{f.name: getattr(objs, f.name)[idx] for f in fields(objs)
                             if getattr(objs, f.name) is not None})
 
 
-class _Index:
+class SpatialIndex:
     """Horizontal KD-tree over object centres: the objects that can be within range of a point."""
 
     def __init__(self, xy: np.ndarray, radius: np.ndarray):
@@ -369,7 +367,7 @@ def _box_footprint(cx, cy, yaw, hx, hy) -> np.ndarray:
 # ------------------------------------------------------------------------------------------------
 
 
-def _build_scene(seed: int, road: _Road, terrain: _Terrain, cfg: SimConfig,
+def build_scene(seed: int, road: Road, terrain: Terrain, cfg: SimConfig,
                  st: SceneStyle = SceneStyle()):
     """Static boxes, cylinders, ellipsoids and the traffic along the whole road."""
     s_lo, s_hi = road.s_min + 5.0, road.s_max - 5.0
@@ -446,16 +444,16 @@ def _build_scene(seed: int, road: _Road, terrain: _Terrain, cfg: SimConfig,
     parts = [_stack_boxes(buildings, BUILDING), _stack_boxes(parked, PARKED_CAR)]
     if fences or kerbs:
         parts += [_stack_boxes(fences, FENCE), _stack_boxes(kerbs, KERB)]
-    boxes = _concat_boxes(parts)
+    boxes = concat_boxes(parts)
     if any(glass):
         boxes.glass = np.zeros(len(boxes), bool)
         boxes.glass[:len(glass)] = glass
     cyl_rows = [(*p, POLE) for p in poles] + [(*t, TRUNK) for t in trunks]
     a = np.asarray(cyl_rows, float).reshape(-1, 7)
-    cylinders = _Cylinders(a[:, 0:2], a[:, 2], a[:, 3], a[:, 4], a[:, 6].astype(np.int8), a[:, 5])
+    cylinders = Cylinders(a[:, 0:2], a[:, 2], a[:, 3], a[:, 4], a[:, 6].astype(np.int8), a[:, 5])
     e = np.asarray([(*c, CROWN) for c in crowns] + [(*b, BUSH) for b in bushes],
                    float).reshape(-1, 8)
-    ellipsoids = _Ellipsoids(e[:, 0:3], e[:, 3:6], e[:, 7].astype(np.int8), e[:, 6])
+    ellipsoids = Ellipsoids(e[:, 0:3], e[:, 3:6], e[:, 7].astype(np.int8), e[:, 6])
 
     # Traffic: per lane one speed (no overtaking within a lane), cars spaced along the road.
     s0, speed, offset, half, albedo = [], [], [], [], []
@@ -464,7 +462,7 @@ def _build_scene(seed: int, road: _Road, terrain: _Terrain, cfg: SimConfig,
         if mean_gap is None:
             break
         rng = np.random.default_rng([seed, 8, lane_i])
-        v = rng.uniform(*_TRAFFIC_SPEED)
+        v = rng.uniform(*TRAFFIC_SPEED)
         s = road.s_min + rng.exponential(mean_gap)
         while s < road.s_max:
             s0.append(s)
@@ -473,12 +471,12 @@ def _build_scene(seed: int, road: _Road, terrain: _Terrain, cfg: SimConfig,
             half.append((rng.uniform(1.9, 2.45), rng.uniform(0.82, 0.95), rng.uniform(0.68, 0.85)))
             albedo.append(rng.uniform(0.1, 0.9))
             s += 8.0 + rng.exponential(mean_gap)
-    traffic = _Traffic(np.asarray(s0, float), np.asarray(speed, float), np.asarray(offset, float),
+    traffic = Traffic(np.asarray(s0, float), np.asarray(speed, float), np.asarray(offset, float),
                        np.asarray(half, float).reshape(-1, 3), np.asarray(albedo, float))
     return boxes, cylinders, ellipsoids, traffic
 
 
-def _clutter(seed: int, side_i: int, side: float, road: _Road, terrain: _Terrain,
+def _clutter(seed: int, side_i: int, side: float, road: Road, terrain: Terrain,
              st: SceneStyle, bushes: list, fences: list, kerbs: list) -> None:
     """Append one side's bushes (ellipsoid rows), fences and kerbs (box rows) of the layout.
 
@@ -520,12 +518,12 @@ def _clutter(seed: int, side_i: int, side: float, road: _Road, terrain: _Terrain
                 kerbs.append((x, y, g - 0.075, 2.0, 0.15, 0.225, th, albedo))
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
+def wrap_angle(a: np.ndarray) -> np.ndarray:
     """Angles wrapped into [-pi, pi)."""
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def _traffic_boxes(tr: _Traffic, road: _Road, terrain: _Terrain, t: float) -> Boxes:
+def traffic_boxes(tr: Traffic, road: Road, terrain: Terrain, t: float) -> Boxes:
     """World boxes of the moving cars at time t (cars off the road's ends are gone)."""
     s = tr.s0 + tr.speed * t
     keep = (s > road.s_min + 3) & (s < road.s_max - 3)
@@ -537,5 +535,5 @@ def _traffic_boxes(tr: _Traffic, road: _Road, terrain: _Terrain, t: float) -> Bo
     bottom, top = g - 0.2, g + 2 * half[:, 2]
     half[:, 2] = (top - bottom) / 2
     center = np.stack([x, y, (top + bottom) / 2], 1)
-    return Boxes(center, half, _wrap(yaw), np.full(len(s), MOVING_CAR, np.int8),
+    return Boxes(center, half, wrap_angle(yaw), np.full(len(s), MOVING_CAR, np.int8),
                  tr.albedo[keep], ident=np.nonzero(keep)[0])

@@ -1,9 +1,9 @@
 """The simulator's sensor model: a spinning multi-beam LiDAR ray-cast against the scene.
 
 ``beam_elevations`` gives the beam table (HDL-64E-like non-uniform elevations by default, the
-real HDL-64E S2 table on request); the azimuth columns are uniform. ``_SpinningLidar`` (the base
+real HDL-64E S2 table on request); the azimuth columns are uniform. ``SpinningLidar`` (the base
 of ``simulate.Simulator``) casts every ray of a scan with vectorised numpy: a Newton solve
-against the terrain height field (``sim_scene._Terrain.intersect``), the slab method for boxes,
+against the terrain height field (``sim_scene.Terrain.intersect``), the slab method for boxes,
 closed forms for vertical cylinders and ellipsoids. Each object is tested only against the rays
 of its angular footprint (a conservative azimuth x elevation window, widened by the sensor's
 tilt), and the nearest hit wins. Then the returns: random dropouts and whole dead beams, glass
@@ -22,44 +22,13 @@ from typing import Tuple, Union
 
 import numpy as np
 
-from ..geometry import invert_transform
-from ..protocol import HDL64E_ELEVATIONS_DEG, SensorConfig
-from .sim_scene import FENCE, GROUND, Boxes, _concat_boxes, _Cylinders, _Ellipsoids, _take, _wrap
+from ..geometry import invert_transform, motion_compensate, se3_log
+from ..protocol import SensorConfig
+from .sim_config import beam_elevations
+from .sim_scene import (FENCE, GROUND, Boxes, Cylinders, Ellipsoids, concat_boxes, take_objects,
+                        wrap_angle)
 
-_BEAM_INSET_DEG = 0.01   # beams sit this far inside the FOV limits (float round-off safety)
-
-
-def beam_elevations(sensor: SensorConfig, profile: Union[float, str, None] = None
-                    ) -> np.ndarray:
-    """Beam elevations (H,) radians, row 0 at the top, strictly decreasing, inside the FOV.
-
-    ``profile`` a in (0, 1]: elevation = up - span * (a u + (1 - a) u^2), u = row / (H - 1);
-    a = 1 is uniform, a = 0.6 puts about 40 % of the span in the upper half of the beams
-    (the HDL-64E's two laser blocks). None: 0.6 for 64 beams, else 1. "hdl64e": the HDL-64E
-    S2's nominal laser table (``protocol.HDL64E_ELEVATIONS_DEG``, 64 beams), kept inside the
-    sensor's FOV.
-    """
-    H = sensor.height
-    if isinstance(profile, str):
-        if profile != "hdl64e":
-            raise ValueError(f"beam_profile {profile!r}: the only named table is 'hdl64e'")
-        if H != len(HDL64E_ELEVATIONS_DEG):
-            raise ValueError(f"beam_profile 'hdl64e' has {len(HDL64E_ELEVATIONS_DEG)} beams; "
-                             f"this sensor has {H}")
-        el = np.clip(np.asarray(HDL64E_ELEVATIONS_DEG),
-                     sensor.fov_down_deg + _BEAM_INSET_DEG, sensor.fov_up_deg - _BEAM_INSET_DEG)
-        if not (np.diff(el) < 0).all():
-            raise ValueError("the HDL-64E table does not fit this sensor's FOV "
-                             f"({sensor.fov_down_deg} .. {sensor.fov_up_deg} deg)")
-        return np.radians(el)
-    a = (0.6 if H == 64 else 1.0) if profile is None else float(profile)
-    up = sensor.fov_up_deg - _BEAM_INSET_DEG
-    down = sensor.fov_down_deg + _BEAM_INSET_DEG
-    u = np.linspace(0.0, 1.0, H)
-    return np.radians(up - (up - down) * (a * u + (1.0 - a) * u * u))
-
-
-class _SpinningLidar:
+class SpinningLidar:
     """The sensor half of ``Simulator``: beams, ray casting and the return model.
 
     ``_init_beams`` sets the beam and column tables; the casts use them and
@@ -97,7 +66,7 @@ class _SpinningLidar:
         el_lo = np.arctan2(dz_lo, np.where(dz_lo < 0, d_min, d_max)) - tilt
         E = min(self._max_abs_el + tilt, math.radians(89.0))
         m_az = 2 * math.asin(min(1.0, math.sin(tilt / 2) / math.cos(E))) + 1e-9
-        a_lo = _wrap(az_c - yaw) - half_w - m_az
+        a_lo = wrap_angle(az_c - yaw) - half_w - m_az
         a_hi = a_lo + 2 * half_w + 2 * m_az
         c_lo = np.ceil((a_lo - self._az0) / self._daz).astype(np.int64)
         c_hi = np.floor((a_hi - self._az0) / self._daz).astype(np.int64)
@@ -136,7 +105,7 @@ class _SpinningLidar:
         cx = q[:, :1] + c[:, None] * u * hx - s[:, None] * v * hy
         cy = q[:, 1:2] + s[:, None] * u * hx + c[:, None] * v * hy
         az_c = np.arctan2(q[:, 1], q[:, 0])
-        dl = _wrap(np.arctan2(cy, cx) - az_c[:, None])
+        dl = wrap_angle(np.arctan2(cy, cx) - az_c[:, None])
         # local sensor position
         olx = -(c * q[:, 0] + s * q[:, 1])
         oly = -(-s * q[:, 0] + c * q[:, 1])
@@ -172,7 +141,7 @@ class _SpinningLidar:
         hit = (tn <= tf) & (tn > 0)
         return obj[hit], ray[hit], tn[hit]
 
-    def _cast_cylinders(self, cy_: _Cylinders, o, D, tilt, yaw):
+    def _cast_cylinders(self, cy_: Cylinders, o, D, tilt, yaw):
         q = cy_.xy - o[:2]
         dist = np.hypot(q[:, 0], q[:, 1])
         r = cy_.radius
@@ -195,7 +164,7 @@ class _SpinningLidar:
         hit = (disc > 0) & (a > 1e-12) & (t > 0) & (z >= cy_.z0[obj]) & (z <= cy_.z1[obj])
         return obj[hit], ray[hit], t[hit]
 
-    def _cast_ellipsoids(self, el: _Ellipsoids, o, D, tilt, yaw):
+    def _cast_ellipsoids(self, el: Ellipsoids, o, D, tilt, yaw):
         q = el.center[:, :2] - o[:2]
         dist = np.hypot(q[:, 0], q[:, 1])
         rh = el.radii[:, 0]
@@ -234,8 +203,8 @@ class _SpinningLidar:
         tilt = float(self._tilt[i])
         yaw = float(self._yaw[i])
         near = [ix.near(o, cfg.max_range) for ix in self._index]
-        boxes = _concat_boxes([_take(self._boxes, near[0]), self.moving_cars(i)])
-        cyl, ell = _take(self._cyl, near[1]), _take(self._ell, near[2])
+        boxes = concat_boxes([take_objects(self._boxes, near[0]), self.moving_cars(i)])
+        cyl, ell = take_objects(self._cyl, near[1]), take_objects(self._ell, near[2])
         results = (self._cast_boxes(boxes, o, D, tilt, yaw),
                    self._cast_cylinders(cyl, o, D, tilt, yaw),
                    self._cast_ellipsoids(ell, o, D, tilt, yaw))
@@ -374,8 +343,6 @@ class _SpinningLidar:
         Returns:
             (M, 4) float32 (x, y, z, intensity) and (M,) float64 seconds from the stamp.
         """
-        from ..odometry.deskew import motion_compensate
-
         if stamp not in ("start", "end"):
             raise ValueError(f"stamp must be 'start' or 'end', got {stamp!r}")
         i = self._check_index(i)
@@ -395,8 +362,6 @@ class _SpinningLidar:
         """(6,) constant body twist (v m/s, w rad/s) of scan i's sweep in ``scan_with_times``:
         the motion towards frame i + 1 for start-stamped sweeps, from frame i - 1 for
         end-stamped ones (the neighbour on the other side at the ends of the sequence)."""
-        from ..geometry import se3_log
-
         if stamp not in ("start", "end"):
             raise ValueError(f"stamp must be 'start' or 'end', got {stamp!r}")
         i = self._check_index(i)

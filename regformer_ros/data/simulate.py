@@ -10,19 +10,24 @@ field, the slab method for boxes, closed forms for vertical cylinders and ellips
 object is tested only against the rays of its angular footprint (a conservative azimuth x
 elevation window, widened by the sensor's tilt), and the nearest hit wins.
 
-Where each part lives (package-internal modules; their public names are importable from here):
-    simulate     ``SimConfig``, ``Simulator`` (builds the world and the drive of one
-                 sequence), ``simulate_sequence`` (a KITTI-layout sequence on disk),
-                 ``default_calibration``, ``normalize_seq``, ``synthetic_scan``.
+Where each part lives (a tree: each module imports only those listed above it; every public
+name is importable from here):
+    sim_config   the leaf: ``SimConfig``, the layouts' names ``SCENES``, ``beam_elevations``
+                 (the beam table of the configured sensor).
     sim_scene    scene kinds: the surface classes (``SURFACE_CLASSES``, ``GROUND``..``KERB``,
-                 ``STATIC_LABELS``), the layouts (``SCENES``, ``SceneStyle``), terrain, road,
-                 the object tables (``Boxes``, cylinders, ellipsoids, traffic), the scene
-                 built along the road and its clutter.
-    sim_sensor   the sensor model: ``beam_elevations``, and ``_SpinningLidar`` (the base of
-                 ``Simulator``: ``scan``, ``scan_with_labels``, ``scan_with_times``,
-                 ``sweep_twist``), i.e. culling, ray casting and the return model.
-    sim_drive    the drive: lane wander, the speed profile, the sensor poses along it.
-    sim_random   the layout choice and the domain randomisation of ``SimConfig.randomize``.
+                 ``STATIC_LABELS``), the layouts (``SceneStyle``, ``LAYOUTS``), ``Terrain``,
+                 ``Road``, the object tables (``Boxes``, ``Cylinders``, ``Ellipsoids``,
+                 ``Traffic``), ``build_scene`` along the road and its clutter.
+    sim_sensor   the sensor model: ``SpinningLidar`` (the base of ``Simulator``: ``scan``,
+                 ``scan_with_labels``, ``scan_with_times``, ``sweep_twist``), i.e. culling,
+                 ray casting and the return model.
+    sim_drive    the drive: ``LaneWander``, the speed profile (``drive_profile``), the sensor
+                 poses along it (``ego_poses``).
+    sim_random   the layout choice and the domain randomisation of ``SimConfig.randomize``
+                 (``draw_style``).
+    simulate     ``Simulator`` (builds the world and the drive of one sequence),
+                 ``simulate_sequence`` (a KITTI-layout sequence on disk),
+                 ``default_calibration``, ``normalize_seq``, ``synthetic_scan``.
 
 Frames (all right-handed, metres):
     world   z up; the road starts near the origin.
@@ -55,142 +60,32 @@ import json
 import math
 import os
 import re
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 from pathlib import Path
-from typing import Optional, Union
+from typing import Optional
 
 import numpy as np
 
 from ..fileio import atomic_write
 from ..geometry import euler_to_matrix, invert_transform, make_transform
-from ..protocol import LIDAR_RATE_HZ, SENSOR_PRESETS, SensorConfig
 from .kitti import lidar_to_cam_poses, write_calib, write_poses, write_scan
-from .sim_drive import _drive, _ego_poses, _LaneWander
-from .sim_random import _draw_style
-from .sim_scene import (_ROAD_POST, _TRAFFIC_SPEED, BUILDING, BUSH, CROWN, FENCE, GROUND, KERB,
-                        MOVING_CAR, PARKED_CAR, POLE, SCENES, STATIC_LABELS, SURFACE_CLASSES,
-                        TRUNK, Boxes, Range, SceneStyle, _build_scene, _Index, _Road, _Terrain,
-                        _traffic_boxes)
-from .sim_sensor import _SpinningLidar, beam_elevations
+from .sim_config import SCENES, SimConfig, beam_elevations
+from .sim_drive import LaneWander, drive_profile, ego_poses
+from .sim_random import draw_style
+from .sim_scene import (BUILDING, BUSH, CROWN, FENCE, GROUND, KERB, MOVING_CAR, PARKED_CAR, POLE,
+                        ROAD_POST, STATIC_LABELS, SURFACE_CLASSES, TRAFFIC_SPEED, TRUNK, Boxes,
+                        Range, Road, SceneStyle, SpatialIndex, Terrain, build_scene,
+                        traffic_boxes)
+from .sim_sensor import SpinningLidar
 
-# The public names, as before the split into sim_scene / sim_sensor / sim_drive / sim_random
-# (issue 24): those of the other modules are re-exported from here.
+# The public names, as before the split into sim_config / sim_scene / sim_sensor / sim_drive /
+# sim_random (issue 24): those of the other modules are re-exported from here.
 __all__ = [
     "SimConfig", "Simulator", "simulate_sequence", "synthetic_scan", "default_calibration",
     "normalize_seq", "beam_elevations", "SceneStyle", "Range", "Boxes", "SCENES",
     "SURFACE_CLASSES", "STATIC_LABELS", "GROUND", "BUILDING", "POLE", "TRUNK", "CROWN",
     "PARKED_CAR", "MOVING_CAR", "BUSH", "FENCE", "KERB",
 ]
-
-
-@dataclass(frozen=True)
-class SimConfig:
-    """Everything the simulator draws from. Defaults: KITTI-like HDL-64E at 10 Hz in a city street.
-
-    Attributes:
-        seed: scene, drive and noise seed.
-        frames: number of scans N.
-        sensor: beams (height), columns per revolution (width) and vertical FOV; its
-            ``max_range``/``min_range`` are projection settings and are not used here.
-        mount_height: sensor height above the ground, metres.
-        noise_std: Gaussian range noise (1 sigma), metres.
-        dropout: fraction of returns removed at random, in [0, 1).
-        beam_dropout: chance, per beam and scan, that a whole laser returns nothing, in
-            [0, 1) (0 by default).
-        max_range: no return beyond this range (3D), metres.
-        speed_min, speed_max: ego speed limits, m/s; speed_typical: mean cruising speed.
-        max_accel, max_decel, max_lateral_accel: drive dynamics, m/s^2.
-        stop_prob: chance that a new speed target is a stop (speed_min).
-        moving_cars_per_km: traffic density per lane (3 traffic lanes beside the ego lane).
-        terrain_amplitude: amplitude scale of the terrain undulation, metres (0: flat).
-        beam_profile: elevation spacing, 1.0 = uniform, < 1 denser near the top;
-            None: 0.6 (HDL-64E-like) for 64 beams, uniform otherwise; "hdl64e": the real
-            HDL-64E S2 laser table (64 beams).
-        rate_hz: scan rate (frame period = 1 / rate_hz).
-        mount_roll_deg, mount_pitch_deg: fixed tilt of the sensor on the vehicle, degrees.
-        intensity_range_m: intensity falls off as 1 / (1 + (r / intensity_range_m)^2);
-            0 = no falloff.
-        min_intensity: weak returns (dark paint, far grazing surfaces) below this intensity
-            are lost, with a chance growing as the intensity falls; 0 = none lost.
-        scene: layout of the world (``SCENES``): "street" (the original city street, the
-            default), "canyon" (tall facades close to the road), "grid" (blocks with
-            right-angle turns at intersections), "suburb" (low houses behind fences, gardens,
-            bushes), "open" (open road, few buildings, vegetation, faster and hillier), or
-            "random" (one of them per seed). The layouts other than "street" add, each in
-            its own measure (``SceneStyle``), kerbs, fences, bushes, foliage and fences that
-            rays partly pass through, and glass windows that return nothing.
-        randomize: draw the sensor and drive settings per seed (domain randomisation): range
-            noise, dropouts, per-beam dropouts, beam table (64-beam sensors: the HDL-64E table
-            or a spacing in [0.5, 0.8]), mount height and tilt, terrain amplitude, intensity
-            falloff and weak-return loss, acceleration, braking, lateral acceleration (yaw
-            rates up to about 35 deg/s in the sharpest turns), stops and traffic. The drawn
-            values replace the config's own (``Simulator.config`` holds what was used).
-    """
-
-    seed: int = 0
-    frames: int = 100
-    sensor: SensorConfig = SENSOR_PRESETS["kitti"]
-    mount_height: float = 1.73
-    noise_std: float = 0.02
-    dropout: float = 0.07
-    beam_dropout: float = 0.0
-    max_range: float = 100.0
-    speed_min: float = 0.0
-    speed_max: float = 15.0
-    speed_typical: float = 9.0
-    max_accel: float = 2.0
-    max_decel: float = 3.0
-    max_lateral_accel: float = 2.0
-    stop_prob: float = 0.05
-    moving_cars_per_km: float = 10.0
-    terrain_amplitude: float = 0.6
-    beam_profile: Union[float, str, None] = None
-    rate_hz: float = LIDAR_RATE_HZ
-    mount_roll_deg: float = 0.0
-    mount_pitch_deg: float = 0.0
-    intensity_range_m: float = 0.0
-    min_intensity: float = 0.0
-    scene: str = "street"
-    randomize: bool = False
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.sensor, SensorConfig):
-            raise ValueError(f"sensor must be a SensorConfig, got {type(self.sensor).__name__}")
-        checks = [
-            (self.frames >= 1, f"frames must be >= 1, got {self.frames}"),
-            (self.mount_height > 0, f"mount_height must be positive, got {self.mount_height}"),
-            (self.noise_std >= 0, f"noise_std must be >= 0, got {self.noise_std}"),
-            (0 <= self.dropout < 1, f"dropout must be in [0, 1), got {self.dropout}"),
-            (0 <= self.beam_dropout < 1,
-             f"beam_dropout must be in [0, 1), got {self.beam_dropout}"),
-            (self.max_range > 1, f"max_range must be > 1 m, got {self.max_range}"),
-            (0 <= self.speed_min <= self.speed_max,
-             f"need 0 <= speed_min <= speed_max, got {self.speed_min}, {self.speed_max}"),
-            (self.speed_max <= 60, f"speed_max {self.speed_max} m/s is not a street speed"),
-            (min(self.max_accel, self.max_decel, self.max_lateral_accel) > 0,
-             "accelerations must be positive"),
-            (0 <= self.stop_prob <= 1, f"stop_prob must be in [0, 1], got {self.stop_prob}"),
-            (self.moving_cars_per_km >= 0, "moving_cars_per_km must be >= 0"),
-            (self.terrain_amplitude >= 0, "terrain_amplitude must be >= 0"),
-            (self.beam_profile is None or self.beam_profile == "hdl64e"
-             or (not isinstance(self.beam_profile, str) and 0 < self.beam_profile <= 1),
-             f"beam_profile must be in (0, 1] or 'hdl64e', got {self.beam_profile!r}"),
-            (self.rate_hz > 0, f"rate_hz must be positive, got {self.rate_hz}"),
-            (abs(self.mount_roll_deg) <= 10 and abs(self.mount_pitch_deg) <= 10,
-             "mount tilt must be within +-10 degrees"),
-            (self.intensity_range_m >= 0, "intensity_range_m must be >= 0"),
-            (0 <= self.min_intensity < 1, f"min_intensity must be in [0, 1), got "
-                                          f"{self.min_intensity}"),
-            (self.scene in SCENES + ("random",),
-             f"scene must be one of {', '.join(SCENES + ('random',))}, got {self.scene!r}"),
-            (self.sensor.fov_up_deg < 90 and self.sensor.fov_down_deg > -90,
-             "sensor FOV must lie within (-90, 90) degrees"),
-        ]
-        for ok, msg in checks:
-            if not ok:
-                raise ValueError(msg)
-        if self.beam_profile == "hdl64e":
-            beam_elevations(self.sensor, "hdl64e")   # 64 beams inside this sensor's FOV
 
 
 def default_calibration() -> np.ndarray:
@@ -217,12 +112,12 @@ def normalize_seq(seq) -> str:
 # ------------------------------------------------------------------------------------------------
 
 
-class Simulator(_SpinningLidar):
+class Simulator(SpinningLidar):
     """Procedural street + spinning LiDAR for one sequence.
 
     This class builds the world of the sequence (layout, terrain, road, scene, the drive and
     its poses); the sensor model (``scan``, ``scan_with_labels``, ``scan_with_times``,
-    ``sweep_twist``, the culling and ray casting) is its base ``sim_sensor._SpinningLidar``.
+    ``sweep_twist``, the culling and ray casting) is its base ``sim_sensor.SpinningLidar``.
 
     Attributes:
         config: the SimConfig used: the one given, with ``randomize``'s draws in place.
@@ -239,7 +134,7 @@ class Simulator(_SpinningLidar):
 
     def __init__(self, config: SimConfig = SimConfig()):
         self.requested_config = config
-        self.style, overrides = _draw_style(config)
+        self.style, overrides = draw_style(config)
         cfg = self.config = replace(config, **overrides) if overrides else config
         self._init_beams(cfg.sensor, cfg.beam_profile)
         self.Tr = default_calibration()
@@ -247,24 +142,24 @@ class Simulator(_SpinningLidar):
 
         seed = int(cfg.seed)
         st = self.style
-        self.terrain = _Terrain(np.random.default_rng([seed, 1]), cfg.terrain_amplitude,
+        self.terrain = Terrain(np.random.default_rng([seed, 1]), cfg.terrain_amplitude,
                                 st.terrain_wavelength)
         duration = cfg.frames / cfg.rate_hz
         # Road (and scene) far enough ahead that nothing beyond its end can come into view:
         # the ego's reach (on curves the centre line runs up to ~7 % faster than the ego in its
         # lane) plus the oncoming traffic's travel plus a margin beyond max_range.
-        reach = duration * (1.1 * cfg.speed_max + _TRAFFIC_SPEED[1])
-        self.road = _Road(np.random.default_rng([seed, 2]),
-                          reach + max(_ROAD_POST, cfg.max_range + 100.0), st)
-        self._lane = _LaneWander(np.random.default_rng([seed, 11]))
-        S, self.speeds, accel = _drive(np.random.default_rng([seed, 3]), self.road, self._lane, cfg)
-        scene = _build_scene(seed, self.road, self.terrain, cfg, st)
+        reach = duration * (1.1 * cfg.speed_max + TRAFFIC_SPEED[1])
+        self.road = Road(np.random.default_rng([seed, 2]),
+                          reach + max(ROAD_POST, cfg.max_range + 100.0), st)
+        self._lane = LaneWander(np.random.default_rng([seed, 11]))
+        S, self.speeds, accel = drive_profile(np.random.default_rng([seed, 3]), self.road, self._lane, cfg)
+        scene = build_scene(seed, self.road, self.terrain, cfg, st)
         self._boxes, self._cyl, self._ell, self._traffic = scene
-        self._index = (_Index(self._boxes.center[:, :2], np.hypot(self._boxes.half[:, 0],
+        self._index = (SpatialIndex(self._boxes.center[:, :2], np.hypot(self._boxes.half[:, 0],
                                                                   self._boxes.half[:, 1])),
-                       _Index(self._cyl.xy, self._cyl.radius),
-                       _Index(self._ell.center[:, :2], self._ell.radii[:, 0]))
-        self.world_poses, self._yaw, self._tilt = _ego_poses(
+                       SpatialIndex(self._cyl.xy, self._cyl.radius),
+                       SpatialIndex(self._ell.center[:, :2], self._ell.radii[:, 0]))
+        self.world_poses, self._yaw, self._tilt = ego_poses(
             np.random.default_rng([seed, 9]), S, accel, self.road, self._lane, self.terrain,
             self.times, cfg)
         self.poses_lidar = invert_transform(self.world_poses[0]) @ self.world_poses
@@ -280,7 +175,7 @@ class Simulator(_SpinningLidar):
 
     def moving_cars(self, i: int) -> Boxes:
         """World boxes of the moving cars at frame i's time (cars off the road's ends are gone)."""
-        return _traffic_boxes(self._traffic, self.road, self.terrain,
+        return traffic_boxes(self._traffic, self.road, self.terrain,
                               self.times[self._check_index(i)])
 
     def _check_index(self, i: int) -> int:

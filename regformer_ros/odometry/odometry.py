@@ -51,8 +51,8 @@ Time and frames
     both). Rejections raise :class:`ScanRejected` with a one-line reason and a ``kind``
     ("stamp", "frame", "points", "registration"); the state is left unchanged.
 
-Where the rest lives: SE(3), twists and pose covariances in ``geometry``; deskewing in
-``deskew``; the network lane in ``lanes``; the node's latest-wins slot and statistics in
+Where the rest lives: SE(3), twists, pose covariances and deskewing (``motion_compensate``) in
+``geometry``; the network lane in ``lanes``; the node's latest-wins slot and statistics in
 ``slot`` and ``stats``.
 """
 from __future__ import annotations
@@ -65,13 +65,13 @@ from typing import Any, Callable, Deque, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .deskew import motion_compensate, sweep_mid
 from .heading import HeadingConfig, HeadingEstimator, parse_heading
 from .local_map import StreamMap
 from ..geometry import (check_transform, compose_covariance, conjugate_covariance,
                         covariance_diagonal, covariance_in_frame, covariance_upper_bound,
-                        floor_covariance, invert_transform, largest_sigmas, orthonormalize,
-                        perturb, pose_difference, se3_exp, se3_log, twist_from_relative)
+                        floor_covariance, invert_transform, largest_sigmas, motion_compensate,
+                        orthonormalize, perturb, pose_difference, se3_exp, se3_log, sweep_mid,
+                        twist_from_relative)
 from ..protocol import WRONG_POSE_DEG, WRONG_POSE_M
 from ..registration.pipeline import FunctionPipeline, PairEstimate, Scan
 

@@ -19,7 +19,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Subset
 
-from ..data.dataset import DatasetError, PairDataset, _norm_seq, collate_pairs, worker_init
+from ..data.dataset import DatasetError, PairDataset, sequence_key, collate_pairs, worker_init
 from ..metrics import format_summary
 from .checkpoint import (atomic_save, checkpoint_blob, load_checkpoint,
                          rng_state, set_rng_state)
@@ -121,8 +121,8 @@ def per_sequence_images(cfg: TrainConfig, image) -> Dict[str, Any]:
         raise TrainError("per-sequence sensors need the LiDAR geometry (not --beams / "
                          "--columns) and the projection in the workers (not "
                          "--project-on-device)")
-    named = {_norm_seq(k): v for k, v in cfg.seq_sensors.items()}
-    seqs = [_norm_seq(q) for q in list(cfg.train_seqs) + list(cfg.val_seqs)]
+    named = {sequence_key(k): v for k, v in cfg.seq_sensors.items()}
+    seqs = [sequence_key(q) for q in list(cfg.train_seqs) + list(cfg.val_seqs)]
     return {q: network_geometry(named[q], image) if q in named else image for q in seqs}
 
 
