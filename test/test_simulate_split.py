@@ -1,5 +1,6 @@
 """The simulator's output is bit-identical to what it was before ``data/simulate.py`` was split
-into sim_scene / sim_sensor / sim_drive / sim_random (issue 24).
+into sim_scene / sim_sensor / sim_drive / sim_random (issue 24), and since the tree with the leaf
+sim_config and the shorter scene and scan functions (issue 37).
 
 ``test/data/sim_hashes.json`` holds sha256 digests recorded with the single-file simulator:
 for each case (every scene kind, randomisation on and off, several sensor presets and beam

@@ -368,77 +368,27 @@ def _box_footprint(cx, cy, yaw, hx, hy) -> np.ndarray:
 
 
 def build_scene(seed: int, road: Road, terrain: Terrain, cfg: SimConfig,
-                 st: SceneStyle = SceneStyle()):
-    """Static boxes, cylinders, ellipsoids and the traffic along the whole road."""
+                st: SceneStyle = SceneStyle()):
+    """Static boxes, cylinders, ellipsoids and the traffic along the whole road.
+
+    Each kind of object is placed on each side of the road by a function of its own, from its
+    own random stream; then the rows become the object tables.
+
+    Returns:
+        (Boxes, Cylinders, Ellipsoids, Traffic) in world coordinates.
+    """
     s_lo, s_hi = road.s_min + 5.0, road.s_max - 5.0
     buildings, parked, poles, trunks, crowns = [], [], [], [], []
     glass, bushes, fences, kerbs = [], [], [], []
     for side_i, side in enumerate((-1.0, 1.0)):
-        # Buildings: a row of facades with gaps (side streets, open lots).
-        rng = np.random.default_rng([seed, 4, side_i])
-        rng_glass = np.random.default_rng([seed, 21, side_i])
-        s = s_lo
-        while s < s_hi:
-            if rng.random() < st.building_gap_prob:
-                s += rng.uniform(6.0, 25.0)
-                continue
-            L, depth = rng.uniform(*st.building_length), rng.uniform(*st.building_depth)
-            height = rng.uniform(*st.building_height)
-            setback = rng.uniform(*st.building_setback)
-            albedo = rng.uniform(0.15, 0.6)
-            sc = s + L / 2
-            x, y, th = road.at(sc, side * (setback + depth / 2))
-            has_glass = st.window_prob > 0 and rng_glass.random() < st.window_prob
-            if (road.clearance(_box_footprint(x, y, th, L / 2, depth / 2)).min()
-                    > st.building_clearance):
-                g = terrain.height(x, y)
-                bottom = g - 1.0 - 0.08 * L
-                top = g + height
-                buildings.append((x, y, (bottom + top) / 2, L / 2, depth / 2, (top - bottom) / 2,
-                                  th, albedo))
-                glass.append(has_glass)
-            s += L + rng.uniform(0.0, 2.0)
-        # Parked cars in the parking lane.
-        rng = np.random.default_rng([seed, 5, side_i])
-        s = s_lo
-        while s < s_hi:
-            if rng.random() < st.parked_gap_prob:
-                s += rng.uniform(5.0, 30.0)
-                continue
-            L, W = rng.uniform(3.8, 4.9), rng.uniform(1.65, 1.9)
-            Hc = rng.uniform(2.0, 2.4) if rng.random() < 0.1 else rng.uniform(1.35, 1.65)
-            x, y, th = road.at(s + L / 2, side * rng.uniform(8.2, 8.8))
-            yaw = th + rng.normal(0.0, math.radians(2.0)) + (math.pi if rng.random() < 0.5 else 0.0)
-            albedo = rng.uniform(0.1, 0.9)
-            if road.clearance(_box_footprint(x, y, yaw, L / 2, W / 2)).min() > 7.0:
-                g = terrain.height(x, y)
-                bottom, top = g - 0.3, g + Hc
-                parked.append((x, y, (bottom + top) / 2, L / 2, W / 2, (top - bottom) / 2, yaw,
-                               albedo))
-            s += L + rng.uniform(0.6, 3.0)
-        # Poles (street lights, signs).
-        rng = np.random.default_rng([seed, 6, side_i])
-        s = s_lo + rng.uniform(0.0, 30.0)
-        while s < s_hi:
-            x, y, _ = road.at(s, side * rng.uniform(9.6, 10.2))
-            r, h = rng.uniform(0.08, 0.16), rng.uniform(5.0, 9.0)
-            if road.clearance(np.array([x, y])) > 9.0:
-                g = terrain.height(x, y)
-                poles.append((x, y, r, g - 0.5, g + h, rng.uniform(0.4, 0.7)))
-            s += rng.uniform(*st.pole_spacing)
-        # Trees: trunk cylinder + ellipsoid crown.
-        rng = np.random.default_rng([seed, 7, side_i])
-        s = s_lo + rng.uniform(0.0, 10.0)
-        while s < s_hi:
-            x, y, _ = road.at(s, side * rng.uniform(*st.tree_offset))
-            r, h = rng.uniform(0.12, 0.3), rng.uniform(1.8, 3.5)
-            rh, rv = rng.uniform(1.2, 3.2), rng.uniform(1.2, 3.0)
-            if road.clearance(np.array([x, y])) > 9.5:
-                g = terrain.height(x, y)
-                trunks.append((x, y, r, g - 0.5, g + h + 0.3 * rv, rng.uniform(0.25, 0.4)))
-                crowns.append((x, y, g + h + 0.7 * rv, rh, rh, rv, rng.uniform(0.08, 0.2)))
-            s += (rng.uniform(*st.tree_spacing) if rng.random() < 0.8
-                  else rng.uniform(30.0, 80.0))
+        rows, panes = _buildings(seed, side_i, side, s_lo, s_hi, road, terrain, st)
+        buildings += rows
+        glass += panes
+        parked += _parked_cars(seed, side_i, side, s_lo, s_hi, road, terrain, st)
+        poles += _poles(seed, side_i, side, s_lo, s_hi, road, terrain, st)
+        tree_trunks, tree_crowns = _trees(seed, side_i, side, s_lo, s_hi, road, terrain, st)
+        trunks += tree_trunks
+        crowns += tree_crowns
         _clutter(seed, side_i, side, road, terrain, st, bushes, fences, kerbs)
 
     parts = [_stack_boxes(buildings, BUILDING), _stack_boxes(parked, PARKED_CAR)]
@@ -454,8 +404,106 @@ def build_scene(seed: int, road: Road, terrain: Terrain, cfg: SimConfig,
     e = np.asarray([(*c, CROWN) for c in crowns] + [(*b, BUSH) for b in bushes],
                    float).reshape(-1, 8)
     ellipsoids = Ellipsoids(e[:, 0:3], e[:, 3:6], e[:, 7].astype(np.int8), e[:, 6])
+    return boxes, cylinders, ellipsoids, _traffic(seed, road, cfg)
 
-    # Traffic: per lane one speed (no overtaking within a lane), cars spaced along the road.
+
+def _buildings(seed: int, side_i: int, side: float, s_lo: float, s_hi: float, road: Road,
+               terrain: Terrain, st: SceneStyle) -> Tuple[List[Tuple], List[bool]]:
+    """A row of facades with gaps (side streets, open lots) on one side: box rows
+    (x, y, z, hx, hy, hz, yaw, albedo) and whether each has glass windows. Streams
+    [seed, 4, side] and [seed, 21, side]."""
+    rows, glass = [], []
+    rng = np.random.default_rng([seed, 4, side_i])
+    rng_glass = np.random.default_rng([seed, 21, side_i])
+    s = s_lo
+    while s < s_hi:
+        if rng.random() < st.building_gap_prob:
+            s += rng.uniform(6.0, 25.0)
+            continue
+        L, depth = rng.uniform(*st.building_length), rng.uniform(*st.building_depth)
+        height = rng.uniform(*st.building_height)
+        setback = rng.uniform(*st.building_setback)
+        albedo = rng.uniform(0.15, 0.6)
+        sc = s + L / 2
+        x, y, th = road.at(sc, side * (setback + depth / 2))
+        has_glass = st.window_prob > 0 and rng_glass.random() < st.window_prob
+        if (road.clearance(_box_footprint(x, y, th, L / 2, depth / 2)).min()
+                > st.building_clearance):
+            g = terrain.height(x, y)
+            bottom = g - 1.0 - 0.08 * L
+            top = g + height
+            rows.append((x, y, (bottom + top) / 2, L / 2, depth / 2, (top - bottom) / 2,
+                         th, albedo))
+            glass.append(has_glass)
+        s += L + rng.uniform(0.0, 2.0)
+    return rows, glass
+
+
+def _parked_cars(seed: int, side_i: int, side: float, s_lo: float, s_hi: float, road: Road,
+                 terrain: Terrain, st: SceneStyle) -> List[Tuple]:
+    """Parked cars in one side's parking lane: box rows (x, y, z, hx, hy, hz, yaw, albedo).
+    Stream [seed, 5, side]."""
+    rows = []
+    rng = np.random.default_rng([seed, 5, side_i])
+    s = s_lo
+    while s < s_hi:
+        if rng.random() < st.parked_gap_prob:
+            s += rng.uniform(5.0, 30.0)
+            continue
+        L, W = rng.uniform(3.8, 4.9), rng.uniform(1.65, 1.9)
+        Hc = rng.uniform(2.0, 2.4) if rng.random() < 0.1 else rng.uniform(1.35, 1.65)
+        x, y, th = road.at(s + L / 2, side * rng.uniform(8.2, 8.8))
+        yaw = th + rng.normal(0.0, math.radians(2.0)) + (math.pi if rng.random() < 0.5 else 0.0)
+        albedo = rng.uniform(0.1, 0.9)
+        if road.clearance(_box_footprint(x, y, yaw, L / 2, W / 2)).min() > 7.0:
+            g = terrain.height(x, y)
+            bottom, top = g - 0.3, g + Hc
+            rows.append((x, y, (bottom + top) / 2, L / 2, W / 2, (top - bottom) / 2, yaw,
+                         albedo))
+        s += L + rng.uniform(0.6, 3.0)
+    return rows
+
+
+def _poles(seed: int, side_i: int, side: float, s_lo: float, s_hi: float, road: Road,
+           terrain: Terrain, st: SceneStyle) -> List[Tuple]:
+    """Street lights and signs on one side: cylinder rows (x, y, r, z_lo, z_hi, albedo).
+    Stream [seed, 6, side]."""
+    rows = []
+    rng = np.random.default_rng([seed, 6, side_i])
+    s = s_lo + rng.uniform(0.0, 30.0)
+    while s < s_hi:
+        x, y, _ = road.at(s, side * rng.uniform(9.6, 10.2))
+        r, h = rng.uniform(0.08, 0.16), rng.uniform(5.0, 9.0)
+        if road.clearance(np.array([x, y])) > 9.0:
+            g = terrain.height(x, y)
+            rows.append((x, y, r, g - 0.5, g + h, rng.uniform(0.4, 0.7)))
+        s += rng.uniform(*st.pole_spacing)
+    return rows
+
+
+def _trees(seed: int, side_i: int, side: float, s_lo: float, s_hi: float, road: Road,
+           terrain: Terrain, st: SceneStyle) -> Tuple[List[Tuple], List[Tuple]]:
+    """Trees on one side: trunk cylinder rows (x, y, r, z_lo, z_hi, albedo) and crown
+    ellipsoid rows (x, y, z, rx, ry, rz, albedo). Stream [seed, 7, side]."""
+    trunks, crowns = [], []
+    rng = np.random.default_rng([seed, 7, side_i])
+    s = s_lo + rng.uniform(0.0, 10.0)
+    while s < s_hi:
+        x, y, _ = road.at(s, side * rng.uniform(*st.tree_offset))
+        r, h = rng.uniform(0.12, 0.3), rng.uniform(1.8, 3.5)
+        rh, rv = rng.uniform(1.2, 3.2), rng.uniform(1.2, 3.0)
+        if road.clearance(np.array([x, y])) > 9.5:
+            g = terrain.height(x, y)
+            trunks.append((x, y, r, g - 0.5, g + h + 0.3 * rv, rng.uniform(0.25, 0.4)))
+            crowns.append((x, y, g + h + 0.7 * rv, rh, rh, rv, rng.uniform(0.08, 0.2)))
+        s += (rng.uniform(*st.tree_spacing) if rng.random() < 0.8
+              else rng.uniform(30.0, 80.0))
+    return trunks, crowns
+
+
+def _traffic(seed: int, road: Road, cfg: SimConfig) -> Traffic:
+    """The moving cars: per lane one speed (no overtaking within a lane), cars spaced along
+    the road at ``cfg.moving_cars_per_km``. Streams [seed, 8, lane]."""
     s0, speed, offset, half, albedo = [], [], [], [], []
     mean_gap = 1000.0 / cfg.moving_cars_per_km if cfg.moving_cars_per_km > 0 else None
     for lane_i, (lane_off, direction) in enumerate(_TRAFFIC_LANES):
@@ -471,9 +519,8 @@ def build_scene(seed: int, road: Road, terrain: Terrain, cfg: SimConfig,
             half.append((rng.uniform(1.9, 2.45), rng.uniform(0.82, 0.95), rng.uniform(0.68, 0.85)))
             albedo.append(rng.uniform(0.1, 0.9))
             s += 8.0 + rng.exponential(mean_gap)
-    traffic = Traffic(np.asarray(s0, float), np.asarray(speed, float), np.asarray(offset, float),
-                       np.asarray(half, float).reshape(-1, 3), np.asarray(albedo, float))
-    return boxes, cylinders, ellipsoids, traffic
+    return Traffic(np.asarray(s0, float), np.asarray(speed, float), np.asarray(offset, float),
+                   np.asarray(half, float).reshape(-1, 3), np.asarray(albedo, float))
 
 
 def _clutter(seed: int, side_i: int, side: float, road: Road, terrain: Terrain,

@@ -194,8 +194,30 @@ class SpinningLidar:
         """Scan i in its sensor frame -> points (M, 4) float32 (x, y, z, intensity), labels (M,).
 
         Labels (int8) index SURFACE_CLASSES. Points come in ray order (row-major, row 0 = top beam).
+        The steps: the nearest hit of every ray, the rays that return (dropouts, dead beams),
+        the surface each hit lies on, then the returns (range noise, intensity, lost returns).
         """
         i = self._check_index(i)
+        o, D, best, kind, obj, objects = self._nearest_hits(i)
+        rng = np.random.default_rng([int(self.config.seed), 10, i])   # dropouts, then noise
+        valid = self._returning_rays(i, best, rng)
+        t, d = best[valid], D[valid]
+        p = o + t[:, None] * d                          # world hit points
+        normal, label, albedo, lost = self._surfaces(p, kind[valid], obj[valid], *objects)
+        cos_inc = np.abs((normal * d).sum(1))
+        pts, ok = self._returns(i, valid, t, cos_inc, albedo, lost, rng)
+        return pts, label[ok]
+
+    def _nearest_hits(self, i: int):
+        """The nearest hit of every ray of scan i, over the objects within range and the ground.
+
+        Returns:
+            o: (3,) the sensor's origin in the world. D: (HW, 3) world ray directions.
+            best: (HW,) range of the nearest hit (inf: none). kind: (HW,) int8 what it hit
+            (0 box, 1 cylinder, 2 ellipsoid, 3 ground, -1 nothing). obj: (HW,) int64 which
+            one, indexing ``objects``: (Boxes, Cylinders, Ellipsoids) within range, the moving
+            cars of frame i among the boxes.
+        """
         cfg = self.config
         T = self.world_poses[i]
         o, R = T[:3, 3], T[:3, :3]
@@ -224,24 +246,33 @@ class SpinningLidar:
         ground = t_ground <= best
         best = np.where(ground, t_ground, best)
         w_kind[ground] = 3
-        valid = np.nonzero(best <= cfg.max_range)[0]
+        return o, D, best, w_kind, w_obj, (boxes, cyl, ell)
 
-        rng = np.random.default_rng([int(cfg.seed), 10, i])
+    def _returning_rays(self, i: int, best: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Indices (K,) of scan i's rays that hit within range and are not dropped: random
+        dropouts (``rng``, the scan's stream [seed, 10, i]) and whole dead lasers."""
+        cfg = self.config
+        valid = np.nonzero(best <= cfg.max_range)[0]
         keep = rng.random(len(valid)) >= cfg.dropout
         if cfg.beam_dropout > 0:
             # whole lasers that return nothing in this scan (a stream of its own: the other
             # draws, and so every scan without beam dropout, stay as they were)
             dead = np.random.default_rng([int(cfg.seed), 11, i]).random(self.H) < cfg.beam_dropout
             keep &= ~dead[valid // self.W]
-        valid = valid[keep]
-        t = best[valid]
-        kind, obj = w_kind[valid], w_obj[valid]
-        d = D[valid]
-        p = o + t[:, None] * d                          # world hit points
+        return valid[keep]
+
+    def _surfaces(self, p: np.ndarray, kind: np.ndarray, obj: np.ndarray, boxes: Boxes,
+                  cyl: Cylinders, ell: Ellipsoids):
+        """The surface at each hit: p (K, 3) world hit points, kind / obj (K,) what was hit.
+
+        Returns:
+            normal (K, 3) unit world normals, label (K,) int8, albedo (K,), lost (K,) bool:
+            hits on glass panes, which return nothing.
+        """
         normal = np.zeros_like(p)
-        lost = np.zeros(len(valid), bool)          # returns that never come back
-        label = np.zeros(len(valid), np.int8)
-        albedo = np.zeros(len(valid))
+        lost = np.zeros(len(p), bool)
+        label = np.zeros(len(p), np.int8)
+        albedo = np.zeros(len(p))
         sel = kind == 0
         if sel.any():
             ob = obj[sel]
@@ -278,8 +309,19 @@ class SpinningLidar:
             label[sel] = GROUND
             albedo[sel] = 0.22 + 0.06 * np.sin(0.7 * p[sel, 0]) * np.sin(0.9 * p[sel, 1])
         normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
-        cos_inc = np.abs((normal * d).sum(1))
+        return normal, label, albedo, lost
 
+    def _returns(self, i: int, valid: np.ndarray, t: np.ndarray, cos_inc: np.ndarray,
+                 albedo: np.ndarray, lost: np.ndarray, rng: np.random.Generator):
+        """What the sensor measures of K hits: valid (K,) ray indices, t (K,) true ranges,
+        cos_inc (K,) incidence cosines, albedo (K,), lost (K,) returns that never come back;
+        ``rng`` continues the scan's stream [seed, 10, i] (range then intensity noise).
+
+        Returns:
+            (M, 4) float32 sensor-frame points (x, y, z, intensity) and (K,) bool: which hits
+            they are.
+        """
+        cfg = self.config
         r = t + rng.normal(0.0, cfg.noise_std, len(t)) if cfg.noise_std > 0 else t
         ok = (r > 0.1) & (r <= cfg.max_range)
         signal = albedo * (0.35 + 0.65 * cos_inc)
@@ -290,12 +332,12 @@ class SpinningLidar:
         if cfg.min_intensity > 0:
             # weak returns drop out, the weaker the likelier
             weak = np.random.default_rng([int(cfg.seed), 13, i]).random(len(t))
-            lost |= weak < 1.0 - signal / cfg.min_intensity
+            lost = lost | (weak < 1.0 - signal / cfg.min_intensity)
         ok &= ~lost
         pts = np.empty((int(ok.sum()), 4), np.float32)
         pts[:, :3] = self.directions[valid[ok]] * r[ok, None]
         pts[:, 3] = intensity[ok]
-        return pts, label[ok]
+        return pts, ok
 
     def _porous(self, results, boxes: Boxes, near, n_rays: int, i: int):
         """Foliage and fences let a share ``style.porosity`` of their rays through; a ray that
