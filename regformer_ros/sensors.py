@@ -242,6 +242,10 @@ def detect_sensor(xyz: np.ndarray, rings: Optional[np.ndarray] = None, organised
                   columns: int = 0, guess_rows: bool = True) -> SensorDetection:
     """Detect a spinning LiDAR's geometry from one cloud in its own frame.
 
+    The channels come from the first source that shows them: the ring field, the cloud's
+    organisation, the scan-line order, else the elevation histogram (a guess); then the
+    preset that matches them gives the geometry.
+
     Args:
         xyz: (N, 3+) points in the LiDAR frame (NaN / zero rows are ignored).
         rings: optional (N,) channel number of each point (a ``ring`` field).
@@ -261,43 +265,19 @@ def detect_sensor(xyz: np.ndarray, rings: Optional[np.ndarray] = None, organised
     n_ok = int(np.isfinite(el).sum())
     if n_ok < 16 * MIN_CHANNEL_POINTS:
         raise ValueError(f"{n_ok} usable points: too few to detect the sensor")
-    channels, how, rows, ring_fov = None, "", 0, None
-    if rings is not None:
-        rings = np.asarray(rings).reshape(-1)
-        if len(rings) != len(el):
-            raise ValueError(f"{len(rings)} ring values for {len(el)} points")
-        ok = np.isfinite(el) & np.isfinite(rings.astype(np.float64))
-        ids, counts = np.unique(rings[ok].astype(np.int64), return_counts=True)
-        keep = ids[counts >= MIN_CHANNEL_POINTS]
-        if len(keep) >= 2:
-            elev = np.asarray([_channel_elevation(el[ok][rings[ok] == i],
-                                                  r[ok][rings[ok] == i]) for i in keep])
-            channels = np.sort(elev)[::-1]
-            # a channel that never returned (sky) still exists: the ring numbers count it
-            rows = max(len(keep), int(ids.max()) + 1 if ids.min() >= 0 else len(keep))
-            how = "ring field"
-            ring_fov = _ring_fov(keep, elev, rows)
-    if channels is None and organised_rows > 1 and len(el) % organised_rows == 0:
-        rows_idx = np.repeat(np.arange(organised_rows), len(el) // organised_rows)
-        elev = np.asarray([_channel_elevation(el[rows_idx == i], r[rows_idx == i])
-                           if np.isfinite(el[rows_idx == i]).sum() >= MIN_CHANNEL_POINTS
-                           else math.nan for i in range(organised_rows)])
-        seen = np.isfinite(elev)
-        if seen.sum() >= 2:
-            channels = np.sort(elev[seen])[::-1]
-            rows, how = organised_rows, "organised cloud"
-            ring_fov = _ring_fov(np.flatnonzero(seen), elev[seen], rows)
-    if channels is None:
+    found = _channels_from_rings(el, r, rings) if rings is not None else None
+    if found is None:
+        found = _channels_from_organisation(el, r, organised_rows)
+    guessed = False
+    if found is None:
         channels = _scanline_channels(el, r, xyz)
         if channels is not None:
-            rows, how = len(channels), "scan-line order"
-    if channels is None:
+            found = (channels, len(channels), "scan-line order", None)
+    if found is None:
         channels = _histogram_channels(el, r)
-        how = "elevation histogram"
-        rows = len(channels) if guess_rows else 0
+        found = (channels, len(channels) if guess_rows else 0, "elevation histogram", None)
         guessed = True
-    else:
-        guessed = False
+    channels, rows, how, ring_fov = found
     if len(channels) < 2:
         raise ValueError("the points do not show two distinct channels: not a spinning LiDAR "
                          "scan (give the sensor explicitly)")
@@ -314,6 +294,43 @@ def detect_sensor(xyz: np.ndarray, rings: Optional[np.ndarray] = None, organised
         geometry = SensorConfig(height=max(2, n), width=image_width(columns or 1792),
                                 fov_up_deg=round(up, 2), fov_down_deg=round(down, 2))
     return SensorDetection(geometry, preset, rows, how, (up, down))
+
+
+# The sources of ``detect_sensor``'s channels: each gives (channels (C,) elevations in degrees,
+# top first; rows, the channel count measured; how, the source's name; ring_fov, the top and
+# bottom channel's elevation from channel numbers, or None), or None where it shows nothing.
+
+def _channels_from_rings(el: np.ndarray, r: np.ndarray, rings: np.ndarray):
+    """The channels from a ``ring`` field: rings (N,) beside the points' elevations el (N,)
+    and ranges r (N,)."""
+    rings = np.asarray(rings).reshape(-1)
+    if len(rings) != len(el):
+        raise ValueError(f"{len(rings)} ring values for {len(el)} points")
+    ok = np.isfinite(el) & np.isfinite(rings.astype(np.float64))
+    ids, counts = np.unique(rings[ok].astype(np.int64), return_counts=True)
+    keep = ids[counts >= MIN_CHANNEL_POINTS]
+    if len(keep) < 2:
+        return None
+    elev = np.asarray([_channel_elevation(el[ok][rings[ok] == i], r[ok][rings[ok] == i])
+                       for i in keep])
+    # a channel that never returned (sky) still exists: the ring numbers count it
+    rows = max(len(keep), int(ids.max()) + 1 if ids.min() >= 0 else len(keep))
+    return np.sort(elev)[::-1], rows, "ring field", _ring_fov(keep, elev, rows)
+
+
+def _channels_from_organisation(el: np.ndarray, r: np.ndarray, organised_rows: int):
+    """The channels of an organised cloud (``organised_rows`` > 1 rows of equal length)."""
+    if organised_rows <= 1 or len(el) % organised_rows:
+        return None
+    rows_idx = np.repeat(np.arange(organised_rows), len(el) // organised_rows)
+    elev = np.asarray([_channel_elevation(el[rows_idx == i], r[rows_idx == i])
+                       if np.isfinite(el[rows_idx == i]).sum() >= MIN_CHANNEL_POINTS
+                       else math.nan for i in range(organised_rows)])
+    seen = np.isfinite(elev)
+    if seen.sum() < 2:
+        return None
+    return (np.sort(elev[seen])[::-1], organised_rows, "organised cloud",
+            _ring_fov(np.flatnonzero(seen), elev[seen], organised_rows))
 
 
 def sensor_from_options(name: str = AUTO, rows: int = 0, fov: Sequence[float] = (),
