@@ -26,9 +26,9 @@ sys.path.insert(0, str(REPO))
 
 
 def run(seq, gap: int, weights: str, sensor):
-    from regformer_ros.geometry import invert_transform, rotation_angle_deg
+    from regformer_ros.geometry import invert_transform
+    from regformer_ros.metrics import is_wrong_pose
     from regformer_ros.odometry.lanes import NetworkLane
-    from regformer_ros.protocol import WRONG_POSE_DEG, WRONG_POSE_M
     from regformer_ros.odometry.odometry import Odometry
     from regformer_ros.odometry.runner import kitti_frames, run_odometry
     from regformer_ros.registration.pipeline import RegistrationPipeline
@@ -70,11 +70,7 @@ def run(seq, gap: int, weights: str, sensor):
         out.append(dict(
             target=i, source=j, accepted=bool(step.accepted), reason=step.reason,
             from_chain=step.from_chain, kind=getattr(est, "kind", ""),
-            wrong=bool(np.linalg.norm((T if step.accepted else np.asarray(est.transform))[:3, 3]
-                                      - G[:3, 3]) >= WRONG_POSE_M
-                       or rotation_angle_deg(invert_transform(G) @ (
-                           T if step.accepted else np.asarray(est.transform)))
-                       >= WRONG_POSE_DEG),
+            wrong=is_wrong_pose(T if step.accepted else np.asarray(est.transform), G),
             pipeline_reason=est.reason or "", motion_m=float(np.linalg.norm(G[:3, 3])),
             pair_err_m=float(np.linalg.norm(ep)), pair_along_m=float(ep @ u),
             chain_err_m=float(np.linalg.norm(ec)), chain_along_m=float(ec @ u),

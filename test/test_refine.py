@@ -11,8 +11,8 @@ import pytest
 
 from regformer_ros.data.kitti import KittiSequence, read_reference_increments
 from regformer_ros.data.simulate import SimConfig, Simulator
-from regformer_ros.geometry import make_transform, rotation_angle_deg
-from regformer_ros.geometry import pose_difference
+from regformer_ros.geometry import (make_transform, pose_difference, rotation_angle_deg,
+                                   yaw_transform)
 from regformer_ros.odometry.odometry import Odometry
 from regformer_ros.registration.pipeline import (InsufficientPointsError, PairEstimate,
                                                  RegistrationPipeline, clean_points)
@@ -466,17 +466,11 @@ def test_a_sparse_sensor_s_right_gap_10_pairs_verify_at_the_truth_and_wrong_ones
         assert widened.verify_transform(b, a, gt) == "", i
         fixed_fails += "structure inlier fraction" in fixed.verify_transform(b, a, gt)
         travel = gt[:3, 3] / np.linalg.norm(gt[:3, 3])
-        for wrong in (gt @ _yaw(5.0),
-                      gt @ _yaw(-5.0), make_transform(np.eye(3), 2.0 * travel) @ gt,
+        for wrong in (gt @ yaw_transform(5.0),
+                      gt @ yaw_transform(-5.0), make_transform(np.eye(3), 2.0 * travel) @ gt,
                       make_transform(np.eye(3), -2.0 * travel) @ gt):
             assert widened.verify_transform(b, a, wrong) != "", i
     assert fixed_fails >= 5
-
-
-def _yaw(deg):
-    import math
-    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
-    return make_transform(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), np.zeros(3))
 
 
 @needs_real

@@ -41,14 +41,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-    from tqdm import tqdm
-
     from ..data import bag as bagio
-    from ..data.kitti import write_calib, write_poses, write_scan
     from ..data.simulate import normalize_seq
-    from ..fileio import atomic_write
-    from ..geometry import invert_transform
 
     try:
         seq = normalize_seq(args.seq)
@@ -58,10 +52,27 @@ def run(args: argparse.Namespace) -> int:
     if args.topic not in topics:
         raise CliError(f"topic {args.topic} not in the bag; topics: {', '.join(sorted(topics))}")
     seq_dir, vel, pose_file = prepare_sequence_dir(args.out_root, seq, args.overwrite)
+    stamps, skipped = _write_scans(args, vel, topics[args.topic].count, seq)
+    if len(stamps) < 2:
+        raise CliError(f"fewer than 2 usable scans in {args.topic} ({len(stamps)}; "
+                       f"{skipped} skipped)")
+    note = _write_sequence_files(args, seq_dir, pose_file, stamps, topics)
+    print(f"wrote {len(stamps)} scans to {seq_dir} ({skipped} skipped); {note}")
+    return 0
+
+
+def _write_scans(args: argparse.Namespace, vel, count: int, seq: str):
+    """The topic's clouds as velodyne/NNNNNN.bin, skipping (with a warning) clouds of too few
+    points, stamps not later than the last, and the rest of a truncated bag -> (stamps of the
+    written scans, ns; number skipped)."""
+    from tqdm import tqdm
+
+    from ..data import bag as bagio
+    from ..data.kitti import write_scan
+    from ..fileio import atomic_write
 
     stamps, skipped = [], 0
-    bar = tqdm(total=topics[args.topic].count, desc=f"bag2kitti {seq}", unit="scan",
-               disable=args.no_progress)
+    bar = tqdm(total=count, desc=f"bag2kitti {seq}", unit="scan", disable=args.no_progress)
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", bagio.BagWarning)
@@ -90,24 +101,30 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)
     finally:
         bar.close()
-    if len(stamps) < 2:
-        raise CliError(f"fewer than 2 usable scans in {args.topic} ({len(stamps)}; "
-                       f"{skipped} skipped)")
+    return stamps, skipped
+
+
+def _write_sequence_files(args: argparse.Namespace, seq_dir, pose_file, stamps, topics) -> str:
+    """calib.txt (identity), times.txt, and poses/XX.txt where every scan has a ground-truth
+    message with its stamp -> what was written about poses, for the summary line."""
+    import numpy as np
+
+    from ..data import bag as bagio
+    from ..data.kitti import write_calib, write_poses
+    from ..geometry import invert_transform
+
     st = np.asarray(stamps, dtype=np.int64)
     write_calib(seq_dir / "calib.txt", np.eye(4))
     (seq_dir / "times.txt").write_text("".join(f"{(s - st[0]) * 1e-9:.9e}\n" for s in st))
-    note = "no poses (unlabelled)"
-    if not args.no_poses and args.gt_topic in topics:
-        gt_stamps, gt_poses = bagio.read_bag_odometry(args.bag, args.gt_topic)
-        pos, ok = bagio.match_stamps(gt_stamps, st)
-        if ok.all():
-            P = gt_poses[pos]
-            P = invert_transform(P[0]) @ P
-            P[0] = np.eye(4)
-            write_poses(pose_file, P)
-            note = f"poses from {args.gt_topic}"
-        else:
-            note = (f"no poses: {int((~ok).sum())} scans have no {args.gt_topic} message "
-                    "with their stamp")
-    print(f"wrote {len(stamps)} scans to {seq_dir} ({skipped} skipped); {note}")
-    return 0
+    if args.no_poses or args.gt_topic not in topics:
+        return "no poses (unlabelled)"
+    gt_stamps, gt_poses = bagio.read_bag_odometry(args.bag, args.gt_topic)
+    pos, ok = bagio.match_stamps(gt_stamps, st)
+    if not ok.all():
+        return (f"no poses: {int((~ok).sum())} scans have no {args.gt_topic} message "
+                "with their stamp")
+    P = gt_poses[pos]
+    P = invert_transform(P[0]) @ P
+    P[0] = np.eye(4)
+    write_poses(pose_file, P)
+    return f"poses from {args.gt_topic}"

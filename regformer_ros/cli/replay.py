@@ -114,6 +114,38 @@ def _select(bag: Path, wanted: Optional[List[str]]) -> List[Tuple[str, str, int,
 
 def run(args: argparse.Namespace) -> int:
     bag = Path(args.bag)
+    _check_args(args, bag)
+    remaps = _parse_remaps(args.remap)
+    selected = _select(bag, args.topics)
+    unknown_remaps = set(remaps) - {t for t, *_ in selected}
+    if unknown_remaps:
+        raise CliError(f"--remap {sorted(unknown_remaps)[0]!r}: not a replayed topic")
+
+    import rclpy
+
+    context = rclpy.context.Context()
+    rclpy.init(args=[], context=context)
+    node = None
+    try:
+        node = rclpy.create_node(f"regformer_replay_{os.getpid()}", context=context)
+        pubs, clock_pub = _publishers(node, args, selected, remaps)
+        _wait_for_subscribers(pubs, args.wait_for_subscribers)
+        if args.start_delay:
+            time.sleep(args.start_delay)
+        t_start = time.monotonic()
+        sent = _play(bag, args, selected, pubs, clock_pub)
+        _linger(pubs, args.reliable)
+        topics = ", ".join(remaps.get(t, t) for t, *_ in selected)
+        print(f"regformer replay: published {sent} messages on {topics} in "
+              f"{time.monotonic() - t_start:.1f} s", file=sys.stderr)
+        return 0
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def _check_args(args: argparse.Namespace, bag: Path) -> None:
     if not (args.rate > 0 and args.rate < float("inf")):
         raise CliError(f"--rate must be a positive number, got {args.rate}")
     if args.clock is not None and not args.clock > 0:
@@ -124,65 +156,55 @@ def run(args: argparse.Namespace) -> int:
         raise CliError("--start-delay and --wait-for-subscribers must be >= 0")
     if not bag.exists():
         raise CliError(f"bag not found: {bag}")
-    remaps = _parse_remaps(args.remap)
-    selected = _select(bag, args.topics)
-    unknown_remaps = set(remaps) - {t for t, *_ in selected}
-    if unknown_remaps:
-        raise CliError(f"--remap {sorted(unknown_remaps)[0]!r}: not a replayed topic")
 
-    import rclpy
-    from rclpy.duration import Duration
+
+def _publishers(node, args: argparse.Namespace, selected, remaps: Dict[str, str]):
+    """One publisher per replayed topic (remapped; --reliable or best effort, --depth) and
+    the /clock publisher with --clock -> ({bag topic: publisher}, clock publisher or None)."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    context = rclpy.context.Context()
-    rclpy.init(args=[], context=context)
-    node = None
-    try:
-        node = rclpy.create_node(f"regformer_replay_{os.getpid()}", context=context)
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=args.depth,
-                         reliability=(ReliabilityPolicy.RELIABLE if args.reliable
-                                      else ReliabilityPolicy.BEST_EFFORT),
-                         durability=DurabilityPolicy.VOLATILE)
-        pubs = {t: node.create_publisher(cls, remaps.get(t, t), qos)
-                for t, _type, _n, cls in selected}
-        clock_pub = None
-        if args.clock is not None:
-            from rosgraph_msgs.msg import Clock
-            clock_pub = node.create_publisher(
-                Clock, "/clock", QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
-        _wait_for_subscribers(pubs, args.wait_for_subscribers)
-        if args.start_delay:
-            time.sleep(args.start_delay)
-        total = sum(n for _t, _type, n, _c in selected)
-        n_pass = 0
-        sent = 0
-        t_start = time.monotonic()
-        while True:
-            n = _play_once(bag, selected, pubs, clock_pub, args.rate,
-                           args.clock or DEFAULT_CLOCK_HZ, total, args.quiet, n_pass)
-            if n == 0:
-                raise CliError(f"{bag} holds no messages on the selected topics")
-            sent += n
-            n_pass += 1
-            if not args.loop:
-                break
-        # Let readers receive the tail before the publishers go away. Reliable: wait for the
-        # acknowledgements, at most LINGER_S in all (Fast DDS acks on its heartbeat period,
-        # so waiting longer only delays the exit); best effort: a short pause.
-        deadline = time.monotonic() + (LINGER_S if args.reliable else 0.2)
-        for pub in pubs.values():
-            left = deadline - time.monotonic()
-            if args.reliable and left > 0:
-                pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
-        time.sleep(max(0.0, deadline - time.monotonic()))
-        topics = ", ".join(remaps.get(t, t) for t, *_ in selected)
-        print(f"regformer replay: published {sent} messages on {topics} in "
-              f"{time.monotonic() - t_start:.1f} s", file=sys.stderr)
-        return 0
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown(context=context)
+    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=args.depth,
+                     reliability=(ReliabilityPolicy.RELIABLE if args.reliable
+                                  else ReliabilityPolicy.BEST_EFFORT),
+                     durability=DurabilityPolicy.VOLATILE)
+    pubs = {t: node.create_publisher(cls, remaps.get(t, t), qos)
+            for t, _type, _n, cls in selected}
+    clock_pub = None
+    if args.clock is not None:
+        from rosgraph_msgs.msg import Clock
+        clock_pub = node.create_publisher(
+            Clock, "/clock", QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
+    return pubs, clock_pub
+
+
+def _play(bag: Path, args: argparse.Namespace, selected, pubs, clock_pub) -> int:
+    """The bag once, or again and again with --loop -> messages sent."""
+    total = sum(n for _t, _type, n, _c in selected)
+    n_pass = 0
+    sent = 0
+    while True:
+        n = _play_once(bag, selected, pubs, clock_pub, args.rate,
+                       args.clock or DEFAULT_CLOCK_HZ, total, args.quiet, n_pass)
+        if n == 0:
+            raise CliError(f"{bag} holds no messages on the selected topics")
+        sent += n
+        n_pass += 1
+        if not args.loop:
+            return sent
+
+
+def _linger(pubs, reliable: bool) -> None:
+    """Let readers receive the tail before the publishers go away. Reliable: wait for the
+    acknowledgements, at most LINGER_S in all (Fast DDS acks on its heartbeat period, so
+    waiting longer only delays the exit); best effort: a short pause."""
+    from rclpy.duration import Duration
+
+    deadline = time.monotonic() + (LINGER_S if reliable else 0.2)
+    for pub in pubs.values():
+        left = deadline - time.monotonic()
+        if reliable and left > 0:
+            pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
+    time.sleep(max(0.0, deadline - time.monotonic()))
 
 
 def _wait_for_subscribers(pubs, timeout: float) -> None:

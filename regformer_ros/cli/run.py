@@ -186,47 +186,18 @@ def _report(args, pipe, rec, gt, Tr, out_poses, fmt) -> None:
 
 
 def run(args) -> int:
-    import numpy as np
     import torch
 
     from ..odometry.odometry import Odometry
     from ..odometry.runner import run_odometry
 
-    if sum(bool(x) for x in (args.kitti, args.bag, args.pcd)) != 1:
-        raise CliError("give exactly one input: --kitti ROOT --seq XX, --bag BAG or --pcd DIR")
-    if args.pcd:
-        from ..data.inputs import as_kitti
-        try:
-            args.kitti, args.seq = as_kitti(args.pcd, None, poses=args.poses,
-                                            progress=not args.no_progress)
-        except ValueError as exc:
-            raise CliError(str(exc)) from None
-    if args.gap < 1 or args.start < 0:
-        raise CliError("--gap must be >= 1 and --start >= 0")
+    _check_input(args)
     if args.threads:
         torch.set_num_threads(args.threads)
     frames, total, gt_of, Tr, fmt = _open_input(args)
-
-    def first_scans():    # a fresh reader: ``frames`` is consumed by the run itself
-        from itertools import islice
-
-        from ..sensors import DETECT_TRIES
-        scans = [pts for _, _, _, pts in islice(_open_input(args)[0], DETECT_TRIES)]
-        if not scans:
-            raise ValueError("the input holds no scan")
-        return scans
-
-    pipe = load_pipeline(args, sample=first_scans)
-    heading = args.heading
-    if heading == "auto" and pipe.mode == "none":
-        # the network alone verifies nothing to measure the direction from: measure it first
-        # with GICP alone, as eval does (odometry.runner.measure_heading)
-        from ..odometry.runner import measure_heading
-        est = measure_heading(_open_input(args)[0])
-        print(f"heading: {est.describe()}", file=sys.stderr)
-        heading = est.heading_deg or 0.0
+    pipe = load_pipeline(args, sample=lambda: _first_scans(args))
     try:
-        odo = Odometry(pipe, gap=args.gap, heading=heading)
+        odo = Odometry(pipe, gap=args.gap, heading=_heading(args, pipe))
     except ValueError as exc:
         raise CliError(str(exc)) from None
     lane = _lane(args, pipe, odo)
@@ -238,24 +209,72 @@ def run(args) -> int:
     if len(rec.poses) < 2:
         raise CliError(f"fewer than 2 usable scans ({len(rec.poses)}; {len(rec.skipped)} skipped)")
     out_poses = _write_trajectory(args, rec, Tr, fmt)
+    _print_lanes(args, pipe, odo, rec, lane)
+    _report(args, pipe, rec, gt_of(rec) if gt_of is not None else None, Tr, out_poses, fmt)
+    return 0 if math.isfinite(float(rec.poses.sum())) else 1
+
+
+def _check_input(args) -> None:
+    """Exactly one input; a PCD folder becomes a KITTI-layout sequence (``args.kitti``,
+    ``args.seq``); the gap and start are checked."""
+    if sum(bool(x) for x in (args.kitti, args.bag, args.pcd)) != 1:
+        raise CliError("give exactly one input: --kitti ROOT --seq XX, --bag BAG or --pcd DIR")
+    if args.pcd:
+        from ..data.inputs import as_kitti
+        try:
+            args.kitti, args.seq = as_kitti(args.pcd, None, poses=args.poses,
+                                            progress=not args.no_progress)
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
+    if args.gap < 1 or args.start < 0:
+        raise CliError("--gap must be >= 1 and --start >= 0")
+
+
+def _first_scans(args) -> list:
+    """The first scans of the input, from a fresh reader (the run consumes its own), for
+    sensor detection."""
+    from itertools import islice
+
+    from ..sensors import DETECT_TRIES
+    scans = [pts for _, _, _, pts in islice(_open_input(args)[0], DETECT_TRIES)]
+    if not scans:
+        raise ValueError("the input holds no scan")
+    return scans
+
+
+def _heading(args, pipe):
+    """--heading, except that "auto" with the network alone (which verifies nothing to
+    measure the direction from) is measured first with GICP alone, as eval does
+    (``odometry.runner.measure_heading``)."""
+    if args.heading != "auto" or pipe.mode != "none":
+        return args.heading
+    from ..odometry.runner import measure_heading
+    est = measure_heading(_open_input(args)[0])
+    print(f"heading: {est.describe()}", file=sys.stderr)
+    return est.heading_deg or 0.0
+
+
+def _print_lanes(args, pipe, odo, rec, lane) -> None:
+    """The pipeline, and what the tracking lane and the network lane did over the run."""
+    import numpy as np
+
     print(f"pipeline: {pipe.describe()}")
     tm = rec.track_ms[1:] if len(rec.track_ms) > 1 else rec.track_ms
     print(f"tracking: {len(rec.poses)} scans, median {np.median(tm):.1f} ms per scan; verified "
           f"{int(rec.verified.sum())}, rejected {len(rec.rejected)} (published as predictions "
           f"with inflated covariance); re-anchored {rec.reanchored} times at a candidate "
           f"anchor, {rec.pair_reanchored} times by a network pair")
-    if lane is not None:
-        ms = rec.reg_ms
-        print(f"network lane ({args.network}): {len(rec.pairs)} of {rec.offered} gap-{args.gap} "
-              f"pairs answered ({100 * rec.pair_share:.1f} %), median "
-              f"{np.median(ms) if len(ms) else float('nan'):.1f} ms per pair; published "
-              f"{int(rec.accepted.sum())}, not published {len(rec.pair_rejected)}; "
-              f"{odo.n_pairs_inconsistent} verified pairs disagreed with the tracked chain "
-              f"beyond the covariances (not published); {odo.n_pairs_from_chain} that the "
-              "scans alone could not settle (degenerate, little overlap) published fused with "
-              "the chain")
-    _report(args, pipe, rec, gt_of(rec) if gt_of is not None else None, Tr, out_poses, fmt)
-    return 0 if math.isfinite(float(rec.poses.sum())) else 1
+    if lane is None:
+        return
+    ms = rec.reg_ms
+    print(f"network lane ({args.network}): {len(rec.pairs)} of {rec.offered} gap-{args.gap} "
+          f"pairs answered ({100 * rec.pair_share:.1f} %), median "
+          f"{np.median(ms) if len(ms) else float('nan'):.1f} ms per pair; published "
+          f"{int(rec.accepted.sum())}, not published {len(rec.pair_rejected)}; "
+          f"{odo.n_pairs_inconsistent} verified pairs disagreed with the tracked chain "
+          f"beyond the covariances (not published); {odo.n_pairs_from_chain} that the "
+          "scans alone could not settle (degenerate, little overlap) published fused with "
+          "the chain")
 
 
 def _lane(args, pipe, odo):

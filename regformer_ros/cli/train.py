@@ -229,24 +229,48 @@ def sensor_preset_like(base, **overrides):
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..protocol import PAPER_AUGMENTATION
     from ..registration.registrar import WeightsError
-    from ..train import TrainConfig, TrainError, export_weights, train
+    from ..train import TrainError, train
 
     if args.export:
-        ckpt, out = args.export
-        if not os.path.isfile(ckpt):
-            raise CliError(f"checkpoint not found: {ckpt}")
-        try:
-            path = export_weights(ckpt, out, args.export_dtype)
-        except (TrainError, WeightsError) as exc:
-            raise CliError(str(exc)) from None
-        except OSError as exc:
-            raise CliError(f"cannot write {out}: {exc.strerror or exc}") from None
-        print(f"wrote {path} ({os.path.getsize(path) / 2 ** 20:.1f} MB, {args.export_dtype} "
-              f"parameters) from {ckpt}")
-        return 0
+        return _export(args)
+    cfg = _train_config(args)
+    try:
+        res = train(cfg)
+    except (TrainError, WeightsError) as exc:
+        raise CliError(str(exc)) from None
+    except RuntimeError as exc:
+        if "CUDA is not available" in str(exc):
+            raise CliError(str(exc).splitlines()[0]) from None
+        raise
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"stopped ({res.stopped}) at step {res.step}, epoch {res.epoch}, "
+              f"{res.wall_time_s / 3600:.2f} h in total; last: {res.last}; best: {res.best}")
+    return 130 if res.stopped == "signal" else 0
 
+
+def _export(args: argparse.Namespace) -> int:
+    """--export CKPT OUT: a checkpoint's weights as a weight file."""
+    from ..registration.registrar import WeightsError
+    from ..train import TrainError, export_weights
+
+    ckpt, out = args.export
+    if not os.path.isfile(ckpt):
+        raise CliError(f"checkpoint not found: {ckpt}")
+    try:
+        path = export_weights(ckpt, out, args.export_dtype)
+    except (TrainError, WeightsError) as exc:
+        raise CliError(str(exc)) from None
+    except OSError as exc:
+        raise CliError(f"cannot write {out}: {exc.strerror or exc}") from None
+    print(f"wrote {path} ({os.path.getsize(path) / 2 ** 20:.1f} MB, {args.export_dtype} "
+          f"parameters) from {ckpt}")
+    return 0
+
+
+def _data_root(args: argparse.Namespace) -> None:
+    """--root and --out given; a single recording (a bag, a PCD folder) becomes a KITTI-layout
+    sequence trained on without validation (``args.root``, ``train_seqs``, ``val_seqs``)."""
     if not args.root:
         raise CliError("--root is required (or --export CKPT OUT)")
     if not args.out:
@@ -262,8 +286,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"{args.root}: converted to {root} (sequence {seq0}); training on it without "
               "validation (one recording: a KITTI root with separate sequences validates)")
         args.root, args.train_seqs, args.val_seqs = root, [seq0], []
-    time_limit = parse_duration(args.time_limit) if args.time_limit is not None else None
-    sensor, exact, seq_sensors = _sensor(args)
+
+
+def _augmentation(args: argparse.Namespace):
+    """The paper's augmentation, with --aug-yaw / --aug-tilt in place of its angles."""
+    from ..protocol import PAPER_AUGMENTATION
+
     aug = PAPER_AUGMENTATION
     for name, v in (("--aug-yaw", args.aug_yaw), ("--aug-tilt", args.aug_tilt)):
         if v is not None and not 0 <= v <= 180:
@@ -272,12 +300,23 @@ def run(args: argparse.Namespace) -> int:
         aug = dataclasses.replace(aug, yaw_deg=args.aug_yaw)
     if args.aug_tilt is not None:
         aug = dataclasses.replace(aug, pitch_deg=args.aug_tilt, roll_deg=args.aug_tilt)
+    return aug
+
+
+def _train_config(args: argparse.Namespace):
+    """The command line -> TrainConfig (which validates every option in one place)."""
     from ..odometry.heading import parse_heading
+    from ..train import TrainConfig
+
+    _data_root(args)
+    time_limit = parse_duration(args.time_limit) if args.time_limit is not None else None
+    sensor, exact, seq_sensors = _sensor(args)
+    aug = _augmentation(args)
     try:
         heading = parse_heading(args.heading)
     except ValueError as exc:
         raise CliError(str(exc)) from None
-    cfg = TrainConfig(
+    return TrainConfig(
         root=args.root, out=args.out, train_seqs=args.train_seqs, val_seqs=args.val_seqs,
         heading=heading,
         gaps=args.gaps, val_gaps=args.val_gaps, augment=not args.no_augment, augmentation=aug,
@@ -288,21 +327,9 @@ def run(args: argparse.Namespace) -> int:
         val_pairs=args.val_pairs or None, save_every=args.save_every, log_every=args.log_every,
         workers=args.workers, project_in_workers=not args.project_on_device, device=args.device,
         amp=args.amp, amp_dtype=args.amp_dtype, threads=args.threads, seed=args.seed,
-        resume=args.resume, init=args.init, sensor=sensor, sensor_exact=exact, seq_sensors=seq_sensors,
-        dropout=args.dropout,
+        resume=args.resume, init=args.init, sensor=sensor, sensor_exact=exact,
+        seq_sensors=seq_sensors, dropout=args.dropout,
         pose_solver=args.pose_solver, corr_loss_weight=args.corr_loss, l2sp=args.l2sp,
         distill=args.distill,
         time_limit_s=time_limit, progress=not args.quiet, pseudo_labels=args.pseudo_labels,
         teacher=args.teacher)
-    try:
-        res = train(cfg)
-    except (TrainError, WeightsError) as exc:
-        raise CliError(str(exc)) from None
-    except RuntimeError as exc:
-        if "CUDA is not available" in str(exc):
-            raise CliError(str(exc).splitlines()[0]) from None
-        raise
-    if int(os.environ.get("RANK", "0")) == 0:
-        print(f"stopped ({res.stopped}) at step {res.step}, epoch {res.epoch}, "
-              f"{res.wall_time_s / 3600:.2f} h in total; last: {res.last}; best: {res.best}")
-    return 130 if res.stopped == "signal" else 0

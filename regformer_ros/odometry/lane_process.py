@@ -141,7 +141,7 @@ def _child_main(conn, spec: LaneSpec) -> None:
         _send(conn, ("ready", {
             "trained": bool(reg.trained), "weights": str(reg.weights_path or spec.weights),
             "device": str(reg.device), "backend": reg.backend, "notes": notes,
-            "image": f"{s.height}x{s.width}", "describe": pipe.describe(),
+            "image": f"{s.height}x{s.width}", "describe": pipe.describe(tracking=False),
             "load_s": time.perf_counter() - t0, "pid": os.getpid(),
             "torch_threads": torch.get_num_threads()}))
     except BaseException as exc:  # noqa: BLE001 - handed to the parent

@@ -250,14 +250,17 @@ class RegistrationPipeline:
     def refine_config(self) -> Optional[RefineConfig]:
         return self.refiner.cfg if self.refiner is not None else None
 
-    def describe(self) -> str:
-        """One line for logs: what proposes and what refines."""
+    def describe(self, tracking: bool = True) -> str:
+        """One line for logs: what proposes and what refines, and with ``tracking`` what an
+        odometry over this pipeline tracks against (the network lane's pipeline tracks
+        nothing: ``tracking=False``)."""
         if self.mode == "none":
             return "network only (refine none: estimates are not verified)"
         c = self.refiner.cfg
         polish = f" then {c.polish_max_corr:g} m" if c.polish_max_corr > 0 else ""
         fine = f" then {c.map_fine_voxel:g} m" if c.map_fine_voxel > 0 else ""
-        mapping = (f"; tracking against a local map ({c.map_voxel:g} m voxels{fine}, last "
+        mapping = ("" if not tracking else
+                   f"; tracking against a local map ({c.map_voxel:g} m voxels{fine}, last "
                    f"{c.map_horizon} scans)" if self.odometry_mode == "local_map" else
                    "; tracking against the previous scan")
         ring = (f" or {c.inlier_ring_share:g} of the channel gap" if c.inlier_ring_share > 0

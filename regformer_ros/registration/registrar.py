@@ -274,10 +274,11 @@ class Registrar:
         from ..protocol import SENSOR_PRESETS
 
         if self.lidar is None:
-            return "`regformer compile` builds one, about 1.5x faster"
+            return "`regformer compile` builds one, the network about 2x faster"
         names = [n for n, g in SENSOR_PRESETS.items() if g == self.lidar]
         if names:
-            return f"`regformer compile --sensor {names[0]}` builds one, about 1.5x faster"
+            return (f"`regformer compile --sensor {names[0]}` builds one, the network about "
+                    "2x faster")
         return ("this LiDAR is no preset: `regformer compile --sensor auto --bag BAG` builds "
                 "one for the geometry detected in a recording of it, or name the sensor "
                 "(sensor:=NAME) if it is one")

@@ -167,15 +167,38 @@ class RegistrationNode(Node):
     def __init__(self, tf_buffer: Any = None, **node_kwargs: Any):
         """``tf_buffer``: a tf2_ros ``Buffer`` to read the LiDAR mount from instead of the
         node's own (library use and tests; the node makes one where tf2_ros exists);
-        ``node_kwargs`` go to ``rclpy.node.Node``."""
+        ``node_kwargs`` go to ``rclpy.node.Node``.
+
+        The steps: parameters, the hand-over and counters, the worker (which builds the
+        tracking lane and, where it runs here, the network), the outputs, the sensor and
+        mount state, then the subscription (the first cloud may come at once)."""
         super().__init__(NODE_NAME, **node_kwargs)
         self._declare_parameters()
-        p = self._read_parameters()
-        self.cfg = p
+        p = self.cfg = self._read_parameters()
         self._log = self.get_logger()
         if p.weights not in ("default", "untrained") and not FilePath(p.weights).is_file():
             raise ConfigError(f"cannot load the network: weight file not found: {p.weights}")
+        self._init_handover(p)
+        # The tracking lane (and, with network every_pair or refine none, the network) is
+        # built and run in the worker thread only: torch run from another thread than the one
+        # that loaded it measured 1.3-1.6x slower per scan (docs/speed/probes/thread_check.py).
+        self._stop = threading.Event()
+        self._start_worker(p)
+        self._create_outputs(p)
+        self._init_sensor_and_mount(p, tf_buffer)
+        self._initialised.set()     # the worker may take scans now
+        self.sub_points = self.create_subscription(PointCloud2, TOPIC_POINTS, self._on_cloud,
+                                                   self._input_qos(p))
+        self._log.info(
+            f"ready: tracking {self.tracking.describe()}; network lane {self._lane_label()}; "
+            f"sensor {self._sensor_label}, gap {p.gap}; subscribed to "
+            f"{self.sub_points.topic_name} ({p.qos_reliability}, depth {p.qos_depth}); "
+            f"odometry {p.odom_frame} -> {p.base_frame or '<lidar frame>'}; TF "
+            f"{'on' if self.tf_broadcaster else 'off'}; OpenMP wait policy {OMP_WAIT_POLICY}")
 
+    def _init_handover(self, p: NodeConfig) -> None:
+        """The latest-wins slot from the executor thread to the worker, the counters, and the
+        stream's bookkeeping (arrivals, stage times, the last pair, the last stamp)."""
         self.stats = Stats()
         self._slot: Inbox[_Received] = Inbox(p.queue_size)
         self._lock = threading.Lock()
@@ -186,17 +209,17 @@ class RegistrationNode(Node):
         self._last_pair: Optional[PairStep] = None
         self._behind_since = -math.inf     # monotonic time the tracking lane last fell behind
         self.n_pairs_withheld = 0
-        # The tracking lane (and, with network every_pair or refine none, the network) is
-        # built and run in the worker thread only: torch run from another thread than the one
-        # that loaded it measured 1.3-1.6x slower per scan (docs/speed/probes/thread_check.py).
-        self._stop = threading.Event()
-        self._start_worker(p)
         self._last_enqueued_stamp: Optional[int] = None
         self._enqueued_frame: Optional[str] = None
+        self._outage: Optional[Tuple[float, str]] = None   # (seconds, reason) while rejected
+        self._warned_at: Dict[str, float] = {}   # kind -> monotonic time of its last warning
+        self.n_resets = 0
+
+    def _create_outputs(self, p: NodeConfig) -> None:
+        """The publishers, the TF broadcaster, the reset service and the statistics timer."""
         self._path = Path()
         self._path.header.frame_id = p.odom_frame
         self._path_sent_ns: Optional[int] = None
-
         out_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                              reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.VOLATILE)
@@ -209,25 +232,24 @@ class RegistrationNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, out_qos)
         self.tf_broadcaster = self._make_tf_broadcaster(p.publish_tf)
         self.srv_reset = self.create_service(Trigger, SERVICE_RESET, self._on_reset)
-
-        in_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=p.qos_depth,
-                            reliability=(ReliabilityPolicy.RELIABLE
-                                         if p.qos_reliability == "reliable"
-                                         else ReliabilityPolicy.BEST_EFFORT),
-                            durability=DurabilityPolicy.VOLATILE)
         self._stats_timer = None
         if p.stats_interval > 0:
             # Wall (steady) clock: reports keep coming with use_sim_time and a paused /clock.
             self._stats_timer = self.create_timer(p.stats_interval, self._report_stats,
                                                   clock=Clock(clock_type=ClockType.STEADY_TIME))
-        # sensor auto: the executor thread detects it on the first good clouds, the worker
-        # adapts the network to it before registering the first one
-        self._detect = p.sensor == "auto" and p.sensor_geometry is None
+
+    def _init_sensor_and_mount(self, p: NodeConfig, tf_buffer: Any) -> None:
+        """Sensor auto: the executor thread detects it on the first good clouds, the worker
+        adapts the network to it before registering the first one. The mount: the
+        parameters', or TF's once it is there."""
         from ..sensors import StreamDetection
 
+        self._detect = p.sensor == "auto" and p.sensor_geometry is None
         self._detect_vote = StreamDetection()   # sensor auto: the first clouds' detections
         self._detection: Optional[Tuple[Any, Any, int]] = None   # geometry, found, clouds
         self._sensor_applied = False
+        self._sensor_label = (p.sensor if p.sensor_geometry is not None else
+                              "auto (not yet detected)" if self._detect else "weights")
         self._adapted_mount = p.extrinsic[:3, :3].copy()   # the mount the network is adapted to
         self._mount = p.extrinsic                          # LiDAR -> base in use
         self._tf_buffer, self._tf_listener = (
@@ -239,20 +261,15 @@ class RegistrationNode(Node):
         #: motion, WARNed) and keeps looking in TF; the odometry restarts once it arrives
         self._tf_late = False
         self._identity_warned = False
-        self._sensor_label = (p.sensor if p.sensor_geometry is not None else
-                              "auto (not yet detected)" if self._detect else "weights")
-        self._outage: Optional[Tuple[float, str]] = None   # (seconds, reason) while rejected
-        self._warned_at: Dict[str, float] = {}   # kind -> monotonic time of its last warning
-        self.n_resets = 0
-        self._initialised.set()     # the worker may take scans now
-        self.sub_points = self.create_subscription(PointCloud2, TOPIC_POINTS, self._on_cloud,
-                                                   in_qos)
-        self._log.info(
-            f"ready: tracking {self.tracking.describe()}; network lane {self._lane_label()}; "
-            f"sensor {self._sensor_label}, gap {p.gap}; subscribed to "
-            f"{self.sub_points.topic_name} ({p.qos_reliability}, depth {p.qos_depth}); "
-            f"odometry {p.odom_frame} -> {p.base_frame or '<lidar frame>'}; TF "
-            f"{'on' if self.tf_broadcaster else 'off'}; OpenMP wait policy {OMP_WAIT_POLICY}")
+
+    @staticmethod
+    def _input_qos(p: NodeConfig) -> QoSProfile:
+        """The scans' subscription QoS: ``qos_reliability``, depth ``qos_depth``, volatile."""
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=p.qos_depth,
+                          reliability=(ReliabilityPolicy.RELIABLE
+                                       if p.qos_reliability == "reliable"
+                                       else ReliabilityPolicy.BEST_EFFORT),
+                          durability=DurabilityPolicy.VOLATILE)
 
     # ------------------------------------------------------------------------------ parameters
     def _declare_parameters(self) -> None:
@@ -699,7 +716,7 @@ class RegistrationNode(Node):
             from ..sensors import preset_names
             self._log.warning(
                 f"the LiDAR matched no preset ({found.what}): the network's image spans the "
-                "FOV measured from the clouds, and the network runs eagerly (3-4x slower) "
+                "FOV measured from the clouds, and the network runs eagerly (about 2x slower) "
                 "unless `regformer compile --sensor auto --bag BAG` built it for this geometry "
                 "from a recording of the LiDAR. A cropped or self-filtered cloud, "
                 "or top channels that only see sky, give this too: name the sensor with "
