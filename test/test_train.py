@@ -249,7 +249,8 @@ def test_time_limit_stops_and_saves_and_init_loads_weights(root, tmp_path):
     assert read_weights(exported)["meta"]["k_t"] == pytest.approx(float(want["k_t"]))
     moved = export_weights(res.last, tmp_path / "w2.pt", extra_meta={"k_t": 0.7, "k_r": -3.3})
     _, loss = build(tiny_cfg(root, tmp_path / "d", init=str(moved)), None)
-    assert float(loss.k_t) == pytest.approx(0.7) and float(loss.k_r) == pytest.approx(-3.3)
+    assert float(loss.k_t.detach()) == pytest.approx(0.7)
+    assert float(loss.k_r.detach()) == pytest.approx(-3.3)
 
 
 def test_l2sp_pulls_toward_init_weights_also_after_resume(root, tmp_path):
