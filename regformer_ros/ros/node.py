@@ -158,7 +158,7 @@ def identity_mount_text(base: str, lidar: str, waiting: bool = False) -> str:
     return (f"LiDAR mount unknown ({base} <- {lidar} is the identity): the odometry of "
             f"'{base}' is the LiDAR's own motion; set extrinsic_translation / "
             "extrinsic_rotation, publish the mount on /tf_static (where tf2_ros is installed), "
-            "or set base_frame:='' to name the LiDAR frame itself")
+            "or set base_frame to '' (-p \"base_frame:=''\") to name the LiDAR frame itself")
 
 
 class RegistrationNode(Node):
