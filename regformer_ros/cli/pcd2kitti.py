@@ -22,7 +22,7 @@ from __future__ import annotations
 import argparse
 import re
 from pathlib import Path
-from typing import List
+from typing import List, Optional
 
 from .main import CliError, prepare_sequence_dir
 
@@ -81,10 +81,8 @@ def scan_files(pcd_dir: Path, listing: str | None) -> List[Path]:
 
 def run(args: argparse.Namespace) -> int:
     import numpy as np
-    from tqdm import tqdm
 
-    from ..data.kitti import KittiFormatError, read_poses, write_calib, write_poses, write_scan
-    from ..data.pcd import PcdError, intensity_0_1, read_pcd
+    from ..data.kitti import write_calib, write_poses
     from ..data.simulate import normalize_seq
     from ..fileio import atomic_write
 
@@ -95,27 +93,61 @@ def run(args: argparse.Namespace) -> int:
     if not (args.rate > 0 and np.isfinite(args.rate)):
         raise CliError(f"--rate must be a positive number of Hz, got {args.rate}")
     files = scan_files(Path(args.pcd_dir), args.list)
-    n = len(files)
-    poses = None
-    if args.poses:
-        try:
-            poses = read_poses(args.poses)
-        except (OSError, KittiFormatError) as exc:
-            raise CliError(f"--poses: {exc}") from None
-        if len(poses) != n:
-            raise CliError(f"--poses {args.poses}: {len(poses)} poses for {n} scans")
-    if args.times:
-        try:
-            times = np.loadtxt(args.times, dtype=np.float64, ndmin=1)
-        except (OSError, ValueError) as exc:
-            raise CliError(f"--times: {exc}") from None
-        if len(times) != n or not np.all(np.diff(times) > 0):
-            raise CliError(f"--times {args.times}: needs {n} increasing stamps, got {len(times)}")
-        times = times - times[0]
-    else:
-        times = np.arange(n, dtype=np.float64) / args.rate
-
+    poses = _poses(args, len(files))
+    times = _times(args, len(files))
     seq_dir, vel, pose_file = prepare_sequence_dir(args.out_root, seq, args.overwrite)
+    counts = _write_scans(args, files, vel)
+    write_calib(seq_dir / "calib.txt", np.eye(4))
+    with atomic_write(seq_dir / "times.txt") as tmp:
+        tmp.write_text("".join(f"{t:.6f}\n" for t in times))
+    if poses is not None:
+        write_poses(pose_file, poses)
+    print(f"wrote {len(files)} scans ({min(counts)}-{max(counts)} points) to {seq_dir}"
+          + (f" and {len(files)} poses to {pose_file}" if poses is not None else ""))
+    return 0
+
+
+def _poses(args: argparse.Namespace, n: int) -> Optional["np.ndarray"]:
+    """--poses (KITTI lines, one per scan) -> (n, 4, 4), or None without it."""
+    from ..data.kitti import KittiFormatError, read_poses
+
+    if not args.poses:
+        return None
+    try:
+        poses = read_poses(args.poses)
+    except (OSError, KittiFormatError) as exc:
+        raise CliError(f"--poses: {exc}") from None
+    if len(poses) != n:
+        raise CliError(f"--poses {args.poses}: {len(poses)} poses for {n} scans")
+    return poses
+
+
+def _times(args: argparse.Namespace, n: int) -> "np.ndarray":
+    """(n,) seconds from the first scan: --times (increasing stamps), else 1 / --rate apart."""
+    import numpy as np
+
+    if not args.times:
+        return np.arange(n, dtype=np.float64) / args.rate
+    try:
+        times = np.loadtxt(args.times, dtype=np.float64, ndmin=1)
+    except (OSError, ValueError) as exc:
+        raise CliError(f"--times: {exc}") from None
+    if len(times) != n or not np.all(np.diff(times) > 0):
+        raise CliError(f"--times {args.times}: needs {n} increasing stamps, got {len(times)}")
+    return times - times[0]
+
+
+def _write_scans(args: argparse.Namespace, files: List[Path], vel: Path) -> List[int]:
+    """Each PCD file as velodyne/NNNNNN.bin (finite points, intensity in [0, 1]) -> the
+    points written per scan. A file that does not parse, or has fewer than --min-points
+    finite points, stops the conversion with its name."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from ..data.kitti import write_scan
+    from ..data.pcd import PcdError, intensity_0_1, read_pcd
+    from ..fileio import atomic_write
+
     counts = []
     for i, f in enumerate(tqdm(files, desc="pcd2kitti", unit="scan", disable=args.no_progress)):
         try:
@@ -130,11 +162,4 @@ def run(args: argparse.Namespace) -> int:
         with atomic_write(vel / f"{i:06d}.bin") as tmp:
             write_scan(tmp, pts)
         counts.append(int(ok.sum()))
-    write_calib(seq_dir / "calib.txt", np.eye(4))
-    with atomic_write(seq_dir / "times.txt") as tmp:
-        tmp.write_text("".join(f"{t:.6f}\n" for t in times))
-    if poses is not None:
-        write_poses(pose_file, poses)
-    print(f"wrote {n} scans ({min(counts)}-{max(counts)} points) to {seq_dir}"
-          + (f" and {n} poses to {pose_file}" if poses is not None else ""))
-    return 0
+    return counts
