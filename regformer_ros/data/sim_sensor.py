@@ -1,17 +1,17 @@
 """The simulator's sensor model: a spinning multi-beam LiDAR ray-cast against the scene.
 
-``beam_elevations`` gives the beam table (HDL-64E-like non-uniform elevations by default, the
-real HDL-64E S2 table on request); the azimuth columns are uniform. ``SpinningLidar`` (the base
-of ``simulate.Simulator``) casts every ray of a scan with vectorised numpy: a Newton solve
-against the terrain height field (``sim_scene.Terrain.intersect``), the slab method for boxes,
-closed forms for vertical cylinders and ellipsoids. Each object is tested only against the rays
-of its angular footprint (a conservative azimuth x elevation window, widened by the sensor's
-tilt), and the nearest hit wins. Then the returns: random dropouts and whole dead beams, glass
-panes and porous foliage and fences, surface normals, intensity (albedo, incidence, range
-falloff), weak returns that come back empty, Gaussian range noise; ``scan_with_times`` adds
-each point's time in the sweep and the rolling shutter of a moving sensor. Streams, per scan
-i: noise and dropouts ``[seed, 10, i]``, dead beams ``[seed, 11, i]``, porosity
-``[seed, 12, i]``, weak returns ``[seed, 13, i]``.
+The beams come from ``sim_config.beam_elevations`` (HDL-64E-like non-uniform elevations by
+default, the real HDL-64E S2 table on request); the azimuth columns are uniform.
+``SpinningLidar`` (the base of ``simulate.Simulator``) casts every ray of a scan with vectorised
+numpy: a Newton solve against the terrain height field (``sim_scene.Terrain.intersect``), the
+slab method for boxes, closed forms for vertical cylinders and ellipsoids. Each object is tested
+only against the rays of its angular footprint (a conservative azimuth x elevation window,
+widened by the sensor's tilt), and the nearest hit wins. Then the returns: random dropouts and
+whole dead beams, glass panes and porous foliage and fences, surface normals, intensity (albedo,
+incidence, range falloff), weak returns that come back empty, Gaussian range noise;
+``scan_with_times`` adds each point's time in the sweep and the rolling shutter of a moving
+sensor. Streams, per scan i: noise and dropouts ``[seed, 10, i]``, dead beams ``[seed, 11, i]``,
+porosity ``[seed, 12, i]``, weak returns ``[seed, 13, i]``.
 
 Part of ``data/simulate.py`` (which re-exports the public names).
 """

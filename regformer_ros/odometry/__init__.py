@@ -7,7 +7,7 @@ re-anchoring) and the gap pairs it hands to the network lane, whose answers it a
 ``lanes``: the network lane in this process; ``lane_process``: the same lane in its own
 process, beside tracking (the node's real-time mode). ``local_map``: tracking's map.
 ``heading``: the driving direction. ``slot``: the latest-wins hand-over between the node's
-callback and its worker. Motion compensation (deskew) is ``geometry.motion_compensate``. ``stats``: running statistics.
-``runner``: both lanes over a whole recording, as ``regformer run`` and the pseudo labels
-drive them.
+callback and its worker. ``stats``: running statistics. ``runner``: both lanes over a whole
+recording, as ``regformer run`` and the pseudo labels drive them. Motion compensation
+(deskew) is ``geometry.motion_compensate``.
 """
