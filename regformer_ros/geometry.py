@@ -1,4 +1,5 @@
-"""SE(3) in numpy: the single home for rotation, transform, Lie-group and pose-covariance maths.
+"""SE(3) in numpy: the single home for rotation, transform, Lie-group, deskewing and
+pose-covariance maths.
 
 Conventions:
     * quaternions are (w, x, y, z), Hamilton product, unit norm for rotations (ROS messages
@@ -246,13 +247,9 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------
-# pose covariances (ROS order, parent-frame perturbation; see the module docstring)
-# ---------------------------------------------------------------------------------------------
-
-# ------------------------------------------------------------------------------------------------
 # Deskewing: each point of a sweep moved to one reference time under a constant body twist
 # (``Odometry`` deskews clouds with per-point times; the simulator makes rolling-shutter sweeps)
-# ------------------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------------------------
 
 
 def sweep_mid(times: np.ndarray) -> float:
@@ -296,6 +293,11 @@ def motion_compensate(points: np.ndarray, times: np.ndarray, xi: np.ndarray) -> 
     sc = np.stack([t, t * c1, t * c2], 1).astype(np.float32)           # (N, 3)
     out += sc @ np.stack([v, K @ v, K2 @ v]).astype(np.float32)       # (3, 3)
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# pose covariances (ROS order, parent-frame perturbation; see the module docstring)
+# ---------------------------------------------------------------------------------------------
 
 
 def perturb(T: np.ndarray, delta: np.ndarray) -> np.ndarray:
