@@ -10,7 +10,6 @@ forgets what A knew; the average often keeps most of both
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 from .main import CliError
 
@@ -25,13 +24,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
+    from ..fileio import atomic_write
     from ..registration.registrar import WeightsError, interpolate_weights, read_weights
 
     try:
         blob = interpolate_weights(read_weights(args.a), read_weights(args.b), args.alpha)
     except WeightsError as exc:
         raise CliError(str(exc)) from None
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    torch.save(blob, args.out)
+    with atomic_write(args.out) as tmp:      # creates the folder; never a half-written file
+        torch.save(blob, tmp)
     print(f"wrote {args.out}: {1 - args.alpha:g} x {args.a} + {args.alpha:g} x {args.b}")
     return 0
